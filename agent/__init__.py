@@ -1,0 +1,1 @@
+"""The sensor side: sources, detection, tracking, resampling, and the coop-agent daemon."""

@@ -1,0 +1,1 @@
+"""The fusion side: pose registry, transform and fusion, forecaster, and the coop-ego daemon."""

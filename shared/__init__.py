@@ -1,0 +1,1 @@
+"""What both the agent and the ego import: messages, keys, geometry, config, bus, recording."""

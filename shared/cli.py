@@ -1,0 +1,39 @@
+"""`coop`: the offline tools as subcommands.
+
+Each subcommand lives beside the code it exercises and exposes `add_arguments(parser)` and
+`run(args) -> int`. The table maps a name to that module; modules are imported only when their
+subcommand runs, so `coop --help` stays fast and the sides stay independent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    # name: (module, one-line help)
+    "demo": ("shared.demo_cli", "run two simulated agents and the ego on loopback with a live view"),
+    "replay": ("shared.replay_cli", "republish the agents' traffic of an MCAP recording"),
+    "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="coop", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    modules = {}
+    argv = sys.argv[1:] if argv is None else argv
+    wanted = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == wanted:  # only the chosen subcommand pays for its imports
+            module = importlib.import_module(module_name)
+            module.add_arguments(p)
+            modules[name] = module
+    args = parser.parse_args(argv)
+    return int(modules[args.command].run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

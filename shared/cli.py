@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     # name: (module, one-line help)
     "demo": ("shared.demo_cli", "run two simulated agents and the ego on loopback with a live view"),
     "replay": ("shared.replay_cli", "republish the agents' traffic of an MCAP recording"),
+    "fit-cv": ("ego.forecast.fit_cv_cli", "fit the constant-velocity baseline's per-step covariance on ETH/UCY"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
 }
 

@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("shared.demo_cli", "run two simulated agents and the ego on loopback with a live view"),
     "replay": ("shared.replay_cli", "republish the agents' traffic of an MCAP recording"),
     "fit-cv": ("ego.forecast.fit_cv_cli", "fit the constant-velocity baseline's per-step covariance on ETH/UCY"),
+    "train": ("ego.forecast.train_cli", "train the MC-dropout LSTM forecaster on ETH/UCY, export TorchScript"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
 }
 

@@ -1,0 +1,113 @@
+"""coop-agent: one camera's detections -> tracks -> 0.4 s state vectors on the Zenoh bus."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agent.pipeline import AgentPipeline
+from agent.simulator import detect, detection_covariance, load_eth_ucy_tracks
+from shared import keys
+from shared.bus import open_session, reliable_publisher
+from shared.config import AgentConfig, BusConfig, ClockConfig, SourceConfig, load_agent_config
+from shared.errors import CoopError
+from shared.messages import encode
+from shared.scenario import load_scenario
+from shared.timegrid import Clock, tick_of
+
+log = logging.getLogger("coop-agent")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="coop-agent", description=__doc__)
+    p.add_argument("--camera", default=None, help="camera name (default: the config's, else cam1)")
+    p.add_argument("--config", default=None, help="agent YAML; without it, the built-in demo scenario")
+    p.add_argument("--scenario", default=None, help="scenario YAML for the simulated source")
+    p.add_argument("--site", default=None)
+    p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--clock-speed", type=float, default=None, help="simulated time runs this many times faster")
+    p.add_argument("--clock-epoch", type=float, default=None, help="shared epoch of the simulated clock (s)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
+    p.add_argument("--log-level", default="INFO")
+    return p.parse_args(argv)
+
+
+def build_config(args: argparse.Namespace) -> AgentConfig:
+    cfg = load_agent_config(args.config) if args.config else AgentConfig()
+    bus = cfg.bus
+    if args.connect is not None or args.listen is not None:
+        bus = BusConfig(bus.mode, args.listen or [], args.connect or [], bus.zenoh_config, bus.lease_ms)
+    clock = ClockConfig(
+        args.clock_speed if args.clock_speed is not None else cfg.clock.speed,
+        args.clock_epoch if args.clock_epoch is not None else cfg.clock.epoch,
+    )
+    source = cfg.source
+    if args.scenario:
+        source = SourceConfig(source.kind, str(Path(args.scenario).resolve()), source.seed)
+    return AgentConfig(
+        args.site or cfg.site, args.camera or cfg.camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
+    )
+
+
+def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) -> int:
+    scenario = load_scenario(cfg.source.scenario)
+    cam = scenario.camera(cfg.camera)
+    eth = load_eth_ucy_tracks(scenario)
+    clock = Clock(cfg.clock.speed, cfg.clock.epoch)
+    rng = np.random.default_rng([cfg.source.seed, sum(map(ord, cfg.camera))])
+    frame_dt = 1.0 / cam.fps
+    t0 = clock.now()
+    pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1)
+    started = time.monotonic()
+    skipped = published = 0
+    with open_session(cfg.bus) as session:
+        token = session.liveliness().declare_token(keys.alive(cfg.site, cfg.camera))
+        pub = reliable_publisher(session, keys.tracks(cfg.site, cfg.camera))
+        log.info("agent %s up: site %s, %.0f fps, clock x%.2f", cfg.camera, cfg.site, cam.fps, cfg.clock.speed)
+        next_frame = math.ceil(t0 / frame_dt) * frame_dt
+        while not stop.is_set():
+            if duration is not None and time.monotonic() - started >= duration:
+                break
+            clock.sleep_until(next_frame)
+            t = next_frame
+            next_frame += frame_dt
+            behind = clock.now() - next_frame
+            if behind > frame_dt:  # fell behind real time: drop frames rather than lag
+                n = math.ceil(behind / frame_dt)
+                next_frame += n * frame_dt
+                skipped += n
+            dets = detect(scenario, cam, t - cfg.clock.epoch, rng, eth)
+            covs = np.array([detection_covariance(cam, p) for p in dets.positions]).reshape(-1, 3, 3)
+            for batch in pipeline.add_frame(t, dets.positions, covs):
+                pub.put(encode(batch))
+                published += 1
+        pub.undeclare()
+        token.undeclare()
+    log.info("agent %s stopped: %d batches published, %d frames skipped", cfg.camera, published, skipped)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        return run(build_config(args), stop, args.duration)
+    except CoopError as exc:
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

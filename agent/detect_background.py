@@ -1,0 +1,598 @@
+"""Pedestrian detection for static cameras without downloaded weights: background subtraction and blobs.
+
+Colour cameras: a foreground mask (OpenCV MOG2 or KNN learned over the frames, or the difference against
+a static background image), morphological clean-up, connected components, then each blob is kept only if
+its size in metres, measured through the ground mapping, is that of a person. A blob's position is its
+anchor point mapped to metres: by default the FOOT point (the blob's extreme towards the image vertical's
+lower end), which is where a person touches the ground plane.
+
+RGB-D cameras: the foreground is what is nearer than the background depth; each blob's pixels are
+back-projected to 3-D and the blob kept if its 3-D height and width are a person's.
+
+Output of every detector: `Detections` with (M, 3) positions and (M,) confidences; `frame` says the frame:
+"ground" (the homography's plane, Z = 0) or "camera" (3-D camera frame, OpenCV axes, metres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from agent.ground_mapping import (
+    GroundMapping,
+    GroundPlane,
+    PositionFrame,
+    backproject_depth_image,
+)
+from shared.errors import ConfigError
+
+Anchor = Literal["foot", "head", "centroid"]
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Detections in one frame.
+
+    positions: (M, 3) metres in `frame` ("ground": plane X, Y and 0; "camera": camera-frame x, y, z).
+    confidence: (M,) in (0, 1].
+    boxes_px: (M, 4) x, y, w, h of each detection's box in full-resolution pixels.
+    anchors_px: (M, 2) the (u, v) pixel that was mapped to the position (NaN for depth detections).
+    height_m, width_m: (M,) measured person size (NaN where the mapping cannot measure it).
+    """
+
+    positions: np.ndarray
+    confidence: np.ndarray
+    frame: PositionFrame
+    boxes_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    anchors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    height_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    width_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(len(self.positions))
+
+    @staticmethod
+    def empty(frame: PositionFrame) -> Detections:
+        return Detections(np.zeros((0, 3)), np.zeros(0), frame)
+
+
+@dataclass(frozen=True)
+class PersonSizeLimits:
+    """Plausible size of one person, metres; a limit is skipped where the mapping cannot measure it.
+
+    height: head to foot (calibrated camera or depth); width: across the image vertical at the foot;
+    area: the blob's area on the ground plane (homography only: the person's image footprint mapped flat).
+    """
+
+    min_height_m: float = 1.0
+    max_height_m: float = 2.3
+    min_width_m: float = 0.2
+    max_width_m: float = 1.2
+    min_area_m2: float = 0.08
+    max_area_m2: float = 2.5
+
+    def __post_init__(self) -> None:
+        for lo, hi in (("min_height_m", "max_height_m"), ("min_width_m", "max_width_m"),
+                       ("min_area_m2", "max_area_m2")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            if not (np.isfinite(a) and np.isfinite(b) and 0 <= a < b):
+                raise ConfigError(f"person size: need 0 <= {lo} < {hi}, got {lo}={a}, {hi}={b}")
+
+    def accepts(self, height_m: np.ndarray, width_m: np.ndarray, area_m2: np.ndarray) -> np.ndarray:
+        """(N,) bool: every measured (non-NaN) size lies within its limits."""
+        def within(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+            return np.isnan(x) | ((x >= lo) & (x <= hi))
+
+        return (within(height_m, self.min_height_m, self.max_height_m)
+                & within(width_m, self.min_width_m, self.max_width_m)
+                & within(area_m2, self.min_area_m2, self.max_area_m2))
+
+
+@dataclass(frozen=True)
+class BackgroundDetectorConfig:
+    """Settings of `BackgroundDetector`.
+
+    method: "mog2" or "knn" (learned over the frames) or "image" (difference to a fixed background image).
+    scale: the masks are computed on the image resized by this factor (0.5 is 4x less work).
+    threshold / low_threshold: for "image", a pixel is foreground where its largest per-channel absolute
+      difference (0-255, after a blur of `blur_px`) exceeds `threshold`, or exceeds `low_threshold` and is
+      connected to such a pixel (hysteresis: whole people without the noise of a low threshold).
+    history, var_threshold, detect_shadows, learning_rate: passed to OpenCV's MOG2/KNN (var_threshold is
+      MOG2's varThreshold or KNN's dist2Threshold); shadows are never foreground.
+    open_px, close_px: sizes in full-resolution pixels of the opening (removes specks) and the closing
+      (joins the parts of one person); 0 skips.
+    min_blob_px: blobs with fewer full-resolution pixels are dropped before measuring.
+    illumination_cell_px, illumination_median_cells: for "image", the background is first scaled by a
+      smooth gain (median brightness ratio over cells of this many full-resolution pixels, see
+      `illumination_gain`), so a change of lighting is not foreground; 0 turns this off.
+    anchor: which point of a blob is mapped: "foot" (ground contact; right for a homography fit to the
+      ground, or a calibrated camera), "head" (for a homography fit to head height, as the ETH/UCY
+      annotations are), "centroid".
+    extreme_fraction: the share of a blob's pixels, at its lower (foot) or upper (head) end along the
+      image vertical, whose mean is the foot or head point.
+    split_width_m, person_width_m: blobs wider than split_width_m are split into round(width /
+      person_width_m) people (groups walking side by side merge into one blob).
+    size: the person size limits a detection must meet.
+    """
+
+    method: Literal["mog2", "knn", "image"] = "mog2"
+    scale: float = 1.0
+    threshold: float = 50.0
+    low_threshold: float = 25.0
+    blur_px: int = 5
+    history: int = 500
+    var_threshold: float = 16.0
+    detect_shadows: bool = True
+    learning_rate: float = -1.0
+    open_px: int = 5
+    close_px: int = 9
+    min_blob_px: int = 60
+    illumination_cell_px: int = 16
+    illumination_median_cells: int = 5
+    anchor: Anchor = "foot"
+    extreme_fraction: float = 0.05
+    split_width_m: float = 0.8
+    person_width_m: float = 0.5
+    size: PersonSizeLimits = field(default_factory=PersonSizeLimits)
+
+    def __post_init__(self) -> None:
+        def bad(name: str, want: str) -> ConfigError:
+            return ConfigError(f"background detector: '{name}' must be {want}, got {getattr(self, name)!r}")
+
+        if self.method not in ("mog2", "knn", "image"):
+            raise bad("method", "'mog2', 'knn' or 'image'")
+        if not (0.05 <= self.scale <= 1.0):
+            raise bad("scale", "in [0.05, 1]")
+        if not (0 <= self.low_threshold <= self.threshold <= 255):
+            raise ConfigError("background detector: need 0 <= low_threshold <= threshold <= 255, got "
+                              f"low_threshold={self.low_threshold}, threshold={self.threshold}")
+        for name in ("blur_px", "open_px", "close_px", "min_blob_px", "illumination_cell_px",
+                     "illumination_median_cells"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise bad(name, "an integer >= 0")
+        if not (self.history >= 1 and self.var_threshold > 0):
+            raise ConfigError("background detector: need history >= 1 and var_threshold > 0")
+        if self.anchor not in ("foot", "head", "centroid"):
+            raise bad("anchor", "'foot', 'head' or 'centroid'")
+        if not (0 < self.extreme_fraction <= 0.5):
+            raise bad("extreme_fraction", "in (0, 0.5]")
+        if not (0 < self.person_width_m <= self.split_width_m):
+            raise ConfigError("background detector: need 0 < person_width_m <= split_width_m, got "
+                              f"person_width_m={self.person_width_m}, split_width_m={self.split_width_m}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Masks
+
+
+def _odd(n: int) -> int:
+    return n if n % 2 == 1 else n + 1
+
+
+def colour_difference(image: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: the largest per-channel absolute difference of two (H, W, 3) uint8 images."""
+    d = cv2.absdiff(image, background)
+    if d.ndim == 2:
+        return d
+    b, g, r = cv2.split(d)
+    return cv2.max(cv2.max(b, g), r)
+
+
+def illumination_gain(image: np.ndarray, background: np.ndarray, cell_px: int, median_cells: int = 5) -> np.ndarray:
+    """(H, W) float32 gain g such that image ~ g * background where the scene is unchanged.
+
+    A lighting change (sun, cloud, auto exposure, a shadow band) multiplies the background's brightness
+    smoothly; people are small next to `median_cells` x `median_cells` cells of `cell_px` pixels, so a
+    median of the brightness ratio over such cells follows the lighting but not the people.
+    """
+    h, w = image.shape[:2]
+    gi = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    gb = cv2.cvtColor(background, cv2.COLOR_BGR2GRAY) if background.ndim == 3 else background
+    cw, ch = max(1, w // cell_px), max(1, h // cell_px)
+    si = cv2.resize(gi, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
+    sb = cv2.resize(gb, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
+    # ratio coded in uint8 (gain 0..2.55 in steps of 0.01): medianBlur takes large windows only on uint8
+    coded = np.clip(100.0 * (si + 4.0) / (sb + 4.0), 0, 255).astype(np.uint8)
+    if median_cells > 1:
+        coded = cv2.medianBlur(coded, _odd(median_cells))
+    return cv2.resize(coded.astype(np.float32) * 0.01, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def compensated_difference(image: np.ndarray, background: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """(H, W) uint8: the largest per-channel |image - gain * background| of two (H, W, 3) uint8 images."""
+    scaled = cv2.multiply(background, cv2.merge([gain] * background.shape[2]) if background.ndim == 3 else gain,
+                          dtype=cv2.CV_8U)
+    return colour_difference(image, scaled)
+
+
+def hysteresis_mask(diff: np.ndarray, high: float, low: float) -> np.ndarray:
+    """(H, W) uint8 mask (255 = foreground): pixels above `high`, plus pixels above `low` connected to them."""
+    strong = diff > high
+    if low >= high:
+        return strong.astype(np.uint8) * 255
+    weak = (diff > low).astype(np.uint8)
+    n, labels = cv2.connectedComponents(weak, connectivity=8)
+    keep = np.zeros(n, dtype=bool)
+    keep[np.unique(labels[strong])] = True
+    keep[0] = False
+    return keep[labels].astype(np.uint8) * 255
+
+
+def clean_mask(mask: np.ndarray, open_px: int, close_px: int) -> np.ndarray:
+    """Opening (drops specks smaller than open_px) then closing (joins gaps narrower than close_px)."""
+    out = mask
+    if open_px > 1:
+        out = cv2.morphologyEx(out, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px,) * 2))
+    if close_px > 1:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close_px,) * 2)
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, k)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Blobs -> detections
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One person candidate: its full-resolution pixels and where it came from."""
+
+    pts: np.ndarray  # (n, 2) u, v
+    certain: float  # share of certain-foreground pixels
+    down: np.ndarray  # (2,) image direction towards the feet
+
+
+def _measure(parts: list[_Part], extreme_fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Foot point, head point (each (N, 2)) and width across the vertical (N,), pixels, of each part."""
+    feet, heads, widths = [], [], []
+    for part in parts:
+        c = part.pts.mean(axis=0)
+        along = (part.pts - c) @ part.down
+        across = (part.pts - c) @ np.array([-part.down[1], part.down[0]])
+        lo, hi = np.quantile(along, [extreme_fraction, 1.0 - extreme_fraction])
+        feet.append(part.pts[along >= hi].mean(axis=0))
+        heads.append(part.pts[along <= lo].mean(axis=0))
+        a_lo, a_hi = np.quantile(across, [0.02, 0.98])
+        widths.append(a_hi - a_lo)
+    return np.array(feet).reshape(-1, 2), np.array(heads).reshape(-1, 2), np.array(widths)
+
+
+def _split_across(part: _Part, k: int, certain: np.ndarray) -> list[_Part]:
+    """Split a blob of k people standing side by side: 1-D k-means of its pixels across the vertical."""
+    across = part.pts @ np.array([-part.down[1], part.down[0]])
+    centres = np.quantile(across, (np.arange(k) + 0.5) / k)
+    for _ in range(10):
+        assign = np.argmin(np.abs(across[:, None] - centres[None, :]), axis=1)
+        new = np.array([across[assign == j].mean() if np.any(assign == j) else centres[j] for j in range(k)])
+        if np.allclose(new, centres, atol=0.25):
+            break
+        centres = new
+    out = []
+    for j in range(k):
+        sel = assign == j
+        if np.count_nonzero(sel) >= 3:
+            out.append(_Part(part.pts[sel], float(certain[sel].mean()), part.down))
+    return out
+
+
+def blobs_to_detections(
+    mask: np.ndarray,
+    mapping: GroundMapping,
+    size: PersonSizeLimits,
+    *,
+    scale: float = 1.0,
+    min_blob_px: int = 60,
+    anchor: Anchor = "foot",
+    extreme_fraction: float = 0.05,
+    split_width_m: float = 0.8,
+    person_width_m: float = 0.5,
+    strength: np.ndarray | None = None,
+) -> Detections:
+    """Connected components of a (h, w) foreground mask -> person detections.
+
+    mask: uint8, non-zero = foreground, computed on the image resized by `scale` (pixel coordinates are
+      mapped back to the full-resolution image before the ground mapping).
+    split_width_m, person_width_m: a blob wider than split_width_m (across the image vertical, metres) is
+      taken as round(width / person_width_m) people side by side and split across the vertical.
+    strength: optional (h, w) bool, "certain" foreground; the confidence of a detection is the share of
+      its pixels that are certain (without it, 1).
+    """
+    n, labels, stats, cents = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8), connectivity=8)
+    inv = 1.0 / scale
+    min_px_scaled = max(1, int(round(min_blob_px * scale * scale)))
+    cand = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_px_scaled]
+    if not cand:
+        return Detections.empty(mapping.frame)
+    # full-resolution coordinates of a pixel centre: (p + 0.5) / scale - 0.5
+    down = mapping.down_direction((cents[cand] + 0.5) * inv - 0.5)
+    parts: list[_Part] = []
+    certain_of: list[np.ndarray] = []
+    for j, i in enumerate(cand):
+        x, y, w, h = (int(v) for v in stats[i, :4])
+        sub = labels[y:y + h, x:x + w] == i
+        ys, xs = np.nonzero(sub)
+        pts = (np.c_[xs + x, ys + y] + 0.5) * inv - 0.5
+        cert = strength[y:y + h, x:x + w][sub] if strength is not None else np.ones(len(pts), dtype=bool)
+        parts.append(_Part(pts, float(cert.mean()), down[j]))
+        certain_of.append(cert)
+    # one pixel at the processing scale is `inv` full-resolution pixels wide: extents count pixel centres
+    feet, heads, widths = _measure(parts, extreme_fraction)
+    _, width_m = mapping.person_size(feet, heads, widths + inv)
+    if np.any(width_m > split_width_m):
+        split: list[_Part] = []
+        for part, cert, wm in zip(parts, certain_of, width_m, strict=True):
+            k = int(round(wm / person_width_m)) if np.isfinite(wm) and wm > split_width_m else 1
+            split.extend(_split_across(part, max(k, 2), cert) if k > 1 else [part])
+        parts = split
+        feet, heads, widths = _measure(parts, extreme_fraction)
+    if not parts:
+        return Detections.empty(mapping.frame)
+    centroids = np.array([p.pts.mean(axis=0) for p in parts])
+    height_m, width_m = mapping.person_size(feet, heads, widths + inv)
+    area_m2 = np.array([len(p.pts) for p in parts]) * inv * inv * mapping.pixel_area_m2(centroids)
+    if anchor == "foot":
+        anchor_px = feet
+    elif anchor == "head":
+        anchor_px = heads
+    else:
+        anchor_px = centroids
+    positions = mapping.to_position(anchor_px)
+    keep = size.accepts(height_m, width_m, area_m2) & np.all(np.isfinite(positions), axis=1)
+    lo = np.array([p.pts.min(axis=0) for p in parts]) - 0.5 * inv
+    hi = np.array([p.pts.max(axis=0) for p in parts]) + 0.5 * inv
+    boxes = np.c_[lo, hi - lo]
+    confidence = np.clip(np.array([p.certain for p in parts]), 1e-3, 1.0)
+    return Detections(
+        positions=positions[keep],
+        confidence=confidence[keep],
+        frame=mapping.frame,
+        boxes_px=boxes[keep],
+        anchors_px=anchor_px[keep],
+        height_m=height_m[keep],
+        width_m=width_m[keep],
+    )
+
+
+class BackgroundDetector:
+    """Background subtraction -> blobs -> persons, for one static colour camera.
+
+    `detect(image)` takes (H, W, 3) BGR uint8 frames in order (MOG2/KNN learn from each one) and returns
+    `Detections` in `mapping.frame`.
+    background: the empty scene, (H, W, 3) BGR uint8, for method "image".
+    roi: optional (H, W) mask, non-zero where people can be (leaves out e.g. a road with trams, a
+      balcony, a screen); foreground outside it is ignored.
+    """
+
+    def __init__(
+        self,
+        config: BackgroundDetectorConfig,
+        mapping: GroundMapping,
+        background: np.ndarray | None = None,
+        roi: np.ndarray | None = None,
+    ) -> None:
+        self.config = config
+        self.mapping = mapping
+        self._model: cv2.BackgroundSubtractor | None = None
+        self._background: np.ndarray | None = None
+        self._roi: np.ndarray | None = None
+        if roi is not None:
+            r = (np.asarray(roi) != 0).astype(np.uint8) * 255
+            if r.ndim != 2:
+                raise ConfigError(f"background detector: roi must be an (H, W) mask, got shape {r.shape}")
+            self._roi = self._resize(r) if config.scale == 1.0 else cv2.resize(
+                r, None, fx=config.scale, fy=config.scale, interpolation=cv2.INTER_NEAREST)
+        if config.method == "image":
+            if background is None:
+                raise ConfigError("background detector: method 'image' needs a background image")
+            self._background = self._prepare(np.asarray(background))
+        elif config.method == "mog2":
+            self._model = cv2.createBackgroundSubtractorMOG2(
+                history=config.history, varThreshold=config.var_threshold, detectShadows=config.detect_shadows)
+        else:
+            self._model = cv2.createBackgroundSubtractorKNN(
+                history=config.history, dist2Threshold=config.var_threshold, detectShadows=config.detect_shadows)
+
+    def _resize(self, image: np.ndarray) -> np.ndarray:
+        if self.config.scale == 1.0:
+            return image
+        return cv2.resize(image, None, fx=self.config.scale, fy=self.config.scale, interpolation=cv2.INTER_AREA)
+
+    def _prepare(self, image: np.ndarray) -> np.ndarray:
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ConfigError(f"background detector: expected an (H, W, 3) uint8 BGR image, got "
+                              f"{image.shape} {image.dtype}")
+        small = self._resize(image)
+        b = _odd(max(1, int(round(self.config.blur_px * self.config.scale))))
+        return cv2.GaussianBlur(small, (b, b), 0) if b > 1 else small
+
+    def foreground(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mask, certain) at the processing scale: uint8 foreground mask after clean-up, and bool
+        "certain" pixels (above the high threshold, or MOG2/KNN foreground rather than shadow)."""
+        c = self.config
+        if self._background is not None:
+            small = self._prepare(image)
+            if small.shape != self._background.shape:
+                raise ConfigError(f"background detector: frame {image.shape} does not match the background "
+                                  f"image {self._background.shape} (after scaling)")
+            if c.illumination_cell_px > 0:
+                cell = max(1, int(round(c.illumination_cell_px * c.scale)))
+                gain = illumination_gain(small, self._background, cell, c.illumination_median_cells)
+                diff = compensated_difference(small, self._background, gain)
+            else:
+                diff = colour_difference(small, self._background)
+            raw = hysteresis_mask(diff, c.threshold, c.low_threshold)
+            certain = diff > c.threshold
+        else:
+            assert self._model is not None
+            small = self._resize(image)
+            fg = self._model.apply(small, learningRate=c.learning_rate)
+            raw = np.where(fg > 200, 255, 0).astype(np.uint8)  # 127 is a shadow
+            certain = raw > 0
+        s = c.scale
+        mask = clean_mask(raw, _odd(int(round(c.open_px * s))) if c.open_px else 0,
+                          _odd(int(round(c.close_px * s))) if c.close_px else 0)
+        if self._roi is not None:
+            if self._roi.shape != mask.shape:
+                raise ConfigError(f"background detector: roi {self._roi.shape} does not match the frame "
+                                  f"{mask.shape} (after scaling)")
+            mask = cv2.bitwise_and(mask, self._roi)
+        return mask, certain
+
+    def detect(self, image: np.ndarray) -> Detections:
+        mask, certain = self.foreground(image)
+        c = self.config
+        return blobs_to_detections(mask, self.mapping, c.size, scale=c.scale, min_blob_px=c.min_blob_px,
+                                   anchor=c.anchor, extreme_fraction=c.extreme_fraction,
+                                   split_width_m=c.split_width_m, person_width_m=c.person_width_m,
+                                   strength=certain)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# RGB-D: depth foreground
+
+
+@dataclass(frozen=True)
+class DepthDetectorConfig:
+    """Settings of `DepthForegroundDetector`.
+
+    min_diff_m, rel_diff: a pixel is foreground where it is nearer than the background by more than
+      max(min_diff_m, rel_diff * depth) (depth noise grows with distance).
+    step: process every step-th pixel in both directions (2 = a quarter of the work).
+    open_px, close_px: clean-up sizes in full-resolution pixels.
+    min_points: blobs with fewer valid (sub-sampled) depth pixels are dropped.
+    foreground_where_no_background: pixels with depth where the background has none count as foreground.
+    """
+
+    min_diff_m: float = 0.15
+    rel_diff: float = 0.05
+    step: int = 2
+    open_px: int = 5
+    close_px: int = 9
+    min_points: int = 40
+    foreground_where_no_background: bool = False
+    size: PersonSizeLimits = field(default_factory=PersonSizeLimits)
+
+    def __post_init__(self) -> None:
+        if not (self.min_diff_m > 0 and self.rel_diff >= 0):
+            raise ConfigError(f"depth detector: need min_diff_m > 0 and rel_diff >= 0, got "
+                              f"{self.min_diff_m}, {self.rel_diff}")
+        if not (isinstance(self.step, int) and self.step >= 1):
+            raise ConfigError(f"depth detector: 'step' must be an integer >= 1, got {self.step!r}")
+        if self.min_points < 1:
+            raise ConfigError(f"depth detector: 'min_points' must be >= 1, got {self.min_points}")
+
+
+def depth_foreground(
+    depth_m: np.ndarray, background_m: np.ndarray, min_diff_m: float, rel_diff: float,
+    where_no_background: bool = False,
+) -> np.ndarray:
+    """(H, W) uint8 mask (255): valid depth nearer than the background by max(min_diff_m, rel_diff * depth).
+
+    Both inputs are (H, W) float z-depth in metres with NaN (or <= 0) as "no measurement".
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    bg = np.asarray(background_m, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+        bg_valid = np.isfinite(bg) & (bg > 0)
+        nearer = valid & bg_valid & (bg - d > np.maximum(min_diff_m, rel_diff * d))
+    if where_no_background:
+        nearer |= valid & ~bg_valid
+    return nearer.astype(np.uint8) * 255
+
+
+class DepthForegroundDetector:
+    """Persons as blobs nearer than the background depth, back-projected to 3-D (camera frame).
+
+    k: (3, 3) intrinsics of the depth image (registered to colour); plane: the ground plane in the camera
+    frame, which says which way is up for measuring a blob's height (only its `up` is used); the
+    position is the per-axis median of the blob's 3-D points: the body's centre, camera frame, metres.
+    The background is the depth image given to `set_background`, or else the first frame seen; after that
+    it is pushed farther wherever a frame sees farther than it (something that stood there has left).
+    """
+
+    def __init__(self, config: DepthDetectorConfig, k: np.ndarray, plane: GroundPlane) -> None:
+        self.config = config
+        self.k = np.asarray(k, dtype=np.float64)
+        self.plane = plane
+        self._background: np.ndarray | None = None
+        s = config.step
+        # intrinsics of the sub-sampled image: pixel (u, v) there is (s*u, s*v) here
+        self._k_small = self.k.copy()
+        self._k_small[:2] /= s
+
+    def _sub(self, depth: np.ndarray) -> np.ndarray:
+        d = np.asarray(depth, dtype=np.float32)
+        if d.ndim != 2:
+            raise ConfigError(f"depth detector: expected an (H, W) depth image in metres, got {d.shape}")
+        s = self.config.step
+        return d[::s, ::s] if s > 1 else d
+
+    def set_background(self, depth_m: np.ndarray) -> None:
+        """Use this (H, W) depth image (metres, NaN = none) as the empty scene."""
+        self._background = self._sub(depth_m).copy()
+
+    def detect(self, depth_m: np.ndarray) -> Detections:
+        d = self._sub(depth_m)
+        c = self.config
+        if self._background is None:
+            self._background = d.copy()
+            return Detections.empty("camera")
+        if d.shape != self._background.shape:
+            raise ConfigError(f"depth detector: depth {np.shape(depth_m)} does not match the background")
+        raw = depth_foreground(d, self._background, c.min_diff_m, c.rel_diff, c.foreground_where_no_background)
+        with np.errstate(invalid="ignore"):
+            farther = np.isfinite(d) & (~np.isfinite(self._background) | (d > self._background + c.min_diff_m))
+        self._background[farther] = d[farther]
+        s = c.step
+        mask = clean_mask(raw, _odd(max(1, c.open_px // s)) if c.open_px else 0,
+                          _odd(max(1, c.close_px // s)) if c.close_px else 0)
+        return self._blobs_3d(d, mask)
+
+    def _blobs_3d(self, d: np.ndarray, mask: np.ndarray) -> Detections:
+        c = self.config
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        up = self.plane.up
+        pos, conf, hgt, wid, boxes = [], [], [], [], []
+        s = c.step
+        for i in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[i])
+            if area < c.min_points:
+                continue
+            sub_mask = labels[y:y + h, x:x + w] == i
+            k = self._k_small.copy()
+            k[0, 2] -= x
+            k[1, 2] -= y
+            pts, _ = backproject_depth_image(d[y:y + h, x:x + w], k, sub_mask)
+            if len(pts) < c.min_points:
+                continue
+            centre = np.median(pts, axis=0)
+            heights = pts @ up
+            across_axis = np.cross(up, centre)
+            nrm = np.linalg.norm(across_axis)
+            if nrm < 1e-9:
+                continue
+            acr = pts @ (across_axis / nrm)
+            h_lo, h_hi = np.quantile(heights, [0.01, 0.99])
+            a_lo, a_hi = np.quantile(acr, [0.02, 0.98])
+            pos.append(centre)
+            hgt.append(h_hi - h_lo)
+            wid.append(a_hi - a_lo)
+            conf.append(len(pts) / float(area))
+            boxes.append([x * s, y * s, w * s, h * s])
+        if not pos:
+            return Detections.empty("camera")
+        height_m, width_m = np.array(hgt), np.array(wid)
+        keep = c.size.accepts(height_m, width_m, np.full(len(pos), np.nan))
+        return Detections(
+            positions=np.array(pos)[keep],
+            confidence=np.clip(np.array(conf), 1e-3, 1.0)[keep],
+            frame="camera",
+            boxes_px=np.array(boxes, dtype=np.float64)[keep],
+            anchors_px=np.full((int(keep.sum()), 2), np.nan),
+            height_m=height_m[keep],
+            width_m=width_m[keep],
+        )

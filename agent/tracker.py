@@ -1,0 +1,130 @@
+"""Multi-object tracker: constant-velocity Kalman filters, gated assignment, birth and death.
+
+State per track: [x, y, z, vx, vy, vz] in the camera frame (m, m/s). Detections are associated by the
+Hungarian method on Mahalanobis distances, gated at a chi-square bound; unmatched detections start
+tentative tracks, confirmed after `min_hits` updates; confirmed tracks coast on prediction and die after
+`max_coast_s` without an update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from shared.config import TrackerConfig
+
+
+@dataclass
+class Track:
+    id: int
+    x: np.ndarray  # (6,) state
+    P: np.ndarray  # (6, 6) covariance
+    t: float  # time of the state (s)
+    last_update: float
+    hits: int = 1
+    misses: int = 0
+    confirmed: bool = False
+    updated: bool = True  # updated by a detection in the latest frame
+    history: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, position) after each frame
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.x[:3]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.x[3:]
+
+
+def _transition(dt: float, accel_std: float) -> tuple[np.ndarray, np.ndarray]:
+    F = np.eye(6)
+    F[:3, 3:] = dt * np.eye(3)
+    q = accel_std**2
+    Q = np.zeros((6, 6))
+    Q[:3, :3] = q * dt**4 / 4 * np.eye(3)
+    Q[:3, 3:] = Q[3:, :3] = q * dt**3 / 2 * np.eye(3)
+    Q[3:, 3:] = q * dt**2 * np.eye(3)
+    return F, Q
+
+
+H = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+
+class Tracker:
+    """Feed it one frame at a time with `update`; it returns the confirmed tracks after that frame."""
+
+    def __init__(self, config: TrackerConfig) -> None:
+        self.config = config
+        self.tracks: list[Track] = []
+        self._next_id = 1
+
+    def _predict(self, track: Track, t: float) -> None:
+        dt = t - track.t
+        if dt <= 0:
+            return
+        F, Q = _transition(dt, self.config.accel_std)
+        track.x = F @ track.x
+        track.P = F @ track.P @ F.T + Q
+        track.t = t
+
+    def update(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None) -> list[Track]:
+        """One frame at time t (s): detections `positions` (M, 3) with optional covariances (M, 3, 3)."""
+        cfg = self.config
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        R_default = cfg.meas_std**2 * np.eye(3)
+        Rs = np.asarray(covs, dtype=float) if covs is not None else np.broadcast_to(R_default, (len(positions), 3, 3))
+        for tr in self.tracks:
+            self._predict(tr, t)
+            tr.updated = False
+        matches: list[tuple[int, int]] = []
+        if self.tracks and len(positions):
+            cost = np.full((len(self.tracks), len(positions)), 1e9)
+            for i, tr in enumerate(self.tracks):
+                for j, z in enumerate(positions):
+                    S = H @ tr.P @ H.T + Rs[j]
+                    d = z - tr.position
+                    m = float(d @ np.linalg.solve(S, d))
+                    if m <= cfg.gate_chi2:
+                        # prefer confirmed tracks over tentative ones at equal distance
+                        cost[i, j] = m + (0.0 if tr.confirmed else 1.0)
+            rows, cols = linear_sum_assignment(cost)
+            matches = [(int(i), int(j)) for i, j in zip(rows, cols) if cost[i, j] < 1e9]
+        matched_dets = {j for _, j in matches}
+        for i, j in matches:
+            tr = self.tracks[i]
+            S = H @ tr.P @ H.T + Rs[j]
+            K = tr.P @ H.T @ np.linalg.inv(S)
+            tr.x = tr.x + K @ (positions[j] - tr.position)
+            tr.P = (np.eye(6) - K @ H) @ tr.P
+            tr.hits += 1
+            tr.misses = 0
+            tr.updated = True
+            tr.last_update = t
+            if tr.hits >= cfg.min_hits:
+                tr.confirmed = True
+        survivors = []
+        for tr in self.tracks:
+            if not tr.updated:
+                tr.misses += 1
+            dead = (
+                (not tr.confirmed and tr.misses >= cfg.tentative_max_misses)
+                or (tr.confirmed and t - tr.last_update > cfg.max_coast_s)
+            )
+            if not dead:
+                survivors.append(tr)
+        self.tracks = survivors
+        for j, z in enumerate(positions):
+            if j in matched_dets:
+                continue
+            P0 = np.zeros((6, 6))
+            P0[:3, :3] = Rs[j]
+            P0[3:, 3:] = 1.5**2 * np.eye(3)  # walking speed is unknown at birth: about 1.5 m/s either way
+            self.tracks.append(Track(self._next_id, np.concatenate([z, np.zeros(3)]), P0, t, t,
+                                     confirmed=cfg.min_hits <= 1))
+            self._next_id += 1
+        for tr in self.tracks:
+            tr.history.append((t, tr.position.copy()))
+            del tr.history[:-2]
+        return [tr for tr in self.tracks if tr.confirmed]

@@ -1,0 +1,257 @@
+"""coop-ego: pose registry, cross-camera fusion and forecasting on the 0.4 s grid, with MCAP recording.
+
+Live: subscribes to every agent's tracks, forecasts each tick once every live agent has delivered it or
+`max_wait_s` after the tick, whichever comes first, and publishes a ForecastBatch. Everything under
+coop/<site>/** is recorded. `--replay LOG --out OUT` runs the same pipeline on a recording, offline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from ego.forecast.factory import make_forecaster
+from ego.pipeline import EgoPipeline
+from ego.pose_registry import registry_from_config
+from shared import keys
+from shared.bus import open_session, reliable_publisher
+from shared.config import BusConfig, ClockConfig, EgoConfig, load_ego_config
+from shared.errors import CoopError, MessageError
+from shared.messages import Header, Health, TrackBatch, decode, encode
+from shared.recording import Recorder
+from shared.timegrid import Clock, tick_of, time_of
+
+log = logging.getLogger("coop-ego")
+MAX_QUEUE = 100_000
+FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="coop-ego", description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--config", default=None, help="ego YAML (default: the built-in demo ego on camera cam2)")
+    p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--record-dir", default=None, help="where MCAP files go (overrides recording.dir)")
+    p.add_argument("--clock-speed", type=float, default=None)
+    p.add_argument("--clock-epoch", type=float, default=None)
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
+    p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
+    p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
+    p.add_argument("--log-level", default="INFO")
+    return p.parse_args(argv)
+
+
+def build_config(args: argparse.Namespace) -> EgoConfig:
+    from dataclasses import replace
+
+    from shared.config import DEMO_SCENARIO, RecordingConfig
+
+    cfg = load_ego_config(args.config) if args.config else EgoConfig(poses_from_scenario=str(DEMO_SCENARIO))
+    if args.listen is not None or args.connect is not None:
+        b = cfg.bus
+        cfg = replace(cfg, bus=BusConfig(b.mode, args.listen or [], args.connect or [], b.zenoh_config, b.lease_ms))
+    if args.clock_speed is not None or args.clock_epoch is not None:
+        c = cfg.clock
+        cfg = replace(cfg, clock=ClockConfig(
+            args.clock_speed if args.clock_speed is not None else c.speed,
+            args.clock_epoch if args.clock_epoch is not None else c.epoch,
+        ))
+    if args.record_dir:
+        r = cfg.recording
+        cfg = replace(cfg, recording=RecordingConfig(r.enabled, args.record_dir, r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s))
+    return cfg
+
+
+class EgoDaemon:
+    """The live shell around EgoPipeline: bus in, forecasts out, everything recorded, counters kept."""
+
+    def __init__(self, cfg: EgoConfig) -> None:
+        self.cfg = cfg
+        self.clock = Clock(cfg.clock.speed, cfg.clock.epoch)
+        self.registry = registry_from_config(cfg)
+        fc = cfg.forecaster
+        self.pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), self.registry)
+        self.inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(MAX_QUEUE)
+        self.counters: Counter[str] = Counter()
+        self.pending: dict[int, dict[str, TrackBatch]] = {}
+        self.last_seq: dict[str, int] = {}
+        self.last_seen: dict[str, float] = {}
+        self.alive: set[str] = set()
+        self.timings: dict[str, float] = {}
+        self.health_bytes = b""
+        self.recorder: Recorder | None = None
+        if cfg.recording.enabled:
+            r = cfg.recording
+            self.recorder = Recorder(
+                r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
+            )
+
+    # --- bus callbacks (Zenoh threads): only enqueue ---
+    def on_sample(self, sample: object) -> None:
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())  # type: ignore[attr-defined]
+            self.inbox.put_nowait(item)
+        except queue.Full:
+            self.counters["dropped_queue_full"] += 1
+
+    def on_alive(self, sample: object) -> None:
+        agent = keys.agent_of(str(sample.key_expr))  # type: ignore[attr-defined]
+        if agent is None:
+            return
+        if str(sample.kind).endswith("PUT"):  # type: ignore[attr-defined]
+            self.alive.add(agent)
+        else:
+            self.alive.discard(agent)
+            self.counters[f"agent_lost_{agent}"] += 1
+
+    def on_health_query(self, query: object) -> None:
+        query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
+
+    # --- main thread ---
+    def handle(self, key: str, data: bytes, recv_ns: int, current_tick: int) -> None:
+        """Record one sample, and if it is an agent's tracks, validate and buffer it."""
+        if keys.leaf_of(key) == "tracks" and keys.agent_of(key) is not None:
+            try:
+                batch = decode(data, TrackBatch, set(self.cfg.agents))
+                if batch.header.sender != keys.agent_of(key):
+                    raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
+            except MessageError as exc:
+                self.counters[f"rejected_{exc.reason}"] += 1
+                return  # never recorded: a record only holds messages that passed validation
+            if self.recorder is not None:
+                self.recorder.write(key, data, recv_ns)
+            agent = batch.header.sender
+            if self.last_seq.get(agent, -1) >= batch.header.seq:
+                self.counters["duplicate_or_reordered"] += 1
+                return
+            self.last_seq[agent] = batch.header.seq
+            self.last_seen[agent] = time.time()
+            if batch.header.tick < current_tick:
+                self.counters["late"] += 1
+                return
+            if batch.header.tick > current_tick + FUTURE_TICKS:
+                self.counters["from_future"] += 1
+                return
+            self.pending.setdefault(batch.header.tick, {})[agent] = batch
+            self.counters["tracks_accepted"] += 1
+        elif self.recorder is not None and key.startswith(f"coop/{self.cfg.site}/ego/"):
+            self.recorder.write(key, data, recv_ns)  # our own (and other egos') outputs
+        else:
+            self.counters["ignored_keys"] += 1
+
+    def drain(self, until_wall: float, tick: int) -> None:
+        """Handle inbox items until `until_wall`, or earlier once every live agent has delivered `tick`."""
+        while True:
+            expected = self.alive & set(self.cfg.agents)
+            have = set(self.pending.get(tick, {}))
+            if expected and expected <= have:
+                return
+            timeout = until_wall - time.time()
+            if timeout <= 0:
+                return
+            try:
+                key, data, recv_ns = self.inbox.get(timeout=min(timeout, 0.05))
+            except queue.Empty:
+                continue
+            self.handle(key, data, recv_ns, tick)
+
+    def run(self, stop: threading.Event, duration: float | None = None) -> int:
+        cfg = self.cfg
+        started = time.monotonic()
+        with open_session(cfg.bus) as session:
+            sub = session.declare_subscriber(keys.everything(cfg.site), self.on_sample)
+            live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
+            health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
+            fpub = reliable_publisher(session, keys.forecasts(cfg.site, cfg.name))
+            ppub = reliable_publisher(session, keys.poses(cfg.site, cfg.name))
+            hpub = reliable_publisher(session, keys.health(cfg.site, cfg.name))
+            tick = tick_of(self.clock.now())
+            pose_version = -1
+            pose_seq = 0
+            log.info("ego %s up on camera %s, forecaster %s", cfg.name, cfg.camera, self.pipeline.forecaster.name)
+            while not stop.is_set():
+                if duration is not None and time.monotonic() - started >= duration:
+                    break
+                self.drain(self.clock.wall_of(time_of(tick) + cfg.max_wait_s), tick)
+                batches = self.pending.pop(tick, {})
+                try:
+                    result = self.pipeline.process_tick(tick, batches)
+                    fpub.put(encode(result.batch))
+                except (ValueError, CoopError) as exc:  # a forecast out of the wire's range: skip the tick
+                    self.counters["tick_failed"] += 1
+                    log.warning("tick %d failed: %s", tick, exc)
+                    result = None
+                if result is not None:
+                    self.timings = result.timings_ms
+                    self.counters["ticks"] += 1
+                    self.counters["forecasts"] += len(result.batch.forecasts)
+                    for a in result.unknown_pose:
+                        self.counters[f"no_pose_{a}"] += 1
+                if self.registry.version != pose_version:
+                    for msg in self.registry.to_messages(cfg.name, pose_seq, tick):
+                        ppub.put(encode(msg))
+                        pose_seq += 1
+                    pose_version = self.registry.version
+                for old in [k for k in self.pending if k <= tick]:
+                    del self.pending[old]
+                self.update_health(tick)
+                if tick % 5 == 0:
+                    hpub.put(self.health_bytes)
+                if self.recorder is not None:
+                    self.recorder.maybe_flush()
+                tick += 1
+                behind = tick_of(self.clock.now()) - tick
+                if behind > 2:  # we fell behind: skip ahead instead of forecasting the past
+                    self.counters["ticks_skipped"] += behind
+                    tick += behind
+            self.drain(time.time() + 0.2, tick)  # let our last outputs reach the recorder
+            for ent in (sub, live, health_q, fpub, ppub, hpub):
+                ent.undeclare()
+        if self.recorder is not None:
+            self.recorder.close()
+            log.info("recorded %d messages to %s", self.recorder.messages, self.recorder.path)
+        log.info("ego stopped: %s", json.dumps(dict(self.counters), sort_keys=True))
+        return 0
+
+    def update_health(self, tick: int) -> None:
+        now = time.time()
+        stale = {a: now - t for a, t in self.last_seen.items()}
+        status = "ok"
+        self.health_bytes = encode(
+            Health(Header(self.cfg.name, tick, tick, now), dict(self.counters), stale, self.timings, status)
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = build_config(args)
+        if args.replay:
+            from ego.replay import replay_file
+
+            if not args.out:
+                raise CoopError("--replay needs --out OUT.mcap")
+            n = replay_file(cfg, Path(args.replay), Path(args.out))
+            print(f"replayed {n} ticks from {args.replay} -> {args.out}")
+            return 0
+        daemon = EgoDaemon(cfg)
+    except CoopError as exc:
+        log.error("%s", exc)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    return daemon.run(stop, args.duration)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

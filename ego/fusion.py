@@ -1,0 +1,172 @@
+"""Cross-camera fusion: other cameras' tracks into the ego ground frame, associated into global tracks.
+
+`observations_from_batch` applies the pose (X_ego = R^T (X_C - t), v_ego = R^T v_C, S_ego = R^T S_C R) and
+drops to the ego's ground plane. `TrackFusion.step` associates each tick's observations with global tracks
+(persisting (agent, local id) links, gated Hungarian assignment for new ones, the ego's own camera first) and
+keeps one history per global track, preferring the ego's own visible observation, then another camera's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from shared.geometry import (
+    camera_cov_to_ground,
+    camera_to_ground,
+    into_reference,
+    rotate_covariances_into_reference,
+    rotate_vectors_into_reference,
+)
+from shared.messages import TrackBatch
+from shared.timegrid import STEP_S
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One camera's state of one track at one tick, in the ego ground frame (m, m/s, m^2)."""
+
+    agent: str
+    local_id: int
+    position: np.ndarray  # (2,)
+    velocity: np.ndarray  # (2,)
+    cov: np.ndarray  # (2, 2)
+    visible: bool
+
+
+def observations_from_batch(
+    batch: TrackBatch, R: np.ndarray, t: np.ndarray, ground_pitch_down_deg: float = 0.0,
+    default_std: float = 0.3,
+) -> list[Observation]:
+    """A TrackBatch of camera C with pose (R, t) of C relative to the ego -> ego ground observations."""
+    if not batch.tracks:
+        return []
+    p = np.array([tr.p for tr in batch.tracks])
+    v = np.array([tr.v for tr in batch.tracks])
+    cov = np.array([tr.cov if tr.cov is not None else default_std**2 * np.eye(3) for tr in batch.tracks])
+    p_e = camera_to_ground(into_reference(R, t, p), ground_pitch_down_deg)
+    v_e = camera_to_ground(rotate_vectors_into_reference(R, v), ground_pitch_down_deg)
+    c_e = camera_cov_to_ground(rotate_covariances_into_reference(R, cov), ground_pitch_down_deg)
+    return [
+        Observation(batch.header.sender, tr.id, p_e[i], v_e[i], c_e[i], tr.visible)
+        for i, tr in enumerate(batch.tracks)
+    ]
+
+
+@dataclass
+class Sample:
+    position: np.ndarray
+    velocity: np.ndarray
+    cov: np.ndarray
+    agent: str
+    visible: bool
+    sources: tuple[str, ...]
+    ego_sees: bool
+
+
+@dataclass
+class GlobalTrack:
+    gid: int
+    history: dict[int, Sample] = field(default_factory=dict)
+    last_tick: int = -1
+
+    def predicted(self, tick: int) -> np.ndarray:
+        s = self.history[self.last_tick]
+        return s.position + s.velocity * (tick - self.last_tick) * STEP_S
+
+
+class TrackFusion:
+    """Keeps global tracks across ticks. Deterministic: same observations in, same tracks out."""
+
+    def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8) -> None:
+        self.ego_camera = ego_camera
+        self.gate_m = gate_m
+        self.max_age_ticks = max_age_ticks
+        self.keep_ticks = keep_ticks
+        self.tracks: dict[int, GlobalTrack] = {}
+        self.links: dict[tuple[str, int], tuple[int, int]] = {}  # (agent, local id) -> (gid, last tick seen)
+        self._next_gid = 1
+
+    def _rank(self, o: Observation) -> tuple[int, float]:
+        own = o.agent == self.ego_camera
+        order = {(True, True): 0, (False, True): 1, (True, False): 2, (False, False): 3}[(own, o.visible)]
+        return order, float(np.trace(o.cov))
+
+    def step(self, tick: int, observations: list[Observation]) -> None:
+        """Associate this tick's observations and append one fused sample per observed global track."""
+        agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
+        assigned: dict[int, list[Observation]] = {}
+        for agent in agents:
+            obs = sorted((o for o in observations if o.agent == agent), key=lambda o: o.local_id)
+            free: list[Observation] = []
+            for o in obs:
+                link = self.links.get((agent, o.local_id))
+                if link is not None and link[0] in self.tracks and link[0] not in assigned:
+                    assigned.setdefault(link[0], []).append(o)
+                elif link is not None and link[0] in assigned and all(a.agent != agent for a in assigned[link[0]]):
+                    assigned[link[0]].append(o)
+                else:
+                    free.append(o)
+            if free:
+                self._associate(tick, agent, free, assigned)
+        for gid, obs in assigned.items():
+            for o in obs:
+                self.links[(o.agent, o.local_id)] = (gid, tick)
+            best = min(obs, key=self._rank)
+            tr = self.tracks[gid]
+            prev = tr.history.get(tick - 1)
+            vel = (best.position - prev.position) / STEP_S if prev is not None else best.velocity
+            tr.history[tick] = Sample(
+                best.position, vel, best.cov, best.agent, best.visible,
+                tuple(sorted({o.agent for o in obs})),
+                any(o.agent == self.ego_camera and o.visible for o in obs),
+            )
+            tr.last_tick = tick
+            for old in [k for k in tr.history if k < tick - self.keep_ticks - self.max_age_ticks]:
+                del tr.history[old]
+        horizon = tick - self.max_age_ticks - 1
+        self.tracks = {g: t for g, t in self.tracks.items() if t.last_tick >= horizon}
+        self.links = {k: v for k, v in self.links.items() if v[1] >= horizon and v[0] in self.tracks}
+
+    def _associate(self, tick: int, agent: str, free: list[Observation], assigned: dict[int, list[Observation]]) -> None:
+        candidates = []
+        for gid, tr in sorted(self.tracks.items()):
+            if any(o.agent == agent for o in assigned.get(gid, [])):
+                continue  # one camera cannot see one pedestrian twice
+            if gid in assigned:
+                ref = min(assigned[gid], key=self._rank).position
+            elif tr.last_tick >= 0 and tick - tr.last_tick <= self.max_age_ticks:
+                ref = tr.predicted(tick)
+            else:
+                continue
+            candidates.append((gid, ref))
+        taken: set[int] = set()
+        if candidates:
+            cost = np.array([[np.linalg.norm(o.position - ref) for _, ref in candidates] for o in free])
+            rows, cols = linear_sum_assignment(np.where(cost <= self.gate_m, cost, 1e6))
+            for i, j in zip(rows, cols):
+                if cost[i, j] <= self.gate_m:
+                    assigned.setdefault(candidates[j][0], []).append(free[i])
+                    taken.add(i)
+        for i, o in enumerate(free):
+            if i not in taken:
+                gid = self._next_gid
+                self._next_gid += 1
+                self.tracks[gid] = GlobalTrack(gid)
+                assigned[gid] = [o]
+
+    def due(self, tick: int, obs_steps: int) -> list[tuple[GlobalTrack, np.ndarray]]:
+        """Global tracks with `obs_steps` consecutive samples ending at their last tick, seen within the
+        age limit: (track, (obs_steps, 4) array of {x, y, u, v})."""
+        out = []
+        for gid in sorted(self.tracks):
+            tr = self.tracks[gid]
+            if tick - tr.last_tick > self.max_age_ticks:
+                continue
+            ticks = range(tr.last_tick - obs_steps + 1, tr.last_tick + 1)
+            if all(k in tr.history for k in ticks):
+                arr = np.array([np.concatenate([tr.history[k].position, tr.history[k].velocity]) for k in ticks])
+                out.append((tr, arr))
+        return out

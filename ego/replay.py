@@ -1,0 +1,82 @@
+"""Offline replay: the ego pipeline run on a recording, deterministically.
+
+If the recording holds the live ego's forecasts, each of their ticks is replayed with exactly the batches
+the live ego used (the `inputs` list of each ForecastBatch), so the replay reproduces the live forecasts.
+Otherwise every tick found in the agents' tracks is processed in order with all its batches.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ego.forecast.factory import make_forecaster
+from ego.pipeline import EgoPipeline
+from ego.pose_registry import PoseEntry, registry_from_config
+from shared import keys
+from shared.config import EgoConfig
+from shared.errors import MessageError
+from shared.messages import ForecastBatch, PoseEstimate, TrackBatch, decode, encode
+from shared.recording import Recorder, read_records
+
+
+def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], TrackBatch], list[ForecastBatch], list[PoseEstimate]]:
+    """Valid track batches by (agent, seq), this ego's forecasts and poses, in file order."""
+    batches: dict[tuple[str, int], TrackBatch] = {}
+    forecasts: list[ForecastBatch] = []
+    poses: list[PoseEstimate] = []
+    for rec in read_records(path, recover=True):
+        leaf = keys.leaf_of(rec.topic)
+        try:
+            if leaf == "tracks":
+                b = decode(rec.data, TrackBatch, set(cfg.agents))
+                batches[(b.header.sender, b.header.seq)] = b
+            elif rec.topic == keys.forecasts(cfg.site, cfg.name):
+                forecasts.append(decode(rec.data, ForecastBatch))
+            elif rec.topic == keys.poses(cfg.site, cfg.name):
+                poses.append(decode(rec.data, PoseEstimate))
+        except MessageError:
+            continue
+    return batches, forecasts, poses
+
+
+def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
+    """Run the pipeline over `log_path`, write this ego's forecasts to `out_path`; returns ticks processed."""
+    batches, live, poses = load_recording(log_path, cfg)
+    registry = registry_from_config(cfg)
+    for p in poses:  # the poses the live ego used win over the config
+        if p.camera != cfg.camera:
+            registry.set(p.camera, PoseEntry(p.R, p.t, p.source, p.rot_std_deg, p.trans_std_m, p.inliers, p.residual))
+    fc = cfg.forecaster
+    pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), registry)
+    if live:
+        plan = [(fb.header.tick, {a: batches[(a, s)] for a, s in fb.inputs if (a, s) in batches}) for fb in live]
+        pipeline.seq = live[0].header.seq
+    else:
+        by_tick: dict[int, dict[str, TrackBatch]] = {}
+        for (agent, _), b in sorted(batches.items()):
+            by_tick.setdefault(b.header.tick, {})[agent] = b
+        plan = sorted(by_tick.items())
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    rec = Recorder(out_path.parent, prefix=out_path.stem, fsync=False)
+    topic = keys.forecasts(cfg.site, cfg.name)
+    for tick, tick_batches in plan:
+        result = pipeline.process_tick(tick, tick_batches)
+        rec.write(topic, encode(result.batch), log_time_ns=tick * 400_000_000)
+    rec.close()
+    if rec.path is not None and rec.path != out_path:
+        rec.path.replace(out_path)
+    return len(plan)
+
+
+def forecasts_equal(a: ForecastBatch, b: ForecastBatch, atol: float = 1e-6) -> bool:
+    """Same tick, same tracks, same means and covariances (to the wire's rounding)."""
+    if a.header.tick != b.header.tick or len(a.forecasts) != len(b.forecasts):
+        return False
+    for fa, fb in zip(a.forecasts, b.forecasts):
+        if fa.gid != fb.gid or fa.sources != fb.sources or fa.ego_sees != fb.ego_sees:
+            return False
+        if not (np.allclose(fa.means, fb.means, atol=atol) and np.allclose(fa.covs, fb.covs, atol=atol)):
+            return False
+    return True

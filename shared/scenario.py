@@ -1,0 +1,134 @@
+"""The simulated world: cameras, occluding walls and pedestrians on a ground plane (a YAML scenario file).
+
+World frame: X, Y on the ground (metres), Z up. A camera's pose is its position (x, y, height) and a yaw
+(heading of the optical axis, degrees counter-clockwise from +X) and a downward pitch. Camera frames follow
+OpenCV (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared.config_loader import bounded, load_file
+from shared.errors import ConfigError
+from shared.keys import check_name
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float = bounded(525.0, 1.0, 1.0e5)
+    fy: float = bounded(525.0, 1.0, 1.0e5)
+    cx: float = 319.5
+    cy: float = 239.5
+    width: int = bounded(640, 16, 16384)
+    height: int = bounded(480, 16, 16384)
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class SimCamera:
+    name: str
+    position: tuple[float, float, float]
+    yaw_deg: float = 0.0
+    pitch_down_deg: float = bounded(0.0, -89.0, 89.0)
+    intrinsics: Intrinsics = field(default_factory=Intrinsics)
+    max_range_m: float = bounded(12.0, 0.1, 1000.0)
+    fps: float = bounded(10.0, 0.5, 120.0)
+    depth_noise_a: float = bounded(0.01, 0.0, 10.0)  # sigma_z = a + b z^2 (m), the Kinect-like growth
+    depth_noise_b: float = bounded(0.0015, 0.0, 10.0)
+    pixel_noise: float = bounded(1.0, 0.0, 100.0)  # px, lateral detection noise
+    miss_prob: float = bounded(0.05, 0.0, 1.0)
+    false_positive_rate: float = bounded(0.02, 0.0, 100.0)  # expected false detections per frame
+
+    def __post_init__(self) -> None:
+        check_name("camera", self.name)
+
+
+@dataclass(frozen=True)
+class Walker:
+    """Walks the closed loop through its waypoints (corners rounded) at `speed`, forever, from `start_s`."""
+
+    waypoints: list[tuple[float, float]]
+    speed: float = bounded(1.2, 0.05, 5.0)
+    start_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.waypoints) < 2:
+            raise ValueError("walker needs at least 2 waypoints")
+
+
+@dataclass(frozen=True)
+class EthUcySource:
+    """Pedestrians taken from an ETH/UCY annotation file, placed in the world by a rotation and offset."""
+
+    file: str
+    offset: tuple[float, float] = (0.0, 0.0)
+    rotation_deg: float = 0.0
+    start_frame: float | None = None
+    max_pedestrians: int = bounded(20, 1, 10000)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    site: str = "demo"
+    cameras: list[SimCamera] = field(default_factory=list)
+    walls: list[tuple[float, float, float, float]] = field(default_factory=list)
+    walkers: list[Walker] = field(default_factory=list)
+    eth_ucy: EthUcySource | None = None
+    target_height_m: float = bounded(1.0, 0.0, 3.0)  # the tracked point: a person's centre of mass
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in self.cameras]
+        if len(names) < 2:
+            raise ValueError("field 'cameras': a scenario needs at least two cameras")
+        if len(set(names)) != len(names):
+            raise ValueError("field 'cameras': camera names must be unique")
+
+    def camera(self, name: str) -> SimCamera:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise ConfigError(f"scenario has no camera {name!r} (cameras: {[c.name for c in self.cameras]})")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    scenario = load_file(Scenario, path)
+    if scenario.eth_ucy is not None and not Path(scenario.eth_ucy.file).is_absolute():
+        src = scenario.eth_ucy
+        resolved = str((Path(path).resolve().parent / src.file).resolve())
+        scenario = Scenario(
+            scenario.site,
+            scenario.cameras,
+            scenario.walls,
+            scenario.walkers,
+            EthUcySource(resolved, src.offset, src.rotation_deg, src.start_frame, src.max_pedestrians),
+            scenario.target_height_m,
+        )
+    return scenario
+
+
+def camera_rotation(cam: SimCamera) -> np.ndarray:
+    """R_world_camera: columns are the camera's x (right), y (down), z (forward) axes in the world."""
+    yaw, pitch = np.radians(cam.yaw_deg), np.radians(cam.pitch_down_deg)
+    z = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    x = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def world_to_camera(cam: SimCamera, points: np.ndarray) -> np.ndarray:
+    """(N, 3) world points -> (N, 3) camera-frame points."""
+    return (np.asarray(points, dtype=float) - np.asarray(cam.position)) @ camera_rotation(cam)
+
+
+def relative_pose(reference: SimCamera, other: SimCamera) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) with X_other = R X_reference + t: the true pose the registry should recover."""
+    R_wr, R_wo = camera_rotation(reference), camera_rotation(other)
+    R = R_wo.T @ R_wr
+    t = R_wo.T @ (np.asarray(reference.position) - np.asarray(other.position))
+    return R, t

@@ -114,7 +114,8 @@ class BackgroundDetectorConfig:
     extreme_fraction: the share of a blob's pixels, at its lower (foot) or upper (head) end along the
       image vertical, whose mean is the foot or head point.
     split_width_m, person_width_m: blobs wider than split_width_m are split into round(width /
-      person_width_m) people (groups walking side by side merge into one blob).
+      person_width_m) people (groups walking side by side merge into one blob); max_group: blobs of
+      more people than this are not people (a tram, a change of lighting).
     size: the person size limits a detection must meet.
     """
 
@@ -136,6 +137,7 @@ class BackgroundDetectorConfig:
     extreme_fraction: float = 0.05
     split_width_m: float = 0.8
     person_width_m: float = 0.5
+    max_group: int = 4
     size: PersonSizeLimits = field(default_factory=PersonSizeLimits)
 
     def __post_init__(self) -> None:
@@ -159,6 +161,8 @@ class BackgroundDetectorConfig:
             raise bad("anchor", "'foot', 'head' or 'centroid'")
         if not (0 < self.extreme_fraction <= 0.5):
             raise bad("extreme_fraction", "in (0, 0.5]")
+        if not (isinstance(self.max_group, int) and self.max_group >= 1):
+            raise bad("max_group", "an integer >= 1")
         if not (0 < self.person_width_m <= self.split_width_m):
             raise ConfigError("background detector: need 0 < person_width_m <= split_width_m, got "
                               f"person_width_m={self.person_width_m}, split_width_m={self.split_width_m}")
@@ -195,7 +199,7 @@ def illumination_gain(image: np.ndarray, background: np.ndarray, cell_px: int, m
     si = cv2.resize(gi, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
     sb = cv2.resize(gb, (cw, ch), interpolation=cv2.INTER_AREA).astype(np.float32)
     # ratio coded in uint8 (gain 0..2.55 in steps of 0.01): medianBlur takes large windows only on uint8
-    coded = np.clip(100.0 * (si + 4.0) / (sb + 4.0), 0, 255).astype(np.uint8)
+    coded: np.ndarray = np.clip(100.0 * (si + 4.0) / (sb + 4.0), 0, 255).astype(np.uint8)
     if median_cells > 1:
         coded = cv2.medianBlur(coded, _odd(median_cells))
     return cv2.resize(coded.astype(np.float32) * 0.01, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -245,17 +249,26 @@ class _Part:
     down: np.ndarray  # (2,) image direction towards the feet
 
 
+def _quantile_pair(x: np.ndarray, q: float) -> tuple[float, float]:
+    """The q and 1 - q quantiles (nearest rank) of a 1-D array; partition is much cheaper than a sort."""
+    n = len(x)
+    lo_i, hi_i = int(q * (n - 1)), int(round((1.0 - q) * (n - 1)))
+    part = np.partition(x, (lo_i, hi_i))
+    return float(part[lo_i]), float(part[hi_i])
+
+
 def _measure(parts: list[_Part], extreme_fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Foot point, head point (each (N, 2)) and width across the vertical (N,), pixels, of each part."""
     feet, heads, widths = [], [], []
     for part in parts:
         c = part.pts.mean(axis=0)
-        along = (part.pts - c) @ part.down
-        across = (part.pts - c) @ np.array([-part.down[1], part.down[0]])
-        lo, hi = np.quantile(along, [extreme_fraction, 1.0 - extreme_fraction])
+        rel = part.pts - c
+        along = rel @ part.down
+        across = rel[:, 0] * -part.down[1] + rel[:, 1] * part.down[0]
+        lo, hi = _quantile_pair(along, extreme_fraction)
         feet.append(part.pts[along >= hi].mean(axis=0))
         heads.append(part.pts[along <= lo].mean(axis=0))
-        a_lo, a_hi = np.quantile(across, [0.02, 0.98])
+        a_lo, a_hi = _quantile_pair(across, 0.02)
         widths.append(a_hi - a_lo)
     return np.array(feet).reshape(-1, 2), np.array(heads).reshape(-1, 2), np.array(widths)
 
@@ -264,9 +277,15 @@ def _split_across(part: _Part, k: int, certain: np.ndarray) -> list[_Part]:
     """Split a blob of k people standing side by side: 1-D k-means of its pixels across the vertical."""
     across = part.pts @ np.array([-part.down[1], part.down[0]])
     centres = np.quantile(across, (np.arange(k) + 0.5) / k)
+    assign = np.zeros(len(across), dtype=np.int64)
     for _ in range(10):
-        assign = np.argmin(np.abs(across[:, None] - centres[None, :]), axis=1)
-        new = np.array([across[assign == j].mean() if np.any(assign == j) else centres[j] for j in range(k)])
+        # 1-D: the nearest centre is found from the sorted midpoints between centres
+        order = np.argsort(centres)
+        centres = centres[order]
+        assign = np.searchsorted(0.5 * (centres[1:] + centres[:-1]), across)
+        counts = np.bincount(assign, minlength=k)
+        sums = np.bincount(assign, weights=across, minlength=k)
+        new = np.where(counts > 0, sums / np.maximum(counts, 1), centres)
         if np.allclose(new, centres, atol=0.25):
             break
         centres = new
@@ -289,6 +308,7 @@ def blobs_to_detections(
     extreme_fraction: float = 0.05,
     split_width_m: float = 0.8,
     person_width_m: float = 0.5,
+    max_group: int = 4,
     strength: np.ndarray | None = None,
 ) -> Detections:
     """Connected components of a (h, w) foreground mask -> person detections.
@@ -296,17 +316,24 @@ def blobs_to_detections(
     mask: uint8, non-zero = foreground, computed on the image resized by `scale` (pixel coordinates are
       mapped back to the full-resolution image before the ground mapping).
     split_width_m, person_width_m: a blob wider than split_width_m (across the image vertical, metres) is
-      taken as round(width / person_width_m) people side by side and split across the vertical.
+      taken as round(width / person_width_m) people side by side and split across the vertical; blobs
+      that would be more than max_group people, or larger than max_group people's area, are no persons.
     strength: optional (h, w) bool, "certain" foreground; the confidence of a detection is the share of
       its pixels that are certain (without it, 1).
     """
     n, labels, stats, cents = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8), connectivity=8)
     inv = 1.0 / scale
     min_px_scaled = max(1, int(round(min_blob_px * scale * scale)))
-    cand = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_px_scaled]
+    cand_arr = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px_scaled)[0] + 1
+    if len(cand_arr):
+        # full-resolution coordinates of a pixel centre: (p + 0.5) / scale - 0.5
+        blob_area = stats[cand_arr, cv2.CC_STAT_AREA] * inv * inv
+        blob_area_m2 = blob_area * mapping.pixel_area_m2((cents[cand_arr] + 0.5) * inv - 0.5)
+        # cheap early rejection of blobs too big for a group (trams, lighting changes): NaN passes
+        cand_arr = cand_arr[~(blob_area_m2 > max_group * size.max_area_m2)]
+    cand = [int(i) for i in cand_arr]
     if not cand:
         return Detections.empty(mapping.frame)
-    # full-resolution coordinates of a pixel centre: (p + 0.5) / scale - 0.5
     down = mapping.down_direction((cents[cand] + 0.5) * inv - 0.5)
     parts: list[_Part] = []
     certain_of: list[np.ndarray] = []
@@ -324,8 +351,12 @@ def blobs_to_detections(
     if np.any(width_m > split_width_m):
         split: list[_Part] = []
         for part, cert, wm in zip(parts, certain_of, width_m, strict=True):
-            k = int(round(wm / person_width_m)) if np.isfinite(wm) and wm > split_width_m else 1
-            split.extend(_split_across(part, max(k, 2), cert) if k > 1 else [part])
+            if not (np.isfinite(wm) and wm > split_width_m):
+                split.append(part)
+                continue
+            k = max(2, int(round(wm / person_width_m)))
+            if k <= max_group:
+                split.extend(_split_across(part, k, cert))
         parts = split
         feet, heads, widths = _measure(parts, extreme_fraction)
     if not parts:
@@ -447,7 +478,7 @@ class BackgroundDetector:
         return blobs_to_detections(mask, self.mapping, c.size, scale=c.scale, min_blob_px=c.min_blob_px,
                                    anchor=c.anchor, extreme_fraction=c.extreme_fraction,
                                    split_width_m=c.split_width_m, person_width_m=c.person_width_m,
-                                   strength=certain)
+                                   max_group=c.max_group, strength=certain)
 
 
 # ----------------------------------------------------------------------------------------------------------

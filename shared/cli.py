@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("shared.replay_cli", "republish the agents' traffic of an MCAP recording"),
     "fit-cv": ("ego.forecast.fit_cv_cli", "fit the constant-velocity baseline's per-step covariance on ETH/UCY"),
     "train": ("ego.forecast.train_cli", "train the MC-dropout LSTM forecaster on ETH/UCY, export TorchScript"),
+    "eval": ("ego.forecast.eval_cli", "per-scene ADE/FDE, NLL and coverage of every fold's forecaster vs CV"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
 }
 

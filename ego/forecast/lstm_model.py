@@ -1,0 +1,159 @@
+"""The paper's LSTM encoder-decoder with explicit (MC-switchable) dropout, as a TorchScript-able module.
+
+Encoder: Linear embedding of {x, y, u, v} -> LSTM -> LSTM (8 steps). Decoder: LSTM -> LSTM (12 steps) fed the
+encoded vector, started from the encoder's states, then a Linear head giving per step a mean offset from
+constant velocity and a Cholesky factor of the 2x2 covariance. ReLU and dropout follow every layer; dropout
+is applied with `F.dropout(..., training=flag)` so it can stay on at inference (MC dropout), unlike
+`nn.LSTM(dropout=)`. The module canonicalises its input (origin at the last observed position, +x along
+the observed displacement) and maps its outputs back, so callers use any 2-D frame.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+OBS_STEPS = 8
+PRED_STEPS = 12
+STEP_S = 0.4
+MIN_DISPLACEMENT_M = 1e-3
+VAR_FLOOR_M2 = 1e-4
+
+
+def canonical_pose(obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Origin (P, 2), cos and sin (P,) of the heading, from `obs` (P, T, >=2) metres; c = R (p - origin)
+    with R = [[cos, sin], [-sin, cos]]. Same rule as ego.forecast.canonical (numpy)."""
+    origin = obs[:, -1, 0:2]
+    d = origin - obs[:, 0, 0:2]
+    norm = torch.sqrt((d * d).sum(-1))
+    moving = norm > 1e-3  # MIN_DISPLACEMENT_M (TorchScript cannot read module floats)
+    safe = torch.where(moving, norm, torch.ones_like(norm))
+    cos = torch.where(moving, d[:, 0] / safe, torch.ones_like(norm))
+    sin = torch.where(moving, d[:, 1] / safe, torch.zeros_like(norm))
+    return origin, cos, sin
+
+
+def rotate(xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Applies R = [[cos, sin], [-sin, cos]] to (P, ..., 2); cos, sin (P,) broadcast over the middle dims."""
+    shape = [cos.shape[0]] + [1] * (xy.dim() - 2)
+    c = cos.reshape(shape)
+    s = sin.reshape(shape)
+    x = xy[..., 0]
+    y = xy[..., 1]
+    return torch.stack([c * x + s * y, -s * x + c * y], dim=-1)
+
+
+def to_canonical(obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(P, T, 4) states -> canonical states (P, T, 4), origin (P, 2), cos, sin (P,)."""
+    origin, cos, sin = canonical_pose(obs)
+    pos = rotate(obs[..., 0:2] - origin.unsqueeze(1), cos, sin)
+    vel = rotate(obs[..., 2:4], cos, sin)
+    return torch.cat([pos, vel], dim=-1), origin, cos, sin
+
+
+def params_from_canonical(
+    out: torch.Tensor, origin: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor
+) -> torch.Tensor:
+    """(P, ..., 5) {x, y, sxx, sxy, syy} canonical -> input frame (R^T applied to means and covariances)."""
+    mean = rotate(out[..., 0:2], cos, -sin)  # R^T is the rotation by -heading
+    shape = [cos.shape[0]] + [1] * (out.dim() - 2)
+    origin_b = origin.reshape(shape + [2])
+    c = cos.reshape(shape)
+    s = sin.reshape(shape)
+    a = out[..., 2]
+    b = out[..., 3]
+    d = out[..., 4]
+    # Sigma_in = R^T Sigma R, R^T = [[c, -s], [s, c]]
+    sxx = c * c * a - 2.0 * c * s * b + s * s * d
+    sxy = c * s * a + (c * c - s * s) * b - c * s * d
+    syy = s * s * a + 2.0 * c * s * b + c * c * d
+    return torch.cat([mean + origin_b, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1)
+
+
+class LstmEncoderDecoder(nn.Module):
+    """`core` maps canonical states (B, 8, 4) to canonical per-step Gaussians (B, 12, 5) {x, y, sxx, sxy, syy}."""
+
+    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.embed_size = embed
+        self.p = dropout
+        self.embed = nn.Linear(4, embed)
+        self.enc1 = nn.LSTM(embed, hidden, batch_first=True)
+        self.enc2 = nn.LSTM(hidden, hidden, batch_first=True)
+        self.dec1 = nn.LSTM(hidden, hidden, batch_first=True)
+        self.dec2 = nn.LSTM(hidden, hidden, batch_first=True)
+        self.head = nn.Linear(hidden, 5)
+        # per-step scale of the predictive covariance, fitted on validation data (1 = uncalibrated)
+        self.register_buffer("cov_scale", torch.ones(PRED_STEPS))
+
+    def core(self, x: torch.Tensor, sample: bool) -> torch.Tensor:
+        """`x` (B, 8, 4) canonical states; `sample` keeps dropout on. Returns (B, 12, 5) canonical."""
+        p = self.p
+        e = F.dropout(F.relu(self.embed(x)), p, sample)
+        o1, (h1, c1) = self.enc1(e)
+        o1 = F.dropout(F.relu(o1), p, sample)
+        _, (h2, c2) = self.enc2(o1)
+        z = F.dropout(F.relu(h2[0]), p, sample)
+        d_in = z.unsqueeze(1).expand(z.shape[0], 12, self.hidden)
+        d1, _ = self.dec1(d_in, (h1, c1))
+        d1 = F.dropout(F.relu(d1), p, sample)
+        d2, _ = self.dec2(d1, (h2, c2))
+        d2 = F.dropout(F.relu(d2), p, sample)
+        out = self.head(d2)
+        # mean = constant-velocity extrapolation + learned offset; covariance from a Cholesky factor
+        k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(1, 12, 1)
+        cv = x[:, -1:, 2:4] * (k * 0.4)  # STEP_S
+        mean = cv + out[..., 0:2]
+        la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
+        lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
+        lb = out[..., 3]
+        sxx = la * la + 1e-4  # VAR_FLOOR_M2
+        sxy = la * lb
+        syy = lb * lb + lc * lc + 1e-4
+        return torch.cat([mean, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1)
+
+    def forward(self, obs: torch.Tensor, n_samples: int) -> torch.Tensor:
+        """MC-dropout samples. `obs` (P, 8, 4) float32 {x, y, u, v} m and m/s, any frame. Returns
+        (P, N, 12, 5) {x, y, sxx, sxy, syy} (m, m^2) in the input frame, one row per dropout sample;
+        the P x N passes run as one batch. Seed with torch.manual_seed for repeatable samples."""
+        x, origin, cos, sin = to_canonical(obs)
+        rows = x.unsqueeze(1).expand(x.shape[0], n_samples, 8, 4).reshape(-1, 8, 4)
+        out = self.core(rows, True).reshape(x.shape[0], n_samples, 12, 5)
+        return params_from_canonical(out, origin, cos, sin)
+
+    @torch.jit.export
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """Dropout off: (P, 8, 4) -> (P, 1, 12, 5) in the input frame, identical on every call."""
+        x, origin, cos, sin = to_canonical(obs)
+        out = self.core(x, False).unsqueeze(1)
+        return params_from_canonical(out, origin, cos, sin)
+
+    @torch.jit.export
+    def predictive(self, obs: torch.Tensor, n_samples: int, spread_only: bool = False) -> torch.Tensor:
+        """MC-dropout predictive Gaussian (P, 12, 5) in the input frame, calibration (`cov_scale`) applied.
+
+        Mean = mean of the sample means. Covariance = covariance of the sample means + mean of the sample
+        covariances (law of total variance); `spread_only` gives the paper's variant (sample spread only).
+        """
+        x, origin, cos, sin = to_canonical(obs)
+        rows = x.unsqueeze(1).expand(x.shape[0], n_samples, 8, 4).reshape(-1, 8, 4)
+        s = self.core(rows, True).reshape(x.shape[0], n_samples, 12, 5)
+        scale = self.cov_scale  # a buffer; nn.Module.__getattr__ types it Tensor | Module
+        return params_from_canonical(aggregate(s, spread_only, scale), origin, cos, sin)  # type: ignore[arg-type]
+
+
+def aggregate(samples: torch.Tensor, spread_only: bool, cov_scale: torch.Tensor) -> torch.Tensor:
+    """(P, N, 12, 5) samples -> (P, 12, 5) predictive mean and covariance, times `cov_scale` (12,)."""
+    mean = samples[..., 0:2].mean(1)
+    dev = samples[..., 0:2] - mean.unsqueeze(1)
+    n = samples.shape[1]
+    denom = float(max(n - 1, 1))
+    cxx = (dev[..., 0] * dev[..., 0]).sum(1) / denom
+    cxy = (dev[..., 0] * dev[..., 1]).sum(1) / denom
+    cyy = (dev[..., 1] * dev[..., 1]).sum(1) / denom
+    cov = torch.stack([cxx, cxy, cyy], dim=-1)
+    if not spread_only:
+        cov = cov + samples[..., 2:5].mean(1)
+    return torch.cat([mean, cov * cov_scale.reshape(1, 12, 1)], dim=-1)

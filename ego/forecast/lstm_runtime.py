@@ -1,0 +1,67 @@
+"""The MC-dropout LSTM forecaster coop-ego runs: a TorchScript file, P pedestrians x N samples per call."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ego.forecast.base import OBS_STEPS, PRED_STEPS
+from ego.forecast.train import load_torchscript
+from shared.errors import ConfigError
+
+
+def params_to_covs(params: np.ndarray) -> np.ndarray:
+    """(..., 5) {x, y, sxx, sxy, syy} -> covariance matrices (..., 2, 2)."""
+    covs = np.empty(params.shape[:-1] + (2, 2), dtype=np.float64)
+    covs[..., 0, 0] = params[..., 2]
+    covs[..., 0, 1] = covs[..., 1, 0] = params[..., 3]
+    covs[..., 1, 1] = params[..., 4]
+    return covs
+
+
+class LstmForecaster:
+    """Forecaster protocol over a TorchScript file from `coop train` (or any file with the same methods).
+
+    `n_samples`: MC-dropout samples per pedestrian; `threads`: torch intra-op threads (process-wide);
+    `spread_only`: the paper's covariance (spread of the sample means only) instead of the law of total
+    variance; `mc_dropout=False` runs one deterministic pass (covariance = the model's own).
+    """
+
+    name = "lstm"
+
+    def __init__(self, path: Path, n_samples: int = 100, threads: int = 2, spread_only: bool = False,
+                 mc_dropout: bool = True) -> None:
+        try:
+            self.module = load_torchscript(Path(path))
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise ConfigError(f"forecaster.model_path '{path}': not a loadable TorchScript file ({exc})") from exc
+        for method in ("predictive", "deterministic"):
+            if not hasattr(self.module, method):
+                raise ConfigError(f"forecaster.model_path '{path}': TorchScript module lacks '{method}'")
+        self.n_samples = n_samples
+        self.threads = threads
+        self.spread_only = spread_only
+        self.mc_dropout = mc_dropout
+        torch.set_num_threads(threads)
+
+    def forecast(self, obs: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """`obs` (P, 8, 4) -> means (P, 12, 2) m and covs (P, 12, 2, 2) m^2 in the frame of `obs`.
+
+        Same `obs` and `seed` give the same output (the dropout masks come from torch's generator,
+        seeded here on every call)."""
+        obs = np.asarray(obs)
+        if obs.ndim != 3 or obs.shape[1:] != (OBS_STEPS, 4):
+            raise ValueError(f"obs: expected shape (P, 8, 4), got {obs.shape}")
+        if obs.shape[0] == 0:
+            return np.zeros((0, PRED_STEPS, 2)), np.zeros((0, PRED_STEPS, 2, 2))
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        torch.manual_seed(seed)
+        with torch.inference_mode():
+            if self.mc_dropout:
+                out = self.module.predictive(x, self.n_samples, self.spread_only)
+            else:
+                out = self.module.deterministic(x)[:, 0]
+        params = out.numpy().astype(np.float64)
+        return params[..., 0:2], params_to_covs(params)

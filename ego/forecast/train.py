@@ -1,0 +1,232 @@
+"""Training of the LSTM encoder-decoder: Gaussian NLL, Adam, seeded, checkpoints, best-on-validation, resume.
+
+Functions here take arrays and a model; the `coop train` shell (train_cli.py) picks the data and files.
+Training happens in the canonical frame (inputs and targets canonicalised once), with a random mirror
+(y -> -y) per window as augmentation: walking is left/right symmetric.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ego.forecast.lstm_model import LstmEncoderDecoder, aggregate, rotate, to_canonical
+
+CHI2_2D_2SIGMA = -2.0 * math.log(1.0 - 0.8647)  # squared Mahalanobis radius of the 2-sigma ellipse: 4.0
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters; defaults are the paper's (Adam 1e-3, 150 epochs, batch 32)."""
+
+    epochs: int = 150
+    batch: int = 32
+    lr: float = 1e-3
+    hidden: int = 64
+    embed: int = 64
+    dropout: float = 0.1
+    seed: int = 0
+    patience: int = 0  # stop after this many epochs without a better val loss; 0 = never
+    mirror: bool = True
+    beta: float = 0.0  # beta-NLL (Seitzer et al. 2022): NLL weighted by detached det(Sigma)^(beta/2); 0 = NLL
+    schedule: str = "constant"  # "constant" (the paper) or "cosine" (lr annealed to 0 over `epochs`)
+
+
+@dataclass
+class TrainState:
+    """What a checkpoint holds besides the weights: progress and history."""
+
+    epoch: int = 0
+    best_val: float = float("inf")
+    best_epoch: int = -1
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def canonical_tensors(obs: np.ndarray, future: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inputs (W, 8, 4) and targets (W, 12, 2) in the canonical frame, float32."""
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    x, origin, cos, sin = to_canonical(o)
+    y = rotate(torch.as_tensor(future, dtype=torch.float32) - origin.unsqueeze(1), cos, sin)
+    return x, y
+
+
+def gaussian_nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-step 2-D Gaussian negative log-likelihood (..., 12) in nats.
+
+    `params` (..., 12, 5) {x, y, sxx, sxy, syy} (m, m^2); `target` (..., 12, 2) m, same frame.
+    """
+    dx = target[..., 0] - params[..., 0]
+    dy = target[..., 1] - params[..., 1]
+    a, b, c = params[..., 2], params[..., 3], params[..., 4]
+    det = (a * c - b * b).clamp_min(1e-12)
+    maha = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+    return 0.5 * (torch.log(det) + maha) + math.log(2.0 * math.pi)
+
+
+def training_loss(params: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
+    """Mean Gaussian NLL; with `beta` > 0, each step's NLL is weighted by det(Sigma)^(beta/2) (detached),
+    which stops the NLL from neglecting the mean on uncertain windows (beta = 1: mean gradients as MSE)."""
+    nll = gaussian_nll(params, target)
+    if beta <= 0.0:
+        return nll.mean()
+    det = (params[..., 2] * params[..., 4] - params[..., 3] ** 2).clamp_min(1e-12)
+    return (nll * det.detach() ** (0.5 * beta)).mean()
+
+
+def mahalanobis_sq(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Squared Mahalanobis distance (..., 12) of `target` (..., 12, 2) under `params` (..., 12, 5)."""
+    dx = target[..., 0] - params[..., 0]
+    dy = target[..., 1] - params[..., 1]
+    a, b, c = params[..., 2], params[..., 3], params[..., 4]
+    det = (a * c - b * b).clamp_min(1e-12)
+    return (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+
+
+def evaluate_loss(model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, batch: int = 4096) -> float:
+    """Mean per-step NLL of the deterministic pass (dropout off) over canonical windows."""
+    total = 0.0
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            total += float(gaussian_nll(model.core(x[i : i + batch], False), y[i : i + batch]).sum())
+    return total / (len(x) * y.shape[1])
+
+
+def train(
+    model: LstmEncoderDecoder,
+    train_xy: tuple[torch.Tensor, torch.Tensor],
+    val_xy: tuple[torch.Tensor, torch.Tensor],
+    cfg: TrainConfig,
+    checkpoint_dir: Path,
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> TrainState:
+    """Trains `model` in place, then loads its best-on-validation weights.
+
+    Writes `last.pt` (weights, optimiser, RNG, state; every epoch) and `best.pt` (weights) in
+    `checkpoint_dir`; with `resume`, continues from `last.pt` if present.
+    """
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    last_path, best_path = checkpoint_dir / "last.pt", checkpoint_dir / "best.pt"
+    torch.manual_seed(cfg.seed)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    state = TrainState()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
+             if cfg.schedule == "cosine" else None)
+    if resume and last_path.is_file():
+        ck = torch.load(last_path, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        if sched is not None and ck.get("sched") is not None:
+            sched.load_state_dict(ck["sched"])
+        state = TrainState(**ck["state"])
+        gen.set_state(ck["gen"])
+        torch.set_rng_state(ck["torch_rng"])
+        log(f"resumed from {last_path} after epoch {state.epoch}")
+    x, y = train_xy
+    n = len(x)
+    batches = math.ceil(n / cfg.batch)
+    while state.epoch < cfg.epochs:
+        if cfg.patience and state.epoch - state.best_epoch > cfg.patience:
+            log(f"early stop: no better val loss for {cfg.patience} epochs (best epoch {state.best_epoch + 1})")
+            break
+        t0 = time.perf_counter()
+        model.train()
+        perm = torch.randperm(n, generator=gen)
+        flips = torch.rand(n, generator=gen) < 0.5 if cfg.mirror else torch.zeros(n, dtype=torch.bool)
+        running = 0.0
+        for b in range(batches):
+            idx = perm[b * cfg.batch : (b + 1) * cfg.batch]
+            xb, yb = x[idx].clone(), y[idx].clone()
+            f = flips[idx]
+            xb[f, :, 1] *= -1.0  # mirror: y and v change sign
+            xb[f, :, 3] *= -1.0
+            yb[f, :, 1] *= -1.0
+            loss = training_loss(model.core(xb, True), yb, cfg.beta)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            running += loss.item()
+            if sys.stderr.isatty() or b == batches - 1:
+                _progress(state.epoch + 1, cfg.epochs, b + 1, batches, running / (b + 1))
+        if sched is not None:
+            sched.step()
+        model.eval()
+        val = evaluate_loss(model, *val_xy)
+        state.epoch += 1
+        train_loss = running / batches
+        state.history.append({"epoch": state.epoch, "train_nll": train_loss, "val_nll": val,
+                              "seconds": time.perf_counter() - t0})
+        better = val < state.best_val
+        if better:
+            state.best_val, state.best_epoch = val, state.epoch - 1
+            torch.save(model.state_dict(), best_path)
+        torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "state": asdict(state),
+                    "gen": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                    "sched": sched.state_dict() if sched is not None else None, "config": asdict(cfg)}, last_path)
+        log(f"epoch {state.epoch:3d}/{cfg.epochs}  train NLL {train_loss:.4f}  val NLL {val:.4f}"
+            f"{'  *best' if better else ''}  {time.perf_counter() - t0:.1f} s")
+    model.load_state_dict(torch.load(best_path, weights_only=True))
+    model.eval()
+    return state
+
+
+def _progress(epoch: int, epochs: int, done: int, total: int, loss: float) -> None:
+    width = 30
+    filled = width * done // total
+    sys.stderr.write(f"\repoch {epoch}/{epochs} [{'#' * filled}{'.' * (width - filled)}] "
+                     f"{done}/{total} NLL {loss:.4f}")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def fit_cov_scale(
+    model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, n_samples: int, seed: int, batch: int = 256
+) -> torch.Tensor:
+    """Per-step covariance scale (12,) so that the 2-sigma ellipse of the MC-dropout predictive Gaussian
+    covers 86.5 % of `(x, y)` (canonical validation windows): s_k = quantile_0.865(d_k^2) / 4.
+    The model's own `cov_scale` is ignored while fitting."""
+    torch.manual_seed(seed)
+    ones = torch.ones(y.shape[1])
+    d2 = []
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            xb = x[i : i + batch]
+            rows = xb.unsqueeze(1).expand(len(xb), n_samples, 8, 4).reshape(-1, 8, 4)
+            s = model.core(rows, True).reshape(len(xb), n_samples, y.shape[1], 5)
+            d2.append(mahalanobis_sq(aggregate(s, False, ones), y[i : i + batch]))
+    q = torch.quantile(torch.cat(d2, 0), 0.8647, dim=0)
+    return q / CHI2_2D_2SIGMA
+
+
+def export_torchscript(model: LstmEncoderDecoder, path: Path) -> None:
+    """Scripts and saves `model` as a self-contained TorchScript file."""
+    model.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.script(model)
+        torch.jit.save(scripted, str(path))
+
+
+def load_torchscript(path: Path) -> torch.jit.ScriptModule:
+    """Loads a TorchScript forecaster file (CPU)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.load(str(path), map_location="cpu")
+
+
+def eager_from_torchscript(path: Path) -> LstmEncoderDecoder:
+    """The same weights as a plain eager module (for the naive-runtime benchmark and for fine-tuning)."""
+    scripted = load_torchscript(path)
+    model = LstmEncoderDecoder(int(scripted.hidden), int(scripted.embed_size), float(scripted.p))
+    model.load_state_dict(scripted.state_dict())
+    return model.eval()

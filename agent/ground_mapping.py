@@ -132,7 +132,7 @@ def ground_plane_from_tilt(height_m: float, pitch_deg: float = 0.0, roll_deg: fl
 
 def pixel_rays(pixels: np.ndarray, k: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
     """(N, 2) distorted pixels -> (N, 3) ray directions (x, y, 1) in the camera frame (undistorted)."""
-    pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+    pts = np.ascontiguousarray(np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2))
     if len(pts) == 0:
         return np.zeros((0, 3))
     d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
@@ -159,7 +159,7 @@ def pixels_to_ground_camera(
 
 def camera_to_pixels(points: np.ndarray, k: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
     """Project (N, 3) camera-frame points to (N, 2) distorted pixels (points must have z > 0)."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     if len(pts) == 0:
         return np.zeros((0, 2))
     d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
@@ -250,7 +250,8 @@ class GroundMapping(Protocol):
         ...
 
     def pixel_area_m2(self, pixels: np.ndarray) -> np.ndarray:
-        """(N,) ground area of one pixel at each pixel, square metres (NaN where undefined)."""
+        """(N,) ground area of one pixel at each pixel, square metres; NaN where the mapping measures a
+        person's height instead (the blob area then sets no limit)."""
         ...
 
 
@@ -346,14 +347,11 @@ class CameraGroundMapping:
             if np.all(np.isfinite(ground[i])):
                 sol, *_ = np.linalg.lstsq(a[i], b[i], rcond=None)
                 height[i] = sol[0]
-        # width: pixels times metres per pixel at the foot's distance along the optical axis
-        f = 0.5 * (float(self.k[0, 0]) + float(self.k[1, 1]))
-        width = np.asarray(width_px, dtype=np.float64) * ground[:, 2] / f
+        # width: pixels times metres per pixel at the foot's distance along the optical axis (the width
+        # is measured across an upright figure, so mostly along image rows: fx)
+        width = np.asarray(width_px, dtype=np.float64) * ground[:, 2] / float(self.k[0, 0])
         return height, width
 
     def pixel_area_m2(self, pixels: np.ndarray) -> np.ndarray:
-        pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-        g0 = self.to_position(pts)
-        gu = self.to_position(pts + [1.0, 0.0])
-        gv = self.to_position(pts + [0.0, 1.0])
-        return np.linalg.norm(np.cross(gu - g0, gv - g0), axis=1)
+        # NaN: an upright person's pixels do not lie on the ground, and this mapping measures height instead
+        return np.full(len(np.asarray(pixels).reshape(-1, 2)), np.nan)

@@ -8,6 +8,7 @@ would look into the future); a track's first sample uses its filter velocity.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,7 @@ class GridResampler:
         self,
         tick: int,
         t_tick: float,
-        tracks: list[tuple[int, list[tuple[float, np.ndarray]], np.ndarray, np.ndarray | None, bool]],
+        tracks: Sequence[tuple[int, list[tuple[float, np.ndarray]], np.ndarray, np.ndarray | None, bool]],
     ) -> list[GridSample]:
         """tracks: (id, history of (t, position), filter velocity, covariance, visible) -> grid samples."""
         out = []

@@ -43,6 +43,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--clock-speed", type=float, default=None)
     p.add_argument("--clock-epoch", type=float, default=None)
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
+    p.add_argument("--forecaster", choices=["constant_velocity", "lstm"], default=None, help="override forecaster.kind")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
     p.add_argument("--log-level", default="INFO")
@@ -64,6 +65,8 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
             args.clock_speed if args.clock_speed is not None else c.speed,
             args.clock_epoch if args.clock_epoch is not None else c.epoch,
         ))
+    if args.forecaster:
+        cfg = replace(cfg, forecaster=replace(cfg.forecaster, kind=args.forecaster, model=None))
     if args.record_dir:
         r = cfg.recording
         cfg = replace(cfg, recording=RecordingConfig(r.enabled, args.record_dir, r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s))
@@ -82,7 +85,6 @@ class EgoDaemon:
         self.inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(MAX_QUEUE)
         self.counters: Counter[str] = Counter()
         self.pending: dict[int, dict[str, TrackBatch]] = {}
-        self.last_seq: dict[str, int] = {}
         self.last_seen: dict[str, float] = {}
         self.alive: set[str] = set()
         self.timings: dict[str, float] = {}
@@ -129,18 +131,20 @@ class EgoDaemon:
             if self.recorder is not None:
                 self.recorder.write(key, data, recv_ns)
             agent = batch.header.sender
-            if self.last_seq.get(agent, -1) >= batch.header.seq:
-                self.counters["duplicate_or_reordered"] += 1
-                return
-            self.last_seq[agent] = batch.header.seq
-            self.last_seen[agent] = time.time()
+            # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
+            # the real agent, and reordered batches within the wait window are still used.
             if batch.header.tick < current_tick:
                 self.counters["late"] += 1
                 return
             if batch.header.tick > current_tick + FUTURE_TICKS:
                 self.counters["from_future"] += 1
                 return
-            self.pending.setdefault(batch.header.tick, {})[agent] = batch
+            slot = self.pending.setdefault(batch.header.tick, {})
+            if agent in slot:
+                self.counters["duplicate"] += 1
+                return
+            slot[agent] = batch
+            self.last_seen[agent] = time.time()
             self.counters["tracks_accepted"] += 1
         elif self.recorder is not None and key.startswith(f"coop/{self.cfg.site}/ego/"):
             self.recorder.write(key, data, recv_ns)  # our own (and other egos') outputs

@@ -55,12 +55,13 @@ class EgoPipeline:
         if due:
             obs = np.stack([arr for _, arr in due]).astype(np.float32)
             means, covs = self.forecaster.forecast(obs, seed=tick_seed(self.cfg.forecaster.seed, tick))
-            for (tr, _), m, c in zip(due, means, covs):
+            for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]
                 forecasts.append(
                     Forecast(
                         tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,
-                        (tick - tr.last_tick) * STEP_S, np.asarray(m, float), np.asarray(c, float),
+                        (tick - tr.last_tick) * STEP_S, arr[-1].astype(float), np.asarray(m, float),
+                        np.asarray(c, float),
                     )
                 )
         t2 = time.perf_counter()

@@ -64,5 +64,5 @@ def registry_from_config(cfg: EgoConfig) -> PoseRegistry:
                 R, t = relative_pose(ego_cam, scenario.camera(name))
                 reg.set(name, PoseEntry(R, t, "configured"))
     for name, pose in cfg.poses.items():
-        reg.set(name, PoseEntry(euler_to_matrix(pose.rpy_deg), np.asarray(pose.t, dtype=float), "configured"))
+        reg.set(name, PoseEntry(euler_to_matrix(list(pose.rpy_deg)), np.asarray(pose.t, dtype=float), "configured"))
     return reg

@@ -110,10 +110,11 @@ FORECAST_BATCH_SCHEMA = _object(
                     "ego_sees": {"type": "boolean"},
                     "obs_tick": {"type": "integer", "minimum": 0, "maximum": 2**40},
                     "age_s": {"type": "number", "minimum": 0.0, "maximum": 1.0e6},
+                    "state": {"type": "array", "items": _POS, "minItems": 4, "maxItems": 4},
                     "means": _vec(_vec(_POS, 2), PRED_STEPS),
                     "covs": _vec(_vec(_COV, 3), PRED_STEPS),
                 },
-                "required": ["gid", "sources", "ego_sees", "obs_tick", "age_s", "means", "covs"],
+                "required": ["gid", "sources", "ego_sees", "obs_tick", "age_s", "state", "means", "covs"],
                 "additionalProperties": False,
             },
         },
@@ -197,13 +198,15 @@ class TrackBatch:
 
 @dataclass
 class Forecast:
-    """One global track's forecast. means: (12, 2) m; covs: (12, 2, 2) m^2; ego ground frame."""
+    """One global track's forecast, ego ground frame: `state` (4,) the fused {x, y, u, v} at `obs_tick`
+    (m, m/s); means (12, 2) m and covs (12, 2, 2) m^2 for ticks obs_tick + 1 ... obs_tick + 12."""
 
     gid: int
     sources: list[str]
     ego_sees: bool
     obs_tick: int
     age_s: float
+    state: np.ndarray
     means: np.ndarray
     covs: np.ndarray
 
@@ -286,6 +289,7 @@ def to_dict(msg: Message) -> dict[str, Any]:
                 "ego_sees": bool(f.ego_sees),
                 "obs_tick": int(f.obs_tick),
                 "age_s": _r(f.age_s),
+                "state": [_r(x) for x in np.asarray(f.state).reshape(4)],
                 "means": [[_r(x), _r(y)] for x, y in np.asarray(f.means)],
                 "covs": [[_r(c[0, 0]), _r(c[0, 1]), _r(c[1, 1])] for c in np.asarray(f.covs)],
             }
@@ -295,8 +299,9 @@ def to_dict(msg: Message) -> dict[str, Any]:
         d.update(
             camera=msg.camera,
             reference=msg.reference,
-            R=[_r(x) for x in np.asarray(msg.R).reshape(9)],
-            t=[_r(x) for x in np.asarray(msg.t).reshape(3)],
+            # full precision: a replay must transform with exactly the pose the live ego used
+            R=[float(x) for x in np.asarray(msg.R).reshape(9)],
+            t=[float(x) for x in np.asarray(msg.t).reshape(3)],
             source=msg.source,
             scale_known=bool(msg.scale_known),
             rot_std_deg=_r(msg.rot_std_deg),
@@ -385,7 +390,10 @@ def from_dict(d: dict[str, Any], expected: type[M], known_senders: set[str] | No
             for k in range(len(covs)):
                 _check_psd(covs[k], f"$.forecasts[{i}].covs[{k}]")
             out.append(
-                Forecast(f["gid"], f["sources"], f["ego_sees"], f["obs_tick"], f["age_s"], np.array(f["means"]), covs)
+                Forecast(
+                    f["gid"], f["sources"], f["ego_sees"], f["obs_tick"], f["age_s"], np.array(f["state"], float),
+                    np.array(f["means"], float), covs,
+                )
             )
         inputs = [(x["agent"], x["seq"]) for x in d["inputs"]]
         return ForecastBatch(h, out, d["model"], inputs)  # type: ignore[return-value]

@@ -1,0 +1,142 @@
+"""`coop demo`: two simulated agents and the ego on loopback, with a live terminal view."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from shared import keys
+from shared.bus import open_session
+from shared.config import BusConfig
+from shared.errors import MessageError
+from shared.messages import ForecastBatch, TrackBatch, decode
+from shared.timegrid import STEP_S
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=30.0, help="wall seconds to run (default 30; 0 = until Ctrl-C)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated time runs this many times faster")
+    p.add_argument("--record-dir", default="recordings", help="where the ego writes its MCAP files")
+    p.add_argument("--port", type=int, default=0, help="ego's TCP port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--forecaster", choices=["constant_velocity", "lstm"], default=None,
+                   help="override the ego's forecaster (default: the built-in config's)")
+    p.add_argument("--no-view", action="store_true", help="print one line per second instead of a live table")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class View:
+    """Keeps the latest tracks per camera and the latest forecasts, and renders them as text."""
+
+    def __init__(self, site: str, ego_camera: str) -> None:
+        self.site = site
+        self.ego_camera = ego_camera
+        self.tracks: dict[str, TrackBatch] = {}
+        self.forecasts: ForecastBatch | None = None
+        self.lock = threading.Lock()
+        self.rejected = 0
+
+    def on_sample(self, sample: object) -> None:
+        key = str(sample.key_expr)  # type: ignore[attr-defined]
+        data = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        try:
+            if keys.leaf_of(key) == "tracks":
+                b = decode(data, TrackBatch)
+                with self.lock:
+                    self.tracks[b.header.sender] = b
+            elif keys.leaf_of(key) == "forecasts":
+                f = decode(data, ForecastBatch)
+                with self.lock:
+                    self.forecasts = f
+        except MessageError:
+            self.rejected += 1
+
+    def render(self, elapsed: float) -> str:
+        with self.lock:
+            lines = [f"coop demo   site {self.site}   {elapsed:5.1f} s   (Ctrl-C to stop)", ""]
+            for cam in sorted(self.tracks):
+                b = self.tracks[cam]
+                vis = sum(t.visible for t in b.tracks)
+                role = " (ego)" if cam == self.ego_camera else ""
+                lines.append(f"  {cam}{role:6s} tick {b.header.tick}: {len(b.tracks)} tracks, {vis} visible")
+            f = self.forecasts
+            if f is None:
+                lines.append("\n  waiting for forecasts (8 observed steps = 3.2 s of history)...")
+                return "\n".join(lines)
+            hidden = sum(not x.ego_sees for x in f.forecasts)
+            lines += ["", f"  forecasts at tick {f.header.tick} ({f.model}): {len(f.forecasts)} pedestrians, "
+                      f"{hidden} not seen by the ego camera", ""]
+            lines.append("   gid  sources      ego sees   now (x, z) m      +4.8 s (x, z) m   1-sigma at +4.8 s")
+            for x in f.forecasts:
+                now = x.means[0] - (x.means[1] - x.means[0])
+                end = x.means[-1]
+                sig = float((x.covs[-1][0, 0] + x.covs[-1][1, 1]) ** 0.5)
+                sees = "yes" if x.ego_sees else "HIDDEN"
+                lines.append(f"  {x.gid:4d}  {','.join(x.sources):11s}  {sees:8s}  ({now[0]:6.2f},{now[1]:6.2f})"
+                             f"   ({end[0]:6.2f},{end[1]:6.2f})   {sig:5.2f} m")
+            return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    port = args.port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    epoch = time.time()
+    record_dir = Path(args.record_dir).resolve()
+    record_dir.mkdir(parents=True, exist_ok=True)
+    clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
+    py = sys.executable
+    ego_cmd = [py, "-m", "ego.daemon", "--listen", endpoint, "--record-dir", str(record_dir), *clock]
+    if args.forecaster:
+        ego_cmd += ["--forecaster", args.forecaster]
+    procs = [subprocess.Popen(ego_cmd)]
+    time.sleep(1.0)  # let the ego listen before the agents connect (they would retry anyway)
+    for cam in ("cam1", "cam2"):
+        procs.append(subprocess.Popen([py, "-m", "agent.daemon", "--camera", cam, "--connect", endpoint, *clock]))
+    view = View("demo", "cam2")
+    stopping = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stopping.set())
+    signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    tty = sys.stdout.isatty() and not args.no_view
+    start = time.time()
+    with open_session(BusConfig(connect=[endpoint])) as session:
+        sub = session.declare_subscriber(keys.everything("demo"), view.on_sample)
+        while not stopping.is_set():
+            elapsed = time.time() - start
+            if args.duration and elapsed >= args.duration:
+                break
+            if any(p.poll() is not None for p in procs):
+                print("a daemon exited early; stopping the demo", file=sys.stderr)
+                break
+            text = view.render(elapsed)
+            if tty:
+                sys.stdout.write("\x1b[H\x1b[2J" + text + "\n")
+                sys.stdout.flush()
+                time.sleep(STEP_S / args.speed)
+            else:
+                f = view.forecasts
+                n = len(f.forecasts) if f else 0
+                hidden = sum(not x.ego_sees for x in f.forecasts) if f else 0
+                print(f"{elapsed:5.1f} s: {n} forecasts, {hidden} hidden from the ego", flush=True)
+                time.sleep(1.0)
+        sub.undeclare()
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    codes = [p.wait(timeout=20) for p in procs]
+    files = sorted(record_dir.glob("demo-ego1-*.mcap"), key=os.path.getmtime)
+    if files:
+        print(f"\nrecording: {files[-1]}\n  inspect it:  coop inspect {files[-1]}\n"
+              f"  replay it:   coop-ego --replay {files[-1]} --out replayed.mcap")
+    return 0 if all(c == 0 for c in codes) else 1

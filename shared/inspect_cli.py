@@ -1,0 +1,72 @@
+"""`coop inspect LOG.mcap`: topics, message counts, schemas, time span and gaps of a recording."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from shared.recording import channel_schemas, read_records
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="MCAP file")
+    p.add_argument("--gap-factor", type=float, default=2.5,
+                   help="report a gap where messages on a topic pause longer than this many median intervals")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
+    """Per topic: count, schema, first/last log time (s), median interval and gaps; `truncated` if the file
+    had to be recovered (a crash before the summary was written)."""
+    times: dict[str, list[int]] = {}
+    sizes: dict[str, int] = {}
+    schema_of: dict[str, str] = {}
+    for rec in read_records(path, recover=True):
+        times.setdefault(rec.topic, []).append(rec.log_time_ns)
+        sizes[rec.topic] = sizes.get(rec.topic, 0) + len(rec.data)
+        schema_of[rec.topic] = rec.schema
+    truncated = False
+    try:
+        channel_schemas(path)
+        list(read_records(path))
+    except Exception:
+        truncated = True
+    topics = {}
+    all_t = [t for ts in times.values() for t in ts]
+    for topic, ts in sorted(times.items()):
+        arr = np.sort(np.array(ts, dtype=np.int64)) / 1e9
+        d = np.diff(arr)
+        med = float(np.median(d)) if len(d) else 0.0
+        gaps = [
+            {"after_s": round(float(arr[i] - arr[0]), 3), "length_s": round(float(d[i]), 3)}
+            for i in np.nonzero(d > gap_factor * med)[0]
+        ] if med > 0 else []
+        topics[topic] = {
+            "schema": schema_of[topic], "count": len(ts), "bytes": sizes[topic],
+            "first_s": float(arr[0]), "last_s": float(arr[-1]), "median_interval_s": round(med, 4), "gaps": gaps,
+        }
+    span = (max(all_t) - min(all_t)) / 1e9 if all_t else 0.0
+    return {
+        "file": str(path), "bytes": path.stat().st_size, "messages": len(all_t), "span_s": round(span, 3),
+        "truncated": truncated, "topics": topics,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    s = summarize(Path(args.log), args.gap_factor)
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    print(f"{s['file']}: {s['messages']} messages, {s['bytes']} bytes, span {s['span_s']} s"
+          + ("  (TRUNCATED: recovered up to the last intact chunk)" if s["truncated"] else ""))
+    topics = s["topics"]
+    assert isinstance(topics, dict)
+    for topic, t in topics.items():
+        print(f"  {topic:40s} {t['schema']:20s} {t['count']:7d} msgs  every {t['median_interval_s']:.3f} s  "
+              f"{len(t['gaps'])} gaps")
+        for g in t["gaps"][:5]:
+            print(f"      gap of {g['length_s']} s at +{g['after_s']} s")
+    return 0

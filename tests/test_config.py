@@ -1,0 +1,72 @@
+from pathlib import Path
+
+import pytest
+
+from shared.config import AgentConfig, EgoConfig, load_agent_config, load_ego_config
+from shared.config_loader import load_file
+from shared.errors import ConfigError
+from shared.paths import PROJECT_ROOT
+from shared.scenario import Scenario, load_scenario
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "ego.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_shipped_configs_load() -> None:
+    ego = load_ego_config(PROJECT_ROOT / "configs" / "ego.yaml")
+    assert ego.camera == "cam2" and ego.poses_from_scenario and Path(ego.poses_from_scenario).is_file()
+    for cam in ("cam1", "cam2"):
+        agent = load_agent_config(PROJECT_ROOT / "configs" / f"agent-{cam}.yaml")
+        assert agent.camera == cam and Path(agent.source.scenario).is_file()
+    assert len(load_scenario(PROJECT_ROOT / "configs" / "demo_scenario.yaml").cameras) == 2
+
+
+@pytest.mark.parametrize(
+    "text, expect",
+    [
+        ("fusion: {gate_m: -1}", "fusion.gate_m: expected a value >= 0.05, got -1"),
+        ("fusion: {gate_m: fast}", "fusion.gate_m: expected a number, got 'fast'"),
+        ("forecaster: {kind: magic}", "forecaster.kind: expected one of"),
+        ("camera: cam9", "field 'camera': 'cam9' must be one of agents"),
+        ("bogus: 1", "unknown field 'bogus'"),
+        ("recording: {enabled: yes please}", "recording.enabled: expected true or false"),
+        ("site: 'bad site'", "site name 'bad site' must be"),
+        ("poses: {cam1: {rpy_deg: [1, 2]}}", "poses.cam1.rpy_deg: expected a list of 3 items, got 2"),
+        ("[1, 2]", "expected a mapping at the top level"),
+        ("a: [", "not valid YAML"),
+    ],
+)
+def test_errors_name_file_field_and_expectation(tmp_path: Path, text: str, expect: str) -> None:
+    p = write(tmp_path, text)
+    with pytest.raises(ConfigError) as e:
+        load_ego_config(p)
+    assert str(p) in str(e.value)
+    assert expect in str(e.value)
+
+
+def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_ego_config(tmp_path / "nope.yaml")
+
+
+def test_relative_paths_resolve_against_the_file(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    p = tmp_path / "sub" / "ego.yaml"
+    p.write_text("recording: {dir: ../rec}\nposes_from_scenario: s.yaml\n")
+    cfg = load_ego_config(p)
+    assert cfg.recording.dir == str((tmp_path / "rec").resolve())
+    assert cfg.poses_from_scenario == str((tmp_path / "sub" / "s.yaml").resolve())
+
+
+def test_defaults_are_the_builtin_demo() -> None:
+    assert AgentConfig().camera == "cam1" and EgoConfig().camera == "cam2"
+
+
+def test_scenario_needs_two_cameras(tmp_path: Path) -> None:
+    p = tmp_path / "s.yaml"
+    p.write_text("cameras: [{name: a, position: [0, 0, 1]}]\n")
+    with pytest.raises(ConfigError, match="at least two cameras"):
+        load_file(Scenario, p)

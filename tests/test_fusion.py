@@ -1,0 +1,64 @@
+import numpy as np
+
+from ego.fusion import Observation, TrackFusion, observations_from_batch
+from shared.geometry import euler_to_matrix
+from shared.messages import Header, Track, TrackBatch
+
+
+def obs(agent: str, lid: int, x: float, y: float, visible: bool = True) -> Observation:
+    return Observation(agent, lid, np.array([x, y]), np.array([1.0, 0.0]), 0.01 * np.eye(2), visible)
+
+
+def test_same_pedestrian_from_two_cameras_is_one_track_preferring_the_ego() -> None:
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(10):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 7, 0.4 * k + 0.2, 0.1)])
+    assert len(f.tracks) == 1
+    tr = next(iter(f.tracks.values()))
+    assert tr.history[9].agent == "ego" and tr.history[9].sources == ("cam1", "ego") and tr.history[9].ego_sees
+
+
+def test_hidden_from_ego_is_filled_from_other_camera_and_ego_takes_over_again() -> None:
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(20):
+        o = [obs("cam1", 3, 0.4 * k + 0.1, 0.0)]
+        if not 8 <= k < 14:  # hidden from the ego between ticks 8 and 13
+            o.append(obs("ego", 1 if k < 8 else 2, 0.4 * k, 0.0))  # a new local id after the occlusion
+        f.step(k, o)
+    assert len(f.tracks) == 1
+    tr = next(iter(f.tracks.values()))
+    assert [tr.history[k].agent for k in (7, 8, 13, 14)] == ["ego", "cam1", "cam1", "ego"]
+    assert not tr.history[10].ego_sees and tr.history[14].ego_sees
+    due = f.due(19, 8)
+    assert len(due) == 1 and due[0][1].shape == (8, 4)
+    np.testing.assert_allclose(due[0][1][-1, 2:], [1.0, 0.0], atol=1e-9)  # backward-difference velocity
+
+
+def test_gate_separates_people() -> None:
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(5):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 1, 0.4 * k, 3.0)])
+    assert len(f.tracks) == 2
+
+
+def test_stale_tracks_expire() -> None:
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=3)
+    for k in range(9):
+        f.step(k, [obs("cam1", 1, 0.4 * k, 0.0)])
+    assert f.due(10, 8)[0][0].last_tick == 8  # 2 ticks old: still forecast, from its last 8 samples
+    for k in range(9, 14):
+        f.step(k, [])
+    assert f.tracks == {} and f.due(14, 8) == []
+
+
+def test_batch_transform_into_ego_ground() -> None:
+    # cam1 is the ego camera turned 90 degrees about its y axis (down) and shifted: check a known point
+    R = euler_to_matrix([0.0, 90.0, 0.0])
+    t = np.array([0.5, 0.0, 1.0])
+    X_ego = np.array([2.0, 0.3, 4.0])
+    X_cam1 = R @ X_ego + t
+    b = TrackBatch(Header("cam1", 0, 1, 1.0), [Track(1, X_cam1, R @ np.array([1.0, 0, 0]), 0.01 * np.eye(3), True)])
+    (o,) = observations_from_batch(b, R, t)
+    np.testing.assert_allclose(o.position, [2.0, 4.0], atol=1e-12)
+    np.testing.assert_allclose(o.velocity, [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(o.cov, 0.01 * np.eye(2), atol=1e-12)

@@ -1,0 +1,130 @@
+"""End to end: two simulated agents and the ego as real processes on loopback, judged on the MCAP record."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.simulator import pedestrian_positions
+from ego.replay import forecasts_equal
+from shared.config import DEMO_SCENARIO
+from shared.geometry import camera_to_ground
+from shared.messages import ForecastBatch, TrackBatch, decode
+from shared.recording import read_records
+from shared.scenario import load_scenario, world_to_camera
+from shared.timegrid import STEP_S
+from tests.daemons import ROOT, Site
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Site, Path]:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    site = Site(port, tmp_path_factory.mktemp("demo"), speed=3.0)
+    site.start_ego()
+    time.sleep(1.0)
+    site.start_agent("cam1")
+    site.start_agent("cam2")
+    time.sleep(16.0)  # 48 s of simulated time
+    codes = site.stop()
+    assert codes == {"ego": 0, "cam1": 0, "cam2": 0}, {k: site.log(k)[-2000:] for k in codes}
+    (path,) = site.recordings()
+    return site, path
+
+
+def load(path: Path) -> tuple[dict[str, list[TrackBatch]], list[ForecastBatch]]:
+    tracks: dict[str, list[TrackBatch]] = {}
+    forecasts = []
+    for r in read_records(path):
+        if r.topic.endswith("/tracks"):
+            b = decode(r.data, TrackBatch)
+            tracks.setdefault(b.header.sender, []).append(b)
+        elif r.topic.endswith("/forecasts"):
+            forecasts.append(decode(r.data, ForecastBatch))
+    return tracks, forecasts
+
+
+def test_tracks_from_both_agents_and_forecasts_every_tick(demo_run: tuple[Site, Path]) -> None:
+    _, path = demo_run
+    tracks, forecasts = load(path)
+    assert set(tracks) == {"cam1", "cam2"}
+    for cam, batches in tracks.items():
+        ticks = [b.header.tick for b in batches]
+        assert len(ticks) > 80 and ticks == list(range(ticks[0], ticks[0] + len(ticks))), cam
+        assert sum(len(b.tracks) for b in batches) > 100
+    fticks = [f.header.tick for f in forecasts]
+    assert fticks == list(range(fticks[0], fticks[0] + len(fticks)))  # no tick without a ForecastBatch
+    assert sum(len(f.forecasts) for f in forecasts) > 150
+
+
+def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Site, Path]) -> None:
+    """While walker 2 is behind the wall for the ego (cam2), the ego still forecasts it from cam1, and its
+    transformed positions match the simulator's truth.
+
+    Tolerance: cam1 sees walker 2 at 6-12 m, where its depth noise (0.01 + 0.0015 z^2) is 0.06-0.23 m
+    (1 sigma), mostly along cam1's ray; the Kalman filter averages over about 4 frames, halving it. With
+    exact configured poses the median error should stay under 0.15 m and the 95th percentile under 0.4 m.
+    """
+    site, path = demo_run
+    _, forecasts = load(path)
+    sc = load_scenario(DEMO_SCENARIO)
+    ego_cam = sc.camera("cam2")
+    errors = []
+    for fb in forecasts:
+        for f in fb.forecasts:
+            if f.ego_sees or f.sources != ["cam1"] or f.age_s > 0:
+                continue
+            t_sim = f.obs_tick * STEP_S - site.epoch
+            truth = pedestrian_positions(sc, t_sim)
+            world = np.array([[xy[0], xy[1], sc.target_height_m] for xy in truth.values()])
+            truth_ego = camera_to_ground(world_to_camera(ego_cam, world))
+            d = np.linalg.norm(truth_ego - f.state[:2], axis=1)
+            if list(truth)[int(np.argmin(d))] == 2:
+                errors.append(float(d.min()))
+    assert len(errors) >= 40, f"only {len(errors)} forecasts of the hidden walker"
+    assert np.median(errors) < 0.15 and np.percentile(errors, 95) < 0.4, (np.median(errors), np.percentile(errors, 95))
+
+
+def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path: Path) -> None:
+    _, path = demo_run
+    out = tmp_path / "replayed.mcap"
+    r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(path), "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    _, live = load(path)
+    replayed = [decode(x.data, ForecastBatch) for x in read_records(out)]
+    assert len(replayed) == len(live)
+    assert all(forecasts_equal(a, b, atol=0.0) for a, b in zip(live, replayed))
+
+
+def test_inspect_reports_topics(demo_run: tuple[Site, Path]) -> None:
+    _, path = demo_run
+    r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(path), "--json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    s = json.loads(r.stdout)
+    assert not s["truncated"]
+    assert s["topics"]["coop/demo/cam1/tracks"]["schema"] == "coop.TrackBatch"
+    assert s["topics"]["coop/demo/ego/ego1/forecasts"]["gaps"] == []
+
+
+def test_agent_without_ego_keeps_running(free_port: Callable[[], int], tmp_path: Path) -> None:
+    """An agent whose ego is not there yet does not crash; it exits cleanly on SIGTERM."""
+    site = Site(free_port(), tmp_path)
+    site.start_agent("cam1")
+    time.sleep(3.0)
+    assert site.procs["cam1"].poll() is None, site.log("cam1")
+    assert site.stop()["cam1"] == 0

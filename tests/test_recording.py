@@ -1,0 +1,77 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from shared.messages import Header, Track, TrackBatch, decode, encode
+from shared.recording import Recorder, channel_schemas, read_records
+
+
+def batch(i: int) -> bytes:
+    return encode(TrackBatch(Header("cam1", i, 100 + i, 1.0), [Track(1, np.array([i, 0.0, 5.0]), np.zeros(3), None, True)]))
+
+
+def test_write_read_with_schemas(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, "t")
+    for i in range(50):
+        rec.write("coop/s/cam1/tracks", batch(i))
+    rec.write("coop/s/ego/e/other", b"{}")
+    rec.close()
+    records = list(read_records(rec.path))  # type: ignore[arg-type]
+    assert len(records) == 51
+    assert [decode(r.data, TrackBatch).header.seq for r in records[:50]] == list(range(50))
+    schemas = channel_schemas(rec.path)  # type: ignore[arg-type]
+    assert schemas["coop/s/cam1/tracks"] == ("coop.TrackBatch", "jsonschema", "json")
+    # the standard reader sees a well-formed file with a summary
+    with open(rec.path, "rb") as f:  # type: ignore[arg-type]
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.statistics.message_count == 51
+
+
+def test_rotation_by_size(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, "t", rotate_bytes=4000, chunk_bytes=1024, flush_s=0.0)
+    for i in range(200):
+        rec.write("coop/s/cam1/tracks", batch(i))
+    rec.close()
+    assert len(rec.files) > 2
+    seqs = [decode(r.data, TrackBatch).header.seq for p in rec.files for r in read_records(p)]
+    assert seqs == list(range(200))  # nothing lost or duplicated across files
+
+
+WRITER = """
+import sys, time
+sys.path.insert(0, {root!r})
+from tests.test_recording import batch
+from shared.recording import Recorder
+rec = Recorder({d!r}, "k", chunk_bytes=1 << 20, flush_s=0.2)
+i = 0
+while True:
+    rec.write("coop/s/cam1/tracks", batch(i))
+    i += 1
+    if i % 50 == 0:
+        print(i, flush=True)
+    time.sleep(0.002)
+"""
+
+
+def test_sigkill_leaves_a_recoverable_file(tmp_path: Path) -> None:
+    root = str(Path(__file__).resolve().parents[1])
+    p = subprocess.Popen([sys.executable, "-c", WRITER.format(root=root, d=str(tmp_path))], stdout=subprocess.PIPE, text=True)
+    assert p.stdout is not None
+    written = 0
+    deadline = time.time() + 30
+    while written < 500 and time.time() < deadline:
+        written = int(p.stdout.readline())
+    time.sleep(0.5)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (path,) = tmp_path.glob("*.mcap")
+    recovered = [decode(r.data, TrackBatch).header.seq for r in read_records(path, recover=True)]
+    # flushed every 0.2 s at about 400 messages/s: at most the last 0.2 s (plus a margin) may be lost
+    assert len(recovered) >= written
+    assert recovered == list(range(len(recovered)))  # an intact prefix, in order

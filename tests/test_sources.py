@@ -23,9 +23,15 @@ from agent.sources import (
 from shared.errors import ConfigError
 
 
+def _read(path: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    image = cv2.imread(path, flags)
+    assert image is not None, path
+    return image
+
+
 def _hotel_frames(video_dir: Path) -> list[np.ndarray]:
     d = video_dir / "eth_hotel_frame"
-    return [cv2.imread(str(d / "bg.png")), cv2.imread(str(d / "reference.png"))]
+    return [_read(str(d / "bg.png")), _read(str(d / "reference.png"))]
 
 
 @pytest.fixture
@@ -34,7 +40,7 @@ def hotel_video(video_dir: Path, tmp_path: Path) -> tuple[Path, list[np.ndarray]
     frames = _hotel_frames(video_dir)
     path = tmp_path / "hotel.avi"
     h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 12.5, (w, h))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 12.5, (w, h))
     assert writer.isOpened()
     written = [frames[i % 2] for i in range(6)]
     for f in written:
@@ -119,7 +125,7 @@ def test_tum_rgbd_partial_layout(multiview_dir: Path) -> None:
              if line.strip() and not line.startswith("#")]
     assert with_depth == {round(float(a[0]), 6) for a in assoc}
     for f, a in zip([f for f in frames if f.depth is not None], assoc, strict=True):
-        raw = cv2.imread(str(folder / a[3]), cv2.IMREAD_UNCHANGED)
+        raw = _read(str(folder / a[3]), cv2.IMREAD_UNCHANGED)
         assert f.depth is not None and f.depth.dtype == np.float32 and f.depth.shape == f.image.shape[:2]
         assert np.array_equal(np.isnan(f.depth), raw == 0)
         np.testing.assert_allclose(f.depth[raw > 0], raw[raw > 0] / 5000.0, rtol=1e-6)

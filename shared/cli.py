@@ -18,6 +18,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fit-cv": ("ego.forecast.fit_cv_cli", "fit the constant-velocity baseline's per-step covariance on ETH/UCY"),
     "train": ("ego.forecast.train_cli", "train the MC-dropout LSTM forecaster on ETH/UCY, export TorchScript"),
     "eval": ("ego.forecast.eval_cli", "per-scene ADE/FDE, NLL and coverage of every fold's forecaster vs CV"),
+    "pose": ("ego.pose_cli", "relative pose of two cameras from two images (+ depth): R, t, rpy, quality"),
+    "pose-eval": ("ego.pose_cli", "every method on every pair of a pairs.txt folder against ground truth"),
+    "bench-pose": ("ego.pose_cli", "per-stage times of the default pose method beside the paper's pipeline"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
 }
 

@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "pose-eval": ("ego.pose_cli", "every method on every pair of a pairs.txt folder against ground truth"),
     "bench-pose": ("ego.pose_cli", "per-stage times of the default pose method beside the paper's pipeline"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
+    "router": ("shared.router_cli", "a Zenoh router (router mode, JSON5 config, systemd notify) for sites without zenohd"),
 }
 
 

@@ -2,9 +2,9 @@
 
 Encoder: Linear embedding of {x, y, u, v} -> LSTM -> LSTM (8 steps). Decoder: LSTM -> LSTM (12 steps) fed the
 encoded vector, started from the encoder's states, then a Linear head giving per step a mean offset from
-constant velocity and a Cholesky factor of the 2x2 covariance. ReLU and dropout follow every layer; dropout
-is applied with `F.dropout(..., training=flag)` so it can stay on at inference (MC dropout), unlike
-`nn.LSTM(dropout=)`. The module canonicalises its input (origin at the last observed position, +x along
+constant velocity and a Cholesky factor of the 2x2 covariance. ReLU and dropout follow every layer. Dropout
+is explicit, one mask per sequence shared over its time steps (variational RNN dropout), and switchable
+by a flag so it stays on at inference (MC dropout), unlike `nn.LSTM(dropout=)`. The module canonicalises its input (origin at the last observed position, +x along
 the observed displacement) and maps its outputs back, so callers use any 2-D frame.
 """
 
@@ -88,23 +88,29 @@ class LstmEncoderDecoder(nn.Module):
         # per-step scale of the predictive covariance, fitted on validation data (1 = uncalibrated)
         self.register_buffer("cov_scale", torch.ones(PRED_STEPS))
 
-    def core(self, x: torch.Tensor, sample: bool) -> torch.Tensor:
-        """`x` (B, 8, 4) canonical states; `sample` keeps dropout on. Returns (B, 12, 5) canonical."""
+    def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
+        """`x` (B, 8, 4) canonical states; `n_samples` passes per row (dropout masks differ between them);
+        `sample` keeps dropout on. Returns (B * n_samples, 12, 5) canonical, row b * n_samples + i being
+        pass i of window b. The embedding (deterministic before its dropout) runs once per window."""
         p = self.p
-        e = F.dropout(F.relu(self.embed(x)), p, sample)
+        b = x.shape[0]
+        rows = b * n_samples
+        e = F.relu(self.embed(x))
+        e = e.unsqueeze(1).expand(b, n_samples, 8, self.embed_size).reshape(rows, 8, self.embed_size)
+        e = seq_dropout(e, p, sample)
         o1, (h1, c1) = self.enc1(e)
-        o1 = F.dropout(F.relu(o1), p, sample)
+        o1 = seq_dropout(F.relu(o1), p, sample)
         _, (h2, c2) = self.enc2(o1)
-        z = F.dropout(F.relu(h2[0]), p, sample)
-        d_in = z.unsqueeze(1).expand(z.shape[0], 12, self.hidden)
+        z = seq_dropout(F.relu(h2[0]).unsqueeze(1), p, sample)
+        d_in = z.expand(rows, 12, self.hidden)
         d1, _ = self.dec1(d_in, (h1, c1))
-        d1 = F.dropout(F.relu(d1), p, sample)
+        d1 = seq_dropout(F.relu(d1), p, sample)
         d2, _ = self.dec2(d1, (h2, c2))
-        d2 = F.dropout(F.relu(d2), p, sample)
+        d2 = seq_dropout(F.relu(d2), p, sample)
         out = self.head(d2)
         # mean = constant-velocity extrapolation + learned offset; covariance from a Cholesky factor
         k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(1, 12, 1)
-        cv = x[:, -1:, 2:4] * (k * 0.4)  # STEP_S
+        cv = (x[:, -1:, 2:4] * (k * 0.4)).unsqueeze(1).expand(b, n_samples, 12, 2).reshape(rows, 12, 2)  # STEP_S
         mean = cv + out[..., 0:2]
         la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
         lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
@@ -119,15 +125,14 @@ class LstmEncoderDecoder(nn.Module):
         (P, N, 12, 5) {x, y, sxx, sxy, syy} (m, m^2) in the input frame, one row per dropout sample;
         the P x N passes run as one batch. Seed with torch.manual_seed for repeatable samples."""
         x, origin, cos, sin = to_canonical(obs)
-        rows = x.unsqueeze(1).expand(x.shape[0], n_samples, 8, 4).reshape(-1, 8, 4)
-        out = self.core(rows, True).reshape(x.shape[0], n_samples, 12, 5)
+        out = self.core(x, n_samples, True).reshape(x.shape[0], n_samples, 12, 5)
         return params_from_canonical(out, origin, cos, sin)
 
     @torch.jit.export
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """Dropout off: (P, 8, 4) -> (P, 1, 12, 5) in the input frame, identical on every call."""
         x, origin, cos, sin = to_canonical(obs)
-        out = self.core(x, False).unsqueeze(1)
+        out = self.core(x, 1, False).unsqueeze(1)
         return params_from_canonical(out, origin, cos, sin)
 
     @torch.jit.export
@@ -138,10 +143,18 @@ class LstmEncoderDecoder(nn.Module):
         covariances (law of total variance); `spread_only` gives the paper's variant (sample spread only).
         """
         x, origin, cos, sin = to_canonical(obs)
-        rows = x.unsqueeze(1).expand(x.shape[0], n_samples, 8, 4).reshape(-1, 8, 4)
-        s = self.core(rows, True).reshape(x.shape[0], n_samples, 12, 5)
+        s = self.core(x, n_samples, True).reshape(x.shape[0], n_samples, 12, 5)
         scale = self.cov_scale  # a buffer; nn.Module.__getattr__ types it Tensor | Module
         return params_from_canonical(aggregate(s, spread_only, scale), origin, cos, sin)  # type: ignore[arg-type]
+
+
+def seq_dropout(x: torch.Tensor, p: float, sample: bool) -> torch.Tensor:
+    """Dropout with one mask per sequence, shared by its time steps (Gal & Ghahramani 2016, the variational
+    RNN dropout MC dropout is grounded on): `x` (B, T, F); kept units scaled by 1 / (1 - p)."""
+    if not sample or p <= 0.0:
+        return x
+    keep = (torch.rand(x.shape[0], 1, x.shape[2], dtype=x.dtype, device=x.device) >= p).to(x.dtype)
+    return x * (keep * (1.0 / (1.0 - p)))
 
 
 def aggregate(samples: torch.Tensor, spread_only: bool, cov_scale: torch.Tensor) -> torch.Tensor:

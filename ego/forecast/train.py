@@ -95,7 +95,7 @@ def evaluate_loss(model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, b
     total = 0.0
     with torch.no_grad():
         for i in range(0, len(x), batch):
-            total += float(gaussian_nll(model.core(x[i : i + batch], False), y[i : i + batch]).sum())
+            total += float(gaussian_nll(model.core(x[i : i + batch], 1, False), y[i : i + batch]).sum())
     return total / (len(x) * y.shape[1])
 
 
@@ -150,7 +150,7 @@ def train(
             xb[f, :, 1] *= -1.0  # mirror: y and v change sign
             xb[f, :, 3] *= -1.0
             yb[f, :, 1] *= -1.0
-            loss = training_loss(model.core(xb, True), yb, cfg.beta)
+            loss = training_loss(model.core(xb, 1, True), yb, cfg.beta)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -201,8 +201,7 @@ def fit_cov_scale(
     with torch.no_grad():
         for i in range(0, len(x), batch):
             xb = x[i : i + batch]
-            rows = xb.unsqueeze(1).expand(len(xb), n_samples, 8, 4).reshape(-1, 8, 4)
-            s = model.core(rows, True).reshape(len(xb), n_samples, y.shape[1], 5)
+            s = model.core(xb, n_samples, True).reshape(len(xb), n_samples, y.shape[1], 5)
             d2.append(mahalanobis_sq(aggregate(s, False, ones), y[i : i + batch]))
     q = torch.quantile(torch.cat(d2, 0), 0.8647, dim=0)
     return q / CHI2_2D_2SIGMA

@@ -134,7 +134,26 @@ def run(args: argparse.Namespace) -> int:
     for p in reversed(procs):
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
-    codes = [p.wait(timeout=20) for p in procs]
+    codes = []
+    cpu = {}
+    deadline = time.time() + 20
+    for name, p in zip(("ego", "cam1", "cam2"), procs):
+        # wait4 reports the child's own CPU time (user + system), the honest figure for "CPU use"
+        try:
+            while True:
+                pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+                if pid:
+                    codes.append(os.waitstatus_to_exitcode(status))
+                    cpu[name] = usage.ru_utime + usage.ru_stime
+                    break
+                if time.time() > deadline:
+                    p.kill()
+                time.sleep(0.05)
+        except ChildProcessError:  # already reaped by poll() after an early exit
+            codes.append(p.returncode or 0)
+    wall = time.time() - start
+    if cpu:
+        print(f"CPU use over {wall:.0f} s: " + ", ".join(f"{n} {c / wall * 100:.1f} %" for n, c in cpu.items()))
     files = sorted(record_dir.glob("demo-ego1-*.mcap"), key=os.path.getmtime)
     if files:
         print(f"\nrecording: {files[-1]}\n  inspect it:  coop inspect {files[-1]}\n"

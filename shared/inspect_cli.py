@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from shared import keys
+from shared.errors import MessageError
+from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.recording import channel_schemas, read_records
 
 
@@ -28,6 +31,7 @@ def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
         times.setdefault(rec.topic, []).append(rec.log_time_ns)
         sizes[rec.topic] = sizes.get(rec.topic, 0) + len(rec.data)
         schema_of[rec.topic] = rec.schema
+    latency = forecast_latency(path)
     truncated = False
     try:
         channel_schemas(path)
@@ -51,8 +55,33 @@ def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
     span = (max(all_t) - min(all_t)) / 1e9 if all_t else 0.0
     return {
         "file": str(path), "bytes": path.stat().st_size, "messages": len(all_t), "span_s": round(span, 3),
-        "truncated": truncated, "topics": topics,
+        "truncated": truncated, "topics": topics, "latency_ms": latency,
+        "bytes_per_minute": round(path.stat().st_size / span * 60.0) if span > 0 else None,
     }
+
+
+def forecast_latency(path: Path) -> dict[str, float] | None:
+    """Agent publish -> ego forecast publish, from the messages' own `sent_at` stamps: for each ForecastBatch,
+    its sent_at minus the latest sent_at of the TrackBatches it was computed from. p50/p99/max in ms."""
+    sent: dict[tuple[str, int], float] = {}
+    lat = []
+    for rec in read_records(path, recover=True):
+        try:
+            if keys.leaf_of(rec.topic) == "tracks":
+                b = decode(rec.data, TrackBatch)
+                sent[(b.header.sender, b.header.seq)] = b.header.sent_at
+            elif keys.leaf_of(rec.topic) == "forecasts":
+                f = decode(rec.data, ForecastBatch)
+                inputs = [sent[i] for i in f.inputs if i in sent]
+                if inputs:
+                    lat.append((f.header.sent_at - max(inputs)) * 1e3)
+        except MessageError:
+            continue
+    if not lat:
+        return None
+    a = np.array(lat)
+    return {"n": len(a), "p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+            "max": round(float(a.max()), 2)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"{s['file']}: {s['messages']} messages, {s['bytes']} bytes, span {s['span_s']} s"
           + ("  (TRUNCATED: recovered up to the last intact chunk)" if s["truncated"] else ""))
+    if s["latency_ms"]:
+        lt = s["latency_ms"]
+        print(f"  agent publish -> forecast: p50 {lt['p50']} ms, p99 {lt['p99']} ms, max {lt['max']} ms "  # type: ignore[index]
+              f"over {lt['n']} ticks; {s['bytes_per_minute']} bytes per minute")  # type: ignore[index]
     topics = s["topics"]
     assert isinstance(topics, dict)
     for topic, t in topics.items():

@@ -17,6 +17,15 @@ cameras:
 walls:
   # x1, y1, x2, y2: a 1.8 m wall 3 m in front of cam2
   - [3.0, 0.6, 3.0, 2.4]
+  # a building facade behind the walkway (everyone walks in front of it: it hides nobody)
+  - [15.0, -9.0, 15.0, 9.0]
+wall_height_m: 2.5
+# render-only clutter (lower than the tracked point, so it hides nobody): texture for pose recovery
+boxes:
+  - {center: [12.5, -5.0], size: [1.0, 1.2, 0.9], yaw_deg: 20}
+  - {center: [13.0, 0.5], size: [1.5, 0.8, 0.7], yaw_deg: -10}
+  - {center: [12.0, 5.0], size: [0.9, 0.9, 0.9], yaw_deg: 35}
+  - {center: [6.0, -5.5], size: [1.2, 0.7, 0.6], yaw_deg: 0}
 walkers:
   # crosses the walkway: seen by the ego at first, then hidden behind the wall (intermittent for the ego)
   - waypoints: [[7.6, -3.6], [7.8, 3.6], [9.0, 3.6], [8.8, -3.6]]

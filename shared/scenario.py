@@ -7,7 +7,7 @@ OpenCV (x right, y down, z forward).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +74,22 @@ class EthUcySource:
 
 
 @dataclass(frozen=True)
+class Box:
+    """Render-only clutter standing on the ground (centre x, y; size along its own axes; yaw): it gives the
+    rendered images texture and structure, and is lower than the tracked point, so it hides nobody."""
+
+    center: tuple[float, float]
+    size: tuple[float, float, float] = (0.8, 0.8, 0.6)
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     site: str = "demo"
     cameras: list[SimCamera] = field(default_factory=list)
     walls: list[tuple[float, float, float, float]] = field(default_factory=list)
+    wall_height_m: float = bounded(2.2, 0.1, 50.0)
+    boxes: list[Box] = field(default_factory=list)
     walkers: list[Walker] = field(default_factory=list)
     eth_ucy: EthUcySource | None = None
     target_height_m: float = bounded(1.0, 0.0, 3.0)  # the tracked point: a person's centre of mass
@@ -98,17 +110,10 @@ class Scenario:
 
 def load_scenario(path: str | Path) -> Scenario:
     scenario = load_file(Scenario, path)
-    if scenario.eth_ucy is not None and not Path(scenario.eth_ucy.file).is_absolute():
-        src = scenario.eth_ucy
+    src = scenario.eth_ucy
+    if src is not None and not Path(src.file).is_absolute():
         resolved = str((Path(path).resolve().parent / src.file).resolve())
-        scenario = Scenario(
-            scenario.site,
-            scenario.cameras,
-            scenario.walls,
-            scenario.walkers,
-            EthUcySource(resolved, src.offset, src.rotation_deg, src.start_frame, src.max_pedestrians),
-            scenario.target_height_m,
-        )
+        scenario = replace(scenario, eth_ucy=replace(src, file=resolved))
     return scenario
 
 

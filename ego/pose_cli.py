@@ -27,6 +27,7 @@ from ego.pose_estimation import (
     METHODS,
     PoseConfig,
     PoseResult,
+    body_rpy_deg,
     estimate_pose,
     rotation_error_deg,
     translation_direction_error_deg,
@@ -364,8 +365,13 @@ def _format_result(r: PoseResult, requested: str, ta: float, tb: float) -> str:
         lines += [f"R             {row}" if i == 0 else f"              {row}" for i, row in enumerate(r.R)]
         unit = "m" if r.scale_known else "(unit direction, scale unknown)"
         lines.append(f"t             {r.t} {unit}")
+        roll, pitch, yaw = r.rpy_deg
         lines.append(
-            "rpy_deg       roll {:.3f}  pitch {:.3f}  yaw {:.3f}  (camera B relative to A)".format(*r.rpy_deg)
+            f"rpy_deg       roll {roll:.3f}  pitch {pitch:.3f}  yaw {yaw:.3f}  (R = Rz Ry Rx, camera axes, as in the config)"
+        )
+        roll, pitch, yaw = body_rpy_deg(r.R)
+        lines.append(
+            f"body rpy      roll {roll:.3f}  pitch {pitch:.3f}  yaw {yaw:.3f}  (B relative to A: x forward, y left, z up)"
         )
     lines.append(f"features      {r.features_a} / {r.features_b}   matches {r.matches}   inliers {r.inliers}")
     if math.isfinite(r.residual_px):

@@ -27,9 +27,12 @@ translation) and a status: "ok", or "refused" with a reason key when the pair ca
 Keypoint noise is modelled as `pixel_sigma * scale_factor ** octave` (ORB pyramid level); inlier gates,
 weights and the refusal thresholds are all expressed in that unit, not tuned to any data set.
 
-Euler angles: `rpy_deg` are roll, pitch, yaw in degrees of camera B's orientation relative to camera A,
-expressed in A's body frame (x forward = optical axis, y left, z up; a level camera's yaw is its heading),
-with R_body = Rz(yaw) Ry(pitch) Rx(roll). Positive yaw means B is turned to the left of A.
+Euler angles: `rpy_deg` follows the project's convention (`shared.geometry`, and the `rpy_deg` of a
+configured pose): roll, pitch, yaw in degrees of R itself with R = Rz(yaw) Ry(pitch) Rx(roll) about the
+OpenCV camera axes, so `coop pose` output can be pasted into a configuration unchanged. Note that in
+camera axes a level camera's pan is about y (the pitch slot). `body_rpy_deg` gives the vehicle reading:
+camera B's orientation relative to A in A's body frame (x forward, y left, z up), positive yaw = B turned
+left of A, which is how the paper's IMU-based figures (yaw 19 deg) read.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ import cv2
 import numpy as np
 
 from shared.features import Features, Intrinsics
+from shared.geometry import euler_to_matrix, matrix_to_euler
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
 DEFAULT_METHOD = "auto"
@@ -60,6 +64,9 @@ DEGENERATE = "degenerate_geometry"
 UNCERTAIN_ROTATION = "uncertain_rotation"
 UNCERTAIN_TRANSLATION = "uncertain_translation"
 SOLVER_FAILED = "solver_failed"
+
+# Iterations of each refine-then-regate round before the final refinement (which runs to convergence).
+_ROUND_ITERATIONS = 4
 
 # Camera (x right, y down, z forward) to body (x forward, y left, z up): v_body = _CAM_TO_BODY @ v_cam.
 _CAM_TO_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -89,7 +96,7 @@ class PoseConfig:
     bootstrap_samples: int = 64  # linearized bootstrap replicates (pnp, rigid3d, scale)
     essential_replicas: int = 16  # full re-estimations of the essential matrix on resampled inliers
     seed: int = 0
-    refine_iterations: int = 10
+    refine_iterations: int = 10  # final Levenberg-Marquardt iterations at most
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,7 +106,8 @@ class PoseResult:
     R: (3, 3), t: (3,) with X_B = R X_A + t; t in metres when scale_known, else unit length. Both None
     when refused (a refused pose must not be used); `candidate_R`, `candidate_t` keep what the estimator
     had computed when it refused, for diagnostics only.
-    rpy_deg: (3,) roll, pitch, yaw of camera B relative to camera A (module docstring), None when refused.
+    rpy_deg: (3,) roll, pitch, yaw of R, degrees, R = Rz(yaw) Ry(pitch) Rx(roll) (module docstring);
+    None when refused. `body_rpy_deg(R)` gives the vehicle-style reading.
     residual_px: RMS over inliers of the reprojection error (pnp, rigid3d: both images) or the Sampson
     distance (essential, paper), pixels. rotation_sigma_deg, translation_sigma_m (NaN when the scale is
     unknown), translation_dir_sigma_deg: bootstrap (resampling the inliers) 1-sigma uncertainties.
@@ -157,6 +165,7 @@ class PoseResult:
             "t": arr(self.t),
             "scale_known": self.scale_known,
             "rpy_deg": arr(self.rpy_deg),
+            "body_rpy_deg": None if self.R is None else arr(body_rpy_deg(self.R)),
             "features_a": self.features_a,
             "features_b": self.features_b,
             "matches": self.matches,
@@ -189,36 +198,18 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) / theta * k + (1 - math.cos(theta)) / theta**2 * (k @ k)
 
 
-def rpy_deg_from_matrix(R: np.ndarray) -> np.ndarray:
-    """(roll, pitch, yaw) degrees of R = Rz(yaw) Ry(pitch) Rx(roll); pitch in [-90, 90]."""
-    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
-    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
-    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
-    return np.degrees([roll, pitch, yaw])
-
-
-def matrix_from_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float]) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll), (3, 3), from (roll, pitch, yaw) in degrees."""
-    r, p, y = np.radians(np.asarray(rpy_deg, float))
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return rz @ ry @ rx
-
-
-def relative_rpy_deg(R: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (degrees) of camera B relative to camera A, in A's body frame, for X_B = R X_A + t.
+def body_rpy_deg(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (degrees) of camera B relative to camera A in A's body frame, for X_B = R X_A + t.
 
     Camera B's orientation in camera A's (OpenCV) frame is R^T; in the body frame (x forward, y left,
-    z up) it is C R^T C^T, decomposed as Rz(yaw) Ry(pitch) Rx(roll).
+    z up) it is C R^T C^T, decomposed as Rz(yaw) Ry(pitch) Rx(roll). Positive yaw: B turned left of A.
     """
-    return rpy_deg_from_matrix(_CAM_TO_BODY @ R.T @ _CAM_TO_BODY.T)
+    return matrix_to_euler(_CAM_TO_BODY @ R.T @ _CAM_TO_BODY.T)
 
 
-def rotation_from_relative_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float]) -> np.ndarray:
-    """Inverse of `relative_rpy_deg`: the R of X_B = R X_A + t for camera B at `rpy_deg` relative to A."""
-    return (_CAM_TO_BODY.T @ matrix_from_rpy_deg(rpy_deg) @ _CAM_TO_BODY).T
+def rotation_from_body_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    """Inverse of `body_rpy_deg`: the R of X_B = R X_A + t for camera B at `rpy_deg` relative to A."""
+    return (_CAM_TO_BODY.T @ euler_to_matrix(np.asarray(rpy_deg, float)) @ _CAM_TO_BODY).T
 
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
@@ -347,10 +338,12 @@ def _prepare(a: Features, b: Features, matches: np.ndarray, cfg: PoseConfig) -> 
 
 def _tangent_basis(t: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to unit vector t."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(t, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.column_stack((e1, np.cross(t, e1)))
+    x, y, z = float(t[0]), float(t[1]), float(t[2])
+    # e1 = t x helper with helper the x or y axis, whichever is further from t (np.cross is slow for 3-vectors)
+    e1 = np.array([0.0, z, -y]) if abs(x) < 0.9 else np.array([-z, 0.0, x])
+    e1 /= math.sqrt(float(e1 @ e1))
+    a, b, c = e1
+    return np.array([[a, y * c - z * b], [b, z * a - x * c], [c, x * b - y * a]])
 
 
 def _apply(R: np.ndarray, t: np.ndarray, d: np.ndarray, unit_t: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -484,7 +477,7 @@ def _refine(
         r2 = model.residual(R2, t2)
         cost2 = float(np.sum(r2 * r2))
         if cost2 <= cost:
-            small = cost - cost2 <= 1e-8 * cost or float(np.max(np.abs(d))) < 1e-10
+            small = cost - cost2 <= 1e-6 * cost or float(np.max(np.abs(d))) < 1e-10
             R, t, r, cost, lam = R2, t2, r2, cost2, max(lam * 0.1, 1e-9)
             J = model.jacobian(R, t, r)
             if small:
@@ -511,39 +504,58 @@ def _bootstrap(J: np.ndarray, r: np.ndarray, samples: int, seed: int) -> np.ndar
     if not np.all(np.isfinite(full)) or np.linalg.cond(full) > 1e12:
         return None
     W = np.random.default_rng(seed).poisson(1.0, (samples, n)).astype(np.float64)
-    A = (W @ Ai).reshape(samples, p, p)
+    # einsum, not W @ Ai: a BLAS call of this size goes multi-threaded and stalls on a busy machine.
+    A = np.einsum("bn,nq->bq", W, Ai).reshape(samples, p, p)
+    g = np.einsum("bn,nq->bq", W, gi)
     try:
-        return -np.linalg.solve(A, (W @ gi)[..., None])[..., 0]
+        return -np.linalg.solve(A, g[..., None])[..., 0]
     except np.linalg.LinAlgError:
         return None
 
 
-def _spread(
-    replicas: list[tuple[np.ndarray, np.ndarray]], R0: np.ndarray, t0: np.ndarray, unit_t: bool
-) -> tuple[float, float, float]:
-    """RMS deviation of replicate poses from (R0, t0): rotation (deg), metric translation (m, NaN if
-    unit_t) and direction of t (deg)."""
-    if not replicas:
-        return math.nan, math.nan, math.nan
-    rot = [rotation_error_deg(R, R0) for R, _ in replicas]
-    trans = [float(np.linalg.norm(t - t0)) for _, t in replicas]
-    dirs = [translation_direction_error_deg(t, t0) for _, t in replicas]
+def _so3_exp_batch(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of rotation vectors w (n, 3), radians."""
+    theta = np.linalg.norm(w, axis=1)
+    k = -_neg_skew_rows(w)
+    small = theta < 1e-12
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(th) / th)[:, None, None]
+    b = np.where(small, 0.5, (1 - np.cos(th)) / th**2)[:, None, None]
+    return np.eye(3)[None] + a * k + b * (k @ k)
 
-    def rms(v: list[float]) -> float:
+
+def _spread(
+    Rs: np.ndarray, ts: np.ndarray, R0: np.ndarray, t0: np.ndarray, unit_t: bool
+) -> tuple[float, float, float]:
+    """RMS deviation of replicate poses Rs (n, 3, 3), ts (n, 3) from (R0, t0): rotation (deg), metric
+    translation (m, NaN if unit_t) and direction of t (deg). NaNs when there are no replicates."""
+    if len(Rs) == 0:
+        return math.nan, math.nan, math.nan
+    c = (np.trace(np.swapaxes(Rs, 1, 2) @ R0, axis1=1, axis2=2) - 1.0) / 2.0
+    rot = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    trans = np.linalg.norm(ts - t0, axis=1)
+    n0 = float(np.linalg.norm(t0))
+    nt = np.linalg.norm(ts, axis=1)
+    cosd = (ts @ t0) / np.maximum(nt * n0, 1e-300)
+    dirs = np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0)))
+
+    def rms(v: np.ndarray) -> float:
         return math.sqrt(float(np.mean(np.square(v))))
 
     return rms(rot), (math.nan if unit_t else rms(trans)), rms(dirs)
 
 
 def _linear_replicas(
-    deltas: np.ndarray, R: np.ndarray, t: np.ndarray, unit_t: bool, invert: bool
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Bootstrap replicate poses (R, t) + delta, inverted to A -> B when (R, t) maps B to A."""
-    out = []
-    for d in deltas:
-        Rb, tb = _apply(R, t, d, unit_t)
-        out.append((Rb.T, -Rb.T @ tb) if invert else (Rb, tb))
-    return out
+    deltas: np.ndarray, R: np.ndarray, t: np.ndarray, invert: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bootstrap replicate poses (R, t) + delta (metric t), as (n, 3, 3), (n, 3); inverted to A -> B
+    when (R, t) maps B to A."""
+    Rb = _so3_exp_batch(deltas[:, :3]) @ R
+    tb = t + deltas[:, 3:6]
+    if invert:
+        RbT = np.swapaxes(Rb, 1, 2)
+        return RbT, -(RbT @ tb[:, :, None])[:, :, 0]
+    return Rb, tb
 
 
 def _parallax_deg(R: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> float:
@@ -638,7 +650,7 @@ def _metric_quality(
         out.detail = "the refinement is singular: the inliers do not constrain all 6 degrees of freedom"
         return out
     out.rot_sigma, out.trans_sigma, out.dir_sigma = _spread(
-        _linear_replicas(deltas, R, t, False, invert), out.R, out.t, False
+        *_linear_replicas(deltas, R, t, invert), out.R, out.t, False
     )
     return out
 
@@ -694,7 +706,7 @@ def _rigid3d(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         model = _SymmetricModel(
             XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
         )
-        R, t, _, _ = _refine(model, R, t, cfg.refine_iterations)
+        R, t, _, _ = _refine(model, R, t, _ROUND_ITERATIONS)
         inl = np.nonzero(errors(R, t) < 1.0)[0]
     out.R, out.t, out.inliers = R, t, len(inl)
     timer.lap("refine")
@@ -752,7 +764,7 @@ def _pnp(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     for _ in range(2):
         if len(inl) < 4:
             break
-        Rs, ts, _, _ = _refine(_PnPModel(X[inl], u[inl], f / s[inl]), Rs, ts, cfg.refine_iterations)
+        Rs, ts, _, _ = _refine(_PnPModel(X[inl], u[inl], f / s[inl]), Rs, ts, _ROUND_ITERATIONS)
         inl = gated(Rs, ts)
     out.R, out.t = (Rs, ts) if from_a else (Rs.T, -Rs.T @ ts)
     out.inliers = len(inl)
@@ -899,7 +911,7 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     for _ in range(2):
         if len(inl) < 6:
             break
-        R, t, _, _ = _refine(_SampsonModel(m.ua[inl], m.ub[inl], f / s[inl]), R, t, cfg.refine_iterations)
+        R, t, _, _ = _refine(_SampsonModel(m.ua[inl], m.ub[inl], f / s[inl]), R, t, _ROUND_ITERATIONS)
         inl = gated(R, t)
     out.R, out.t, out.inliers = R, t, len(inl)
     out.parallax = _parallax_deg(R, m.ua[inl], m.ub[inl])
@@ -935,7 +947,9 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     timer.lap("checks")
     replicas = _essential_replicas(m, inl, f, s, cfg)
     good = [x for x in replicas if x is not None]
-    out.rot_sigma, _, out.dir_sigma = _spread(good, R, t, True)
+    Rs = np.array([x[0] for x in good]).reshape(-1, 3, 3)
+    ts = np.array([x[1] for x in good]).reshape(-1, 3)
+    out.rot_sigma, _, out.dir_sigma = _spread(Rs, ts, R, t, True)
     if len(good) < len(replicas):  # a replicate that finds no model counts as an arbitrarily wrong one
         out.rot_sigma = out.dir_sigma = math.inf
     timer.lap("bootstrap")
@@ -1079,7 +1093,7 @@ def _finish(
         R=out.R if ok else None,
         t=out.t if ok else None,
         scale_known=out.scale_known,
-        rpy_deg=relative_rpy_deg(out.R) if ok and out.R is not None else None,
+        rpy_deg=matrix_to_euler(out.R) if ok and out.R is not None else None,
         features_a=nfa,
         features_b=nfb,
         matches=n_matches,

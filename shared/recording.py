@@ -30,6 +30,10 @@ LEAF_SCHEMA = {
 }
 
 
+# Channels that do not carry JSON: their message encoding names the binary format.
+LEAF_ENCODING = {"features": "coop.features"}
+
+
 @dataclass
 class Record:
     topic: str
@@ -95,7 +99,8 @@ class Recorder:
                 if name not in self._schemas:
                     self._schemas[name] = self._writer.register_schema(name, "jsonschema", schema_json(name))
                 schema_id = self._schemas[name]
-            self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
+            encoding = LEAF_ENCODING.get(keys.leaf_of(topic), "json")
+            self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
         return self._channels[topic]
 
     def write(self, topic: str, data: bytes, log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:

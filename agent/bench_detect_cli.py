@@ -106,6 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sizes", default="640x480,768x576", help="comma-separated WxH sizes")
     parser.add_argument("--frames", type=int, default=150, help="timed frames per detector and size")
     parser.add_argument("--warmup", type=int, default=30, help="untimed frames first (MOG2/KNN learn)")
+    parser.add_argument("--sequence", type=int, default=60, help="distinct generated frames (played in a loop)")
     parser.add_argument("--onnx", type=Path, help="also time a DnnDetector on this ONNX YOLO model")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
@@ -126,15 +127,15 @@ def _sizes(text: str) -> list[tuple[int, int]]:
 def run(args: argparse.Namespace) -> int:
     if args.data is None or not (args.data / "eth_hotel_frame" / "reference.png").is_file():
         raise ConfigError("--data: need the folder holding eth_hotel_frame/ (reference.png, bg.png, H.txt)")
-    if args.frames < 1 or args.warmup < 0:
-        raise ConfigError("--frames must be >= 1 and --warmup >= 0")
+    if args.frames < 1 or args.warmup < 0 or args.sequence < 1:
+        raise ConfigError("--frames and --sequence must be >= 1 and --warmup >= 0")
     cv2.setNumThreads(1)  # one core: the figure the issue asks for
     d = args.data / "eth_hotel_frame"
     ref0, bg0 = cv2.imread(str(d / "reference.png")), cv2.imread(str(d / "bg.png"))
     if ref0 is None or bg0 is None:
         raise ConfigError(f"{d}: cannot read reference.png / bg.png")
     h_uv0 = read_homography(d / "H.txt", order="rowcol")
-    frames0 = moving_people_frames(ref0, bg0, 60)
+    frames0 = moving_people_frames(ref0, bg0, args.sequence)
     results: list[dict[str, object]] = []
     for w, h in _sizes(args.sizes):
         sx, sy = bg0.shape[1] / w, bg0.shape[0] / h

@@ -122,7 +122,7 @@ class BackgroundDetectorConfig:
     method: Literal["mog2", "knn", "image"] = "mog2"
     scale: float = 1.0
     threshold: float = 50.0
-    low_threshold: float = 25.0
+    low_threshold: float = 40.0
     blur_px: int = 5
     history: int = 500
     var_threshold: float = 16.0
@@ -540,7 +540,8 @@ class DepthForegroundDetector:
 
     k: (3, 3) intrinsics of the depth image (registered to colour); plane: the ground plane in the camera
     frame, which says which way is up for measuring a blob's height (only its `up` is used); the
-    position is the per-axis median of the blob's 3-D points: the body's centre, camera frame, metres.
+    position is the per-axis median of the blob's 3-D points: the body's centre, camera frame, metres;
+    the confidence is the share of the blob's (cleaned-up) pixels that have depth.
     The background is the depth image given to `set_background`, or else the first frame seen; after that
     it is pushed farther wherever a frame sees farther than it (something that stood there has left).
     """

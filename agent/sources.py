@@ -184,9 +184,10 @@ class ImageFolderSource:
             if bad:
                 raise ConfigError(f"image folder '{self.folder}': timestamps 'names' needs numeric file "
                                   f"names (seconds), but e.g. '{bad[0]}' is not")
-            order = np.argsort(np.array(named, dtype=np.float64), kind="stable")
+            seconds = np.array([t if t is not None else np.nan for t in named], dtype=np.float64)
+            order = np.argsort(seconds, kind="stable")
             self.files = [files[i] for i in order]
-            self.times = [float(named[i]) for i in order]  # type: ignore[arg-type]
+            self.times = [float(seconds[i]) for i in order]
         else:
             if fps is None:
                 raise ConfigError(f"image folder '{self.folder}': file names are not timestamps, so a "

@@ -40,7 +40,7 @@ def test_moving_people_frames_move(video_dir: Path) -> None:
 
 def test_bench_detect_command_runs(video_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench-detect", "--data", str(video_dir), "--sizes", "192x144", "--frames", "3",
-                 "--warmup", "2", "--json"]) == 0
+                 "--warmup", "2", "--sequence", "4", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     names = [r["detector"] for r in out["results"]]
     assert names[0].startswith("naive") and any(n.startswith("mog2") for n in names)

@@ -1,0 +1,1 @@
+"""Shipped forecaster files: TorchScript models (<fold>.pt, default.pt), model cards, CV fits, EVAL tables."""

@@ -1,0 +1,275 @@
+"""TLS, mutual TLS and access control of the shipped deploy/zenoh configs, for real on 127.0.0.1.
+
+Certificates come from deploy/tls/make-certs.sh (openssl) into a temp dir: a site CA with per-node
+certificates, plus a rogue CA with a certificate claiming to be cam1, and a router certificate for the
+wrong host name. Every session is built the way the daemons build theirs (`shared.bus.zenoh_config`:
+the shipped JSON5 file, then mode/endpoints/scouting), with only the certificate paths and the
+loopback endpoints replaced.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from shared.bus import zenoh_config
+from shared.config import BusConfig
+from shared.paths import PROJECT_ROOT
+
+ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
+MAKE_CERTS = PROJECT_ROOT / "deploy" / "tls" / "make-certs.sh"
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not installed")
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Site CA + nodes in `site/`, a rogue CA in `rogue/`; returns the two folders."""
+    root = tmp_path_factory.mktemp("pki")
+    site, rogue = root / "site", root / "rogue"
+    nodes = ["router-a=DNS:localhost,IP:127.0.0.1", "wrong-host=DNS:elsewhere.coop.lan",
+             "cam1", "cam2", "cam3", "ego1", "viewer"]
+    subprocess.run(["sh", str(MAKE_CERTS), "-d", str(site), *nodes], check=True, capture_output=True, timeout=60)
+    subprocess.run(["sh", str(MAKE_CERTS), "-d", str(rogue), "cam1"], check=True, capture_output=True, timeout=60)
+    return {"site": site, "rogue": rogue}
+
+
+def _session_config(file: str, mode: str, tls: dict[str, Any], listen: list[str] | None = None,
+                    connect: list[str] | None = None, extra: dict[str, Any] | None = None) -> zenoh.Config:
+    conf = zenoh_config(BusConfig(mode=mode, listen=listen or [], connect=connect or [],  # type: ignore[arg-type]
+                                  zenoh_config=str(ZENOH_DIR / file)))
+    for key, value in tls.items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    for key, value in (extra or {}).items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def _router_tls(d: Path, name: str = "router-a") -> dict[str, Any]:
+    return {"root_ca_certificate": str(d / "ca.crt"), "listen_private_key": str(d / f"{name}.key"),
+            "listen_certificate": str(d / f"{name}.crt"), "connect_private_key": str(d / f"{name}.key"),
+            "connect_certificate": str(d / f"{name}.crt")}
+
+
+def _node_tls(ca: Path, cert_dir: Path | None, node: str | None) -> dict[str, Any]:
+    tls: dict[str, Any] = {"root_ca_certificate": str(ca / "ca.crt")}
+    if cert_dir is not None and node is not None:
+        tls["connect_private_key"] = str(cert_dir / f"{node}.key")
+        tls["connect_certificate"] = str(cert_dir / f"{node}.crt")
+    return tls
+
+
+# A refused client must fail fast instead of dialling forever as the shipped files (timeout_ms -1) do.
+NO_RETRY = {"connect/timeout_ms": 0}
+
+
+class Inbox:
+    """Keys of the samples a subscriber got, with a wait for one key."""
+
+    def __init__(self) -> None:
+        self.keys: list[str] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            self.keys.append(f"{sample.kind.name}:{sample.key_expr}" if sample.kind != zenoh.SampleKind.PUT
+                             else str(sample.key_expr))
+            self._cond.notify_all()
+
+    def wait_for(self, key: str, timeout: float = 5.0) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: key in self.keys, timeout)
+
+
+@pytest.fixture
+def stack() -> Iterator[ExitStack]:
+    # Sessions close in reverse order, router last; an unclosed router session hangs interpreter exit.
+    with ExitStack() as s:
+        yield s
+
+
+def _open(stack: ExitStack, conf: zenoh.Config) -> zenoh.Session:
+    return stack.enter_context(zenoh.open(conf))
+
+
+def test_tls_client_exchanges_put_with_router(pki: dict[str, Path], free_port: Callable[[], int],
+                                              stack: ExitStack) -> None:
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = _open(stack, _session_config("router-tls.json5", "router", _router_tls(site), listen=[ep]))
+    inbox = Inbox()
+    router.declare_subscriber("coop/**", inbox)
+    client = _open(stack, _session_config("client-tls.json5", "client", _node_tls(site, None, None), connect=[ep]))
+    assert [str(z) for z in client.info.routers_zid()] == [str(router.info.zid())]
+    client.put("coop/lab/cam1/tracks", b"over tls")
+    assert inbox.wait_for("coop/lab/cam1/tracks")
+
+
+def test_tls_port_refuses_plain_tcp(pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack) -> None:
+    port = free_port()
+    _open(stack, _session_config("router-tls.json5", "router", _router_tls(pki["site"]), listen=[f"tls/127.0.0.1:{port}"]))
+    conf = zenoh_config(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], zenoh_config=str(ZENOH_DIR / "client.json5")))
+    conf.insert_json5("connect/timeout_ms", "500")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf)
+
+
+def test_tls_client_refuses_router_of_another_ca(pki: dict[str, Path], free_port: Callable[[], int],
+                                                 stack: ExitStack) -> None:
+    ep = f"tls/127.0.0.1:{free_port()}"
+    _open(stack, _session_config("router-tls.json5", "router", _router_tls(pki["site"]), listen=[ep]))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(_session_config("client-tls.json5", "client", _node_tls(pki["rogue"], None, None),
+                                   connect=[ep], extra=NO_RETRY))
+
+
+def test_tls_client_refuses_router_certificate_for_another_host(pki: dict[str, Path], free_port: Callable[[], int],
+                                                                stack: ExitStack) -> None:
+    # Signed by the site CA, but for elsewhere.coop.lan, not the 127.0.0.1 the client dials.
+    ep = f"tls/127.0.0.1:{free_port()}"
+    _open(stack, _session_config("router-tls.json5", "router", _router_tls(pki["site"], "wrong-host"), listen=[ep]))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(_session_config("client-tls.json5", "client", _node_tls(pki["site"], None, None),
+                                   connect=[ep], extra=NO_RETRY))
+
+
+def test_mtls_client_with_node_certificate_exchanges_put(pki: dict[str, Path], free_port: Callable[[], int],
+                                                         stack: ExitStack) -> None:
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = _open(stack, _session_config("router-mtls.json5", "router", _router_tls(site), listen=[ep]))
+    inbox = Inbox()
+    router.declare_subscriber("coop/**", inbox)
+    cam1 = _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, site, "cam1"), connect=[ep]))
+    cam1.put("coop/lab/cam1/tracks", b"over mtls")
+    assert inbox.wait_for("coop/lab/cam1/tracks")
+
+
+@pytest.mark.parametrize("who", ["no certificate", "certificate of another CA"])
+def test_mtls_refuses_client_without_valid_certificate(who: str, pki: dict[str, Path], free_port: Callable[[], int],
+                                                       stack: ExitStack) -> None:
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = _open(stack, _session_config("router-mtls.json5", "router", _router_tls(site), listen=[ep]))
+    inbox = Inbox()
+    router.declare_subscriber("coop/**", inbox)
+    # The intruder trusts the real CA (it knows whom it talks to) but cannot prove who it is: a plain
+    # TLS client, or an mTLS client whose certificate another CA signed.
+    if who == "no certificate":
+        file, tls = "client-tls.json5", _node_tls(site, None, None)
+    else:
+        file, tls = "client-mtls.json5", _node_tls(site, pki["rogue"], "cam1")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(_session_config(file, "client", tls, connect=[ep], extra=NO_RETRY))
+    # As a peer its session opens and keeps dialling in the background: still no link, no message.
+    rogue = _open(stack, _session_config(file, "peer", tls, connect=[ep]))
+    for i in range(5):
+        rogue.put("coop/lab/cam1/tracks", f"forged {i}".encode())
+        time.sleep(0.1)
+    assert rogue.info.routers_zid() == [] and rogue.info.peers_zid() == []
+    # Positive control: the router still takes a real node's message, and the intruder's never came.
+    cam1 = _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, site, "cam1"), connect=[ep]))
+    cam1.put("coop/lab/cam1/alive-check", b"real")
+    assert inbox.wait_for("coop/lab/cam1/alive-check")
+    assert inbox.keys == ["coop/lab/cam1/alive-check"]
+
+
+class AclSite:
+    """The router of router-acl.json5 on loopback and one mTLS client session per node name."""
+
+    def __init__(self, stack: ExitStack, pki: dict[str, Path], port: int) -> None:
+        self.stack, self.site, self.ep = stack, pki["site"], f"tls/127.0.0.1:{port}"
+        self.router = _open(stack, _session_config("router-acl.json5", "router", _router_tls(self.site), listen=[self.ep]))
+        self.nodes: dict[str, zenoh.Session] = {}
+
+    def __getitem__(self, node: str) -> zenoh.Session:
+        if node not in self.nodes:
+            conf = _session_config("client-mtls.json5", "client", _node_tls(self.site, self.site, node), connect=[self.ep])
+            self.nodes[node] = _open(self.stack, conf)
+        return self.nodes[node]
+
+
+@pytest.fixture
+def acl_site(pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack) -> AclSite:
+    return AclSite(stack, pki, free_port())
+
+
+def _settle() -> None:
+    # Declarations (subscribers, queryables, tokens) travel through the router before data can match them.
+    time.sleep(0.3)
+
+
+def test_acl_agent_publishes_only_its_own_keys(acl_site: AclSite) -> None:
+    inbox = Inbox()
+    acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
+    cam1 = acl_site["cam1"]
+    _settle()
+    cam1.put("coop/lab/cam2/tracks", b"forged: another agent's key")
+    cam1.put("coop/lab/ego/ego1/forecasts", b"forged: the ego's key")
+    cam1.put("coop/lab/cam1/tracks", b"own key")  # sent last on the same link: a sentinel
+    assert inbox.wait_for("coop/lab/cam1/tracks")
+    assert inbox.keys == ["coop/lab/cam1/tracks"]
+
+
+def test_acl_only_the_ego_publishes_ego_keys(acl_site: AclSite) -> None:
+    viewer_inbox, ego_inbox = Inbox(), Inbox()
+    acl_site["viewer"].declare_subscriber("coop/lab/ego/**", viewer_inbox)
+    acl_site["ego1"].declare_subscriber("coop/lab/**", ego_inbox)
+    _settle()
+    acl_site["ego1"].put("coop/lab/ego/ego1/forecasts", b"real forecast")
+    assert viewer_inbox.wait_for("coop/lab/ego/ego1/forecasts")
+    acl_site["viewer"].put("coop/lab/ego/ego1/poses", b"forged by the viewer")
+    acl_site["cam2"].put("coop/lab/ego/ego1/health", b"forged by an agent")
+    time.sleep(0.5)
+    acl_site["cam2"].put("coop/lab/cam2/tracks", b"sentinel")
+    assert ego_inbox.wait_for("coop/lab/cam2/tracks")
+    # (The viewer's own subscriber sees its forgery: a session delivers to itself without the router.)
+    assert "coop/lab/ego/ego1/health" not in viewer_inbox.keys
+    assert "coop/lab/ego/ego1/poses" not in ego_inbox.keys and "coop/lab/ego/ego1/health" not in ego_inbox.keys
+
+
+def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite) -> None:
+    # cam3 holds a certificate of the site CA, but the ACL does not name it.
+    inbox = Inbox()
+    acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
+    intruder_inbox = Inbox()
+    acl_site["cam3"].declare_subscriber("coop/lab/**", intruder_inbox)
+    _settle()
+    acl_site["cam3"].put("coop/lab/cam3/tracks", b"unlisted")
+    acl_site["cam3"].put("coop/lab/cam1/tracks", b"impersonation")
+    time.sleep(0.5)
+    acl_site["cam1"].put("coop/lab/cam1/features-changed", b"sentinel")
+    assert inbox.wait_for("coop/lab/cam1/features-changed")
+    assert inbox.keys == ["coop/lab/cam1/features-changed"]
+    time.sleep(0.2)
+    # Nor may it listen: it hears only its own puts, which a session delivers to itself.
+    assert set(intruder_inbox.keys) <= {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks"}
+
+
+def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None:
+    ego, cam1, cam2 = acl_site["ego1"], acl_site["cam1"], acl_site["cam2"]
+    cam1.declare_queryable("coop/lab/cam1/features", lambda q: q.reply("coop/lab/cam1/features", b"keypoints"))
+    alive = Inbox()
+    ego.liveliness().declare_subscriber("coop/lab/*/alive", alive)
+    _settle()
+    # The ego may ask an agent for its features; another agent may not.
+    ego_replies = [r.ok.payload.to_bytes() for r in ego.get("coop/lab/cam1/features", timeout=3.0) if r.ok]
+    assert ego_replies == [b"keypoints"]
+    spy_replies = [r for r in cam2.get("coop/lab/cam1/features", timeout=1.0) if r.ok]
+    assert spy_replies == []
+    # An agent holds its own liveliness token, not another's.
+    cam1.liveliness().declare_token("coop/lab/cam2/alive")
+    cam1.liveliness().declare_token("coop/lab/cam1/alive")
+    assert alive.wait_for("coop/lab/cam1/alive")
+    time.sleep(0.3)
+    assert alive.keys == ["coop/lab/cam1/alive"]

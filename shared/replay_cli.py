@@ -1,7 +1,9 @@
 """`coop replay LOG.mcap`: republish the agents' traffic of a recording with its original timing.
 
-By default ticks are shifted so the first recorded tick becomes the current one (a live ego accepts them as
-fresh); `--raw` sends the recorded bytes unchanged.
+By default ticks are shifted so the first recorded tick becomes the next one on the target's clock, and each
+batch is sent just after its (shifted) tick on that clock, so a live ego takes them as fresh: give the same
+`--clock-speed`/`--clock-epoch` as the ego runs with. `--raw` sends the recorded bytes unchanged, paced by
+their recorded log times divided by `--speed`.
 """
 
 from __future__ import annotations
@@ -17,12 +19,14 @@ from shared.config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import MessageError
 from shared.messages import TrackBatch, decode, encode
 from shared.recording import read_records
-from shared.timegrid import tick_of
+from shared.timegrid import Clock, tick_of, time_of
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="MCAP file")
-    p.add_argument("--speed", type=float, default=1.0, help="timing factor (2 = twice as fast)")
+    p.add_argument("--speed", type=float, default=1.0, help="with --raw: timing factor (2 = twice as fast)")
+    p.add_argument("--clock-speed", type=float, default=1.0, help="the target ego's simulated clock speed")
+    p.add_argument("--clock-epoch", type=float, default=0.0, help="the target ego's simulated clock epoch")
     p.add_argument("--connect", action="append", default=None, help=f"Zenoh endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--raw", action="store_true", help="send recorded bytes as they are (no retiming)")
 
@@ -33,10 +37,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.log}: no agent tracks to replay")
         return 1
     records.sort(key=lambda r: r.log_time_ns)
+    clock = Clock(args.clock_speed, args.clock_epoch)
     shift = 0
     if not args.raw:
-        first = decode(records[0].data, TrackBatch)
-        shift = tick_of(time.time()) + 1 - first.header.tick
+        first = min(decode(r.data, TrackBatch).header.tick for r in records)
+        shift = tick_of(clock.now()) + 2 - first
     bus = BusConfig(connect=args.connect or [DEFAULT_ENDPOINT])
     sent = bad = 0
     with open_session(bus) as session:
@@ -52,17 +57,20 @@ def run(args: argparse.Namespace) -> int:
         t0_log = records[0].log_time_ns
         t0 = time.monotonic()
         for r in records:
-            delay = (r.log_time_ns - t0_log) / 1e9 / args.speed - (time.monotonic() - t0)
-            if delay > 0:
-                time.sleep(delay)
             data = r.data
-            if shift:
+            if args.raw:
+                delay = (r.log_time_ns - t0_log) / 1e9 / args.speed - (time.monotonic() - t0)
+                if delay > 0:
+                    time.sleep(delay)
+            else:
                 try:
                     b = decode(r.data, TrackBatch)
                 except MessageError:
                     bad += 1
                     continue
-                data = encode(replace(b, header=replace(b.header, tick=b.header.tick + shift, sent_at=time.time())))
+                tick = b.header.tick + shift
+                clock.sleep_until(time_of(tick) + 0.02)  # just after its tick, as a live agent would send it
+                data = encode(replace(b, header=replace(b.header, tick=tick, sent_at=time.time())))
             pubs[r.topic].put(data)
             sent += 1
         for tok in tokens.values():

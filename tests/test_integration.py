@@ -128,3 +128,24 @@ def test_agent_without_ego_keeps_running(free_port: Callable[[], int], tmp_path:
     time.sleep(3.0)
     assert site.procs["cam1"].poll() is None, site.log("cam1")
     assert site.stop()["cam1"] == 0
+
+
+def test_coop_replay_feeds_a_fresh_ego(demo_run: tuple[Site, Path], free_port: Callable[[], int], tmp_path: Path) -> None:
+    """`coop replay` republishes a recording's agent traffic (retimed to now) into a new ego, which forecasts it."""
+    _, path = demo_run
+    site = Site(free_port(), tmp_path, speed=3.0)
+    site.start_ego()
+    time.sleep(1.5)
+    clock = ["--clock-speed", "3", "--clock-epoch", repr(site.epoch)]
+    r = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--connect", site.endpoint, *clock],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert site.stop()["ego"] == 0
+    (rec,) = site.recordings()
+    tracks, forecasts = load(rec)
+    original, _ = load(path)
+    n_orig = sum(len(v) for v in original.values())
+    assert sum(len(v) for v in tracks.values()) == n_orig  # every batch arrived and was recorded
+    _, live = load(path)
+    # the fresh ego forecasts the replayed pedestrians about as often as the live one did
+    assert sum(len(f.forecasts) for f in forecasts) > 0.8 * sum(len(f.forecasts) for f in live)

@@ -78,9 +78,9 @@ class View:
             hidden = sum(not x.ego_sees for x in f.forecasts)
             lines += ["", f"  forecasts at tick {f.header.tick} ({f.model}): {len(f.forecasts)} pedestrians, "
                       f"{hidden} not seen by the ego camera", ""]
-            lines.append("   gid  sources      ego sees   now (x, z) m      +4.8 s (x, z) m   1-sigma at +4.8 s")
+            lines.append("   gid  sources      ego sees   now (x, z) m      +4.8 s (x, z) m   rms error radius at +4.8 s")
             for x in f.forecasts:
-                now = x.means[0] - (x.means[1] - x.means[0])
+                now = x.state[:2]
                 end = x.means[-1]
                 sig = float((x.covs[-1][0, 0] + x.covs[-1][1, 1]) ** 0.5)
                 sees = "yes" if x.ego_sees else "HIDDEN"

@@ -11,14 +11,13 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from agent.pipeline import AgentPipeline
-from agent.simulator import detect, detection_covariance, load_eth_ucy_tracks
+from agent.sim_source import SimulatedSource
 from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import AgentConfig, BusConfig, ClockConfig, SourceConfig, load_agent_config
 from shared.errors import CoopError
+from shared.features import encode_features
 from shared.messages import encode
 from shared.scenario import load_scenario
 from shared.timegrid import Clock, tick_of
@@ -59,12 +58,11 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
 
 
 def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) -> int:
-    scenario = load_scenario(cfg.source.scenario)
-    cam = scenario.camera(cfg.camera)
-    eth = load_eth_ucy_tracks(scenario)
+    source = SimulatedSource(load_scenario(cfg.source.scenario), cfg.camera, cfg.source.seed, cfg.clock.epoch)
     clock = Clock(cfg.clock.speed, cfg.clock.epoch)
-    rng = np.random.default_rng([cfg.source.seed, sum(map(ord, cfg.camera))])
-    frame_dt = 1.0 / cam.fps
+    frame_dt = 1.0 / source.fps
+    # the pose registry asks for these once per agent: a static camera's view does not change
+    features_bytes = encode_features(source.features(cfg.camera, time.time()))
     t0 = clock.now()
     pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1)
     started = time.monotonic()
@@ -72,7 +70,10 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
     with open_session(cfg.bus) as session:
         token = session.liveliness().declare_token(keys.alive(cfg.site, cfg.camera))
         pub = reliable_publisher(session, keys.tracks(cfg.site, cfg.camera))
-        log.info("agent %s up: site %s, %.0f fps, clock x%.2f", cfg.camera, cfg.site, cam.fps, cfg.clock.speed)
+        fkey = keys.features(cfg.site, cfg.camera)
+        queryable = session.declare_queryable(fkey, lambda q: q.reply(fkey, features_bytes))
+        log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features", cfg.camera, cfg.site,
+                 source.fps, cfg.clock.speed, len(features_bytes))
         next_frame = math.ceil(t0 / frame_dt) * frame_dt
         while not stop.is_set():
             if duration is not None and time.monotonic() - started >= duration:
@@ -85,11 +86,11 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
                 n = math.ceil(behind / frame_dt)
                 next_frame += n * frame_dt
                 skipped += n
-            dets = detect(scenario, cam, t - cfg.clock.epoch, rng, eth)
-            covs = np.array([detection_covariance(cam, p) for p in dets.positions]).reshape(-1, 3, 3)
-            for batch in pipeline.add_frame(t, dets.positions, covs):
+            positions, covs = source.detections(t)
+            for batch in pipeline.add_frame(t, positions, covs):
                 pub.put(encode(batch))
                 published += 1
+        queryable.undeclare()
         pub.undeclare()
         token.undeclare()
     log.info("agent %s stopped: %d batches published, %d frames skipped", cfg.camera, published, skipped)

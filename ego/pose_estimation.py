@@ -83,6 +83,7 @@ class PoseConfig:
     pixel_sigma: float = 1.0  # keypoint localisation noise at pyramid level 0, pixels
     gate_sigmas: float = 2.5  # inlier gate, in units of the keypoint noise (about 2.5 sigma of a 2-D error)
     essential_gate_sigmas: float = 1.5  # the same for the (1-D) Sampson distance of the essential matrix
+    max_noise_scale: float = 4.0  # gates widen with the measured keypoint noise, up to this times the model
     confidence: float = 0.999  # RANSAC success probability
     max_iterations: int = 2000  # RANSAC hypotheses at most
     min_features: int = 20  # keypoints per image below which nothing is attempted
@@ -574,6 +575,32 @@ def _required_inliers(cfg: PoseConfig, candidates: int, sample: int, chance_p: f
     return max(cfg.min_inliers, math.ceil(cfg.chance_factor * (sample + candidates * chance_p)))
 
 
+def _noise_scale(e: np.ndarray, gate: float, median_chi2: float, cfg: PoseConfig) -> float:
+    """How many times noisier than `pixel_sigma` the correspondences of a model are, in [1, max_noise_scale].
+
+    e: errors in noise units (each keypoint's sigma) of all candidates; median_chi2: median of e^2 for
+    noise that follows the model (1.386 for a 2-D error, 0.455 for a 1-D one). Estimated from the
+    candidates within twice the current gate, so distant outliers do not move it; when the keypoints are
+    noisier than modelled (blur, rolling shutter) the gate widens instead of keeping only the luckiest
+    points, which would make the pose look more certain than it is.
+    """
+    scale = 1.0
+    for _ in range(4):
+        near = e[np.isfinite(e) & (e < 2.0 * gate * scale)]
+        if len(near) < cfg.min_inliers:
+            break
+        new = min(max(math.sqrt(float(np.median(near**2)) / median_chi2), 1.0), cfg.max_noise_scale)
+        if abs(new - scale) < 0.02:
+            scale = new
+            break
+        scale = new
+    return scale
+
+
+_MEDIAN_CHI2_2D = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
+_MEDIAN_CHI2_1D = 0.4549364  # ... with 1
+
+
 class _Timer:
     def __init__(self) -> None:
         self.stages: dict[str, float] = {}
@@ -665,19 +692,22 @@ def _rigid3d(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     XA = backproject(m.ua[valid], m.za[valid])
     XB = backproject(m.ub[valid], m.zb[valid])
     ua, ub = m.ua[valid], m.ub[valid]
-    # Gates in normalized units: gate_sigmas keypoint-noise units of each keypoint's pyramid level.
-    gate_a = cfg.gate_sigmas * m.sa[valid] / m.fa
-    gate_b = cfg.gate_sigmas * m.sb[valid] / m.fb
+    # Keypoint noise in normalized units, per point: pixel_sigma * scale_factor ** octave / focal.
+    na, nb = m.sa[valid] / m.fa, m.sb[valid] / m.fb
 
-    def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Larger of the two gate-normalized reprojection errors, (..., n), inf behind a camera."""
+    def noise_errors(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection errors in A and in B in noise units, (..., n) each, inf behind a camera."""
         PB = XA @ np.swapaxes(R, -1, -2) + t[..., None, :]
         PA = (XB - t[..., None, :]) @ R
-        e = np.maximum(
-            np.linalg.norm(_project(PB) - ub, axis=-1) / gate_b,
-            np.linalg.norm(_project(PA) - ua, axis=-1) / gate_a,
-        )
-        return np.where((PB[..., 2] > 0) & (PA[..., 2] > 0), e, np.inf)
+        front = (PB[..., 2] > 0) & (PA[..., 2] > 0)
+        ea = np.where(front, np.linalg.norm(_project(PA) - ua, axis=-1) / na, np.inf)
+        eb = np.where(front, np.linalg.norm(_project(PB) - ub, axis=-1) / nb, np.inf)
+        return ea, eb
+
+    def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Larger of the two reprojection errors in units of the (model) inlier gate, (..., n)."""
+        ea, eb = noise_errors(R, t)
+        return np.maximum(ea, eb) / cfg.gate_sigmas
 
     rng = np.random.default_rng(cfg.seed)
     best_cost, best = math.inf, (np.eye(3), np.zeros(3))
@@ -699,7 +729,13 @@ def _rigid3d(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         chunk = min(2 * chunk, 256)
     timer.lap("ransac")
     R, t = best
-    inl = np.nonzero(errors(R, t) < 1.0)[0]
+
+    def gate(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+        ea, eb = noise_errors(R, t)
+        scale = _noise_scale(np.concatenate((ea, eb)), cfg.gate_sigmas, _MEDIAN_CHI2_2D, cfg)
+        return np.nonzero(np.maximum(ea, eb) < cfg.gate_sigmas * scale)[0], scale
+
+    inl, scale = gate(R, t)
     for _ in range(2):  # refine on the inliers, re-gate, refine again
         if len(inl) < 3:
             break
@@ -707,11 +743,12 @@ def _rigid3d(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
             XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
         )
         R, t, _, _ = _refine(model, R, t, _ROUND_ITERATIONS)
-        inl = np.nonzero(errors(R, t) < 1.0)[0]
+        inl, scale = gate(R, t)
     out.R, out.t, out.inliers = R, t, len(inl)
     timer.lap("refine")
     # A wrong model keeps its 3 sample points plus the points that fall inside both gates by chance.
-    need = _required_inliers(cfg, n, 3, (math.pi * cfg.gate_sigmas**2) ** 2 / (m.area_a * m.area_b))
+    g = cfg.gate_sigmas * scale * cfg.pixel_sigma
+    need = _required_inliers(cfg, n, 3, (math.pi * g**2) ** 2 / (m.area_a * m.area_b))
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} depth matches are inliers, need {need}"
         return out
@@ -740,7 +777,7 @@ def _pnp(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         X, u, f, s, area = backproject(m.ua[valid], m.za[valid]), m.ub[valid], m.fb, m.sb[valid], m.area_b
     else:
         X, u, f, s, area = backproject(m.ub[valid], m.zb[valid]), m.ua[valid], m.fa, m.sa[valid], m.area_a
-    gate = cfg.gate_sigmas * s / f
+    noise = s / f  # keypoint noise, normalized units
     detail = "no model found"
     try:
         ok, rvec, tvec, idx = cv2.solvePnPRansac(
@@ -756,20 +793,23 @@ def _pnp(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         return out
     Rs, ts = cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).reshape(3)
 
-    def gated(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         P = X @ R.T + t
-        return np.nonzero((np.linalg.norm(_project(P) - u, axis=1) < gate) & (P[:, 2] > 0))[0]
+        e = np.where(P[:, 2] > 0, np.linalg.norm(_project(P) - u, axis=1) / noise, np.inf)
+        scale = _noise_scale(e, cfg.gate_sigmas, _MEDIAN_CHI2_2D, cfg)
+        return np.nonzero(e < cfg.gate_sigmas * scale)[0], scale
 
-    inl = gated(Rs, ts)
+    inl, scale = gated(Rs, ts)
     for _ in range(2):
         if len(inl) < 4:
             break
         Rs, ts, _, _ = _refine(_PnPModel(X[inl], u[inl], f / s[inl]), Rs, ts, _ROUND_ITERATIONS)
-        inl = gated(Rs, ts)
+        inl, scale = gated(Rs, ts)
     out.R, out.t = (Rs, ts) if from_a else (Rs.T, -Rs.T @ ts)
     out.inliers = len(inl)
     timer.lap("refine")
-    need = _required_inliers(cfg, len(valid), 4, math.pi * cfg.gate_sigmas**2 / area)
+    g = cfg.gate_sigmas * scale * cfg.pixel_sigma
+    need = _required_inliers(cfg, len(valid), 4, math.pi * g**2 / area)
     if len(inl) < need:
         out.reason, out.detail = (
             TOO_FEW_INLIERS,
@@ -901,23 +941,24 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     xb = np.column_stack((m.ub, np.ones(n)))
     everything = _SampsonModel(m.ua, m.ub, f / s)
 
-    def gated(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
-        return np.nonzero(
-            (np.abs(everything.residual(R, t)[:, 0]) < cfg.essential_gate_sigmas) & (la > 0) & (lb > 0)
-        )[0]
+        e = np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
+        scale = _noise_scale(e, cfg.essential_gate_sigmas, _MEDIAN_CHI2_1D, cfg)
+        return np.nonzero(e < cfg.essential_gate_sigmas * scale)[0], scale
 
-    inl = gated(R, t)
+    inl, scale = gated(R, t)
     for _ in range(2):
         if len(inl) < 6:
             break
         R, t, _, _ = _refine(_SampsonModel(m.ua[inl], m.ub[inl], f / s[inl]), R, t, _ROUND_ITERATIONS)
-        inl = gated(R, t)
+        inl, scale = gated(R, t)
     out.R, out.t, out.inliers = R, t, len(inl)
     out.parallax = _parallax_deg(R, m.ua[inl], m.ub[inl])
     timer.lap("refine")
     # A wrong model keeps its 5 sample points plus those within the gate of an epipolar line by chance.
-    need = _required_inliers(cfg, n, 5, 2 * cfg.essential_gate_sigmas * cfg.pixel_sigma / m.diag)
+    g = cfg.essential_gate_sigmas * scale * cfg.pixel_sigma
+    need = _required_inliers(cfg, n, 5, 2 * g / m.diag)
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} matches are inliers, need {need}"
         return out
@@ -925,14 +966,7 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     R, t, r, _ = _refine(model, R, t, cfg.refine_iterations)
     out.R, out.t = R, t
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))
-    # Too little baseline: the direction of t rests on the parallax, which must dwarf the keypoint noise.
-    parallax_px = math.radians(out.parallax) * f
-    need_px = cfg.min_parallax_sigmas * cfg.pixel_sigma
-    if not parallax_px >= need_px:
-        out.reason = LOW_PARALLAX
-        out.detail = f"median parallax {parallax_px:.1f} px < {need_px:.0f} px: too little baseline for the essential matrix"
-        return out
-    # Degenerate: a homography explaining nearly all inliers (planar scene or pure rotation) leaves E ambiguous.
+    # Degenerate: a homography explaining nearly all inliers (planar scene, or too little baseline) leaves E ambiguous.
     H, _ = cv2.findHomography(m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f)
     if H is not None:
         pb = xa[inl] @ H.T
@@ -940,10 +974,15 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         frac = float(np.mean(err < cfg.gate_sigmas))
         if frac >= cfg.max_homography_fraction:
             out.reason = DEGENERATE
-            out.detail = (
-                f"a homography explains {100 * frac:.0f} % of the inliers (planar scene or pure rotation)"
-            )
+            out.detail = f"a homography explains {100 * frac:.0f} % of the inliers (planar scene, or too little baseline)"
             return out
+    # Too little baseline: the direction of t rests on the parallax, which must dwarf the keypoint noise.
+    parallax_px = math.radians(out.parallax) * f
+    need_px = cfg.min_parallax_sigmas * cfg.pixel_sigma
+    if not parallax_px >= need_px:
+        out.reason = LOW_PARALLAX
+        out.detail = f"median parallax {parallax_px:.1f} px < {need_px:.0f} px: too little baseline for the essential matrix"
+        return out
     timer.lap("checks")
     replicas = _essential_replicas(m, inl, f, s, cfg)
     good = [x for x in replicas if x is not None]
@@ -953,9 +992,9 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     if len(good) < len(replicas):  # a replicate that finds no model counts as an arbitrarily wrong one
         out.rot_sigma = out.dir_sigma = math.inf
     timer.lap("bootstrap")
-    scale = _depth_scale(m, R, t, inl, cfg)
-    if scale is not None and scale[0] > 0:
-        sv, ss = scale
+    metric = _depth_scale(m, R, t, inl, cfg)
+    if metric is not None and metric[0] > 0:
+        sv, ss = metric
         out.t = t * sv
         out.scale_known = True
         out.trans_sigma = math.hypot(ss, sv * math.radians(out.dir_sigma))

@@ -82,7 +82,7 @@ class Inbox:
 
     def __call__(self, sample: zenoh.Sample) -> None:
         with self._cond:
-            self.keys.append(f"{sample.kind.name}:{sample.key_expr}" if sample.kind != zenoh.SampleKind.PUT
+            self.keys.append(f"{str(sample.kind).rsplit('.', 1)[-1]}:{sample.key_expr}" if sample.kind != zenoh.SampleKind.PUT
                              else str(sample.key_expr))
             self._cond.notify_all()
 
@@ -268,8 +268,10 @@ def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None
     spy_replies = [r for r in cam2.get("coop/lab/cam1/features", timeout=1.0) if r.ok]
     assert spy_replies == []
     # An agent holds its own liveliness token, not another's.
-    cam1.liveliness().declare_token("coop/lab/cam2/alive")
-    cam1.liveliness().declare_token("coop/lab/cam1/alive")
+    forged = cam1.liveliness().declare_token("coop/lab/cam2/alive")
+    own = cam1.liveliness().declare_token("coop/lab/cam1/alive")
     assert alive.wait_for("coop/lab/cam1/alive")
     time.sleep(0.3)
     assert alive.keys == ["coop/lab/cam1/alive"]
+    own.undeclare()
+    forged.undeclare()

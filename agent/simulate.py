@@ -1,0 +1,207 @@
+"""Offline simulation of every camera of a scenario: the records `coop simulate` writes to an MCAP file.
+
+Each camera runs the simulated detector (`agent.simulator.detect`) through the same `AgentPipeline` the
+daemon runs (Kalman tracker, 0.4 s grid), as fast as the CPU allows instead of on a clock. Per camera the
+records are, on the keys of the wire protocol:
+
+* `coop/<site>/<cam>/tracks`: one `coop.TrackBatch` per grid tick (JSON, camera frame);
+* `coop/<site>/<cam>/features`: one ORB features message (binary, `shared.features` wire format) of the
+  camera's rendered view of the static scene, with z-depth at the keypoints, for the pose registry;
+* `coop/<site>/<cam>/truth`: per grid tick, the ground truth as JSON (`truth_message`): every pedestrian
+  present, in this camera's OpenCV frame (m), whether it is in the camera's field of view and range, and
+  whether the camera can see it (in view, no wall in between, not hidden by an occlusion window); plus the
+  true relative pose of every other camera, X_other = R X_this + t.
+
+Time: the simulated clock starts at the epoch 0, so scenario time t is also the time since the epoch and
+grid tick k is scenario time 0.4 k s. Log times of the records are those simulated times (ns), so a
+recording is the same byte for byte for the same scenario, duration and seed, except for the `sent_at`
+wall-clock field of the track batches (latency bookkeeping only).
+
+Occlusion windows (`Occlusion`) hide pedestrians from one camera during an interval measured from each
+pedestrian's appearance (first annotation of an ETH/UCY pedestrian; walkers are present from t = 0), the
+way a passing vehicle would: the camera's detector does not report them then.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.pipeline import AgentPipeline
+from agent.render import render
+from agent.sim_source import SimulatedSource
+from agent.simulator import (
+    ETH_ID_BASE,
+    EthUcyTracks,
+    detect,
+    detection_covariance,
+    line_of_sight,
+    pedestrian_positions,
+    project,
+)
+from shared import keys
+from shared.config import TrackerConfig
+from shared.errors import ConfigError
+from shared.features import Features, Intrinsics, encode_features, extract_features
+from shared.messages import encode
+from shared.scenario import Scenario, SimCamera, relative_pose, world_to_camera
+from shared.timegrid import time_of
+
+TRUTH_SCHEMA = "coop.SimTruth"
+TRUTH_LEAF = "truth"
+
+
+@dataclass(frozen=True)
+class Occlusion:
+    """Camera `camera` cannot see any pedestrian from `start_s` to `end_s` (seconds since it appeared)."""
+
+    camera: str
+    start_s: float
+    end_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> Occlusion:
+        """'CAMERA:START:END' (seconds since each pedestrian appears; END may be 'inf')."""
+        parts = text.split(":")
+        try:
+            if len(parts) != 3:
+                raise ValueError
+            start, end = float(parts[1]), float(parts[2])
+        except ValueError:
+            raise ConfigError(f"--occlusion {text!r}: expected CAMERA:START:END in seconds, e.g. cam2:1:3") from None
+        if not (math.isfinite(start) and start >= 0.0 and end > start):
+            raise ConfigError(f"--occlusion {text!r}: expected 0 <= START < END, got {start} and {end}")
+        return cls(parts[0], start, end)
+
+    def hides(self, since_appearance_s: float) -> bool:
+        return self.start_s <= since_appearance_s < self.end_s
+
+
+def appearance_times(scenario: Scenario, eth: EthUcyTracks | None) -> dict[int, float]:
+    """Ground-truth id -> scenario time (s) at which the pedestrian appears (walkers: 0)."""
+    out = {i: 0.0 for i in range(len(scenario.walkers))}
+    if eth is not None:
+        out.update({ETH_ID_BASE + pid: float(ts[0]) for pid, ts in zip(eth.ids, eth.times)})
+    return out
+
+
+def in_view(cam: SimCamera, X_cam: np.ndarray) -> bool:
+    """In front of the camera, within its range and inside its image (walls not considered)."""
+    if X_cam[2] <= 0.1 or float(np.linalg.norm(X_cam)) > cam.max_range_m:
+        return False
+    u, v = project(cam, X_cam)[0]
+    k = cam.intrinsics
+    return bool(0 <= u < k.width and 0 <= v < k.height)
+
+
+def noisy_depth(cam: SimCamera, depth: np.ndarray, seed: int) -> np.ndarray:
+    """A rendered z-depth image (m) as the camera's depth sensor reports it: Gaussian noise of the camera's
+    sigma_z = a + b z^2 per pixel, and no measurement (0) beyond its range."""
+    rng = np.random.default_rng(seed)
+    z = depth.astype(np.float64)
+    sigma = cam.depth_noise_a + cam.depth_noise_b * z * z
+    out = z + rng.normal(0.0, 1.0, z.shape) * sigma
+    out[(z <= 0) | (z > cam.max_range_m) | (out <= 0)] = 0.0
+    return out.astype(np.float32)
+
+
+def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: bool = True) -> Features:
+    """ORB features with depth of the camera's rendered view of the static scene (sender = camera name)."""
+    image, depth, _ = render(scenario, cam, None, noise_seed=seed)
+    if depth_noise:
+        depth = noisy_depth(cam, depth, seed + 1)
+    k = cam.intrinsics
+    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=cam.name)
+
+
+def truth_message(
+    scenario: Scenario, cam: SimCamera, tick: int, t: float, eth: EthUcyTracks | None,
+    appear: dict[int, float], occlusions: list[Occlusion],
+) -> dict[str, object]:
+    """The ground truth of camera `cam` at grid tick `tick` (scenario time t, s) as a JSON-ready dict.
+
+    `pedestrians`: id, p (3,) in the camera's OpenCV frame (m, the tracked point at target height),
+    since_appear_s, in_view, visible. `poses`: other camera -> {R (9, row-major), t (3,) m} with
+    X_other = R X_this + t.
+    """
+    rows = []
+    for pid, xy in sorted(pedestrian_positions(scenario, t, eth).items()):
+        world = np.array([xy[0], xy[1], scenario.target_height_m])
+        X = world_to_camera(cam, world[None])[0]
+        since = t - appear.get(pid, 0.0)
+        seen = in_view(cam, X)
+        visible = seen and line_of_sight(scenario, cam, world[:2]) and not any(
+            o.camera == cam.name and o.hides(since) for o in occlusions
+        )
+        rows.append({"id": int(pid), "p": [round(float(x), 6) for x in X], "since_appear_s": round(since, 6),
+                     "in_view": bool(seen), "visible": bool(visible)})
+    poses = {}
+    for other in scenario.cameras:
+        if other.name != cam.name:
+            R, tr = relative_pose(cam, other)
+            poses[other.name] = {"R": [float(x) for x in R.reshape(9)], "t": [float(x) for x in tr]}
+    return {"schema": TRUTH_SCHEMA, "version": 1, "sender": cam.name, "tick": tick, "t": round(t, 6),
+            "frame": "camera", "pedestrians": rows, "poses": poses}
+
+
+def truth_key(site: str, camera: str) -> str:
+    return f"coop/{site}/{camera}/{TRUTH_LEAF}"
+
+
+def simulate_camera(
+    scenario: Scenario, camera: str, duration_s: float, seed: int, occlusions: list[Occlusion],
+    tracker: TrackerConfig, publish_coasting_s: float = 0.8, depth_noise: bool = True,
+) -> Iterator[tuple[int, str, bytes]]:
+    """(log time ns, key, payload) records of one camera over [0, duration_s], in time order."""
+    source = SimulatedSource(scenario, camera, seed, epoch=0.0)
+    cam = source.cam
+    eth = source.eth
+    appear = appearance_times(scenario, eth)
+    site = scenario.site
+    mine = [o for o in occlusions if o.camera == camera]
+    feature_seed = 10_000 * seed + sum(map(ord, camera))
+    yield 0, keys.features(site, camera), encode_features(camera_features(scenario, cam, feature_seed, depth_noise))
+    pipeline = AgentPipeline(camera, tracker, publish_coasting_s, first_tick=0)
+    n_frames = int(math.floor(duration_s * cam.fps + 1e-9)) + 1
+    for i in range(n_frames):
+        t = i / cam.fps
+        dets = detect(scenario, cam, t, source.rng, eth)
+        keep = [
+            j for j, pid in enumerate(dets.truth_ids)
+            if pid < 0 or not any(o.hides(t - appear.get(int(pid), 0.0)) for o in mine)
+        ]
+        positions = dets.positions[keep]
+        covs = np.array([detection_covariance(cam, p) for p in positions]).reshape(-1, 3, 3)
+        for batch in pipeline.add_frame(t, positions, covs):
+            tick = batch.header.tick
+            t_tick = time_of(tick)
+            ns = int(round(t_tick * 1e9))
+            truth = truth_message(scenario, cam, tick, t_tick, eth, appear, occlusions)
+            yield ns, truth_key(site, camera), json.dumps(truth, separators=(",", ":")).encode()
+            yield ns, keys.tracks(site, camera), encode(batch)
+
+
+def simulate(
+    scenario: Scenario, duration_s: float, seed: int, occlusions: list[Occlusion] | None = None,
+    tracker: TrackerConfig | None = None, depth_noise: bool = True,
+) -> list[tuple[int, str, bytes]]:
+    """All cameras' records, merged in time order (ties: camera order of the scenario)."""
+    occlusions = occlusions or []
+    names = [c.name for c in scenario.cameras]
+    for o in occlusions:
+        if o.camera not in names:
+            raise ConfigError(f"--occlusion: scenario has no camera {o.camera!r} (cameras: {names})")
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise ConfigError(f"--duration: expected a positive number of seconds, got {duration_s}")
+    tracker = tracker or TrackerConfig()
+    out: list[tuple[int, int, int, str, bytes]] = []
+    for ci, name in enumerate(names):
+        for n, (ns, key, data) in enumerate(simulate_camera(scenario, name, duration_s, seed, occlusions, tracker,
+                                                             depth_noise=depth_noise)):
+            out.append((ns, ci, n, key, data))
+    out.sort(key=lambda r: (r[0], r[1], r[2]))
+    return [(ns, key, data) for ns, _, _, key, data in out]

@@ -1,0 +1,64 @@
+"""`coop simulate`: every camera of a scenario, simulated as fast as possible, written to one MCAP file.
+
+    coop simulate --scenario S.yaml --duration 60 --seed 1 --out run.mcap [--occlusion cam2:1:3]
+
+Writes each camera's TrackBatches, features and ground truth (see `agent.simulate`) and prints a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from agent.simulate import Occlusion, simulate
+from shared.config import DEMO_SCENARIO
+from shared.errors import CoopError
+from shared.recording import Recorder
+from shared.scenario import load_scenario
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default=str(DEMO_SCENARIO), help="scenario YAML (default: the built-in demo)")
+    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the detectors' noise (default 1)")
+    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--occlusion", action="append", default=[], metavar="CAM:START:END",
+                   help="hide every pedestrian from camera CAM from START to END seconds after it appears "
+                        "(END may be inf); repeatable")
+    p.add_argument("--no-depth-noise", action="store_true",
+                   help="features from the noise-free rendered depth instead of the camera's depth noise model")
+
+
+def write_recording(records: list[tuple[int, str, bytes]], out: Path) -> None:
+    """Write (log time ns, key, payload) records to the MCAP file `out` (replaced if it exists)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec = Recorder(out.parent, prefix=f".{out.stem}", rotate_bytes=float("inf"), rotate_s=float("inf"),
+                   flush_s=float("inf"), fsync=False)
+    for ns, key, data in records:
+        rec.write(key, data, log_time_ns=ns, publish_time_ns=ns)
+    rec.close()
+    if rec.path is not None:
+        rec.path.replace(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    try:
+        scenario = load_scenario(args.scenario)
+        occlusions = [Occlusion.parse(o) for o in args.occlusion]
+        records = simulate(scenario, args.duration, args.seed, occlusions, depth_noise=not args.no_depth_noise)
+    except CoopError as exc:
+        print(f"coop simulate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    write_recording(records, out)
+    counts: dict[str, int] = {}
+    for _, key, _ in records:
+        leaf = key.rsplit("/", 1)[-1]
+        counts[leaf] = counts.get(leaf, 0) + 1
+    print(f"{out}: {len(scenario.cameras)} cameras, {args.duration:g} s, seed {args.seed}: "
+          + ", ".join(f"{n} {leaf}" for leaf, n in sorted(counts.items()))
+          + f" ({time.perf_counter() - started:.1f} s)")
+    return 0

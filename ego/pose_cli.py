@@ -500,18 +500,19 @@ def _run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"pairs": [_row_dict(r) for r in rows], "summary": summary}))
         return 0
-    head = f"{'pair':44s} {'gt rot':>7s} {'gt |t|':>7s}  {'method':9s} {'status':8s} {'match':>5s} {'inl':>4s} {'R err':>6s} {'t dir':>6s} {'t err':>7s} {'ms':>6s}  reason"
+    w = max(len(r.pair) for r in rows)
+    head = f"{'pair':{w}s} {'gt rot':>7s} {'gt |t|':>7s}  {'method':15s} {'status':8s} {'match':>5s} {'inl':>4s} {'R err':>6s} {'t dir':>6s} {'t err':>7s} {'ms':>6s}  reason"
     print(head)
     print(
-        f"{'':44s} {'deg':>7s} {'m':>7s}  {'':9s} {'':8s} {'':>5s} {'':>4s} {'deg':>6s} {'deg':>6s} {'cm':>7s}"
+        f"{'':{w}s} {'deg':>7s} {'m':>7s}  {'':15s} {'':8s} {'':>5s} {'':>4s} {'deg':>6s} {'deg':>6s} {'cm':>7s}"
     )
     last = ""
     for r in rows:
         name = r.pair if r.pair != last else ""
         last = r.pair
-        used = r.result.method if r.result.method == r.method else f"{r.method}>{r.result.method}"
+        used = r.result.method if r.result.method == r.method else f"{r.method}:{r.result.method}"
         print(
-            f"{name:44s} {r.gt_rot_deg:7.2f} {r.gt_baseline_m:7.3f}  {used:9s} {r.result.status:8s} {r.result.matches:5d} {r.result.inliers:4d} "
+            f"{name:{w}s} {r.gt_rot_deg:7.2f} {r.gt_baseline_m:7.3f}  {used:15s} {r.result.status:8s} {r.result.matches:5d} {r.result.inliers:4d} "
             f"{_fmt(r.rot_err_deg):>6s} {_fmt(r.dir_err_deg, digits=1):>6s} {_fmt(r.t_err_m, 100):>7s} {r.time_ms:6.1f}  {r.result.reason}"
         )
     print()
@@ -645,6 +646,15 @@ def _run_bench(args: argparse.Namespace) -> int:
     print(
         f"{'pair total':16s} {ta + 2 * ex:14.2f} {tp + 2 * ex:10.2f}   2 extractions + estimate; ratio = {(ta + 2 * ex) / (tp + 2 * ex):.2f}"
     )
+    # Load on this shared machine changes absolute times several-fold; ORB on 2000 features, measured in
+    # this run, is the yardstick ANCHORS.md quotes (about 9 ms on an idle machine of this class).
+    orb_ref = med(_time_orb_reference(imgs[0], args.repeat))
+    factor = orb_ref / _ANCHOR_ORB_2000_MS
+    print(
+        f"yardstick: ORB 2000 features {orb_ref:.2f} ms here vs {_ANCHOR_ORB_2000_MS:.0f} ms idle (ANCHORS.md): "
+        f"load factor {factor:.2f}; at idle speed {label} estimate ~{ta / factor:.1f} ms, pair total "
+        f"~{(ta + 2 * ex) / factor:.1f} ms"
+    )
     ps = stage_ms["paper"]
     to_e = med([sum(v) for v in zip(ps["match"], ps["undistort"], ps["essential"], strict=True)])
     print(f"paper: matching to essential matrix {to_e:.2f} ms (the paper reports 87 ms on its machine)")
@@ -652,6 +662,20 @@ def _run_bench(args: argparse.Namespace) -> int:
         r = last[m]
         print(f"  {m:10s} {r.method:9s} {r.status:8s} matches {r.matches} inliers {r.inliers} {r.reason}")
     return 0
+
+
+_ANCHOR_ORB_2000_MS = 9.0
+
+
+def _time_orb_reference(image: np.ndarray, repeat: int) -> list[float]:
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    orb = cv2.ORB.create(nfeatures=2000)
+    times = []
+    for _ in range(max(repeat, 3)):
+        t0 = time.perf_counter()
+        orb.detectAndCompute(grey, None)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times
 
 
 # --------------------------------------------------------------------------------------------------

@@ -967,7 +967,11 @@ def _essential(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     out.R, out.t = R, t
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))
     # Degenerate: a homography explaining nearly all inliers (planar scene, or too little baseline) leaves E ambiguous.
-    H, _ = cv2.findHomography(m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f)
+    try:
+        H, _ = cv2.findHomography(m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f)
+    except cv2.error as e:
+        out.reason, out.detail = DEGENERATE, f"homography check failed: {str(e).strip().splitlines()[-1]}"
+        return out
     if H is not None:
         pb = xa[inl] @ H.T
         err = np.linalg.norm(pb[:, :2] / pb[:, 2:3] - m.ub[inl], axis=1) * f / s[inl]
@@ -1032,8 +1036,12 @@ def _paper(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
         float(np.mean(_SampsonModel(m.ua[inl], m.ub[inl], np.full(len(inl), f)).residual(R, t) ** 2))
     )
     # Scale as in the paper's pipeline: measured depth over the depth triangulated with a unit baseline.
-    Xh = cv2.triangulatePoints(np.eye(3, 4), np.hstack((R, t[:, None])), m.ua[inl].T, m.ub[inl].T)
-    XA = (Xh[:3] / Xh[3]).T
+    try:
+        Xh = cv2.triangulatePoints(np.eye(3, 4), np.hstack((R, t[:, None])), m.ua[inl].T, m.ub[inl].T)
+    except cv2.error:
+        return out  # no triangulation, no scale: the unit-length t stands
+    with np.errstate(divide="ignore", invalid="ignore"):
+        XA = (Xh[:3] / Xh[3]).T
     for z_meas, z_tri in ((m.za[inl], XA[:, 2]), (m.zb[inl], (XA @ R.T + t)[:, 2])):
         ok = (z_meas > 0) & (z_tri > 0)
         if ok.any():

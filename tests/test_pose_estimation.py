@@ -8,6 +8,8 @@ import math
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ego import pose_estimation as pe
 from ego.pose_estimation import (
@@ -300,3 +302,49 @@ def test_result_json_is_plain() -> None:
     assert again["status"] == "ok" and len(again["R"]) == 3 and len(again["t"]) == 3
     for key in ("reason", "scale_known", "rpy_deg", "matches", "inliers", "method", "time_ms"):
         assert key in again
+
+
+# -------------------------------------------------------------------------------------------------
+# Valid but hostile features (what a broken or malicious agent could send) never crash the estimator
+
+
+def _hostile_features(data: st.DataObject, n: int, with_depth: bool) -> Features:
+    pool = data.draw(st.integers(1, 6))  # few distinct values: duplicates, collinear, coincident points
+    xs = data.draw(st.lists(st.floats(0, 640), min_size=pool, max_size=pool))
+    ys = data.draw(st.lists(st.floats(0, 480), min_size=pool, max_size=pool))
+    pick = data.draw(st.lists(st.integers(0, pool - 1), min_size=n, max_size=n))
+    kp = np.array([[xs[i], ys[i]] for i in pick], np.float32).reshape(n, 2)
+    desc_pool = data.draw(st.integers(1, max(1, n)))
+    seed = data.draw(st.integers(0, 2**16))
+    rng = np.random.default_rng(seed)
+    desc = rng.integers(0, 256, (desc_pool, 32), dtype=np.uint8)[rng.integers(0, desc_pool, n)]
+    depth = None
+    if with_depth:
+        depth = np.array(
+            data.draw(st.lists(st.sampled_from([0.0, 1e-6, 0.5, 2.0, 999.0]), min_size=n, max_size=n)),
+            np.float32,
+        )
+    dist = data.draw(st.sampled_from([(), (0.3, -1.0, 0.01, 0.01, 2.0)]))
+    return Features(
+        kp,
+        rng.integers(0, 8, n).astype(np.uint8),
+        desc,
+        depth,
+        Intrinsics(500.0, 500.0, 320.0, 240.0, dist),
+        (640, 480),
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_hostile_features_are_refused_or_answered_never_raise(data: st.DataObject) -> None:
+    n = data.draw(st.integers(0, 80))
+    a = _hostile_features(data, n, data.draw(st.booleans()))
+    b = _hostile_features(data, data.draw(st.integers(0, 80)), data.draw(st.booleans()))
+    for method in pe.METHODS:
+        r = estimate_pose(a, b, method)
+        assert r.status in ("ok", "refused")
+        if r.ok:
+            assert r.R is not None and r.t is not None
+            assert np.all(np.isfinite(r.R)) and np.all(np.isfinite(r.t))
+            assert np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-6)

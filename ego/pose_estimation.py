@@ -664,13 +664,23 @@ def _sample_indices(rng: np.random.Generator, n: int, k: int, h: int) -> np.ndar
 
 
 def _metric_quality(
-    out: _Outcome, model: _Model, R: np.ndarray, t: np.ndarray, cfg: PoseConfig, invert: bool = False
+    out: _Outcome,
+    model: _Model,
+    sigma_px: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    cfg: PoseConfig,
+    invert: bool = False,
 ) -> _Outcome:
-    """Final refinement and linearized bootstrap of a metric pose; `invert` when (R, t) maps B to A."""
+    """Final refinement and linearized bootstrap of a metric pose; `invert` when (R, t) maps B to A.
+
+    sigma_px (n, images): the keypoint noise in pixels of each 2-D residual block of the model, to report
+    the residual in pixels."""
     R, t, r, J = _refine(model, R, t, cfg.refine_iterations)
     out.R, out.t = (R.T, -R.T @ t) if invert else (R, t)
     out.scale_known = True
-    out.residual_px = math.sqrt(float(np.mean(np.sum(r.reshape(len(r), -1, 2) ** 2, -1))))
+    px = r.reshape(len(r), -1, 2) * sigma_px[:, :, None]
+    out.residual_px = math.sqrt(float(np.mean(np.sum(px**2, -1))))
     deltas = _bootstrap(J, r, cfg.bootstrap_samples, cfg.seed)
     if deltas is None:
         out.reason = DEGENERATE
@@ -755,7 +765,7 @@ def _rigid3d(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
     model = _SymmetricModel(
         XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
     )
-    out = _metric_quality(out, model, R, t, cfg)
+    out = _metric_quality(out, model, np.column_stack((m.sb[valid[inl]], m.sa[valid[inl]])), R, t, cfg)
     out.parallax = _parallax_deg(out.R if out.R is not None else R, ua[inl], ub[inl])
     timer.lap("bootstrap")
     return out
@@ -816,7 +826,8 @@ def _pnp(m: _Matched, cfg: PoseConfig, timer: _Timer) -> _Outcome:
             f"{len(inl)} of {len(valid)} depth matches are inliers, need {need}",
         )
         return out
-    out = _metric_quality(out, _PnPModel(X[inl], u[inl], f / s[inl]), Rs, ts, cfg, invert=not from_a)
+    model = _PnPModel(X[inl], u[inl], f / s[inl])
+    out = _metric_quality(out, model, s[inl, None], Rs, ts, cfg, invert=not from_a)
     assert out.R is not None
     out.parallax = _parallax_deg(out.R, m.ua[valid[inl]], m.ub[valid[inl]])
     timer.lap("bootstrap")

@@ -200,12 +200,12 @@ class SceneRenderer:
         if self.image_noise > 0:
             cv2.setRNGSeed(rng_seed)
             noise = np.empty(image.shape, dtype=np.int16)
-            cv2.randn(noise, 0.0, self.image_noise)
+            cv2.randn(noise, np.zeros(3), np.full(3, self.image_noise))
             image = cv2.add(image, noise, dtype=cv2.CV_8U)
         if self.depth_noise:
             cv2.setRNGSeed(rng_seed + 1)
             unit = np.empty(depth.shape, dtype=np.float32)
-            cv2.randn(unit, 0.0, 1.0)
+            cv2.randn(unit, np.zeros(1), np.ones(1))
             sigma = self.cam.depth_noise_a + self.cam.depth_noise_b * depth * depth
             depth = np.where(depth > 0, np.maximum(depth + unit * sigma, 0.01), 0.0).astype(np.float32)
         if self.range_limit:
@@ -228,7 +228,7 @@ def gt_rows(frame_number: int, frame: RenderedFrame, min_visibility: float = MIN
     """MOTChallenge 3-D rows `frame, id, bb_left, bb_top, bb_width, bb_height, conf, X, Y, Z` of one frame
     (frame 1-based; X, Y world ground metres; Z = 0). conf is 1 for people seen well enough to be detected
     and 0 (ignored by `coop track-eval`) for those mostly hidden; people wholly hidden are left out."""
-    rows = []
+    rows: list[tuple[float, ...]] = []
     for p in frame.people:
         if p.visible_px == 0:
             continue

@@ -646,14 +646,11 @@ def _run_bench(args: argparse.Namespace) -> int:
     print(
         f"{'pair total':16s} {ta + 2 * ex:14.2f} {tp + 2 * ex:10.2f}   2 extractions + estimate; ratio = {(ta + 2 * ex) / (tp + 2 * ex):.2f}"
     )
-    # Load on this shared machine changes absolute times several-fold; ORB on 2000 features, measured in
-    # this run, is the yardstick ANCHORS.md quotes (about 9 ms on an idle machine of this class).
+    # Absolute times move several-fold with the load of this shared machine; ORB on 2000 features is the
+    # figure ANCHORS.md quotes for an idle machine of this class, printed for orientation only.
     orb_ref = med(_time_orb_reference(imgs[0], args.repeat))
-    factor = orb_ref / _ANCHOR_ORB_2000_MS
     print(
-        f"yardstick: ORB 2000 features {orb_ref:.2f} ms here vs {_ANCHOR_ORB_2000_MS:.0f} ms idle (ANCHORS.md): "
-        f"load factor {factor:.2f}; at idle speed {label} estimate ~{ta / factor:.1f} ms, pair total "
-        f"~{(ta + 2 * ex) / factor:.1f} ms"
+        f"orientation: ORB 2000 features {orb_ref:.2f} ms in this run (ANCHORS.md: about {_ANCHOR_ORB_2000_MS:.0f} ms)"
     )
     ps = stage_ms["paper"]
     to_e = med([sum(v) for v in zip(ps["match"], ps["undistort"], ps["essential"], strict=True)])

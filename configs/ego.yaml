@@ -3,8 +3,19 @@ site: demo
 name: ego1
 camera: cam2
 agents: [cam1, cam2]
-# Surveyed poses: taken here from the demo scenario's camera placement (the simulator's truth).
-poses_from_scenario: demo_scenario.yaml
+# Poses of the other cameras are recovered from their shared ORB features (pose_recovery below) and kept in
+# state_dir. Surveyed poses, if you have them, override recovery:
+#   poses: {cam1: {rpy_deg: [0.0, 0.0, 30.0], t: [1.5, 0.0, 0.4]}}
+# or take them from a scenario file (the simulator's truth):
+#   poses_from_scenario: demo_scenario.yaml
+pose_recovery:
+  enabled: true
+  method: auto            # rigid3d when both cameras have depth, else pnp, else essential
+  min_inliers: 15
+  max_rotation_sigma_deg: 1.0
+  max_translation_sigma_m: 0.10
+  retry_s: 5.0
+state_dir: ../state
 bus:
   mode: peer
   listen: ["tcp/127.0.0.1:7447"]

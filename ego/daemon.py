@@ -20,11 +20,13 @@ from pathlib import Path
 
 from ego.forecast.factory import make_forecaster
 from ego.pipeline import EgoPipeline
+from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
 from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import BusConfig, ClockConfig, EgoConfig, load_ego_config
 from shared.errors import CoopError, MessageError
+from shared.features import Features, decode_features
 from shared.messages import Header, Health, TrackBatch, decode, encode
 from shared.recording import Recorder
 from shared.timegrid import Clock, tick_of, time_of
@@ -40,6 +42,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--record-dir", default=None, help="where MCAP files go (overrides recording.dir)")
+    p.add_argument("--state-dir", default=None, help="where the pose registry keeps its state (overrides state_dir)")
     p.add_argument("--clock-speed", type=float, default=None)
     p.add_argument("--clock-epoch", type=float, default=None)
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
@@ -53,9 +56,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def build_config(args: argparse.Namespace) -> EgoConfig:
     from dataclasses import replace
 
-    from shared.config import DEMO_SCENARIO, RecordingConfig
+    from shared.config import RecordingConfig
 
-    cfg = load_ego_config(args.config) if args.config else EgoConfig(poses_from_scenario=str(DEMO_SCENARIO))
+    cfg = load_ego_config(args.config) if args.config else EgoConfig()
+    if args.state_dir:
+        cfg = replace(cfg, state_dir=args.state_dir)
     if args.listen is not None or args.connect is not None:
         b = cfg.bus
         cfg = replace(cfg, bus=BusConfig(b.mode, args.listen or [], args.connect or [], b.zenoh_config, b.lease_ms))
@@ -79,7 +84,7 @@ class EgoDaemon:
     def __init__(self, cfg: EgoConfig) -> None:
         self.cfg = cfg
         self.clock = Clock(cfg.clock.speed, cfg.clock.epoch)
-        self.registry = registry_from_config(cfg)
+        self.registry = registry_from_config(cfg, load_state=True)
         fc = cfg.forecaster
         self.pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), self.registry)
         self.inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(MAX_QUEUE)
@@ -89,6 +94,15 @@ class EgoDaemon:
         self.alive: set[str] = set()
         self.timings: dict[str, float] = {}
         self.health_bytes = b""
+        self.poses_bytes: list[bytes] = []
+        # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
+        self.features: dict[str, Features] = {}
+        self.pose_jobs: queue.Queue[str] = queue.Queue()
+        self.pose_outcomes: queue.Queue[Outcome] = queue.Queue()
+        self.pose_in_flight: set[str] = set()
+        self.pose_next_try: dict[str, float] = {}
+        self.session: object = None
+        self.refresh: set[str] = set()
         self.recorder: Recorder | None = None
         if cfg.recording.enabled:
             r = cfg.recording
@@ -116,6 +130,83 @@ class EgoDaemon:
 
     def on_health_query(self, query: object) -> None:
         query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
+
+    def on_poses_query(self, query: object) -> None:
+        """Replies with every current pose; `?refresh=cam1` asks for cam1's pose to be estimated again."""
+        params = str(query.selector.parameters)  # type: ignore[attr-defined]
+        for part in params.split(";"):
+            if part.startswith("refresh="):
+                cam = part.split("=", 1)[1]
+                if cam in self.cfg.agents and cam != self.cfg.camera:
+                    self.pose_next_try[cam] = 0.0
+                    self.refresh.add(cam)
+        for data in list(self.poses_bytes):
+            query.reply(keys.poses(self.cfg.site, self.cfg.name), data)  # type: ignore[attr-defined]
+
+    # --- pose recovery ---
+    def fetch_features(self, camera: str) -> Features:
+        """Ask an agent for its features (blocking, worker thread); MessageError if none or malformed."""
+        key = keys.features(self.cfg.site, camera)
+        replies = list(self.session.get(key, timeout=self.cfg.pose_recovery.query_timeout_s))  # type: ignore[attr-defined]
+        for r in replies:
+            if r.ok is not None:
+                f = decode_features(r.ok.payload.to_bytes())
+                if f.sender and f.sender != camera:
+                    raise MessageError("sender_mismatch", f"features of {f.sender} served on {key}")
+                return f
+        raise MessageError("no_reply", f"no features from {key}")
+
+    def pose_worker(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                camera = self.pose_jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                for cam in (self.cfg.camera, camera):
+                    if cam not in self.features or cam == camera:
+                        self.features[cam] = self.fetch_features(cam)
+                outcome = recover_pose(self.registry, camera, dict(self.features), self.cfg.pose_recovery)
+            except MessageError as exc:
+                outcome = Outcome(camera, False, f"features_{exc.reason}")
+            except Exception as exc:  # an estimator failure must not kill recovery for everyone
+                log.warning("pose recovery of %s failed: %s", camera, exc)
+                outcome = Outcome(camera, False, "estimator_error")
+            self.pose_outcomes.put(outcome)
+
+    def schedule_pose_jobs(self) -> None:
+        """Main thread: ask for the poses of live cameras the registry lacks (or that were asked to refresh)."""
+        if not self.cfg.pose_recovery.enabled:
+            return
+        if self.cfg.camera not in self.alive and self.cfg.camera not in self.features:
+            return  # our own camera's features are needed too: wait until its agent is up
+        now = time.time()
+        for cam in sorted(self.alive & set(self.cfg.agents)):
+            if cam == self.cfg.camera or cam in self.pose_in_flight or self.registry.is_configured(cam):
+                continue
+            if self.registry.get(cam) is not None and cam not in self.refresh:
+                continue
+            if now < self.pose_next_try.get(cam, 0.0):
+                continue
+            self.pose_in_flight.add(cam)
+            self.pose_jobs.put(cam)
+
+    def apply_pose_outcomes(self) -> None:
+        while True:
+            try:
+                o = self.pose_outcomes.get_nowait()
+            except queue.Empty:
+                return
+            self.pose_in_flight.discard(o.camera)
+            self.refresh.discard(o.camera)
+            if o.accepted and o.entry is not None and self.registry.set(o.camera, o.entry):
+                self.counters[f"pose_accepted_{o.camera}"] += 1
+                log.info("pose of %s %s: %d inliers, rotation sigma %.3f deg", o.camera, o.entry.source,
+                         o.entry.inliers, o.entry.rot_std_deg)
+            else:
+                self.counters[f"pose_refused_{o.reason}"] += 1
+                self.pose_next_try[o.camera] = time.time() + self.cfg.pose_recovery.retry_s
+                log.info("pose of %s refused: %s", o.camera, o.reason)
 
     # --- main thread ---
     def handle(self, key: str, data: bytes, recv_ns: int, current_tick: int) -> None:
@@ -171,9 +262,13 @@ class EgoDaemon:
         cfg = self.cfg
         started = time.monotonic()
         with open_session(cfg.bus) as session:
+            self.session = session
+            worker = threading.Thread(target=self.pose_worker, args=(stop,), name="pose-recovery", daemon=True)
+            worker.start()
             sub = session.declare_subscriber(keys.everything(cfg.site), self.on_sample)
             live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
             health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
+            poses_q = session.declare_queryable(keys.poses(cfg.site, cfg.name), self.on_poses_query)
             fpub = reliable_publisher(session, keys.forecasts(cfg.site, cfg.name))
             ppub = reliable_publisher(session, keys.poses(cfg.site, cfg.name))
             hpub = reliable_publisher(session, keys.health(cfg.site, cfg.name))
@@ -199,10 +294,13 @@ class EgoDaemon:
                     self.counters["forecasts"] += len(result.batch.forecasts)
                     for a in result.unknown_pose:
                         self.counters[f"no_pose_{a}"] += 1
+                self.apply_pose_outcomes()
+                self.schedule_pose_jobs()
                 if self.registry.version != pose_version:
-                    for msg in self.registry.to_messages(cfg.name, pose_seq, tick):
-                        ppub.put(encode(msg))
-                        pose_seq += 1
+                    self.poses_bytes = [encode(m) for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
+                    for data in self.poses_bytes:
+                        ppub.put(data)
+                    pose_seq += len(self.poses_bytes)
                     pose_version = self.registry.version
                 for old in [k for k in self.pending if k <= tick]:
                     del self.pending[old]
@@ -217,7 +315,7 @@ class EgoDaemon:
                     self.counters["ticks_skipped"] += behind
                     tick += behind
             self.drain(time.time() + 0.2, tick)  # let our last outputs reach the recorder
-            for ent in (sub, live, health_q, fpub, ppub, hpub):
+            for ent in (sub, live, health_q, poses_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()

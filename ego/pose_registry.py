@@ -2,20 +2,30 @@
 
 A pose (R, t) of camera C maps ego-camera points to C's: X_C = R X_ego + t, so C's observations come into
 the ego frame as X_ego = R^T (X_C - t). The ego's own camera has the identity. Sources, strongest first:
-configured (surveyed) poses, then poses derived from a scenario file (the simulator's truth).
+configured (surveyed) poses, never overwritten; poses estimated from shared features (directly with the
+ego, or chained through a camera that sees both); poses stored in the state file by an earlier run. The
+registry persists itself atomically (write, fsync, rename) so a restart needs no other camera.
 """
 
 from __future__ import annotations
 
+import json
+import logging
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
 from shared.config import EgoConfig
-from shared.geometry import euler_to_matrix
+from shared.errors import ConfigError
+from shared.geometry import euler_to_matrix, is_rotation
 from shared.messages import Header, PoseEstimate
 from shared.scenario import load_scenario, relative_pose
+
+log = logging.getLogger("coop-ego.registry")
+STATE_SCHEMA = "coop.pose_registry/1"
 
 
 @dataclass
@@ -28,20 +38,89 @@ class PoseEntry:
     inliers: int = 0
     residual: float = 0.0
     estimated_at: float = 0.0
+    via: str = ""  # for a chained pose: the camera it was chained through
+
+
+def compose(outer: PoseEntry, inner: PoseEntry) -> tuple[np.ndarray, np.ndarray]:
+    """Chain poses: inner = (R1, t1) maps ego -> B, outer = (R2, t2) maps B -> C; returns ego -> C."""
+    return outer.R @ inner.R, outer.R @ inner.t + outer.t
 
 
 class PoseRegistry:
-    def __init__(self, ego_camera: str) -> None:
+    def __init__(self, ego_camera: str, state_path: str | Path | None = None) -> None:
         self.ego_camera = ego_camera
+        self.state_path = Path(state_path) if state_path else None
         self.entries: dict[str, PoseEntry] = {ego_camera: PoseEntry(np.eye(3), np.zeros(3), "configured")}
         self.version = 0  # bumped on every change, so the daemon knows when to publish
 
     def get(self, camera: str) -> PoseEntry | None:
         return self.entries.get(camera)
 
-    def set(self, camera: str, entry: PoseEntry) -> None:
+    def is_configured(self, camera: str) -> bool:
+        e = self.entries.get(camera)
+        return e is not None and e.source == "configured"
+
+    def set(self, camera: str, entry: PoseEntry, persist: bool = True) -> bool:
+        """Store a pose; a configured pose is never replaced by another kind. Returns whether it changed."""
+        if self.is_configured(camera) and entry.source != "configured":
+            return False
         self.entries[camera] = entry
         self.version += 1
+        if persist and entry.source != "configured":
+            self.save()
+        return True
+
+    def save(self) -> None:
+        """Write the non-configured poses to the state file atomically (a crash leaves old or new, never half)."""
+        if self.state_path is None:
+            return
+        data = {
+            "schema": STATE_SCHEMA,
+            "ego_camera": self.ego_camera,
+            "poses": {
+                cam: {**{k: v for k, v in asdict(e).items() if k not in ("R", "t")},
+                      "R": e.R.reshape(9).tolist(), "t": e.t.reshape(3).tolist()}
+                for cam, e in sorted(self.entries.items())
+                if e.source != "configured"
+            },
+        }
+        self.state_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_path.with_suffix(self.state_path.suffix + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.state_path)
+
+    def load(self) -> int:
+        """Load stored poses (source 'stored') for cameras without a configured pose; returns how many.
+        A damaged or foreign state file raises ConfigError naming it."""
+        if self.state_path is None or not self.state_path.exists():
+            return 0
+        where = str(self.state_path)
+        try:
+            data = json.loads(self.state_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{where}: pose registry state is not readable JSON ({exc})") from None
+        if not isinstance(data, dict) or data.get("schema") != STATE_SCHEMA:
+            raise ConfigError(f"{where}: expected a {STATE_SCHEMA} state file")
+        if data.get("ego_camera") != self.ego_camera:
+            raise ConfigError(f"{where}: state of ego camera {data.get('ego_camera')!r}, not {self.ego_camera!r}")
+        n = 0
+        for cam, p in dict(data.get("poses", {})).items():
+            try:
+                R = np.array(p["R"], dtype=float).reshape(3, 3)
+                t = np.array(p["t"], dtype=float).reshape(3)
+                if not (is_rotation(R, 1e-5) and np.all(np.isfinite(t))):
+                    raise ValueError("not a rigid transform")
+                entry = PoseEntry(R, t, "stored", float(p.get("rot_std_deg", 0.0)), float(p.get("trans_std_m", 0.0)),
+                                  int(p.get("inliers", 0)), float(p.get("residual", 0.0)),
+                                  float(p.get("estimated_at", 0.0)), str(p.get("via", "")))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ConfigError(f"{where}: poses.{cam}: {exc}") from None
+            if self.set(cam, entry, persist=False):
+                n += 1
+        return n
 
     def to_messages(self, sender: str, seq0: int, tick: int) -> list[PoseEstimate]:
         return [
@@ -53,16 +132,23 @@ class PoseRegistry:
         ]
 
 
-def registry_from_config(cfg: EgoConfig) -> PoseRegistry:
-    """Scenario-derived poses first, configured (surveyed) poses override them."""
-    reg = PoseRegistry(cfg.camera)
+def registry_from_config(cfg: EgoConfig, load_state: bool = False) -> PoseRegistry:
+    """Scenario-derived and configured (surveyed) poses, which override everything; then, with
+    `load_state`, the poses an earlier run stored."""
+    state = Path(cfg.state_dir) / f"pose_registry-{cfg.name}.json"
+    reg = PoseRegistry(cfg.camera, state)
     if cfg.poses_from_scenario:
         scenario = load_scenario(cfg.poses_from_scenario)
         ego_cam = scenario.camera(cfg.camera)
         for name in cfg.agents:
             if name != cfg.camera:
                 R, t = relative_pose(ego_cam, scenario.camera(name))
-                reg.set(name, PoseEntry(R, t, "configured"))
+                reg.set(name, PoseEntry(R, t, "configured"), persist=False)
     for name, pose in cfg.poses.items():
-        reg.set(name, PoseEntry(euler_to_matrix(list(pose.rpy_deg)), np.asarray(pose.t, dtype=float), "configured"))
+        R = euler_to_matrix(list(pose.rpy_deg))
+        reg.set(name, PoseEntry(R, np.asarray(pose.t, dtype=float), "configured"), persist=False)
+    if load_state:
+        n = reg.load()
+        if n:
+            log.info("loaded %d stored poses from %s", n, reg.state_path)
     return reg

@@ -45,9 +45,9 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     """Run the pipeline over `log_path`, write this ego's forecasts to `out_path`; returns ticks processed."""
     batches, live, poses = load_recording(log_path, cfg)
     registry = registry_from_config(cfg)
-    for p in poses:  # the poses the live ego used win over the config
-        if p.camera != cfg.camera:
-            registry.set(p.camera, PoseEntry(p.R, p.t, p.source, p.rot_std_deg, p.trans_std_m, p.inliers, p.residual))
+    # The live ego published a pose after processing the tick in its header: it took effect from the next
+    # tick on. Apply each recorded pose at the same point, so replayed ticks see the poses live ticks saw.
+    pending_poses = sorted((p for p in poses if p.camera != cfg.camera), key=lambda p: (p.header.tick, p.header.seq))
     fc = cfg.forecaster
     pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), registry)
     if live:
@@ -62,6 +62,10 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     rec = Recorder(out_path.parent, prefix=out_path.stem, fsync=False)
     topic = keys.forecasts(cfg.site, cfg.name)
     for tick, tick_batches in plan:
+        while pending_poses and pending_poses[0].header.tick < tick:
+            p = pending_poses.pop(0)
+            registry.set(p.camera, PoseEntry(p.R, p.t, p.source, p.rot_std_deg, p.trans_std_m, p.inliers, p.residual),
+                         persist=False)
         result = pipeline.process_tick(tick, tick_batches)
         rec.write(topic, encode(result.batch), log_time_ns=tick * 400_000_000)
     rec.close()

@@ -97,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     record_dir.mkdir(parents=True, exist_ok=True)
     clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
     py = sys.executable
-    ego_cmd = [py, "-m", "ego.daemon", "--listen", endpoint, "--record-dir", str(record_dir), *clock]
+    ego_cmd = [py, "-m", "ego.daemon", "--listen", endpoint, "--record-dir", str(record_dir),
+               "--state-dir", str(record_dir / "state"), *clock]
     if args.forecaster:
         ego_cmd += ["--forecaster", args.forecaster]
     procs = [subprocess.Popen(ego_cmd)]

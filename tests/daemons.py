@@ -34,7 +34,8 @@ class Site:
 
     def start_ego(self, *extra: str) -> subprocess.Popen[bytes]:
         return self._spawn("ego", ["-m", "ego.daemon", "--listen", self.endpoint, "--record-dir",
-                                   str(self.record_dir), *self._clock(), *extra])
+                                   str(self.record_dir), "--state-dir", str(self.record_dir / "state"),
+                                   *self._clock(), *extra])
 
     def start_agent(self, camera: str, *extra: str) -> subprocess.Popen[bytes]:
         return self._spawn(camera, ["-m", "agent.daemon", "--camera", camera, "--connect", self.endpoint,

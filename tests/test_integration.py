@@ -73,8 +73,9 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
     transformed positions match the simulator's truth.
 
     Tolerance: cam1 sees walker 2 at 6-12 m, where its depth noise (0.01 + 0.0015 z^2) is 0.06-0.23 m
-    (1 sigma), mostly along cam1's ray; the Kalman filter averages over about 4 frames, halving it. With
-    exact configured poses the median error should stay under 0.15 m and the 95th percentile under 0.4 m.
+    (1 sigma), mostly along cam1's ray; the Kalman filter averages over about 4 frames, halving it. The pose is
+    recovered from the rendered views (0.1-0.3 deg, under 1 cm here), which adds at most 0.06 m at 12 m. So
+    the median error should stay under 0.15 m and the 95th percentile under 0.4 m.
     """
     site, path = demo_run
     _, forecasts = load(path)
@@ -94,6 +95,20 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
                 errors.append(float(d.min()))
     assert len(errors) >= 40, f"only {len(errors)} forecasts of the hidden walker"
     assert np.median(errors) < 0.15 and np.percentile(errors, 95) < 0.4, (np.median(errors), np.percentile(errors, 95))
+
+
+def test_pose_of_cam1_is_recovered_from_features(demo_run: tuple[Site, Path]) -> None:
+    from ego.pose_estimation import rotation_error_deg
+    from shared.messages import PoseEstimate
+    from shared.scenario import relative_pose
+
+    _, path = demo_run
+    poses = [decode(r.data, PoseEstimate) for r in read_records(path) if r.topic.endswith("/poses")]
+    cam1 = [p for p in poses if p.camera == "cam1"]
+    assert cam1 and cam1[-1].source == "estimated"
+    sc = load_scenario(DEMO_SCENARIO)
+    R, t = relative_pose(sc.camera("cam2"), sc.camera("cam1"))
+    assert rotation_error_deg(cam1[-1].R, R) < 0.5 and np.linalg.norm(cam1[-1].t - t) < 0.05
 
 
 def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path: Path) -> None:
@@ -131,10 +146,11 @@ def test_agent_without_ego_keeps_running(free_port: Callable[[], int], tmp_path:
 
 
 def test_coop_replay_feeds_a_fresh_ego(demo_run: tuple[Site, Path], free_port: Callable[[], int], tmp_path: Path) -> None:
-    """`coop replay` republishes a recording's agent traffic (retimed to now) into a new ego, which forecasts it."""
-    _, path = demo_run
+    """`coop replay` republishes a recording's agent traffic (retimed to now) into a new ego, which forecasts it.
+    The new ego runs on the first one's pose registry state, as when an incident is replayed on its node."""
+    live_site, path = demo_run
     site = Site(free_port(), tmp_path, speed=3.0)
-    site.start_ego()
+    site.start_ego("--state-dir", str(live_site.record_dir / "state"))
     time.sleep(1.5)
     clock = ["--clock-speed", "3", "--clock-epoch", repr(site.epoch)]
     r = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--connect", site.endpoint, *clock],

@@ -1,0 +1,158 @@
+"""The pose registry: recovery from rendered views, chaining, persistence, and bad replies over the real bus."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.render import render
+from ego.pose_estimation import rotation_error_deg
+from ego.pose_recovery import recover_pose
+from ego.pose_registry import PoseEntry, PoseRegistry
+from shared.bus import open_session
+from shared.config import DEMO_SCENARIO, BusConfig, PoseRecoveryConfig
+from shared.errors import ConfigError
+from shared.features import Features, Intrinsics, extract_features
+from shared.geometry import euler_to_matrix
+from shared.messages import Health, PoseEstimate, decode
+from shared.recording import read_records
+from shared.scenario import SimCamera, Scenario, load_scenario, relative_pose
+from tests.daemons import Site
+
+
+def features_of(sc: Scenario, cam: SimCamera) -> Features:
+    img, depth, _ = render(sc, cam)
+    k = cam.intrinsics
+    return extract_features(img, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth)
+
+
+@pytest.fixture(scope="module")
+def three_cameras() -> tuple[Scenario, dict[str, Features]]:
+    """The demo scene plus cam3, which shares a view with cam1 but not with the ego camera cam2."""
+    sc = load_scenario(DEMO_SCENARIO)
+    sc = replace(sc, cameras=[*sc.cameras, SimCamera("cam3", (0.0, -4.0, 1.5), yaw_deg=40.0)])
+    return sc, {c.name: features_of(sc, c) for c in sc.cameras}
+
+
+def test_recovered_pose_matches_the_scenario(three_cameras: tuple[Scenario, dict[str, Features]]) -> None:
+    sc, feats = three_cameras
+    reg = PoseRegistry("cam2")
+    o = recover_pose(reg, "cam1", feats, PoseRecoveryConfig())
+    assert o.accepted and o.entry is not None and o.entry.source == "estimated"
+    R, t = relative_pose(sc.camera("cam2"), sc.camera("cam1"))
+    assert rotation_error_deg(o.entry.R, R) < 0.5
+    assert np.linalg.norm(o.entry.t - t) < 0.05
+
+
+def test_camera_without_shared_view_is_chained(three_cameras: tuple[Scenario, dict[str, Features]]) -> None:
+    sc, feats = three_cameras
+    reg = PoseRegistry("cam2")
+    cfg = PoseRecoveryConfig()
+    assert not recover_pose(reg, "cam3", feats, cfg).accepted  # nothing known yet to chain through
+    o1 = recover_pose(reg, "cam1", feats, cfg)
+    assert o1.entry is not None
+    reg.set("cam1", o1.entry, persist=False)
+    o3 = recover_pose(reg, "cam3", feats, cfg)
+    assert o3.accepted and o3.entry is not None and o3.entry.source == "chained" and o3.entry.via == "cam1"
+    R, t = relative_pose(sc.camera("cam2"), sc.camera("cam3"))
+    assert rotation_error_deg(o3.entry.R, R) < 1.0
+    assert np.linalg.norm(o3.entry.t - t) < 0.1
+
+
+def test_state_file_round_trip_and_configured_wins(tmp_path: Path) -> None:
+    path = tmp_path / "reg.json"
+    reg = PoseRegistry("cam2", path)
+    R = euler_to_matrix([1.0, 2.0, 30.0])
+    reg.set("cam1", PoseEntry(R, np.array([1.0, 0.0, 0.5]), "estimated", 0.1, 0.01, 40, 0.8, 123.0))
+    assert path.exists() and not path.with_suffix(".json.tmp").exists()
+    again = PoseRegistry("cam2", path)
+    assert again.load() == 1
+    e = again.get("cam1")
+    assert e is not None and e.source == "stored" and e.inliers == 40
+    np.testing.assert_array_equal(e.R, R)  # JSON keeps full float precision
+    # a configured pose is never replaced by an estimate
+    again.set("cam1", PoseEntry(np.eye(3), np.zeros(3), "configured"), persist=False)
+    assert not again.set("cam1", PoseEntry(R, np.zeros(3), "estimated"))
+    assert again.get("cam1").source == "configured"  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ("{not json", "not readable JSON"),
+        ('{"schema": "other"}', "expected a coop.pose_registry/1"),
+        ('{"schema": "coop.pose_registry/1", "ego_camera": "cam9", "poses": {}}', "ego camera 'cam9'"),
+        ('{"schema": "coop.pose_registry/1", "ego_camera": "cam2", "poses": {"cam1": {"R": [2,0,0,0,1,0,0,0,1], "t": [0,0,0]}}}',
+         "poses.cam1: not a rigid transform"),
+    ],
+)
+def test_damaged_state_file_is_a_clear_error(tmp_path: Path, content: str, match: str) -> None:
+    path = tmp_path / "reg.json"
+    path.write_text(content)
+    with pytest.raises(ConfigError, match=match):
+        PoseRegistry("cam2", path).load()
+
+
+def poses_in(path: Path) -> list[PoseEstimate]:
+    return [decode(r.data, PoseEstimate) for r in read_records(path) if r.topic.endswith("/poses")]
+
+
+@pytest.mark.slow
+def test_ego_recovers_then_restarts_from_its_state_file(free_port: Callable[[], int], tmp_path: Path) -> None:
+    sc = load_scenario(DEMO_SCENARIO)
+    R_true, t_true = relative_pose(sc.camera("cam2"), sc.camera("cam1"))
+    site = Site(free_port(), tmp_path / "run1", speed=2.0)
+    (tmp_path / "run1").mkdir()
+    site.record_dir.joinpath("state").mkdir()
+    site.start_ego()
+    time.sleep(1.0)
+    site.start_agent("cam1")
+    site.start_agent("cam2")
+    time.sleep(8.0)
+    assert site.stop()["ego"] == 0
+    (rec,) = site.recordings()
+    est = [p for p in poses_in(rec) if p.camera == "cam1"]
+    assert est and est[-1].source == "estimated"
+    assert rotation_error_deg(est[-1].R, R_true) < 0.5 and np.linalg.norm(est[-1].t - t_true) < 0.05
+    state = site.record_dir / "state"
+    # second run: same state dir, and cam1 is not even running: the pose comes from the file
+    site2 = Site(free_port(), tmp_path / "run2", speed=2.0)
+    (tmp_path / "run2").mkdir()
+    site2.start_ego("--state-dir", str(state))
+    site2.start_agent("cam2")
+    time.sleep(4.0)
+    assert site2.stop()["ego"] == 0
+    (rec2,) = site2.recordings()
+    stored = [p for p in poses_in(rec2) if p.camera == "cam1"]
+    assert stored and stored[0].source == "stored"
+    np.testing.assert_allclose(stored[0].R, est[-1].R, atol=1e-9)
+    assert json.loads((state / "pose_registry-ego1.json").read_text())["poses"]["cam1"]["source"] == "estimated"
+
+
+@pytest.mark.slow
+def test_malformed_features_reply_is_refused_without_harm(free_port: Callable[[], int], tmp_path: Path) -> None:
+    site = Site(free_port(), tmp_path, speed=2.0)
+    site.start_ego()
+    try:
+        time.sleep(1.0)
+        with open_session(BusConfig(connect=[site.endpoint])) as s:
+            # a fake cam1: alive, but its features are garbage
+            key = "coop/demo/cam1/features"
+            q = s.declare_queryable(key, lambda query: query.reply(key, b"\x00garbage" * 10))
+            tok = s.liveliness().declare_token("coop/demo/cam1/alive")
+            site.start_agent("cam2")
+            time.sleep(6.0)
+            assert site.procs["ego"].poll() is None, site.log("ego")
+            h = decode(list(s.get("coop/demo/ego/ego1/health", timeout=5.0))[0].ok.payload.to_bytes(), Health)
+            tok.undeclare()
+            q.undeclare()
+        refused = {k: v for k, v in h.counters.items() if k.startswith("pose_refused_features_")}
+        assert refused and not any(k.startswith("pose_accepted") for k in h.counters), h.counters
+    finally:
+        assert site.stop()["ego"] == 0

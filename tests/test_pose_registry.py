@@ -22,7 +22,7 @@ from shared.features import Features, Intrinsics, extract_features
 from shared.geometry import euler_to_matrix
 from shared.messages import Health, PoseEstimate, decode
 from shared.recording import read_records
-from shared.scenario import SimCamera, Scenario, load_scenario, relative_pose
+from shared.scenario import Scenario, SimCamera, load_scenario, relative_pose
 from tests.daemons import Site
 
 

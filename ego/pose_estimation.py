@@ -1142,6 +1142,8 @@ def _finish(
             reason = UNCERTAIN_TRANSLATION
             detail = f"translation direction uncertainty {out.dir_sigma:.1f} deg > {cfg.max_translation_dir_sigma_deg} deg"
     ok = not reason and out.R is not None and out.t is not None
+    if not ok and not reason:
+        reason, detail = SOLVER_FAILED, "no pose was computed"
     stages = dict(timer.stages)
     return PoseResult(
         status="ok" if ok else "refused",

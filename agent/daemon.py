@@ -13,7 +13,7 @@ from pathlib import Path
 
 from agent.pipeline import AgentPipeline
 from agent.sim_source import SimulatedSource
-from shared import keys
+from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import AgentConfig, BusConfig, ClockConfig, SourceConfig, load_agent_config
 from shared.errors import CoopError
@@ -75,6 +75,7 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
         log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features", cfg.camera, cfg.site,
                  source.fps, cfg.clock.speed, len(features_bytes))
         next_frame = math.ceil(t0 / frame_dt) * frame_dt
+        first_frame = True
         while not stop.is_set():
             if duration is not None and time.monotonic() - started >= duration:
                 break
@@ -90,6 +91,11 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
             for batch in pipeline.add_frame(t, positions, covs):
                 pub.put(encode(batch))
                 published += 1
+            if first_frame:  # READY once the session is open and the first frame went through
+                sdnotify.ready(f"agent {cfg.camera}: publishing on {keys.tracks(cfg.site, cfg.camera)}")
+                first_frame = False
+            sdnotify.watchdog()
+        sdnotify.stopping()
         queryable.undeclare()
         pub.undeclare()
         token.undeclare()

@@ -22,7 +22,7 @@ from ego.forecast.factory import make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
-from shared import keys
+from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import BusConfig, ClockConfig, EgoConfig, load_ego_config
 from shared.errors import CoopError, MessageError
@@ -276,6 +276,7 @@ class EgoDaemon:
             pose_version = -1
             pose_seq = 0
             log.info("ego %s up on camera %s, forecaster %s", cfg.name, cfg.camera, self.pipeline.forecaster.name)
+            sdnotify.ready(f"ego {cfg.name}: subscribed to {keys.everything(cfg.site)}")
             while not stop.is_set():
                 if duration is not None and time.monotonic() - started >= duration:
                     break
@@ -309,11 +310,13 @@ class EgoDaemon:
                     hpub.put(self.health_bytes)
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
+                sdnotify.watchdog()
                 tick += 1
                 behind = tick_of(self.clock.now()) - tick
                 if behind > 2:  # we fell behind: skip ahead instead of forecasting the past
                     self.counters["ticks_skipped"] += behind
                     tick += behind
+            sdnotify.stopping("finishing the tick and closing the recording")
             self.drain(time.time() + 0.2, tick)  # let our last outputs reach the recorder
             for ent in (sub, live, health_q, poses_q, fpub, ppub, hpub):
                 ent.undeclare()

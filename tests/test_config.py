@@ -17,7 +17,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 def test_shipped_configs_load() -> None:
     ego = load_ego_config(PROJECT_ROOT / "configs" / "ego.yaml")
-    assert ego.camera == "cam2" and ego.poses_from_scenario and Path(ego.poses_from_scenario).is_file()
+    assert ego.camera == "cam2" and ego.pose_recovery.enabled and ego.poses_from_scenario is None
     for cam in ("cam1", "cam2"):
         agent = load_agent_config(PROJECT_ROOT / "configs" / f"agent-{cam}.yaml")
         assert agent.camera == cam and Path(agent.source.scenario).is_file()

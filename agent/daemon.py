@@ -9,17 +9,17 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from agent.pipeline import AgentPipeline
-from agent.sim_source import SimulatedSource
+from agent.source_factory import build_source
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
-from shared.config import AgentConfig, BusConfig, ClockConfig, SourceConfig, load_agent_config
+from shared.config import AgentConfig, BusConfig, ClockConfig, load_agent_config
 from shared.errors import CoopError
 from shared.features import encode_features
 from shared.messages import encode
-from shared.scenario import load_scenario
 from shared.timegrid import Clock, tick_of
 
 log = logging.getLogger("coop-agent")
@@ -51,14 +51,17 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
     )
     source = cfg.source
     if args.scenario:
-        source = SourceConfig(source.kind, str(Path(args.scenario).resolve()), source.seed)
+        source = replace(source, scenario=str(Path(args.scenario).resolve()))
     return AgentConfig(
         args.site or cfg.site, args.camera or cfg.camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
     )
 
 
 def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) -> int:
-    source = SimulatedSource(load_scenario(cfg.source.scenario), cfg.camera, cfg.source.seed, cfg.clock.epoch)
+    source = build_source(cfg)
+    if source.frame == "ground":
+        log.warning("agent %s: source publishes ground-frame positions (X, Y, 0 on its homography's plane), but "
+                    "its TrackBatches still say frame 'camera' and the ego reads them as camera-frame", cfg.camera)
     clock = Clock(cfg.clock.speed, cfg.clock.epoch)
     frame_dt = 1.0 / source.fps
     # the pose registry asks for these once per agent: a static camera's view does not change

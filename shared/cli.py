@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "pose-eval": ("ego.pose_cli", "every method on every pair of a pairs.txt folder against ground truth"),
     "bench-pose": ("ego.pose_cli", "per-stage times of the default pose method beside the paper's pipeline"),
     "bench-detect": ("agent.bench_detect_cli", "frames per second of the person detectors on one core, beside a naive baseline"),
+    "render-footage": ("agent.footage_cli", "render a simulated camera's RGB-D footage with MOTChallenge 3-D ground truth"),
+    "track-eval": ("agent.track_eval_cli", "run the agent pipeline on a video or image folder, score it against MOT 3-D truth"),
     "bench-forecast": ("ego.forecast.bench_cli", "time per tick of the MC-dropout forecaster vs the naive reading"),
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
     "bench-ego": ("ego.bench_ego_cli", "measure how many TrackBatches per second a coop-ego process handles"),

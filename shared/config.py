@@ -79,6 +79,9 @@ class DetectorSettings:
     max_width_m: float = bounded(1.2, 0.0, 10.0)
     min_area_m2: float = bounded(0.08, 0.0, 100.0)
     max_area_m2: float = bounded(2.5, 0.0, 100.0)
+    # the area limit through a homography: "auto" leaves it out when the camera sees the horizon (low
+    # cameras flatten a person's upper body onto tens of square metres), "on", "off"
+    area_limit: Literal["auto", "on", "off"] = "auto"
     depth_min_diff_m: float = bounded(0.15, 0.001, 10.0)  # depth: nearer than the background by this much
     depth_rel_diff: float = bounded(0.05, 0.0, 1.0)  # ... or by this share of the depth, whichever is more
     depth_step: int = bounded(2, 1, 16)  # depth: every step-th pixel in both directions
@@ -133,15 +136,16 @@ class SourceConfig:
       camera_height_m (and pitch/roll), pixel rays meet the ground plane in the camera frame.
     frame: what the agent publishes: "camera" (3-D, OpenCV camera frame: from depth, or from the
       calibrated camera over the ground) or "ground" (the homography's plane, Z = 0: colour cameras
-      with a homography only). Unset: "ground" with a homography and no depth, else "camera".
+      with a homography; simulated_images: the scenario's world ground). Unset: "ground" for a colour
+      camera with a homography and no calibration, else "camera".
     position_std_m: std (m) added in every direction to a detection's covariance: where in the body the
       detected point falls. pixel_std_px: the detected point's pixel noise, propagated through the
       mapping. depth_noise_a, depth_noise_b: the depth sensor's sigma = a + b z^2 (m) (simulated_images
       uses its camera's).
     surface_to_centre_m: depth detections see the body's near surface: moved this far away from the
       camera (horizontally) to the body's centre; unset = 0.1 m (simulated_images: its cylinders' 0.22 m).
-    foot_to_centre_m: foot points are the body's front edge: moved this far away from the camera on the
-      ground to the body's centre; unset = 0.1 m (simulated_images: its cylinders' 0.2 m).
+    foot_to_centre_m: foot points are moved this far away from the camera on the ground, towards the
+      body's centre; unset = 0 (the blob's foot point, a mean over its lowest rows, is about central).
     """
 
     kind: SourceKind = "simulated"
@@ -196,7 +200,7 @@ class SourceConfig:
             raise ValueError("field 'intrinsics': a tum_rgbd source placing people by depth needs [fx, fy, cx, cy]")
         if detector == "background" and det.method == "image" and not det.background and kind != "simulated_images":
             raise ValueError("field 'detector.background': method 'image' needs an image of the empty scene")
-        if self.frame == "ground" and self.homography is None:
+        if self.frame == "ground" and self.homography is None and kind != "simulated_images":
             raise ValueError("field 'frame': 'ground' needs a 'homography' (image -> ground plane)")
         if self.frame == "ground" and self.uses_depth:
             raise ValueError("field 'frame': 'ground' positions come from a homography: use detector.kind "
@@ -223,7 +227,7 @@ class SourceConfig:
     @property
     def uses_depth(self) -> bool:
         """Positions come from depth (depth detector, or DNN boxes with depth) rather than a ground mapping."""
-        return self.has_depth and self.detector_kind in ("depth", "dnn") and self.frame != "ground"
+        return self.has_depth and self.detector_kind in ("depth", "dnn")
 
     @property
     def calibrated(self) -> bool:
@@ -235,9 +239,7 @@ class SourceConfig:
         """The frame the agent's positions are in (see `frame`)."""
         if self.frame is not None:
             return self.frame
-        if self.kind == "simulated" or self.uses_depth:
-            return "camera"
-        if self.homography is not None and not (self.calibrated and self.kind == "simulated_images"):
+        if self.kind != "simulated" and self.homography is not None and not (self.uses_depth or self.calibrated):
             return "ground"
         return "camera"
 

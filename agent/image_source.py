@@ -1,0 +1,368 @@
+"""Image-pipeline detection sources for coop-agent: frames -> person detector -> metric positions with
+covariances, behind the same interface as `agent.sim_source.SimulatedSource` (`fps`, `frame`,
+`detections(t)`, `features(sender, stamp)`).
+
+Two kinds of frames:
+* `SimulatedImageSource`: the simulator's rendered RGB-D frames of one camera (`agent.footage`), so the
+  demo's agents can run the whole image pipeline instead of receiving detections.
+* `RecordedImageSource`: a video, an image folder or a TUM RGB-D folder (`agent.sources`), played on the
+  agent's clock: the recording's first frame is shown at the first call, and each later call takes the
+  frames that are due (at least one, skipping those more than half a frame late); live devices and
+  streams simply give their newest frame.
+
+Covariances: a detection's point is uncertain by the sensor's noise propagated through the mapping
+(depth: sigma_z = a + b z^2 along the ray and the pixel noise across it; ground mappings: the pixel noise
+through the mapping's Jacobian), plus `position_std_m` in every direction for where in the body the
+detected point falls.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.detect_background import BackgroundDetector, DepthForegroundDetector, Detections
+from agent.detect_dnn import DnnDetector
+from agent.footage import SceneRenderer
+from agent.ground_mapping import GroundMapping, PositionFrame
+from agent.render import render
+from agent.simulator import EthUcyTracks, pedestrian_positions
+from agent.sources import Frame
+from shared.errors import ConfigError
+from shared.features import Features, Intrinsics, extract_features
+from shared.scenario import Scenario, SimCamera
+
+log = logging.getLogger("coop-agent")
+
+Detector = BackgroundDetector | DepthForegroundDetector | DnnDetector
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Covariance models and centre corrections (pure functions of arrays)
+
+
+def depth_covariances(points: np.ndarray, k: np.ndarray, pixel_std_px: float, depth_noise_a: float,
+                      depth_noise_b: float, position_std_m: float) -> np.ndarray:
+    """(M, 3, 3) camera-frame covariances (m^2) of (M, 3) camera-frame points measured by depth.
+
+    x = (u - cx) z / fx: pixel noise moves a point across the ray by pixel_std * z / f, depth noise
+    sigma_z = a + b z^2 moves it along the ray (first order); plus position_std_m^2 I.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    z = np.maximum(pts[:, 2], 0.1)
+    sz = depth_noise_a + depth_noise_b * z * z
+    j = np.zeros((len(pts), 3, 3))
+    j[:, 0, 0] = pixel_std_px * z / k[0, 0]
+    j[:, 1, 1] = pixel_std_px * z / k[1, 1]
+    j[:, 0, 2] = pts[:, 0] / z * sz
+    j[:, 1, 2] = pts[:, 1] / z * sz
+    j[:, 2, 2] = sz
+    return j @ j.transpose(0, 2, 1) + position_std_m**2 * np.eye(3)
+
+
+def mapped_covariances(mapping: GroundMapping, pixels: np.ndarray, pixel_std_px: float,
+                       position_std_m: float, step_px: float = 0.5) -> np.ndarray:
+    """(M, 3, 3) covariances (m^2) in `mapping.frame` of the positions of (M, 2) anchor pixels: isotropic
+    pixel noise through the mapping's Jacobian (central differences of `step_px`), plus position_std_m^2 I."""
+    px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    m = len(px)
+    if m == 0:
+        return np.zeros((0, 3, 3))
+    du, dv = np.array([step_px, 0.0]), np.array([0.0, step_px])
+    stacked = np.concatenate([px + du, px - du, px + dv, px - dv])
+    pos = mapping.to_position(stacked).reshape(4, m, 3)
+    j = np.stack([(pos[0] - pos[1]) / (2 * step_px), (pos[2] - pos[3]) / (2 * step_px)], axis=2)  # (M, 3, 2)
+    cov = pixel_std_px**2 * j @ j.transpose(0, 2, 1) + position_std_m**2 * np.eye(3)
+    return np.where(np.isfinite(cov), cov, position_std_m**2 * np.eye(3))
+
+
+def away_horizontally(points: np.ndarray, up: np.ndarray, distance_m: float) -> np.ndarray:
+    """(M, 3) camera-frame points moved `distance_m` away from the camera, parallel to the ground (`up`
+    is the ground's unit up vector in the camera frame): from a body's visible front to its centre."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if distance_m == 0 or len(pts) == 0:
+        return pts.copy()
+    flat = pts - np.outer(pts @ up, up)
+    n = np.linalg.norm(flat, axis=1, keepdims=True)
+    return pts + distance_m * np.where(n > 1e-9, flat / np.maximum(n, 1e-9), 0.0)
+
+
+def away_on_ground(mapping: GroundMapping, anchors: np.ndarray, positions: np.ndarray, distance_m: float,
+                   step_px: float = 4.0) -> np.ndarray:
+    """(M, 3) ground-frame positions of foot pixels moved `distance_m` away from the camera on the ground.
+
+    "Away" is where the image's vertical leads from the foot upwards (towards the horizon): the mapped
+    direction of a step of `step_px` against `mapping.down_direction`. Needs no camera position.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if distance_m == 0 or len(pos) == 0:
+        return pos.copy()
+    px = np.asarray(anchors, dtype=np.float64).reshape(-1, 2)
+    farther = mapping.to_position(px - step_px * mapping.down_direction(px))
+    d = farther - pos
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return pos + distance_m * np.where(n > 1e-12, d / np.maximum(n, 1e-12), 0.0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Ground mappings for low cameras
+
+
+@dataclass(frozen=True)
+class WithoutAreaLimit:
+    """`inner` with the blob's ground area left unmeasured (NaN), so no area limit applies.
+
+    Through a homography, the area of a person's image flattened onto the ground is a person's size only
+    for a camera looking down steeply. A low camera that sees the horizon flattens the upper body's
+    pixels, which lie near the horizon, onto tens of square metres: the limit would reject everyone.
+    Width across the vertical at the foot (and height, where measured) still apply.
+    """
+
+    inner: GroundMapping
+
+    @property
+    def frame(self) -> PositionFrame:
+        return self.inner.frame
+
+    def to_position(self, pixels: np.ndarray) -> np.ndarray:
+        return self.inner.to_position(pixels)
+
+    def down_direction(self, pixels: np.ndarray) -> np.ndarray:
+        return self.inner.down_direction(pixels)
+
+    def person_size(self, foot: np.ndarray, head: np.ndarray, width_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.inner.person_size(foot, head, width_px)
+
+    def pixel_area_m2(self, pixels: np.ndarray) -> np.ndarray:
+        return np.full(len(np.asarray(pixels).reshape(-1, 2)), np.nan)
+
+
+def horizon_in_view(h_uv: np.ndarray, width: int, height: int) -> bool:
+    """Whether the horizon of a (u, v, 1) -> ground homography crosses the image (or lies above it by less
+    than a tenth of its height): W changes sign between the bottom centre (ground) and some point of the
+    widened image top."""
+    w_of = lambda u, v: float(h_uv[2] @ np.array([u, v, 1.0]))  # noqa: E731
+    ground = w_of((width - 1) / 2.0, height - 1.0)
+    top = -0.1 * height
+    return any(np.sign(w_of(u, v)) != np.sign(ground) or abs(w_of(u, v)) < 1e-12
+               for u in (0.0, (width - 1) / 2.0, width - 1.0) for v in (top, 0.0))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Frames -> detections with covariances
+
+
+@dataclass(frozen=True)
+class ImageDetections:
+    """One frame's detections: positions (M, 3) metres in `frame`, covariances (M, 3, 3) m^2, and the
+    detector's raw output (boxes, anchors, sizes; positions before the centre correction)."""
+
+    positions: np.ndarray
+    covs: np.ndarray
+    frame: PositionFrame
+    raw: Detections
+
+    def __len__(self) -> int:
+        return int(len(self.positions))
+
+
+class ImageDetector:
+    """A phase-1 person detector with its mapping, its covariance model and its centre correction.
+
+    detector: BackgroundDetector (colour), DepthForegroundDetector (depth) or DnnDetector.
+    mapping: the ground mapping of colour detections (None for the depth detector).
+    k: (3, 3) intrinsics (depth covariances, DNN boxes with depth). up: the ground's up vector in the
+    camera frame (horizontal corrections). centre_offset_m: from the detected point (body surface or foot)
+    to the body's centre, moved away from the camera. anchor: the mapped blob point ("foot" gets the
+    correction; "head"/"centroid" are taken as the body's ground position already).
+    """
+
+    def __init__(self, detector: Detector, *, mapping: GroundMapping | None, k: np.ndarray | None,
+                 up: np.ndarray, pixel_std_px: float, position_std_m: float, depth_noise: tuple[float, float],
+                 surface_to_centre_m: float, foot_to_centre_m: float, anchor: str = "foot") -> None:
+        self.detector = detector
+        self.mapping = mapping
+        self.k = None if k is None else np.asarray(k, dtype=np.float64)
+        self.up = np.asarray(up, dtype=np.float64)
+        self.pixel_std_px = pixel_std_px
+        self.position_std_m = position_std_m
+        self.depth_noise = depth_noise
+        self.surface_to_centre_m = surface_to_centre_m
+        self.foot_to_centre_m = foot_to_centre_m
+        self.anchor = anchor
+        if isinstance(detector, DepthForegroundDetector):
+            self.frame: PositionFrame = "camera"
+        elif isinstance(detector, DnnDetector) and self.k is not None:
+            self.frame = "camera"  # boxes placed by depth: the factory gives k only to sources with depth
+        else:
+            assert mapping is not None
+            self.frame = mapping.frame
+
+    def detect(self, frame: Frame) -> ImageDetections:
+        """Detect the people of one frame (image BGR uint8; depth metres, NaN/0 = none, where the
+        detector uses it)."""
+        det = self.detector
+        if isinstance(det, DepthForegroundDetector):
+            if frame.depth is None:
+                return self._empty()
+            raw = det.detect(frame.depth)
+        elif isinstance(det, DnnDetector):
+            raw = det.detect(frame.image, frame.depth if self.k is not None else None)
+        else:
+            raw = det.detect(frame.image)
+        if len(raw) == 0:
+            return ImageDetections(np.zeros((0, 3)), np.zeros((0, 3, 3)), raw.frame, raw)
+        pos = raw.positions
+        from_depth = isinstance(det, DepthForegroundDetector) or (
+            isinstance(det, DnnDetector) and self.k is not None and frame.depth is not None)
+        if from_depth:
+            assert self.k is not None
+            pos = away_horizontally(pos, self.up, self.surface_to_centre_m)
+            covs = depth_covariances(pos, self.k, self.pixel_std_px, *self.depth_noise, self.position_std_m)
+        else:
+            assert self.mapping is not None
+            if self.anchor == "foot":
+                if raw.frame == "ground":
+                    pos = away_on_ground(self.mapping, raw.anchors_px, pos, self.foot_to_centre_m)
+                else:
+                    pos = away_horizontally(pos, self.up, self.foot_to_centre_m)
+            covs = mapped_covariances(self.mapping, raw.anchors_px, self.pixel_std_px, self.position_std_m)
+        return ImageDetections(pos, covs, raw.frame, raw)
+
+    def _empty(self) -> ImageDetections:
+        return ImageDetections(np.zeros((0, 3)), np.zeros((0, 3, 3)), self.frame, Detections.empty(self.frame))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sources with the daemon's interface
+
+
+class SimulatedImageSource:
+    """Camera `cam` of `scenario` rendered with its pedestrians (RGB-D) and run through `detector`.
+
+    Times are seconds since the epoch; scenario time is t - epoch (as `SimulatedSource`). `last_frame` and
+    `last_detections` keep the latest rendered frame and its detections (for tests and diagnostics).
+    """
+
+    def __init__(self, scenario: Scenario, cam: SimCamera, renderer: SceneRenderer, detector: ImageDetector,
+                 epoch: float, eth: EthUcyTracks | None) -> None:
+        self.scenario = scenario
+        self.cam = cam
+        self.renderer = renderer
+        self.detector = detector
+        self.epoch = epoch
+        self.eth = eth
+        self.fps = cam.fps
+        self.frame: PositionFrame = detector.frame
+        self.last_frame: Frame | None = None
+        self.last_detections: ImageDetections | None = None
+
+    def detections(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (M, 3) m and covariances (M, 3, 3) m^2 in `frame`, from the frame rendered at time t."""
+        ts = t - self.epoch
+        rendered = self.renderer.render(pedestrian_positions(self.scenario, ts, self.eth), int(round(ts * self.fps)))
+        frame = Frame(t, rendered.image, rendered.depth)
+        out = self.detector.detect(frame)
+        self.last_frame, self.last_detections = frame, out
+        return out.positions, out.covs
+
+    def features(self, sender: str, stamp: float) -> Features:
+        """ORB features with depth of the camera's view of the static scene (as `SimulatedSource`)."""
+        image, depth, _ = render(self.scenario, self.cam)
+        k = self.cam.intrinsics
+        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=sender, stamp=stamp)
+
+
+class RecordedImageSource:
+    """A recording or live camera (`open_frames()` gives its frames in time order) through `detector`,
+    played on the agent's clock.
+
+    fps: the recording's frame rate (the daemon asks for detections this often). live: every call reads
+    the newest frame (devices, streams). loop: start again when the recording ends; otherwise, after the
+    end, every call returns no detections and `finished` is True. intrinsics: for the features the pose
+    registry asks for (None: a nominal pinhole, fx = image width, with a warning).
+    """
+
+    def __init__(self, open_frames: Callable[[], Iterator[Frame]], fps: float, detector: ImageDetector, *,
+                 live: bool = False, loop: bool = False, intrinsics: Intrinsics | None = None,
+                 name: str = "recording") -> None:
+        self.open_frames = open_frames
+        self.fps = float(fps)
+        self.detector = detector
+        self.frame: PositionFrame = detector.frame
+        self.live = live
+        self.loop = loop
+        self.intrinsics = intrinsics
+        self.name = name
+        self.finished = False
+        self.frames_read = 0
+        self.frames_skipped = 0
+        self.last_frame: Frame | None = None
+        self.last_detections: ImageDetections | None = None
+        self._it: Iterator[Frame] | None = None
+        self._next: Frame | None = None
+        self._offset: float | None = None  # agent time - recording time
+
+    def _read(self) -> Frame | None:
+        if self._it is None:
+            self._it = self.open_frames()
+        frame = next(self._it, None)
+        if frame is not None:
+            self.frames_read += 1
+        return frame
+
+    def _due(self, t: float) -> Frame | None:
+        if self.finished:
+            return None
+        if self.live:
+            return self._read()
+        if self._next is None:
+            self._next = self._read()
+            if self._next is None:
+                self.finished = True
+                return None
+        if self._offset is None:
+            self._offset = t - self._next.t
+        target = t - self._offset
+        chosen, self._next = self._next, self._read()
+        while self._next is not None and self._next.t <= target + 0.5 / self.fps:
+            chosen, self._next = self._next, self._read()
+            self.frames_skipped += 1
+        if self._next is None and self.loop:
+            self._it, self._offset = None, None
+        elif self._next is None:
+            self.finished = True
+            log.info("%s: end of the recording after %d frames (%d skipped to keep up)", self.name,
+                     self.frames_read, self.frames_skipped)
+        return chosen
+
+    def detections(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (M, 3) m and covariances (M, 3, 3) m^2 in `frame`, from the frame due at agent time t."""
+        frame = self._due(t)
+        if frame is None:
+            return np.zeros((0, 3)), np.zeros((0, 3, 3))
+        out = self.detector.detect(frame)
+        self.last_frame, self.last_detections = frame, out
+        return out.positions, out.covs
+
+    def features(self, sender: str, stamp: float) -> Features:
+        """ORB features (with depth where the source has it) of the recording's first frame (live: of the
+        newest frame). The frame is read through the playing iterator, so a device is opened only once."""
+        if self.live:
+            first = self._read()
+        else:
+            if self._next is None and self._offset is None and not self.finished:
+                self._next = self._read()
+            first = self._next if self._next is not None else self.last_frame
+        if first is None:
+            raise ConfigError(f"{self.name}: no frames to extract features from")
+        intr = self.intrinsics
+        if intr is None:
+            h, w = first.image.shape[:2]
+            log.warning("%s: no intrinsics configured: features for the pose registry use a nominal pinhole "
+                        "(fx = fy = %d px): poses recovered from them are not metric", self.name, w)
+            intr = Intrinsics(float(w), float(w), (w - 1) / 2.0, (h - 1) / 2.0)
+        return extract_features(first.image, intr, first.depth, sender=sender, stamp=stamp)

@@ -87,6 +87,16 @@ class Inbox:
             return self._cond.wait_for(lambda: pred(self.got), timeout)
 
 
+def _put_until(put: Callable[[], object], inbox: Inbox, count: int, timeout: float = 5.0) -> bool:
+    """Call `put` every 0.05 s until `inbox` holds `count` samples: declarations take a moment to travel."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        put()
+        if inbox.wait(lambda g: len(g) >= count, 0.05):
+            return True
+    return False
+
+
 def test_peer_loopback_ego_and_agent_exchange(free_port: Callable[[], int]) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     inbox = Inbox()
@@ -149,9 +159,7 @@ def test_coop_router_serves_clients_and_reports_to_systemd(free_port: Callable[[
                 zenoh.open(_config("client.json5", "client", connect=[ep])) as agent:
             assert [str(z) for z in agent.info.routers_zid()] == [router.zid]
             ego.declare_subscriber("coop/lab/*/tracks", inbox)
-            time.sleep(0.2)
-            agent.put("coop/lab/cam1/tracks", b"through the router")
-            assert inbox.wait(lambda g: len(g) == 1)
+            assert _put_until(lambda: agent.put("coop/lab/cam1/tracks", b"through the router"), inbox, 1)
             assert router.recv_until(f"STATUS=router {router.zid}: 0 routers, 0 peers, 2 clients")
             assert router.recv_until("WATCHDOG=1")
         router.proc.send_signal(signal.SIGTERM)
@@ -218,9 +226,7 @@ def test_redundant_routers_route_between_them_and_survive_a_frozen_router(free_p
         only_a = stack.enter_context(zenoh.open(_config("client.json5", "client", connect=[ep_a])))
         only_b = stack.enter_context(zenoh.open(_config("client.json5", "client", connect=[ep_b])))
         only_b.declare_subscriber("coop/lab/**", inbox)
-        time.sleep(0.3)
-        only_a.put("coop/lab/cam1/tracks", b"a to b")
-        assert inbox.wait(lambda g: len(g) == 1)
+        assert _put_until(lambda: only_a.put("coop/lab/cam1/tracks", b"a to b"), inbox, 1)
         only_a.close()
         only_b.close()
 
@@ -231,20 +237,20 @@ def test_redundant_routers_route_between_them_and_survive_a_frozen_router(free_p
         assert [str(z) for z in agent.info.routers_zid()] == [a.zid]
         got = Inbox()
         ego.declare_subscriber("coop/lab/*/tracks", got)
-        time.sleep(0.3)
         pub = agent.declare_publisher("coop/lab/cam1/tracks")
-        pub.put(b"0")
-        assert got.wait(lambda g: len(g) == 1)
+        assert _put_until(lambda: pub.put(b"before"), got, 1)
+        time.sleep(0.2)  # let the last warm-up samples land before counting
+        before = len(got.got)
         os.kill(a.proc.pid, signal.SIGSTOP)
         frozen = time.monotonic()
         n = 0
         # The agent keeps publishing every 0.1 s; traffic resumes once both clients moved to B.
-        while time.monotonic() - frozen < 15.0 and not got.wait(lambda g: len(g) > 1, timeout=0.1):
+        while time.monotonic() - frozen < 15.0 and not got.wait(lambda g: len(g) > before, timeout=0.1):
             n += 1
             pub.put(str(n).encode())
         os.kill(a.proc.pid, signal.SIGKILL)
-        assert len(got.got) > 1, "traffic never resumed through router B"
-        resumed = got.got[1][2] - frozen
+        assert len(got.got) > before, "traffic never resumed through router B"
+        resumed = got.got[before][2] - frozen
         print(f"\nrouter A frozen: traffic resumed through router B after {resumed:.2f} s "
               f"(lease {LEASE_S:.1f} s + reconnection)")
         assert [str(z) for z in ego.info.routers_zid()] == [b.zid]

@@ -121,7 +121,7 @@ def test_tls_port_refuses_plain_tcp(pki: dict[str, Path], free_port: Callable[[]
     conf = zenoh_config(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], zenoh_config=str(ZENOH_DIR / "client.json5")))
     conf.insert_json5("connect/timeout_ms", "500")
     with pytest.raises(zenoh.ZError):
-        zenoh.open(conf)
+        _open(stack, conf)
 
 
 def test_tls_client_refuses_router_of_another_ca(pki: dict[str, Path], free_port: Callable[[], int],
@@ -129,7 +129,7 @@ def test_tls_client_refuses_router_of_another_ca(pki: dict[str, Path], free_port
     ep = f"tls/127.0.0.1:{free_port()}"
     _open(stack, _session_config("router-tls.json5", "router", _router_tls(pki["site"]), listen=[ep]))
     with pytest.raises(zenoh.ZError):
-        zenoh.open(_session_config("client-tls.json5", "client", _node_tls(pki["rogue"], None, None),
+        _open(stack, _session_config("client-tls.json5", "client", _node_tls(pki["rogue"], None, None),
                                    connect=[ep], extra=NO_RETRY))
 
 
@@ -139,7 +139,7 @@ def test_tls_client_refuses_router_certificate_for_another_host(pki: dict[str, P
     ep = f"tls/127.0.0.1:{free_port()}"
     _open(stack, _session_config("router-tls.json5", "router", _router_tls(pki["site"], "wrong-host"), listen=[ep]))
     with pytest.raises(zenoh.ZError):
-        zenoh.open(_session_config("client-tls.json5", "client", _node_tls(pki["site"], None, None),
+        _open(stack, _session_config("client-tls.json5", "client", _node_tls(pki["site"], None, None),
                                    connect=[ep], extra=NO_RETRY))
 
 
@@ -170,7 +170,7 @@ def test_mtls_refuses_client_without_valid_certificate(who: str, pki: dict[str, 
     else:
         file, tls = "client-mtls.json5", _node_tls(site, pki["rogue"], "cam1")
     with pytest.raises(zenoh.ZError):
-        zenoh.open(_session_config(file, "client", tls, connect=[ep], extra=NO_RETRY))
+        _open(stack, _session_config(file, "client", tls, connect=[ep], extra=NO_RETRY))
     # As a peer its session opens and keeps dialling in the background: still no link, no message.
     rogue = _open(stack, _session_config(file, "peer", tls, connect=[ep]))
     for i in range(5):
@@ -209,25 +209,34 @@ def _settle() -> None:
     time.sleep(0.3)
 
 
+def _heard(sender: zenoh.Session, key: str, inbox: Inbox, timeout: float = 5.0) -> bool:
+    """Put `key` until `inbox` has it: the route sender -> router -> subscriber is then in place."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sender.put(key, b"warm-up")
+        if inbox.wait_for(key, 0.05):
+            return True
+    return False
+
+
 def test_acl_agent_publishes_only_its_own_keys(acl_site: AclSite) -> None:
     inbox = Inbox()
     acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
     cam1 = acl_site["cam1"]
-    _settle()
+    assert _heard(cam1, "coop/lab/cam1/warm-up", inbox)
     cam1.put("coop/lab/cam2/tracks", b"forged: another agent's key")
     cam1.put("coop/lab/ego/ego1/forecasts", b"forged: the ego's key")
     cam1.put("coop/lab/cam1/tracks", b"own key")  # sent last on the same link: a sentinel
     assert inbox.wait_for("coop/lab/cam1/tracks")
-    assert inbox.keys == ["coop/lab/cam1/tracks"]
+    assert set(inbox.keys) == {"coop/lab/cam1/warm-up", "coop/lab/cam1/tracks"}
 
 
 def test_acl_only_the_ego_publishes_ego_keys(acl_site: AclSite) -> None:
     viewer_inbox, ego_inbox = Inbox(), Inbox()
     acl_site["viewer"].declare_subscriber("coop/lab/ego/**", viewer_inbox)
     acl_site["ego1"].declare_subscriber("coop/lab/**", ego_inbox)
-    _settle()
-    acl_site["ego1"].put("coop/lab/ego/ego1/forecasts", b"real forecast")
-    assert viewer_inbox.wait_for("coop/lab/ego/ego1/forecasts")
+    assert _heard(acl_site["ego1"], "coop/lab/ego/ego1/forecasts", viewer_inbox)  # the ego publishes
+    assert _heard(acl_site["cam2"], "coop/lab/cam2/warm-up", ego_inbox)
     acl_site["viewer"].put("coop/lab/ego/ego1/poses", b"forged by the viewer")
     acl_site["cam2"].put("coop/lab/ego/ego1/health", b"forged by an agent")
     time.sleep(0.5)
@@ -244,13 +253,13 @@ def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite) -> None:
     acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
     intruder_inbox = Inbox()
     acl_site["cam3"].declare_subscriber("coop/lab/**", intruder_inbox)
-    _settle()
+    assert _heard(acl_site["cam1"], "coop/lab/cam1/warm-up", inbox)
     acl_site["cam3"].put("coop/lab/cam3/tracks", b"unlisted")
     acl_site["cam3"].put("coop/lab/cam1/tracks", b"impersonation")
     time.sleep(0.5)
     acl_site["cam1"].put("coop/lab/cam1/features-changed", b"sentinel")
     assert inbox.wait_for("coop/lab/cam1/features-changed")
-    assert inbox.keys == ["coop/lab/cam1/features-changed"]
+    assert set(inbox.keys) == {"coop/lab/cam1/warm-up", "coop/lab/cam1/features-changed"}
     time.sleep(0.2)
     # Nor may it listen: it hears only its own puts, which a session delivers to itself.
     assert set(intruder_inbox.keys) <= {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks"}
@@ -263,7 +272,12 @@ def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None
     ego.liveliness().declare_subscriber("coop/lab/*/alive", alive)
     _settle()
     # The ego may ask an agent for its features; another agent may not.
-    ego_replies = [r.ok.payload.to_bytes() for r in ego.get("coop/lab/cam1/features", timeout=3.0) if r.ok]
+    ego_replies: list[bytes] = []
+    for _ in range(10):  # until the queryable's declaration has reached the router
+        ego_replies = [r.ok.payload.to_bytes() for r in ego.get("coop/lab/cam1/features", timeout=3.0) if r.ok]
+        if ego_replies:
+            break
+        time.sleep(0.1)
     assert ego_replies == [b"keypoints"]
     spy_replies = [r for r in cam2.get("coop/lab/cam1/features", timeout=1.0) if r.ok]
     assert spy_replies == []

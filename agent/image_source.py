@@ -107,6 +107,34 @@ def away_on_ground(mapping: GroundMapping, anchors: np.ndarray, positions: np.nd
     return pos + distance_m * np.where(n > 1e-12, d / np.maximum(n, 1e-12), 0.0)
 
 
+def merge_close(positions: np.ndarray, covs: np.ndarray, confidence: np.ndarray, min_separation_m: float,
+                up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Detections nearer each other than `min_separation_m` merged into one: two people's centres are never
+    that close, so such pairs are one person seen as two blobs (a blob split across the vertical, a body
+    in two parts). Distances are horizontal: along the plane for ground positions (Z = 0), or with the
+    component along `up` removed for camera-frame points. Greedy, most confident first; a merged detection
+    is the confidence-weighted mean of its parts with the most confident part's covariance.
+    Returns (positions (K, 3), covs (K, 3, 3))."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    cov = np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3)
+    n = len(pos)
+    if n < 2 or min_separation_m <= 0:
+        return pos.copy(), cov.copy()
+    flat = pos if up is None else pos - np.outer(pos @ up, up)
+    d = np.linalg.norm(flat[:, None, :] - flat[None, :, :], axis=2)
+    w = np.maximum(np.asarray(confidence, dtype=np.float64).reshape(-1), 1e-6)
+    taken = np.zeros(n, dtype=bool)
+    out_p, out_c = [], []
+    for i in np.argsort(-w, kind="stable"):
+        if taken[i]:
+            continue
+        group = np.nonzero((d[i] < min_separation_m) & ~taken)[0]
+        taken[group] = True
+        out_p.append((w[group, None] * pos[group]).sum(axis=0) / w[group].sum())
+        out_c.append(cov[i])
+    return np.array(out_p), np.array(out_c)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Ground mappings for low cameras
 
@@ -182,7 +210,8 @@ class ImageDetector:
 
     def __init__(self, detector: Detector, *, mapping: GroundMapping | None, k: np.ndarray | None,
                  up: np.ndarray, pixel_std_px: float, position_std_m: float, depth_noise: tuple[float, float],
-                 surface_to_centre_m: float, foot_to_centre_m: float, anchor: str = "foot") -> None:
+                 surface_to_centre_m: float, foot_to_centre_m: float, anchor: str = "foot",
+                 min_separation_m: float = 0.0) -> None:
         self.detector = detector
         self.mapping = mapping
         self.k = None if k is None else np.asarray(k, dtype=np.float64)
@@ -193,6 +222,7 @@ class ImageDetector:
         self.surface_to_centre_m = surface_to_centre_m
         self.foot_to_centre_m = foot_to_centre_m
         self.anchor = anchor
+        self.min_separation_m = min_separation_m
         if isinstance(detector, DepthForegroundDetector):
             self.frame: PositionFrame = "camera"
         elif isinstance(detector, DnnDetector) and self.k is not None:
@@ -230,6 +260,9 @@ class ImageDetector:
                 else:
                     pos = away_horizontally(pos, self.up, self.foot_to_centre_m)
             covs = mapped_covariances(self.mapping, raw.anchors_px, self.pixel_std_px, self.position_std_m)
+        if self.min_separation_m > 0 and len(pos) > 1:
+            pos, covs = merge_close(pos, covs, raw.confidence, self.min_separation_m,
+                                    None if raw.frame == "ground" else self.up)
         return ImageDetections(pos, covs, raw.frame, raw)
 
     def _empty(self) -> ImageDetections:

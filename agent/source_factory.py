@@ -156,7 +156,7 @@ def build_image_detector(
         surface_to_centre_m=surface if surface is not None else (
             SIM_SURFACE_TO_CENTRE_M if simulated else REAL_SURFACE_TO_CENTRE_M),
         foot_to_centre_m=foot if foot is not None else FOOT_TO_CENTRE_M,
-        anchor=src.anchor,
+        anchor=src.anchor, min_separation_m=src.min_separation_m,
     )
 
 

@@ -146,6 +146,7 @@ class SourceConfig:
       camera (horizontally) to the body's centre; unset = 0.1 m (simulated_images: its cylinders' 0.22 m).
     foot_to_centre_m: foot points are moved this far away from the camera on the ground, towards the
       body's centre; unset = 0 (the blob's foot point, a mean over its lowest rows, is about central).
+    min_separation_m: detections horizontally nearer than this are one person (merged): 0 turns it off.
     """
 
     kind: SourceKind = "simulated"
@@ -172,6 +173,7 @@ class SourceConfig:
     depth_noise_b: float = bounded(0.0015, 0.0, 10.0)
     surface_to_centre_m: float | None = bounded(None, 0.0, 2.0)
     foot_to_centre_m: float | None = bounded(None, 0.0, 2.0)
+    min_separation_m: float = bounded(0.4, 0.0, 5.0)
 
     def __post_init__(self) -> None:
         kind = self.kind

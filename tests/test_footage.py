@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.footage import SceneRenderer, gt_rows, ground_homography
+from agent.footage import SceneRenderer, ground_homography, gt_rows
 from agent.ground_mapping import apply_homography
 from agent.render import render
 from agent.simulator import pedestrian_positions, project
@@ -18,16 +18,16 @@ from agent.sources import ImageFolderSource, TumRgbdSource
 from agent.track_eval import read_mot_gt
 from shared.cli import main as coop
 from shared.config import DEMO_SCENARIO
-from shared.scenario import load_scenario, world_to_camera
+from shared.scenario import Scenario, load_scenario, world_to_camera
 
 
 @pytest.fixture(scope="module")
-def scenario():  # type: ignore[no-untyped-def]
+def scenario() -> Scenario:
     return load_scenario(DEMO_SCENARIO)
 
 
 @pytest.mark.parametrize("camera, t", [("cam1", 3.0), ("cam1", 11.0), ("cam2", 5.0)])
-def test_compositor_equals_the_reference_renderer(scenario, camera: str, t: float) -> None:  # type: ignore[no-untyped-def]
+def test_compositor_equals_the_reference_renderer(scenario: Scenario, camera: str, t: float) -> None:
     """Static scene once + pedestrians in their boxes gives the very pixels of the full ray-cast (cam2 at
     t = 5 s has people hidden behind the wall: their z-test against the scene must match too)."""
     cam = scenario.camera(camera)
@@ -40,7 +40,7 @@ def test_compositor_equals_the_reference_renderer(scenario, camera: str, t: floa
     assert (labels >= 0).sum() > 1000  # people are in view: the comparison is not of empty scenes
 
 
-def test_noise_is_per_frame_and_repeatable(scenario) -> None:  # type: ignore[no-untyped-def]
+def test_noise_is_per_frame_and_repeatable(scenario: Scenario) -> None:
     cam = scenario.camera("cam1")
     people = pedestrian_positions(scenario, 4.0)
     a = SceneRenderer(scenario, cam, seed=3).render(people, 7)
@@ -57,7 +57,7 @@ def test_noise_is_per_frame_and_repeatable(scenario) -> None:  # type: ignore[no
     assert a.depth.max() <= cam.max_range_m and (a.depth == 0).sum() > 1000
 
 
-def test_gt_rows_match_the_rendered_labels(scenario) -> None:  # type: ignore[no-untyped-def]
+def test_gt_rows_match_the_rendered_labels(scenario: Scenario) -> None:
     cam = scenario.camera("cam2")  # the wall hides people from cam2: visible, partly and wholly hidden ones
     r = SceneRenderer(scenario, cam)
     seen_hidden = seen_visible = 0
@@ -85,7 +85,7 @@ def test_gt_rows_match_the_rendered_labels(scenario) -> None:  # type: ignore[no
     assert seen_hidden > 5 and seen_visible > 20
 
 
-def test_ground_homography_maps_pixels_to_the_world_ground(scenario) -> None:  # type: ignore[no-untyped-def]
+def test_ground_homography_maps_pixels_to_the_world_ground(scenario: Scenario) -> None:
     for name in ("cam1", "cam2"):
         cam = scenario.camera(name)
         h = ground_homography(cam)
@@ -94,7 +94,7 @@ def test_ground_homography_maps_pixels_to_the_world_ground(scenario) -> None:  #
         np.testing.assert_allclose(apply_homography(h, px), ground[:, :2], atol=1e-6)
 
 
-def test_render_footage_command_writes_what_the_sources_read(scenario, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_render_footage_command_writes_what_the_sources_read(scenario: Scenario, tmp_path: Path) -> None:
     out = tmp_path / "cam1"
     assert coop(["render-footage", "--camera", "cam1", "--duration", "1.5", "--start", "2.0", "--out", str(out),
                  "--video"]) == 0

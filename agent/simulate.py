@@ -5,8 +5,9 @@ daemon runs (Kalman tracker, 0.4 s grid), as fast as the CPU allows instead of o
 records are, on the keys of the wire protocol:
 
 * `coop/<site>/<cam>/tracks`: one `coop.TrackBatch` per grid tick (JSON, camera frame);
-* `coop/<site>/<cam>/features`: one ORB features message (binary, `shared.features` wire format) of the
-  camera's rendered view of the static scene, with z-depth at the keypoints, for the pose registry;
+* `coop/<site>/<cam>/features`: ORB features messages (binary, `shared.features` wire format) of the
+  camera's rendered view of the static scene, with z-depth at the keypoints, for the pose registry: one at
+  t = 0 and one every `features_every_s` after, each from a fresh frame (fresh image and depth noise);
 * `coop/<site>/<cam>/truth`: per grid tick, the ground truth as JSON (`truth_message`): every pedestrian
   present, in this camera's OpenCV frame (m), whether it is in the camera's field of view and range, and
   whether the camera can see it (in view, no wall in between, not hidden by an occlusion window); plus the
@@ -29,6 +30,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from agent.pipeline import AgentPipeline
@@ -98,24 +100,34 @@ def in_view(cam: SimCamera, X_cam: np.ndarray) -> bool:
     return bool(0 <= u < k.width and 0 <= v < k.height)
 
 
-def noisy_depth(cam: SimCamera, depth: np.ndarray, seed: int) -> np.ndarray:
+def noisy_depth(cam: SimCamera, depth: np.ndarray, seed: int, correlation_px: float = 3.0) -> np.ndarray:
     """A rendered z-depth image (m) as the camera's depth sensor reports it: Gaussian noise of the camera's
-    sigma_z = a + b z^2 per pixel, and no measurement (0) beyond its range."""
+    sigma_z = a + b z^2, spatially correlated over about `correlation_px` pixels (a stereo or structured-
+    light sensor matches windows, so neighbouring pixels share their error); 0 stays 0 (nothing was hit)."""
     rng = np.random.default_rng(seed)
     z = depth.astype(np.float64)
-    sigma = cam.depth_noise_a + cam.depth_noise_b * z * z
-    out = z + rng.normal(0.0, 1.0, z.shape) * sigma
-    out[(z <= 0) | (z > cam.max_range_m) | (out <= 0)] = 0.0
+    blurred = np.asarray(cv2.GaussianBlur(rng.normal(0.0, 1.0, z.shape), (0, 0), correlation_px), dtype=np.float64)
+    field = blurred / max(float(blurred.std()), 1e-12)
+    out = z + field * (cam.depth_noise_a + cam.depth_noise_b * z * z)
+    out[(z <= 0) | (out <= 0)] = 0.0
     return out.astype(np.float32)
 
 
-def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: bool = True) -> Features:
-    """ORB features with depth of the camera's rendered view of the static scene (sender = camera name)."""
-    image, depth, _ = render(scenario, cam, None, noise_seed=seed)
+IMAGE_NOISE = 2.0  # grey levels, as `agent.render.render` adds
+
+
+def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: bool = True, seq: int = 0,
+                    stamp: float = 0.0, view: tuple[np.ndarray, np.ndarray] | None = None) -> Features:
+    """ORB features with depth of the camera's rendered view of the static scene (sender = camera name);
+    `seed` draws the image and depth noise of this frame. `view`: the noise-free (image, depth) of
+    `render(scenario, cam, None, noise_seed=None)`, to render the static scene once for many frames."""
+    image, depth = view if view is not None else render(scenario, cam, None, noise_seed=None)[:2]
+    noisy = image.astype(np.float64) + np.random.default_rng(seed).normal(0.0, IMAGE_NOISE, image.shape)
+    image = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     if depth_noise:
         depth = noisy_depth(cam, depth, seed + 1)
     k = cam.intrinsics
-    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=cam.name)
+    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=cam.name, seq=seq, stamp=stamp)
 
 
 def truth_message(
@@ -154,17 +166,24 @@ def truth_key(site: str, camera: str) -> str:
 
 def simulate_camera(
     scenario: Scenario, camera: str, duration_s: float, seed: int, occlusions: list[Occlusion],
-    tracker: TrackerConfig, publish_coasting_s: float = 0.8, depth_noise: bool = True,
+    tracker: TrackerConfig, publish_coasting_s: float = 0.8, depth_noise: bool = True, features_every_s: float = 10.0,
 ) -> Iterator[tuple[int, str, bytes]]:
-    """(log time ns, key, payload) records of one camera over [0, duration_s], in time order."""
+    """(log time ns, key, payload) records of one camera over [0, duration_s], in time order. Features are
+    recorded at t = 0 and every `features_every_s` after (a fresh frame, so fresh sensor noise, each time: what
+    a registry that asks again after a refused pose would get)."""
     source = SimulatedSource(scenario, camera, seed, epoch=0.0)
     cam = source.cam
     eth = source.eth
     appear = appearance_times(scenario, eth)
     site = scenario.site
     mine = [o for o in occlusions if o.camera == camera]
-    feature_seed = 10_000 * seed + sum(map(ord, camera))
-    yield 0, keys.features(site, camera), encode_features(camera_features(scenario, cam, feature_seed, depth_noise))
+    feature_seed = 10_000 * seed + 100 * sum(map(ord, camera))
+    n_features = int(math.floor(duration_s / features_every_s + 1e-9)) + 1 if features_every_s > 0 else 1
+    image, depth, _ = render(scenario, cam, None, noise_seed=None)
+    for k in range(n_features):
+        t_f = k * features_every_s
+        f = camera_features(scenario, cam, feature_seed + 2 * k, depth_noise, seq=k, stamp=t_f, view=(image, depth))
+        yield int(round(t_f * 1e9)), keys.features(site, camera), encode_features(f)
     pipeline = AgentPipeline(camera, tracker, publish_coasting_s, first_tick=0)
     n_frames = int(math.floor(duration_s * cam.fps + 1e-9)) + 1
     for i in range(n_frames):
@@ -187,7 +206,7 @@ def simulate_camera(
 
 def simulate(
     scenario: Scenario, duration_s: float, seed: int, occlusions: list[Occlusion] | None = None,
-    tracker: TrackerConfig | None = None, depth_noise: bool = True,
+    tracker: TrackerConfig | None = None, depth_noise: bool = True, features_every_s: float = 10.0,
 ) -> list[tuple[int, str, bytes]]:
     """All cameras' records, merged in time order (ties: camera order of the scenario)."""
     occlusions = occlusions or []
@@ -200,8 +219,9 @@ def simulate(
     tracker = tracker or TrackerConfig()
     out: list[tuple[int, int, int, str, bytes]] = []
     for ci, name in enumerate(names):
-        for n, (ns, key, data) in enumerate(simulate_camera(scenario, name, duration_s, seed, occlusions, tracker,
-                                                             depth_noise=depth_noise)):
+        records = simulate_camera(scenario, name, duration_s, seed, occlusions, tracker, depth_noise=depth_noise,
+                                  features_every_s=features_every_s)
+        for n, (ns, key, data) in enumerate(records):
             out.append((ns, ci, n, key, data))
     out.sort(key=lambda r: (r[0], r[1], r[2]))
     return [(ns, key, data) for ns, _, _, key, data in out]

@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--occlusion", action="append", default=[], metavar="CAM:START:END",
                    help="hide every pedestrian from camera CAM from START to END seconds after it appears "
                         "(END may be inf); repeatable")
+    p.add_argument("--features-every", type=float, default=10.0, metavar="S",
+                   help="record a features message (fresh frame) every S seconds, from t = 0 (default 10; 0 = once)")
     p.add_argument("--no-depth-noise", action="store_true",
                    help="features from the noise-free rendered depth instead of the camera's depth noise model")
 
@@ -48,7 +50,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = load_scenario(args.scenario)
         occlusions = [Occlusion.parse(o) for o in args.occlusion]
-        records = simulate(scenario, args.duration, args.seed, occlusions, depth_noise=not args.no_depth_noise)
+        if not args.features_every >= 0:
+            raise CoopError(f"--features-every: expected seconds >= 0, got {args.features_every}")
+        records = simulate(scenario, args.duration, args.seed, occlusions, depth_noise=not args.no_depth_noise,
+                           features_every_s=args.features_every)
     except CoopError as exc:
         print(f"coop simulate: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,1 @@
+"""The paper's experiments (issue 5) on recordings written by `coop simulate`: `coop experiments`."""

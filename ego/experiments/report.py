@@ -1,0 +1,339 @@
+"""The experiments' outputs: report.md (summary, tables, figures), results.json and one CSV per table."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from ego.forecast.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
+
+PAPER_ADE_M = 0.23  # the paper's ADE up to sigma = 5 %
+
+
+def _f(x: Any, digits: int = 2, pct: bool = False) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if pct:
+        return f"{100 * float(x):.{max(digits - 2, 0) if digits > 2 else 0}f} %"
+    return f"{float(x):.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                     + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _csv(path: Path, header: list[str], rows: list[list[Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _clean(obj: Any) -> Any:
+    """NaN/inf -> None, tuples -> lists, numpy scalars -> Python: strict JSON."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, str):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _level_index(levels: list[float], value: float) -> int | None:
+    for i, v in enumerate(levels):
+        if abs(v - value) < 1e-9:
+            return i
+    return None
+
+
+def summary_lines(r: dict[str, Any]) -> list[str]:
+    """The answers in numbers, in the report's opening section."""
+    out = []
+    q = r["q1_q2_q3"]
+    pls = [p for p in q["placements"] if p.get("pedestrians")]
+    rec = [p for p in pls if "recovered_vs_own" in p]
+    if rec:
+        means = [p["recovered_vs_own"]["mean_m"] for p in rec]
+        maxes = [p["recovered_vs_own"]["max_m"] for p in rec]
+        n = sum(p["recovered_vs_own"]["n"] for p in rec)
+        within = sum(p["recovered_vs_own"]["within_1m"] * p["recovered_vs_own"]["n"] for p in rec) / max(n, 1)
+        rot = [p["pose"]["true_rotation_deg"] for p in rec]
+        rerr = [p["pose"].get("rotation_error_deg") for p in rec]
+        true_means = [p["true_pose_vs_own"]["mean_m"] for p in rec]
+        out.append(
+            f"**Q1 transform accuracy.** Over {len(rec)} camera placements (relative rotation {min(rot):.0f}-{max(rot):.0f} deg, "
+            f"baseline {rec[0]['pose']['true_baseline_m']:.1f} m) and {sum(p['pedestrians'] for p in rec)} pedestrian tracks, "
+            f"camera 1's track brought into camera 2's frame with the pose recovered from the images differs from camera 2's "
+            f"own track by {min(means):.2f}-{max(means):.2f} m on average (per placement), at most {max(maxes):.2f} m; "
+            f"{100 * within:.1f} % of {n} steps are within 1 m (paper: transformed tracks within 1 m). "
+            f"With the true pose the mean is {min(true_means):.2f}-{max(true_means):.2f} m, so almost all of it is "
+            f"detection and tracking noise: the recovered poses are {min(rerr):.2f}-{max(rerr):.2f} deg off.")
+    refused = [p for p in q["placements"] if p["pose"]["status"] != "ok"]
+    if refused:
+        out.append("Pose refused for " + ", ".join(f"{p['name']} ({p['pose']['reason']})" for p in refused) + ".")
+    q2 = q.get("q2", {})
+    if q2.get("pairs"):
+        kl, h = q2["kl_mean"], q2["entropy_mean"]
+        out.append(
+            f"**Q2 KL and entropy.** Over {q2['pairs']} paired forecasts ({q2['pedestrians']} pedestrians), KL(p||q) between "
+            f"the forecast from the ego's own view and from camera 1's transformed track is {kl[0]:.2f} nats at step 1 and "
+            f"{kl[-1]:.2f} at step 12, against H(p) {h[0]:.2f} -> {h[-1]:.2f} nats (mean KL / mean H: "
+            f"{q2['kl_mean_over_h_mean'][0]:.2f} -> {q2['kl_mean_over_h_mean'][-1]:.2f}); ADE/FDE {q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m "
+            f"(own view) against {q2['ade_q_m']:.2f}/{q2['fde_q_m']:.2f} m (transformed). KL of identical inputs: "
+            f"{q2['kl_identical_inputs_max']:.1e}; Monte Carlo floor (another dropout seed): {q2['kl_mc_floor_mean']:.3f} nats.")
+    ades = q.get("q3_ade", [])
+    for sw in ades:
+        lv = sw["levels"]
+        i5 = [i for i, v in enumerate(lv) if v <= 0.05 + 1e-9]
+        top = len(lv) - 1
+        if i5:
+            lo, hi = min(sw["ade_mean_m"][i] for i in i5), max(sw["ade_mean_m"][i] for i in i5)
+            out.append(
+                f"**Q3 {sw['kind']} noise.** ADE of the transformed trajectory {lo:.2f}-{hi:.2f} m for sigma up to 5 % "
+                f"(paper: ADE ~{PAPER_ADE_M} up to 5 %), {sw['ade_mean_m'][top]:.2f} +- {sw['ade_std_m'][top]:.2f} m at "
+                f"{100 * lv[top]:.0f} %.")
+    for cv in q.get("q3_coverage", []):
+        lv = cv["levels"]
+        if not lv or not cv["cov2_without"]:
+            continue
+        top = len(cv["cov2_without"]) - 1
+        i0 = _level_index(lv, 0.0)
+        base = f"{100 * cv['cov2_without'][i0]:.1f} % with the nominal pose, " if i0 is not None else ""
+        out.append(
+            f"2-sigma coverage of forecasts through a noisy pose ({cv['kind']}, nominal {100 * NOMINAL_2SIGMA:.1f} %): "
+            f"{base}{100 * cv['cov2_without'][top]:.1f} % without and {100 * cv['cov2_with'][top]:.1f} % with "
+            f"pose-uncertainty propagation at sigma = {100 * lv[top]:.0f} %.")
+    for name, res in r.get("q4", {}).items():
+        c, a = res["cooperative"], res["ego_alone"]
+        ci = c["at_instant"]
+        if ci.get("n"):
+            out.append(
+                f"**Q4 {name}.** At T = 3.2 s the cooperative ego forecasts {c['forecast_at_instant']}/{c['pedestrians']} "
+                f"pedestrians, ADE/FDE {ci['ade_m']:.2f}/{ci['fde_m']:.2f} m, truth inside 1/2 sigma for "
+                f"{100 * ci['in_1sigma']:.0f}/{100 * ci['in_2sigma']:.0f} % of the steps; the ego alone forecasts "
+                f"{a['forecast_at_instant']} then (first forecast at T = {_f(a['first_forecast_T_s_mean'], 1)} s on average "
+                f"against {_f(c['first_forecast_T_s_mean'], 1)} s cooperative).")
+    lays = r.get("q5", {}).get("layouts", [])
+    if lays:
+        parts = []
+        for lay in lays:
+            a, c = lay["ego_alone"]["hidden_from_ego"], lay["cooperative"]["hidden_from_ego"]
+            parts.append(f"{lay['name']} {_f(a['share_with_forecast'], 2, True)} -> {_f(c['share_with_forecast'], 2, True)}")
+        out.append("**Q5 value of cooperation.** Share of the time a pedestrian hidden from the ego has a forecast at all, "
+                   "ego alone -> with the other cameras: " + "; ".join(parts) + ". Errors and coverage in the table.")
+    return out
+
+
+def write_outputs(out: Path, r: dict[str, Any]) -> str:
+    """Write report.md, results.json and the CSVs into `out`; returns the summary text."""
+    r = _clean(r)
+    (out / "results.json").write_text(json.dumps(r, indent=1, allow_nan=False) + "\n")
+    cfg = r.get("config", {})
+    q = r["q1_q2_q3"]
+    md: list[str] = ["# coop experiments", ""]
+    summary = summary_lines(r)
+    md += ["## Summary", ""] + [f"- {s}" for s in summary] + [""]
+    md += [
+        "## Setup", "",
+        f"Forecaster `{cfg.get('forecaster')}` ({cfg.get('model')}, {cfg.get('samples')} MC samples for the LSTM); seed "
+        f"{cfg.get('seed')}; {'quick (reduced) run' if cfg.get('quick') else 'full run'}. Command: `{cfg.get('command', '')}`.",
+        "",
+        "Every world was recorded by `coop simulate` (simulated RGB-D detector -> Kalman tracker -> 0.4 s grid, the agent "
+        "pipeline; ORB features of each camera's rendered view with depth noise sigma_z = a + b z^2), and read back by the ego "
+        "side from the MCAP file. Poses are recovered from the recorded features (`estimate_pose`, method auto). Pedestrian "
+        "motion: ETH/UCY test scenes, only their held-out part (from the first frame of each test file's `*_val` part on), "
+        "which the shipped forecasters never trained on. Camera tracks are matched to truth pedestrians per tick (gated "
+        "Hungarian, 1 m). Ground frame of the ego: x right, y forward (metres).",
+        "",
+        "Pedestrians: " + ", ".join(f"{s['source']}#{s['ped_id']}" for s in r.get("segments", [])) + ".",
+        "",
+    ]
+    # Q1
+    md += ["## Q1: transform accuracy (camera 1's track in camera 2's frame)", ""]
+    head = ["placement", "rotation deg", "baseline m", "pose", "rot. err deg", "trans. err m", "peds", "steps",
+            "mean abs x", "mean abs y", "max abs x", "max abs y", "mean", "max", "within 1 m",
+            "true pose: mean", "true pose: max", "true: within 1 m", "own vs truth", "noise model rms"]
+    rows, csv_rows = [], []
+    for p in q["placements"]:
+        po = p["pose"]
+        rv = p.get("recovered_vs_own", {})
+        tv = p.get("true_pose_vs_own", {})
+        vals = [p["name"], po["true_rotation_deg"], po["true_baseline_m"], f"{po['status']} {po['reason']}".strip(),
+                po.get("rotation_error_deg"), po.get("translation_error_m"), p.get("pedestrians"), rv.get("n"),
+                rv.get("mean_abs_x_m"), rv.get("mean_abs_y_m"), rv.get("max_abs_x_m"), rv.get("max_abs_y_m"),
+                rv.get("mean_m"), rv.get("max_m"), rv.get("within_1m"), tv.get("mean_m"), tv.get("max_m"),
+                tv.get("within_1m"), p.get("own_vs_truth", {}).get("mean_m"), p.get("noise_model_rms_m")]
+        csv_rows.append(vals)
+        rows.append([str(vals[0]), _f(vals[1], 1), _f(vals[2]), str(vals[3]), _f(vals[4]), _f(vals[5], 3), str(vals[6]),
+                     str(vals[7]), *[_f(v) for v in vals[8:14]], _f(vals[14], 3, True), _f(vals[15]), _f(vals[16]),
+                     _f(vals[17], 3, True), _f(vals[18]), _f(vals[19])])
+    md += ["Errors in metres, ego ground frame, over every tick both cameras track the pedestrian: camera 1's track "
+           "transformed with the recovered pose minus camera 2's own track; then the same with the true pose (detection and "
+           "tracking error only); camera 2 against the truth; and the RMS the two trackers' own covariances predict for "
+           "the true-pose difference.", "", _table(head, rows), ""]
+    _csv(out / "q1_transform.csv", head, csv_rows)
+    for p in q["placements"]:
+        md.append(f"![{p['name']}](figures/q1_{p['name']}.png)")
+    md += ["", "![error by step](figures/q1_error_by_step.png)", ""]
+    # Q2
+    q2 = q.get("q2", {})
+    md += ["## Q2: KL divergence and entropy per future step", ""]
+    if q2.get("pairs"):
+        md += [f"p = forecast from camera 2's own view, q = forecast from camera 1's track transformed with the recovered "
+               f"pose, both by the EgoPipeline, at every tick both forecast a pedestrian from a fresh sample: {q2['pairs']} "
+               f"pairs, {q2['pedestrians']} pedestrians. KL and H in nats; H(p) of a 2-D Gaussian is negative when its "
+               f"ellipse is small ({100 * q2['entropy_negative_share']:.0f} % of the (pair, step) entries here), which makes "
+               f"a per-pair KL/H meaningless there, so the ratio is given as mean KL over mean H beside the per-pair median.",
+               ""]
+        head = ["step", "KL mean", "KL median", "H(p) mean", "mean KL / mean H", "median KL/H"]
+        rows = [[str(i + 1), _f(q2["kl_mean"][i], 3), _f(q2["kl_median"][i], 3), _f(q2["entropy_mean"][i], 3),
+                 _f(q2["kl_mean_over_h_mean"][i], 3), _f(q2["kl_over_h_median"][i], 3)] for i in range(len(q2["kl_mean"]))]
+        md += [_table(head, rows), ""]
+        _csv(out / "q2_per_step.csv", ["step", "kl_mean", "kl_median", "entropy_mean", "kl_mean_over_h_mean", "kl_over_h_median"],
+             [[i + 1, q2["kl_mean"][i], q2["kl_median"][i], q2["entropy_mean"][i], q2["kl_mean_over_h_mean"][i],
+               q2["kl_over_h_median"][i]] for i in range(len(q2["kl_mean"]))])
+        md += [f"ADE/FDE against the truth: own view {_f(q2['ade_p_m'])}/{_f(q2['fde_p_m'])} m, transformed "
+               f"{_f(q2['ade_q_m'])}/{_f(q2['fde_q_m'])} m; mean distance between the two forecast means "
+               f"{_f(q2['mean_gap_m'])} m. Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats; "
+               f"Monte Carlo floor (same histories, another dropout seed) {q2['kl_mc_floor_mean']:.4f} nats.", "",
+               "![KL](figures/q2_kl_entropy.png)", ""]
+    else:
+        md += ["No pairs (no placement with an accepted pose).", ""]
+    # Q3
+    md += ["## Q3: robustness to pose noise", ""]
+    ades = q.get("q3_ade", [])
+    if ades:
+        md += ["Noise: zero-mean Gaussian on each Euler angle with sigma = s x |angle| (rotation), or on each translation "
+               "component with sigma = s x |t_i| (translation), around the recovered pose; 20 draws per level in the full run. "
+               "Euler convention of `ego/pose_estimation.py`'s `rpy_deg` (= `shared.geometry`): roll, pitch, yaw in degrees of "
+               "R itself, R = Rz(yaw) Ry(pitch) Rx(roll) about the OpenCV camera axes, so a level camera's pan is the pitch "
+               "slot (and, with level cameras, nominal roll and yaw are ~0 and get ~no noise). ADE = mean distance of camera "
+               "1's transformed track to the truth, over all its samples; mean +- std over the draws.", ""]
+        lv = ades[0]["levels"]
+        head = ["sigma"] + [f"ADE, {sw['kind']} noise [m]" for sw in ades]
+        rows = [[f"{100 * s:g} %"] + [f"{sw['ade_mean_m'][i]:.3f} +- {sw['ade_std_m'][i]:.3f}" for sw in ades] for i, s in enumerate(lv)]
+        md += [_table(head, rows), ""]
+        crow = []
+        for sw in ades:
+            for name, vals in sw["per_placement"].items():
+                for i, s in enumerate(sw["levels"]):
+                    crow.append([sw["kind"], name, s, vals[i][0], vals[i][1]])
+            for i, s in enumerate(sw["levels"]):
+                crow.append([sw["kind"], "all", s, sw["ade_mean_m"][i], sw["ade_std_m"][i]])
+        _csv(out / "q3_ade.csv", ["kind", "placement", "sigma_rel", "ade_mean_m", "ade_std_m"], crow)
+        md += ["Per placement (mean ADE per level) in `q3_ade.csv`.", "", "![ADE vs sigma](figures/q3_ade_vs_sigma.png)", "",
+               f"Examples ({q.get('q3_example_placement')}), sigma = 2 % and 40 %:", "",
+               "![rotation](figures/q3_examples_rotation.png)", "", "![translation](figures/q3_examples_translation.png)", ""]
+    covs = q.get("q3_coverage", [])
+    if covs:
+        md += ["**Propagating the pose uncertainty.** The registry's uncertainty of a noisy pose is taken to be the injected "
+               "noise (plus the recovered pose's own bootstrap sigma). First order: J = d(ego ground position)/d(rpy, t) by "
+               "central differences; a transformed state's covariance gets J S J^T; a forecast's step-k covariance gets "
+               "J_k S J_k^T with J_k at that step's mean lifted back into camera 1's frame (a pose error moves the whole "
+               "track rigidly and the forecaster, working in a canonical frame, moves its forecast with it). One forecast "
+               "instant per pedestrian (its first paired tick), every draw. Nominal coverage "
+               f"{100 * NOMINAL_1SIGMA:.1f} % (1 sigma) and {100 * NOMINAL_2SIGMA:.1f} % (2 sigma).", ""]
+        head = ["noise", "sigma", "forecast ADE", "FDE", "1s without", "1s with", "2s without", "2s with",
+                "state 2s without", "state 2s with", "added std at step 12"]
+        rows, crow = [], []
+        for cv in covs:
+            for i, s in enumerate(cv["levels"][: len(cv["ade_m"])]):
+                vals = [cv["kind"], s, cv["ade_m"][i], cv["fde_m"][i], cv["cov1_without"][i], cv["cov1_with"][i],
+                        cv["cov2_without"][i], cv["cov2_with"][i], cv["state_cov2_without"][i], cv["state_cov2_with"][i],
+                        cv["added_std_final_m"][i]]
+                crow.append(vals)
+                rows.append([cv["kind"], f"{100 * s:g} %", _f(vals[2]), _f(vals[3]), *[_f(v, 3, True) for v in vals[4:10]],
+                             _f(vals[10])])
+        md += [_table(head, rows), "", "![coverage](figures/q3_coverage.png)", ""]
+        _csv(out / "q3_coverage.csv", ["kind", "sigma_rel", "ade_m", "fde_m", "cov1_without", "cov1_with", "cov2_without",
+                                        "cov2_with", "state_cov2_without", "state_cov2_with", "added_std_final_m"], crow)
+    # Q4
+    md += ["## Q4: occlusion scenarios", ""]
+    q4 = r.get("q4", {})
+    if q4:
+        md += ["Intermittent: the ego does not see the pedestrian from T = 1 s to 3 s after it appears; partial: not before "
+               "T = 1 s (occlusion windows of `coop simulate`); camera 1 sees it throughout. Both run through the real "
+               "EgoPipeline on the AgentPipeline outputs, cooperative (ego + camera 1, recovered pose) and ego alone. "
+               "'at T = 3.2 s': the forecast made 8 steps after the pedestrian appeared; 'all ticks': every forecast with a "
+               "12-step truth. In 1/2 sigma: share of the forecast steps whose truth is inside the ellipse (final: step 12 "
+               "only).", ""]
+        head = ["scenario", "mode", "forecasts at T=3.2 s", "ADE", "FDE", "in 1s", "in 2s", "final in 1s", "final in 2s",
+                "first forecast T s", "all ticks: n", "ADE", "FDE", "in 2s"]
+        rows, crow = [], []
+        for name, res in q4.items():
+            for mode in ("cooperative", "ego_alone"):
+                m = res[mode]
+                a, e = m["at_instant"], m["all_ticks"]
+                vals = [name, mode, f"{m['forecast_at_instant']}/{m['pedestrians']}", a.get("ade_m"), a.get("fde_m"),
+                        a.get("in_1sigma"), a.get("in_2sigma"), a.get("final_in_1sigma"), a.get("final_in_2sigma"),
+                        m["first_forecast_T_s_mean"], e.get("n"), e.get("ade_m"), e.get("fde_m"), e.get("in_2sigma")]
+                crow.append(vals)
+                rows.append([name, mode, vals[2], _f(vals[3]), _f(vals[4]), *[_f(v, 2, True) for v in vals[5:9]],
+                             _f(vals[9], 1), str(vals[10] or 0), _f(vals[11]), _f(vals[12]), _f(vals[13], 2, True)])
+        md += [_table(head, rows), ""]
+        _csv(out / "q4_occlusion.csv", ["scenario", "mode", "forecasts_at_instant", "ade_m", "fde_m", "in_1sigma", "in_2sigma",
+                                         "final_in_1sigma", "final_in_2sigma", "first_forecast_T_s", "all_n", "all_ade_m",
+                                         "all_fde_m", "all_in_2sigma"], crow)
+        for name in q4:
+            md.append(f"![{name}](figures/q4_{name}.png)")
+        md.append("")
+    # Q5
+    md += ["## Q5: the value of cooperation", ""]
+    lays = r.get("q5", {}).get("layouts", [])
+    if lays:
+        md += ["Crowd slices of the held-out ETH/UCY test scenes in occlusion layouts (walls hide parts of the ego's view). "
+               "Each (tick, pedestrian) is classed by the truth: seen by the ego; hidden from it (any reason); hidden while "
+               "inside its field of view and range (occluded); hidden but seen by another camera. 'with forecast': share of "
+               "those the mode forecasts (the ego alone forecasts a lost pedestrian from its stale samples for up to 2 s). "
+               "ADE/FDE and 2-sigma coverage over forecasts with a 12-step truth; 'now': error of the forecast's estimate of "
+               "the current position. Paired: both modes on the same (tick, pedestrian).", ""]
+        head = ["layout", "mode", "cameras used", "peds", "hidden samples", "hidden: with forecast",
+                "hidden, seen by other: with forecast", "occluded in view: with forecast", "hidden: ADE", "hidden: FDE",
+                "hidden: now err", "hidden: in 2s", "seen: with forecast", "seen: ADE", "seen: in 2s"]
+        rows, crow = [], []
+        for lay in lays:
+            used = {"ego_alone": lay["ego"], "cooperative": ", ".join([lay["ego"]] + [p["camera"] for p in lay["poses"]
+                                                                                      if p["status"] == "ok"])}
+            for mode in ("ego_alone", "cooperative"):
+                m = lay[mode]
+                h, hs, oc, se = m["hidden_from_ego"], m["hidden_seen_by_other"], m["occluded_in_ego_view"], m["ego_sees"]
+                vals = [lay["name"], mode, used[mode], lay["pedestrians_seen"], h["samples"], h["share_with_forecast"],
+                        hs["share_with_forecast"], oc["share_with_forecast"], h.get("ade_m"), h.get("fde_m"),
+                        h.get("now_error_m"), h.get("cov2"), se["share_with_forecast"], se.get("ade_m"), se.get("cov2")]
+                crow.append(vals)
+                rows.append([lay["name"], mode, vals[2], str(vals[3]), str(vals[4]), *[_f(v, 2, True) for v in vals[5:8]],
+                             _f(vals[8]), _f(vals[9]), _f(vals[10]), _f(vals[11], 2, True), _f(vals[12], 2, True),
+                             _f(vals[13]), _f(vals[14], 2, True)])
+        md += [_table(head, rows), ""]
+        _csv(out / "q5_cooperation.csv", ["layout", "mode", "cameras", "pedestrians", "hidden_samples", "hidden_share_forecast",
+                                          "hidden_seen_by_other_share_forecast", "occluded_in_view_share_forecast",
+                                          "hidden_ade_m", "hidden_fde_m", "hidden_now_error_m", "hidden_cov2",
+                                          "seen_share_forecast", "seen_ade_m", "seen_cov2"], crow)
+        prow = []
+        for lay in lays:
+            for cl, v in lay["paired"].items():
+                prow.append([lay["name"], cl, str(v["n"]), _f(v["ade_alone_m"]), _f(v["ade_coop_m"])])
+        md += ["Paired ADE [m] on the (tick, pedestrian) both modes forecast:", "",
+               _table(["layout", "class", "n", "ego alone", "cooperative"], prow), ""]
+        pose_rows = [[lay["name"], p["camera"], f"{p['status']} {p['reason']}".strip(), _f(p.get("rotation_error_deg")),
+                      _f(p.get("translation_error_m"), 3)] for lay in lays for p in lay["poses"]]
+        md += ["Recovered poses of the layouts' cameras:", "",
+               _table(["layout", "camera", "pose", "rot. err deg", "trans. err m"], pose_rows), "",
+               "![share](figures/q5_share_hidden_with_forecast.png)", "", "![ade](figures/q5_ade.png)", ""]
+    # comparison and runtime
+    md += ["## Against the paper", "",
+           "The paper reports transformed tracks within 1 m of the ego's own view and an ADE of about 0.23 m up to sigma = 5 % "
+           "pose noise (one camera pair, relative yaw ~19 deg). See the summary for this run's figures; the placements here "
+           "span 5-40 deg, the noise is relative to each placement's own angles, so the larger rotations get more absolute "
+           "noise at the same sigma.", ""]
+    rt = r.get("runtime", {})
+    md += ["## Runtime", "", ", ".join(f"{k} {v:.1f}" for k, v in rt.items()) + " (seconds).", ""]
+    (out / "report.md").write_text("\n".join(md))
+    return "\n".join(summary)

@@ -1,0 +1,69 @@
+"""`coop experiments`: the paper's experiments as one command that writes a report.
+
+    coop experiments --out DIR [--scenario S.yaml ...] [--eth-ucy PATH] [--seed N] [--quick]
+
+Writes DIR/report.md (tables, PNG figures in DIR/figures), DIR/results.json and DIR/*.csv; the worlds it
+simulated (scenario YAML, placed ETH/UCY pedestrians) in DIR/worlds and their recordings in DIR/recordings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ego.experiments.report import write_outputs
+from ego.experiments.suite import SuiteConfig, run_suite
+from ego.forecast.factory import default_model_path, make_forecaster
+from shared.errors import CoopError
+from shared.paths import default_data_dir
+
+
+def default_forecaster() -> str:
+    """The LSTM when its shipped model file exists, else the constant-velocity baseline."""
+    return "lstm" if default_model_path("lstm").is_file() else "constant_velocity"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="output folder (report.md, results.json, CSVs, figures)")
+    p.add_argument("--scenario", action="append", type=Path, default=[],
+                   help="scenario YAML to run instead of the built-in worlds (repeatable): its camera pairs with "
+                        "the ego carry the placed ETH/UCY pedestrians for Q1-Q4, the scenario itself is a Q5 layout")
+    p.add_argument("--ego", default="cam2", help="the ego camera of --scenario files (default cam2)")
+    p.add_argument("--eth-ucy", type=Path, default=default_data_dir("eth_ucy"),
+                   help="ETH/UCY folder (default ../shared/data/eth_ucy)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the pedestrian choice, placement and noise (default 1)")
+    p.add_argument("--quick", action="store_true", help="the reduced run (two placements, five pedestrians, one layout)")
+    p.add_argument("--forecaster", choices=("lstm", "constant_velocity"), default=None,
+                   help="default: lstm if ego/models/default.pt exists, else constant_velocity")
+    p.add_argument("--model", default=None, help="forecaster model file (default: the shipped one)")
+    p.add_argument("--samples", type=int, default=50, help="MC-dropout samples per pedestrian (lstm; default 50)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (lstm; default 2)")
+    p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    try:
+        if args.eth_ucy is None or not Path(args.eth_ucy).is_dir():
+            raise CoopError(f"--eth-ucy: ETH/UCY folder not found ({args.eth_ucy}); give the path to shared/data/eth_ucy")
+        kind = args.forecaster or default_forecaster()
+        forecaster = make_forecaster(kind, args.model, args.samples, args.threads)
+        common = dict(out=Path(args.out), eth_ucy=Path(args.eth_ucy), seed=args.seed, scenarios=tuple(args.scenario),
+                      ego=args.ego, jobs=args.jobs)
+        cfg = SuiteConfig.quick_preset(**common) if args.quick else SuiteConfig(**common)  # type: ignore[arg-type]
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        results = run_suite(cfg, forecaster, kind, log=lambda m: print(m, flush=True))
+        results["config"] = {
+            "quick": cfg.quick, "seed": cfg.seed, "forecaster": kind, "model": str(args.model or default_model_path(kind)),
+            "samples": args.samples, "threads": args.threads, "eth_ucy": str(cfg.eth_ucy),
+            "scenarios": [str(s) for s in cfg.scenarios], "command": " ".join(sys.argv),
+        }
+        summary = write_outputs(cfg.out, results)
+    except CoopError as exc:
+        print(f"coop experiments: {exc}", file=sys.stderr)
+        return 2
+    print(summary)
+    print(f"\nwrote {cfg.out / 'report.md'} and results.json ({time.perf_counter() - started:.0f} s)")
+    return 0

@@ -120,6 +120,7 @@ def build_image_detector(
             raise ConfigError("source.intrinsics: the depth detector needs [fx, fy, cx, cy]")
         depth_det = DepthForegroundDetector(
             DepthDetectorConfig(min_diff_m=d.depth_min_diff_m, rel_diff=d.depth_rel_diff, step=d.depth_step,
+                                foreground_where_no_background=d.depth_where_no_background,
                                 size=limits), k, plane)
         if background_depth is not None:
             depth_det.set_background(background_depth)
@@ -188,10 +189,11 @@ def build_simulated_images(src: SourceConfig, camera: str, epoch: float) -> Simu
                                     else read_homography(src.homography, src.homography_order))
     else:
         mapping = CameraGroundMapping(k, None, plane)
-    bg_depth = renderer.background_depth.copy()
-    bg_depth[bg_depth > cam.max_range_m] = 0.0  # as the range-limited frames read
+    # the empty scene's depth without the range limit: a person in front of a wall beyond range (no return
+    # in the frames) is then nearer than the background, not compared with nothing
     detector = build_image_detector(src, k=k, dist=None, plane=plane, mapping=mapping,
-                                    background_image=renderer.background, background_depth=bg_depth,
+                                    background_image=renderer.background,
+                                    background_depth=renderer.background_depth,
                                     depth_noise=(cam.depth_noise_a, cam.depth_noise_b), simulated=True)
     return SimulatedImageSource(scenario, cam, renderer, detector, epoch, load_eth_ucy_tracks(scenario))
 

@@ -21,7 +21,8 @@ class BusConfig:
     """Zenoh session: peer on loopback by default, multicast scouting off, explicit endpoints.
 
     `zenoh_config` names a Zenoh JSON5 file (TLS, ACL, router setups in deploy/zenoh/); the explicit fields
-    here are applied on top of it when they are non-empty.
+    here are applied on top of it when they are non-empty, so one shared file (e.g. client-mtls.json5) serves
+    every node and each node's YAML names its own certificate (`tls_certificate`, `tls_private_key`).
     """
 
     mode: Literal["peer", "client", "router"] = "peer"
@@ -29,6 +30,16 @@ class BusConfig:
     connect: list[str] = field(default_factory=list)
     zenoh_config: str | None = None
     lease_ms: int = bounded(2000, 200, 60000)
+    # This node's TLS files (PEM), written into the Zenoh config's transport.link.tls over the JSON5 file's:
+    # the site CA it trusts, and its own certificate and key (presented when it dials, and when it listens on
+    # tls/). Whether a certificate is required (mutual TLS) stays the JSON5 file's `enable_mtls`.
+    tls_root_ca: str | None = None
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.tls_certificate is None) != (self.tls_private_key is None):
+            raise ValueError("fields 'tls_certificate' and 'tls_private_key': give both or neither")
 
 
 @dataclass(frozen=True)
@@ -85,6 +96,8 @@ class DetectorSettings:
     depth_min_diff_m: float = bounded(0.15, 0.001, 10.0)  # depth: nearer than the background by this much
     depth_rel_diff: float = bounded(0.05, 0.0, 1.0)  # ... or by this share of the depth, whichever is more
     depth_step: int = bounded(2, 1, 16)  # depth: every step-th pixel in both directions
+    # depth: pixels with depth where the empty scene has none are foreground (off: sensors' holes flicker)
+    depth_where_no_background: bool = False
     model: str | None = None
     input_size: int = bounded(640, 32, 4096)  # dnn: square network input, a multiple of 32
     score_threshold: float = bounded(0.4, 0.01, 0.99)  # dnn: person score
@@ -271,7 +284,7 @@ class PoseConfig:
 
 @dataclass(frozen=True)
 class ForecasterConfig:
-    kind: Literal["constant_velocity", "lstm"] = "constant_velocity"
+    kind: Literal["constant_velocity", "lstm"] = "lstm"
     model: str | None = None
     n_samples: int = bounded(50, 1, 1000)
     threads: int = bounded(2, 1, 64)
@@ -309,6 +322,19 @@ class RecordingConfig:
 
 
 @dataclass(frozen=True)
+class BudgetConfig:
+    """The ego's time budget per tick (ego/budget.py). When fusion, the forecasts and their output would take
+    longer than `tick_budget_ms` (wall time), the ego first lowers the MC samples per pedestrian down to
+    `min_samples`, then forecasts only the pedestrians hidden from the ego camera and nearest to it first
+    (at least `min_tracks`), and says so in its health, instead of falling behind the 0.4 s grid."""
+
+    enabled: bool = True
+    tick_budget_ms: float = bounded(250.0, 1.0, 60000.0)
+    min_samples: int = bounded(10, 1, 1000)
+    min_tracks: int = bounded(8, 0, 1024)
+
+
+@dataclass(frozen=True)
 class EgoConfig:
     site: str = "demo"
     name: str = "ego1"
@@ -325,6 +351,7 @@ class EgoConfig:
     pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
     max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
     state_dir: str = "state"
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
 
     def __post_init__(self) -> None:
         check_name("site", self.site)
@@ -346,6 +373,13 @@ def _resolve(base: Path, value: str | None) -> str | None:
     return str(p if p.is_absolute() else (base / p).resolve())
 
 
+def _resolve_bus(base: Path, bus: BusConfig) -> BusConfig:
+    """The bus's file names (Zenoh config, TLS files) relative to the config file's folder."""
+    return replace(bus, zenoh_config=_resolve(base, bus.zenoh_config), tls_root_ca=_resolve(base, bus.tls_root_ca),
+                   tls_certificate=_resolve(base, bus.tls_certificate),
+                   tls_private_key=_resolve(base, bus.tls_private_key))
+
+
 def load_agent_config(path: str | Path) -> AgentConfig:
     data = read_yaml(path)
     cfg = load_dataclass(AgentConfig, data, path)
@@ -360,7 +394,7 @@ def load_agent_config(path: str | Path) -> AgentConfig:
                   model=_resolve(base, det.model))
     src = replace(src, scenario=scenario or src.scenario, path=src.path if video_spec else _resolve(base, src.path),
                   homography=_resolve(base, src.homography), detector=det)
-    return AgentConfig(**{**cfg.__dict__, "source": src})
+    return AgentConfig(**{**cfg.__dict__, "source": src, "bus": _resolve_bus(base, cfg.bus)})
 
 
 def load_ego_config(path: str | Path) -> EgoConfig:
@@ -374,6 +408,7 @@ def load_ego_config(path: str | Path) -> EgoConfig:
         "recording": RecordingConfig(r.enabled, str(_resolve(base, r.dir)), r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s),
         "state_dir": str(_resolve(base, cfg.state_dir)),
         "forecaster": ForecasterConfig(f.kind, _resolve(base, f.model), f.n_samples, f.threads, f.seed),
+        "bus": _resolve_bus(base, cfg.bus),
     }
     if cfg.forecaster.kind == "lstm" and f.model is not None and not Path(str(updates["forecaster"].model)).exists():  # type: ignore[union-attr]
         raise ConfigError(f"{path}: forecaster.model: file {f.model} does not exist")

@@ -173,6 +173,14 @@ def area_limited(mapping: HomographyMapping, area_limit: str, first: Frame | Non
     return mapping
 
 
+def simulated_background_depth(zdepth: np.ndarray) -> np.ndarray:
+    """The empty scene's depth for the depth detector of simulated_images: the rendered z-depth without
+    the range limit (a person before a wall beyond range is nearer than it, not compared with nothing),
+    and the sky (nothing hit) as 1 km, so a person before the sky is nearer than it too (with no value
+    there, the detector would learn the first person it sees there as background)."""
+    return np.where(zdepth > 0, zdepth, 1000.0).astype(np.float32)
+
+
 def build_simulated_images(src: SourceConfig, camera: str, epoch: float) -> SimulatedImageSource:
     """Camera `camera` of the scenario rendered with its pedestrians and run through the configured detector.
 
@@ -189,11 +197,9 @@ def build_simulated_images(src: SourceConfig, camera: str, epoch: float) -> Simu
                                     else read_homography(src.homography, src.homography_order))
     else:
         mapping = CameraGroundMapping(k, None, plane)
-    # the empty scene's depth without the range limit: a person in front of a wall beyond range (no return
-    # in the frames) is then nearer than the background, not compared with nothing
     detector = build_image_detector(src, k=k, dist=None, plane=plane, mapping=mapping,
                                     background_image=renderer.background,
-                                    background_depth=renderer.background_depth,
+                                    background_depth=simulated_background_depth(renderer.background_depth),
                                     depth_noise=(cam.depth_noise_a, cam.depth_noise_b), simulated=True)
     return SimulatedImageSource(scenario, cam, renderer, detector, epoch, load_eth_ucy_tracks(scenario))
 

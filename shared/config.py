@@ -96,7 +96,8 @@ class DetectorSettings:
     depth_min_diff_m: float = bounded(0.15, 0.001, 10.0)  # depth: nearer than the background by this much
     depth_rel_diff: float = bounded(0.05, 0.0, 1.0)  # ... or by this share of the depth, whichever is more
     depth_step: int = bounded(2, 1, 16)  # depth: every step-th pixel in both directions
-    # depth: pixels with depth where the empty scene has none are foreground (off: sensors' holes flicker)
+    # depth: pixels with depth where the empty scene has none (sky, beyond range) are foreground until
+    # the detector learns them (off by default: real sensors' holes flicker)
     depth_where_no_background: bool = False
     model: str | None = None
     input_size: int = bounded(640, 32, 4096)  # dnn: square network input, a multiple of 32

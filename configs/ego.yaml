@@ -20,7 +20,7 @@ bus:
   mode: peer
   listen: ["tcp/127.0.0.1:7447"]
 forecaster:
-  kind: constant_velocity   # or: lstm (TorchScript model, MC dropout)
+  kind: lstm                # MC-dropout LSTM (ego/models/default.pt); or constant_velocity
   n_samples: 50
   threads: 2
   seed: 7

@@ -157,16 +157,32 @@ class TrackFusion:
                 self.tracks[gid] = GlobalTrack(gid)
                 assigned[gid] = [o]
 
-    def due(self, tick: int, obs_steps: int) -> list[tuple[GlobalTrack, np.ndarray]]:
-        """Global tracks with `obs_steps` consecutive samples ending at their last tick, seen within the
-        age limit: (track, (obs_steps, 4) array of {x, y, u, v})."""
+    def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
+        """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
+        observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).
+
+        A tick with no sample (a batch that came late, a tick the ego had to skip) is filled by linear
+        interpolation between its neighbours if the hole is at most `max_gap` ticks; velocities are then
+        backward differences of the filled positions, as on the wire."""
         out = []
         for gid in sorted(self.tracks):
             tr = self.tracks[gid]
             if tick - tr.last_tick > self.max_age_ticks:
                 continue
-            ticks = range(tr.last_tick - obs_steps + 1, tr.last_tick + 1)
-            if all(k in tr.history for k in ticks):
+            ticks = np.arange(tr.last_tick - obs_steps + 1, tr.last_tick + 1)
+            have = [k for k in ticks if k in tr.history]
+            if ticks[0] not in tr.history:
+                continue
+            if len(have) < obs_steps and np.max(np.diff(have)) - 1 > max_gap:
+                continue
+            if len(have) == obs_steps:
                 arr = np.array([np.concatenate([tr.history[k].position, tr.history[k].velocity]) for k in ticks])
-                out.append((tr, arr))
+            else:
+                known = np.array([tr.history[k].position for k in have])
+                pos = np.stack([np.interp(ticks, have, known[:, i]) for i in range(2)], axis=1)
+                vel = np.empty_like(pos)
+                vel[1:] = np.diff(pos, axis=0) / STEP_S
+                vel[0] = tr.history[int(ticks[0])].velocity
+                arr = np.concatenate([pos, vel], axis=1)
+            out.append((tr, arr))
         return out

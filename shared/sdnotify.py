@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -71,9 +72,10 @@ class Notifier:
             return False
         try:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
-                sock.sendto(state.encode("utf-8"), _socket_address(self.socket_name))
+                # never block: a reader that stopped reading (a full queue) must not freeze the daemon
+                sock.sendto(state.encode("utf-8"), socket.MSG_DONTWAIT, _socket_address(self.socket_name))
         except OSError:
-            # systemd gone or socket not reachable (e.g. a sandbox): the service must keep working.
+            # systemd gone, socket not reachable (e.g. a sandbox) or its queue full: keep working.
             return False
         return True
 
@@ -82,7 +84,13 @@ class Notifier:
         return self.notify("READY=1" + ("" if status_text is None else "\nSTATUS=" + _one_line(status_text)))
 
     def watchdog(self) -> bool:
-        """The main loop is alive (`WATCHDOG=1`)."""
+        """The main loop is alive (`WATCHDOG=1`); sent at most every quarter of the watchdog interval (or once
+        a second without one), so a fast loop can call it every iteration."""
+        now = time.monotonic()
+        period = self.watchdog_interval / 4 if self.watchdog_interval else 1.0
+        if now - _last_watchdog.get(self.socket_name, -1e9) < period:
+            return False
+        _last_watchdog[self.socket_name] = now
         return self.notify("WATCHDOG=1")
 
     def stopping(self, status_text: str | None = None) -> bool:
@@ -92,6 +100,9 @@ class Notifier:
     def status(self, text: str) -> bool:
         """Free-form status shown by `systemctl status` (`STATUS=...`, one line)."""
         return self.notify("STATUS=" + _one_line(text))
+
+
+_last_watchdog: dict[str | None, float] = {}
 
 
 def _one_line(text: str) -> str:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import socket
 import subprocess
+import tempfile
 import sys
 import time
 from pathlib import Path
@@ -21,6 +24,7 @@ class Site:
         self.epoch = time.time() if epoch is None else epoch
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.logs: dict[str, Path] = {}
+        self.notify: dict[str, socket.socket] = {}
 
     def _clock(self) -> list[str]:
         return ["--clock-speed", str(self.speed), "--clock-epoch", repr(self.epoch)]
@@ -28,18 +32,46 @@ class Site:
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
         log = self.record_dir / f"{name}.log"
         self.logs[name] = log
-        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+        # the daemons speak sd_notify: a datagram socket of our own tells us when each one is READY
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        path = os.path.join(tempfile.mkdtemp(prefix="coopn"), "notify")
+        sock.bind(path)
+        self.notify[name] = sock
+        env = {**os.environ, "NOTIFY_SOCKET": path}
+        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
         self.procs[name] = p
         return p
 
-    def start_ego(self, *extra: str) -> subprocess.Popen[bytes]:
-        return self._spawn("ego", ["-m", "ego.daemon", "--listen", self.endpoint, "--record-dir",
+    def wait_ready(self, name: str, timeout: float = 60.0) -> None:
+        """Block until daemon `name` sends READY=1 (or fail with its log)."""
+        sock = self.notify[name]
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            sock.settimeout(max(deadline - time.time(), 0.01))
+            try:
+                msg = sock.recv(4096).decode()
+            except TimeoutError:
+                break
+            if "READY=1" in msg.split("\n"):
+                return
+        raise AssertionError(f"{name} not ready after {timeout} s:\n{self.log(name)[-3000:]}")
+
+    def start_ego(self, *extra: str, wait: bool = True) -> subprocess.Popen[bytes]:
+        """Start coop-ego; with `wait`, return once it is READY (subscribed, forecaster warmed up)."""
+        p = self._spawn("ego", ["-m", "ego.daemon", "--listen", self.endpoint, "--record-dir",
                                    str(self.record_dir), "--state-dir", str(self.record_dir / "state"),
                                    *self._clock(), *extra])
+        if wait:
+            self.wait_ready("ego")
+        return p
 
-    def start_agent(self, camera: str, *extra: str) -> subprocess.Popen[bytes]:
-        return self._spawn(camera, ["-m", "agent.daemon", "--camera", camera, "--connect", self.endpoint,
-                                    *self._clock(), *extra])
+    def start_agent(self, camera: str, *extra: str, wait: bool = True) -> subprocess.Popen[bytes]:
+        """Start coop-agent; with `wait`, return once its first frame went through."""
+        p = self._spawn(camera, ["-m", "agent.daemon", "--camera", camera, "--connect", self.endpoint,
+                                 *self._clock(), *extra])
+        if wait:
+            self.wait_ready(camera)
+        return p
 
     def stop(self, timeout: float = 20.0) -> dict[str, int]:
         for p in self.procs.values():

@@ -62,3 +62,19 @@ def test_batch_transform_into_ego_ground() -> None:
     np.testing.assert_allclose(o.position, [2.0, 4.0], atol=1e-12)
     np.testing.assert_allclose(o.velocity, [1.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(o.cov, 0.01 * np.eye(2), atol=1e-12)
+
+
+def test_a_missing_tick_is_interpolated_not_a_reason_to_stop_forecasting() -> None:
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(12):
+        if k in (8, 9):  # two ticks lost (late batches, or ticks the ego skipped)
+            f.step(k, [])
+            continue
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0)])
+    (tr, arr), = f.due(11, 8)
+    np.testing.assert_allclose(arr[:, 0], 0.4 * np.arange(4, 12), atol=1e-12)
+    np.testing.assert_allclose(arr[1:, 2], 1.0, atol=1e-9)
+    f2 = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(12):
+        f2.step(k, [] if k in (6, 7, 8) else [obs("ego", 1, 0.4 * k, 0.0)])
+    assert f2.due(11, 8) == []  # a hole of 3 ticks is too long to fill

@@ -16,7 +16,7 @@ from agent.pipeline import AgentPipeline
 from agent.source_factory import build_source
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
-from shared.config import AgentConfig, BusConfig, ClockConfig, load_agent_config
+from shared.config import AgentConfig, ClockConfig, load_agent_config
 from shared.errors import CoopError
 from shared.features import encode_features
 from shared.messages import encode
@@ -44,7 +44,7 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
     cfg = load_agent_config(args.config) if args.config else AgentConfig()
     bus = cfg.bus
     if args.connect is not None or args.listen is not None:
-        bus = BusConfig(bus.mode, args.listen or [], args.connect or [], bus.zenoh_config, bus.lease_ms)
+        bus = replace(bus, listen=args.listen or [], connect=args.connect or [])
     clock = ClockConfig(
         args.clock_speed if args.clock_speed is not None else cfg.clock.speed,
         args.clock_epoch if args.clock_epoch is not None else cfg.clock.epoch,

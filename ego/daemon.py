@@ -2,7 +2,21 @@
 
 Live: subscribes to every agent's tracks, forecasts each tick once every live agent has delivered it or
 `max_wait_s` after the tick, whichever comes first, and publishes a ForecastBatch. Everything under
-coop/<site>/** is recorded. `--replay LOG --out OUT` runs the same pipeline on a recording, offline.
+coop/<site>/** that passes validation is recorded, with the ego's own outputs. `--replay LOG --out OUT`
+runs the same pipeline on a recording, offline.
+
+Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one for anything
+else worth a look) of a fair inbox (ego/inbox.py) and does nothing else; tracks of an unknown agent and
+oversized payloads are dropped right there. The main thread serves the lanes round-robin, so a flood on one
+key cannot delay a real agent's batch by more than one item per lane.
+
+Alignment is by grid tick: a batch more than FUTURE_TICKS ahead counts `from_future`, one for a tick
+already processed `late`, a second one for the same (agent, tick) `duplicate`; a batch whose seq is below
+the highest seen from its agent (but whose tick is still open) counts `reordered`, forward seq jumps count
+the missing numbers in `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
+arrival time (the largest difference of the last CLOCK_WINDOW batches: the one with the least delay);
+batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`. An agent is stale when its
+liveliness token is gone or its last batch is more than STALE_TICKS old: health lists it.
 """
 
 from __future__ import annotations
@@ -15,25 +29,41 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
+from typing import TypeVar
 
+import numpy as np
+
+from ego.budget import BudgetDecision
 from ego.forecast.factory import make_forecaster
+from ego.inbox import FairInbox
 from ego.pipeline import EgoPipeline
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
-from shared.config import BusConfig, ClockConfig, EgoConfig, load_ego_config
+from shared.config import ClockConfig, EgoConfig, load_ego_config
 from shared.errors import CoopError, MessageError
 from shared.features import Features, decode_features
-from shared.messages import Header, Health, TrackBatch, decode, encode
+from shared.messages import MAX_BYTES, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
 from shared.recording import Recorder
-from shared.timegrid import Clock, tick_of, time_of
+from shared.timegrid import STEP_S, Clock, tick_of, time_of
 
 log = logging.getLogger("coop-ego")
-MAX_QUEUE = 100_000
+T = TypeVar("T")
+LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
+LANE_BYTES = 8 << 20
+OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot contain '~')
 FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
+STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even if its token is still there)
+CLOCK_WINDOW = 16
+CLOCK_TOLERANCE_S = 0.1
+HEALTH_ENTRIES = 256  # the Health schema's limit per map
+OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
+    "forecasts": ForecastBatch, "poses": PoseEstimate, "health": Health}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -54,16 +84,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def build_config(args: argparse.Namespace) -> EgoConfig:
-    from dataclasses import replace
-
     from shared.config import RecordingConfig
 
     cfg = load_ego_config(args.config) if args.config else EgoConfig()
     if args.state_dir:
         cfg = replace(cfg, state_dir=args.state_dir)
     if args.listen is not None or args.connect is not None:
-        b = cfg.bus
-        cfg = replace(cfg, bus=BusConfig(b.mode, args.listen or [], args.connect or [], b.zenoh_config, b.lease_ms))
+        cfg = replace(cfg, bus=replace(cfg.bus, listen=args.listen or [], connect=args.connect or []))
     if args.clock_speed is not None or args.clock_epoch is not None:
         c = cfg.clock
         cfg = replace(cfg, clock=ClockConfig(
@@ -86,13 +113,25 @@ class EgoDaemon:
         self.clock = Clock(cfg.clock.speed, cfg.clock.epoch)
         self.registry = registry_from_config(cfg, load_state=True)
         fc = cfg.forecaster
-        self.pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), self.registry)
-        self.inbox: queue.Queue[tuple[str, bytes, int]] = queue.Queue(MAX_QUEUE)
+        forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
+        # The first calls of a TorchScript module are slow (profiling, allocation): pay them before the
+        # first tick, not inside it, where they would make the ego skip ticks.
+        for p in (1, 8):
+            forecaster.forecast(np.zeros((p, 8, 4), np.float32), seed=0)
+        self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
+        self.agent_set = set(cfg.agents)
+        self.inbox: FairInbox[tuple[str, bytes, int]] = FairInbox([*cfg.agents, OTHER], LANE_ITEMS, LANE_BYTES)
         self.counters: Counter[str] = Counter()
+        self.bus_counters: Counter[str] = Counter()  # counted in the Zenoh callback, under bus_lock
+        self.bus_lock = threading.Lock()
         self.pending: dict[int, dict[str, TrackBatch]] = {}
         self.last_seen: dict[str, float] = {}
+        self.last_seq: dict[str, tuple[int, int]] = {}
+        self.clock_offsets: dict[str, deque[float]] = {}
         self.alive: set[str] = set()
+        self.stale: set[str] = set()
         self.timings: dict[str, float] = {}
+        self.budget_status = ""
         self.health_bytes = b""
         self.poses_bytes: list[bytes] = []
         # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
@@ -110,17 +149,38 @@ class EgoDaemon:
                 r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
             )
 
-    # --- bus callbacks (Zenoh threads): only enqueue ---
+    # --- bus callbacks (Zenoh threads): sort into a lane, nothing else ---
+    def lane_of(self, key: str) -> tuple[str | None, str]:
+        """(inbox lane, or None to drop the sample; the counter to count a drop under)."""
+        parts = key.split("/")
+        if len(parts) == 4 and parts[2] != "ego":
+            if parts[3] != "tracks":
+                return None, "ignored_keys"
+            return (parts[2], "") if parts[2] in self.agent_set else (None, "rejected_unknown_sender")
+        if len(parts) == 5 and parts[2] == "ego" and parts[4] in OTHER_SCHEMAS:
+            # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
+            # or someone else's forgeries
+            return (None, "") if parts[3] == self.cfg.name else (OTHER, "")
+        return None, "ignored_keys"
+
     def on_sample(self, sample: object) -> None:
-        try:
-            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())  # type: ignore[attr-defined]
-            self.inbox.put_nowait(item)
-        except queue.Full:
-            self.counters["dropped_queue_full"] += 1
+        key = str(sample.key_expr)  # type: ignore[attr-defined]
+        lane, reason = self.lane_of(key)
+        if lane is not None:
+            data = sample.payload.to_bytes()  # type: ignore[attr-defined]
+            limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
+            if len(data) > limit:
+                reason = "rejected_too_large"
+            else:
+                self.inbox.put(lane, (key, data, time.time_ns()), len(data))
+                return
+        if reason:
+            with self.bus_lock:
+                self.bus_counters[reason] += 1
 
     def on_alive(self, sample: object) -> None:
         agent = keys.agent_of(str(sample.key_expr))  # type: ignore[attr-defined]
-        if agent is None:
+        if agent is None or agent not in self.agent_set:
             return
         if str(sample.kind).endswith("PUT"):  # type: ignore[attr-defined]
             self.alive.add(agent)
@@ -209,54 +269,82 @@ class EgoDaemon:
                 log.info("pose of %s refused: %s", o.camera, o.reason)
 
     # --- main thread ---
-    def handle(self, key: str, data: bytes, recv_ns: int, current_tick: int) -> None:
-        """Record one sample, and if it is an agent's tracks, validate and buffer it."""
-        if keys.leaf_of(key) == "tracks" and keys.agent_of(key) is not None:
+    def handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> None:
+        """Validate one sample of `lane`; record it if valid, and buffer it if it is an agent's batch."""
+        if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
             try:
-                batch = decode(data, TrackBatch, set(self.cfg.agents))
-                if batch.header.sender != keys.agent_of(key):
-                    raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
+                decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
             except MessageError as exc:
                 self.counters[f"rejected_{exc.reason}"] += 1
-                return  # never recorded: a record only holds messages that passed validation
+                return
             if self.recorder is not None:
                 self.recorder.write(key, data, recv_ns)
-            agent = batch.header.sender
-            # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
-            # the real agent, and reordered batches within the wait window are still used.
-            if batch.header.tick < current_tick:
-                self.counters["late"] += 1
-                return
-            if batch.header.tick > current_tick + FUTURE_TICKS:
-                self.counters["from_future"] += 1
-                return
-            slot = self.pending.setdefault(batch.header.tick, {})
-            if agent in slot:
-                self.counters["duplicate"] += 1
-                return
-            slot[agent] = batch
-            self.last_seen[agent] = time.time()
-            self.counters["tracks_accepted"] += 1
-        elif self.recorder is not None and key.startswith(f"coop/{self.cfg.site}/ego/"):
-            self.recorder.write(key, data, recv_ns)  # our own (and other egos') outputs
-        else:
-            self.counters["ignored_keys"] += 1
+            return
+        try:
+            batch = decode(data, TrackBatch, self.agent_set)
+            if batch.header.sender != lane:
+                raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
+        except MessageError as exc:
+            self.counters[f"rejected_{exc.reason}"] += 1
+            return  # never recorded: a record only holds messages that passed validation
+        if self.recorder is not None:
+            self.recorder.write(key, data, recv_ns)
+        h = batch.header
+        self.last_seen[lane] = time.time()  # heard from, whether in time or not
+        self.observe_clock(lane, h.sent_at, recv_ns)
+        self.observe_seq(lane, h.seq, h.tick)
+        # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
+        # the real agent, and reordered batches within the wait window are still used.
+        if h.tick < current_tick:
+            self.counters["late"] += 1
+            return
+        if h.tick > current_tick + FUTURE_TICKS:
+            self.counters["from_future"] += 1
+            return
+        slot = self.pending.setdefault(h.tick, {})
+        if lane in slot:
+            self.counters["duplicate"] += 1
+            return
+        slot[lane] = batch
+        self.counters["tracks_accepted"] += 1
+
+    def observe_seq(self, agent: str, seq: int, tick: int) -> None:
+        """Count batches that arrive after a newer one (`reordered`), seq numbers never seen (`seq_gap`: lost
+        or never sent) and restarts (seq back down while the tick moves on)."""
+        prev = self.last_seq.get(agent)  # (seq, tick) of the newest valid batch from this agent
+        if prev is not None:
+            if tick < prev[1]:
+                self.counters["reordered"] += 1
+            elif tick > prev[1] and seq < prev[0]:
+                self.counters["agent_restarted"] += 1
+            elif tick > prev[1] and seq > prev[0] + 1:
+                self.counters["seq_gap"] += min(seq - prev[0] - 1, tick - prev[1])
+        if prev is None or tick > prev[1]:
+            self.last_seq[agent] = (seq, tick)
+
+    def observe_clock(self, agent: str, sent_at: float, recv_ns: int) -> None:
+        """Track the agent's clock offset (its sent_at minus our arrival time) and count skewed batches."""
+        window = self.clock_offsets.setdefault(agent, deque(maxlen=CLOCK_WINDOW))
+        window.append(sent_at - recv_ns * 1e-9)
+        if abs(max(window)) > CLOCK_TOLERANCE_S:
+            self.counters["clock_skewed"] += 1
+            self.counters[f"clock_skewed_{agent}"] += 1
 
     def drain(self, until_wall: float, tick: int) -> None:
         """Handle inbox items until `until_wall`, or earlier once every live agent has delivered `tick`."""
         while True:
-            expected = self.alive & set(self.cfg.agents)
-            have = set(self.pending.get(tick, {}))
-            if expected and expected <= have:
+            expected = self.alive & self.agent_set
+            have = self.pending.get(tick, {})
+            if expected and all(a in have for a in expected):
                 return
             timeout = until_wall - time.time()
             if timeout <= 0:
                 return
-            try:
-                key, data, recv_ns = self.inbox.get(timeout=min(timeout, 0.05))
-            except queue.Empty:
+            got = self.inbox.get(timeout=min(timeout, 0.05))
+            if got is None:
                 continue
-            self.handle(key, data, recv_ns, tick)
+            lane, (key, data, recv_ns) = got
+            self.handle(lane, key, data, recv_ns, tick)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg
@@ -284,30 +372,36 @@ class EgoDaemon:
                 batches = self.pending.pop(tick, {})
                 try:
                     result = self.pipeline.process_tick(tick, batches)
-                    fpub.put(encode(result.batch))
+                    t_out = time.perf_counter()
+                    self.publish(fpub, encode(result.batch))
+                    out_ms = (time.perf_counter() - t_out) * 1e3
+                    self.pipeline.budget.observe_output(len(result.batch.forecasts), out_ms)
                 except (ValueError, CoopError) as exc:  # a forecast out of the wire's range: skip the tick
                     self.counters["tick_failed"] += 1
                     log.warning("tick %d failed: %s", tick, exc)
                     result = None
                 if result is not None:
-                    self.timings = result.timings_ms
+                    self.timings = {**result.timings_ms, "output_ms": out_ms}
                     self.counters["ticks"] += 1
                     self.counters["forecasts"] += len(result.batch.forecasts)
                     for a in result.unknown_pose:
                         self.counters[f"no_pose_{a}"] += 1
+                    for a in result.restarted:
+                        self.counters[f"agent_restarted_{a}"] += 1
+                    self.note_budget(result.budget)
                 self.apply_pose_outcomes()
                 self.schedule_pose_jobs()
                 if self.registry.version != pose_version:
                     self.poses_bytes = [encode(m) for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
                     for data in self.poses_bytes:
-                        ppub.put(data)
+                        self.publish(ppub, data)
                     pose_seq += len(self.poses_bytes)
                     pose_version = self.registry.version
                 for old in [k for k in self.pending if k <= tick]:
                     del self.pending[old]
                 self.update_health(tick)
                 if tick % 5 == 0:
-                    hpub.put(self.health_bytes)
+                    self.publish(hpub, self.health_bytes)
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
                 sdnotify.watchdog()
@@ -317,22 +411,77 @@ class EgoDaemon:
                     self.counters["ticks_skipped"] += behind
                     tick += behind
             sdnotify.stopping("finishing the tick and closing the recording")
-            self.drain(time.time() + 0.2, tick)  # let our last outputs reach the recorder
+            self.drain(time.time() + 0.2, tick)  # record what the agents sent for the tick we stopped in
             for ent in (sub, live, health_q, poses_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()
             log.info("recorded %d messages to %s", self.recorder.messages, self.recorder.path)
-        log.info("ego stopped: %s", json.dumps(dict(self.counters), sort_keys=True))
+        log.info("ego stopped: %s", json.dumps(dict(self.all_counters()), sort_keys=True))
         return 0
+
+    def publish(self, pub: object, data: bytes) -> None:
+        """Put one of our outputs on the bus and into the record."""
+        pub.put(data)  # type: ignore[attr-defined]
+        if self.recorder is not None:
+            self.recorder.write(str(pub.key_expr), data)  # type: ignore[attr-defined]
+
+    def note_budget(self, decision: BudgetDecision | None) -> None:
+        """Count a tick the budget degraded; keep its description for the health status."""
+        if decision is None or not decision.degraded:
+            self.budget_status = ""
+            return
+        self.budget_status = decision.describe()
+        self.counters["budget_degraded_ticks"] += 1
+        if decision.samples < decision.full_samples:
+            self.counters["budget_samples_reduced_ticks"] += 1
+        self.counters["budget_tracks_deferred"] += decision.due - decision.forecast
+
+    def all_counters(self) -> Counter[str]:
+        """The main thread's counters with those of the bus callbacks and the inbox's drops."""
+        with self.bus_lock:
+            counters = Counter(self.counters) + self.bus_counters
+        dropped = sum(self.inbox.dropped.values())
+        if dropped:
+            counters["dropped_queue_full"] = dropped
+        return counters
+
+    def stale_agents(self, now: float) -> list[str]:
+        """Configured agents that are gone (no liveliness) or silent for STALE_TICKS, once heard from."""
+        silent_s = STALE_TICKS * STEP_S / self.cfg.clock.speed
+        return sorted(a for a, t in self.last_seen.items() if a not in self.alive or now - t > silent_s)
 
     def update_health(self, tick: int) -> None:
         now = time.time()
-        stale = {a: now - t for a, t in self.last_seen.items()}
-        status = "ok"
-        self.health_bytes = encode(
-            Health(Header(self.cfg.name, tick, tick, now), dict(self.counters), stale, self.timings, status)
-        )
+        staleness = {a: now - t for a, t in sorted(self.last_seen.items())}
+        stale = self.stale_agents(now)
+        for a in set(stale) - self.stale:
+            self.counters["agent_stale"] += 1
+            log.warning("agent %s is stale (%s)", a, "liveliness lost" if a not in self.alive else "silent")
+        for a in self.stale - set(stale):
+            log.info("agent %s is back", a)
+        self.stale = set(stale)
+        counters = self.all_counters()
+        timings = dict(self.timings)
+        for a, window in sorted(self.clock_offsets.items()):
+            offset = max(window) * 1e3  # the schema's timings are >= 0: the sign goes into the name
+            timings[f"clock_{'ahead' if offset >= 0 else 'behind'}_ms_{a}"] = abs(offset)
+        parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([self.budget_status] if self.budget_status else [])
+        try:
+            self.health_bytes = encode(Health(Header(self.cfg.name, tick, tick, now), health_map(counters),
+                                              health_map(staleness), health_map(timings), "; ".join(parts) or "ok"))
+        except ValueError as exc:  # a figure out of the schema's range must not stop the ego
+            self.counters["health_failed"] += 1
+            log.warning("health not encodable: %s", exc)
+
+
+def health_map(values: Mapping[str, T]) -> dict[str, T]:
+    """At most HEALTH_ENTRIES entries (the schema's limit): the first ones in key order, site-wide counters
+    (no agent suffix) first, so a very large site cannot make its own health unencodable."""
+    if len(values) <= HEALTH_ENTRIES:
+        return dict(values)
+    ordered = sorted(values, key=lambda k: (k.count("_") > 1, k))
+    return {k: values[k] for k in ordered[:HEALTH_ENTRIES]}
 
 
 def main(argv: list[str] | None = None) -> int:

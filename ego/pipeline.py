@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, forecast_with_samples, priority_order
 from ego.forecast.base import OBS_STEPS, Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
@@ -26,6 +27,8 @@ class TickResult:
     observations: list[Observation]
     timings_ms: dict[str, float] = field(default_factory=dict)
     unknown_pose: list[str] = field(default_factory=list)
+    budget: BudgetDecision | None = None  # how the due tracks were served (None: nothing was due)
+    restarted: list[str] = field(default_factory=list)  # agents whose seq went back: their old ids were dropped
 
 
 class EgoPipeline:
@@ -36,13 +39,25 @@ class EgoPipeline:
         max_age_ticks = int(round(cfg.fusion.max_age_s / STEP_S))
         self.fusion = TrackFusion(cfg.camera, cfg.fusion.gate_m, max_age_ticks)
         self.seq = 0
+        self.budget = ForecastBudget(cfg.budget, forecaster, cfg.clock.speed)
+        self.last_seq: dict[str, int] = {}
 
-    def process_tick(self, tick: int, batches: dict[str, TrackBatch]) -> TickResult:
-        """Fuse the batches of one tick (agent -> its batch for `tick`) and forecast every due track."""
+    def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None) -> TickResult:
+        """Fuse the batches of one tick (agent -> its batch for `tick`) and forecast the due tracks.
+
+        Every due track is forecast with the forecaster's samples unless the tick budget (cfg.budget,
+        ego/budget.py) says otherwise; `plan` imposes a recorded tick's decision instead (replay)."""
         t0 = time.perf_counter()
         observations: list[Observation] = []
         unknown = []
+        restarted = []
         for agent in sorted(batches):
+            seq = batches[agent].header.seq
+            if seq < self.last_seq.get(agent, -1):
+                # a restarted agent counts from 0 again and its track ids are new people: drop the old links
+                restarted.append(agent)
+                self.fusion.links = {k: v for k, v in self.fusion.links.items() if k[0] != agent}
+            self.last_seq[agent] = seq
             pose = self.registry.get(agent)
             if pose is None:
                 unknown.append(agent)  # no pose yet: cannot place its tracks
@@ -52,9 +67,33 @@ class EgoPipeline:
         t1 = time.perf_counter()
         due = self.fusion.due(tick, OBS_STEPS)
         forecasts = []
+        decision = None
+        model = self.forecaster.name
+        full = samples = self.budget.full_samples
+        if due:
+            if plan is not None:
+                samples = plan.samples if plan.samples is not None else full
+                chosen = due if plan.gids is None else [d for d in due if d[0].gid in plan.gids]
+            else:
+                samples, keep = self.budget.plan(len(due), (t1 - t0) * 1e3)
+                chosen = due
+                if keep < len(due):
+                    order = priority_order(
+                        [tr.history[tr.last_tick].ego_sees and tr.last_tick == tick for tr, _ in due],
+                        np.array([arr[-1, :2] for _, arr in due]), [tr.gid for tr, _ in due])
+                    kept = set(order[:keep])
+                    chosen = [d for i, d in enumerate(due) if i in kept]
+            if full is not None and samples is not None and samples != full:
+                model = f"{model}@{samples}"
+            decision = BudgetDecision(samples or 1, full or 1, len(due), len(chosen), self.budget.budget_ms,
+                                      (t1 - t0) * 1e3 + self.budget.expected_ms(len(chosen), samples))
+            due = chosen
         if due:
             obs = np.stack([arr for _, arr in due]).astype(np.float32)
-            means, covs = self.forecaster.forecast(obs, seed=tick_seed(self.cfg.forecaster.seed, tick))
+            tf = time.perf_counter()
+            means, covs = forecast_with_samples(self.forecaster, obs, tick_seed(self.cfg.forecaster.seed, tick),
+                                                samples)
+            self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
             for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]
                 forecasts.append(
@@ -66,6 +105,7 @@ class EgoPipeline:
                 )
         t2 = time.perf_counter()
         inputs = sorted((a, b.header.seq) for a, b in batches.items())
-        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, self.forecaster.name, inputs)
+        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs)
         self.seq += 1
-        return TickResult(batch, observations, {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}, unknown)
+        return TickResult(batch, observations, {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}, unknown,
+                          decision, restarted)

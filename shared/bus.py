@@ -29,11 +29,31 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     if bus.connect:
         conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in tls_settings(bus).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     if not bus.zenoh_config:
         # A frozen peer is noticed within about one lease; keep-alives are sent 4 times a lease.
         conf.insert_json5("transport/link/tx/lease", str(bus.lease_ms))
         conf.insert_json5("transport/link/tx/keep_alive", "4")
     return conf
+
+
+def tls_settings(bus: BusConfig) -> dict[str, str]:
+    """Zenoh `transport.link.tls` entries for the node's TLS files named in `bus`; ConfigError if one is
+    missing. The certificate serves both directions: presented when dialling and when listening on tls/."""
+    files = {"tls_root_ca": bus.tls_root_ca, "tls_certificate": bus.tls_certificate,
+             "tls_private_key": bus.tls_private_key}
+    for name, value in files.items():
+        if value is not None and not Path(value).is_file():
+            raise ConfigError(f"bus.{name}: file {value} does not exist")
+    out: dict[str, str] = {}
+    if bus.tls_root_ca is not None:
+        out["root_ca_certificate"] = bus.tls_root_ca
+    if bus.tls_certificate is not None and bus.tls_private_key is not None:
+        for side in ("connect", "listen"):
+            out[f"{side}_certificate"] = bus.tls_certificate
+            out[f"{side}_private_key"] = bus.tls_private_key
+    return out
 
 
 def open_session(bus: BusConfig) -> zenoh.Session:

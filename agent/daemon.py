@@ -60,14 +60,14 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
 def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) -> int:
     source = build_source(cfg)
     if source.frame == "ground":
-        log.warning("agent %s: source publishes ground-frame positions (X, Y, 0 on its homography's plane), but "
-                    "its TrackBatches still say frame 'camera' and the ego reads them as camera-frame", cfg.camera)
+        log.info("agent %s publishes ground-frame positions (X, Y, 0 on its homography's plane): the ego needs a "
+                 "configured pose of that plane", cfg.camera)
     clock = Clock(cfg.clock.speed, cfg.clock.epoch)
     frame_dt = 1.0 / source.fps
     # the pose registry asks for these once per agent: a static camera's view does not change
     features_bytes = encode_features(source.features(cfg.camera, time.time()))
     t0 = clock.now()
-    pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1)
+    pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1, source.frame)
     started = time.monotonic()
     skipped = published = 0
     with open_session(cfg.bus) as session:

@@ -16,8 +16,13 @@ from shared.timegrid import time_of
 class AgentPipeline:
     """Feed frames with `add_frame`; `due_batches` yields one TrackBatch per grid tick passed."""
 
-    def __init__(self, camera: str, tracker: TrackerConfig, publish_coasting_s: float, first_tick: int) -> None:
+    def __init__(
+        self, camera: str, tracker: TrackerConfig, publish_coasting_s: float, first_tick: int, frame: str = "camera"
+    ) -> None:
+        """`frame`: what the positions are in: "camera" (3-D, OpenCV axes) or "ground" (X, Y, 0 on the
+        camera's ground plane, for a camera with only a homography)."""
         self.camera = camera
+        self.frame = frame
         self.tracker = Tracker(tracker)
         self.resampler = GridResampler()
         self.publish_coasting_s = publish_coasting_s
@@ -40,7 +45,7 @@ class AgentPipeline:
             ]
             samples = self.resampler.sample(tick, t_tick, rows)
             tracks = [Track(s.track_id, s.position, s.velocity, s.covariance, s.visible) for s in samples]
-            out.append(TrackBatch(Header(self.camera, self.seq, tick, time.time()), tracks))
+            out.append(TrackBatch(Header(self.camera, self.seq, tick, time.time()), tracks, self.frame))
             self.seq += 1
             self.next_tick += 1
         return out

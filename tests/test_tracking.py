@@ -96,3 +96,11 @@ def test_agent_pipeline_on_simulated_camera_matches_truth() -> None:
     errors_arr = np.array(errors)
     # depth noise at 10 m is 0.16 m (1 sigma); the filter averages it down
     assert np.median(errors_arr) < 0.12 and np.percentile(errors_arr, 95) < 0.35
+
+
+def test_pipeline_labels_its_frame() -> None:
+    pipe = AgentPipeline("cam1", TrackerConfig(min_hits=1), 0.8, 1, frame="ground")
+    batches = []
+    for f in range(10):
+        batches += pipe.add_frame(f * 0.1, np.array([[1.0 + 0.1 * f, 2.0, 0.0]]))
+    assert batches and all(b.frame == "ground" for b in batches)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from shared import keys
 from shared.bus import open_session
-from shared.config import BusConfig
+from shared.config import CONFIG_DIR, BusConfig
 from shared.errors import MessageError
 from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.timegrid import STEP_S
@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=0, help="ego's TCP port on 127.0.0.1 (default: a free one)")
     p.add_argument("--forecaster", choices=["constant_velocity", "lstm"], default=None,
                    help="override the ego's forecaster (default: the built-in config's)")
+    p.add_argument("--images", action="store_true",
+                   help="agents render RGB-D frames and run the image pipeline (configs/agent-cam1-images.yaml)")
     p.add_argument("--no-view", action="store_true", help="print one line per second instead of a live table")
 
 
@@ -104,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     procs = [subprocess.Popen(ego_cmd)]
     time.sleep(1.0)  # let the ego listen before the agents connect (they would retry anyway)
     for cam in ("cam1", "cam2"):
-        procs.append(subprocess.Popen([py, "-m", "agent.daemon", "--camera", cam, "--connect", endpoint, *clock]))
+        extra = ["--config", str(CONFIG_DIR / "agent-cam1-images.yaml")] if args.images else []
+        procs.append(subprocess.Popen([py, "-m", "agent.daemon", *extra, "--camera", cam, "--connect", endpoint, *clock]))
     view = View("demo", "cam2")
     stopping = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stopping.set())

@@ -39,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="default: lstm if ego/models/default.pt exists, else constant_velocity")
     p.add_argument("--model", default=None, help="forecaster model file (default: the shipped one)")
     p.add_argument("--samples", type=int, default=50, help="MC-dropout samples per pedestrian (lstm; default 50)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (lstm; default 2)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (lstm; default 1: the calls are small, and a second thread on a busy machine "
+                        "made them 70x slower in a measurement here)")
     p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
 
 

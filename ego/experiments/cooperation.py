@@ -2,7 +2,8 @@
 
 Every (tick, pedestrian) of a layout's run is classed by the truth flags: visible to the ego; hidden from
 the ego while inside its field of view and range (occluded by a wall); hidden from the ego but visible to
-another camera. For each mode (the EgoPipeline fed the ego's batches only, or every camera with a recovered
+another camera; hidden from the ego while another camera has tracked it on each of the last 8 ticks (the
+most a forecaster that needs 8 observed steps can cover). For each mode (the EgoPipeline fed the ego's batches only, or every camera with a recovered
 pose), the share of each class that has a forecast at all (the ego alone keeps forecasting a pedestrian it
 lost for up to `max_age_s` from its stale samples), and the forecasts' errors against the truth: ADE/FDE over
 the 12 steps after the forecast's last observation, the error of its position estimate for *now* (the fused
@@ -15,18 +16,20 @@ import numpy as np
 
 from ego.experiments.ego_runs import ForecastRecord, match_forecasts
 from ego.experiments.sim_recording import SimRun
-from ego.experiments.tracks import truth_future
-from ego.forecast.base import PRED_STEPS
+from ego.experiments.tracks import pedestrian_tracks, truth_future
+from ego.forecast.base import OBS_STEPS, PRED_STEPS
 from ego.forecast.metrics import mahalanobis_sq
 
-CLASSES = ("ego_sees", "occluded_in_ego_view", "hidden_seen_by_other", "hidden_from_ego")
+CLASSES = ("ego_sees", "occluded_in_ego_view", "hidden_seen_by_other", "hidden_tracked_by_other", "hidden_from_ego")
 
 
 def classes(run: SimRun, ego: str) -> dict[tuple[int, int], set[str]]:
     """(tick, truth id) -> the classes it belongs to (see module); only pedestrians some camera sees or the
-    ego has in view."""
+    ego has in view. 'hidden_tracked_by_other': hidden from the ego while another camera has tracked it on
+    each of the last 8 ticks, i.e. what a forecaster needing 8 observed steps can forecast at best."""
     out: dict[tuple[int, int], set[str]] = {}
     others = [c for c in run.cameras if c != ego]
+    tracked = {o: {pid: set(tr.ticks.tolist()) for pid, tr in pedestrian_tracks(run.camera(o)).items()} for o in others}
     for tick, peds in run.camera(ego).truth.items():
         for pid, p in peds.items():
             other_sees = any(
@@ -43,6 +46,8 @@ def classes(run: SimRun, ego: str) -> dict[tuple[int, int], set[str]]:
                     c.add("occluded_in_ego_view")
                 if other_sees:
                     c.add("hidden_seen_by_other")
+                if any(all(tick - j in tracked[o].get(pid, ()) for j in range(OBS_STEPS)) for o in others):
+                    c.add("hidden_tracked_by_other")
             out[(tick, pid)] = c
     return out
 
@@ -83,6 +88,7 @@ def evaluate_mode(records: list[ForecastRecord], truth: dict[int, dict[int, np.n
             err = np.linalg.norm(M - T, axis=-1)
             d2 = mahalanobis_sq(M, C, T)
             entry.update(scored=len(rows), ade_m=float(err.mean()), fde_m=float(err[:, -1].mean()),
+                         ade_median_m=float(np.median(err.mean(axis=1))),
                          cov1=float(np.mean(d2 <= 1.0)), cov2=float(np.mean(d2 <= 4.0)))
         out[name] = entry
     return out
@@ -105,5 +111,7 @@ def paired(alone: list[ForecastRecord], coop: list[ForecastRecord], truth: dict[
             a_err.append(float(np.linalg.norm(ma[key].forecast.means - fa, axis=-1).mean()))
             c_err.append(float(np.linalg.norm(mc[key].forecast.means - fc, axis=-1).mean()))
         out[name] = {"n": len(a_err), "ade_alone_m": float(np.mean(a_err)) if a_err else None,
-                     "ade_coop_m": float(np.mean(c_err)) if c_err else None}
+                     "ade_coop_m": float(np.mean(c_err)) if c_err else None,
+                     "ade_alone_median_m": float(np.median(a_err)) if a_err else None,
+                     "ade_coop_median_m": float(np.median(c_err)) if c_err else None}
     return out

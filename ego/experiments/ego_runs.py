@@ -17,7 +17,7 @@ from ego.experiments.sim_recording import SimRun
 from ego.forecast.base import OBS_STEPS, Forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, PoseRegistry
-from shared.config import EgoConfig, ForecasterConfig, FusionConfig, RecordingConfig
+from shared.config import BudgetConfig, EgoConfig, ForecasterConfig, FusionConfig, RecordingConfig
 from shared.messages import Forecast
 
 
@@ -42,11 +42,14 @@ class ForecastRecord:
 
 def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_down_deg: float = 0.0,
                max_age_s: float = 2.0, seed: int = 7) -> EgoConfig:
-    """An EgoConfig for offline runs: no bus, no recording; `forecaster` is the kind (the instance is passed)."""
+    """An EgoConfig for offline runs: no bus, no recording, no tick budget (which would trade samples and
+    tracks for wall time, and make the results depend on the machine's load); `forecaster` is the kind (the
+    instance is passed)."""
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),
         fusion=FusionConfig(max_age_s=max_age_s), recording=RecordingConfig(enabled=False),
+        budget=BudgetConfig(enabled=False),
     )
 
 

@@ -102,7 +102,8 @@ def ade_sweep(cases: list[NoiseCase], levels: list[float], kind: str, draws: int
         per_draw /= max(weights, 1)
         mean.append(float(per_draw.mean()))
         std.append(float(per_draw.std()))
-    return {"levels": list(levels), "kind": kind, "ade_mean_m": mean, "ade_std_m": std, "per_placement": per_case}
+    return {"levels": list(levels), "kind": kind, "draws": draws, "ade_mean_m": mean, "ade_std_m": std,
+            "per_placement": per_case}
 
 
 def example_draws(case: NoiseCase, track_index: int, levels: list[float], kind: str, draws: int, seed: int

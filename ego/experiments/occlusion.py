@@ -56,6 +56,7 @@ def scores(records: list[tuple[ForecastRecord, np.ndarray]]) -> dict[str, float]
     err = np.linalg.norm(M - T, axis=-1)
     d2 = mahalanobis_sq(M, C, T)
     return {"n": len(records), "ade_m": float(err.mean()), "fde_m": float(err[:, -1].mean()),
+            "ade_median_m": float(np.median(err.mean(axis=1))),
             "in_1sigma": float(np.mean(d2 <= 1.0)), "in_2sigma": float(np.mean(d2 <= 4.0)),
             "final_in_1sigma": float(np.mean(d2[:, -1] <= 1.0)), "final_in_2sigma": float(np.mean(d2[:, -1] <= 4.0))}
 

@@ -87,7 +87,7 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
             f"{kl[-1]:.2f} at step 12, against H(p) {h[0]:.2f} -> {h[-1]:.2f} nats (mean KL / mean H: "
             f"{q2['kl_mean_over_h_mean'][0]:.2f} -> {q2['kl_mean_over_h_mean'][-1]:.2f}); ADE/FDE {q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m "
             f"(own view) against {q2['ade_q_m']:.2f}/{q2['fde_q_m']:.2f} m (transformed). KL of identical inputs: "
-            f"{q2['kl_identical_inputs_max']:.1e}; Monte Carlo floor (another dropout seed): {q2['kl_mc_floor_mean']:.3f} nats.")
+            f"{q2['kl_identical_inputs_max']:.1e}; Monte Carlo floor (another dropout seed): {max(q2['kl_mc_floor_mean'], 0.0):.3f} nats.")
     ades = q.get("q3_ade", [])
     for sw in ades:
         lv = sw["levels"]
@@ -202,7 +202,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
         md += [f"ADE/FDE against the truth: own view {_f(q2['ade_p_m'])}/{_f(q2['fde_p_m'])} m, transformed "
                f"{_f(q2['ade_q_m'])}/{_f(q2['fde_q_m'])} m; mean distance between the two forecast means "
                f"{_f(q2['mean_gap_m'])} m. Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats; "
-               f"Monte Carlo floor (same histories, another dropout seed) {q2['kl_mc_floor_mean']:.4f} nats.", "",
+               f"Monte Carlo floor (same histories, another dropout seed) {max(q2['kl_mc_floor_mean'], 0.0):.4f} nats.", "",
                "![KL](figures/q2_kl_entropy.png)", ""]
     else:
         md += ["No pairs (no placement with an accepted pose).", ""]
@@ -211,7 +211,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     ades = q.get("q3_ade", [])
     if ades:
         md += ["Noise: zero-mean Gaussian on each Euler angle with sigma = s x |angle| (rotation), or on each translation "
-               "component with sigma = s x |t_i| (translation), around the recovered pose; 20 draws per level in the full run. "
+               f"component with sigma = s x |t_i| (translation), around the recovered pose; {ades[0]['draws']} draws per level. "
                "Euler convention of `ego/pose_estimation.py`'s `rpy_deg` (= `shared.geometry`): roll, pitch, yaw in degrees of "
                "R itself, R = Rz(yaw) Ry(pitch) Rx(roll) about the OpenCV camera axes, so a level camera's pan is the pitch "
                "slot (and, with level cameras, nominal roll and yaw are ~0 and get ~no noise). ADE = mean distance of camera "
@@ -238,7 +238,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                "central differences; a transformed state's covariance gets J S J^T; a forecast's step-k covariance gets "
                "J_k S J_k^T with J_k at that step's mean lifted back into camera 1's frame (a pose error moves the whole "
                "track rigidly and the forecaster, working in a canonical frame, moves its forecast with it). One forecast "
-               "instant per pedestrian (its first paired tick), every draw. Nominal coverage "
+               f"instant per pedestrian (its first paired tick), {covs[0]['draws']} draws per level. Nominal coverage "
                f"{100 * NOMINAL_1SIGMA:.1f} % (1 sigma) and {100 * NOMINAL_2SIGMA:.1f} % (2 sigma).", ""]
         head = ["noise", "sigma", "forecast ADE", "FDE", "1s without", "1s with", "2s without", "2s with",
                 "state 2s without", "state 2s with", "added std at step 12"]
@@ -265,7 +265,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                "12-step truth. In 1/2 sigma: share of the forecast steps whose truth is inside the ellipse (final: step 12 "
                "only).", ""]
         head = ["scenario", "mode", "forecasts at T=3.2 s", "ADE", "FDE", "in 1s", "in 2s", "final in 1s", "final in 2s",
-                "first forecast T s", "all ticks: n", "ADE", "FDE", "in 2s"]
+                "first forecast T s", "all ticks: n", "ADE (median)", "FDE", "in 2s"]
         rows, crow = [], []
         for name, res in q4.items():
             for mode in ("cooperative", "ego_alone"):
@@ -273,14 +273,16 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                 a, e = m["at_instant"], m["all_ticks"]
                 vals = [name, mode, f"{m['forecast_at_instant']}/{m['pedestrians']}", a.get("ade_m"), a.get("fde_m"),
                         a.get("in_1sigma"), a.get("in_2sigma"), a.get("final_in_1sigma"), a.get("final_in_2sigma"),
-                        m["first_forecast_T_s_mean"], e.get("n"), e.get("ade_m"), e.get("fde_m"), e.get("in_2sigma")]
+                        m["first_forecast_T_s_mean"], e.get("n"), e.get("ade_m"), e.get("fde_m"), e.get("in_2sigma"),
+                        e.get("ade_median_m")]
                 crow.append(vals)
                 rows.append([name, mode, vals[2], _f(vals[3]), _f(vals[4]), *[_f(v, 2, True) for v in vals[5:9]],
-                             _f(vals[9], 1), str(vals[10] or 0), _f(vals[11]), _f(vals[12]), _f(vals[13], 2, True)])
+                             _f(vals[9], 1), str(vals[10] or 0), f"{_f(vals[11])} ({_f(vals[14])})", _f(vals[12]),
+                             _f(vals[13], 2, True)])
         md += [_table(head, rows), ""]
         _csv(out / "q4_occlusion.csv", ["scenario", "mode", "forecasts_at_instant", "ade_m", "fde_m", "in_1sigma", "in_2sigma",
                                          "final_in_1sigma", "final_in_2sigma", "first_forecast_T_s", "all_n", "all_ade_m",
-                                         "all_fde_m", "all_in_2sigma"], crow)
+                                         "all_fde_m", "all_in_2sigma", "all_ade_median_m"], crow)
         for name in q4:
             md.append(f"![{name}](figures/q4_{name}.png)")
         md.append("")
@@ -290,38 +292,48 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     if lays:
         md += ["Crowd slices of the held-out ETH/UCY test scenes in occlusion layouts (walls hide parts of the ego's view). "
                "Each (tick, pedestrian) is classed by the truth: seen by the ego; hidden from it (any reason); hidden while "
-               "inside its field of view and range (occluded); hidden but seen by another camera. 'with forecast': share of "
+               "inside its field of view and range (occluded); hidden but seen by another camera; hidden while another camera "
+               "has tracked it on each of the last 8 ticks (the most a forecaster needing 8 observed steps can cover). "
+               "'with forecast': share of "
                "those the mode forecasts (the ego alone forecasts a lost pedestrian from its stale samples for up to 2 s). "
                "ADE/FDE and 2-sigma coverage over forecasts with a 12-step truth; 'now': error of the forecast's estimate of "
                "the current position. Paired: both modes on the same (tick, pedestrian).", ""]
         head = ["layout", "mode", "cameras used", "peds", "hidden samples", "hidden: with forecast",
-                "hidden, seen by other: with forecast", "occluded in view: with forecast", "hidden: ADE", "hidden: FDE",
-                "hidden: now err", "hidden: in 2s", "seen: with forecast", "seen: ADE", "seen: in 2s"]
+                "hidden, seen by other: with forecast", "hidden, tracked 3.2 s by other: with forecast",
+                "occluded in view: with forecast", "hidden: ADE (median)", "hidden: FDE",
+                "hidden: now err", "hidden: in 2s", "seen: with forecast", "seen: ADE (median)", "seen: in 2s"]
         rows, crow = [], []
         for lay in lays:
             used = {"ego_alone": lay["ego"], "cooperative": ", ".join([lay["ego"]] + [p["camera"] for p in lay["poses"]
                                                                                       if p["status"] == "ok"])}
             for mode in ("ego_alone", "cooperative"):
                 m = lay[mode]
-                h, hs, oc, se = m["hidden_from_ego"], m["hidden_seen_by_other"], m["occluded_in_ego_view"], m["ego_sees"]
+                h, hs, ht = m["hidden_from_ego"], m["hidden_seen_by_other"], m["hidden_tracked_by_other"]
+                oc, se = m["occluded_in_ego_view"], m["ego_sees"]
                 vals = [lay["name"], mode, used[mode], lay["pedestrians_seen"], h["samples"], h["share_with_forecast"],
-                        hs["share_with_forecast"], oc["share_with_forecast"], h.get("ade_m"), h.get("fde_m"),
-                        h.get("now_error_m"), h.get("cov2"), se["share_with_forecast"], se.get("ade_m"), se.get("cov2")]
+                        hs["share_with_forecast"], ht["share_with_forecast"], oc["share_with_forecast"], h.get("ade_m"),
+                        h.get("fde_m"), h.get("now_error_m"), h.get("cov2"), se["share_with_forecast"], se.get("ade_m"),
+                        se.get("cov2"), h.get("ade_median_m"), se.get("ade_median_m")]
                 crow.append(vals)
-                rows.append([lay["name"], mode, vals[2], str(vals[3]), str(vals[4]), *[_f(v, 2, True) for v in vals[5:8]],
-                             _f(vals[8]), _f(vals[9]), _f(vals[10]), _f(vals[11], 2, True), _f(vals[12], 2, True),
-                             _f(vals[13]), _f(vals[14], 2, True)])
+                rows.append([lay["name"], mode, vals[2], str(vals[3]), str(vals[4]), *[_f(v, 2, True) for v in vals[5:9]],
+                             f"{_f(vals[9])} ({_f(vals[16])})", _f(vals[10]), _f(vals[11]), _f(vals[12], 2, True),
+                             _f(vals[13], 2, True), f"{_f(vals[14])} ({_f(vals[17])})", _f(vals[15], 2, True)])
         md += [_table(head, rows), ""]
         _csv(out / "q5_cooperation.csv", ["layout", "mode", "cameras", "pedestrians", "hidden_samples", "hidden_share_forecast",
-                                          "hidden_seen_by_other_share_forecast", "occluded_in_view_share_forecast",
+                                          "hidden_seen_by_other_share_forecast", "hidden_tracked_by_other_share_forecast",
+                                          "occluded_in_view_share_forecast",
                                           "hidden_ade_m", "hidden_fde_m", "hidden_now_error_m", "hidden_cov2",
-                                          "seen_share_forecast", "seen_ade_m", "seen_cov2"], crow)
+                                          "seen_share_forecast", "seen_ade_m", "seen_cov2", "hidden_ade_median_m",
+                                          "seen_ade_median_m"], crow)
         prow = []
         for lay in lays:
             for cl, v in lay["paired"].items():
-                prow.append([lay["name"], cl, str(v["n"]), _f(v["ade_alone_m"]), _f(v["ade_coop_m"])])
-        md += ["Paired ADE [m] on the (tick, pedestrian) both modes forecast:", "",
-               _table(["layout", "class", "n", "ego alone", "cooperative"], prow), ""]
+                prow.append([lay["name"], cl, str(v["n"]), _f(v["ade_alone_m"]), _f(v["ade_coop_m"]),
+                             _f(v.get("ade_alone_median_m")), _f(v.get("ade_coop_median_m"))])
+        md += ["Paired ADE [m] on the (tick, pedestrian) both modes forecast (mean, and median: a few identity switches "
+               "in crowds give velocity spikes and forecasts metres off, which dominate a mean):", "",
+               _table(["layout", "class", "n", "ego alone", "cooperative", "median: ego alone", "median: cooperative"], prow),
+               ""]
         pose_rows = [[lay["name"], p["camera"], f"{p['status']} {p['reason']}".strip(), _f(p.get("rotation_error_deg")),
                       _f(p.get("translation_error_m"), 3)] for lay in lays for p in lay["poses"]]
         md += ["Recovered poses of the layouts' cameras:", "",

@@ -254,6 +254,7 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
     fig.error_by_step_figure(figures / "q1_error_by_step.png", step_curves)
     pairs = divergence.ForecastPairs.concat(all_pairs)
     out["q2"] = divergence.summarize(pairs, forecaster, seed=cfg.seed)
+    out["q2"]["pedestrians"] = sum(len(set(p.pid.tolist())) for p in all_pairs)  # per placement: ids repeat
     if len(pairs):
         q2 = out["q2"]
         fig.kl_figure(figures / "q2_kl_entropy.png", q2["kl_mean"], q2["entropy_mean"], q2["kl_mean_over_h_mean"])

@@ -46,6 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def median_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> float:
     """Median wall time of `fn` in milliseconds."""
+    return timings_ms(fn, reps, warmup)[0]
+
+
+def timings_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> tuple[float, float]:
+    """Median and minimum wall time of `fn` in milliseconds (the minimum is least disturbed by other load)."""
     for _ in range(warmup):
         fn()
     times = []
@@ -53,7 +58,7 @@ def median_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> float:
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1000.0)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def naive_forecast(model: LstmEncoderDecoder, obs: torch.Tensor, n_samples: int) -> torch.Tensor:
@@ -119,19 +124,19 @@ def run(args: argparse.Namespace) -> int:
     obs_all = bench_inputs(args.data, max(args.peds))
     print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
           f"median of {args.reps} (naive: 1 run)")
-    print("| P | N | shipped ms/tick | naive ms/tick | naive / shipped |")
-    print("|---|---|---|---|---|")
+    print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
+    print("|---|---|---|---|---|---|")
     for p in args.peds:
         obs = obs_all[:p]
         for n in args.samples:
             shipped.n_samples = n
-            t_ship = median_ms(partial(shipped.forecast, obs, 1), args.reps)
+            t_ship, t_min = timings_ms(partial(shipped.forecast, obs, 1), args.reps)
             if p * n <= args.naive_max_passes:
                 x = torch.as_tensor(obs)
                 t_naive = median_ms(partial(_aggregate_naive, eager, x, n), 1, warmup=0)
-                print(f"| {p} | {n} | {t_ship:.1f} | {t_naive:.0f} | {t_naive / t_ship:.0f}x |", flush=True)
+                print(f"| {p} | {n} | {t_ship:.1f} | {t_min:.1f} | {t_naive:.0f} | {t_naive / t_ship:.0f}x |", flush=True)
             else:
-                print(f"| {p} | {n} | {t_ship:.1f} | (skipped) | |", flush=True)
+                print(f"| {p} | {n} | {t_ship:.1f} | {t_min:.1f} | (skipped) | |", flush=True)
     if not args.no_steps:
         steps_table(obs_all, eager, args.steps_at[0], args.steps_at[1], args.threads, args.reps)
     return 0

@@ -13,15 +13,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from ego.experiments.ego_runs import ForecastRecord, match_forecasts
-from ego.forecast.base import PRED_STEPS, Forecaster
-from ego.forecast.metrics import ade_fde
+from ego.forecast.base import OBS_STEPS, PRED_STEPS, STEP_S, Forecaster
+from ego.forecast.metrics import ade_fde, coverage
 from shared.geometry import gaussian_entropy, gaussian_kl
 
 
 @dataclass
 class ForecastPairs:
     """N paired forecasts, ego ground frame: means (N, 12, 2) m, covs (N, 12, 2, 2) m^2 of p (own view) and
-    q (transformed), truth (N, 12, 2), inputs hist_p / hist_q (N, 8, 4), tick and pedestrian id (N,)."""
+    q (transformed), truth (N, 12, 2), inputs hist_p / hist_q (N, 8, 4), the truth's own last 8 states
+    hist_truth (N, 8, 4) (backward-difference velocities), tick and pedestrian id (N,)."""
 
     mu_p: np.ndarray
     cov_p: np.ndarray
@@ -30,6 +31,7 @@ class ForecastPairs:
     truth: np.ndarray
     hist_p: np.ndarray
     hist_q: np.ndarray
+    hist_truth: np.ndarray
     tick: np.ndarray
     pid: np.ndarray
 
@@ -47,7 +49,7 @@ class ForecastPairs:
 def empty_pairs() -> ForecastPairs:
     z = np.zeros
     return ForecastPairs(z((0, PRED_STEPS, 2)), z((0, PRED_STEPS, 2, 2)), z((0, PRED_STEPS, 2)), z((0, PRED_STEPS, 2, 2)),
-                         z((0, PRED_STEPS, 2)), z((0, 8, 4)), z((0, 8, 4)), z(0, int), z(0, int))
+                         z((0, PRED_STEPS, 2)), z((0, 8, 4)), z((0, 8, 4)), z((0, 8, 4)), z(0, int), z(0, int))
 
 
 def pair_forecasts(own: list[ForecastRecord], transformed: list[ForecastRecord],
@@ -61,16 +63,19 @@ def pair_forecasts(own: list[ForecastRecord], transformed: list[ForecastRecord],
             continue
         tick, pid = key
         fut = [truth.get(tick + k, {}).get(pid) for k in range(1, PRED_STEPS + 1)]
-        if any(f is None for f in fut):
+        past = [truth.get(tick - k, {}).get(pid) for k in range(OBS_STEPS, -1, -1)]  # 9 positions: 8 velocities
+        if any(f is None for f in fut) or any(x is None for x in past):
             continue
-        rows.append((p, q, np.array(fut), tick, pid))
+        xy = np.array(past)
+        hist_truth = np.concatenate([xy[1:], np.diff(xy, axis=0) / STEP_S], axis=1)
+        rows.append((p, q, np.array(fut), tick, pid, hist_truth))
     if not rows:
         return empty_pairs()
     return ForecastPairs(
         np.array([r[0].forecast.means for r in rows]), np.array([r[0].forecast.covs for r in rows]),
         np.array([r[1].forecast.means for r in rows]), np.array([r[1].forecast.covs for r in rows]),
         np.array([r[2] for r in rows]), np.array([r[0].history for r in rows]), np.array([r[1].history for r in rows]),
-        np.array([r[3] for r in rows], dtype=int), np.array([r[4] for r in rows], dtype=int),
+        np.array([r[5] for r in rows]), np.array([r[3] for r in rows], dtype=int), np.array([r[4] for r in rows], dtype=int),
     )
 
 
@@ -82,7 +87,9 @@ def kl_entropy(mu_p: np.ndarray, cov_p: np.ndarray, mu_q: np.ndarray, cov_q: np.
 def summarize(pairs: ForecastPairs, forecaster: Forecaster, seed: int) -> dict[str, object]:
     """Per-step KL, H and KL/H (mean and median over pairs), ADE/FDE of p and q against the truth, and two
     controls: KL of identical inputs (the same histories forecast twice with one seed: must be 0) and the
-    Monte Carlo floor (the same histories with another dropout seed: 0 for a deterministic forecaster)."""
+    Monte Carlo floor (the same histories with another dropout seed: 0 for a deterministic forecaster).
+    Beside them, the same forecaster fed the truth's own histories at the same instants: what noise-free
+    tracking would give (ADE/FDE and coverage), which separates the forecaster from its inputs."""
     if len(pairs) == 0:
         return {"pairs": 0}
     kl, H = kl_entropy(pairs.mu_p, pairs.cov_p, pairs.mu_q, pairs.cov_q)
@@ -93,6 +100,9 @@ def summarize(pairs: ForecastPairs, forecaster: Forecaster, seed: int) -> dict[s
     kl_floor = gaussian_kl(m1, c1, m3, c3)
     ade_p, fde_p = ade_fde(pairs.mu_p, pairs.truth)
     ade_q, fde_q = ade_fde(pairs.mu_q, pairs.truth)
+    mt, ct = forecaster.forecast(pairs.hist_truth.astype(np.float32), seed=seed)
+    ade_t, fde_t = ade_fde(mt, pairs.truth)
+    cov_p, cov_q, cov_t = (coverage(m, c, pairs.truth) for m, c in ((pairs.mu_p, pairs.cov_p), (pairs.mu_q, pairs.cov_q), (mt, ct)))
     ratio = kl / H
     return {
         "pairs": len(pairs),
@@ -104,6 +114,8 @@ def summarize(pairs: ForecastPairs, forecaster: Forecaster, seed: int) -> dict[s
         "kl_mean_over_h_mean": (kl.mean(axis=0) / H.mean(axis=0)).tolist(),
         "entropy_negative_share": float(np.mean(H < 0)),
         "ade_p_m": ade_p, "fde_p_m": fde_p, "ade_q_m": ade_q, "fde_q_m": fde_q,
+        "coverage_p": list(cov_p), "coverage_q": list(cov_q),
+        "ade_truth_input_m": ade_t, "fde_truth_input_m": fde_t, "coverage_truth_input": list(cov_t),
         "mean_gap_m": float(np.linalg.norm(pairs.mu_p - pairs.mu_q, axis=-1).mean()),
         "kl_identical_inputs_max": float(np.abs(kl_same).max()),
         "kl_mc_floor_mean": float(kl_floor.mean()),

@@ -53,6 +53,12 @@ def _level_index(levels: list[float], value: float) -> int | None:
     return None
 
 
+def _span(values: list[float], digits: int = 2, unit: str = "") -> str:
+    """'a-b unit' over values, or 'a unit' when they agree to the shown digits."""
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
+    return (lo if lo == hi else f"{lo}-{hi}") + (f" {unit}" if unit else "")
+
+
 def summary_lines(r: dict[str, Any]) -> list[str]:
     """The answers in numbers, in the report's opening section."""
     out = []
@@ -65,16 +71,20 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         n = sum(p["recovered_vs_own"]["n"] for p in rec)
         within = sum(p["recovered_vs_own"]["within_1m"] * p["recovered_vs_own"]["n"] for p in rec) / max(n, 1)
         rot = [p["pose"]["true_rotation_deg"] for p in rec]
-        rerr = [p["pose"].get("rotation_error_deg") for p in rec]
+        rerr = [p["pose"]["rotation_error_deg"] for p in rec]
+        terr = [p["pose"]["translation_error_m"] for p in rec]
         true_means = [p["true_pose_vs_own"]["mean_m"] for p in rec]
+        share_true = sum(true_means) / max(sum(means), 1e-12)
+        cause = ("so detection and tracking noise, not the pose, make most of it" if share_true >= 0.8 else
+                 f"so the recovered pose adds {sum(means) / len(means) - sum(true_means) / len(true_means):.2f} m on average")
         out.append(
-            f"**Q1 transform accuracy.** Over {len(rec)} camera placements (relative rotation {min(rot):.0f}-{max(rot):.0f} deg, "
-            f"baseline {rec[0]['pose']['true_baseline_m']:.1f} m) and {sum(p['pedestrians'] for p in rec)} pedestrian tracks, "
-            f"camera 1's track brought into camera 2's frame with the pose recovered from the images differs from camera 2's "
-            f"own track by {min(means):.2f}-{max(means):.2f} m on average (per placement), at most {max(maxes):.2f} m; "
-            f"{100 * within:.1f} % of {n} steps are within 1 m (paper: transformed tracks within 1 m). "
-            f"With the true pose the mean is {min(true_means):.2f}-{max(true_means):.2f} m, so almost all of it is "
-            f"detection and tracking noise: the recovered poses are {min(rerr):.2f}-{max(rerr):.2f} deg off.")
+            f"**Q1 transform accuracy.** Over {len(rec)} camera placement{'s' if len(rec) > 1 else ''} (relative rotation "
+            f"{_span(rot, 0, 'deg')}, baseline {_span([p['pose']['true_baseline_m'] for p in rec], 1, 'm')}) and "
+            f"{sum(p['pedestrians'] for p in rec)} pedestrian tracks, camera 1's track brought into camera 2's frame with "
+            f"the pose recovered from the images is {_span(means, 2, 'm')} from camera 2's own track on average (per "
+            f"placement), at most {max(maxes):.2f} m; {100 * within:.1f} % of {n} steps are within 1 m (paper: transformed "
+            f"tracks within 1 m). With the true pose the mean is {_span(true_means, 2, 'm')}, {cause}: the recovered poses "
+            f"are {_span(rerr, 2, 'deg')} and {_span(terr, 3, 'm')} off.")
     refused = [p for p in q["placements"] if p["pose"]["status"] != "ok"]
     if refused:
         out.append("Pose refused for " + ", ".join(f"{p['name']} ({p['pose']['reason']})" for p in refused) + ".")
@@ -82,23 +92,33 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
     if q2.get("pairs"):
         kl, h = q2["kl_mean"], q2["entropy_mean"]
         out.append(
-            f"**Q2 KL and entropy.** Over {q2['pairs']} paired forecasts ({q2['pedestrians']} pedestrians), KL(p||q) between "
-            f"the forecast from the ego's own view and from camera 1's transformed track is {kl[0]:.2f} nats at step 1 and "
-            f"{kl[-1]:.2f} at step 12, against H(p) {h[0]:.2f} -> {h[-1]:.2f} nats (mean KL / mean H: "
-            f"{q2['kl_mean_over_h_mean'][0]:.2f} -> {q2['kl_mean_over_h_mean'][-1]:.2f}); ADE/FDE {q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m "
-            f"(own view) against {q2['ade_q_m']:.2f}/{q2['fde_q_m']:.2f} m (transformed). KL of identical inputs: "
-            f"{q2['kl_identical_inputs_max']:.1e}; Monte Carlo floor (another dropout seed): {max(q2['kl_mc_floor_mean'], 0.0):.3f} nats.")
-    ades = q.get("q3_ade", [])
-    for sw in ades:
+            f"**Q2 KL and entropy.** Over {q2['pairs']} paired forecasts ({q2['pedestrians']} pedestrian tracks), KL(p||q) "
+            f"between the forecast from the ego's own view (p) and from camera 1's transformed track (q) falls from "
+            f"{kl[0]:.2f} nats at step 1 to {kl[-1]:.2f} at step 12 while H(p) grows from {h[0]:.2f} to {h[-1]:.2f} nats "
+            f"(mean KL / mean H {q2['kl_mean_over_h_mean'][-1]:.2f} at step 12; early steps have tiny, even negative-"
+            f"entropy, ellipses, so a few centimetres between the two inputs cost many nats there). ADE/FDE "
+            f"{q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m (own view) against {q2['ade_q_m']:.2f}/{q2['fde_q_m']:.2f} m "
+            f"(transformed). Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats, Monte Carlo floor "
+            f"{max(q2['kl_mc_floor_mean'], 0.0):.3f} nats.")
+        cp, ct = q2["coverage_p"], q2["coverage_truth_input"]
+        worse = q2["ade_p_m"] > q2["ade_truth_input_m"] and abs(cp[1] - NOMINAL_2SIGMA) > abs(ct[1] - NOMINAL_2SIGMA)
+        verdict = ("so tracking noise (through backward-difference velocities) costs that much accuracy and calibration: "
+                   "the forecast covariance does not account for the noise of its inputs" if worse else
+                   "so the tracked inputs cost no accuracy or calibration here")
+        out.append(
+            f"**Forecaster on tracked inputs.** The same forecaster fed the truth's own past positions at the same instants "
+            f"gets ADE/FDE {q2['ade_truth_input_m']:.2f}/{q2['fde_truth_input_m']:.2f} m and 2-sigma coverage "
+            f"{100 * ct[1]:.1f} %; on the ego's tracked inputs {q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m and "
+            f"{100 * cp[1]:.1f} % (nominal {100 * NOMINAL_2SIGMA:.1f} %), {verdict}.")
+    for sw in q.get("q3_ade", []):
         lv = sw["levels"]
         i5 = [i for i, v in enumerate(lv) if v <= 0.05 + 1e-9]
         top = len(lv) - 1
         if i5:
-            lo, hi = min(sw["ade_mean_m"][i] for i in i5), max(sw["ade_mean_m"][i] for i in i5)
             out.append(
-                f"**Q3 {sw['kind']} noise.** ADE of the transformed trajectory {lo:.2f}-{hi:.2f} m for sigma up to 5 % "
-                f"(paper: ADE ~{PAPER_ADE_M} up to 5 %), {sw['ade_mean_m'][top]:.2f} +- {sw['ade_std_m'][top]:.2f} m at "
-                f"{100 * lv[top]:.0f} %.")
+                f"**Q3 {sw['kind']} noise.** ADE of the transformed trajectory {_span([sw['ade_mean_m'][i] for i in i5], 2, 'm')} "
+                f"for sigma up to 5 % (paper: ADE ~{PAPER_ADE_M} m up to 5 %), {sw['ade_mean_m'][top]:.2f} +- "
+                f"{sw['ade_std_m'][top]:.2f} m at {100 * lv[top]:.0f} % ({sw['draws']} draws per level).")
     for cv in q.get("q3_coverage", []):
         lv = cv["levels"]
         if not lv or not cv["cov2_without"]:
@@ -107,9 +127,10 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         i0 = _level_index(lv, 0.0)
         base = f"{100 * cv['cov2_without'][i0]:.1f} % with the nominal pose, " if i0 is not None else ""
         out.append(
-            f"2-sigma coverage of forecasts through a noisy pose ({cv['kind']}, nominal {100 * NOMINAL_2SIGMA:.1f} %): "
-            f"{base}{100 * cv['cov2_without'][top]:.1f} % without and {100 * cv['cov2_with'][top]:.1f} % with "
-            f"pose-uncertainty propagation at sigma = {100 * lv[top]:.0f} %.")
+            f"2-sigma coverage of forecasts through a noisy pose ({cv['kind']} noise, nominal {100 * NOMINAL_2SIGMA:.1f} %): "
+            f"{base}{100 * cv['cov2_without'][top]:.1f} % without and {100 * cv['cov2_with'][top]:.1f} % with the pose "
+            f"uncertainty propagated at sigma = {100 * lv[top]:.0f} %; of the transformed states "
+            f"{100 * cv['state_cov2_without'][top]:.1f} % without and {100 * cv['state_cov2_with'][top]:.1f} % with.")
     for name, res in r.get("q4", {}).items():
         c, a = res["cooperative"], res["ego_alone"]
         ci = c["at_instant"]
@@ -118,16 +139,25 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
                 f"**Q4 {name}.** At T = 3.2 s the cooperative ego forecasts {c['forecast_at_instant']}/{c['pedestrians']} "
                 f"pedestrians, ADE/FDE {ci['ade_m']:.2f}/{ci['fde_m']:.2f} m, truth inside 1/2 sigma for "
                 f"{100 * ci['in_1sigma']:.0f}/{100 * ci['in_2sigma']:.0f} % of the steps; the ego alone forecasts "
-                f"{a['forecast_at_instant']} then (first forecast at T = {_f(a['first_forecast_T_s_mean'], 1)} s on average "
-                f"against {_f(c['first_forecast_T_s_mean'], 1)} s cooperative).")
+                f"{a['forecast_at_instant']} then; its first forecast comes at T = {_f(a['first_forecast_T_s_mean'], 1)} s "
+                f"on average, against {_f(c['first_forecast_T_s_mean'], 1)} s cooperative.")
     lays = r.get("q5", {}).get("layouts", [])
     if lays:
-        parts = []
+        parts, tracked, paired = [], [], []
         for lay in lays:
-            a, c = lay["ego_alone"]["hidden_from_ego"], lay["cooperative"]["hidden_from_ego"]
-            parts.append(f"{lay['name']} {_f(a['share_with_forecast'], 2, True)} -> {_f(c['share_with_forecast'], 2, True)}")
-        out.append("**Q5 value of cooperation.** Share of the time a pedestrian hidden from the ego has a forecast at all, "
-                   "ego alone -> with the other cameras: " + "; ".join(parts) + ". Errors and coverage in the table.")
+            a, c = lay["ego_alone"], lay["cooperative"]
+            parts.append(f"{lay['name']} {_f(a['hidden_from_ego']['share_with_forecast'], 2, True)} -> "
+                         f"{_f(c['hidden_from_ego']['share_with_forecast'], 2, True)}")
+            tracked.append(f"{lay['name']} {_f(c['hidden_tracked_by_other']['share_with_forecast'], 2, True)}")
+            ps = lay["paired"]["ego_sees"]
+            if ps["n"]:
+                paired.append(f"{lay['name']} {_f(ps['ade_alone_median_m'])} -> {_f(ps['ade_coop_median_m'])} m")
+        out.append(
+            "**Q5 value of cooperation.** Share of the time a pedestrian hidden from the ego has a forecast at all, ego "
+            "alone -> with the other cameras: " + "; ".join(parts) + ". Of the hidden time in which another camera has "
+            "tracked the pedestrian for the last 3.2 s, the cooperative ego forecasts " + "; ".join(tracked) + ". "
+            "Median ADE on pedestrians the ego sees, same (tick, pedestrian), alone -> cooperative: "
+            + ("; ".join(paired) if paired else "-") + ".")
     return out
 
 
@@ -201,7 +231,12 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                q2["kl_over_h_median"][i]] for i in range(len(q2["kl_mean"]))])
         md += [f"ADE/FDE against the truth: own view {_f(q2['ade_p_m'])}/{_f(q2['fde_p_m'])} m, transformed "
                f"{_f(q2['ade_q_m'])}/{_f(q2['fde_q_m'])} m; mean distance between the two forecast means "
-               f"{_f(q2['mean_gap_m'])} m. Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats; "
+               f"{_f(q2['mean_gap_m'])} m. 1/2-sigma coverage of the truth: own view {_f(q2['coverage_p'][0], 3, True)}/"
+               f"{_f(q2['coverage_p'][1], 3, True)}, transformed {_f(q2['coverage_q'][0], 3, True)}/"
+               f"{_f(q2['coverage_q'][1], 3, True)} (nominal {100 * NOMINAL_1SIGMA:.1f}/{100 * NOMINAL_2SIGMA:.1f} %). "
+               f"The same forecaster fed the truth's own 8 past positions at the same instants (noise-free tracking): "
+               f"ADE/FDE {_f(q2['ade_truth_input_m'])}/{_f(q2['fde_truth_input_m'])} m, coverage "
+               f"{_f(q2['coverage_truth_input'][0], 3, True)}/{_f(q2['coverage_truth_input'][1], 3, True)}. Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats; "
                f"Monte Carlo floor (same histories, another dropout seed) {max(q2['kl_mc_floor_mean'], 0.0):.4f} nats.", "",
                "![KL](figures/q2_kl_entropy.png)", ""]
     else:

@@ -38,7 +38,7 @@ def test_report_json_csv_and_figures_are_written(quick: tuple[Path, dict[str, An
     for part in ("Q1", "Q2", "Q3", "Q4", "Q5"):
         assert f"**{part}" in summary
     assert "0.23" in summary  # compared with the paper
-    for name in ("q1_transform", "q2_per_step", "q3_ade", "q3_coverage", "q4_occlusion", "q5_cooperation"):
+    for name in ("q1_transform", "q1_steps", "q2_per_step", "q3_ade", "q3_coverage", "q4_occlusion", "q5_cooperation"):
         lines = (out / f"{name}.csv").read_text().splitlines()
         assert len(lines) >= 2, name
     figures = re.findall(r"\(figures/([^)]+\.png)\)", report)

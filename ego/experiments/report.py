@@ -207,8 +207,9 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     md += ["Errors in metres, ego ground frame, over every tick both cameras track the pedestrian: camera 1's track "
            "transformed with the recovered pose minus camera 2's own track; then the same with the true pose (detection and "
            "tracking error only); camera 2 against the truth; and the RMS the two trackers' own covariances predict for "
-           "the true-pose difference.", "", _table(head, rows), ""]
+           "the true-pose difference. Every step's x/y errors are in `q1_steps.csv`.", "", _table(head, rows), ""]
     _csv(out / "q1_transform.csv", head, csv_rows)
+    _csv(out / "q1_steps.csv", q["steps_header"], q["steps"])
     for p in q["placements"]:
         md.append(f"![{p['name']}](figures/q1_{p['name']}.png)")
     md += ["", "![error by step](figures/q1_error_by_step.png)", ""]

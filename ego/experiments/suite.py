@@ -224,6 +224,8 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
     all_pairs = []
     cases = []
     step_curves: dict[str, np.ndarray] = {}
+    all_peds: list[transform_accuracy.PedComparison] = []
+    steps_rows: list[list[Any]] = []
     examples_case: tuple[noise_sweep.NoiseCase, int, float] | None = None
     for pl in placements:
         assert pl.run is not None
@@ -236,6 +238,14 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
                              f"{pl.name}: relative rotation {prow['true_rotation_deg']:.1f} deg, baseline "
                              f"{prow['true_baseline_m']:.2f} m, pose {res.status} {res.reason}", peds)
         step_curves[f"{pl.name} recovered"] = transform_accuracy.error_by_step(peds)
+        all_peds += peds
+        for pc in peds:
+            for i in range(len(pc.ticks)):
+                rec_xy = pc.other_recovered[i] if pc.other_recovered is not None else (np.nan, np.nan)
+                steps_rows.append([pl.name, pc.pid, int(pc.ticks[i]), int(pc.steps[i]),
+                                   *(float(v) for v in np.asarray(rec_xy) - pc.own[i]),
+                                   *(float(v) for v in pc.other_true[i] - pc.own[i]),
+                                   *(float(v) for v in pc.own[i] - pc.truth[i])])
         row: dict[str, Any] = {"name": pl.name, "pose": prow, **summary}
         entry = pose_entry(res)
         if entry is not None:
@@ -251,7 +261,11 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
         out["placements"].append(row)
         log(f"Q1 {pl.name}: pose {res.status} {res.reason} ({prow.get('rotation_error_deg', float('nan')):.2f} deg), "
             f"{summary.get('pedestrians', 0)} pedestrians")
+    step_curves["all placements, true pose"] = transform_accuracy.error_by_step(all_peds, "other_true")
     fig.error_by_step_figure(figures / "q1_error_by_step.png", step_curves)
+    out["steps_header"] = ["placement", "pedestrian", "tick", "step", "rec_minus_own_x_m", "rec_minus_own_y_m",
+                           "true_minus_own_x_m", "true_minus_own_y_m", "own_minus_truth_x_m", "own_minus_truth_y_m"]
+    out["steps"] = steps_rows
     pairs = divergence.ForecastPairs.concat(all_pairs)
     out["q2"] = divergence.summarize(pairs, forecaster, seed=cfg.seed)
     out["q2"]["pedestrians"] = sum(len(set(p.pid.tolist())) for p in all_pairs)  # per placement: ids repeat

@@ -45,6 +45,14 @@ class LstmForecaster:
         self.spread_only = spread_only
         self.mc_dropout = mc_dropout
         torch.set_num_threads(threads)
+        # TorchScript's profiling executor optimises on the first calls (tens of ms each): pay that here,
+        # not on the first tick
+        warm = torch.zeros(2, OBS_STEPS, 4)
+        warm[:, :, 0] = torch.arange(OBS_STEPS) * 0.5
+        with torch.inference_mode():
+            for _ in range(2):
+                self.module.predictive(warm, n_samples, spread_only)
+                self.module.deterministic(warm)
 
     def forecast(self, obs: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """`obs` (P, 8, 4) -> means (P, 12, 2) m and covs (P, 12, 2, 2) m^2 in the frame of `obs`.

@@ -64,11 +64,16 @@ def error_by_step_figure(path: Path, curves: dict[str, np.ndarray]) -> Path:
     return _save(fig, path)
 
 
+KL_OVER_H_MIN_H = 0.5  # nats: below it the ratio only shows that H(p) crosses 0 (ellipses of a few cm)
+
+
 def kl_figure(path: Path, kl: list[float], h: list[float], ratio: list[float]) -> Path:
-    """Q2: KL(p||q), H(p) and KL/H against the future step."""
+    """Q2: KL(p||q), H(p) and KL/H against the future step (the ratio only where mean H(p) > 0.5 nats)."""
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     steps = np.arange(1, len(kl) + 1)
-    for ax, y, label in zip(axes, (kl, h, ratio), ("KL(p || q) [nats], mean", "H(p) [nats], mean", "mean KL / mean H")):
+    shown = np.where(np.asarray(h) > KL_OVER_H_MIN_H, np.asarray(ratio, dtype=float), np.nan)
+    for ax, y, label in zip(axes, (kl, h, shown), ("KL(p || q) [nats], mean", "H(p) [nats], mean",
+                                                   f"mean KL / mean H (where H > {KL_OVER_H_MIN_H} nats)")):
         ax.plot(steps, y, "o-")
         ax.set_xlabel("future step (0.4 s)")
         ax.set_title(label, fontsize=9)

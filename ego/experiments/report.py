@@ -85,6 +85,19 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
             f"placement), at most {max(maxes):.2f} m; {100 * within:.1f} % of {n} steps are within 1 m (paper: transformed "
             f"tracks within 1 m). With the true pose the mean is {_span(true_means, 2, 'm')}, {cause}: the recovered poses "
             f"are {_span(rerr, 2, 'deg')} and {_span(terr, 3, 'm')} off.")
+    poses = [p["pose"] for p in q["placements"]] + [v["pose"] for v in r.get("q4", {}).values()] + [
+        p for lay in r.get("q5", {}).get("layouts", []) for p in lay["poses"]]
+    ok = [p for p in poses if p["status"] == "ok" and p.get("rotation_sigma_deg") and p.get("translation_sigma_m")]
+    if ok:
+        zr = sorted(p["rotation_error_deg"] / p["rotation_sigma_deg"] for p in ok)
+        zt = sorted(p["translation_error_m"] / p["translation_sigma_m"] for p in ok)
+        first = sum(1 for p in poses if p["status"] == "ok" and p.get("attempts") == 1)
+        out.append(
+            f"**Pose registry.** {len(ok)} of {len(poses)} camera pairs got a pose ({first} from their first features "
+            f"message, at most {max(p.get('attempts') or 1 for p in poses)} attempts, features every 10 s). Actual error "
+            f"over the bootstrap sigma the estimator reports: rotation median {zr[len(zr) // 2]:.1f} (max {zr[-1]:.1f}), "
+            f"translation median {zt[len(zt) // 2]:.1f} (max {zt[-1]:.1f}); the sigmas are RMS of the error's norm, so "
+            f"honest ones would give medians near 0.9.")
     refused = [p for p in q["placements"] if p["pose"]["status"] != "ok"]
     if refused:
         out.append("Pose refused for " + ", ".join(f"{p['name']} ({p['pose']['reason']})" for p in refused) + ".")
@@ -187,7 +200,8 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     ]
     # Q1
     md += ["## Q1: transform accuracy (camera 1's track in camera 2's frame)", ""]
-    head = ["placement", "rotation deg", "baseline m", "pose", "rot. err deg", "trans. err m", "peds", "steps",
+    head = ["placement", "rotation deg", "baseline m", "pose (attempt)", "rot. err deg (sigma)", "trans. err m (sigma)",
+            "peds", "steps",
             "mean abs x", "mean abs y", "max abs x", "max abs y", "mean", "max", "within 1 m",
             "true pose: mean", "true pose: max", "true: within 1 m", "own vs truth", "noise model rms"]
     rows, csv_rows = [], []
@@ -200,15 +214,17 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                 rv.get("mean_abs_x_m"), rv.get("mean_abs_y_m"), rv.get("max_abs_x_m"), rv.get("max_abs_y_m"),
                 rv.get("mean_m"), rv.get("max_m"), rv.get("within_1m"), tv.get("mean_m"), tv.get("max_m"),
                 tv.get("within_1m"), p.get("own_vs_truth", {}).get("mean_m"), p.get("noise_model_rms_m")]
-        csv_rows.append(vals)
-        rows.append([str(vals[0]), _f(vals[1], 1), _f(vals[2]), str(vals[3]), _f(vals[4]), _f(vals[5], 3), str(vals[6]),
+        csv_rows.append([*vals, po.get("attempts"), po.get("rotation_sigma_deg"), po.get("translation_sigma_m")])
+        rows.append([str(vals[0]), _f(vals[1], 1), _f(vals[2]), f"{vals[3]} ({po.get('attempts')})",
+                     f"{_f(vals[4])} ({_f(po.get('rotation_sigma_deg'))})",
+                     f"{_f(vals[5], 3)} ({_f(po.get('translation_sigma_m'), 3)})", str(vals[6]),
                      str(vals[7]), *[_f(v) for v in vals[8:14]], _f(vals[14], 3, True), _f(vals[15]), _f(vals[16]),
                      _f(vals[17], 3, True), _f(vals[18]), _f(vals[19])])
     md += ["Errors in metres, ego ground frame, over every tick both cameras track the pedestrian: camera 1's track "
            "transformed with the recovered pose minus camera 2's own track; then the same with the true pose (detection and "
            "tracking error only); camera 2 against the truth; and the RMS the two trackers' own covariances predict for "
            "the true-pose difference. Every step's x/y errors are in `q1_steps.csv`.", "", _table(head, rows), ""]
-    _csv(out / "q1_transform.csv", head, csv_rows)
+    _csv(out / "q1_transform.csv", [*head, "attempts", "rotation_sigma_deg", "translation_sigma_m"], csv_rows)
     _csv(out / "q1_steps.csv", q["steps_header"], q["steps"])
     for p in q["placements"]:
         md.append(f"![{p['name']}](figures/q1_{p['name']}.png)")

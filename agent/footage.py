@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from agent.render import PERSON_HEIGHT_M, PERSON_RADIUS_M, _rays, render
+from agent.render import PERSON_HEIGHT_M, PERSON_RADIUS_M, _rays, person_hits, render
 from agent.simulator import EthUcyTracks, load_eth_ucy_tracks, pedestrian_positions
 from shared.errors import ConfigError
 from shared.scenario import Scenario, SimCamera, camera_rotation, world_to_camera
@@ -156,16 +156,7 @@ class SceneRenderer:
             x0, y0, x1, y1 = bb
             d = self._dirs[y0:y1, x0:x1]
             base = np.array([xy[0], xy[1]], dtype=np.float64)
-            # vertical cylinder, exactly as agent.render solves it: |(c + t d - base)_xy| = R
-            oc = c[:2] - base
-            a2 = d[..., 0] ** 2 + d[..., 1] ** 2
-            b2 = 2 * (d[..., 0] * oc[0] + d[..., 1] * oc[1])
-            c2 = oc @ oc - PERSON_RADIUS_M**2
-            disc = b2 * b2 - 4 * a2 * c2
-            with np.errstate(invalid="ignore", divide="ignore"):
-                t = (-b2 - np.sqrt(disc)) / (2 * a2)
-            z = c[2] + t * d[..., 2]
-            hit = (disc > 0) & (t > 0.05) & (z >= 0) & (z <= PERSON_HEIGHT_M)
+            t, z, hit = person_hits(c, d, base)  # exactly as agent.render does
             n_full = int(np.count_nonzero(hit))
             if n_full == 0:
                 continue

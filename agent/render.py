@@ -85,6 +85,21 @@ def scene_surfaces(scenario: Scenario) -> list[Surface]:
     return out
 
 
+def person_hits(c: np.ndarray, d: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays from `c` (3,) along `d` (..., 3) against a person standing at `base` (2,): a vertical cylinder of
+    radius PERSON_RADIUS_M and height PERSON_HEIGHT_M. Returns ray parameter t, hit height z and the hit mask,
+    each (...,): the nearer intersection of |(c + t d - base)_xy| = R, in front of the camera and on the body."""
+    oc = c[:2] - base
+    a2 = d[..., 0] ** 2 + d[..., 1] ** 2
+    b2 = 2 * (d[..., 0] * oc[0] + d[..., 1] * oc[1])
+    c2 = oc @ oc - PERSON_RADIUS_M**2
+    disc = b2 * b2 - 4 * a2 * c2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = (-b2 - np.sqrt(disc)) / (2 * a2)
+    z = c[2] + t * d[..., 2]
+    return t, z, (disc > 0) & (t > 0.05) & (z >= 0) & (z <= PERSON_HEIGHT_M)
+
+
 def _rays(cam: SimCamera) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel: the camera-frame ray with z = 1 (H, W, 3) and its world direction (H, W, 3)."""
     k = cam.intrinsics
@@ -134,17 +149,9 @@ def render(
         is_person[ok] = False
         labels[ok] = -1
     for pid, xy in sorted((people or {}).items()):
-        # vertical cylinder: solve |(c + t d - base)_xy| = R
         base = np.array([xy[0], xy[1]])
-        oc = c[:2] - base
-        a2 = d[..., 0] ** 2 + d[..., 1] ** 2
-        b2 = 2 * (d[..., 0] * oc[0] + d[..., 1] * oc[1])
-        c2 = oc @ oc - PERSON_RADIUS_M**2
-        disc = b2 * b2 - 4 * a2 * c2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = (-b2 - np.sqrt(disc)) / (2 * a2)
-        z = c[2] + t * d[..., 2]
-        ok = (disc > 0) & (t > 0.05) & (t < depth) & (z >= 0) & (z <= PERSON_HEIGHT_M)
+        t, z, hit = person_hits(c, d, base)
+        ok = hit & (t < depth)
         if not ok.any():
             continue
         depth[ok] = t[ok]

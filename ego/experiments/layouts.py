@@ -4,7 +4,8 @@ World frame as in `shared.scenario`: X, Y on the ground (m), Z up, yaw counter-c
 
 Pedestrian motion comes from the held-out part of the ETH/UCY test scenes: the frames of each test file
 from the first frame of its `*_val.txt` part on (the last ~20 % by time), which the shipped forecasters,
-fitted on every source's train split, never saw. Two uses:
+fitted on every source's train split, were not fitted on (the default LSTM used the val part for early stopping
+and covariance calibration). Two uses:
 
 * `Segment`s: one pedestrian's `steps` consecutive annotations, placed one after the other in time (a slot
   each) and, by a rotation and a shift, where two cameras both see its first `view_steps` steps;

@@ -192,7 +192,8 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
         "pipeline; ORB features of each camera's rendered view with depth noise sigma_z = a + b z^2), and read back by the ego "
         "side from the MCAP file. Poses are recovered from the recorded features (`estimate_pose`, method auto). Pedestrian "
         "motion: ETH/UCY test scenes, only their held-out part (from the first frame of each test file's `*_val` part on), "
-        "which the shipped forecasters never trained on. Camera tracks are matched to truth pedestrians per tick (gated "
+        "whose windows no shipped forecaster's weights were fitted on (the default LSTM used them for early stopping and "
+        "covariance calibration, the CV fit not at all). Camera tracks are matched to truth pedestrians per tick (gated "
         "Hungarian, 1 m). Ground frame of the ego: x right, y forward (metres).",
         "",
         "Pedestrians: " + ", ".join(f"{s['source']}#{s['ped_id']}" for s in r.get("segments", [])) + ".",

@@ -12,6 +12,10 @@ simulated clock runs faster than real time):
    `min_tracks` are always forecast. The others get no forecast this tick (they are still fused and come
    back as soon as there is time).
 
+The live ego also gives each tick a deadline: its forecasts must be out before the next tick begins, so
+time the main thread spent on other work (validating the agents' batches, recording) comes off the budget
+and the ego never drifts behind the grid.
+
 The decision of every tick is a `BudgetPlan`; a ForecastBatch names reduced samples in its `model`
 ("lstm@12"), and `BudgetPlan.from_batch` reads a recorded batch's plan back, so a replay can apply exactly
 what the live ego did instead of re-planning on another machine's timings.
@@ -28,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.output import encode_forecast_batch
 from shared.config import BudgetConfig
-from shared.messages import Forecast, ForecastBatch, Header, encode
+from shared.messages import Forecast, ForecastBatch, Header
 
 PROBE_TRACKS = 16
 COST_WINDOW = 9
@@ -138,7 +143,7 @@ class ForecastBudget:
             Forecast(i, ["probe"], False, 1, 0.0, obs[i, -1].astype(float), np.asarray(means[i], float),
                      np.asarray(covs[i], float)) for i in range(PROBE_TRACKS)], "probe")
         t1 = time.perf_counter()
-        encode(probe)
+        encode_forecast_batch(probe)
         self.observe_output(PROBE_TRACKS, (time.perf_counter() - t1) * 1e3)
 
     def observe_forecast(self, tracks: int, samples: int | None, ms: float) -> None:
@@ -155,12 +160,15 @@ class ForecastBudget:
     def expected_ms(self, tracks: int, samples: int | None) -> float:
         return self.unit_ms * self._units(tracks, samples) + self.output_ms * tracks
 
-    def plan(self, due: int, spent_ms: float) -> tuple[int | None, int]:
-        """(samples per track, how many tracks) for `due` tracks with `spent_ms` of the tick already gone."""
+    def plan(self, due: int, spent_ms: float, until_deadline_ms: float | None = None) -> tuple[int | None, int]:
+        """(samples per track, how many tracks) for `due` tracks with `spent_ms` of the tick already gone,
+        and `until_deadline_ms` left before the tick's output must be out (None: no deadline)."""
         full = self.full_samples
         if not self.cfg.enabled or due == 0:
             return full, due
         left = self.budget_ms - spent_ms
+        if until_deadline_ms is not None:
+            left = min(left, until_deadline_ms)
         if self.expected_ms(due, full) <= left:
             return full, due
         per_track = left / due - self.output_ms

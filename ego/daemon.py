@@ -40,6 +40,8 @@ import numpy as np
 from ego.budget import BudgetDecision
 from ego.forecast.factory import make_forecaster
 from ego.inbox import FairInbox
+from ego.input import decode_track_batch
+from ego.output import encode_forecast_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
@@ -281,7 +283,7 @@ class EgoDaemon:
                 self.recorder.write(key, data, recv_ns)
             return
         try:
-            batch = decode(data, TrackBatch, self.agent_set)
+            batch = decode_track_batch(data, self.agent_set)
             if batch.header.sender != lane:
                 raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
         except MessageError as exc:
@@ -371,9 +373,11 @@ class EgoDaemon:
                 self.drain(self.clock.wall_of(time_of(tick) + cfg.max_wait_s), tick)
                 batches = self.pending.pop(tick, {})
                 try:
-                    result = self.pipeline.process_tick(tick, batches)
+                    # the forecasts of this tick are out before the next tick begins (less a tenth of a tick)
+                    deadline = time.perf_counter() + self.clock.wall_of(time_of(tick) + 0.9 * STEP_S) - time.time()
+                    result = self.pipeline.process_tick(tick, batches, deadline=deadline)
                     t_out = time.perf_counter()
-                    self.publish(fpub, encode(result.batch))
+                    self.publish(fpub, encode_forecast_batch(result.batch))
                     out_ms = (time.perf_counter() - t_out) * 1e3
                     self.pipeline.budget.observe_output(len(result.batch.forecasts), out_ms)
                 except (ValueError, CoopError) as exc:  # a forecast out of the wire's range: skip the tick

@@ -12,7 +12,7 @@ from ego.forecast.base import OBS_STEPS, Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
 from shared.config import EgoConfig
-from shared.messages import Forecast, ForecastBatch, Header, TrackBatch
+from shared.messages import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 from shared.timegrid import STEP_S
 
 
@@ -42,11 +42,13 @@ class EgoPipeline:
         self.budget = ForecastBudget(cfg.budget, forecaster, cfg.clock.speed)
         self.last_seq: dict[str, int] = {}
 
-    def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None) -> TickResult:
+    def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
+                     deadline: float | None = None) -> TickResult:
         """Fuse the batches of one tick (agent -> its batch for `tick`) and forecast the due tracks.
 
         Every due track is forecast with the forecaster's samples unless the tick budget (cfg.budget,
-        ego/budget.py) says otherwise; `plan` imposes a recorded tick's decision instead (replay)."""
+        ego/budget.py) says otherwise: `deadline` (a time.perf_counter() value) is when the tick's output
+        must be out at the latest; `plan` imposes a recorded tick's decision instead (replay)."""
         t0 = time.perf_counter()
         observations: list[Observation] = []
         unknown = []
@@ -75,7 +77,9 @@ class EgoPipeline:
                 samples = plan.samples if plan.samples is not None else full
                 chosen = due if plan.gids is None else [d for d in due if d[0].gid in plan.gids]
             else:
-                samples, keep = self.budget.plan(len(due), (t1 - t0) * 1e3)
+                left = None if deadline is None else (deadline - time.perf_counter()) * 1e3
+                samples, keep = self.budget.plan(len(due), (t1 - t0) * 1e3, left)
+                keep = min(keep, MAX_FORECASTS)  # what one ForecastBatch may carry
                 chosen = due
                 if keep < len(due):
                     order = priority_order(

@@ -117,7 +117,10 @@ class TrackFusion:
             best = min(obs, key=self._rank)
             tr = self.tracks[gid]
             prev = tr.history.get(tick - 1)
-            vel = (best.position - prev.position) / STEP_S if prev is not None else best.velocity
+            # Backward difference within one camera only: across a switch of cameras the difference would
+            # measure the two cameras' disagreement (pose and detection error), not motion.
+            same_source = prev is not None and prev.agent == best.agent
+            vel = (best.position - prev.position) / STEP_S if same_source and prev is not None else best.velocity
             tr.history[tick] = Sample(
                 best.position, vel, best.cov, best.agent, best.visible,
                 tuple(sorted({o.agent for o in obs})),
@@ -169,7 +172,7 @@ class TrackFusion:
             tr = self.tracks[gid]
             if tick - tr.last_tick > self.max_age_ticks:
                 continue
-            ticks = np.arange(tr.last_tick - obs_steps + 1, tr.last_tick + 1)
+            ticks = list(range(tr.last_tick - obs_steps + 1, tr.last_tick + 1))
             have = [k for k in ticks if k in tr.history]
             if ticks[0] not in tr.history:
                 continue
@@ -182,7 +185,7 @@ class TrackFusion:
                 pos = np.stack([np.interp(ticks, have, known[:, i]) for i in range(2)], axis=1)
                 vel = np.empty_like(pos)
                 vel[1:] = np.diff(pos, axis=0) / STEP_S
-                vel[0] = tr.history[int(ticks[0])].velocity
+                vel[0] = tr.history[ticks[0]].velocity
                 arr = np.concatenate([pos, vel], axis=1)
             out.append((tr, arr))
         return out

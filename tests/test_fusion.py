@@ -78,3 +78,17 @@ def test_a_missing_tick_is_interpolated_not_a_reason_to_stop_forecasting() -> No
     for k in range(12):
         f2.step(k, [] if k in (6, 7, 8) else [obs("ego", 1, 0.4 * k, 0.0)])
     assert f2.due(11, 8) == []  # a hole of 3 ticks is too long to fill
+
+
+def test_velocity_is_not_differenced_across_a_switch_of_cameras() -> None:
+    """cam1 sees the pedestrian 0.3 m off from where the ego does: switching source must not add 0.75 m/s."""
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(6):
+        o = [obs("cam1", 3, 0.4 * k + 0.3, 0.0)]
+        if k < 3:
+            o.append(obs("ego", 1, 0.4 * k, 0.0))
+        f.step(k, o)
+    tr = next(iter(f.tracks.values()))
+    assert tr.history[2].agent == "ego" and tr.history[3].agent == "cam1"
+    np.testing.assert_allclose(tr.history[3].velocity, [1.0, 0.0])  # cam1's own velocity, not (0.3 + 0.4) / 0.4
+    np.testing.assert_allclose(tr.history[4].velocity, [1.0, 0.0])

@@ -32,10 +32,16 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         text = p.read_text()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read config file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    except RecursionError:  # found by `coop fuzz`: PyYAML parses nesting recursively
+        raise ConfigError(f"{p}: not valid YAML: nested too deeply") from None
+    except ValueError as exc:  # found by `coop fuzz`: e.g. an integer of more than 4300 digits
+        raise ConfigError(f"{p}: not valid YAML: {str(exc)[:120]}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -98,7 +104,10 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
         ok = isinstance(value, int) if tp is int else isinstance(value, (int, float))
         if isinstance(value, bool) or not ok:
             raise ConfigError(f"{where}: expected {'an integer' if tp is int else 'a number'}, got {value!r}")
-        value = tp(value)
+        try:
+            value = tp(value)
+        except OverflowError:  # found by `coop fuzz`: an integer too large for a float
+            raise ConfigError(f"{where}: expected a finite number, got an integer of {value.bit_length()} bits") from None
         if value != value or value in (float("inf"), float("-inf")):
             raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         lo = (meta or {}).get("lo")
@@ -111,6 +120,8 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
+        if "\0" in value:  # found by `coop fuzz`: no name or path may hold one (the OS refuses them)
+            raise ConfigError(f"{where}: expected a string without NUL characters")
         return value
     raise ConfigError(f"{where}: unsupported type {_describe(tp)}")
 

@@ -1,0 +1,446 @@
+"""`coop fuzz`: mutation fuzzing of every decoder of outside input, with a per-case time limit.
+
+Targets: `shared.messages.decode` for each message type, `shared.features.decode_features`, and the
+daemons' config loading (`load_ego_config`, `load_agent_config` on YAML files). Each case is a valid seed
+(real encodings, the shipped configs) mutated at random: at the byte level (flips, interesting bytes,
+insertions, deletions, repeats, truncation, splices), at the structure level (a JSON or YAML value swapped for
+another type, a boundary number, NaN, deep nesting, a long string, a key removed or added), and for the
+binary features message at its header fields. A case passes if the decoder returns, or raises the project's
+typed error (`MessageError` for messages and features, `ConfigError` for configs); its reason (the error's
+`reason`, or the config error's field) is counted. Any other exception is a finding: its type, the target
+and the case number are printed, and the input is written to `--findings`.
+
+The cases run in a worker process that the parent watches: a case that runs longer than `--time-limit`
+seconds is a hang; the worker is killed, the case written out, and the run goes on with a new worker. Cases
+are reproducible from (`--seed`, case number).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import random
+import re
+import struct
+import tempfile
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from shared.config import load_agent_config, load_ego_config
+from shared.errors import ConfigError, MessageError
+from shared.features import Features, Intrinsics, decode_features, encode_features
+from shared.messages import (
+    Forecast,
+    ForecastBatch,
+    Header,
+    Health,
+    PoseEstimate,
+    Track,
+    TrackBatch,
+    decode,
+    encode,
+)
+from shared.paths import PROJECT_ROOT
+
+INTERESTING_BYTES = b'\x00\xff"{}[],:-.0123456789eE\\nNtf \n\t\x7f\x80\xc0'
+BOUNDARY_NUMBERS: list[Any] = [0, -1, 1, 2**31, 2**31 + 1, 2**40 + 1, 2**53, 2**63, 2**64, -(2**63), 10**400,
+                               1e-300, 1e308, -1e308, 1e4, 1e4 + 1e-9, 100.0, 100.0001, 0.5, -0.0, 1e6, True,
+                               False, None]
+
+
+# --- seeds ---
+def message_seeds() -> dict[str, list[bytes]]:
+    rng = np.random.default_rng(0)
+    cov = np.diag([0.02, 0.02, 0.05])
+    tb = [TrackBatch(Header("cam1", 7, 4_000_000_000, 1.6e9), [
+        Track(i, rng.normal(size=3), rng.normal(size=3), cov if i % 2 else None, bool(i % 3)) for i in range(n)])
+        for n in (0, 1, 5)]
+    fc = [Forecast(i, ["cam1", "cam2"], bool(i % 2), 4_000_000_000, 0.4 * i, rng.normal(size=4),
+                   rng.normal(size=(12, 2)), np.tile(np.eye(2) * 0.1, (12, 1, 1))) for i in range(3)]
+    fb = [ForecastBatch(Header("ego1", 3, 4_000_000_001, 1.6e9), fc[:n], "lstm", [("cam1", 7), ("cam2", 9)])
+          for n in (0, 3)]
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    pe = [PoseEstimate(Header("ego1", 1, 5, 1.6e9), "cam1", "cam2", R, np.array([1.0, 0.0, 0.5]), "estimated",
+                       True, 0.2, 0.01, 120, 0.7, 1.6e9)]
+    he = [Health(Header("ego1", 2, 5, 1.6e9), {"ticks": 10, "late": 1}, {"cam1": 0.01}, {"fuse_ms": 0.3}, "ok")]
+    return {"TrackBatch": [encode(m) for m in tb], "ForecastBatch": [encode(m) for m in fb],
+            "PoseEstimate": [encode(m) for m in pe], "Health": [encode(m) for m in he]}
+
+
+def feature_seeds() -> list[bytes]:
+    rng = np.random.default_rng(1)
+    out = []
+    for n, depth, dist in ((0, False, ()), (3, True, ()), (20, True, (0.1, -0.05, 0.001, 0.0, 0.01)),
+                           (8, False, (0.1, 0.0, 0.0, 0.0))):
+        kp = np.column_stack([rng.uniform(0, 639, n), rng.uniform(0, 479, n)]).astype(np.float32)
+        f = Features(kp, rng.integers(0, 8, n).astype(np.uint8), rng.integers(0, 256, (n, 32)).astype(np.uint8),
+                     rng.uniform(0.5, 8, n).astype(np.float32) if depth else None,
+                     Intrinsics(525.0, 525.0, 319.5, 239.5, dist), (640, 480), 1.2, "cam1", 3, 1.6e9)
+        out.append(encode_features(f))
+    return out
+
+
+def config_seeds() -> dict[str, list[str]]:
+    """Shipped YAML configs by kind (ego, agent), as text."""
+    ego, agent = [], []
+    for d in (PROJECT_ROOT / "configs", PROJECT_ROOT / "deploy" / "config"):
+        for p in sorted(d.glob("*.yaml")):
+            text = p.read_text()
+            if p.name.startswith("ego"):
+                ego.append(text)
+            elif p.name.startswith("agent"):
+                agent.append(text)
+    ego.append("forecaster: {kind: constant_velocity}\nbudget: {tick_budget_ms: 100, min_samples: 5}\n"
+               "bus: {mode: client, connect: [tcp/10.0.0.2:7447], tls_root_ca: ca.crt}\n")
+    return {"ego": ego, "agent": agent or ["site: demo\ncamera: cam1\n"]}
+
+
+# --- mutations ---
+def mutate_bytes(rng: random.Random, data: bytes, others: list[bytes]) -> bytes:
+    b = bytearray(data)
+    for _ in range(rng.choice((1, 1, 2, 3, 8))):
+        op = rng.randrange(8)
+        pos = rng.randrange(len(b) + 1)
+        if op == 0 and b:
+            i = min(pos, len(b) - 1)
+            b[i] ^= 1 << rng.randrange(8)
+        elif op == 1 and b:
+            b[min(pos, len(b) - 1)] = rng.choice(INTERESTING_BYTES)
+        elif op == 2:
+            b[pos:pos] = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 9)))
+        elif op == 3 and b:
+            del b[pos:pos + rng.randrange(1, 17)]
+        elif op == 4 and b:
+            chunk = b[pos:pos + rng.randrange(1, 33)]
+            b[pos:pos] = chunk * rng.randrange(1, 64)
+        elif op == 5:
+            del b[pos:]
+        elif op == 6 and others:
+            other = rng.choice(others)
+            j = rng.randrange(len(other) + 1)
+            b = b[:pos] + bytearray(other[j:])
+        else:  # a run of one interesting byte: deep nesting, long numbers, long strings
+            b[pos:pos] = bytes([rng.choice(INTERESTING_BYTES)]) * rng.randrange(1, 3000)
+    return bytes(b)
+
+
+def random_value(rng: random.Random, depth: int = 0) -> Any:
+    k = rng.randrange(10)
+    if k < 3:
+        return rng.choice(BOUNDARY_NUMBERS)
+    if k == 3:
+        return rng.choice(["", "x" * rng.randrange(1, 300), "cam1", "coop.TrackBatch", "../../etc/passwd", "\u0000",
+                           "é", "a" * 70, "lstm", "peer", "constant_velocity", "tcp/127.0.0.1:7447"])
+    if k == 4:
+        return float("nan") if rng.random() < 0.5 else rng.choice([float("inf"), float("-inf")])
+    if k == 5 and depth < 3:
+        return [random_value(rng, depth + 1) for _ in range(rng.randrange(0, 12))]
+    if k == 6 and depth < 3:
+        return {rng.choice(["a", "p", "id", "schema", "x" * 80, "tracks"]): random_value(rng, depth + 1)
+                for _ in range(rng.randrange(0, 4))}
+    if k == 7:
+        nest: Any = 0
+        for _ in range(rng.choice((10, 100, 1000, 5000))):
+            nest = [nest]
+        return nest
+    if k == 8:
+        return rng.uniform(-1e5, 1e5)
+    return rng.randrange(-10, 10**6)
+
+
+def _paths(obj: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    out = [prefix]
+    if len(prefix) >= 8:  # inside a deep nest: one node stands for the rest
+        return out
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj[:16]):
+            out += _paths(v, (*prefix, i))
+    return out
+
+
+def mutate_structure(rng: random.Random, obj: Any) -> Any:
+    """Change one to three nodes of a JSON-like tree: replace, delete, add a key, duplicate a list item."""
+    for _ in range(rng.choice((1, 1, 2, 3))):
+        paths = _paths(obj)
+        path = rng.choice(paths)
+        if not path:
+            obj = random_value(rng) if rng.random() < 0.1 else obj
+            continue
+        parent = obj
+        for p in path[:-1]:
+            parent = parent[p]
+        last = path[-1]
+        op = rng.randrange(5)
+        if op <= 1:
+            parent[last] = random_value(rng)
+        elif op == 2:
+            del parent[last]
+        elif op == 3 and isinstance(parent, dict):
+            parent[rng.choice(["extra", "bogus", "x" * 70, "cov", "version"])] = random_value(rng)
+        elif isinstance(parent, list):
+            parent.insert(last, parent[last])
+            if rng.random() < 0.3:
+                parent.extend([parent[last]] * rng.randrange(1, 600))
+        else:
+            parent[last] = random_value(rng)
+    return obj
+
+
+def mutate_json(rng: random.Random, seed: bytes, others: list[bytes]) -> bytes:
+    if rng.random() < 0.4:
+        return mutate_bytes(rng, seed, others)
+    obj = mutate_structure(rng, json.loads(seed))
+    try:
+        text = json.dumps(obj, allow_nan=True, separators=(",", ":") if rng.random() < 0.7 else (", ", ": "))
+    except (ValueError, RecursionError):
+        return seed
+    return text.encode()
+
+
+_FEATURE_FIELDS: list[tuple[int, str, list[Any]]] = [(4, "H", [0, 2, 0xFFFF]), (6, "H", [2, 3, 0x8000]), (8, "I", [0, 1, 10_000, 10_001, 2**32 - 1]),
+                   (12, "H", [0, 31, 33]), (14, "H", [3, 6, 14, 0xFFFF]), (16, "H", [0, 65, 0xFFFF]),
+                   (18, "H", [0, 1, 8193]), (20, "H", [0, 8192, 0xFFFF]), (22, "H", [1]),
+                   (32, "d", [float("nan"), -1.0, 1e300]), (40, "d", [1.0, 4.0, 4.0001, float("inf")]),
+                   (48, "d", [0.0, -525.0, float("nan"), 1e12]), (64, "d", [-1.0, 1e9, float("nan")])]
+
+
+def mutate_features(rng: random.Random, seed: bytes, others: list[bytes]) -> bytes:
+    b = bytearray(seed)
+    if rng.random() < 0.5:
+        for _ in range(rng.choice((1, 2))):
+            off, fmt, values = rng.choice(_FEATURE_FIELDS)
+            struct.pack_into("<" + fmt, b, off, rng.choice(values))
+        if rng.random() < 0.5:
+            return bytes(b)
+    if rng.random() < 0.3 and len(b) > 88:  # corrupt the arrays: NaN keypoints, negative depth, big octaves
+        i = rng.randrange(80, len(b) - 4)
+        struct.pack_into("<f", b, i, rng.choice([float("nan"), -5.0, 1e30, 3e3]))
+        return bytes(b)
+    return mutate_bytes(rng, bytes(b), others)
+
+
+def mutate_yaml(rng: random.Random, seed: str) -> bytes:
+    r = rng.random()
+    if r < 0.35:
+        return mutate_bytes(rng, seed.encode(), [])
+    if r < 0.45:
+        tricks = ["a: &a [1, 2]\nb: *a\n", "!!python/object:os.system {}\n", "site: !!binary aGVsbG8=\n",
+                  "agents: &x [cam1, *x]\n", "? [a, b]\n: 1\n", "%YAML 9.9\n---\nsite: demo\n", "---\n---\n",
+                  "site: demo\nsite: lab\n", "\t- tab\n", "[" * rng.choice((10, 1000, 20000)),
+                  "a: 2001-12-14t21:59:43.10-05:00\n", "x: " + "9" * 5000 + "\n"]
+        return (seed + "\n" + rng.choice(tricks)).encode() if rng.random() < 0.5 else rng.choice(tricks).encode()
+    obj: Any = yaml.safe_load(seed) or {}
+    obj = mutate_structure(rng, obj)
+    try:
+        return yaml.safe_dump(obj, allow_unicode=rng.random() < 0.5).encode()
+    except (yaml.YAMLError, RecursionError, ValueError):
+        return seed.encode()
+
+
+# --- the targets ---
+@dataclass
+class Target:
+    name: str
+    generate: Callable[[random.Random], bytes]
+    run: Callable[[bytes], str]  # the outcome's reason ("ok" if accepted); raises on an escape
+
+
+def _message_target(name: str, cls: type, seeds: list[bytes], all_seeds: list[bytes]) -> Target:
+    def run(data: bytes) -> str:
+        try:
+            decode(data, cls, {"cam1", "cam2", "ego1"} if cls is TrackBatch else None)
+        except MessageError as exc:
+            return exc.reason
+        return "ok"
+
+    return Target(f"messages.decode[{name}]", lambda rng: mutate_json(rng, rng.choice(seeds), all_seeds), run)
+
+
+def _features_target(seeds: list[bytes]) -> Target:
+    def run(data: bytes) -> str:
+        try:
+            decode_features(data)
+        except MessageError as exc:
+            return exc.reason
+        return "ok"
+
+    return Target("features.decode_features", lambda rng: mutate_features(rng, rng.choice(seeds), seeds), run)
+
+
+_FIELD = re.compile(r"^[^:]+: ([A-Za-z_][\w.\[\]]*)?")
+
+
+def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
+    loader = load_ego_config if kind == "ego" else load_agent_config
+    path = workdir / f"{kind}.yaml"
+
+    def run(data: bytes) -> str:
+        path.write_bytes(data)
+        try:
+            loader(path)
+        except ConfigError as exc:
+            m = _FIELD.match(str(exc))
+            where = m.group(1) if m and m.group(1) else "file"
+            return "config:" + re.sub(r"\[\d+\]", "[]", where.split(".")[0])
+        return "ok"
+
+    return Target(f"config.load_{kind}_config", lambda rng: mutate_yaml(rng, rng.choice(seeds)), run)
+
+
+def build_targets(workdir: Path) -> list[Target]:
+    msgs = message_seeds()
+    everything = [s for v in msgs.values() for s in v]
+    classes = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health}
+    targets = [_message_target(n, classes[n], msgs[n], everything) for n in classes]
+    targets.append(_features_target(feature_seeds()))
+    cfg = config_seeds()
+    targets += [_config_target("ego", cfg["ego"], workdir), _config_target("agent", cfg["agent"], workdir)]
+    return targets
+
+
+def case_input(targets: list[Target], seed: int, i: int) -> tuple[Target, bytes]:
+    """Case `i` of a run with `seed`: its target (round-robin) and input (from a per-case generator)."""
+    rng = random.Random(seed * 1_000_003 + i)
+    t = targets[i % len(targets)]
+    try:
+        return t, t.generate(rng)
+    except RecursionError:  # a mutation nested the seed too deep to serialise: fuzz its text instead
+        return t, t.generate(random.Random(-(seed * 1_000_003 + i)))
+
+
+# --- running, watched ---
+@dataclass
+class Totals:
+    cases: int = 0
+    reasons: dict[str, Counter[str]] = field(default_factory=dict)
+    escapes: list[tuple[int, str, str, str]] = field(default_factory=list)  # case, target, type, traceback
+    hangs: list[tuple[int, str]] = field(default_factory=list)
+    max_case_s: float = 0.0
+    slowest: tuple[int, str] = (-1, "")
+
+
+def _worker(seed: int, start: int, end: int, current: Any, out: Any, workdir: str) -> None:
+    targets = build_targets(Path(workdir))
+    reasons: dict[str, Counter[str]] = {t.name: Counter() for t in targets}
+    escapes: list[tuple[int, str, str, str]] = []
+    max_s, slowest = 0.0, (-1, "")
+    for i in range(start, end):
+        current.value = i
+        t, data = case_input(targets, seed, i)
+        t0 = time.perf_counter()
+        try:
+            reasons[t.name][t.run(data)] += 1
+        except Exception as exc:  # a finding: anything but the typed errors
+            reasons[t.name]["ESCAPED:" + type(exc).__name__] += 1
+            if len(escapes) < 50:
+                escapes.append((i, t.name, type(exc).__name__, traceback.format_exc(limit=4)))
+        dt = time.perf_counter() - t0
+        if dt > max_s:
+            max_s, slowest = dt, (i, t.name)
+    current.value = end
+    out.put((end - start, {k: dict(v) for k, v in reasons.items()}, escapes, max_s, slowest))
+
+
+def fuzz(cases: int, seed: int = 0, time_limit: float = 2.0, findings: Path | None = None,
+         progress: Callable[[int], None] | None = None) -> Totals:
+    """Run `cases` cases in watched worker processes; returns the totals (see the module docstring)."""
+    ctx = mp.get_context("fork")
+    totals = Totals()
+    workdir = tempfile.mkdtemp(prefix="coop-fuzz-")
+    start = 0
+    while start < cases:
+        current = ctx.Value("q", start)
+        out: Any = ctx.Queue()
+        proc = ctx.Process(target=_worker, args=(seed, start, cases, current, out, workdir), daemon=True)
+        proc.start()
+        last, since = start, time.monotonic()
+        result = None
+        while result is None:
+            try:
+                result = out.get(timeout=0.1)
+                break
+            except Exception:  # queue.Empty
+                pass
+            now_i = current.value
+            if now_i != last:
+                last, since = now_i, time.monotonic()
+                if progress:
+                    progress(now_i)
+            elif time.monotonic() - since > time_limit + 1.0:  # +1 s: the worker's start-up
+                proc.kill()
+                proc.join()
+                targets = build_targets(Path(workdir))
+                t, data = case_input(targets, seed, now_i)
+                totals.hangs.append((now_i, t.name))
+                _save(findings, f"hang-{now_i}-{t.name}", data)
+                totals.cases += now_i - start + 1
+                start = now_i + 1
+                break
+            if not proc.is_alive() and out.empty():
+                raise RuntimeError(f"fuzz worker died at case {now_i} (exit {proc.exitcode})")
+        if result is not None:
+            n, reasons, escapes, max_s, slowest = result
+            proc.join()
+            totals.cases += n
+            for name, counts in reasons.items():
+                totals.reasons.setdefault(name, Counter()).update(counts)
+            totals.escapes += escapes
+            if max_s > totals.max_case_s:
+                totals.max_case_s, totals.slowest = max_s, slowest
+            start = cases
+    if findings is not None and totals.escapes:
+        targets = build_targets(Path(workdir))
+        for i, name, typ, _ in totals.escapes:
+            _save(findings, f"escape-{i}-{typ}-{name}", case_input(targets, seed, i)[1])
+    return totals
+
+
+def _save(findings: Path | None, name: str, data: bytes) -> None:
+    if findings is not None:
+        findings.mkdir(parents=True, exist_ok=True)
+        (findings / re.sub(r"[^\w.\-\[\]]", "_", name)).write_bytes(data)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cases", type=int, default=100_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit", type=float, default=2.0, help="seconds a case may take before it is a hang")
+    p.add_argument("--findings", default="fuzz-findings", help="where inputs that escaped or hung are written")
+    p.add_argument("--top", type=int, default=8, help="rejection reasons shown per target")
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    totals = fuzz(args.cases, args.seed, args.time_limit, Path(args.findings))
+    dt = time.perf_counter() - t0
+    print(f"coop fuzz: {totals.cases} cases in {dt:.1f} s = {totals.cases / dt:.0f} cases/s "
+          f"(seed {args.seed}, time limit {args.time_limit} s per case)")
+    for name, counts in sorted(totals.reasons.items()):
+        n = sum(counts.values())
+        ok = counts.get("ok", 0)
+        rejected = sorted(((k, v) for k, v in counts.items() if k != "ok"), key=lambda kv: -kv[1])
+        print(f"  {name:32s} {n:7d} cases, {ok:6d} accepted ({ok / max(n, 1):.2f}), rejected by reason:")
+        shown = ", ".join(f"{k} {v}" for k, v in rejected[:args.top])
+        more = len(rejected) - args.top
+        print(f"      {shown}" + (f", ... {more} more reasons" if more > 0 else ""))
+    print(f"  slowest case: {totals.max_case_s * 1e3:.1f} ms (case {totals.slowest[0]}, {totals.slowest[1]})")
+    print(f"  escaped (not a typed error): {len(totals.escapes)}; hung (> {args.time_limit} s): {len(totals.hangs)}")
+    for i, name, typ, tb in totals.escapes[:5]:
+        print(f"    case {i} {name}: {typ}\n      " + tb.strip().replace("\n", "\n      "))
+    for i, name in totals.hangs[:5]:
+        print(f"    case {i} {name}: hung")
+    if totals.escapes or totals.hangs:
+        print(f"  inputs written to {args.findings}/")
+    return 1 if totals.escapes or totals.hangs else 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -21,7 +22,8 @@ import numpy as np
 from shared.config import EgoConfig
 from shared.errors import ConfigError
 from shared.geometry import euler_to_matrix, is_rotation
-from shared.messages import Header, PoseEstimate
+from shared.keys import check_name
+from shared.messages import POSE_ESTIMATE_SCHEMA, Header, PoseEstimate
 from shared.scenario import load_scenario, relative_pose
 
 log = logging.getLogger("coop-ego.registry")
@@ -100,24 +102,34 @@ class PoseRegistry:
         where = str(self.state_path)
         try:
             data = json.loads(self.state_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"{where}: pose registry state is not readable JSON ({exc})") from None
+        except (OSError, ValueError, RecursionError) as exc:  # RecursionError: deep nesting (tests/test_fuzz.py)
+            raise ConfigError(f"{where}: pose registry state is not readable JSON ({str(exc)[:120]})") from None
         if not isinstance(data, dict) or data.get("schema") != STATE_SCHEMA:
             raise ConfigError(f"{where}: expected a {STATE_SCHEMA} state file")
         if data.get("ego_camera") != self.ego_camera:
             raise ConfigError(f"{where}: state of ego camera {data.get('ego_camera')!r}, not {self.ego_camera!r}")
         n = 0
-        for cam, p in dict(data.get("poses", {})).items():
+        poses = data.get("poses", {})
+        if not isinstance(poses, dict):
+            raise ConfigError(f"{where}: poses: expected a mapping of camera names, got {type(poses).__name__}")
+        for cam, p in poses.items():
             try:
+                check_name("camera", cam)
                 R = np.array(p["R"], dtype=float).reshape(3, 3)
                 t = np.array(p["t"], dtype=float).reshape(3)
-                if not (is_rotation(R, 1e-5) and np.all(np.isfinite(t))):
+                # the wire's bound on positions: a pose beyond it could not even be published
+                if not (is_rotation(R, 1e-5) and np.all(np.isfinite(t)) and np.abs(t).max() <= 1e4):
                     raise ValueError("not a rigid transform")
-                entry = PoseEntry(R, t, "stored", float(p.get("rot_std_deg", 0.0)), float(p.get("trans_std_m", 0.0)),
-                                  int(p.get("inliers", 0)), float(p.get("residual", 0.0)),
-                                  float(p.get("estimated_at", 0.0)), str(p.get("via", "")))
-            except (KeyError, TypeError, ValueError) as exc:
-                raise ConfigError(f"{where}: poses.{cam}: {exc}") from None
+                names = ("rot_std_deg", "trans_std_m", "residual", "estimated_at", "inliers")
+                figures = [float(p.get(k, 0.0)) for k in names]
+                # the PoseEstimate schema's ranges: a stored pose must be publishable
+                limits = [POSE_ESTIMATE_SCHEMA["properties"][k]["maximum"] for k in names]
+                if not all(math.isfinite(x) and 0 <= x <= hi for x, hi in zip(figures, limits)):
+                    raise ValueError(f"{', '.join(names)} must be finite and in [0, {limits}], got {figures}")
+                entry = PoseEntry(R, t, "stored", figures[0], figures[1], int(figures[4]), figures[2], figures[3],
+                                  str(p.get("via", "")))
+            except (KeyError, TypeError, ValueError, OverflowError) as exc:
+                raise ConfigError(f"{where}: poses.{str(cam)[:64]}: {exc}") from None
             if self.set(cam, entry, persist=False):
                 n += 1
         return n

@@ -22,8 +22,10 @@ from ego.forecast.train import (
     canonical_tensors,
     evaluate_loss,
     export_torchscript,
+    gaussian_nll,
     load_torchscript,
     train,
+    training_loss,
 )
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT
@@ -184,3 +186,43 @@ def test_short_training_lowers_the_loss_and_resume_continues_exactly(eth_ucy_dir
     last_resumed = torch.load(tmp_path / "b" / "last.pt", weights_only=False)["model"]
     for k, v in last_straight.items():
         assert torch.equal(v, last_resumed[k]), k
+
+
+def test_training_loss_adds_the_squared_error_of_the_mean() -> None:
+    gen = torch.Generator().manual_seed(3)
+    params = torch.cat([torch.randn(4, 12, 2, generator=gen), torch.tensor([0.5, 0.1, 0.4]).expand(4, 12, 3)], -1)
+    target = torch.randn(4, 12, 2, generator=gen)
+    sq = ((params[..., 0:2] - target) ** 2).sum(-1).mean()
+    nll = gaussian_nll(params, target).mean()
+    assert torch.allclose(training_loss(params, target, 0.0), nll)
+    assert torch.allclose(training_loss(params, target, 0.0, 2.0), nll + 2.0 * sq)
+    assert torch.allclose(training_loss(params, target, 0.0, 2.0, mse_only=True), sq)
+
+
+def test_mse_warmup_and_weight_average_train_select_and_resume(eth_ucy_dir: Path, tmp_path: Path) -> None:
+    tr = load_split(eth_ucy_dir, "zara1", "train").subset(slice(0, 6000, 4))
+    va = load_split(eth_ucy_dir, "zara1", "val").subset(slice(0, 3000, 6))
+    train_xy, val_xy = canonical_tensors(tr.obs, tr.future), canonical_tensors(va.obs, va.future)
+    cfg = TrainConfig(epochs=3, batch=32, hidden=16, embed=16, seed=1, mse_weight=1.0, mse_warmup=1, ema=0.99)
+
+    def fresh() -> LstmEncoderDecoder:
+        torch.manual_seed(cfg.seed)
+        return LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
+
+    before = evaluate_loss(fresh(), *val_xy)
+    straight = fresh()
+    state = train(straight, train_xy, val_xy, cfg, tmp_path / "a", log=lambda s: None)
+    assert state.best_epoch >= 1  # a warm-up epoch (covariance untrained) is never kept
+    assert state.best_val < before - 0.2, (before, state.best_val)
+    assert abs(evaluate_loss(straight, *val_xy) - state.best_val) < 1e-5  # the kept weights are the validated ones
+    assert all("val_ade" in h and "val_fde" in h for h in state.history)
+
+    first = fresh()
+    train(first, train_xy, val_xy, TrainConfig(**{**cfg.__dict__, "epochs": 1}), tmp_path / "b", log=lambda s: None)
+    resumed = fresh()
+    train(resumed, train_xy, val_xy, cfg, tmp_path / "b", resume=True, log=lambda s: None)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    for part in ("model", "ema"):
+        for k, v in a[part].items():
+            assert torch.equal(v, b[part][k]), (part, k)

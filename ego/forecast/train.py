@@ -7,6 +7,7 @@ Training happens in the canonical frame (inputs and targets canonicalised once),
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -38,6 +39,9 @@ class TrainConfig:
     mirror: bool = True
     beta: float = 0.0  # beta-NLL (Seitzer et al. 2022): NLL weighted by detached det(Sigma)^(beta/2); 0 = NLL
     schedule: str = "constant"  # "constant" (the paper) or "cosine" (lr annealed to 0 over `epochs`)
+    mse_weight: float = 0.0  # loss = NLL + mse_weight * squared error of the mean (m^2 per step); 0 = NLL
+    mse_warmup: int = 0  # train the mean on squared error only for this many first epochs; 0 = none
+    ema: float = 0.0  # decay per step of an exponential moving average of the weights, validated and kept; 0 = off
 
 
 @dataclass
@@ -71,14 +75,25 @@ def gaussian_nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return 0.5 * (torch.log(det) + maha) + math.log(2.0 * math.pi)
 
 
-def training_loss(params: torch.Tensor, target: torch.Tensor, beta: float) -> torch.Tensor:
+def training_loss(
+    params: torch.Tensor, target: torch.Tensor, beta: float, mse_weight: float = 0.0, mse_only: bool = False
+) -> torch.Tensor:
     """Mean Gaussian NLL; with `beta` > 0, each step's NLL is weighted by det(Sigma)^(beta/2) (detached),
-    which stops the NLL from neglecting the mean on uncertain windows (beta = 1: mean gradients as MSE)."""
+    which stops the NLL from neglecting the mean on uncertain windows (beta = 1: mean gradients as MSE).
+    `mse_weight` adds that times the mean squared distance of the mean to the target (m^2 per step);
+    `mse_only` returns that squared distance alone (a warm-up of the mean, covariance untrained)."""
+    sq = ((params[..., 0:2] - target) ** 2).sum(-1)
+    if mse_only:
+        return sq.mean()
     nll = gaussian_nll(params, target)
     if beta <= 0.0:
-        return nll.mean()
-    det = (params[..., 2] * params[..., 4] - params[..., 3] ** 2).clamp_min(1e-12)
-    return (nll * det.detach() ** (0.5 * beta)).mean()
+        loss = nll.mean()
+    else:
+        det = (params[..., 2] * params[..., 4] - params[..., 3] ** 2).clamp_min(1e-12)
+        loss = (nll * det.detach() ** (0.5 * beta)).mean()
+    if mse_weight > 0.0:
+        loss = loss + mse_weight * sq.mean()
+    return loss
 
 
 def mahalanobis_sq(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -92,11 +107,22 @@ def mahalanobis_sq(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def evaluate_loss(model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, batch: int = 4096) -> float:
     """Mean per-step NLL of the deterministic pass (dropout off) over canonical windows."""
-    total = 0.0
+    return evaluate_val(model, x, y, batch)[0]
+
+
+def evaluate_val(
+    model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, batch: int = 4096
+) -> tuple[float, float, float]:
+    """Mean per-step NLL, ADE and FDE (m) of the deterministic pass (dropout off) over canonical windows."""
+    nll = ade = fde = 0.0
     with torch.no_grad():
         for i in range(0, len(x), batch):
-            total += float(gaussian_nll(model.core(x[i : i + batch], 1, False), y[i : i + batch]).sum())
-    return total / (len(x) * y.shape[1])
+            out, yb = model.core(x[i : i + batch], 1, False), y[i : i + batch]
+            nll += float(gaussian_nll(out, yb).sum())
+            err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1))
+            ade += float(err.mean(1).sum())
+            fde += float(err[:, -1].sum())
+    return nll / (len(x) * y.shape[1]), ade / len(x), fde / len(x)
 
 
 def train(
@@ -108,7 +134,8 @@ def train(
     resume: bool = False,
     log: Callable[[str], None] = print,
 ) -> TrainState:
-    """Trains `model` in place, then loads its best-on-validation weights.
+    """Trains `model` in place, then loads its best-on-validation weights (with `cfg.ema`, those of the
+    moving average of the weights, which is what is validated then).
 
     Writes `last.pt` (weights, optimiser, RNG, state; every epoch) and `best.pt` (weights) in
     `checkpoint_dir`; with `resume`, continues from `last.pt` if present.
@@ -121,9 +148,12 @@ def train(
     gen = torch.Generator().manual_seed(cfg.seed)
     sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
              if cfg.schedule == "cosine" else None)
+    ema = copy.deepcopy(model) if cfg.ema > 0.0 else None
     if resume and last_path.is_file():
         ck = torch.load(last_path, weights_only=False)
         model.load_state_dict(ck["model"])
+        if ema is not None and ck.get("ema") is not None:
+            ema.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["optim"])
         if sched is not None and ck.get("sched") is not None:
             sched.load_state_dict(ck["sched"])
@@ -135,7 +165,7 @@ def train(
     n = len(x)
     batches = math.ceil(n / cfg.batch)
     while state.epoch < cfg.epochs:
-        if cfg.patience and state.epoch - state.best_epoch > cfg.patience:
+        if cfg.patience and state.epoch - max(state.best_epoch, cfg.mse_warmup - 1) > cfg.patience:
             log(f"early stop: no better val loss for {cfg.patience} epochs (best epoch {state.best_epoch + 1})")
             break
         t0 = time.perf_counter()
@@ -150,31 +180,42 @@ def train(
             xb[f, :, 1] *= -1.0  # mirror: y and v change sign
             xb[f, :, 3] *= -1.0
             yb[f, :, 1] *= -1.0
-            loss = training_loss(model.core(xb, 1, True), yb, cfg.beta)
+            loss = training_loss(model.core(xb, 1, True), yb, cfg.beta, cfg.mse_weight,
+                                 mse_only=state.epoch < cfg.mse_warmup)
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
+                        pe.lerp_(pm, 1.0 - cfg.ema)
             running += loss.item()
             if sys.stderr.isatty() or b == batches - 1:
                 _progress(state.epoch + 1, cfg.epochs, b + 1, batches, running / (b + 1))
         if sched is not None:
             sched.step()
         model.eval()
-        val = evaluate_loss(model, *val_xy)
+        kept = model if ema is None else ema
+        val, val_ade, val_fde = evaluate_val(kept, *val_xy)
+        warm = state.epoch < cfg.mse_warmup
         state.epoch += 1
-        train_loss = running / batches
-        state.history.append({"epoch": state.epoch, "train_nll": train_loss, "val_nll": val,
-                              "seconds": time.perf_counter() - t0})
-        better = val < state.best_val
+        train_loss = running / batches  # "train_nll" below: the training loss (NLL unless mse_* are set)
+        state.history.append({"epoch": state.epoch, "train_nll": train_loss, "val_nll": val, "val_ade": val_ade,
+                              "val_fde": val_fde, "seconds": time.perf_counter() - t0})
+        better = not warm and val < state.best_val  # the NLL of a warm-up epoch is meaningless
         if better:
             state.best_val, state.best_epoch = val, state.epoch - 1
-            torch.save(model.state_dict(), best_path)
+            torch.save(kept.state_dict(), best_path)
         torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "state": asdict(state),
+                    "ema": ema.state_dict() if ema is not None else None,
                     "gen": gen.get_state(), "torch_rng": torch.get_rng_state(),
                     "sched": sched.state_dict() if sched is not None else None, "config": asdict(cfg)}, last_path)
-        log(f"epoch {state.epoch:3d}/{cfg.epochs}  train NLL {train_loss:.4f}  val NLL {val:.4f}"
-            f"{'  *best' if better else ''}  {time.perf_counter() - t0:.1f} s")
-    model.load_state_dict(torch.load(best_path, weights_only=True))
+        log(f"epoch {state.epoch:3d}/{cfg.epochs}  train {'MSE' if warm else 'loss'} {train_loss:.4f}  "
+            f"val NLL {val:.4f}  ADE/FDE {val_ade:.3f}/{val_fde:.3f}{'  *best' if better else ''}  {time.perf_counter() - t0:.1f} s")
+    if state.best_epoch >= 0:
+        model.load_state_dict(torch.load(best_path, weights_only=True))
+    elif ema is not None:  # only warm-up epochs ran: nothing validated, keep the last average
+        model.load_state_dict(ema.state_dict())
     model.eval()
     return state
 

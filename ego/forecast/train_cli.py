@@ -46,6 +46,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="beta-NLL weight exponent (0: plain Gaussian NLL, the paper's loss)")
     parser.add_argument("--schedule", choices=("constant", "cosine"), default=d.schedule,
                         help="learning-rate schedule (constant: the paper; cosine: annealed to 0 over --epochs)")
+    parser.add_argument("--mse-weight", type=float, default=d.mse_weight,
+                        help="add this times the squared error of the mean to the NLL (0: NLL only, the paper)")
+    parser.add_argument("--mse-warmup", type=int, default=d.mse_warmup,
+                        help="train the mean on squared error alone for this many first epochs (0: none)")
+    parser.add_argument("--ema", type=float, default=d.ema,
+                        help="validate and keep a moving average of the weights with this decay per step (0: off)")
     parser.add_argument("--no-mirror", action="store_true", help="no left/right mirror augmentation")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--calibration-samples", type=int, default=50,
@@ -67,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, hidden=args.hidden, embed=args.embed,
                       dropout=args.dropout, seed=args.seed, patience=args.patience, mirror=not args.no_mirror,
-                      schedule=args.schedule, beta=args.beta)
+                      schedule=args.schedule, beta=args.beta,
+                      mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     for name in names:
         train_one(name, args, cfg)

@@ -117,14 +117,19 @@ def publish_agents(endpoint: str, first: int, count: int, tracks: int, duration:
 
 
 # --- the hostile sender ---
-def flood(endpoint: str, rate: float, duration: float) -> dict[str, int]:
+def flood(endpoint: str, rate: float, duration: float, site: str = SITE, absent: str = ABSENT,
+          impersonate: str | None = None) -> dict[str, int]:
     """Publish hostile messages at about `rate` per second for `duration` s, round-robin over: a well-formed
-    batch from an unknown agent, garbage on a configured agent's key that no real agent uses, a forged
-    forecast of another ego. Returns how many of each were sent."""
+    batch from an unknown agent, garbage on the key of a configured agent that does not run (`absent`), a
+    forged forecast of another ego, and with `impersonate`, garbage on that real agent's own key. Returns how
+    many of each were sent."""
     good = encode(TrackBatch(Header("intruder", 1, tick_of(time.time()), time.time()),
                              [Track(i, np.ones(3), np.zeros(3), None, True) for i in range(20)]))
-    kinds = [("coop/bench/intruder/tracks", good), (keys.tracks(SITE, ABSENT), b'{"schema":' + b"[" * 64),
-             ("coop/bench/ego/forger/forecasts", b'{"schema":"coop.ForecastBatch","version":1}')]
+    kinds = [(keys.tracks(site, "intruder"), good), (keys.tracks(site, absent), b'{"schema":' + b"[" * 64),
+             (keys.forecasts(site, "forger"), b'{"schema":"coop.ForecastBatch","version":1}')]
+    if impersonate:
+        kinds.append((keys.tracks(site, impersonate), good.replace(b'"intruder"', f'"{impersonate}"'.encode())
+                      .replace(b'"frame"', b'"frame":"ground","extra"')))
     sent = dict.fromkeys((k for k, _ in kinds), 0)
     with open_session(BusConfig(connect=[endpoint])) as session:
         pubs = [(k, session.declare_publisher(k), data) for k, data in kinds]
@@ -262,8 +267,9 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
             session.declare_subscriber(keys.forecasts(SITE, "ego1"), on_forecast)
             time.sleep(WARMUP_S)
             if args.flood > 0:
+                who = names[-1] if args.impersonate else None
                 code = ("import json; from ego.bench_load_cli import flood; "
-                        f"print(json.dumps(flood({endpoint!r}, {args.flood}, {duration})))")
+                        f"print(json.dumps(flood({endpoint!r}, {args.flood}, {duration}, impersonate={who!r})))")
                 flooder = subprocess.Popen([sys.executable, "-c", code], cwd=PROJECT_ROOT, stdout=subprocess.PIPE)
             before = _health(session).get("counters", {})
             cpu0, t0 = _proc_cpu_s(ego.pid), time.monotonic()
@@ -367,6 +373,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget-ms", type=float, default=None, help="budget.tick_budget_ms (default: the config's)")
     p.add_argument("--publishers", type=int, default=1, help="processes the simulated agents are spread over")
     p.add_argument("--flood", type=float, default=0.0, help="hostile messages per second during the run")
+    p.add_argument("--impersonate", action="store_true", help="the flood also sends garbage on a real agent's key")
     p.add_argument("--sweep", action="store_true", help="then grow the site until the ego stops keeping up")
     p.add_argument("--sweep-duration", type=float, default=20.0)
     p.add_argument("--sweep-factor", type=float, default=1.5)

@@ -12,8 +12,8 @@ key cannot delay a real agent's batch by more than one item per lane.
 
 Alignment is by grid tick: a batch more than FUTURE_TICKS ahead counts `from_future`, one for a tick
 already processed `late`, a second one for the same (agent, tick) `duplicate`; a batch whose seq is below
-the highest seen from its agent (but whose tick is still open) counts `reordered`, forward seq jumps count
-the missing numbers in `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
+the highest seen from its agent (but whose tick is still open) counts `reordered`, seq numbers that never
+arrive count `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
 arrival time (the largest difference of the last CLOCK_WINDOW batches: the one with the least delay);
 batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`. An agent is stale when its
 liveliness token is gone or its last batch is more than STALE_TICKS old: health lists it.
@@ -31,7 +31,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TypeVar
 
@@ -62,6 +62,7 @@ OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot co
 FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
 STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even if its token is still there)
 CLOCK_WINDOW = 16
+SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
 CLOCK_TOLERANCE_S = 0.1
 HEALTH_ENTRIES = 256  # the Health schema's limit per map
 OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
@@ -107,6 +108,19 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
     return cfg
 
 
+@dataclass
+class SeqState:
+    """An agent's sequence numbers since it (re)started: the highest, the newest tick, those seen lately."""
+
+    hi: int
+    tick: int
+    seen: set[int]
+    first: int = -1
+
+    def __post_init__(self) -> None:
+        self.first = self.hi
+
+
 class EgoDaemon:
     """The live shell around EgoPipeline: bus in, forecasts out, everything recorded, counters kept."""
 
@@ -128,7 +142,7 @@ class EgoDaemon:
         self.bus_lock = threading.Lock()
         self.pending: dict[int, dict[str, TrackBatch]] = {}
         self.last_seen: dict[str, float] = {}
-        self.last_seq: dict[str, tuple[int, int]] = {}
+        self.last_seq: dict[str, SeqState] = {}
         self.clock_offsets: dict[str, deque[float]] = {}
         self.alive: set[str] = set()
         self.stale: set[str] = set()
@@ -294,35 +308,48 @@ class EgoDaemon:
         h = batch.header
         self.last_seen[lane] = time.time()  # heard from, whether in time or not
         self.observe_clock(lane, h.sent_at, recv_ns)
-        self.observe_seq(lane, h.seq, h.tick)
         # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
         # the real agent, and reordered batches within the wait window are still used.
-        if h.tick < current_tick:
-            self.counters["late"] += 1
-            return
         if h.tick > current_tick + FUTURE_TICKS:
             self.counters["from_future"] += 1
+            return
+        newest = self.observe_seq(lane, h.seq, h.tick)
+        if h.tick < current_tick:
+            self.counters["late"] += 1
             return
         slot = self.pending.setdefault(h.tick, {})
         if lane in slot:
             self.counters["duplicate"] += 1
             return
+        if h.tick < newest:
+            self.counters["reordered"] += 1  # overtaken by a newer batch, still in time
         slot[lane] = batch
         self.counters["tracks_accepted"] += 1
 
-    def observe_seq(self, agent: str, seq: int, tick: int) -> None:
-        """Count batches that arrive after a newer one (`reordered`), seq numbers never seen (`seq_gap`: lost
-        or never sent) and restarts (seq back down while the tick moves on)."""
-        prev = self.last_seq.get(agent)  # (seq, tick) of the newest valid batch from this agent
-        if prev is not None:
-            if tick < prev[1]:
-                self.counters["reordered"] += 1
-            elif tick > prev[1] and seq < prev[0]:
+    def observe_seq(self, agent: str, seq: int, tick: int) -> int:
+        """Follow the agent's sequence numbers; returns the newest tick seen from it before this batch.
+
+        A seq number counts as lost (`seq_gap`) once SEQ_WINDOW newer ones have arrived without it, so a batch
+        overtaken on the way is not miscounted; seq going back while the tick moves on is a restart."""
+        st = self.last_seq.get(agent)
+        if st is None or (tick > st.tick and seq < st.hi - SEQ_WINDOW):
+            if st is not None:
                 self.counters["agent_restarted"] += 1
-            elif tick > prev[1] and seq > prev[0] + 1:
-                self.counters["seq_gap"] += min(seq - prev[0] - 1, tick - prev[1])
-        if prev is None or tick > prev[1]:
-            self.last_seq[agent] = (seq, tick)
+            self.last_seq[agent] = SeqState(seq, tick, {seq})
+            return tick if st is None else st.tick
+        newest = st.tick
+        if seq > st.hi:
+            # the seqs that leave the window [hi - W + 1, hi] now: those never seen are lost
+            leaving = range(st.hi - SEQ_WINDOW + 1, min(st.hi, seq - SEQ_WINDOW) + 1)
+            lost = sum(1 for s in leaving if s >= st.first and s not in st.seen)
+            lost += max(0, seq - SEQ_WINDOW - st.hi)  # jumped over entirely
+            if lost:
+                self.counters["seq_gap"] += lost
+            st.hi = seq
+            st.seen = {s for s in st.seen if s > seq - SEQ_WINDOW}
+        st.seen.add(seq)
+        st.tick = max(st.tick, tick)
+        return newest
 
     def observe_clock(self, agent: str, sent_at: float, recv_ns: int) -> None:
         """Track the agent's clock offset (its sent_at minus our arrival time) and count skewed batches."""

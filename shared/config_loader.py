@@ -25,6 +25,22 @@ def bounded(default: Any, lo: float | None = None, hi: float | None = None, **kw
     return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi}, **kw)
 
 
+MAX_CONFIG_CHARS = 1 << 20
+MAX_FLOW_DEPTH = 64
+
+
+def _flow_depth(text: str) -> int:
+    """The deepest nesting of YAML flow collections ([...], {...}) in `text`, counting brackets anywhere."""
+    depth = deepest = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+    return deepest
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a YAML file; ConfigError if unreadable or not a mapping."""
     p = Path(path)
@@ -34,6 +50,11 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: cannot read config file ({exc.strerror})") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start})") from None
+    if len(text) > MAX_CONFIG_CHARS:
+        raise ConfigError(f"{p}: {len(text)} characters: a config file is at most {MAX_CONFIG_CHARS}")
+    if _flow_depth(text) > MAX_FLOW_DEPTH:
+        # PyYAML parses nesting recursively: 20 000 '[' take it most of a second to refuse (found by `coop fuzz`)
+        raise ConfigError(f"{p}: not valid YAML: nested deeper than {MAX_FLOW_DEPTH} levels")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

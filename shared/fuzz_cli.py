@@ -279,7 +279,20 @@ def _features_target(seeds: list[bytes]) -> Target:
     return Target("features.decode_features", lambda rng: mutate_features(rng, rng.choice(seeds), seeds), run)
 
 
-_FIELD = re.compile(r"^[^:]+: ([A-Za-z_][\w.\[\]]*)?")
+_FIELD = re.compile(r"([A-Za-z_]\w*)(\[\d+\])?[.:\[]")
+_PHRASES = [("not valid YAML", "yaml"), ("not UTF-8", "encoding"), ("expected a mapping at the top", "top_level"),
+            ("unknown field", "unknown_field"), ("characters: a config file", "too_large"),
+            ("top level:", "cross_field"), ("cannot read", "unreadable")]
+
+
+def config_reason(message: str, path: Path) -> str:
+    """A short key for a ConfigError: the kind of problem, or the top-level field it is about."""
+    rest = message[len(str(path)) + 2:] if message.startswith(str(path)) else message
+    for phrase, key in _PHRASES:
+        if rest.startswith(phrase):
+            return key
+    m = _FIELD.match(rest)
+    return f"field:{m.group(1)}" if m else "other"
 
 
 def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
@@ -291,9 +304,7 @@ def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
         try:
             loader(path)
         except ConfigError as exc:
-            m = _FIELD.match(str(exc))
-            where = m.group(1) if m and m.group(1) else "file"
-            return "config:" + re.sub(r"\[\d+\]", "[]", where.split(".")[0])
+            return config_reason(str(exc), path)
         return "ok"
 
     return Target(f"config.load_{kind}_config", lambda rng: mutate_yaml(rng, rng.choice(seeds)), run)
@@ -331,12 +342,23 @@ class Totals:
     slowest: tuple[int, str] = (-1, "")
 
 
-def _worker(seed: int, start: int, end: int, current: Any, out: Any, workdir: str) -> None:
-    targets = build_targets(Path(workdir))
-    reasons: dict[str, Counter[str]] = {t.name: Counter() for t in targets}
-    escapes: list[tuple[int, str, str, str]] = []
-    max_s, slowest = 0.0, (-1, "")
+REPORT_EVERY = 500  # cases per report from the worker: what a killed worker loses, and runs again
+
+
+def _worker(seed: int, start: int, end: int, skip: frozenset[int], current: Any, out: Any, workdir: str,
+            make_targets: Callable[[Path], list[Target]]) -> None:
+    """Cases start..end-1 but `skip`; sends ("chunk", upto, cases, reasons, escapes, max_s, slowest) every
+    REPORT_EVERY cases and ("done",) at the end. `current` holds the case running (for the watchdog)."""
+    targets = make_targets(Path(workdir))
+
+    def fresh() -> tuple[dict[str, Counter[str]], list[tuple[int, str, str, str]]]:
+        return {t.name: Counter() for t in targets}, []
+
+    reasons, escapes = fresh()
+    max_s, slowest, n = 0.0, (-1, ""), 0
     for i in range(start, end):
+        if i in skip:
+            continue
         current.value = i
         t, data = case_input(targets, seed, i)
         t0 = time.perf_counter()
@@ -349,59 +371,71 @@ def _worker(seed: int, start: int, end: int, current: Any, out: Any, workdir: st
         dt = time.perf_counter() - t0
         if dt > max_s:
             max_s, slowest = dt, (i, t.name)
-    current.value = end
-    out.put((end - start, {k: dict(v) for k, v in reasons.items()}, escapes, max_s, slowest))
+        n += 1
+        if n == REPORT_EVERY or i == end - 1:
+            out.put(("chunk", i + 1, n, {k: dict(v) for k, v in reasons.items()}, escapes, max_s, slowest))
+            reasons, escapes = fresh()
+            max_s, slowest, n = 0.0, (-1, ""), 0
+    out.put(("done",))
 
 
 def fuzz(cases: int, seed: int = 0, time_limit: float = 2.0, findings: Path | None = None,
-         progress: Callable[[int], None] | None = None) -> Totals:
-    """Run `cases` cases in watched worker processes; returns the totals (see the module docstring)."""
+         make_targets: Callable[[Path], list[Target]] = build_targets) -> Totals:
+    """Run `cases` cases in a watched worker process; returns the totals (see the module docstring).
+    `make_targets(workdir)` builds the targets (in the worker, and again to write out a finding).
+
+    A case still running after `time_limit` s is a hang: the worker is killed and a new one runs the cases
+    since its last report again, without the hung one."""
     ctx = mp.get_context("fork")
     totals = Totals()
     workdir = tempfile.mkdtemp(prefix="coop-fuzz-")
-    start = 0
+    start = 0  # every case before this one is accounted for
+    skip: set[int] = set()
     while start < cases:
-        current = ctx.Value("q", start)
+        current = ctx.Value("q", -1)
         out: Any = ctx.Queue()
-        proc = ctx.Process(target=_worker, args=(seed, start, cases, current, out, workdir), daemon=True)
+        proc = ctx.Process(target=_worker, args=(seed, start, cases, frozenset(skip), current, out, workdir,
+                                                 make_targets), daemon=True)
         proc.start()
-        last, since = start, time.monotonic()
-        result = None
-        while result is None:
+        last, since = -1, time.monotonic()
+        done = False
+        while not done:
             try:
-                result = out.get(timeout=0.1)
-                break
+                msg = out.get(timeout=0.1)
             except Exception:  # queue.Empty
-                pass
+                msg = None
+            if msg is not None and msg[0] == "chunk":
+                _, upto, n, reasons, escapes, max_s, slowest = msg
+                totals.cases += n
+                for name, counts in reasons.items():
+                    totals.reasons.setdefault(name, Counter()).update(counts)
+                totals.escapes += escapes
+                if max_s > totals.max_case_s:
+                    totals.max_case_s, totals.slowest = max_s, slowest
+                start = upto
+                continue
+            if msg is not None:  # ("done",)
+                proc.join()
+                start = cases
+                done = True
+                continue
             now_i = current.value
             if now_i != last:
                 last, since = now_i, time.monotonic()
-                if progress:
-                    progress(now_i)
-            elif time.monotonic() - since > time_limit + 1.0:  # +1 s: the worker's start-up
+            elif now_i >= 0 and time.monotonic() - since > time_limit:
                 proc.kill()
                 proc.join()
-                targets = build_targets(Path(workdir))
-                t, data = case_input(targets, seed, now_i)
+                t, data = case_input(make_targets(Path(workdir)), seed, now_i)
                 totals.hangs.append((now_i, t.name))
+                totals.cases += 1
+                totals.reasons.setdefault(t.name, Counter())["HUNG"] += 1
                 _save(findings, f"hang-{now_i}-{t.name}", data)
-                totals.cases += now_i - start + 1
-                start = now_i + 1
-                break
-            if not proc.is_alive() and out.empty():
+                skip.add(now_i)
+                done = True
+            elif not proc.is_alive() and out.empty():
                 raise RuntimeError(f"fuzz worker died at case {now_i} (exit {proc.exitcode})")
-        if result is not None:
-            n, reasons, escapes, max_s, slowest = result
-            proc.join()
-            totals.cases += n
-            for name, counts in reasons.items():
-                totals.reasons.setdefault(name, Counter()).update(counts)
-            totals.escapes += escapes
-            if max_s > totals.max_case_s:
-                totals.max_case_s, totals.slowest = max_s, slowest
-            start = cases
     if findings is not None and totals.escapes:
-        targets = build_targets(Path(workdir))
+        targets = make_targets(Path(workdir))
         for i, name, typ, _ in totals.escapes:
             _save(findings, f"escape-{i}-{typ}-{name}", case_input(targets, seed, i)[1])
     return totals

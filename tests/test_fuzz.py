@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ from ego.pose_registry import STATE_SCHEMA, PoseRegistry
 from shared.config import load_agent_config, load_ego_config
 from shared.errors import ConfigError, MessageError
 from shared.features import decode_features
-from shared.fuzz_cli import feature_seeds, fuzz, message_seeds
+from shared.fuzz_cli import Target, case_input, config_reason, feature_seeds, fuzz, message_seeds
 from shared.messages import Forecast, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -204,6 +205,41 @@ def test_coop_fuzz_short_run_finds_nothing(tmp_path: Path) -> None:
     assert len(totals.reasons) == 7
     for name, counts in totals.reasons.items():  # every target both accepts and refuses some inputs
         assert counts.get("ok", 0) > 0 and sum(counts.values()) - counts.get("ok", 0) > 0, (name, counts)
+
+
+def _targets_with_a_hang(workdir: Path) -> list[Target]:
+    """One target whose input b"hang" never returns, one that raises a foreign error on b"boom"."""
+    def run(data: bytes) -> str:
+        if data == b"hang":
+            while True:
+                time.sleep(0.05)
+        if data == b"boom":
+            raise KeyError("not a typed error")
+        return "ok" if data == b"good" else "refused"
+
+    def generate(rng: Any) -> bytes:
+        return rng.choice([b"good", b"bad"] * 20 + [b"hang", b"boom"])
+
+    return [Target("toy", generate, run)]
+
+
+def test_coop_fuzz_survives_a_hang_and_reports_escapes(tmp_path: Path) -> None:
+    totals = fuzz(300, seed=5, time_limit=0.5, findings=tmp_path, make_targets=_targets_with_a_hang)
+    assert totals.cases == 300  # every case accounted for, the hung ones included
+    assert totals.hangs and all(case_input(_targets_with_a_hang(tmp_path), 5, i)[1] == b"hang"
+                                for i, _ in totals.hangs)
+    assert totals.reasons["toy"]["HUNG"] == len(totals.hangs)
+    assert totals.escapes and all(typ == "KeyError" for _, _, typ, _ in totals.escapes)
+    assert sum(totals.reasons["toy"].values()) == 300
+    assert any(p.name.startswith("hang-") for p in tmp_path.iterdir())
+
+
+def test_config_reasons() -> None:
+    path = Path("/etc/coop/ego.yaml")
+    assert config_reason(f"{path}: fusion.gate_m: expected a value >= 0.05, got -1", path) == "field:fusion"
+    assert config_reason(f"{path}: agents[2]: expected a string", path) == "field:agents"
+    assert config_reason(f"{path}: not valid YAML: nested too deeply", path) == "yaml"
+    assert config_reason(f"{path}: unknown field 'x' (allowed: a)", path) == "unknown_field"
 
 
 # --- the ego's fast paths agree with shared.messages ---

@@ -1,0 +1,540 @@
+"""Faults with real processes on 127.0.0.1: agents killed, frozen and restarted, the ego killed while recording
+and restarted, a router restarted under its clients, duplicated/reordered/late/future batches, skewed clocks,
+and the daemons' sd_notify over a real datagram socket.
+
+The bounds printed here (time to notice, time to resume) are measured on this machine and stated in
+deploy/README.md; the assertions hold them to about twice that, since the tests share the machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from shared import keys
+from shared.bus import open_session, reliable_publisher
+from shared.config import BusConfig
+from shared.messages import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
+from shared.paths import PROJECT_ROOT
+from shared.recording import read_records
+from shared.timegrid import STEP_S, tick_of, time_of
+from tests.daemons import ROOT, Site
+
+pytestmark = pytest.mark.slow
+LEASE_S = 2.0
+SPEED = 2.0  # the fault site's simulated clock: a tick is 0.2 s of wall time
+MAX_AGE_WALL_S = 2.0 / SPEED  # fusion.max_age_s (2 s) on that clock
+
+
+class Observer:
+    """A session beside the daemons: keeps every forecast and track batch it hears, asks for health."""
+
+    def __init__(self, bus: BusConfig, site: str = "demo", agents: tuple[str, ...] = ("cam1", "cam2")) -> None:
+        """A session of `bus` (if it listens, agents can dial it too, so it hears them from their start),
+        subscribed to the ego's forecasts and to the tracks of `agents`."""
+        self.session = open_session(bus)
+        self.site = site
+        self.lock = threading.Lock()
+        self.forecasts: list[tuple[float, ForecastBatch]] = []
+        self.tracks: list[tuple[float, TrackBatch]] = []
+        self.session.declare_subscriber(keys.forecasts(site, "ego1"), self._on_forecast)
+        for a in agents:
+            self.session.declare_subscriber(keys.tracks(site, a), self._on_tracks)
+
+    def _on_forecast(self, sample: zenoh.Sample) -> None:
+        fb = decode(sample.payload.to_bytes(), ForecastBatch)
+        with self.lock:
+            self.forecasts.append((time.monotonic(), fb))
+
+    def _on_tracks(self, sample: zenoh.Sample) -> None:
+        b = decode(sample.payload.to_bytes(), TrackBatch)
+        with self.lock:
+            self.tracks.append((time.monotonic(), b))
+
+    def health(self) -> Health | None:
+        return query_health(self.session, self.site)
+
+    def wait_health(self, pred: Callable[[Health], bool], timeout: float, period: float = 0.05) -> float:
+        """Seconds until the ego's health satisfies `pred` (polled every `period`); fails after `timeout`."""
+        t0 = time.monotonic()
+        last = None
+        while time.monotonic() - t0 < timeout:
+            h = self.health()
+            if h is not None:
+                last = h
+                if pred(h):
+                    return time.monotonic() - t0
+            time.sleep(period)
+        raise AssertionError(f"health never satisfied the condition in {timeout} s; last: {last}")
+
+    def forecasts_between(self, t0: float, t1: float) -> list[ForecastBatch]:
+        with self.lock:
+            return [fb for t, fb in self.forecasts if t0 <= t < t1]
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def query_health(session: zenoh.Session, site: str) -> Health | None:
+    for r in session.get(keys.health(site, "ego1"), timeout=1.0):
+        if r.ok is not None:
+            return decode(r.ok.payload.to_bytes(), Health)
+    return None
+
+
+def accepted(h: Health) -> int:
+    return h.counters.get("tracks_accepted", 0)
+
+
+def fresh(h: Health, agent: str, within_s: float = 0.5) -> bool:
+    return h.staleness_s.get(agent, 1e9) < within_s and agent not in stale_list(h)
+
+
+def stale_list(h: Health) -> list[str]:
+    for part in h.status.split("; "):
+        if part.startswith("stale: "):
+            return part[len("stale: "):].split(",")
+    return []
+
+
+@dataclass
+class FaultRun:
+    site: Site
+    figures: dict[str, float] = field(default_factory=dict)
+    forecasts_after_kill: list[ForecastBatch] = field(default_factory=list)
+    forecasts_late_after_kill: list[ForecastBatch] = field(default_factory=list)
+    health_after_return: Health | None = None
+    sent_before_ego_kill: list[tuple[float, TrackBatch]] = field(default_factory=list)
+    forecasts_before_ego_kill: list[tuple[float, ForecastBatch]] = field(default_factory=list)
+    ego_kill_at: float = 0.0
+    first_recording: Path | None = None
+    restarted_health: Health | None = None
+    restarted_poses: list[PoseEstimate] = field(default_factory=list)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
+    """One site (ego with pose recovery, cam1, cam2; clock x2) taken through every process fault in turn."""
+    site = Site(free_port(), tmp_path_factory.mktemp("faults"), speed=SPEED)
+    run = FaultRun(site)
+    ego_args = ("--forecaster", "constant_velocity")
+    site.start_ego(*ego_args)
+    # the agents dial the observer as well: it hears every batch they send, whatever happens to the ego
+    obs_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]))
+    agent_args = ("--connect", site.endpoint, "--connect", obs_endpoint)
+    site.start_agent("cam1", *agent_args)
+    site.start_agent("cam2", *agent_args)
+    fig = run.figures
+    try:
+        fig["pose_recovered_s"] = obs.wait_health(lambda h: h.counters.get("pose_accepted_cam1", 0) > 0, 60.0)
+        obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 10.0)
+
+        # --- an agent killed with SIGKILL, then started again ---
+        time.sleep(1.0)
+        base = accepted(obs.health())  # type: ignore[arg-type]
+        site.procs["cam1"].kill()
+        t_kill = time.monotonic()
+        fig["kill_stale_s"] = obs.wait_health(lambda h: "cam1" in stale_list(h), 5.0, 0.02)
+        time.sleep(MAX_AGE_WALL_S + 2.0)
+        run.forecasts_after_kill = obs.forecasts_between(t_kill + 2 * STEP_S / SPEED, time.monotonic())
+        run.forecasts_late_after_kill = obs.forecasts_between(t_kill + MAX_AGE_WALL_S + 3 * STEP_S / SPEED,
+                                                              time.monotonic())
+        t_start = time.monotonic()
+        site.start_agent("cam1", *agent_args)  # returns once it is READY (its first frame went through)
+        fig["agent_start_s"] = time.monotonic() - t_start
+        fig["kill_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1") and accepted(h) > base, 30.0, 0.02)
+        time.sleep(1.0)
+        run.health_after_return = obs.health()
+
+        # --- an agent frozen (SIGSTOP: the link stays up, nothing moves), then continued ---
+        os.kill(site.procs["cam1"].pid, signal.SIGSTOP)
+        lost_before = obs.health().counters.get("agent_lost_cam1", 0)  # type: ignore[union-attr]
+        t_stop = time.monotonic()
+        fig["freeze_stale_s"] = obs.wait_health(lambda h: "cam1" in stale_list(h), 5.0, 0.02)
+        obs.wait_health(lambda h: h.counters.get("agent_lost_cam1", 0) > lost_before, 3 * LEASE_S, 0.02)
+        fig["freeze_lease_s"] = time.monotonic() - t_stop
+        time.sleep(1.0)
+        os.kill(site.procs["cam1"].pid, signal.SIGCONT)
+        fig["continue_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1", 0.3), 20.0, 0.02)
+
+        # --- the ego killed with SIGKILL while recording, then started again on the same state ---
+        time.sleep(2.0)
+        site.procs["ego"].kill()
+        run.ego_kill_at = time.monotonic()
+        site.procs["ego"].wait(10)
+        with obs.lock:
+            run.sent_before_ego_kill = [(t, b) for t, b in obs.tracks if t < run.ego_kill_at]
+            run.forecasts_before_ego_kill = [(t, f) for t, f in obs.forecasts if t < run.ego_kill_at]
+        (run.first_recording,) = site.recordings()
+        time.sleep(1.0)
+        t_start = time.monotonic()
+        site.start_ego(*ego_args)
+        fig["ego_start_s"] = time.monotonic() - t_start
+        fig["ego_restart_resume_s"] = obs.wait_health(
+            lambda h: fresh(h, "cam1") and fresh(h, "cam2") and h.counters.get("ticks", 0) > 0, 30.0, 0.02)
+        time.sleep(3.0)
+        run.restarted_health = obs.health()
+        # one reply per camera on the same key: without NONE, Zenoh's consolidation keeps only the last
+        for r in obs.session.get(keys.poses("demo", "ego1"), timeout=2.0,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is not None:
+                run.restarted_poses.append(decode(r.ok.payload.to_bytes(), PoseEstimate))
+        print("\nfault figures (s): " + ", ".join(f"{k} {v:.2f}" for k, v in fig.items()))
+        yield run
+    finally:
+        obs.close()
+        codes = site.stop()
+        assert codes.get("ego") == 0, site.log("ego")[-3000:]
+
+
+def test_killed_agent_is_stale_within_the_lease(fault_run: FaultRun) -> None:
+    # SIGKILL closes the agent's socket: its liveliness token goes at once, well inside the lease
+    assert fault_run.figures["kill_stale_s"] < LEASE_S
+
+
+def test_killed_agents_tracks_age_then_disappear(fault_run: FaultRun) -> None:
+    """After the kill nothing from cam1 is presented as fresh: a forecast still holding cam1 carries the age
+    of its last observation, and after fusion.max_age_s none is left."""
+    seen = [f for fb in fault_run.forecasts_after_kill for f in fb.forecasts if "cam1" in f.sources]
+    assert all(f.age_s > 0 for f in seen), [(f.gid, f.age_s) for f in seen if f.age_s == 0]
+    assert all(f.age_s <= 2.0 + 1e-6 for f in seen)
+    assert not [f for fb in fault_run.forecasts_late_after_kill for f in fb.forecasts if "cam1" in f.sources]
+    assert len(fault_run.forecasts_late_after_kill) >= 6  # the ego kept forecasting (cam2's view) meanwhile
+
+
+def test_killed_agent_resumes_when_it_returns(fault_run: FaultRun) -> None:
+    h = fault_run.health_after_return
+    assert h is not None and fresh(h, "cam1")
+    assert h.counters.get("agent_restarted_cam1", 0) >= 1  # its seq started again from 0: old ids dropped
+    assert h.counters.get("agent_lost_cam1", 0) >= 1
+    assert fault_run.figures["kill_resume_s"] < 3.0  # from the agent's READY to its batches taken
+
+
+def test_frozen_agent_is_stale_then_dropped_within_the_lease_and_resumes(fault_run: FaultRun) -> None:
+    fig = fault_run.figures
+    assert fig["freeze_stale_s"] < 1.0  # silent for 3 ticks (0.6 s here) before the lease even runs out
+    assert fig["freeze_lease_s"] < 2 * LEASE_S  # its liveliness token is withdrawn after one lease
+    assert fig["continue_resume_s"] < 5.0  # the agent dials again by itself
+
+
+def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_run: FaultRun) -> None:
+    path = fault_run.first_recording
+    assert path is not None
+    with pytest.raises(Exception):  # noqa: B017 - the file was never finished: a strict reader fails
+        list(read_records(path))
+    recs = list(read_records(path, recover=True))
+    recovered = {(b.header.sender, b.header.tick, b.header.seq) for b in
+                 (decode(r.data, TrackBatch) for r in recs if r.topic.endswith("/tracks"))}
+    sent = fault_run.sent_before_ego_kill
+    sent_ids = {(b.header.sender, b.header.tick, b.header.seq): t for t, b in sent}
+    assert recovered <= set(sent_ids)
+    flush_s = 1.0  # recording.flush_s
+    margin = 0.5  # the subscriber and the ego hear a batch at slightly different times
+    lost = {k: t for k, t in sent_ids.items() if k not in recovered}
+    assert all(t > fault_run.ego_kill_at - flush_s - margin for t in lost.values()), sorted(
+        fault_run.ego_kill_at - t for t in lost.values())
+    n_fc = sum(1 for r in recs if r.topic.endswith("/forecasts"))
+    gap = time.time() - (time.monotonic() - fault_run.ego_kill_at) - max(r.log_time_ns for r in recs) * 1e-9
+    print(f"\nego SIGKILL: {len(recovered)} of {len(sent_ids)} track batches sent before the kill recovered "
+          f"({len(lost)} lost, all within {flush_s + margin:.1f} s of the kill); {n_fc} of "
+          f"{len(fault_run.forecasts_before_ego_kill)} forecast batches; {len(recs)} messages in all; the last "
+          f"recovered one was logged {gap:.2f} s before the kill (recording.flush_s {flush_s} s)")
+    assert len(recovered) >= len(sent_ids) - 2 * SPEED * flush_s / STEP_S * 2  # at most 2 agents x 2 flushes
+
+
+def test_restarted_ego_takes_poses_from_its_state_file_without_asking(fault_run: FaultRun) -> None:
+    h = fault_run.restarted_health
+    assert h is not None
+    assert not [k for k in h.counters if k.startswith(("pose_accepted", "pose_refused"))], h.counters
+    assert not [k for k in h.counters if k.startswith("no_pose")], h.counters  # cam1's tracks were placed
+    cam1 = [p for p in fault_run.restarted_poses if p.camera == "cam1"]
+    assert cam1 and cam1[0].source == "stored"
+    assert fault_run.figures["ego_restart_resume_s"] < 5.0  # from the ego's READY: the agents dial again
+
+
+# --- duplicated, reordered, late, future batches and skewed clocks (speed 1: real seconds) ---
+ORDER_EGO = """
+site: demo
+camera: cam2
+agents: [cam1, cam2, cam3]
+poses: {cam1: {t: [3.0, 0.0, 0.0]}, cam3: {t: [-3.0, 0.0, 0.0]}}
+pose_recovery: {enabled: false}
+forecaster: {kind: constant_velocity}
+"""
+SKEW = {"cam1": -0.2, "cam2": 0.0, "cam3": +0.2}  # each fake agent's clock minus the true time
+
+
+def batch(agent: str, seq: int, tick: int, skew: float) -> bytes:
+    t = time_of(tick)
+    p = np.array([0.5 * np.sin(t), 0.0, 4.0 + 0.1 * (t % 10)])
+    return encode(TrackBatch(Header(agent, seq, tick, time.time() + skew), [Track(1, p, np.zeros(3), None, True)]))
+
+
+def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_counted(tmp_path: Path) -> None:
+    """Three fake agents on real sessions: cam1's clock 200 ms slow, cam3's 200 ms fast, cam2 on time and
+    misbehaving once of each kind. Every regular batch is used in a forecast; each fault is counted once."""
+    cfg = tmp_path / "ego.yaml"
+    cfg.write_text(ORDER_EGO)
+    site = Site(free_port(), tmp_path, speed=1.0)
+    site.start_ego("--config", str(cfg))
+    used: set[tuple[str, int]] = set()
+    lock = threading.Lock()
+
+    def on_forecast(sample: zenoh.Sample) -> None:
+        fb = decode(sample.payload.to_bytes(), ForecastBatch)
+        with lock:
+            used.update(fb.inputs)
+
+    try:
+        with open_session(BusConfig(connect=[site.endpoint])) as s:
+            s.declare_subscriber(keys.forecasts("demo", "ego1"), on_forecast)
+            tokens = [s.liveliness().declare_token(keys.alive("demo", a)) for a in SKEW]
+            pubs = {a: reliable_publisher(s, keys.tracks("demo", a)) for a in SKEW}
+            k0 = tick_of(time.time()) + 3
+            n, j, gap_at = 24, k0 + 12, k0 + 5
+            seq = {a: 0 for a in SKEW}
+            # an agent publishes tick k when its own clock reads k: a slow clock sends late, a fast one early
+            events = sorted((time_of(k) - SKEW[a] + 0.002, a, k) for k in range(k0, k0 + n) for a in SKEW)
+            regular: list[tuple[str, int]] = []
+            cam2_sent: dict[int, bytes] = {}
+            for at, a, k in events:
+                delay = at - time.time()
+                if delay > 0:
+                    time.sleep(delay)
+                if a == "cam2" and k == gap_at:
+                    seq[a] += 1  # a seq number that never comes: counted as lost
+                if a == "cam2" and k == j + 1:  # reorder: j+2 overtakes j+1
+                    pubs[a].put(batch(a, seq[a] + 1, k + 1, 0.0))
+                    pubs[a].put(batch(a, seq[a], k, 0.0))
+                    regular += [(a, seq[a]), (a, seq[a] + 1)]
+                    seq[a] += 2
+                    continue
+                if a == "cam2" and k == j + 2:
+                    continue  # sent above
+                data = batch(a, seq[a], k, SKEW[a])
+                pubs[a].put(data)
+                regular.append((a, seq[a]))
+                seq[a] += 1
+                if a == "cam2":
+                    cam2_sent[k] = data
+                if a == "cam2" and k == j:
+                    pubs[a].put(data)  # duplicate
+                    pubs[a].put(cam2_sent[j - 3])  # late: an old batch again
+                    pubs[a].put(batch(a, 999, j + 10, 0.0))  # from the future
+            time.sleep(0.6)
+            health = query_health(s, "demo")
+            for t in tokens:
+                t.undeclare()
+    finally:
+        site.stop()
+    assert health is not None
+    c = health.counters
+    counts = {k: c.get(k, 0) for k in ("duplicate", "late", "from_future", "reordered", "seq_gap")}
+    print(f"\nfault counters: {counts}; clock offsets (ms): "
+          + ", ".join(f"{k} {v:.0f}" for k, v in health.timings_ms.items() if k.startswith("clock_")))
+    assert counts == {"duplicate": 1, "late": 1, "from_future": 1, "reordered": 1, "seq_gap": 1}
+    # +-200 ms of skew lose nothing: every regular batch of the run (but the last tick's) went into a forecast
+    last = {a: s for a, s in regular}
+    missing = [x for x in regular if x not in used and x[1] < last[x[0]]]
+    assert not missing, missing
+    assert c.get("clock_skewed_cam1", 0) > 10 and c.get("clock_skewed_cam3", 0) > 10
+    assert "clock_skewed_cam2" not in c
+    assert abs(health.timings_ms["clock_behind_ms_cam1"] - 200) < 50
+    assert abs(health.timings_ms["clock_ahead_ms_cam3"] - 200) < 50
+
+
+# --- a client/router site whose router restarts under it ---
+def spawn_notified(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:
+    """A child with its own $NOTIFY_SOCKET (abstract datagram socket), as systemd would start it."""
+    name = f"coop-test-{uuid.uuid4().hex}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)
+    env = {**os.environ, "NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "1000000"}
+    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    return proc, sock
+
+
+def notifications_until(sock: socket.socket, wanted: str, timeout: float) -> list[str]:
+    """Datagrams received until one holds the assignment `wanted` (e.g. 'READY=1'); fails after `timeout`."""
+    got: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sock.settimeout(max(0.01, deadline - time.monotonic()))
+        try:
+            msg = sock.recv(4096).decode()
+        except TimeoutError:
+            break
+        got.append(msg)
+        if wanted in msg.split("\n"):
+            return got
+    raise AssertionError(f"no {wanted} within {timeout} s; got {got}")
+
+
+def router_site_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:
+    client = str(PROJECT_ROOT / "deploy" / "zenoh" / "client.json5")
+    bus = {"mode": "client", "zenoh_config": client, "connect": [endpoint], "listen": []}
+    scenario = str(PROJECT_ROOT / "configs" / "demo_scenario.yaml")
+    ego = tmp / "ego.yaml"
+    ego.write_text(json.dumps({"site": "demo", "camera": "cam2", "agents": ["cam1", "cam2"], "bus": bus,
+                               "poses_from_scenario": scenario, "pose_recovery": {"enabled": False},
+                               "forecaster": {"kind": "constant_velocity"}, "recording": {"dir": str(tmp)},
+                               "state_dir": str(tmp / "state")}))
+    agent = tmp / "agent-cam1.yaml"
+    agent.write_text(json.dumps({"site": "demo", "camera": "cam1", "bus": bus,
+                                 "source": {"kind": "simulated", "scenario": scenario}}))
+    return ego, agent
+
+
+def test_router_restart_under_its_clients(tmp_path: Path) -> None:
+    """Ego and agent are clients of `coop router`; the router is killed and started again on its port:
+    both clients dial it again by themselves (connect.retry of client.json5) and traffic resumes."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router_cmd = ["-m", "shared.cli", "router", "--config", str(PROJECT_ROOT / "deploy" / "zenoh" / "router.json5"),
+                  "--listen", endpoint]
+    ego_cfg, agent_cfg = router_site_configs(tmp_path, endpoint)
+    procs = []
+    try:
+        router, rsock = spawn_notified(router_cmd, tmp_path / "router.log")
+        procs.append(router)
+        notifications_until(rsock, "READY=1", 30)
+        ego, esock = spawn_notified(["-m", "ego.daemon", "--config", str(ego_cfg)], tmp_path / "ego.log")
+        agent, asock = spawn_notified(["-m", "agent.daemon", "--config", str(agent_cfg)], tmp_path / "cam1.log")
+        procs += [ego, agent]
+        notifications_until(esock, "READY=1", 60)
+        notifications_until(asock, "READY=1", 60)
+        obs = Observer(BusConfig(mode="client", connect=[endpoint],
+                                 zenoh_config=str(PROJECT_ROOT / "deploy" / "zenoh" / "client.json5")))
+        try:
+            obs.wait_health(lambda h: fresh(h, "cam1"), 20.0)
+            base = accepted(obs.health())  # type: ignore[arg-type]
+            router.kill()
+            router.wait(10)
+            t_kill = time.monotonic()
+            time.sleep(1.0)
+            router, rsock = spawn_notified(router_cmd, tmp_path / "router2.log")
+            procs.append(router)
+            notifications_until(rsock, "READY=1", 30)
+            t_back = time.monotonic()
+            obs.wait_health(lambda h: fresh(h, "cam1") and accepted(h) > base, 20.0, 0.02)
+            resumed = time.monotonic()
+        finally:
+            obs.close()
+        print(f"\nrouter killed and restarted: traffic agent -> ego resumed {resumed - t_back:.2f} s after the new "
+              f"router was READY ({resumed - t_kill:.2f} s after the kill, 1 s of it with no router)")
+        assert resumed - t_back < 5.0  # the clients' retry period reaches 2 s at most, plus one tick
+        assert ego.poll() is None and agent.poll() is None
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_daemons_notify_ready_watchdog_and_stopping(tmp_path: Path) -> None:
+    """coop-ego and coop-agent under a real $NOTIFY_SOCKET: READY once up, WATCHDOG while running (at least
+    every half of WATCHDOG_USEC), STOPPING on SIGTERM, then a clean exit."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ego, esock = spawn_notified(["-m", "ego.daemon", "--listen", endpoint, "--forecaster", "constant_velocity",
+                                 "--record-dir", str(tmp_path), "--state-dir", str(tmp_path / "state")],
+                                tmp_path / "ego.log")
+    agent, asock = spawn_notified(["-m", "agent.daemon", "--camera", "cam1", "--connect", endpoint],
+                                  tmp_path / "cam1.log")
+    try:
+        for sock in (esock, asock):
+            notifications_until(sock, "READY=1", 60)
+        for sock in (esock, asock):
+            t0 = time.monotonic()
+            notifications_until(sock, "WATCHDOG=1", 2.0)
+            notifications_until(sock, "WATCHDOG=1", 2.0)
+            assert time.monotonic() - t0 < 2.0  # WATCHDOG_USEC is 1 s: pings come at least every 0.5 s
+        for proc, sock in ((agent, asock), (ego, esock)):
+            proc.send_signal(signal.SIGTERM)
+            notifications_until(sock, "STOPPING=1", 10.0)
+            assert proc.wait(20) == 0
+    finally:
+        for p in (agent, ego):
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+
+
+# --- a flood from an unknown and a misbehaving sender ---
+FLOOD_EGO = """
+site: demo
+camera: cam2
+agents: [cam1, cam2, cam3]
+forecaster: {kind: constant_velocity}
+"""
+
+
+def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
+    """20k hostile messages/s (asked for) from another process while cam1 and cam2 run: every tick still has
+    its forecast and every batch of the real agents is used in one."""
+    cfg = tmp_path / "ego.yaml"
+    cfg.write_text(FLOOD_EGO)
+    site = Site(free_port(), tmp_path, speed=SPEED)
+    site.start_ego("--config", str(cfg))
+    obs_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]))
+    try:
+        for cam in ("cam1", "cam2"):
+            site.start_agent(cam, "--connect", site.endpoint, "--connect", obs_endpoint)
+        obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
+        before = obs.health()
+        code = ("import json; from ego.bench_load_cli import flood; "
+                f"print(json.dumps(flood({site.endpoint!r}, 20000, 4.0, 'demo', 'cam3')))")
+        t0 = time.monotonic()
+        done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        t1 = time.monotonic()
+        assert done.returncode == 0, done.stderr
+        sent = json.loads(done.stdout.strip().splitlines()[-1])
+        time.sleep(1.0)
+        after = obs.health()
+        assert site.procs["ego"].poll() is None, site.log("ego")
+    finally:
+        obs.close()
+        codes = site.stop()
+    assert codes["ego"] == 0
+    assert before is not None and after is not None
+    c0, c1 = before.counters, after.counters
+    with obs.lock:
+        window = [(t, b) for t, b in obs.tracks if t0 + 0.5 <= t <= t1 - 0.5]
+        forecasts = [fb for t, fb in obs.forecasts if t0 <= t <= t1 + 1.0]
+    used = {x for fb in forecasts for x in fb.inputs}
+    real = [(b.header.sender, b.header.seq) for _, b in window]
+    unused = [x for x in real if x not in used]
+    ticks = sorted(fb.header.tick for fb in forecasts)
+    n = sum(sent.values())
+    got = {k: c1.get(k, 0) - c0.get(k, 0) for k in ("rejected_unknown_sender", "rejected_malformed",
+                                                    "rejected_invalid", "dropped_queue_full", "tracks_accepted")}
+    print(f"\nflood: {n} hostile messages in {t1 - t0:.1f} s ({n / (t1 - t0):.0f}/s sent); the ego counted {got}; "
+          f"{len(real) - len(unused)} of {len(real)} real batches used, {len(ticks)} forecast ticks in a row")
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
+    assert len(real) > 20 and not unused, unused
+    assert got["rejected_unknown_sender"] + got["rejected_malformed"] > 0.3 * n
+    assert got["tracks_accepted"] >= len(real)

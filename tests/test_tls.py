@@ -289,3 +289,83 @@ def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None
     assert alive.keys == ["coop/lab/cam1/alive"]
     own.undeclare()
     forged.undeclare()
+
+
+# --- a node's certificate named in its YAML (BusConfig.tls_*), over the shared JSON5 files ---
+def _bus(file: str, mode: str, d: Path | None, node: str | None, ca: Path, listen: list[str] | None = None,
+         connect: list[str] | None = None) -> BusConfig:
+    return BusConfig(mode=mode, listen=listen or [], connect=connect or [],  # type: ignore[arg-type]
+                     zenoh_config=str(ZENOH_DIR / file), tls_root_ca=str(ca / "ca.crt"),
+                     tls_certificate=None if d is None else str(d / f"{node}.crt"),
+                     tls_private_key=None if d is None else str(d / f"{node}.key"))
+
+
+def test_bus_config_names_the_node_certificate_for_mtls(pki: dict[str, Path], free_port: Callable[[], int],
+                                                        stack: ExitStack) -> None:
+    """router-mtls.json5 and client-mtls.json5 as shipped (the client's still says NODE): the router's and
+    cam1's certificates come from BusConfig fields alone, and mutual TLS admits cam1 but not a rogue."""
+    site, rogue = pki["site"], pki["rogue"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = _open(stack, zenoh_config(_bus("router-mtls.json5", "router", site, "router-a", site, listen=[ep])))
+    inbox = Inbox()
+    router.declare_subscriber("coop/**", inbox)
+    cam1 = _open(stack, zenoh_config(_bus("client-mtls.json5", "client", site, "cam1", site, connect=[ep])))
+    cam1.put("coop/lab/cam1/tracks", b"certificate from the YAML")
+    assert inbox.wait_for("coop/lab/cam1/tracks")
+    bad = zenoh_config(_bus("client-mtls.json5", "client", rogue, "cam1", site, connect=[ep]))
+    bad.insert_json5("connect/timeout_ms", "0")
+    with pytest.raises(zenoh.ZError):
+        _open(stack, bad)
+
+
+def test_bus_config_tls_files_are_checked(tmp_path: Path, pki: dict[str, Path]) -> None:
+    from shared.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="bus.tls_certificate: file .*nowhere.crt does not exist"):
+        zenoh_config(BusConfig(tls_certificate=str(tmp_path / "nowhere.crt"), tls_private_key=str(tmp_path / "k")))
+    with pytest.raises(ValueError, match="give both or neither"):
+        BusConfig(tls_certificate="a.crt")
+    # in a daemon's YAML, relative paths are relative to the file, and one without the other is refused
+    from shared.config import load_agent_config
+
+    (tmp_path / "tls").mkdir()
+    for name in ("ca.crt", "cam1.crt", "cam1.key"):
+        shutil.copy(pki["site"] / name, tmp_path / "tls" / name)
+    cfg = tmp_path / "agent.yaml"
+    cfg.write_text("camera: cam1\nbus: {mode: client, tls_root_ca: tls/ca.crt, tls_certificate: tls/cam1.crt, "
+                   "tls_private_key: tls/cam1.key}\n")
+    bus = load_agent_config(cfg).bus
+    assert bus.tls_certificate == str(tmp_path / "tls" / "cam1.crt") and bus.tls_root_ca == str(tmp_path / "tls" / "ca.crt")
+    cfg.write_text("camera: cam1\nbus: {tls_certificate: tls/cam1.crt}\n")
+    with pytest.raises(ConfigError, match="give both or neither"):
+        load_agent_config(cfg)
+
+
+@pytest.mark.slow
+def test_agent_daemon_with_its_certificate_in_yaml_reaches_an_mtls_router(
+        pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack, tmp_path: Path) -> None:
+    """coop-agent as an mTLS client whose YAML names its key and certificate; the router only admits nodes
+    with a certificate of the site CA, and it hears the agent's TrackBatches."""
+    import sys
+
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    router = _open(stack, zenoh_config(_bus("router-mtls.json5", "router", site, "router-a", site, listen=[ep])))
+    inbox = Inbox()
+    router.declare_subscriber("coop/demo/cam1/tracks", inbox)
+    (tmp_path / "tls").mkdir()
+    for name in ("ca.crt", "cam1.crt", "cam1.key"):
+        shutil.copy(site / name, tmp_path / "tls" / name)
+    cfg = tmp_path / "agent-cam1.yaml"
+    cfg.write_text(f"site: demo\ncamera: cam1\nbus:\n  mode: client\n  zenoh_config: {ZENOH_DIR / 'client-mtls.json5'}\n"
+                   f"  connect: ['{ep}']\n  tls_root_ca: tls/ca.crt\n  tls_certificate: tls/cam1.crt\n"
+                   f"  tls_private_key: tls/cam1.key\nsource: {{kind: simulated, scenario: "
+                   f"{PROJECT_ROOT / 'configs' / 'demo_scenario.yaml'}}}\n")
+    log = tmp_path / "cam1.log"
+    agent = subprocess.Popen([sys.executable, "-m", "agent.daemon", "--config", str(cfg)], cwd=PROJECT_ROOT,
+                             stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    try:
+        assert inbox.wait_for("coop/demo/cam1/tracks", timeout=30.0), log.read_text()
+    finally:
+        agent.terminate()
+        assert agent.wait(20) == 0

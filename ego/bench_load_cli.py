@@ -88,9 +88,10 @@ def ego_config(path: Path, names: list[str], endpoint: str, record_dir: Path, fo
 # --- the simulated agents (a publisher process) ---
 def publish_agents(endpoint: str, first: int, count: int, tracks: int, duration: float, out: Path) -> None:
     """Agents first..first+count-1 publish one TrackBatch per tick for `duration` s; writes the (agent, seq,
-    tick) of every batch sent to `out` as JSON."""
+    tick) of every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON."""
     names = agent_names(first + count)[first:]
     sent: list[tuple[str, int, int]] = []
+    spread: list[float] = []
     with open_session(BusConfig(connect=[endpoint])) as session:
         tokens = [session.liveliness().declare_token(keys.alive(SITE, n)) for n in names]
         pubs = [reliable_publisher(session, keys.tracks(SITE, n)) for n in names]
@@ -98,22 +99,29 @@ def publish_agents(endpoint: str, first: int, count: int, tracks: int, duration:
         tick = tick_of(time.time()) + 2
         end = time.time() + duration
         seq = 0
+        cov = np.diag([0.02, 0.02, 0.05])
         while time_of(tick) < end:
+            # Many agents on separate machines publish at their tick all at once; one process encoding them
+            # one after the other would spread them over 100 ms. So the batches are encoded ahead (stamped
+            # with their publish time, the tick) and put together when the tick comes.
+            ready = []
+            for i, name in enumerate(names):
+                p, v = walkers(first + i, tracks, time_of(tick))
+                batch = TrackBatch(Header(name, seq, tick, time_of(tick)),
+                                   [Track(j, p[j], v[j], cov, True) for j in range(tracks)])
+                ready.append(encode(batch))
             delay = time_of(tick) - time.time()
             if delay > 0:
                 time.sleep(delay)
-            for i, (name, pub) in enumerate(zip(names, pubs)):
-                p, v = walkers(first + i, tracks, time_of(tick))
-                cov = np.diag([0.02, 0.02, 0.05])
-                batch = TrackBatch(Header(name, seq, tick, time.time()),
-                                   [Track(j, p[j], v[j], cov, True) for j in range(tracks)])
-                pub.put(encode(batch))
+            for name, pub, data in zip(names, pubs, ready):
+                pub.put(data)
                 sent.append((name, seq, tick))
+            spread.append((time.time() - time_of(tick)) * 1e3)
             seq += 1
             tick += 1
         for t in tokens:
             t.undeclare()
-    out.write_text(json.dumps(sent))
+    out.write_text(json.dumps({"sent": sent, "spread_ms": spread}))
 
 
 # --- the hostile sender ---
@@ -167,6 +175,12 @@ class RunResult:
     inputs_used: float = 0.0
     publish_delay_ms: dict[str, float] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def serves_everyone(self) -> bool:
+        """Kept up, and every pedestrian was forecast with every sample on every tick."""
+        return self.keeps_up and self.degraded_ticks == 0 and self.forecasts_per_tick.get("min", 0) >= (
+            self.agents * self.tracks)
 
     @property
     def keeps_up(self) -> bool:
@@ -296,18 +310,17 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
         ego.wait(timeout=60)
         notify.close()
         ego_log.close()
-    sent = [tuple(x) for _, out in pubs for x in json.loads(out.read_text())]
+    published = [json.loads(out.read_text()) for _, out in pubs]
+    sent = [tuple(x) for p in published for x in p["sent"]]
+    spread = [x for p in published for x in p["spread_ms"]]
+    result.publish_delay_ms = {"p50": float(np.percentile(spread, 50)), "p99": float(np.percentile(spread, 99))}
     sent_ticks = sorted({t for _, _, t in sent})
     recorded = set()
-    delays = []
     for path in sorted(tmp.glob(f"{SITE}-ego1-*.mcap")):
         for rec in read_records(path, recover=True):
             if rec.topic.endswith("/tracks"):
                 d = json.loads(rec.data)
                 recorded.add((d["sender"], d["seq"], d["tick"]))
-                delays.append((d["sent_at"] - time_of(d["tick"])) * 1e3)
-    if delays:
-        result.publish_delay_ms = {"p50": float(np.percentile(delays, 50)), "p99": float(np.percentile(delays, 99))}
     # the ticks the agents covered after the warm-up, less the last (shut-down)
     window = {t for t in sent_ticks[:-1] if time_of(t) >= measure_from}
     fc = [f for f in forecasts if f[1] in window]
@@ -348,8 +361,8 @@ def report(r: RunResult, full_tracks: int) -> None:
     print(f"  ego: CPU {r.cpu_pct:.0f} % of one core, peak RSS {r.rss_mb:.0f} MB; last tick "
           + ", ".join(f"{k} {v:.0f}" for k, v in sorted(r.timings_ms.items())))
     if r.publish_delay_ms:
-        print(f"  simulated agents' publish delay after the tick: p50 {r.publish_delay_ms['p50']:.0f} ms, "
-              f"p99 {r.publish_delay_ms['p99']:.0f} ms")
+        print(f"  simulated agents: a tick's batches all put {r.publish_delay_ms['p50']:.0f} ms after the tick "
+              f"(p50), {r.publish_delay_ms['p99']:.0f} ms (p99)")
     print(f"  recorder: {r.recorded} of {r.sent} batches sent are in the MCAP ({r.recorded / max(r.sent, 1):.4f})")
     if r.flood_sent:
         n = sum(r.flood_sent.values())
@@ -358,7 +371,8 @@ def report(r: RunResult, full_tracks: int) -> None:
         print("  ego counted: " + ", ".join(f"{k} {c.get(k, 0)}" for k in (
             "rejected_unknown_sender", "rejected_malformed", "rejected_invalid", "rejected_wrong_schema",
             "dropped_queue_full")))
-    print(f"  keeps up in real time: {'yes' if r.keeps_up else 'NO'}")
+    print(f"  keeps up in real time: {'yes' if r.keeps_up else 'NO'}; every pedestrian forecast with every sample "
+          f"on every tick: {'yes' if r.serves_everyone else 'no'}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -396,6 +410,8 @@ def run(args: argparse.Namespace) -> int:
         report(r, args.tracks)
         results.append(r)
     good = [r.agents for r in results if r.keeps_up]
+    full = [r.agents for r in results if r.serves_everyone]
     print(f"largest site kept up in real time: {max(good) if good else 'none'} agents x {args.tracks} tracks "
-          f"({(max(good) if good else 0) * args.tracks} pedestrians); {results[-1].agents} agents did not")
+          f"({(max(good) if good else 0) * args.tracks} pedestrians; {results[-1].agents} agents did not); "
+          f"largest served in full: {max(full) if full else 'none (the budget degraded every size tried)'}")
     return 0

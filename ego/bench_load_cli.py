@@ -178,9 +178,9 @@ class RunResult:
 
     @property
     def serves_everyone(self) -> bool:
-        """Kept up, and every pedestrian was forecast with every sample on every tick."""
-        return self.keeps_up and self.degraded_ticks == 0 and self.forecasts_per_tick.get("min", 0) >= (
-            self.agents * self.tracks)
+        """Kept up, and every pedestrian was forecast with every sample on every tick of the window."""
+        return (self.keeps_up and not self.samples_used
+                and self.forecasts_per_tick.get("min", 0) >= self.agents * self.tracks)
 
     @property
     def keeps_up(self) -> bool:

@@ -536,5 +536,6 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
           f"{len(real) - len(unused)} of {len(real)} real batches used, {len(ticks)} forecast ticks in a row")
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
     assert len(real) > 20 and not unused, unused
-    assert got["rejected_unknown_sender"] + got["rejected_malformed"] > 0.3 * n
+    # every hostile message that reached the ego is refused and counted by its reason
+    assert sum(got[k] for k in ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid")) >= 0.95 * n
     assert got["tracks_accepted"] >= len(real)

@@ -174,6 +174,7 @@ class RunResult:
     flood_sent: dict[str, int] = field(default_factory=dict)
     inputs_used: float = 0.0
     publish_delay_ms: dict[str, float] = field(default_factory=dict)
+    victim: tuple[str, int, int, int] | None = None  # impersonated agent: batches sent, used, recorded
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -336,10 +337,16 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
     result.degraded_ticks = result.counters.get("budget_degraded_ticks", 0)
     result.samples_used = sorted({f[4] for f in degraded})
     used = {(a, s) for f in fc for a, s in f[5]}
-    in_window = [(a, s) for a, s, t in sent if t in window]
-    result.sent = len([x for x in sent if x[2] in window])
-    result.recorded = len(recorded & {x for x in sent if x[2] in window})
-    result.inputs_used = sum(1 for x in in_window if x in used) / max(1, len(in_window))
+    victim = names[-1] if args.flood > 0 and args.impersonate else None  # its key is flooded: judged apart
+    for victims, dest in ((False, "all"), (True, "victim")):
+        mine = [x for x in sent if x[2] in window and (x[0] == victim) == victims]
+        n_used = sum(1 for a, s, _ in mine if (a, s) in used)
+        n_rec = len(recorded & set(mine))
+        if dest == "all":
+            result.sent, result.recorded = len(mine), n_rec
+            result.inputs_used = n_used / max(1, len(mine))
+        elif mine:
+            result.victim = (victim or "", len(mine), n_used, n_rec)
     return result
 
 
@@ -355,7 +362,8 @@ def report(r: RunResult, full_tracks: int) -> None:
           f"({r.forecasts_per_tick['mean'] / max(due, 1):.2f})")
     print(f"  ticks: {r.ticks} in the window, {r.ticks_missing} without a forecast, "
           f"{c.get('ticks_skipped', 0)} skipped; batches late {c.get('late', 0)}, "
-          f"dropped {c.get('dropped_queue_full', 0)}; agents' batches used in forecasts {r.inputs_used:.4f}")
+          f"dropped {c.get('dropped_queue_full', 0)}; agents' batches used in forecasts {r.inputs_used:.4f}"
+          + (" (all but the impersonated agent)" if r.victim else ""))
     print(f"  budget: {r.degraded_ticks} degraded ticks ({c.get('budget_samples_reduced_ticks', 0)} with fewer "
           f"samples: {', '.join(r.samples_used) or '-'}), {c.get('budget_tracks_deferred', 0)} track-ticks deferred")
     print(f"  ego: CPU {r.cpu_pct:.0f} % of one core, peak RSS {r.rss_mb:.0f} MB; last tick "
@@ -369,8 +377,12 @@ def report(r: RunResult, full_tracks: int) -> None:
         print(f"  flood: {n} hostile messages ({n / r.duration_s:.0f}/s): "
               + ", ".join(f"{k} {v}" for k, v in r.flood_sent.items()))
         print("  ego counted: " + ", ".join(f"{k} {c.get(k, 0)}" for k in (
-            "rejected_unknown_sender", "rejected_malformed", "rejected_invalid", "rejected_wrong_schema",
-            "dropped_queue_full")))
+            "rejected_unknown_sender", "rejected_malformed", "rejected_invalid", "dropped_suspect",
+            "lane_suspected", "dropped_queue_full")))
+    if r.victim:
+        name, n, used, rec = r.victim
+        print(f"  impersonated agent {name}: {used} of its {n} batches used, {rec} recorded (lost among the junk "
+              f"on its key, as designed: the router's ACL keeps impersonators off)")
     print(f"  keeps up in real time: {'yes' if r.keeps_up else 'NO'}; every pedestrian forecast with every sample "
           f"on every tick: {'yes' if r.serves_everyone else 'no'}")
 

@@ -8,7 +8,12 @@ runs the same pipeline on a recording, offline.
 Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one for anything
 else worth a look) of a fair inbox (ego/inbox.py) and does nothing else; tracks of an unknown agent and
 oversized payloads are dropped right there. The main thread serves the lanes round-robin, so a flood on one
-key cannot delay a real agent's batch by more than one item per lane.
+key cannot delay a real agent's batch by more than one item per lane. A lane that brings more than
+SUSPECT_REJECTS refusals within a second (a real agent sends 2.5 batches a second) is suspect for SUSPECT_S:
+its backlog is dropped, the callback drops what comes on it without a look (`dropped_suspect`), and the ego
+does not wait for its agent at a tick. Junk on one key then costs the other agents next to nothing; the
+batches of an agent whose key is flooded are lost with the junk (only the router's ACL, router-acl.json5,
+keeps an impersonator off an agent's key), and health names the lane.
 
 Alignment is by grid tick: a batch more than FUTURE_TICKS ahead counts `from_future`, one for a tick
 already processed `late`, a second one for the same (agent, tick) `duplicate`; a batch whose seq is below
@@ -60,6 +65,8 @@ LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
 LANE_BYTES = 8 << 20
 OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot contain '~')
 FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
+SUSPECT_REJECTS = 500  # a short burst of junk is still counted reason by reason (tests/test_hostile.py)
+SUSPECT_S = 2.0  # then its items are taken again: SUSPECT_REJECTS more refusals and it is suspect again
 STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even if its token is still there)
 CLOCK_WINDOW = 16
 SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
@@ -146,6 +153,9 @@ class EgoDaemon:
         self.clock_offsets: dict[str, deque[float]] = {}
         self.alive: set[str] = set()
         self.stale: set[str] = set()
+        self.rejects: dict[str, tuple[float, int]] = {}  # lane -> (start of its one-second window, refusals)
+        self.suspect_until: dict[str, float] = {}
+        self.suspects: set[str] = set()
         self.timings: dict[str, float] = {}
         self.budget_status = ""
         self.health_bytes = b""
@@ -182,7 +192,9 @@ class EgoDaemon:
     def on_sample(self, sample: object) -> None:
         key = str(sample.key_expr)  # type: ignore[attr-defined]
         lane, reason = self.lane_of(key)
-        if lane is not None:
+        if lane is not None and lane in self.suspects:  # a set read is atomic; the main thread replaces it
+            reason = "dropped_suspect"
+        elif lane is not None:
             data = sample.payload.to_bytes()  # type: ignore[attr-defined]
             limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
             if len(data) > limit:
@@ -292,6 +304,7 @@ class EgoDaemon:
                 decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
             except MessageError as exc:
                 self.counters[f"rejected_{exc.reason}"] += 1
+                self.note_reject(lane)
                 return
             if self.recorder is not None:
                 self.recorder.write(key, data, recv_ns)
@@ -302,6 +315,7 @@ class EgoDaemon:
                 raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
         except MessageError as exc:
             self.counters[f"rejected_{exc.reason}"] += 1
+            self.note_reject(lane)
             return  # never recorded: a record only holds messages that passed validation
         if self.recorder is not None:
             self.recorder.write(key, data, recv_ns)
@@ -359,17 +373,40 @@ class EgoDaemon:
             self.counters["clock_skewed"] += 1
             self.counters[f"clock_skewed_{agent}"] += 1
 
+    def note_reject(self, lane: str) -> None:
+        """Count a refusal from `lane`; too many within a second make it suspect (see the module docstring)."""
+        now = time.monotonic()
+        start, n = self.rejects.get(lane, (now, 0))
+        if now - start > 1.0:
+            start, n = now, 0
+        self.rejects[lane] = (start, n + 1)
+        if n + 1 > SUSPECT_REJECTS and lane not in self.suspects:
+            self.counters["lane_suspected"] += 1
+            self.counters["dropped_suspect"] += self.inbox.clear(lane)
+            log.warning("inbox lane %s is suspect: %d refusals in a second", lane, n + 1)
+            self.suspect_until[lane] = now + SUSPECT_S
+            self.suspects = self.suspects | {lane}
+
+    def current_suspects(self) -> set[str]:
+        now = time.monotonic()
+        if any(self.suspect_until[lane] <= now for lane in self.suspects):
+            self.suspects = {lane for lane in self.suspects if self.suspect_until[lane] > now}
+            self.rejects.clear()  # a fresh look at the lanes let in again
+        return self.suspects
+
     def drain(self, until_wall: float, tick: int) -> None:
-        """Handle inbox items until `until_wall`, or earlier once every live agent has delivered `tick`."""
+        """Handle inbox items until `until_wall`, or earlier once every live agent (but suspect ones) has
+        delivered `tick`."""
         while True:
-            expected = self.alive & self.agent_set
+            suspects = self.current_suspects()
+            expected = (self.alive & self.agent_set) - suspects
             have = self.pending.get(tick, {})
             if expected and all(a in have for a in expected):
                 return
             timeout = until_wall - time.time()
             if timeout <= 0:
                 return
-            got = self.inbox.get(timeout=min(timeout, 0.05))
+            got = self.inbox.get(timeout=min(timeout, 0.05), demoted=suspects)
             if got is None:
                 continue
             lane, (key, data, recv_ns) = got
@@ -497,7 +534,9 @@ class EgoDaemon:
         for a, window in sorted(self.clock_offsets.items()):
             offset = max(window) * 1e3  # the schema's timings are >= 0: the sign goes into the name
             timings[f"clock_{'ahead' if offset >= 0 else 'behind'}_ms_{a}"] = abs(offset)
+        suspects = sorted(s.lstrip("~") for s in self.current_suspects())
         parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([self.budget_status] if self.budget_status else [])
+        parts += [f"suspect: {','.join(suspects)}"] if suspects else []
         try:
             self.health_bytes = encode(Health(Header(self.cfg.name, tick, tick, now), health_map(counters),
                                               health_map(staleness), health_map(timings), "; ".join(parts) or "ok"))

@@ -4,6 +4,8 @@ Zenoh delivers samples on its own threads; the callback only decides the lane (a
 "own" for this ego's outputs, "other" for anything else worth a look) and appends. The main thread takes
 one item from each non-empty lane in turn, so a sender that floods its lane delays the others by at most
 one item per round and can push out only its own backlog (a full lane drops its oldest item, counted).
+Lanes the caller names as demoted are served only when every other lane is empty: a lane full of junk then
+costs the good lanes nothing, and still gets whatever time is left.
 """
 
 from __future__ import annotations
@@ -57,22 +59,36 @@ class FairInbox(Generic[T]):
             self._cond.notify()
             return not pushed_out
 
-    def get(self, timeout: float) -> tuple[str, T] | None:
-        """(lane, item) from the next non-empty lane after the last one served; None after `timeout` s."""
+    def get(self, timeout: float, demoted: frozenset[str] | set[str] = frozenset()) -> tuple[str, T] | None:
+        """(lane, item) from the next non-empty lane after the last one served, lanes in `demoted` only when
+        all others are empty; None after `timeout` s."""
         with self._cond:
             if self._size == 0 and not self._cond.wait_for(lambda: self._size > 0, timeout):
                 return None
             n = len(self._order)
-            for i in range(n):
-                lane = self._order[(self._next + i) % n]
-                q = self._queues[lane]
-                if q:
-                    self._next = (self._next + i + 1) % n
-                    self._size -= 1
-                    item, size = q.popleft()
-                    self._bytes[lane] -= size
-                    return lane, item
+            for last_resort in (False, True):
+                for i in range(n):
+                    lane = self._order[(self._next + i) % n]
+                    q = self._queues[lane]
+                    if q and (lane in demoted) == last_resort:
+                        self._next = (self._next + i + 1) % n
+                        self._size -= 1
+                        item, size = q.popleft()
+                        self._bytes[lane] -= size
+                        return lane, item
             return None  # unreachable: _size > 0 means some lane holds an item
+
+    def clear(self, lane: str) -> int:
+        """Drop every item waiting in `lane`; returns how many (they are not counted in `dropped`)."""
+        with self._cond:
+            q = self._queues.get(lane)
+            if not q:
+                return 0
+            n = len(q)
+            q.clear()
+            self._bytes[lane] = 0
+            self._size -= n
+            return n
 
     def __len__(self) -> int:
         with self._cond:

@@ -135,6 +135,13 @@ def test_fair_inbox_serves_lanes_in_turn_and_bounds_each() -> None:
     assert not box.put("cam1", 1, 2000)  # larger than a lane: refused, counted
     assert box.get(0.01) is not None
     assert FairInbox(["a"], 1).get(0.01) is None
+    box2: FairInbox[int] = FairInbox(["cam1", "junk"], capacity=100)
+    for i in range(5):
+        box2.put("junk", i)
+    box2.put("cam1", 7)
+    assert box2.get(0.1, demoted={"junk"}) == ("cam1", 7)  # a demoted lane waits for the others
+    assert box2.get(0.1, demoted={"junk"}) == ("junk", 0)  # ... and takes what time is left
+    assert box2.clear("junk") == 4 and len(box2) == 0
 
 
 @pytest.mark.slow

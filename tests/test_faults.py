@@ -493,8 +493,10 @@ forecaster: {kind: constant_velocity}
 
 
 def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
-    """20k hostile messages/s (asked for) from another process while cam1 and cam2 run: every tick still has
-    its forecast and every batch of the real agents is used in one."""
+    """20k hostile messages/s (asked for) from another process while cam1 and cam2 run: a well-formed batch
+    of an unknown agent, junk on the key of the configured but absent cam3, forged outputs of another ego,
+    and junk on cam1's own key (an impersonator). Every tick still has its forecast and every batch of cam2
+    is used in one; cam1's are lost among the junk on its key, and its lane is named suspect."""
     cfg = tmp_path / "ego.yaml"
     cfg.write_text(FLOOD_EGO)
     site = Site(free_port(), tmp_path, speed=SPEED)
@@ -507,7 +509,7 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
         obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
         before = obs.health()
         code = ("import json; from ego.bench_load_cli import flood; "
-                f"print(json.dumps(flood({site.endpoint!r}, 20000, 4.0, 'demo', 'cam3')))")
+                f"print(json.dumps(flood({site.endpoint!r}, 20000, 4.0, 'demo', 'cam3', 'cam1')))")
         t0 = time.monotonic()
         done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
         t1 = time.monotonic()
@@ -526,16 +528,21 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
         window = [(t, b) for t, b in obs.tracks if t0 + 0.5 <= t <= t1 - 0.5]
         forecasts = [fb for t, fb in obs.forecasts if t0 <= t <= t1 + 1.0]
     used = {x for fb in forecasts for x in fb.inputs}
-    real = [(b.header.sender, b.header.seq) for _, b in window]
+    real = [(b.header.sender, b.header.seq) for _, b in window if b.header.sender == "cam2"]
     unused = [x for x in real if x not in used]
     ticks = sorted(fb.header.tick for fb in forecasts)
     n = sum(sent.values())
     got = {k: c1.get(k, 0) - c0.get(k, 0) for k in ("rejected_unknown_sender", "rejected_malformed",
-                                                    "rejected_invalid", "dropped_queue_full", "tracks_accepted")}
+                                                    "rejected_invalid", "dropped_suspect", "dropped_queue_full",
+                                                    "tracks_accepted")}
     print(f"\nflood: {n} hostile messages in {t1 - t0:.1f} s ({n / (t1 - t0):.0f}/s sent); the ego counted {got}; "
-          f"{len(real) - len(unused)} of {len(real)} real batches used, {len(ticks)} forecast ticks in a row")
+          f"{len(real) - len(unused)} of {len(real)} batches of cam2 used, {len(ticks)} forecast ticks in a row, "
+          f"suspect lanes {c1.get('lane_suspected', 0) - c0.get('lane_suspected', 0)}")
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
-    assert len(real) > 20 and not unused, unused
-    # every hostile message that reached the ego is refused and counted by its reason
-    assert sum(got[k] for k in ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid")) >= 0.95 * n
+    assert len(real) > 10 and not unused, unused
+    # every hostile message that reached the ego is counted: refused by its reason, or dropped unread on a
+    # lane made suspect by a flood of refusals
+    assert sum(got[k] for k in ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid",
+                                "dropped_suspect")) >= 0.95 * n
+    assert c1.get("lane_suspected", 0) - c0.get("lane_suspected", 0) >= 2  # cam1's and cam3's at least
     assert got["tracks_accepted"] >= len(real)

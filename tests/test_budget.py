@@ -1,13 +1,11 @@
 """The ego's tick budget: fewer MC samples first, then hidden and near pedestrians first, with the real
-TorchScript LSTM in EgoPipeline.process_tick; its plan read back from the batch replays the tick exactly;
-and a live coop-ego says in its health when it degrades."""
+TorchScript LSTM in EgoPipeline.process_tick; its plan read back from the batch replays the tick exactly.
+(A live coop-ego reporting its degradation in health: tests/test_faults.py, the skewed-clocks test.)"""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,8 +17,7 @@ from ego.inbox import FairInbox
 from ego.pipeline import EgoPipeline, TickResult
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.config import BudgetConfig, EgoConfig, ForecasterConfig
-from shared.messages import Header, Health, Track, TrackBatch, decode
-from tests.daemons import Site
+from shared.messages import Header, Track, TrackBatch
 
 MODEL = MODELS_DIR / "default.pt" if (MODELS_DIR / "default.pt").is_file() else MODELS_DIR / "zara1.pt"
 
@@ -142,33 +139,3 @@ def test_fair_inbox_serves_lanes_in_turn_and_bounds_each() -> None:
     assert box2.get(0.1, demoted={"junk"}) == ("cam1", 7)  # a demoted lane waits for the others
     assert box2.get(0.1, demoted={"junk"}) == ("junk", 0)  # ... and takes what time is left
     assert box2.clear("junk") == 4 and len(box2) == 0
-
-
-@pytest.mark.slow
-def test_live_ego_says_when_it_degrades(free_port: Callable[[], int], tmp_path: Path) -> None:
-    cfg = tmp_path / "ego.yaml"
-    cfg.write_text(f"forecaster: {{kind: lstm, model: {MODEL}, n_samples: 50, threads: 1}}\n"
-                   "budget: {tick_budget_ms: 1.0, min_samples: 4, min_tracks: 1}\n")
-    site = Site(free_port(), tmp_path, speed=3.0)
-    site.start_ego("--config", str(cfg))
-    site.start_agent("cam1")
-    site.start_agent("cam2")
-    from shared.bus import open_session
-    from shared.config import BusConfig
-
-    health = None
-    try:
-        with open_session(BusConfig(connect=[site.endpoint])) as s:
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline:
-                for rep in s.get("coop/demo/ego/ego1/health", timeout=2.0):
-                    if rep.ok is not None:
-                        health = decode(rep.ok.payload.to_bytes(), Health)
-                if health is not None and health.counters.get("budget_degraded_ticks", 0) >= 3:
-                    break
-                time.sleep(0.3)
-    finally:
-        site.stop()
-    assert health is not None and health.counters.get("budget_degraded_ticks", 0) >= 3, health
-    assert health.counters.get("budget_samples_reduced_ticks", 0) >= 3
-    assert "degraded: 4/50 samples" in health.status

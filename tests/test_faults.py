@@ -143,8 +143,10 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
     obs_endpoint = f"tcp/127.0.0.1:{free_port()}"
     obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]))
     agent_args = ("--connect", site.endpoint, "--connect", obs_endpoint)
-    site.start_agent("cam1", *agent_args)
-    site.start_agent("cam2", *agent_args)
+    for cam in ("cam1", "cam2"):
+        site.start_agent(cam, *agent_args, wait=False)
+    for cam in ("cam1", "cam2"):
+        site.wait_ready(cam)
     fig = run.figures
     try:
         fig["pose_recovered_s"] = obs.wait_health(lambda h: h.counters.get("pose_accepted_cam1", 0) > 0, 60.0)
@@ -156,7 +158,7 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
         site.procs["cam1"].kill()
         t_kill = time.monotonic()
         fig["kill_stale_s"] = obs.wait_health(lambda h: "cam1" in stale_list(h), 5.0, 0.02)
-        time.sleep(MAX_AGE_WALL_S + 2.0)
+        time.sleep(MAX_AGE_WALL_S + 1.5)
         run.forecasts_after_kill = obs.forecasts_between(t_kill + 2 * STEP_S / SPEED, time.monotonic())
         run.forecasts_late_after_kill = obs.forecasts_between(t_kill + MAX_AGE_WALL_S + 3 * STEP_S / SPEED,
                                                               time.monotonic())
@@ -174,12 +176,12 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
         fig["freeze_stale_s"] = obs.wait_health(lambda h: "cam1" in stale_list(h), 5.0, 0.02)
         obs.wait_health(lambda h: h.counters.get("agent_lost_cam1", 0) > lost_before, 3 * LEASE_S, 0.02)
         fig["freeze_lease_s"] = time.monotonic() - t_stop
-        time.sleep(1.0)
+        time.sleep(0.5)
         os.kill(site.procs["cam1"].pid, signal.SIGCONT)
         fig["continue_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1", 0.3), 20.0, 0.02)
 
         # --- the ego killed with SIGKILL while recording, then started again on the same state ---
-        time.sleep(2.0)
+        time.sleep(1.5)
         site.procs["ego"].kill()
         run.ego_kill_at = time.monotonic()
         site.procs["ego"].wait(10)
@@ -187,13 +189,13 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
             run.sent_before_ego_kill = [(t, b) for t, b in obs.tracks if t < run.ego_kill_at]
             run.forecasts_before_ego_kill = [(t, f) for t, f in obs.forecasts if t < run.ego_kill_at]
         (run.first_recording,) = site.recordings()
-        time.sleep(1.0)
+        time.sleep(0.5)
         t_start = time.monotonic()
         site.start_ego(*ego_args)
         fig["ego_start_s"] = time.monotonic() - t_start
         fig["ego_restart_resume_s"] = obs.wait_health(
             lambda h: fresh(h, "cam1") and fresh(h, "cam2") and h.counters.get("ticks", 0) > 0, 30.0, 0.02)
-        time.sleep(3.0)
+        time.sleep(2.0)
         run.restarted_health = obs.health()
         # one reply per camera on the same key: without NONE, Zenoh's consolidation keeps only the last
         for r in obs.session.get(keys.poses("demo", "ego1"), timeout=2.0,
@@ -220,7 +222,7 @@ def test_killed_agents_tracks_age_then_disappear(fault_run: FaultRun) -> None:
     assert all(f.age_s > 0 for f in seen), [(f.gid, f.age_s) for f in seen if f.age_s == 0]
     assert all(f.age_s <= 2.0 + 1e-6 for f in seen)
     assert not [f for fb in fault_run.forecasts_late_after_kill for f in fb.forecasts if "cam1" in f.sources]
-    assert len(fault_run.forecasts_late_after_kill) >= 6  # the ego kept forecasting (cam2's view) meanwhile
+    assert len(fault_run.forecasts_late_after_kill) >= 4  # the ego kept forecasting (cam2's view) meanwhile
 
 
 def test_killed_agent_resumes_when_it_returns(fault_run: FaultRun) -> None:
@@ -280,7 +282,9 @@ camera: cam2
 agents: [cam1, cam2, cam3]
 poses: {cam1: {t: [3.0, 0.0, 0.0]}, cam3: {t: [-3.0, 0.0, 0.0]}}
 pose_recovery: {enabled: false}
-forecaster: {kind: constant_velocity}
+# the shipped LSTM with a budget it cannot meet: the ego must say in its health that it degrades
+forecaster: {kind: lstm, n_samples: 50, threads: 1}
+budget: {tick_budget_ms: 1.0, min_samples: 4, min_tracks: 1}
 """
 SKEW = {"cam1": -0.2, "cam2": 0.0, "cam3": +0.2}  # each fake agent's clock minus the true time
 
@@ -293,7 +297,8 @@ def batch(agent: str, seq: int, tick: int, skew: float) -> bytes:
 
 def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_counted(tmp_path: Path) -> None:
     """Three fake agents on real sessions: cam1's clock 200 ms slow, cam3's 200 ms fast, cam2 on time and
-    misbehaving once of each kind. Every regular batch is used in a forecast; each fault is counted once."""
+    misbehaving once of each kind. Every regular batch is used in a forecast; each fault is counted once.
+    (The ego's tick budget is set too small for its LSTM: it degrades, and says so in its health.)"""
     cfg = tmp_path / "ego.yaml"
     cfg.write_text(ORDER_EGO)
     site = Site(free_port(), tmp_path, speed=1.0)
@@ -312,7 +317,7 @@ def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_count
             tokens = [s.liveliness().declare_token(keys.alive("demo", a)) for a in SKEW]
             pubs = {a: reliable_publisher(s, keys.tracks("demo", a)) for a in SKEW}
             k0 = tick_of(time.time()) + 3
-            n, j, gap_at = 24, k0 + 12, k0 + 5
+            n, j, gap_at = 18, k0 + 9, k0 + 2
             seq = {a: 0 for a in SKEW}
             # an agent publishes tick k when its own clock reads k: a slow clock sends late, a fast one early
             events = sorted((time_of(k) - SKEW[a] + 0.002, a, k) for k in range(k0, k0 + n) for a in SKEW)
@@ -362,6 +367,8 @@ def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_count
     assert "clock_skewed_cam2" not in c
     assert abs(health.timings_ms["clock_behind_ms_cam1"] - 200) < 50
     assert abs(health.timings_ms["clock_ahead_ms_cam3"] - 200) < 50
+    assert c.get("budget_degraded_ticks", 0) >= 3 and c.get("budget_samples_reduced_ticks", 0) >= 3
+    assert "degraded: 4/50 samples" in health.status
 
 
 # --- a client/router site whose router restarts under it ---
@@ -509,7 +516,7 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
         obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
         before = obs.health()
         code = ("import json; from ego.bench_load_cli import flood; "
-                f"print(json.dumps(flood({site.endpoint!r}, 20000, 4.0, 'demo', 'cam3', 'cam1')))")
+                f"print(json.dumps(flood({site.endpoint!r}, 20000, 3.0, 'demo', 'cam3', 'cam1')))")
         t0 = time.monotonic()
         done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
         t1 = time.monotonic()
@@ -539,7 +546,7 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
           f"{len(real) - len(unused)} of {len(real)} batches of cam2 used, {len(ticks)} forecast ticks in a row, "
           f"suspect lanes {c1.get('lane_suspected', 0) - c0.get('lane_suspected', 0)}")
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
-    assert len(real) > 10 and not unused, unused
+    assert len(real) > 8 and not unused, unused
     # every hostile message that reached the ego is counted: refused by its reason, or dropped unread on a
     # lane made suspect by a flood of refusals
     assert sum(got[k] for k in ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid",

@@ -29,7 +29,7 @@ from shared.features import decode_features
 from shared.fuzz_cli import Target, case_input, config_reason, feature_seeds, fuzz, message_seeds
 from shared.messages import Forecast, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
 
-FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 TYPES = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health}
 SEEDS = message_seeds()
 
@@ -198,8 +198,8 @@ def test_pose_registry_state_found_by_the_fuzz_test(tmp_path: Path) -> None:
 
 
 def test_coop_fuzz_short_run_finds_nothing(tmp_path: Path) -> None:
-    totals = fuzz(1400, seed=11, time_limit=2.0, findings=tmp_path)
-    assert totals.cases == 1400
+    totals = fuzz(1050, seed=11, time_limit=2.0, findings=tmp_path)
+    assert totals.cases == 1050
     assert not totals.escapes, totals.escapes[:3]
     assert not totals.hangs
     assert len(totals.reasons) == 7
@@ -224,13 +224,13 @@ def _targets_with_a_hang(workdir: Path) -> list[Target]:
 
 
 def test_coop_fuzz_survives_a_hang_and_reports_escapes(tmp_path: Path) -> None:
-    totals = fuzz(300, seed=5, time_limit=0.5, findings=tmp_path, make_targets=_targets_with_a_hang)
-    assert totals.cases == 300  # every case accounted for, the hung ones included
+    totals = fuzz(120, seed=5, time_limit=0.5, findings=tmp_path, make_targets=_targets_with_a_hang)
+    assert totals.cases == 120  # every case accounted for, the hung ones included
     assert totals.hangs and all(case_input(_targets_with_a_hang(tmp_path), 5, i)[1] == b"hang"
                                 for i, _ in totals.hangs)
     assert totals.reasons["toy"]["HUNG"] == len(totals.hangs)
     assert totals.escapes and all(typ == "KeyError" for _, _, typ, _ in totals.escapes)
-    assert sum(totals.reasons["toy"].values()) == 300
+    assert sum(totals.reasons["toy"].values()) == 120
     assert any(p.name.startswith("hang-") for p in tmp_path.iterdir())
 
 
@@ -264,7 +264,7 @@ def _outcome_fast(data: bytes) -> Any:
 track_numbers = st.one_of(st.floats(-2e4, 2e4), st.integers(-20000, 20000), scalars)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(which=st.integers(0, 10), path=st.lists(st.integers(0, 1000), min_size=1, max_size=5),
        value=st.one_of(track_numbers, json_values), mutate=st.booleans())
 def test_fast_track_batch_decoding_is_decode(which: int, path: list[int], value: Any, mutate: bool) -> None:

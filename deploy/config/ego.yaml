@@ -14,7 +14,13 @@ bus:
 forecaster:
   kind: constant_velocity   # or lstm, with model: /opt/coop/models/<name>.pt
   n_samples: 50
-  threads: 2
+  threads: 1                # 2 threads on a busy 2-core node make the LSTM wait on itself (README: Load)
+# When a tick's forecasts would not fit (deploy/README.md, Load): fewer MC samples first, then the
+# pedestrians hidden from this camera and nearest to it first. Health says "degraded: ..." when it happens.
+budget:
+  tick_budget_ms: 250
+  min_samples: 10
+  min_tracks: 8
 recording:
   dir: /var/lib/coop/recordings
   rotate_mb: 256

@@ -538,19 +538,21 @@ class EgoDaemon:
         parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([self.budget_status] if self.budget_status else [])
         parts += [f"suspect: {','.join(suspects)}"] if suspects else []
         try:
-            self.health_bytes = encode(Health(Header(self.cfg.name, tick, tick, now), health_map(counters),
-                                              health_map(staleness), health_map(timings), "; ".join(parts) or "ok"))
+            self.health_bytes = encode(Health(Header(self.cfg.name, tick, tick, now), health_map(counters, self.agent_set),
+                                              health_map(staleness), health_map(timings, self.agent_set),
+                                              "; ".join(parts) or "ok"))
         except ValueError as exc:  # a figure out of the schema's range must not stop the ego
             self.counters["health_failed"] += 1
             log.warning("health not encodable: %s", exc)
 
 
-def health_map(values: Mapping[str, T]) -> dict[str, T]:
-    """At most HEALTH_ENTRIES entries (the schema's limit): the first ones in key order, site-wide counters
-    (no agent suffix) first, so a very large site cannot make its own health unencodable."""
+def health_map(values: Mapping[str, T], agents: frozenset[str] | set[str] = frozenset()) -> dict[str, T]:
+    """At most HEALTH_ENTRIES entries (the schema's limit), site-wide ones before those of single agents
+    (keys `<name>_<agent>`), each in key order, so a very large site cannot make its own health unencodable."""
     if len(values) <= HEALTH_ENTRIES:
         return dict(values)
-    ordered = sorted(values, key=lambda k: (k.count("_") > 1, k))
+    suffixes = tuple(f"_{a}" for a in agents)
+    ordered = sorted(values, key=lambda k: (k.endswith(suffixes), k))
     return {k: values[k] for k in ordered[:HEALTH_ENTRIES]}
 
 

@@ -395,7 +395,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="auto: lstm with ego/models/default.pt when it exists, else constant_velocity")
     p.add_argument("--model", default=None, help="TorchScript file for --forecaster lstm")
     p.add_argument("--samples", type=int, default=50, help="MC samples per pedestrian (lstm)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of the ego (lstm)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads of the ego (lstm)")
     p.add_argument("--budget-ms", type=float, default=None, help="budget.tick_budget_ms (default: the config's)")
     p.add_argument("--publishers", type=int, default=1, help="processes the simulated agents are spread over")
     p.add_argument("--flood", type=float, default=0.0, help="hostile messages per second during the run")

@@ -14,7 +14,7 @@ bus:
 forecaster:
   kind: constant_velocity   # or lstm, with model: /opt/coop/models/<name>.pt
   n_samples: 50
-  threads: 1                # 2 threads on a busy 2-core node make the LSTM wait on itself (README: Load)
+  threads: 2
 # When a tick's forecasts would not fit (deploy/README.md, Load): fewer MC samples first, then the
 # pedestrians hidden from this camera and nearest to it first. Health says "degraded: ..." when it happens.
 budget:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ego.budget import BudgetPlan
 from ego.forecast.factory import make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, registry_from_config
@@ -51,22 +52,26 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     fc = cfg.forecaster
     pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), registry)
     if live:
-        plan = [(fb.header.tick, {a: batches[(a, s)] for a, s in fb.inputs if (a, s) in batches}) for fb in live]
+        # each tick with exactly the batches and the budget plan (samples, tracks served) the live ego used
+        plan: list[tuple[int, dict[str, TrackBatch], BudgetPlan | None]] = [
+            (fb.header.tick, {a: batches[(a, s)] for a, s in fb.inputs if (a, s) in batches}, BudgetPlan.from_batch(fb))
+            for fb in live
+        ]
         pipeline.seq = live[0].header.seq
     else:
         by_tick: dict[int, dict[str, TrackBatch]] = {}
         for (agent, _), b in sorted(batches.items()):
             by_tick.setdefault(b.header.tick, {})[agent] = b
-        plan = sorted(by_tick.items())
+        plan = [(tick, b, None) for tick, b in sorted(by_tick.items())]
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rec = Recorder(out_path.parent, prefix=out_path.stem, fsync=False)
     topic = keys.forecasts(cfg.site, cfg.name)
-    for tick, tick_batches in plan:
+    for tick, tick_batches, budget_plan in plan:
         while pending_poses and pending_poses[0].header.tick < tick:
             p = pending_poses.pop(0)
             registry.set(p.camera, PoseEntry(p.R, p.t, p.source, p.rot_std_deg, p.trans_std_m, p.inliers, p.residual),
                          persist=False)
-        result = pipeline.process_tick(tick, tick_batches)
+        result = pipeline.process_tick(tick, tick_batches, plan=budget_plan)
         rec.write(topic, encode(result.batch), log_time_ns=tick * 400_000_000)
     rec.close()
     if rec.path is not None and rec.path != out_path:

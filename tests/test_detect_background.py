@@ -29,12 +29,7 @@ from agent.ground_mapping import (
     read_homography,
 )
 from shared.errors import ConfigError
-
-
-def _read(path: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    image = cv2.imread(path, flags)
-    assert image is not None, path
-    return image
+from tests.images import read_image
 
 MATCH_RADIUS_M = 1.0  # the issue's match radius on the ground plane
 # The README's naive pipeline (thresholded difference, blob centroids) scores 0.44 m (frame 11) and
@@ -63,8 +58,8 @@ def _segment_distance(a: np.ndarray, b: np.ndarray, det: np.ndarray) -> np.ndarr
 class Hotel:
     def __init__(self, video_dir: Path) -> None:
         d = video_dir / "eth_hotel_frame"
-        self.ref = _read(str(d / "reference.png"))
-        self.bg = _read(str(d / "bg.png"))
+        self.ref = read_image(str(d / "reference.png"))
+        self.bg = read_image(str(d / "bg.png"))
         self.mapping = HomographyMapping(read_homography(d / "H.txt", order="rowcol"))
         self.obs = np.loadtxt(d / "obsmat.txt")
         # the walkway: leaves out the tram (top) and the balcony rail (bottom), as the data's README does
@@ -184,7 +179,7 @@ def _ground(u: float, v: float) -> np.ndarray:
 @pytest.fixture(scope="module")
 def scene_bg(video_dir: Path) -> np.ndarray:
     """A real background (the hotel pavement) seen by the 640x480 calibrated camera of these tests."""
-    bg = _read(str(video_dir / "eth_hotel_frame" / "bg.png"))
+    bg = read_image(str(video_dir / "eth_hotel_frame" / "bg.png"))
     return cv2.resize(bg[150:450, 100:500], (640, 480))
 
 
@@ -238,7 +233,7 @@ TUM_K = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
 
 
 def _tum_depth(multiview_dir: Path, name: str) -> np.ndarray:
-    raw = _read(str(multiview_dir / "tum_fr1_xyz" / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+    raw = read_image(str(multiview_dir / "tum_fr1_xyz" / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
     d = raw.astype(np.float32) / 5000.0
     d[raw == 0] = np.nan
     return d

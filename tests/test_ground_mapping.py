@@ -26,12 +26,7 @@ from agent.ground_mapping import (
     read_homography,
 )
 from shared.errors import ConfigError
-
-
-def _read(path: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    image = cv2.imread(path, flags)
-    assert image is not None, path
-    return image
+from tests.images import read_image
 
 TUM_K = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
 TUM_DIST = np.array([0.2624, -0.9531, -0.0054, 0.0026, 1.1633])
@@ -54,7 +49,7 @@ def _foreground_at(diff: np.ndarray, pixels: np.ndarray, radius: int = 6) -> np.
 def test_eth_homography_takes_row_col(video_dir: Path) -> None:
     """Projected into the real frame, the annotated people land on foreground only in the (row, col) reading."""
     d = _hotel(video_dir)
-    ref, bg = _read(str(d / "reference.png")), _read(str(d / "bg.png"))
+    ref, bg = read_image(str(d / "reference.png")), read_image(str(d / "bg.png"))
     diff = cv2.absdiff(cv2.GaussianBlur(ref, (5, 5), 0), cv2.GaussianBlur(bg, (5, 5), 0)).max(axis=2)
     obs = np.loadtxt(d / "obsmat.txt")
     ground = obs[obs[:, 0] == 21][:, [2, 4]]  # columns 3 and 5: pos_x, pos_y
@@ -174,7 +169,7 @@ def test_camera_mapping_measures_a_standing_person() -> None:
 
 def test_backprojection_of_real_tum_depth(multiview_dir: Path) -> None:
     d = multiview_dir / "tum_fr1_xyz"
-    raw = _read(str(d / "depth" / "1305031102.160407.png"), cv2.IMREAD_UNCHANGED)
+    raw = read_image(str(d / "depth" / "1305031102.160407.png"), cv2.IMREAD_UNCHANGED)
     depth = raw.astype(np.float32) / 5000.0
     depth[raw == 0] = np.nan
     pts, px = backproject_depth_image(depth, TUM_K)

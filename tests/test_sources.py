@@ -21,17 +21,12 @@ from agent.sources import (
     timestamp_from_name,
 )
 from shared.errors import ConfigError
-
-
-def _read(path: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    image = cv2.imread(path, flags)
-    assert image is not None, path
-    return image
+from tests.images import read_image
 
 
 def _hotel_frames(video_dir: Path) -> list[np.ndarray]:
     d = video_dir / "eth_hotel_frame"
-    return [_read(str(d / "bg.png")), _read(str(d / "reference.png"))]
+    return [read_image(str(d / "bg.png")), read_image(str(d / "reference.png"))]
 
 
 @pytest.fixture
@@ -125,7 +120,7 @@ def test_tum_rgbd_partial_layout(multiview_dir: Path) -> None:
              if line.strip() and not line.startswith("#")]
     assert with_depth == {round(float(a[0]), 6) for a in assoc}
     for f, a in zip([f for f in frames if f.depth is not None], assoc, strict=True):
-        raw = _read(str(folder / a[3]), cv2.IMREAD_UNCHANGED)
+        raw = read_image(str(folder / a[3]), cv2.IMREAD_UNCHANGED)
         assert f.depth is not None and f.depth.dtype == np.float32 and f.depth.shape == f.image.shape[:2]
         assert np.array_equal(np.isnan(f.depth), raw == 0)
         np.testing.assert_allclose(f.depth[raw > 0], raw[raw > 0] / 5000.0, rtol=1e-6)

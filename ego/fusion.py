@@ -38,9 +38,14 @@ class Observation:
 
 def observations_from_batch(
     batch: TrackBatch, R: np.ndarray, t: np.ndarray, ground_pitch_down_deg: float = 0.0,
-    default_std: float = 0.3,
+    default_std: float = 0.3, rot_std_deg: float = 0.0, trans_std_m: float = 0.0,
 ) -> list[Observation]:
-    """A TrackBatch of camera C with pose (R, t) of C relative to the ego -> ego ground observations."""
+    """A TrackBatch of camera C with pose (R, t) of C relative to the ego -> ego ground observations.
+
+    The pose's own uncertainty (1-sigma `rot_std_deg`, `trans_std_m`, as the registry reports it) is added to
+    each observation's covariance to first order and isotropically: a rotation error of s rad moves a point
+    r metres from the ego camera by about r s, a translation error moves it by s_t, so the ground covariance
+    gains (s_t^2 + (r s)^2) I."""
     if not batch.tracks:
         return []
     p = np.array([tr.p for tr in batch.tracks])
@@ -49,6 +54,10 @@ def observations_from_batch(
     p_e = camera_to_ground(into_reference(R, t, p), ground_pitch_down_deg)
     v_e = camera_to_ground(rotate_vectors_into_reference(R, v), ground_pitch_down_deg)
     c_e = camera_cov_to_ground(rotate_covariances_into_reference(R, cov), ground_pitch_down_deg)
+    if rot_std_deg > 0 or trans_std_m > 0:
+        r = np.linalg.norm(p_e, axis=1)
+        extra = trans_std_m**2 + (r * np.radians(rot_std_deg)) ** 2
+        c_e = c_e + extra[:, None, None] * np.eye(2)
     return [
         Observation(batch.header.sender, tr.id, p_e[i], v_e[i], c_e[i], tr.visible)
         for i, tr in enumerate(batch.tracks)

@@ -64,7 +64,11 @@ class EgoPipeline:
             if pose is None:
                 unknown.append(agent)  # no pose yet: cannot place its tracks
                 continue
-            observations += observations_from_batch(batches[agent], pose.R, pose.t, self.cfg.ground_pitch_down_deg)
+            observations += observations_from_batch(
+                batches[agent], pose.R, pose.t, self.cfg.ground_pitch_down_deg,
+                rot_std_deg=pose.rot_std_deg if self.cfg.fusion.state_uncertainty else 0.0,
+                trans_std_m=pose.trans_std_m if self.cfg.fusion.state_uncertainty else 0.0,
+            )
         self.fusion.step(tick, observations)
         t1 = time.perf_counter()
         due = self.fusion.due(tick, OBS_STEPS)
@@ -100,6 +104,10 @@ class EgoPipeline:
             self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
             for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]
+                if self.cfg.fusion.state_uncertainty:
+                    # the forecast is anchored at the last fused position: an error there (tracker noise,
+                    # pose uncertainty) moves every future step with it, so its covariance adds to each step
+                    c = np.asarray(c, float) + last.cov[None]
                 forecasts.append(
                     Forecast(
                         tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,

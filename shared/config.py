@@ -296,6 +296,8 @@ class ForecasterConfig:
 class FusionConfig:
     gate_m: float = bounded(1.0, 0.05, 20.0)  # association gate in the ego ground plane
     max_age_s: float = bounded(2.0, 0.0, 60.0)  # forecast tracks last seen at most this long ago
+    # add the uncertainty of the fused state (tracker covariance, pose uncertainty) to the forecast covariance
+    state_uncertainty: bool = True
 
 
 @dataclass(frozen=True)

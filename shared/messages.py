@@ -304,8 +304,8 @@ def to_dict(msg: Message) -> dict[str, Any]:
             t=[float(x) for x in np.asarray(msg.t).reshape(3)],
             source=msg.source,
             scale_known=bool(msg.scale_known),
-            rot_std_deg=_r(msg.rot_std_deg),
-            trans_std_m=_r(msg.trans_std_m),
+            rot_std_deg=float(msg.rot_std_deg),  # full precision, like R and t: they enter the forecasts
+            trans_std_m=float(msg.trans_std_m),
             inliers=int(msg.inliers),
             residual=_r(msg.residual),
             estimated_at=_r(msg.estimated_at),

@@ -1,0 +1,47 @@
+"""EgoPipeline: one tick from batches to forecasts, with the uncertainty of its inputs carried through."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ego.forecast.factory import make_forecaster
+from ego.fusion import observations_from_batch
+from ego.pipeline import EgoPipeline
+from ego.pose_registry import PoseRegistry
+from shared.config import EgoConfig, FusionConfig
+from shared.messages import Header, Track, TrackBatch
+
+
+def batches(k: int, cov: float) -> dict[str, TrackBatch]:
+    p = np.array([0.5, 0.2, 4.0 + 0.4 * k])  # walking away along the optical axis at 1 m/s
+    return {"cam2": TrackBatch(Header("cam2", k, 100 + k, 1.0), [Track(1, p, np.array([0, 0, 1.0]), cov * np.eye(3), True)])}
+
+
+def run(state_uncertainty: bool, cov: float = 0.01) -> np.ndarray:
+    cfg = EgoConfig(fusion=FusionConfig(state_uncertainty=state_uncertainty))
+    cfg = replace(cfg, budget=replace(cfg.budget, enabled=False))
+    pipe = EgoPipeline(cfg, make_forecaster("constant_velocity", None, 1, 1), PoseRegistry("cam2"))
+    for k in range(8):
+        result = pipe.process_tick(100 + k, batches(k, cov))
+    (f,) = result.batch.forecasts
+    return f.covs
+
+
+def test_forecast_covariance_carries_the_state_covariance() -> None:
+    with_state, without = run(True), run(False)
+    # the ego ground covariance of a level camera's (x, z) block of 0.01 I is 0.01 I at every step
+    np.testing.assert_allclose(with_state - without, np.broadcast_to(0.01 * np.eye(2), (12, 2, 2)), atol=1e-6)
+
+
+def test_pose_uncertainty_widens_observations_with_distance() -> None:
+    b = TrackBatch(Header("cam1", 0, 1, 1.0), [Track(1, np.array([0.0, 0.0, 10.0]), np.zeros(3), 0.0 * np.eye(3), True),
+                                              Track(2, np.array([0.0, 0.0, 2.0]), np.zeros(3), 0.0 * np.eye(3), True)])
+    far, near = observations_from_batch(b, np.eye(3), np.zeros(3), rot_std_deg=1.0, trans_std_m=0.02)
+    s = np.radians(1.0)
+    np.testing.assert_allclose(far.cov, (0.02**2 + (10 * s) ** 2) * np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(near.cov, (0.02**2 + (2 * s) ** 2) * np.eye(2), atol=1e-12)
+    (exact,) = observations_from_batch(TrackBatch(b.header, b.tracks[:1]), np.eye(3), np.zeros(3))
+    np.testing.assert_allclose(exact.cov, 0.0, atol=1e-12)  # no pose uncertainty, nothing added
+

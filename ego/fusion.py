@@ -127,9 +127,15 @@ class TrackFusion:
             tr = self.tracks[gid]
             prev = tr.history.get(tick - 1)
             # Backward difference within one camera only: across a switch of cameras the difference would
-            # measure the two cameras' disagreement (pose and detection error), not motion.
-            same_source = prev is not None and prev.agent == best.agent
-            vel = (best.position - prev.position) / STEP_S if same_source and prev is not None else best.velocity
+            # measure the two cameras' disagreement (pose and detection error), not motion; and the new
+            # camera's own velocity may be a newborn track's guess. A person does not change pace because
+            # another camera took over, so a switch keeps the fused velocity of the tick before.
+            if prev is None:
+                vel = best.velocity
+            elif prev.agent == best.agent:
+                vel = (best.position - prev.position) / STEP_S
+            else:
+                vel = prev.velocity
             tr.history[tick] = Sample(
                 best.position, vel, best.cov, best.agent, best.visible,
                 tuple(sorted({o.agent for o in obs})),

@@ -90,5 +90,5 @@ def test_velocity_is_not_differenced_across_a_switch_of_cameras() -> None:
         f.step(k, o)
     tr = next(iter(f.tracks.values()))
     assert tr.history[2].agent == "ego" and tr.history[3].agent == "cam1"
-    np.testing.assert_allclose(tr.history[3].velocity, [1.0, 0.0])  # cam1's own velocity, not (0.3 + 0.4) / 0.4
+    np.testing.assert_allclose(tr.history[3].velocity, [1.0, 0.0])  # kept across the switch, not (0.3 + 0.4) / 0.4
     np.testing.assert_allclose(tr.history[4].velocity, [1.0, 0.0])

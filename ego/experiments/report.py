@@ -116,7 +116,8 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         cp, ct = q2["coverage_p"], q2["coverage_truth_input"]
         worse = q2["ade_p_m"] > q2["ade_truth_input_m"] and abs(cp[1] - NOMINAL_2SIGMA) > abs(ct[1] - NOMINAL_2SIGMA)
         verdict = ("so tracking noise (through backward-difference velocities) costs that much accuracy and calibration: "
-                   "the forecast covariance does not account for the noise of its inputs" if worse else
+                   "the forecast covariance carries the last fused position's uncertainty, but not the noise that "
+                   "backward differences put into the velocities" if worse else
                    "so the tracked inputs cost no accuracy or calibration here")
         out.append(
             f"**Forecaster on tracked inputs.** The same forecaster fed the truth's own past positions at the same instants "

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
@@ -20,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from shared import keys
-from shared.bus import open_session, reliable_publisher
+from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.messages import Header, Health, Track, TrackBatch, decode, encode
 from shared.timegrid import tick_of
@@ -35,10 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     names = [f"a{i:03d}" for i in range(args.agents)]
     tmp = Path(tempfile.mkdtemp(prefix="coop-bench-"))
     cfg = tmp / "ego.yaml"

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from shared import keys
-from shared.bus import open_session, reliable_publisher
+from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.messages import Header, Track, TrackBatch, encode
 from shared.paths import PROJECT_ROOT
@@ -192,9 +192,7 @@ class RunResult:
 
 
 def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
 def _proc_cpu_s(pid: int) -> float:

@@ -40,8 +40,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TypeVar
 
-import numpy as np
-
 from ego.budget import BudgetDecision
 from ego.forecast.factory import make_forecaster
 from ego.inbox import FairInbox
@@ -137,10 +135,6 @@ class EgoDaemon:
         self.registry = registry_from_config(cfg, load_state=True)
         fc = cfg.forecaster
         forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
-        # The first calls of a TorchScript module are slow (profiling, allocation): pay them before the
-        # first tick, not inside it, where they would make the ego skip ticks.
-        for p in (1, 8):
-            forecaster.forecast(np.zeros((p, 8, 4), np.float32), seed=0)
         self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
         self.agent_set = set(cfg.agents)
         self.inbox: FairInbox[tuple[str, bytes, int]] = FairInbox([*cfg.agents, OTHER], LANE_ITEMS, LANE_BYTES)

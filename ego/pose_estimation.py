@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 
 from shared.features import Features, Intrinsics
-from shared.geometry import euler_to_matrix, matrix_to_euler
+from shared.geometry import euler_to_matrix, matrix_to_euler, rotation_angle_deg
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
 DEFAULT_METHOD = "auto"
@@ -215,8 +215,7 @@ def rotation_from_body_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float])
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Angle of R_est^T R_gt, degrees: arccos((tr(R_est^T R_gt) - 1) / 2)."""
-    c = (float(np.trace(R_est.T @ R_gt)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    return rotation_angle_deg(R_est, R_gt)
 
 
 def translation_direction_error_deg(t_est: np.ndarray, t_gt: np.ndarray) -> float:

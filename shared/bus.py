@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 from pathlib import Path
 
 import zenoh
@@ -64,6 +65,13 @@ def open_session(bus: BusConfig) -> zenoh.Session:
         raise
     except Exception as exc:
         raise ConfigError(f"bus: cannot open Zenoh session ({exc})") from None
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for demos, benchmarks and tests on loopback)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

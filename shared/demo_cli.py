@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from shared import keys
-from shared.bus import open_session
+from shared.bus import free_loopback_port, open_session
 from shared.config import CONFIG_DIR, BusConfig
 from shared.errors import MessageError
 from shared.messages import ForecastBatch, TrackBatch, decode
@@ -29,14 +29,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", action="store_true",
                    help="agents render RGB-D frames and run the image pipeline (configs/agent-cam1-images.yaml)")
     p.add_argument("--no-view", action="store_true", help="print one line per second instead of a live table")
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class View:
@@ -92,7 +84,7 @@ class View:
 
 
 def run(args: argparse.Namespace) -> int:
-    port = args.port or _free_port()
+    port = args.port or free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     epoch = time.time()
     record_dir = Path(args.record_dir).resolve()

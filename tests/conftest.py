@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import os
-import socket
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from shared.bus import free_loopback_port
 from shared.paths import default_data_dir
 
 
@@ -37,13 +37,7 @@ def video_dir() -> Path:
     return _data("video")
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def free_port() -> Callable[[], int]:
     """Returns a function giving a fresh free TCP port on 127.0.0.1."""
-    return _free_port
+    return free_loopback_port

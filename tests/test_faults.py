@@ -26,7 +26,7 @@ import pytest
 import zenoh
 
 from shared import keys
-from shared.bus import open_session, reliable_publisher
+from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.messages import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
 from shared.paths import PROJECT_ROOT
@@ -126,10 +126,7 @@ class FaultRun:
     restarted_poses: list[PoseEstimate] = field(default_factory=list)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+free_port = free_loopback_port
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import pytest
 
 from agent.simulator import pedestrian_positions
 from ego.replay import forecasts_equal
+from shared.bus import free_loopback_port
 from shared.config import DEMO_SCENARIO
 from shared.geometry import camera_to_ground
 from shared.messages import ForecastBatch, TrackBatch, decode
@@ -26,12 +27,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Site, Path]:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    site = Site(port, tmp_path_factory.mktemp("demo"), speed=3.0)
+    site = Site(free_loopback_port(), tmp_path_factory.mktemp("demo"), speed=3.0)
     site.start_ego()
     time.sleep(1.0)
     site.start_agent("cam1")

@@ -7,11 +7,37 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
+import uuid
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def spawn_notified(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:
+    """A Python child with its own $NOTIFY_SOCKET (abstract datagram socket), as systemd would start it."""
+    name = f"coop-test-{uuid.uuid4().hex}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)
+    env = {**os.environ, "NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "1000000"}
+    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    return proc, sock
+
+
+def notifications_until(sock: socket.socket, wanted: str, timeout: float) -> list[str]:
+    """Datagrams received until one holds the assignment `wanted` (e.g. 'READY=1'); fails after `timeout`."""
+    got: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sock.settimeout(max(0.01, deadline - time.monotonic()))
+        try:
+            msg = sock.recv(4096).decode()
+        except TimeoutError:
+            break
+        got.append(msg)
+        if wanted in msg.split("\n"):
+            return got
+    raise AssertionError(f"no {wanted} within {timeout} s; got {got}")
 
 
 class Site:
@@ -32,29 +58,16 @@ class Site:
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
         log = self.record_dir / f"{name}.log"
         self.logs[name] = log
-        # the daemons speak sd_notify: a datagram socket of our own tells us when each one is READY
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        path = os.path.join(tempfile.mkdtemp(prefix="coopn"), "notify")
-        sock.bind(path)
-        self.notify[name] = sock
-        env = {**os.environ, "NOTIFY_SOCKET": path}
-        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+        p, self.notify[name] = spawn_notified(args, log)
         self.procs[name] = p
         return p
 
     def wait_ready(self, name: str, timeout: float = 60.0) -> None:
         """Block until daemon `name` sends READY=1 (or fail with its log)."""
-        sock = self.notify[name]
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            sock.settimeout(max(deadline - time.time(), 0.01))
-            try:
-                msg = sock.recv(4096).decode()
-            except TimeoutError:
-                break
-            if "READY=1" in msg.split("\n"):
-                return
-        raise AssertionError(f"{name} not ready after {timeout} s:\n{self.log(name)[-3000:]}")
+        try:
+            notifications_until(self.notify[name], "READY=1", timeout)
+        except AssertionError as exc:
+            raise AssertionError(f"{name} not ready after {timeout} s:\n{self.log(name)[-3000:]}") from exc
 
     def start_ego(self, *extra: str, wait: bool = True) -> subprocess.Popen[bytes]:
         """Start coop-ego; with `wait`, return once it is READY (subscribed, forecaster warmed up)."""

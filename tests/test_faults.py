@@ -11,12 +11,10 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +30,7 @@ from shared.messages import ForecastBatch, Header, Health, PoseEstimate, Track, 
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import STEP_S, tick_of, time_of
-from tests.daemons import ROOT, Site
+from tests.daemons import ROOT, Site, notifications_until, spawn_notified
 
 pytestmark = pytest.mark.slow
 LEASE_S = 2.0
@@ -369,30 +367,6 @@ def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_count
 
 
 # --- a client/router site whose router restarts under it ---
-def spawn_notified(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:
-    """A child with its own $NOTIFY_SOCKET (abstract datagram socket), as systemd would start it."""
-    name = f"coop-test-{uuid.uuid4().hex}"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind("\0" + name)
-    env = {**os.environ, "NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "1000000"}
-    proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
-    return proc, sock
-
-
-def notifications_until(sock: socket.socket, wanted: str, timeout: float) -> list[str]:
-    """Datagrams received until one holds the assignment `wanted` (e.g. 'READY=1'); fails after `timeout`."""
-    got: list[str] = []
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sock.settimeout(max(0.01, deadline - time.monotonic()))
-        try:
-            msg = sock.recv(4096).decode()
-        except TimeoutError:
-            break
-        got.append(msg)
-        if wanted in msg.split("\n"):
-            return got
-    raise AssertionError(f"no {wanted} within {timeout} s; got {got}")
 
 
 def router_site_configs(tmp: Path, endpoint: str) -> tuple[Path, Path]:

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the wire protocol (DESIGN.md, "On the wire")."""
+"""Zenoh key expressions of the wire protocol (the README's "On the wire" lists them)."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ from ego.forecast.eth_ucy import backward_velocities, cut_windows, load_split
 from ego.forecast.factory import make_forecaster
 from shared.errors import ConfigError
 
-# ANCHORS.md, constant velocity on all 20-frame windows (ADE/FDE, metres)
+# constant velocity on all 20-frame windows of these files (ADE/FDE, metres), as published with the data
 CV_ANCHOR = {"eth": (1.08, 2.28), "hotel": (0.32, 0.61), "univ": (0.52, 1.17),
              "zara1": (0.43, 0.95), "zara2": (0.32, 0.72)}
 

@@ -1,9 +1,7 @@
-"""`coop inspect LOG.mcap`: topics, message counts, schemas, time span and gaps of a recording."""
+"""What a recording holds: topics, counts, schemas, time span, gaps and the agent -> forecast latency."""
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,13 +10,6 @@ from shared import keys
 from shared.errors import MessageError
 from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.recording import channel_schemas, read_records
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="MCAP file")
-    p.add_argument("--gap-factor", type=float, default=2.5,
-                   help="report a gap where messages on a topic pause longer than this many median intervals")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
@@ -82,24 +73,3 @@ def forecast_latency(path: Path) -> dict[str, float] | None:
     a = np.array(lat)
     return {"n": len(a), "p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
             "max": round(float(a.max()), 2)}
-
-
-def run(args: argparse.Namespace) -> int:
-    s = summarize(Path(args.log), args.gap_factor)
-    if args.json:
-        print(json.dumps(s, indent=2))
-        return 0
-    print(f"{s['file']}: {s['messages']} messages, {s['bytes']} bytes, span {s['span_s']} s"
-          + ("  (TRUNCATED: recovered up to the last intact chunk)" if s["truncated"] else ""))
-    if s["latency_ms"]:
-        lt = s["latency_ms"]
-        print(f"  agent publish -> forecast: p50 {lt['p50']} ms, p99 {lt['p99']} ms, max {lt['max']} ms "  # type: ignore[index]
-              f"over {lt['n']} ticks; {s['bytes_per_minute']} bytes per minute")  # type: ignore[index]
-    topics = s["topics"]
-    assert isinstance(topics, dict)
-    for topic, t in topics.items():
-        print(f"  {topic:40s} {t['schema']:20s} {t['count']:7d} msgs  every {t['median_interval_s']:.3f} s  "
-              f"{len(t['gaps'])} gaps")
-        for g in t["gaps"][:5]:
-            print(f"      gap of {g['length_s']} s at +{g['after_s']} s")
-    return 0

@@ -16,6 +16,7 @@ from shared.bus import free_loopback_port, open_session
 from shared.config import CONFIG_DIR, BusConfig
 from shared.errors import MessageError
 from shared.messages import ForecastBatch, TrackBatch, decode
+from shared.programs import program_argv
 from shared.timegrid import STEP_S
 
 
@@ -90,8 +91,7 @@ def run(args: argparse.Namespace) -> int:
     record_dir = Path(args.record_dir).resolve()
     record_dir.mkdir(parents=True, exist_ok=True)
     clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
-    py = sys.executable
-    ego_cmd = [py, "-m", "ego.daemon", "--listen", endpoint, "--record-dir", str(record_dir),
+    ego_cmd = [*program_argv("coop-ego"), "--listen", endpoint, "--record-dir", str(record_dir),
                "--state-dir", str(record_dir / "state"), *clock]
     if args.forecaster:
         ego_cmd += ["--forecaster", args.forecaster]
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     time.sleep(1.0)  # let the ego listen before the agents connect (they would retry anyway)
     for cam in ("cam1", "cam2"):
         extra = ["--config", str(CONFIG_DIR / "agent-cam1-images.yaml")] if args.images else []
-        procs.append(subprocess.Popen([py, "-m", "agent.daemon", *extra, "--camera", cam, "--connect", endpoint, *clock]))
+        procs.append(subprocess.Popen([*program_argv("coop-agent"), *extra, "--camera", cam, "--connect", endpoint, *clock]))
     view = View("demo", "cam2")
     stopping = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stopping.set())

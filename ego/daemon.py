@@ -5,23 +5,11 @@ Live: subscribes to every agent's tracks, forecasts each tick once every live ag
 coop/<site>/** that passes validation is recorded, with the ego's own outputs. `--replay LOG --out OUT`
 runs the same pipeline on a recording, offline.
 
-Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one for anything
-else worth a look) of a fair inbox (ego/inbox.py) and does nothing else; tracks of an unknown agent and
-oversized payloads are dropped right there. The main thread serves the lanes round-robin, so a flood on one
-key cannot delay a real agent's batch by more than one item per lane. A lane that brings more than
-SUSPECT_REJECTS refusals within a second (a real agent sends 2.5 batches a second) is suspect for SUSPECT_S:
-its backlog is dropped, the callback drops what comes on it without a look (`dropped_suspect`), and the ego
-does not wait for its agent at a tick. Junk on one key then costs the other agents next to nothing; the
-batches of an agent whose key is flooded are lost with the junk (only the router's ACL, router-acl.json5,
-keeps an impersonator off an agent's key), and health names the lane.
-
-Alignment is by grid tick: a batch more than FUTURE_TICKS ahead counts `from_future`, one for a tick
-already processed `late`, a second one for the same (agent, tick) `duplicate`; a batch whose seq is below
-the highest seen from its agent (but whose tick is still open) counts `reordered`, seq numbers that never
-arrive count `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
-arrival time (the largest difference of the last CLOCK_WINDOW batches: the one with the least delay);
-batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`. An agent is stale when its
-liveliness token is gone or its last batch is more than STALE_TICKS old: health lists it.
+This module is the loop and its wiring to the bus (subscribers, queryables, liveliness, publishers). What
+comes in is sorted, validated and booked by ego/intake.py (lanes, seq gaps, clock offsets, suspect lanes,
+late/duplicate/from_future batches, staleness); poses are recovered beside the loop by ego/pose_worker.py;
+the Health message is built by ego/health.py; a tick's fusion and forecasts are ego/pipeline.py's, the same
+live and in replay.
 """
 
 from __future__ import annotations
@@ -29,49 +17,32 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import signal
 import sys
 import threading
 import time
-from collections import Counter, deque
-from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from collections import Counter
+from dataclasses import replace
 from pathlib import Path
-from typing import TypeVar
 
 from ego.budget import BudgetDecision
 from ego.forecast.factory import make_forecaster
-from ego.inbox import FairInbox
-from ego.input import decode_track_batch
+from ego.health import build_health, clock_timings, health_status
+from ego.intake import Intake
 from ego.output import encode_forecast_batch
 from ego.pipeline import EgoPipeline
-from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
+from ego.pose_worker import PoseWorker
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import ClockConfig, EgoConfig, load_ego_config
 from shared.errors import CoopError, MessageError
 from shared.features import Features, decode_features
-from shared.messages import MAX_BYTES, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
+from shared.messages import encode
 from shared.recording import Recorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 
 log = logging.getLogger("coop-ego")
-T = TypeVar("T")
-LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
-LANE_BYTES = 8 << 20
-OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot contain '~')
-FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
-SUSPECT_REJECTS = 500  # a short burst of junk is still counted reason by reason (tests/test_hostile.py)
-SUSPECT_S = 2.0  # then its items are taken again: SUSPECT_REJECTS more refusals and it is suspect again
-STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even if its token is still there)
-CLOCK_WINDOW = 16
-SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
-CLOCK_TOLERANCE_S = 0.1
-HEALTH_ENTRIES = 256  # the Health schema's limit per map
-OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
-    "forecasts": ForecastBatch, "poses": PoseEstimate, "health": Health}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -113,17 +84,6 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
     return cfg
 
 
-@dataclass
-class SeqState:
-    """An agent's sequence numbers since it (re)started: the highest, the newest tick, those seen lately."""
-
-    hi: int
-    tick: int
-    seen: set[int]
-    first: int = -1
-
-    def __post_init__(self) -> None:
-        self.first = self.hi
 
 
 class EgoDaemon:
@@ -136,32 +96,16 @@ class EgoDaemon:
         fc = cfg.forecaster
         forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
         self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
-        self.agent_set = set(cfg.agents)
-        self.inbox: FairInbox[tuple[str, bytes, int]] = FairInbox([*cfg.agents, OTHER], LANE_ITEMS, LANE_BYTES)
-        self.counters: Counter[str] = Counter()
-        self.bus_counters: Counter[str] = Counter()  # counted in the Zenoh callback, under bus_lock
-        self.bus_lock = threading.Lock()
-        self.pending: dict[int, dict[str, TrackBatch]] = {}
-        self.last_seen: dict[str, float] = {}
-        self.last_seq: dict[str, SeqState] = {}
-        self.clock_offsets: dict[str, deque[float]] = {}
-        self.alive: set[str] = set()
-        self.stale: set[str] = set()
-        self.rejects: dict[str, tuple[float, int]] = {}  # lane -> (start of its one-second window, refusals)
-        self.suspect_until: dict[str, float] = {}
-        self.suspects: set[str] = set()
+        self.intake = Intake(cfg.name, cfg.agents, wall=time.time, monotonic=time.monotonic,
+                             clock_speed=cfg.clock.speed)
+        # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
+        self.pose = PoseWorker(cfg, self.registry, self.fetch_features)
+        self.counters: Counter[str] = Counter()  # the loop's own (ticks, forecasts, budget, health)
         self.timings: dict[str, float] = {}
         self.budget_status = ""
         self.health_bytes = b""
         self.poses_bytes: list[bytes] = []
-        # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
-        self.features: dict[str, Features] = {}
-        self.pose_jobs: queue.Queue[str] = queue.Queue()
-        self.pose_outcomes: queue.Queue[Outcome] = queue.Queue()
-        self.pose_in_flight: set[str] = set()
-        self.pose_next_try: dict[str, float] = {}
         self.session: object = None
-        self.refresh: set[str] = set()
         self.recorder: Recorder | None = None
         if cfg.recording.enabled:
             r = cfg.recording
@@ -169,46 +113,15 @@ class EgoDaemon:
                 r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
             )
 
-    # --- bus callbacks (Zenoh threads): sort into a lane, nothing else ---
-    def lane_of(self, key: str) -> tuple[str | None, str]:
-        """(inbox lane, or None to drop the sample; the counter to count a drop under)."""
-        parts = key.split("/")
-        if len(parts) == 4 and parts[2] != "ego":
-            if parts[3] != "tracks":
-                return None, "ignored_keys"
-            return (parts[2], "") if parts[2] in self.agent_set else (None, "rejected_unknown_sender")
-        if len(parts) == 5 and parts[2] == "ego" and parts[4] in OTHER_SCHEMAS:
-            # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
-            # or someone else's forgeries
-            return (None, "") if parts[3] == self.cfg.name else (OTHER, "")
-        return None, "ignored_keys"
-
+    # --- bus callbacks (Zenoh threads): hand over to the intake, nothing else ---
     def on_sample(self, sample: object) -> None:
         key = str(sample.key_expr)  # type: ignore[attr-defined]
-        lane, reason = self.lane_of(key)
-        if lane is not None and lane in self.suspects:  # a set read is atomic; the main thread replaces it
-            reason = "dropped_suspect"
-        elif lane is not None:
-            data = sample.payload.to_bytes()  # type: ignore[attr-defined]
-            limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
-            if len(data) > limit:
-                reason = "rejected_too_large"
-            else:
-                self.inbox.put(lane, (key, data, time.time_ns()), len(data))
-                return
-        if reason:
-            with self.bus_lock:
-                self.bus_counters[reason] += 1
+        lane = self.intake.admit(key)
+        if lane is not None:  # only then is the payload copied out of Zenoh
+            self.intake.offer(lane, key, sample.payload.to_bytes(), time.time_ns())  # type: ignore[attr-defined]
 
     def on_alive(self, sample: object) -> None:
-        agent = keys.agent_of(str(sample.key_expr))  # type: ignore[attr-defined]
-        if agent is None or agent not in self.agent_set:
-            return
-        if str(sample.kind).endswith("PUT"):  # type: ignore[attr-defined]
-            self.alive.add(agent)
-        else:
-            self.alive.discard(agent)
-            self.counters[f"agent_lost_{agent}"] += 1
+        self.intake.liveliness(str(sample.key_expr), str(sample.kind).endswith("PUT"))  # type: ignore[attr-defined]
 
     def on_health_query(self, query: object) -> None:
         query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
@@ -218,14 +131,10 @@ class EgoDaemon:
         params = str(query.selector.parameters)  # type: ignore[attr-defined]
         for part in params.split(";"):
             if part.startswith("refresh="):
-                cam = part.split("=", 1)[1]
-                if cam in self.cfg.agents and cam != self.cfg.camera:
-                    self.pose_next_try[cam] = 0.0
-                    self.refresh.add(cam)
+                self.pose.request_refresh(part.split("=", 1)[1])
         for data in list(self.poses_bytes):
             query.reply(keys.poses(self.cfg.site, self.cfg.name), data)  # type: ignore[attr-defined]
 
-    # --- pose recovery ---
     def fetch_features(self, camera: str) -> Features:
         """Ask an agent for its features (blocking, worker thread); MessageError if none or malformed."""
         key = keys.features(self.cfg.site, camera)
@@ -238,181 +147,28 @@ class EgoDaemon:
                 return f
         raise MessageError("no_reply", f"no features from {key}")
 
-    def pose_worker(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            try:
-                camera = self.pose_jobs.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                for cam in (self.cfg.camera, camera):
-                    if cam not in self.features or cam == camera:
-                        self.features[cam] = self.fetch_features(cam)
-                outcome = recover_pose(self.registry, camera, dict(self.features), self.cfg.pose_recovery)
-            except MessageError as exc:
-                outcome = Outcome(camera, False, f"features_{exc.reason}")
-            except Exception as exc:  # an estimator failure must not kill recovery for everyone
-                log.warning("pose recovery of %s failed: %s", camera, exc)
-                outcome = Outcome(camera, False, "estimator_error")
-            self.pose_outcomes.put(outcome)
-
-    def schedule_pose_jobs(self) -> None:
-        """Main thread: ask for the poses of live cameras the registry lacks (or that were asked to refresh)."""
-        if not self.cfg.pose_recovery.enabled:
-            return
-        if self.cfg.camera not in self.alive and self.cfg.camera not in self.features:
-            return  # our own camera's features are needed too: wait until its agent is up
-        now = time.time()
-        for cam in sorted(self.alive & set(self.cfg.agents)):
-            if cam == self.cfg.camera or cam in self.pose_in_flight or self.registry.is_configured(cam):
-                continue
-            if self.registry.get(cam) is not None and cam not in self.refresh:
-                continue
-            if now < self.pose_next_try.get(cam, 0.0):
-                continue
-            self.pose_in_flight.add(cam)
-            self.pose_jobs.put(cam)
-
-    def apply_pose_outcomes(self) -> None:
-        while True:
-            try:
-                o = self.pose_outcomes.get_nowait()
-            except queue.Empty:
-                return
-            self.pose_in_flight.discard(o.camera)
-            self.refresh.discard(o.camera)
-            if o.accepted and o.entry is not None and self.registry.set(o.camera, o.entry):
-                self.counters[f"pose_accepted_{o.camera}"] += 1
-                log.info("pose of %s %s: %d inliers, rotation sigma %.3f deg", o.camera, o.entry.source,
-                         o.entry.inliers, o.entry.rot_std_deg)
-            else:
-                self.counters[f"pose_refused_{o.reason}"] += 1
-                self.pose_next_try[o.camera] = time.time() + self.cfg.pose_recovery.retry_s
-                log.info("pose of %s refused: %s", o.camera, o.reason)
-
     # --- main thread ---
-    def handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> None:
-        """Validate one sample of `lane`; record it if valid, and buffer it if it is an agent's batch."""
-        if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
-            try:
-                decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
-            except MessageError as exc:
-                self.counters[f"rejected_{exc.reason}"] += 1
-                self.note_reject(lane)
-                return
-            if self.recorder is not None:
-                self.recorder.write(key, data, recv_ns)
-            return
-        try:
-            batch = decode_track_batch(data, self.agent_set)
-            if batch.header.sender != lane:
-                raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
-        except MessageError as exc:
-            self.counters[f"rejected_{exc.reason}"] += 1
-            self.note_reject(lane)
-            return  # never recorded: a record only holds messages that passed validation
-        if self.recorder is not None:
-            self.recorder.write(key, data, recv_ns)
-        h = batch.header
-        self.last_seen[lane] = time.time()  # heard from, whether in time or not
-        self.observe_clock(lane, h.sent_at, recv_ns)
-        # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
-        # the real agent, and reordered batches within the wait window are still used.
-        if h.tick > current_tick + FUTURE_TICKS:
-            self.counters["from_future"] += 1
-            return
-        newest = self.observe_seq(lane, h.seq, h.tick)
-        if h.tick < current_tick:
-            self.counters["late"] += 1
-            return
-        slot = self.pending.setdefault(h.tick, {})
-        if lane in slot:
-            self.counters["duplicate"] += 1
-            return
-        if h.tick < newest:
-            self.counters["reordered"] += 1  # overtaken by a newer batch, still in time
-        slot[lane] = batch
-        self.counters["tracks_accepted"] += 1
-
-    def observe_seq(self, agent: str, seq: int, tick: int) -> int:
-        """Follow the agent's sequence numbers; returns the newest tick seen from it before this batch.
-
-        A seq number counts as lost (`seq_gap`) once SEQ_WINDOW newer ones have arrived without it, so a batch
-        overtaken on the way is not miscounted; seq going back while the tick moves on is a restart."""
-        st = self.last_seq.get(agent)
-        if st is None or (tick > st.tick and seq < st.hi - SEQ_WINDOW):
-            if st is not None:
-                self.counters["agent_restarted"] += 1
-            self.last_seq[agent] = SeqState(seq, tick, {seq})
-            return tick if st is None else st.tick
-        newest = st.tick
-        if seq > st.hi:
-            # the seqs that leave the window [hi - W + 1, hi] now: those never seen are lost
-            leaving = range(st.hi - SEQ_WINDOW + 1, min(st.hi, seq - SEQ_WINDOW) + 1)
-            lost = sum(1 for s in leaving if s >= st.first and s not in st.seen)
-            lost += max(0, seq - SEQ_WINDOW - st.hi)  # jumped over entirely
-            if lost:
-                self.counters["seq_gap"] += lost
-            st.hi = seq
-            st.seen = {s for s in st.seen if s > seq - SEQ_WINDOW}
-        st.seen.add(seq)
-        st.tick = max(st.tick, tick)
-        return newest
-
-    def observe_clock(self, agent: str, sent_at: float, recv_ns: int) -> None:
-        """Track the agent's clock offset (its sent_at minus our arrival time) and count skewed batches."""
-        window = self.clock_offsets.setdefault(agent, deque(maxlen=CLOCK_WINDOW))
-        window.append(sent_at - recv_ns * 1e-9)
-        if abs(max(window)) > CLOCK_TOLERANCE_S:
-            self.counters["clock_skewed"] += 1
-            self.counters[f"clock_skewed_{agent}"] += 1
-
-    def note_reject(self, lane: str) -> None:
-        """Count a refusal from `lane`; too many within a second make it suspect (see the module docstring)."""
-        now = time.monotonic()
-        start, n = self.rejects.get(lane, (now, 0))
-        if now - start > 1.0:
-            start, n = now, 0
-        self.rejects[lane] = (start, n + 1)
-        if n + 1 > SUSPECT_REJECTS and lane not in self.suspects:
-            self.counters["lane_suspected"] += 1
-            self.counters["dropped_suspect"] += self.inbox.clear(lane)
-            log.warning("inbox lane %s is suspect: %d refusals in a second", lane, n + 1)
-            self.suspect_until[lane] = now + SUSPECT_S
-            self.suspects = self.suspects | {lane}
-
-    def current_suspects(self) -> set[str]:
-        now = time.monotonic()
-        if any(self.suspect_until[lane] <= now for lane in self.suspects):
-            self.suspects = {lane for lane in self.suspects if self.suspect_until[lane] > now}
-            self.rejects.clear()  # a fresh look at the lanes let in again
-        return self.suspects
-
     def drain(self, until_wall: float, tick: int) -> None:
         """Handle inbox items until `until_wall`, or earlier once every live agent (but suspect ones) has
-        delivered `tick`."""
-        while True:
-            suspects = self.current_suspects()
-            expected = (self.alive & self.agent_set) - suspects
-            have = self.pending.get(tick, {})
-            if expected and all(a in have for a in expected):
-                return
+        delivered `tick`; every item that passes validation is recorded."""
+        intake = self.intake
+        while not intake.complete(tick):
             timeout = until_wall - time.time()
             if timeout <= 0:
                 return
-            got = self.inbox.get(timeout=min(timeout, 0.05), demoted=suspects)
+            got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects)
             if got is None:
                 continue
             lane, (key, data, recv_ns) = got
-            self.handle(lane, key, data, recv_ns, tick)
+            if intake.handle(lane, key, data, recv_ns, tick) and self.recorder is not None:
+                self.recorder.write(key, data, recv_ns)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg
         started = time.monotonic()
         with open_session(cfg.bus) as session:
             self.session = session
-            worker = threading.Thread(target=self.pose_worker, args=(stop,), name="pose-recovery", daemon=True)
-            worker.start()
+            self.pose.start(stop)
             sub = session.declare_subscriber(keys.everything(cfg.site), self.on_sample)
             live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
             health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
@@ -429,7 +185,7 @@ class EgoDaemon:
                 if duration is not None and time.monotonic() - started >= duration:
                     break
                 self.drain(self.clock.wall_of(time_of(tick) + cfg.max_wait_s), tick)
-                batches = self.pending.pop(tick, {})
+                batches = self.intake.take(tick)
                 try:
                     # the forecasts of this tick are out before the next tick begins (less a tenth of a tick)
                     deadline = time.perf_counter() + self.clock.wall_of(time_of(tick) + 0.9 * STEP_S) - time.time()
@@ -451,16 +207,14 @@ class EgoDaemon:
                     for a in result.restarted:
                         self.counters[f"agent_restarted_{a}"] += 1
                     self.note_budget(result.budget)
-                self.apply_pose_outcomes()
-                self.schedule_pose_jobs()
+                self.pose.apply_outcomes(time.time())
+                self.pose.schedule(self.intake.alive, time.time())
                 if self.registry.version != pose_version:
                     self.poses_bytes = [encode(m) for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
                     for data in self.poses_bytes:
                         self.publish(ppub, data)
                     pose_seq += len(self.poses_bytes)
                     pose_version = self.registry.version
-                for old in [k for k in self.pending if k <= tick]:
-                    del self.pending[old]
                 self.update_health(tick)
                 if tick % 5 == 0:
                     self.publish(hpub, self.health_bytes)
@@ -500,54 +254,23 @@ class EgoDaemon:
         self.counters["budget_tracks_deferred"] += decision.due - decision.forecast
 
     def all_counters(self) -> Counter[str]:
-        """The main thread's counters with those of the bus callbacks and the inbox's drops."""
-        with self.bus_lock:
-            counters = Counter(self.counters) + self.bus_counters
-        dropped = sum(self.inbox.dropped.values())
-        if dropped:
-            counters["dropped_queue_full"] = dropped
-        return counters
-
-    def stale_agents(self, now: float) -> list[str]:
-        """Configured agents that are gone (no liveliness) or silent for STALE_TICKS, once heard from."""
-        silent_s = STALE_TICKS * STEP_S / self.cfg.clock.speed
-        return sorted(a for a, t in self.last_seen.items() if a not in self.alive or now - t > silent_s)
+        """Every counter of the ego: the intake's (bus callbacks and inbox drops included), the pose
+        worker's and the loop's."""
+        return self.intake.all_counters() + self.pose.counters + self.counters
 
     def update_health(self, tick: int) -> None:
+        """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
         now = time.time()
-        staleness = {a: now - t for a, t in sorted(self.last_seen.items())}
-        stale = self.stale_agents(now)
-        for a in set(stale) - self.stale:
-            self.counters["agent_stale"] += 1
-            log.warning("agent %s is stale (%s)", a, "liveliness lost" if a not in self.alive else "silent")
-        for a in self.stale - set(stale):
-            log.info("agent %s is back", a)
-        self.stale = set(stale)
-        counters = self.all_counters()
-        timings = dict(self.timings)
-        for a, window in sorted(self.clock_offsets.items()):
-            offset = max(window) * 1e3  # the schema's timings are >= 0: the sign goes into the name
-            timings[f"clock_{'ahead' if offset >= 0 else 'behind'}_ms_{a}"] = abs(offset)
-        suspects = sorted(s.lstrip("~") for s in self.current_suspects())
-        parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([self.budget_status] if self.budget_status else [])
-        parts += [f"suspect: {','.join(suspects)}"] if suspects else []
+        stale = self.intake.update_stale(now)
+        timings = {**self.timings, **clock_timings(self.intake.clock_offset_s())}
+        status = health_status(stale, self.budget_status, self.intake.current_suspects())
         try:
-            self.health_bytes = encode(Health(Header(self.cfg.name, tick, tick, now), health_map(counters, self.agent_set),
-                                              health_map(staleness), health_map(timings, self.agent_set),
-                                              "; ".join(parts) or "ok"))
+            self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
+                                                    self.intake.staleness_s(now), timings, status,
+                                                    self.intake.agent_set))
         except ValueError as exc:  # a figure out of the schema's range must not stop the ego
             self.counters["health_failed"] += 1
             log.warning("health not encodable: %s", exc)
-
-
-def health_map(values: Mapping[str, T], agents: frozenset[str] | set[str] = frozenset()) -> dict[str, T]:
-    """At most HEALTH_ENTRIES entries (the schema's limit), site-wide ones before those of single agents
-    (keys `<name>_<agent>`), each in key order, so a very large site cannot make its own health unencodable."""
-    if len(values) <= HEALTH_ENTRIES:
-        return dict(values)
-    suffixes = tuple(f"_{a}" for a in agents)
-    ordered = sorted(values, key=lambda k: (k.endswith(suffixes), k))
-    return {k: values[k] for k in ordered[:HEALTH_ENTRIES]}
 
 
 def main(argv: list[str] | None = None) -> int:

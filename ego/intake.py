@@ -1,0 +1,303 @@
+"""The ego's receiving side: which lane a sample goes to, and the bookkeeping of every agent's batches.
+
+Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one for anything
+else worth a look) of a fair inbox (ego/inbox.py) and does nothing else; tracks of an unknown agent and
+oversized payloads are dropped right there. The main thread serves the lanes round-robin, so a flood on one
+key cannot delay a real agent's batch by more than one item per lane. A lane that brings more than
+SUSPECT_REJECTS refusals within a second (a real agent sends 2.5 batches a second) is suspect for SUSPECT_S:
+its backlog is dropped, the callback drops what comes on it without a look (`dropped_suspect`), and the ego
+does not wait for its agent at a tick. Junk on one key then costs the other agents next to nothing; the
+batches of an agent whose key is flooded are lost with the junk (only the router's ACL, router-acl.json5,
+keeps an impersonator off an agent's key), and health names the lane.
+
+Alignment is by grid tick: a batch more than FUTURE_TICKS ahead counts `from_future`, one for a tick
+already processed `late`, a second one for the same (agent, tick) `duplicate`; a batch whose seq is below
+the highest seen from its agent (but whose tick is still open) counts `reordered`, seq numbers that never
+arrive count `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
+arrival time (the largest difference of the last CLOCK_WINDOW batches: the one with the least delay);
+batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`. An agent is stale when its
+liveliness token is gone or its last batch is more than STALE_TICKS old: health lists it.
+
+`Intake` reads no clock of its own: the wall clock (seconds since the epoch) and a monotonic clock are
+callables given to it, and arrival times come with each sample, so a test drives it with a clock it sets.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from ego.inbox import FairInbox
+from ego.input import decode_track_batch
+from shared import keys
+from shared.errors import MessageError
+from shared.messages import MAX_BYTES, ForecastBatch, Health, PoseEstimate, TrackBatch, decode
+from shared.timegrid import STEP_S
+
+log = logging.getLogger("coop-ego")
+LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
+LANE_BYTES = 8 << 20
+OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot contain '~')
+FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
+SUSPECT_REJECTS = 500  # a short burst of junk is still counted reason by reason (tests/test_hostile.py)
+SUSPECT_S = 2.0  # then its items are taken again: SUSPECT_REJECTS more refusals and it is suspect again
+STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even if its token is still there)
+CLOCK_WINDOW = 16
+SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
+CLOCK_TOLERANCE_S = 0.1
+OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
+    "forecasts": ForecastBatch, "poses": PoseEstimate, "health": Health}
+
+InboxItem = tuple[str, bytes, int]  # (key, payload, arrival time in ns since the epoch)
+
+
+@dataclass
+class SeqState:
+    """An agent's sequence numbers since it (re)started: the highest, the newest tick, those seen lately."""
+
+    hi: int
+    tick: int
+    seen: set[int]
+    first: int = -1
+
+    def __post_init__(self) -> None:
+        self.first = self.hi
+
+
+class Intake:
+    """Receiving for one ego: lanes, the fair inbox, and the per-agent seq/clock/suspect/staleness books.
+
+    name: this ego's name (samples on its own output keys are echoes, dropped); agents: the configured
+    agents, one inbox lane each. wall: the wall clock, seconds since the epoch (when an agent was last heard
+    from); monotonic: seconds of a monotonic clock (the refusal windows and suspect periods).
+    clock_speed: the simulated clock's speed (an agent is stale after STALE_TICKS ticks of simulated time).
+
+    Threads: `admit`, `offer`, `receive` and `liveliness` run on the bus's threads (they touch only the
+    inbox, the alive set and `bus_counters` under `bus_lock`); everything else runs on the main thread.
+    """
+
+    def __init__(self, name: str, agents: Sequence[str], *, wall: Callable[[], float],
+                 monotonic: Callable[[], float], clock_speed: float = 1.0) -> None:
+        self.name = name
+        self.wall = wall
+        self.monotonic = monotonic
+        self.agent_set = set(agents)
+        self.stale_after_s = STALE_TICKS * STEP_S / clock_speed
+        self.inbox: FairInbox[InboxItem] = FairInbox([*agents, OTHER], LANE_ITEMS, LANE_BYTES)
+        self.counters: Counter[str] = Counter()  # counted on the main thread
+        self.bus_counters: Counter[str] = Counter()  # counted in the bus callbacks, under bus_lock
+        self.bus_lock = threading.Lock()
+        self.pending: dict[int, dict[str, TrackBatch]] = {}  # tick -> agent -> its batch for that tick
+        self.last_seen: dict[str, float] = {}
+        self.last_seq: dict[str, SeqState] = {}
+        self.clock_offsets: dict[str, deque[float]] = {}
+        self.alive: set[str] = set()
+        self.stale: set[str] = set()
+        self.rejects: dict[str, tuple[float, int]] = {}  # lane -> (start of its one-second window, refusals)
+        self.suspect_until: dict[str, float] = {}
+        self.suspects: set[str] = set()
+
+    # --- bus threads: sort into a lane, nothing else ---
+    def lane_of(self, key: str) -> tuple[str | None, str]:
+        """(inbox lane, or None to drop the sample; the counter to count a drop under)."""
+        parts = key.split("/")
+        if len(parts) == 4 and parts[2] != "ego":
+            if parts[3] != "tracks":
+                return None, "ignored_keys"
+            return (parts[2], "") if parts[2] in self.agent_set else (None, "rejected_unknown_sender")
+        if len(parts) == 5 and parts[2] == "ego" and parts[4] in OTHER_SCHEMAS:
+            # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
+            # or someone else's forgeries
+            return (None, "") if parts[3] == self.name else (OTHER, "")
+        return None, "ignored_keys"
+
+    def admit(self, key: str) -> str | None:
+        """The lane a sample on `key` goes to, or None if it is dropped unread (the drop is counted)."""
+        lane, reason = self.lane_of(key)
+        if lane is not None and lane in self.suspects:  # a set read is atomic; the main thread replaces it
+            lane, reason = None, "dropped_suspect"
+        if lane is None and reason:
+            self.count_bus(reason)
+        return lane
+
+    def offer(self, lane: str, key: str, data: bytes, recv_ns: int) -> None:
+        """Queue a sample `admit` gave `lane` (recv_ns: its arrival, ns since the epoch), unless oversized."""
+        limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
+        if len(data) > limit:
+            self.count_bus("rejected_too_large")
+            return
+        self.inbox.put(lane, (key, data, recv_ns), len(data))
+
+    def receive(self, key: str, data: bytes, recv_ns: int) -> None:
+        """`admit` and `offer` in one, for a payload already in hand."""
+        lane = self.admit(key)
+        if lane is not None:
+            self.offer(lane, key, data, recv_ns)
+
+    def liveliness(self, key: str, present: bool) -> None:
+        """An agent's liveliness token on `key` appeared (`present`) or went away (counted `agent_lost_<a>`)."""
+        agent = keys.agent_of(key)
+        if agent is None or agent not in self.agent_set:
+            return
+        if present:
+            self.alive.add(agent)
+        else:
+            self.alive.discard(agent)
+            self.count_bus(f"agent_lost_{agent}")
+
+    def count_bus(self, reason: str) -> None:
+        with self.bus_lock:
+            self.bus_counters[reason] += 1
+
+    # --- main thread ---
+    def handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> bool:
+        """Validate one sample of `lane` (as the inbox gave it) while the ego works on `current_tick`, and
+        buffer it if it is an agent's batch for an open tick. Returns True if the sample passed validation:
+        the caller records it (a record only holds messages that passed validation)."""
+        if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
+            try:
+                decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
+            except MessageError as exc:
+                self.counters[f"rejected_{exc.reason}"] += 1
+                self.note_reject(lane)
+                return False
+            return True
+        try:
+            batch = decode_track_batch(data, self.agent_set)
+            if batch.header.sender != lane:
+                raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
+        except MessageError as exc:
+            self.counters[f"rejected_{exc.reason}"] += 1
+            self.note_reject(lane)
+            return False
+        self.classify(lane, batch, recv_ns, current_tick)
+        return True
+
+    def classify(self, agent: str, batch: TrackBatch, recv_ns: int, current_tick: int) -> None:
+        """Book a valid batch of `agent` and buffer it for its tick if that is still open (see the module
+        docstring for the counters: from_future, late, duplicate, reordered, tracks_accepted)."""
+        h = batch.header
+        self.last_seen[agent] = self.wall()  # heard from, whether in time or not
+        self.observe_clock(agent, h.sent_at, recv_ns)
+        # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
+        # the real agent, and reordered batches within the wait window are still used.
+        if h.tick > current_tick + FUTURE_TICKS:
+            self.counters["from_future"] += 1
+            return
+        newest = self.observe_seq(agent, h.seq, h.tick)
+        if h.tick < current_tick:
+            self.counters["late"] += 1
+            return
+        slot = self.pending.setdefault(h.tick, {})
+        if agent in slot:
+            self.counters["duplicate"] += 1
+            return
+        if h.tick < newest:
+            self.counters["reordered"] += 1  # overtaken by a newer batch, still in time
+        slot[agent] = batch
+        self.counters["tracks_accepted"] += 1
+
+    def observe_seq(self, agent: str, seq: int, tick: int) -> int:
+        """Follow the agent's sequence numbers; returns the newest tick seen from it before this batch.
+
+        A seq number counts as lost (`seq_gap`) once SEQ_WINDOW newer ones have arrived without it, so a batch
+        overtaken on the way is not miscounted; seq going back while the tick moves on is a restart."""
+        st = self.last_seq.get(agent)
+        if st is None or (tick > st.tick and seq < st.hi - SEQ_WINDOW):
+            if st is not None:
+                self.counters["agent_restarted"] += 1
+            self.last_seq[agent] = SeqState(seq, tick, {seq})
+            return tick if st is None else st.tick
+        newest = st.tick
+        if seq > st.hi:
+            # the seqs that leave the window [hi - W + 1, hi] now: those never seen are lost
+            leaving = range(st.hi - SEQ_WINDOW + 1, min(st.hi, seq - SEQ_WINDOW) + 1)
+            lost = sum(1 for s in leaving if s >= st.first and s not in st.seen)
+            lost += max(0, seq - SEQ_WINDOW - st.hi)  # jumped over entirely
+            if lost:
+                self.counters["seq_gap"] += lost
+            st.hi = seq
+            st.seen = {s for s in st.seen if s > seq - SEQ_WINDOW}
+        st.seen.add(seq)
+        st.tick = max(st.tick, tick)
+        return newest
+
+    def observe_clock(self, agent: str, sent_at: float, recv_ns: int) -> None:
+        """Track the agent's clock offset (its sent_at minus our arrival time) and count skewed batches."""
+        window = self.clock_offsets.setdefault(agent, deque(maxlen=CLOCK_WINDOW))
+        window.append(sent_at - recv_ns * 1e-9)
+        if abs(max(window)) > CLOCK_TOLERANCE_S:
+            self.counters["clock_skewed"] += 1
+            self.counters[f"clock_skewed_{agent}"] += 1
+
+    def clock_offset_s(self) -> dict[str, float]:
+        """agent -> its estimated clock offset, s (its clock minus ours; < 0: behind), in agent order."""
+        return {a: max(window) for a, window in sorted(self.clock_offsets.items())}
+
+    def note_reject(self, lane: str) -> None:
+        """Count a refusal from `lane`; too many within a second make it suspect (see the module docstring)."""
+        now = self.monotonic()
+        start, n = self.rejects.get(lane, (now, 0))
+        if now - start > 1.0:
+            start, n = now, 0
+        self.rejects[lane] = (start, n + 1)
+        if n + 1 > SUSPECT_REJECTS and lane not in self.suspects:
+            self.counters["lane_suspected"] += 1
+            self.counters["dropped_suspect"] += self.inbox.clear(lane)
+            log.warning("inbox lane %s is suspect: %d refusals in a second", lane, n + 1)
+            self.suspect_until[lane] = now + SUSPECT_S
+            self.suspects = self.suspects | {lane}
+
+    def current_suspects(self) -> set[str]:
+        """The lanes suspect now (those whose SUSPECT_S have passed are let in again)."""
+        now = self.monotonic()
+        if any(self.suspect_until[lane] <= now for lane in self.suspects):
+            self.suspects = {lane for lane in self.suspects if self.suspect_until[lane] > now}
+            self.rejects.clear()  # a fresh look at the lanes let in again
+        return self.suspects
+
+    def complete(self, tick: int) -> bool:
+        """True once every live agent, but those of suspect lanes, has delivered its batch for `tick`
+        (False while no agent is live: the loop then waits out its max_wait_s)."""
+        expected = (self.alive & self.agent_set) - self.current_suspects()
+        have = self.pending.get(tick, {})
+        return bool(expected) and all(a in have for a in expected)
+
+    def take(self, tick: int) -> dict[str, TrackBatch]:
+        """The batches buffered for `tick` (agent -> batch), removed; every older tick's are dropped too."""
+        batches = self.pending.pop(tick, {})
+        for old in [k for k in self.pending if k <= tick]:
+            del self.pending[old]
+        return batches
+
+    def stale_agents(self, now: float) -> list[str]:
+        """Configured agents that are gone (no liveliness) or silent for STALE_TICKS, once heard from.
+        now: wall clock, s since the epoch."""
+        return sorted(a for a, t in self.last_seen.items() if a not in self.alive or now - t > self.stale_after_s)
+
+    def staleness_s(self, now: float) -> dict[str, float]:
+        """agent -> seconds since its last valid batch (wall clock `now`), for every agent heard from."""
+        return {a: now - t for a, t in sorted(self.last_seen.items())}
+
+    def update_stale(self, now: float) -> list[str]:
+        """The stale agents at wall clock `now` (sorted); one that just became stale counts `agent_stale`."""
+        stale = self.stale_agents(now)
+        for a in set(stale) - self.stale:
+            self.counters["agent_stale"] += 1
+            log.warning("agent %s is stale (%s)", a, "liveliness lost" if a not in self.alive else "silent")
+        for a in self.stale - set(stale):
+            log.info("agent %s is back", a)
+        self.stale = set(stale)
+        return stale
+
+    def all_counters(self) -> Counter[str]:
+        """The main thread's counters with those of the bus callbacks and the inbox's drops."""
+        with self.bus_lock:
+            counters = Counter(self.counters) + self.bus_counters
+        dropped = sum(self.inbox.dropped.values())
+        if dropped:
+            counters["dropped_queue_full"] = dropped
+        return counters

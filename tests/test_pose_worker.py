@@ -1,0 +1,94 @@
+"""The ego's pose worker without a bus: which cameras it asks for, when it asks again, what an outcome
+does to the registry and the counters, and its thread turning a failed fetch into a counted refusal."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from ego.pose_recovery import Outcome
+from ego.pose_registry import PoseEntry, PoseRegistry
+from ego.pose_worker import PoseWorker
+from shared.config import EgoConfig, PoseConfig
+from shared.errors import MessageError
+from shared.features import Features
+
+CFG = EgoConfig(camera="cam2", agents=["cam1", "cam2", "cam3", "cam4"],
+                poses={"cam4": PoseConfig(rpy_deg=(0.0, 0.0, 0.0), t=(1.0, 0.0, 0.0))})
+
+
+def no_reply(camera: str) -> Features:
+    raise MessageError("no_reply", f"no features from {camera}")
+
+
+def worker() -> PoseWorker:
+    registry = PoseRegistry("cam2")
+    registry.set("cam4", PoseEntry(np.eye(3), np.array([1.0, 0.0, 0.0]), "configured"))
+    return PoseWorker(CFG, registry, no_reply)
+
+
+def estimated(t: float) -> PoseEntry:
+    return PoseEntry(np.eye(3), np.array([t, 0.0, 0.0]), "estimated", 0.1, 0.01, 40)
+
+
+def test_asks_only_for_live_cameras_without_a_pose_and_once_at_a_time() -> None:
+    w = worker()
+    assert w.schedule({"cam1", "cam3", "cam4"}, 100.0) == []  # the ego's own camera is not up yet
+    assert w.schedule({"cam1", "cam2", "cam3", "cam4", "cam9"}, 100.0) == ["cam1", "cam3"]
+    assert w.schedule({"cam1", "cam2", "cam3"}, 100.0) == []  # both in flight
+    assert [w.jobs.get_nowait(), w.jobs.get_nowait()] == ["cam1", "cam3"] and w.jobs.empty()
+
+
+def test_a_refusal_is_counted_and_tried_again_after_retry_s() -> None:
+    w = worker()
+    w.schedule({"cam1", "cam2"}, 100.0)
+    w.outcomes.put(Outcome("cam1", False, "too_few_inliers"))
+    assert w.apply_outcomes(100.5) == 1
+    assert w.counters == {"pose_refused_too_few_inliers": 1}
+    retry = CFG.pose_recovery.retry_s
+    assert w.next_try["cam1"] == 100.5 + retry
+    assert w.schedule({"cam1", "cam2"}, 100.5 + retry - 0.1) == []
+    assert w.schedule({"cam1", "cam2"}, 100.5 + retry) == ["cam1"]
+
+
+def test_an_accepted_pose_goes_into_the_registry_and_is_asked_again_only_on_refresh() -> None:
+    w = worker()
+    w.schedule({"cam1", "cam2"}, 100.0)
+    entry = estimated(2.0)
+    w.outcomes.put(Outcome("cam1", True, "ok", entry))
+    w.outcomes.put(Outcome("cam4", True, "ok", estimated(3.0)))  # a configured pose is never replaced
+    assert w.apply_outcomes(100.0) == 2
+    assert w.registry.get("cam1") is entry and w.registry.get("cam4").source == "configured"  # type: ignore[union-attr]
+    assert w.counters == {"pose_accepted_cam1": 1, "pose_refused_ok": 1}
+    assert w.schedule({"cam1", "cam2"}, 200.0) == []  # it has a pose now
+    assert not w.request_refresh("cam2") and not w.request_refresh("cam9")  # own camera, unknown camera
+    assert w.request_refresh("cam1")
+    assert w.schedule({"cam1", "cam2"}, 200.0) == ["cam1"]
+    w.outcomes.put(Outcome("cam1", True, "ok", estimated(2.5)))
+    w.apply_outcomes(200.0)
+    assert w.schedule({"cam1", "cam2"}, 300.0) == []  # the refresh was served
+
+
+def test_the_thread_turns_a_failed_fetch_into_a_refusal_and_an_estimator_error_into_another() -> None:
+    w = worker()
+    stop = threading.Event()
+    thread = w.start(stop)
+    try:
+        w.schedule({"cam1", "cam2"}, 100.0)
+        deadline = time.monotonic() + 5.0
+        while w.outcomes.empty() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert w.apply_outcomes(100.0) == 1
+        assert w.counters == {"pose_refused_features_no_reply": 1}
+    finally:
+        stop.set()
+        thread.join(2.0)
+    assert not thread.is_alive()
+
+    def broken(camera: str) -> Features:
+        raise RuntimeError("estimator bug")
+
+    w.fetch = broken
+    assert w.work("cam3") == Outcome("cam3", False, "estimator_error")

@@ -84,8 +84,6 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
     return cfg
 
 
-
-
 class EgoDaemon:
     """The live shell around EgoPipeline: bus in, forecasts out, everything recorded, counters kept."""
 

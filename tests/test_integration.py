@@ -94,7 +94,7 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
 
 
 def test_pose_of_cam1_is_recovered_from_features(demo_run: tuple[Site, Path]) -> None:
-    from ego.pose_estimation import rotation_error_deg
+    from ego.pose.metrics import rotation_error_deg
     from shared.messages import PoseEstimate
     from shared.scenario import relative_pose
 

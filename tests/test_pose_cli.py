@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ego.pose_cli import load_pairs, parse_intrinsics
-from ego.pose_estimation import rotation_error_deg
+from ego.pose.datasets import load_pairs, parse_intrinsics
+from ego.pose.metrics import rotation_error_deg
 from shared.cli import main
 from shared.errors import ConfigError
 

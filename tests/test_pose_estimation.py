@@ -11,21 +11,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ego import pose_estimation as pe
-from ego.pose_estimation import (
+from ego.pose import base as pe
+from ego.pose.base import (
     DEGENERATE,
     LOW_PARALLAX,
     NO_DEPTH,
     NO_OVERLAP,
     PoseConfig,
     body_rpy_deg,
-    estimate_pose,
     match_descriptors,
-    rotation_error_deg,
     rotation_from_body_rpy_deg,
-    translation_direction_error_deg,
     undistort_keypoints,
 )
+from ego.pose.estimate import METHODS, estimate_pose
+from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
 from shared.features import Features, Intrinsics
 from shared.geometry import euler_to_matrix, matrix_to_euler
 
@@ -124,13 +123,13 @@ def test_analytic_jacobians_match_finite_differences() -> None:
     rng = np.random.default_rng(1)
     X = rng.normal([0, 0, 3], [1, 1, 0.5], (40, 3))
     R, t = pe.so3_exp(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.3
-    u = pe._project(X @ R.T + t) + rng.normal(0, 0.01, (40, 2))
+    u = pe.project(X @ R.T + t) + rng.normal(0, 0.01, (40, 2))
     w = rng.uniform(100, 500, 40)
     XB = X @ R.T + t + rng.normal(0, 0.02, X.shape)
-    for model in (pe._PnPModel(X, u, w), pe._SymmetricModel(X, pe._project(X) + 0.01, w, XB, u, w * 0.7)):
+    for model in (pe.PnPModel(X, u, w), pe.SymmetricModel(X, pe.project(X) + 0.01, w, XB, u, w * 0.7)):
         r = model.residual(R, t)
         analytic = model.jacobian(R, t, r)
-        numeric = pe._Model.jacobian(model, R, t, r)
+        numeric = pe.ResidualModel.jacobian(model, R, t, r)
         assert np.max(np.abs(analytic - numeric)) < 1e-5 * np.max(np.abs(analytic))
 
 
@@ -341,7 +340,7 @@ def test_hostile_features_are_refused_or_answered_never_raise(data: st.DataObjec
     n = data.draw(st.integers(0, 80))
     a = _hostile_features(data, n, data.draw(st.booleans()))
     b = _hostile_features(data, data.draw(st.integers(0, 80)), data.draw(st.booleans()))
-    for method in pe.METHODS:
+    for method in METHODS:
         r = estimate_pose(a, b, method)
         assert r.status in ("ok", "refused")
         if r.ok:

@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ego.pose_cli import PairSpec, load_pairs, pair_features
-from ego.pose_estimation import PoseResult, estimate_pose, rotation_error_deg
+from ego.pose.base import PoseResult
+from ego.pose.datasets import PairSpec, load_pairs, pair_features
+from ego.pose.estimate import estimate_pose
+from ego.pose.metrics import rotation_error_deg
 from shared.features import Features
 
 # pair -> (method auto chooses, max rotation error deg, max metric translation error m); None = refused

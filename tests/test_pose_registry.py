@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agent.render import render
-from ego.pose_estimation import rotation_error_deg
+from ego.pose.metrics import rotation_error_deg
 from ego.pose_recovery import recover_pose
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.bus import open_session

@@ -25,7 +25,9 @@ from ego.experiments.pose_noise import pose_params
 from ego.experiments.sim_recording import SimRun, load_sim_run
 from ego.experiments.tracks import pedestrian_tracks, truth_ground
 from ego.forecast.base import OBS_STEPS, Forecaster
-from ego.pose_estimation import PoseResult, estimate_pose, rotation_error_deg
+from ego.pose.base import PoseResult
+from ego.pose.estimate import estimate_pose
+from ego.pose.metrics import rotation_error_deg
 from ego.pose_registry import PoseEntry
 from shared.errors import CoopError
 from shared.geometry import rotation_angle_deg

@@ -1,0 +1,94 @@
+"""Per-stage times of a pose method beside the paper's pipeline on one image pair (`coop bench-pose`)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ego.pose.base import PoseConfig, PoseResult
+from ego.pose.datasets import parse_intrinsics, read_depth, read_image
+from ego.pose.estimate import estimate_pose
+from shared.errors import ConfigError
+from shared.features import Features, extract_features
+from shared.paths import default_data_dir
+
+
+@dataclass
+class PoseBench:
+    """`repeat` interleaved runs on one pair, times in ms: ORB extraction of one image (`extract_ms`), each
+    method's stages (`stage_ms[method][stage]`) and total from features to pose (`totals[method]`), the last
+    result of each method, and ORB on 2000 features of image A (`orb_reference_ms`, for orientation).
+    `size`: (width, height) of image A."""
+
+    size: tuple[int, int]
+    extract_ms: list[float]
+    stage_ms: dict[str, dict[str, list[float]]]
+    totals: dict[str, list[float]]
+    last: dict[str, PoseResult]
+    orb_reference_ms: list[float]
+
+
+def default_bench_pair() -> list[str]:
+    """Camera file, two images and two depth PNGs of the TUM fr1/xyz RGB-D pair 175304/275326 of
+    ../shared/data/multiview; ConfigError when that folder is absent."""
+    root = default_data_dir("multiview")
+    if root is None:
+        raise ConfigError("no --pair given and ../shared/data/multiview not found")
+    d = root / "tum_fr1_xyz"
+    return [str(d / "camera.txt"), str(d / "rgb/1305031102.175304.png"), str(d / "rgb/1305031102.275326.png"),
+            str(d / "depth/1305031102.160407.png"), str(d / "depth/1305031102.262886.png")]  # fmt: skip
+
+
+def bench_pose(pair: list[str], methods: list[str], config: PoseConfig, n_features: int, repeat: int) -> PoseBench:
+    """Times `methods` on `pair` ([camera file, rgb A, rgb B, depth A or '-', depth B or '-']), `repeat` runs.
+
+    The features are extracted once for the estimates; each run times one more extraction of image A, then
+    every method in turn (interleaved, so changes of the machine's load hit them alike)."""
+    cam_file, rgb_a, rgb_b, dep_a, dep_b = pair
+    if repeat < 1:
+        raise ConfigError(f"--repeat must be >= 1, got {repeat}")
+    cam = parse_intrinsics(cam_file)
+    imgs = [read_image(Path(rgb_a)), read_image(Path(rgb_b))]
+    scale = cam.depth_scale
+    depths = [
+        read_depth(Path(p), scale) if p != "-" and scale is not None else None
+        for p in (dep_a, dep_b)
+    ]
+    h, w = imgs[0].shape[:2]
+
+    def extract(i: int) -> Features:
+        return extract_features(imgs[i], cam.intrinsics, depths[i], n_features=n_features)
+
+    fa, fb = extract(0), extract(1)
+    extract_ms: list[float] = []
+    stage_ms: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
+    totals: dict[str, list[float]] = {m: [] for m in methods}
+    last: dict[str, PoseResult] = {}
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        extract(0)
+        extract_ms.append(1e3 * (time.perf_counter() - t0))
+        for m in methods:
+            r = estimate_pose(fa, fb, m, config)
+            last[m] = r
+            totals[m].append(r.time_ms)
+            for k, v in r.stage_ms.items():
+                stage_ms[m].setdefault(k, []).append(v)
+    return PoseBench((w, h), extract_ms, stage_ms, totals, last, time_orb_reference(imgs[0], repeat))
+
+
+def time_orb_reference(image: np.ndarray, repeat: int) -> list[float]:
+    """Times (ms) of OpenCV ORB with 2000 features on `image`, max(repeat, 3) runs: a figure that shows how
+    loaded the machine is, beside the known time of an idle one."""
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+    orb = cv2.ORB.create(nfeatures=2000)
+    times = []
+    for _ in range(max(repeat, 3)):
+        t0 = time.perf_counter()
+        orb.detectAndCompute(grey, None)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times

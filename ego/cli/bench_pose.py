@@ -1,0 +1,96 @@
+"""per-stage times of the default pose method beside the paper's pipeline
+
+`coop bench-pose [--pair CAMERA RGB_A RGB_B DEPTH_A DEPTH_B]`: `ego.bench.pose.bench_pose` on one pair
+(default: a TUM fr1/xyz RGB-D pair of ../shared/data/multiview), medians printed per stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+from pathlib import Path
+
+import cv2
+
+from ego.bench.pose import bench_pose, default_bench_pair
+from ego.cli.pose import add_estimator_arguments
+from ego.pose.base import PoseConfig
+from ego.pose.estimate import DEFAULT_METHOD, METHODS
+from shared.errors import CoopError
+
+# ORB on 2000 features takes about this long (ms) on an idle machine of the class this was developed on;
+# absolute times move several-fold with the load of a shared machine, so it is printed for orientation only.
+IDLE_ORB_2000_MS = 9.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--pair", nargs=5, metavar=("CAMERA", "RGB_A", "RGB_B", "DEPTH_A", "DEPTH_B"),
+        help="camera file, two images and two depth PNGs ('-' for none); default: the TUM fr1/xyz RGB-D pair "
+        "175304/275326 of ../shared/data/multiview",
+    )  # fmt: skip
+    p.add_argument(
+        "--repeat", type=int, default=30, help="timed runs per method (median reported, default %(default)s)"
+    )
+    p.add_argument(
+        "--method",
+        choices=[m for m in METHODS if m != "paper"],
+        default=DEFAULT_METHOD,
+        help="the method set beside the paper's",
+    )
+    add_estimator_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Exit status: 0 done, 2 bad input (message on stderr)."""
+    try:
+        return _run(args)
+    except CoopError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def _run(args: argparse.Namespace) -> int:
+    pair = args.pair or default_bench_pair()
+    methods = [args.method, "paper"]
+    b = bench_pose(pair, methods, PoseConfig(matcher=args.matcher), args.n_features, args.repeat)
+    stage_ms, totals, last = b.stage_ms, b.totals, b.last
+    (w, h), n, rgb_a, rgb_b = b.size, args.n_features, pair[1], pair[2]
+    med = statistics.median
+    print(f"bench-pose: {w}x{h} pair {Path(rgb_a).name} -> {Path(rgb_b).name}, ORB {n} features, {args.repeat} runs, "
+          f"median ms (cv2 threads {cv2.getNumThreads()}, load {os.getloadavg()[0]:.2f})")  # fmt: skip
+    chosen = last[args.method].method
+    label = chosen if chosen == args.method else f"{args.method}:{chosen}"
+    print(f"{'stage':16s} {label:>14s} {'paper':>10s}")
+    ex = med(b.extract_ms)
+    print(
+        f"{'extract (1 img)':16s} {ex:14.2f} {ex:10.2f}   ORB + depth sampling, once per image (on the agent)"
+    )
+    stages = list(dict.fromkeys([*stage_ms[args.method], *stage_ms["paper"]]))
+    for s in stages:
+        a = stage_ms[args.method].get(s)
+        p = stage_ms["paper"].get(s)
+        print(f"{s:16s} {_fmt(med(a) if a else None):>14s} {_fmt(med(p) if p else None):>10s}")
+    ta, tp = med(totals[args.method]), med(totals["paper"])
+    print(f"{'estimate':16s} {ta:14.2f} {tp:10.2f}   features -> pose; ratio {label}/paper = {ta / tp:.2f}")
+    print(
+        f"{'pair total':16s} {ta + 2 * ex:14.2f} {tp + 2 * ex:10.2f}   2 extractions + estimate; ratio = {(ta + 2 * ex) / (tp + 2 * ex):.2f}"
+    )
+    orb_ref = med(b.orb_reference_ms)
+    print(
+        f"orientation: ORB 2000 features {orb_ref:.2f} ms in this run (ANCHORS.md: about {IDLE_ORB_2000_MS:.0f} ms)"
+    )
+    ps = stage_ms["paper"]
+    to_e = med([sum(v) for v in zip(ps["match"], ps["undistort"], ps["essential"], strict=True)])
+    print(f"paper: matching to essential matrix {to_e:.2f} ms (the paper reports 87 ms on its machine)")
+    for m in methods:
+        r = last[m]
+        print(f"  {m:10s} {r.method:9s} {r.status:8s} matches {r.matches} inliers {r.inliers} {r.reason}")
+    return 0

@@ -1,0 +1,103 @@
+"""every method on every pair of a pairs.txt folder against ground truth
+
+`coop pose-eval [DIR]`: `ego.pose.evaluation.evaluate_pairs` over the pairs of DIR (default
+../shared/data/multiview), printed per pair and summarised per method (or as one JSON object).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from ego.cli.pose import add_estimator_arguments
+from ego.pose.base import PoseConfig
+from ego.pose.datasets import load_pairs
+from ego.pose.estimate import METHODS
+from ego.pose.evaluation import evaluate_pairs, row_dict, summarize
+from shared.errors import ConfigError, CoopError
+from shared.paths import default_data_dir
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    default = default_data_dir("multiview")
+    p.add_argument(
+        "directory", type=Path, nargs="?", default=default,
+        help=f"folder with pairs.txt (or pairs_with_gt.txt), or a folder of such folders (default {default})",
+    )  # fmt: skip
+    p.add_argument(
+        "--methods", default=",".join(METHODS), help="comma-separated methods to compare (default all)"
+    )
+    add_estimator_arguments(p)
+    p.add_argument(
+        "--max-rotation-error",
+        type=float,
+        default=5.0,
+        help="an accepted pose beyond this (deg) is counted as wrong",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print one JSON object (per-pair rows and the summary)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Exit status: 0 done, 2 bad input (message on stderr)."""
+    try:
+        return _run(args)
+    except CoopError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.directory is None:
+        raise ConfigError("no DIR given and ../shared/data/multiview not found")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ConfigError(f"--methods: unknown {bad}, choose from {METHODS}")
+    pairs = load_pairs(args.directory)
+    rows = evaluate_pairs(pairs, methods, PoseConfig(matcher=args.matcher), args.n_features)
+    summary = summarize(rows, args.max_rotation_error)
+    if args.json:
+        print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary}))
+        return 0
+    w = max(len(r.pair) for r in rows)
+    head = f"{'pair':{w}s} {'gt rot':>7s} {'gt |t|':>7s}  {'method':15s} {'status':8s} {'match':>5s} {'inl':>4s} {'R err':>6s} {'t dir':>6s} {'t err':>7s} {'ms':>6s}  reason"
+    print(head)
+    print(
+        f"{'':{w}s} {'deg':>7s} {'m':>7s}  {'':15s} {'':8s} {'':>5s} {'':>4s} {'deg':>6s} {'deg':>6s} {'cm':>7s}"
+    )
+    last = ""
+    for r in rows:
+        name = r.pair if r.pair != last else ""
+        last = r.pair
+        used = r.result.method if r.result.method == r.method else f"{r.method}:{r.result.method}"
+        print(
+            f"{name:{w}s} {r.gt_rot_deg:7.2f} {r.gt_baseline_m:7.3f}  {used:15s} {r.result.status:8s} {r.result.matches:5d} {r.result.inliers:4d} "
+            f"{_fmt(r.rot_err_deg):>6s} {_fmt(r.dir_err_deg, digits=1):>6s} {_fmt(r.t_err_m, 100):>7s} {r.time_ms:6.1f}  {r.result.reason}"
+        )
+    print()
+    print(
+        f"summary over {len(pairs)} pairs (errors of accepted poses; 'wrong' = accepted with rotation error > {args.max_rotation_error} deg)"
+    )
+    print(
+        f"{'method':10s} {'ok':>3s} {'refused':>7s} {'med R':>6s} {'max R':>6s} {'med dir':>7s} {'med t':>6s} {'max t':>6s} {'wrong':>5s} {'med ms':>7s}"
+    )
+    print(
+        f"{'':10s} {'':>3s} {'':>7s} {'deg':>6s} {'deg':>6s} {'deg':>7s} {'cm':>6s} {'cm':>6s} {'':>5s} {'':>7s}"
+    )
+    for m, s in summary.items():
+        print(
+            f"{m:10s} {s['accepted']:3d} {s['refused']:7d} {_fmt(s['median_rot_err_deg']):>6s} {_fmt(s['max_rot_err_deg']):>6s} "
+            f"{_fmt(s['median_dir_err_deg'], digits=1):>7s} {_fmt(s['median_t_err_m'], 100):>6s} {_fmt(s['max_t_err_m'], 100):>6s} "
+            f"{s['wrong_accepted']:5d} {s['median_time_ms']:7.1f}"
+        )
+    return 0

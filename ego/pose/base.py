@@ -1,0 +1,611 @@
+"""What the pose estimators share: their configuration and result type, descriptor matching and keypoint
+geometry, the residual models with their Levenberg-Marquardt refinement, the bootstrap of the uncertainty,
+and the per-method outcome that `ego.pose.estimate` turns into a `PoseResult`.
+
+Conventions (frames, the pose's direction, Euler angles) are the package's: see `ego/pose/__init__.py`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from shared.features import Features, Intrinsics
+from shared.geometry import euler_to_matrix, matrix_to_euler
+
+MATCHERS = ("bf", "flann")
+ESSENTIAL_ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE}
+
+# Reason keys of a refusal (stable: the registry counts them).
+TOO_FEW_FEATURES = "too_few_features"
+NO_OVERLAP = "no_overlap"
+NO_DEPTH = "no_depth"
+TOO_FEW_INLIERS = "too_few_inliers"
+LOW_PARALLAX = "low_parallax"
+DEGENERATE = "degenerate_geometry"
+UNCERTAIN_ROTATION = "uncertain_rotation"
+UNCERTAIN_TRANSLATION = "uncertain_translation"
+SOLVER_FAILED = "solver_failed"
+
+# Iterations of each refine-then-regate round before the final refinement (which runs to convergence).
+ROUND_ITERATIONS = 4
+
+# Camera (x right, y down, z forward) to body (x forward, y left, z up): v_body = _CAM_TO_BODY @ v_cam.
+_CAM_TO_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Parameters of the estimators. Thresholds derive from the keypoint noise model, see each field."""
+
+    ratio: float = 0.7  # nearest-neighbour distance ratio (the paper's)
+    matcher: str = "bf"  # "bf" (brute-force Hamming) or "flann" (FLANN-LSH)
+    one_to_one: bool = True  # drop all but the best of several A keypoints matched to one B keypoint
+    essential_estimator: str = "magsac"  # "ransac", "magsac" (USAC_MAGSAC) or "accurate" (USAC_ACCURATE)
+    pixel_sigma: float = 1.0  # keypoint localisation noise at pyramid level 0, pixels
+    gate_sigmas: float = 2.5  # inlier gate, in units of the keypoint noise (about 2.5 sigma of a 2-D error)
+    essential_gate_sigmas: float = 1.5  # the same for the (1-D) Sampson distance of the essential matrix
+    max_noise_scale: float = 4.0  # gates widen with the measured keypoint noise, up to this times the model
+    confidence: float = 0.999  # RANSAC success probability
+    max_iterations: int = 2000  # RANSAC hypotheses at most
+    min_features: int = 20  # keypoints per image below which nothing is attempted
+    min_inliers: int = 15  # floor on the inlier count; the chance level below may raise it
+    chance_factor: float = 3.0  # inliers must exceed this times what a wrong model collects by chance
+    max_rotation_sigma_deg: float = 1.0  # bootstrap 1-sigma; 5 sigma = the 5 degree bound of the issue
+    max_translation_sigma_m: float = 0.05  # bootstrap 1-sigma of metric t
+    max_translation_dir_sigma_deg: float = 2.0  # bootstrap 1-sigma of the direction of t (scale unknown)
+    min_parallax_sigmas: float = 20.0  # essential: median parallax >= 20 noise units (1/20 rad ~ 3 deg)
+    max_homography_fraction: float = 0.9  # essential: a homography explaining this share means degenerate
+    bootstrap_samples: int = 64  # linearized bootstrap replicates (pnp, rigid3d, scale)
+    essential_replicas: int = 16  # full re-estimations of the essential matrix on resampled inliers
+    seed: int = 0
+    refine_iterations: int = 10  # final Levenberg-Marquardt iterations at most
+
+
+@dataclass(frozen=True, eq=False)
+class PoseResult:
+    """A relative pose with its quality, or a refusal.
+
+    R: (3, 3), t: (3,) with X_B = R X_A + t; t in metres when scale_known, else unit length. Both None
+    when refused (a refused pose must not be used); `candidate_R`, `candidate_t` keep what the estimator
+    had computed when it refused, for diagnostics only.
+    rpy_deg: (3,) roll, pitch, yaw of R, degrees, R = Rz(yaw) Ry(pitch) Rx(roll) (module docstring);
+    None when refused. `body_rpy_deg(R)` gives the vehicle-style reading.
+    residual_px: RMS over inliers of the reprojection error (pnp, rigid3d: both images) or the Sampson
+    distance (essential, paper), pixels. rotation_sigma_deg, translation_sigma_m (NaN when the scale is
+    unknown), translation_dir_sigma_deg: bootstrap (resampling the inliers) 1-sigma uncertainties.
+    parallax_deg: median angle between the rotation-compensated rays of the inliers.
+    stage_ms: time of each stage; time_ms: their total, from features to pose.
+    """
+
+    status: str
+    reason: str
+    detail: str
+    method: str
+    R: np.ndarray | None
+    t: np.ndarray | None
+    scale_known: bool
+    rpy_deg: np.ndarray | None
+    features_a: int
+    features_b: int
+    matches: int
+    inliers: int
+    residual_px: float = math.nan
+    rotation_sigma_deg: float = math.nan
+    translation_sigma_m: float = math.nan
+    translation_dir_sigma_deg: float = math.nan
+    parallax_deg: float = math.nan
+    candidate_R: np.ndarray | None = None
+    candidate_t: np.ndarray | None = None
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    time_ms: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict: the keys of `coop pose --json` plus the quality figures; NaN becomes None."""
+
+        def num(x: float) -> float | None:
+            return None if not math.isfinite(x) else round(float(x), 6)
+
+        def arr(a: np.ndarray | None) -> Any:
+            return (
+                None
+                if a is None
+                else [[num(v) for v in row] for row in a]
+                if a.ndim == 2
+                else [num(v) for v in a]
+            )
+
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "detail": self.detail,
+            "method": self.method,
+            "R": arr(self.R),
+            "t": arr(self.t),
+            "scale_known": self.scale_known,
+            "rpy_deg": arr(self.rpy_deg),
+            "body_rpy_deg": None if self.R is None else arr(body_rpy_deg(self.R)),
+            "features_a": self.features_a,
+            "features_b": self.features_b,
+            "matches": self.matches,
+            "inliers": self.inliers,
+            "residual_px": num(self.residual_px),
+            "rotation_sigma_deg": num(self.rotation_sigma_deg),
+            "translation_sigma_m": num(self.translation_sigma_m),
+            "translation_dir_sigma_deg": num(self.translation_dir_sigma_deg),
+            "parallax_deg": num(self.parallax_deg),
+            "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
+            "time_ms": round(self.time_ms, 3),
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# Rotations, Euler angles and error metrics
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x, (3, 3), such that skew(v) @ w = cross(v, w)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of the rotation vector w (3,), radians (Rodrigues)."""
+    theta = float(np.linalg.norm(w))
+    k = skew(w)
+    if theta < 1e-12:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(theta) / theta * k + (1 - math.cos(theta)) / theta**2 * (k @ k)
+
+
+def body_rpy_deg(R: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (degrees) of camera B relative to camera A in A's body frame, for X_B = R X_A + t.
+
+    Camera B's orientation in camera A's (OpenCV) frame is R^T; in the body frame (x forward, y left,
+    z up) it is C R^T C^T, decomposed as Rz(yaw) Ry(pitch) Rx(roll). Positive yaw: B turned left of A.
+    """
+    return matrix_to_euler(_CAM_TO_BODY @ R.T @ _CAM_TO_BODY.T)
+
+
+def rotation_from_body_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    """Inverse of `body_rpy_deg`: the R of X_B = R X_A + t for camera B at `rpy_deg` relative to A."""
+    return (_CAM_TO_BODY.T @ euler_to_matrix(np.asarray(rpy_deg, float)) @ _CAM_TO_BODY).T
+
+
+# --------------------------------------------------------------------------------------------------
+# Matching and keypoint geometry
+
+
+def match_descriptors(
+    desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True
+) -> np.ndarray:
+    """Ratio-test kNN (k=2) matches of binary descriptors (N, 32) uint8; returns (M, 2) int64 indices (a, b).
+
+    matcher "bf" is brute-force Hamming, "flann" FLANN with LSH (approximate). one_to_one keeps only the
+    closest of several A descriptors matched to the same B descriptor.
+    """
+    if matcher not in MATCHERS:
+        raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
+    if len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), np.int64)
+    if matcher == "bf":
+        m: Any = cv2.BFMatcher(cv2.NORM_HAMMING)
+    else:
+        # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1 is the usual ORB setting.
+        m = cv2.FlannBasedMatcher(
+            {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}, {"checks": 50}
+        )
+    knn = m.knnMatch(desc_a, desc_b, k=2)
+    rows = [
+        (p[0].queryIdx, p[0].trainIdx, p[0].distance)
+        for p in knn
+        if len(p) == 2 and p[0].distance < ratio * p[1].distance
+    ]
+    if not rows:
+        return np.zeros((0, 2), np.int64)
+    arr = np.array(rows)
+    if one_to_one:
+        order = np.lexsort((arr[:, 2], arr[:, 1]))  # by b index, then distance
+        arr = arr[order]
+        first = np.ones(len(arr), bool)
+        first[1:] = arr[1:, 1] != arr[:-1, 1]
+        arr = arr[first]
+        arr = arr[np.argsort(arr[:, 0], kind="stable")]
+    return arr[:, :2].astype(np.int64)
+
+
+def undistort_keypoints(keypoints: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Normalized image coordinates (N, 2) (z = 1 plane, OpenCV camera frame) of raw pixel keypoints (N, 2)."""
+    if len(keypoints) == 0:
+        return np.zeros((0, 2))
+    pts = np.asarray(keypoints, np.float64).reshape(-1, 1, 2)
+    if intrinsics.has_distortion:
+        # 20 iterations: OpenCV's default 5 leaves ~0.1 px of error for strong (Kinect-like) distortion.
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
+        out = cv2.undistortPoints(
+            pts, intrinsics.matrix, np.asarray(intrinsics.dist), R=np.eye(3), P=np.eye(3), criteria=crit
+        )
+        return np.asarray(out, np.float64).reshape(-1, 2)
+    k = intrinsics
+    p = pts.reshape(-1, 2)
+    return np.column_stack(((p[:, 0] - k.cx) / k.fx, (p[:, 1] - k.cy) / k.fy))
+
+
+def backproject(normalized: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """3-D points (N, 3) in the camera frame, metres, from normalized coordinates (N, 2) and z-depth (N,)."""
+    return np.column_stack((normalized * depth[:, None], depth))
+
+
+def project(P: np.ndarray) -> np.ndarray:
+    z = np.where(P[..., 2:3] > 1e-9, P[..., 2:3], 1e-9)
+    return P[..., :2] / z
+
+
+# --------------------------------------------------------------------------------------------------
+# Shared machinery: matched data, refinement, bootstrap
+
+
+@dataclass
+class Matched:
+    ua: np.ndarray  # (M, 2) normalized, camera A
+    ub: np.ndarray
+    za: np.ndarray  # (M,) depth metres, 0 = unknown
+    zb: np.ndarray
+    sa: np.ndarray  # (M,) keypoint noise, pixels
+    sb: np.ndarray
+    fa: float  # focal length, pixels (normalized error -> pixels)
+    fb: float
+    area_a: float  # image area, pixels^2
+    area_b: float
+    diag: float  # mean image diagonal, pixels
+
+
+def prepare_matches(a: Features, b: Features, matches: np.ndarray, cfg: PoseConfig) -> Matched:
+    ia, ib = matches[:, 0], matches[:, 1]
+    za = a.depth[ia].astype(np.float64) if a.depth is not None else np.zeros(len(ia))
+    zb = b.depth[ib].astype(np.float64) if b.depth is not None else np.zeros(len(ib))
+    wa, ha = a.image_size
+    wb, hb = b.image_size
+    return Matched(
+        ua=undistort_keypoints(a.keypoints[ia], a.intrinsics),
+        ub=undistort_keypoints(b.keypoints[ib], b.intrinsics),
+        za=za,
+        zb=zb,
+        sa=cfg.pixel_sigma * a.scale_factor ** a.octaves[ia].astype(np.float64),
+        sb=cfg.pixel_sigma * b.scale_factor ** b.octaves[ib].astype(np.float64),
+        fa=a.intrinsics.focal,
+        fb=b.intrinsics.focal,
+        area_a=float(wa * ha),
+        area_b=float(wb * hb),
+        diag=0.5 * (math.hypot(wa, ha) + math.hypot(wb, hb)),
+    )
+
+
+def _tangent_basis(t: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal basis of the plane orthogonal to unit vector t."""
+    x, y, z = float(t[0]), float(t[1]), float(t[2])
+    # e1 = t x helper with helper the x or y axis, whichever is further from t (np.cross is slow for 3-vectors)
+    e1 = np.array([0.0, z, -y]) if abs(x) < 0.9 else np.array([-z, 0.0, x])
+    e1 /= math.sqrt(float(e1 @ e1))
+    a, b, c = e1
+    return np.array([[a, y * c - z * b], [b, z * a - x * c], [c, x * b - y * a]])
+
+
+def _apply(R: np.ndarray, t: np.ndarray, d: np.ndarray, unit_t: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Local update: R <- exp(d[:3]) R; t <- t + d[3:6], or for a unit t a step in its tangent plane."""
+    R2 = so3_exp(d[:3]) @ R
+    if unit_t:
+        t2 = t + _tangent_basis(t) @ d[3:5]
+        return R2, t2 / np.linalg.norm(t2)
+    return R2, t + d[3:6]
+
+
+def _neg_skew_rows(q: np.ndarray) -> np.ndarray:
+    """-[q]x for each row of q (n, 3), as (n, 3, 3): d(exp(w) q)/dw at w = 0."""
+    z = np.zeros(len(q))
+    return np.stack(
+        (
+            np.stack((z, q[:, 2], -q[:, 1]), -1),
+            np.stack((-q[:, 2], z, q[:, 0]), -1),
+            np.stack((q[:, 1], -q[:, 0], z), -1),
+        ),
+        1,
+    )
+
+
+def _projection_jacobian(P: np.ndarray) -> np.ndarray:
+    """d(x/z, y/z)/dP, (n, 2, 3), for points P (n, 3) in front of the camera."""
+    z = np.maximum(P[:, 2], 1e-9)
+    iz = 1.0 / z
+    zero = np.zeros(len(P))
+    return np.stack(
+        (np.stack((iz, zero, -P[:, 0] * iz * iz), -1), np.stack((zero, iz, -P[:, 1] * iz * iz), -1)), 1
+    )
+
+
+class ResidualModel:
+    """Weighted residuals (n, k) of n points as a function of the pose, and their Jacobian (n, k, p)
+    with respect to the local update of `_apply` (numerical unless a subclass gives it in closed form)."""
+
+    unit_t = False
+
+    def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        p = 5 if self.unit_t else 6
+        h = 1e-7
+        cols = []
+        for j in range(p):
+            d = np.zeros(p)
+            d[j] = h
+            cols.append((self.residual(*_apply(R, t, d, self.unit_t)) - r0) / h)
+        return np.stack(cols, axis=-1)
+
+
+class PnPModel(ResidualModel):
+    """Reprojection error in the destination image of 3-D points X of the source camera, X_dst = R X + t.
+
+    X (n, 3) metres; u (n, 2) normalized coordinates; weights f / sigma (n,) turn errors into noise units."""
+
+    def __init__(self, X: np.ndarray, u: np.ndarray, w: np.ndarray) -> None:
+        self.X, self.u, self.w = X, u, w[:, None]
+
+    def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return (project(self.X @ R.T + t) - self.u) * self.w
+
+    def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        RX = self.X @ R.T
+        dP = np.concatenate((_neg_skew_rows(RX), np.broadcast_to(np.eye(3), (len(RX), 3, 3))), axis=2)
+        return _projection_jacobian(RX + t) @ dP * self.w[:, :, None]
+
+
+class SymmetricModel(ResidualModel):
+    """Reprojection errors of A's depth points in B and of B's depth points in A (n, 4), noise units."""
+
+    def __init__(
+        self, XA: np.ndarray, ua: np.ndarray, wa: np.ndarray, XB: np.ndarray, ub: np.ndarray, wb: np.ndarray
+    ) -> None:
+        self.to_b = PnPModel(XA, ub, wb)
+        self.XB, self.ua, self.wa = XB, ua, wa[:, None]
+
+    def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        ea = (project((self.XB - t) @ R) - self.ua) * self.wa
+        return np.concatenate((self.to_b.residual(R, t), ea), axis=1)
+
+    def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        D = self.XB - t
+        Q = D @ R  # R^T (X_B - t), per row
+        # dQ/dw = R^T [X_B - t]x, dQ/dt = -R^T
+        dQw = R.T[None] @ -_neg_skew_rows(D)
+        dQ = np.concatenate((dQw, np.broadcast_to(-R.T, (len(Q), 3, 3))), axis=2)
+        ja = _projection_jacobian(Q) @ dQ * self.wa[:, :, None]
+        return np.concatenate((self.to_b.jacobian(R, t, r0), ja), axis=1)
+
+
+class SampsonModel(ResidualModel):
+    """Sampson distance (n, 1) of the epipolar constraint x_B^T [t]x R x_A = 0 for a unit t, noise units."""
+
+    unit_t = True
+
+    def __init__(self, ua: np.ndarray, ub: np.ndarray, w: np.ndarray) -> None:
+        self.xa = np.column_stack((ua, np.ones(len(ua))))
+        self.xb = np.column_stack((ub, np.ones(len(ub))))
+        self.w = w
+
+    def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        E = skew(t) @ R
+        Ex = self.xa @ E.T
+        Etx = self.xb @ E
+        num = np.sum(self.xb * Ex, 1)
+        den = np.sqrt(Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2) + 1e-15
+        return (num / den * self.w)[:, None]
+
+
+def refine(
+    model: ResidualModel, R: np.ndarray, t: np.ndarray, iterations: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on the model's residuals; returns R, t, residuals (n, k), Jacobian (n, k, p)."""
+    r = model.residual(R, t)
+    cost = float(np.sum(r * r))
+    lam = 1e-4
+    J = model.jacobian(R, t, r)
+    for _ in range(iterations):
+        Jf = J.reshape(-1, J.shape[-1])
+        A = Jf.T @ Jf
+        g = Jf.T @ r.reshape(-1)
+        try:
+            d = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            break
+        R2, t2 = _apply(R, t, d, model.unit_t)
+        r2 = model.residual(R2, t2)
+        cost2 = float(np.sum(r2 * r2))
+        if cost2 <= cost:
+            small = cost - cost2 <= 1e-6 * cost or float(np.max(np.abs(d))) < 1e-10
+            R, t, r, cost, lam = R2, t2, r2, cost2, max(lam * 0.1, 1e-9)
+            J = model.jacobian(R, t, r)
+            if small:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    return R, t, r, J
+
+
+def bootstrap(J: np.ndarray, r: np.ndarray, samples: int, seed: int) -> np.ndarray | None:
+    """Parameter deviations (samples, p) of the one-step (linearized) Poisson bootstrap over the points.
+
+    Each replicate reweights the points by Poisson(1) counts and takes the Gauss-Newton step from the
+    refined solution; the spread of those steps is the spread of the refined estimate under resampling
+    of the inliers, to first order. Returns None when the normal equations are singular (degenerate).
+    """
+    n, _, p = J.shape
+    Jt = J.transpose(0, 2, 1)
+    Ai = (Jt @ J).reshape(n, p * p)
+    gi = (Jt @ r[:, :, None])[:, :, 0]
+    full = Ai.sum(0).reshape(p, p)
+    if not np.all(np.isfinite(full)) or np.linalg.cond(full) > 1e12:
+        return None
+    W = np.random.default_rng(seed).poisson(1.0, (samples, n)).astype(np.float64)
+    # einsum, not W @ Ai: a BLAS call of this size goes multi-threaded and stalls on a busy machine.
+    A = np.einsum("bn,nq->bq", W, Ai).reshape(samples, p, p)
+    g = np.einsum("bn,nq->bq", W, gi)
+    try:
+        return -np.linalg.solve(A, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _so3_exp_batch(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of rotation vectors w (n, 3), radians."""
+    theta = np.linalg.norm(w, axis=1)
+    k = -_neg_skew_rows(w)
+    small = theta < 1e-12
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(th) / th)[:, None, None]
+    b = np.where(small, 0.5, (1 - np.cos(th)) / th**2)[:, None, None]
+    return np.eye(3)[None] + a * k + b * (k @ k)
+
+
+def spread(
+    Rs: np.ndarray, ts: np.ndarray, R0: np.ndarray, t0: np.ndarray, unit_t: bool
+) -> tuple[float, float, float]:
+    """RMS deviation of replicate poses Rs (n, 3, 3), ts (n, 3) from (R0, t0): rotation (deg), metric
+    translation (m, NaN if unit_t) and direction of t (deg). NaNs when there are no replicates."""
+    if len(Rs) == 0:
+        return math.nan, math.nan, math.nan
+    c = (np.trace(np.swapaxes(Rs, 1, 2) @ R0, axis1=1, axis2=2) - 1.0) / 2.0
+    rot = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    trans = np.linalg.norm(ts - t0, axis=1)
+    n0 = float(np.linalg.norm(t0))
+    nt = np.linalg.norm(ts, axis=1)
+    cosd = (ts @ t0) / np.maximum(nt * n0, 1e-300)
+    dirs = np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0)))
+
+    def rms(v: np.ndarray) -> float:
+        return math.sqrt(float(np.mean(np.square(v))))
+
+    return rms(rot), (math.nan if unit_t else rms(trans)), rms(dirs)
+
+
+def _linear_replicas(
+    deltas: np.ndarray, R: np.ndarray, t: np.ndarray, invert: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bootstrap replicate poses (R, t) + delta (metric t), as (n, 3, 3), (n, 3); inverted to A -> B
+    when (R, t) maps B to A."""
+    Rb = _so3_exp_batch(deltas[:, :3]) @ R
+    tb = t + deltas[:, 3:6]
+    if invert:
+        RbT = np.swapaxes(Rb, 1, 2)
+        return RbT, -(RbT @ tb[:, :, None])[:, :, 0]
+    return Rb, tb
+
+
+def parallax_deg(R: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> float:
+    """Median angle (deg) between camera-B rays and the rotated camera-A rays of the same points."""
+    if len(ua) == 0:
+        return math.nan
+    ra = np.column_stack((ua, np.ones(len(ua)))) @ R.T
+    rb = np.column_stack((ub, np.ones(len(ub))))
+    c = np.sum(ra * rb, 1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+    return float(np.degrees(np.median(np.arccos(np.clip(c, -1.0, 1.0)))))
+
+
+def required_inliers(cfg: PoseConfig, candidates: int, sample: int, chance_p: float) -> int:
+    """Inliers needed: the floor, or `chance_factor` times what a wrong model gathers (its own minimal
+    sample plus the candidates that fall inside the gate by chance, with probability chance_p each)."""
+    return max(cfg.min_inliers, math.ceil(cfg.chance_factor * (sample + candidates * chance_p)))
+
+
+def noise_scale(e: np.ndarray, gate: float, median_chi2: float, cfg: PoseConfig) -> float:
+    """How many times noisier than `pixel_sigma` the correspondences of a model are, in [1, max_noise_scale].
+
+    e: errors in noise units (each keypoint's sigma) of all candidates; median_chi2: median of e^2 for
+    noise that follows the model (1.386 for a 2-D error, 0.455 for a 1-D one). Estimated from the
+    candidates within twice the current gate, so distant outliers do not move it; when the keypoints are
+    noisier than modelled (blur, rolling shutter) the gate widens instead of keeping only the luckiest
+    points, which would make the pose look more certain than it is.
+    """
+    scale = 1.0
+    for _ in range(4):
+        near = e[np.isfinite(e) & (e < 2.0 * gate * scale)]
+        if len(near) < cfg.min_inliers:
+            break
+        new = min(max(math.sqrt(float(np.median(near**2)) / median_chi2), 1.0), cfg.max_noise_scale)
+        if abs(new - scale) < 0.02:
+            scale = new
+            break
+        scale = new
+    return scale
+
+
+MEDIAN_CHI2_2D = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
+MEDIAN_CHI2_1D = 0.4549364  # ... with 1
+
+
+class Timer:
+    def __init__(self) -> None:
+        self.stages: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.stages[name] = self.stages.get(name, 0.0) + 1e3 * (now - self._t)
+        self._t = now
+
+
+@dataclass
+class Outcome:
+    """What a method computed; turned into a PoseResult by `_finish`."""
+
+    method: str
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    scale_known: bool = False
+    inliers: int = 0
+    residual_px: float = math.nan
+    rot_sigma: float = math.nan
+    trans_sigma: float = math.nan
+    dir_sigma: float = math.nan
+    parallax: float = math.nan
+    reason: str = ""
+    detail: str = ""
+
+
+def metric_quality(
+    out: Outcome,
+    model: ResidualModel,
+    sigma_px: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    cfg: PoseConfig,
+    invert: bool = False,
+) -> Outcome:
+    """Final refinement and linearized bootstrap of a metric pose; `invert` when (R, t) maps B to A.
+
+    sigma_px (n, images): the keypoint noise in pixels of each 2-D residual block of the model, to report
+    the residual in pixels."""
+    R, t, r, J = refine(model, R, t, cfg.refine_iterations)
+    out.R, out.t = (R.T, -R.T @ t) if invert else (R, t)
+    out.scale_known = True
+    px = r.reshape(len(r), -1, 2) * sigma_px[:, :, None]
+    out.residual_px = math.sqrt(float(np.mean(np.sum(px**2, -1))))
+    deltas = bootstrap(J, r, cfg.bootstrap_samples, cfg.seed)
+    if deltas is None:
+        out.reason = DEGENERATE
+        out.detail = "the refinement is singular: the inliers do not constrain all 6 degrees of freedom"
+        return out
+    out.rot_sigma, out.trans_sigma, out.dir_sigma = spread(
+        *_linear_replicas(deltas, R, t, invert), out.R, out.t, False
+    )
+    return out

@@ -1,0 +1,139 @@
+"""Method "rigid3d": depth on both sides.
+
+RANSAC over 3-point rigid alignments (Kabsch), inliers by the reprojection error in both images, refinement of
+the symmetric reprojection error on the inliers (which weighs each depth by how well it is observed, unlike a
+plain 3-D least-squares fit).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ego.pose.base import (
+    MEDIAN_CHI2_2D,
+    NO_DEPTH,
+    ROUND_ITERATIONS,
+    TOO_FEW_INLIERS,
+    Matched,
+    Outcome,
+    PoseConfig,
+    SymmetricModel,
+    Timer,
+    backproject,
+    metric_quality,
+    noise_scale,
+    parallax_deg,
+    project,
+    refine,
+    required_inliers,
+)
+
+
+def _kabsch_batch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) with Q ~ R P + t for each of H point sets P, Q (H, n, 3); returns (H, 3, 3), (H, 3)."""
+    cp, cq = P.mean(1), Q.mean(1)
+    Hm = (P - cp[:, None]).transpose(0, 2, 1) @ (Q - cq[:, None])
+    U, _, Vt = np.linalg.svd(Hm)
+    V = Vt.transpose(0, 2, 1)
+    D = np.tile(np.eye(3), (len(P), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(V @ U.transpose(0, 2, 1)))  # no reflections
+    R = V @ D @ U.transpose(0, 2, 1)
+    t = cq - (R @ cp[:, :, None])[:, :, 0]
+    return R, t
+
+
+def _ransac_iterations(inlier_ratio: float, sample: int, confidence: float, cap: int) -> int:
+    w = inlier_ratio**sample
+    if w <= 0:
+        return cap
+    if w >= 1:
+        return 1
+    return min(cap, math.ceil(math.log(1 - confidence) / math.log(1 - w)))
+
+
+def _sample_indices(rng: np.random.Generator, n: int, k: int, h: int) -> np.ndarray:
+    """h random k-subsets of range(n) (rows of distinct indices), (h', k) with h' <= h."""
+    s = rng.integers(0, n, (h, k))
+    distinct = (s[:, :, None] != s[:, None, :]) | np.eye(k, dtype=bool)[None]
+    return s[np.all(distinct, axis=(1, 2))]
+
+
+def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
+    out = Outcome("rigid3d")
+    valid = np.nonzero((m.za > 0) & (m.zb > 0))[0]
+    n = len(valid)
+    if n < cfg.min_inliers:
+        out.reason, out.detail = NO_DEPTH, f"{n} matches have depth in both images, need {cfg.min_inliers}"
+        return out
+    XA = backproject(m.ua[valid], m.za[valid])
+    XB = backproject(m.ub[valid], m.zb[valid])
+    ua, ub = m.ua[valid], m.ub[valid]
+    # Keypoint noise in normalized units, per point: pixel_sigma * scale_factor ** octave / focal.
+    na, nb = m.sa[valid] / m.fa, m.sb[valid] / m.fb
+
+    def noise_errors(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection errors in A and in B in noise units, (..., n) each, inf behind a camera."""
+        PB = XA @ np.swapaxes(R, -1, -2) + t[..., None, :]
+        PA = (XB - t[..., None, :]) @ R
+        front = (PB[..., 2] > 0) & (PA[..., 2] > 0)
+        ea = np.where(front, np.linalg.norm(project(PA) - ua, axis=-1) / na, np.inf)
+        eb = np.where(front, np.linalg.norm(project(PB) - ub, axis=-1) / nb, np.inf)
+        return ea, eb
+
+    def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Larger of the two reprojection errors in units of the (model) inlier gate, (..., n)."""
+        ea, eb = noise_errors(R, t)
+        return np.maximum(ea, eb) / cfg.gate_sigmas
+
+    rng = np.random.default_rng(cfg.seed)
+    best_cost, best = math.inf, (np.eye(3), np.zeros(3))
+    done, needed, chunk = 0, cfg.max_iterations, 32
+    while done < needed:
+        s = _sample_indices(rng, n, 3, min(chunk, needed - done))
+        done += min(chunk, needed - done)
+        if len(s) == 0:
+            continue
+        R, t = _kabsch_batch(XA[s], XB[s])
+        e = errors(R, t)
+        total = np.sum(np.minimum(e, 1.0) ** 2, axis=1)  # MSAC: truncated quadratic in gate units
+        k = int(np.argmin(total))
+        if total[k] < best_cost:
+            best_cost, best = float(total[k]), (R[k], t[k])
+            needed = min(
+                needed, _ransac_iterations(float(np.mean(e[k] < 1.0)), 3, cfg.confidence, cfg.max_iterations)
+            )
+        chunk = min(2 * chunk, 256)
+    timer.lap("ransac")
+    R, t = best
+
+    def gate(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+        ea, eb = noise_errors(R, t)
+        scale = noise_scale(np.concatenate((ea, eb)), cfg.gate_sigmas, MEDIAN_CHI2_2D, cfg)
+        return np.nonzero(np.maximum(ea, eb) < cfg.gate_sigmas * scale)[0], scale
+
+    inl, scale = gate(R, t)
+    for _ in range(2):  # refine on the inliers, re-gate, refine again
+        if len(inl) < 3:
+            break
+        model = SymmetricModel(
+            XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
+        )
+        R, t, _, _ = refine(model, R, t, ROUND_ITERATIONS)
+        inl, scale = gate(R, t)
+    out.R, out.t, out.inliers = R, t, len(inl)
+    timer.lap("refine")
+    # A wrong model keeps its 3 sample points plus the points that fall inside both gates by chance.
+    g = cfg.gate_sigmas * scale * cfg.pixel_sigma
+    need = required_inliers(cfg, n, 3, (math.pi * g**2) ** 2 / (m.area_a * m.area_b))
+    if len(inl) < need:
+        out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} depth matches are inliers, need {need}"
+        return out
+    model = SymmetricModel(
+        XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
+    )
+    out = metric_quality(out, model, np.column_stack((m.sb[valid[inl]], m.sa[valid[inl]])), R, t, cfg)
+    out.parallax = parallax_deg(out.R if out.R is not None else R, ua[inl], ub[inl])
+    timer.lap("bootstrap")
+    return out

@@ -31,10 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.config import BudgetConfig
+from ego.forecast.base import Forecaster
 from ego.output import encode_forecast_batch
-from shared.config import BudgetConfig
 from shared.messages import Forecast, ForecastBatch, Header
+from shared.timegrid import OBS_STEPS
 
 PROBE_TRACKS = 16
 COST_WINDOW = 9
@@ -80,27 +81,6 @@ class BudgetDecision:
                 f"(budget {self.budget_ms:.0f} ms)")
 
 
-def samples_of(forecaster: Forecaster) -> int | None:
-    """MC samples per track of a sampling forecaster (an `n_samples` it reads at call time), else None."""
-    n = getattr(forecaster, "n_samples", None)
-    if not isinstance(n, int) or not getattr(forecaster, "mc_dropout", True):
-        return None
-    return n
-
-
-def forecast_with_samples(forecaster: Forecaster, obs: np.ndarray, seed: int,
-                          samples: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """`forecaster.forecast(obs, seed)` with `samples` MC samples per track for this call only."""
-    full = samples_of(forecaster)
-    if samples is None or full is None or samples == full:
-        return forecaster.forecast(obs, seed=seed)
-    forecaster.n_samples = samples  # type: ignore[attr-defined]
-    try:
-        return forecaster.forecast(obs, seed=seed)
-    finally:
-        forecaster.n_samples = full  # type: ignore[attr-defined]
-
-
 class ForecastBudget:
     """Cost model (measured) and planner of one ego's ticks; see the module docstring for the policy."""
 
@@ -109,7 +89,7 @@ class ForecastBudget:
         self.forecaster = forecaster
         # the budget is wall time at the real clock; a simulated clock k times faster has k times shorter ticks
         self.budget_ms = cfg.tick_budget_ms / clock_speed
-        self.full_samples = samples_of(forecaster)
+        self.full_samples = forecaster.samples  # None: a forecaster without samples
         # recent costs in ms: forecaster per track-sample (per track without samples), output per forecast
         self.unit_costs: deque[float] = deque(maxlen=COST_WINDOW)
         self.output_costs: deque[float] = deque(maxlen=COST_WINDOW)
@@ -134,10 +114,10 @@ class ForecastBudget:
         obs[:, :, 2] = 1.0 + 0.1 * rng.standard_normal((PROBE_TRACKS, 1))
         obs[:, :, 0] = np.cumsum(obs[:, :, 2], axis=1) * 0.4
         for _ in range(2):  # warm-up: lazy initialisation, TorchScript's profiling runs
-            means, covs = forecast_with_samples(self.forecaster, obs, 0, self.full_samples)
+            means, covs = self.forecaster.forecast(obs, seed=0, samples=self.full_samples)
         for _ in range(3):
             t0 = time.perf_counter()
-            forecast_with_samples(self.forecaster, obs, 0, self.full_samples)
+            self.forecaster.forecast(obs, seed=0, samples=self.full_samples)
             self.observe_forecast(PROBE_TRACKS, self.full_samples, (time.perf_counter() - t0) * 1e3)
         probe = ForecastBatch(Header("probe", 0, 1, 0.0), [
             Forecast(i, ["probe"], False, 1, 0.0, obs[i, -1].astype(float), np.asarray(means[i], float),

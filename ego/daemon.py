@@ -41,7 +41,8 @@ from pathlib import Path
 from typing import TypeVar
 
 from ego.budget import BudgetDecision
-from ego.forecast.factory import make_forecaster
+from ego.config import EgoConfig, load_ego_config
+from ego.forecast.registry import FORECASTERS, make_forecaster
 from ego.inbox import FairInbox
 from ego.input import decode_track_batch
 from ego.output import encode_forecast_batch
@@ -50,7 +51,7 @@ from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
-from shared.config import ClockConfig, EgoConfig, load_ego_config
+from shared.config import ClockConfig
 from shared.errors import CoopError, MessageError
 from shared.features import Features, decode_features
 from shared.messages import MAX_BYTES, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
@@ -84,7 +85,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--clock-speed", type=float, default=None)
     p.add_argument("--clock-epoch", type=float, default=None)
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
-    p.add_argument("--forecaster", choices=["constant_velocity", "lstm"], default=None, help="override forecaster.kind")
+    p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
     p.add_argument("--log-level", default="INFO")

@@ -7,13 +7,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, forecast_with_samples, priority_order
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, priority_order
+from ego.config import EgoConfig
+from ego.forecast.base import Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
-from shared.config import EgoConfig
 from shared.messages import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
-from shared.timegrid import STEP_S
+from shared.timegrid import OBS_STEPS, STEP_S
 
 
 def tick_seed(seed: int, tick: int) -> int:
@@ -99,8 +99,8 @@ class EgoPipeline:
         if due:
             obs = np.stack([arr for _, arr in due]).astype(np.float32)
             tf = time.perf_counter()
-            means, covs = forecast_with_samples(self.forecaster, obs, tick_seed(self.cfg.forecaster.seed, tick),
-                                                samples)
+            means, covs = self.forecaster.forecast(obs, seed=tick_seed(self.cfg.forecaster.seed, tick),
+                                                   samples=samples)
             self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
             for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]

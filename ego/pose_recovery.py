@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ego.config import PoseRecoveryConfig
 from ego.pose.base import PoseResult
 from ego.pose.estimate import estimate_pose
 from ego.pose_registry import PoseEntry, PoseRegistry, compose
-from shared.config import PoseRecoveryConfig
 from shared.features import Features
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.config import EgoConfig
+from ego.config import EgoConfig
 from shared.errors import ConfigError
 from shared.geometry import euler_to_matrix, is_rotation
 from shared.keys import check_name

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from ego.budget import BudgetPlan
-from ego.forecast.factory import make_forecaster
+from ego.config import EgoConfig
+from ego.forecast.registry import make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, registry_from_config
 from shared import keys
-from shared.config import EgoConfig
 from shared.errors import MessageError
 from shared.messages import ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 from shared.recording import Recorder, read_records

@@ -1,8 +1,8 @@
 """YAML -> validated, frozen dataclasses, with errors that name the file, the field and the expectation.
 
 A config dataclass declares its fields with types and defaults; `load_dataclass` walks the YAML mapping
-against them (nested dataclasses, lists, tuples, optionals, literals, numbers with optional bounds given in
-field metadata) and raises ConfigError on the first mismatch or on an unknown key.
+against them (nested dataclasses, lists, tuples, optionals, literals, numbers with optional bounds and names
+from a registry given in field metadata) and raises ConfigError on the first mismatch or on an unknown key.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -23,6 +24,12 @@ T = TypeVar("T")
 def bounded(default: Any, lo: float | None = None, hi: float | None = None, **kw: Any) -> Any:
     """A dataclass field with an allowed closed range, checked on load."""
     return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi}, **kw)
+
+
+def one_of(default: Any, choices: Iterable[Any], **kw: Any) -> Any:
+    """A dataclass field whose value must be one of `choices`, checked on load as a Literal is: for a set of
+    names that lives in a registry (a Literal would repeat them), e.g. the forecaster kinds."""
+    return dataclasses.field(default=default, metadata={"choices": tuple(choices)}, **kw)
 
 
 MAX_CONFIG_CHARS = 1 << 20
@@ -158,6 +165,9 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
         sub = f"{where}.{name}" if where else name
         if name in data:
             kwargs[name] = _convert(data[name], hints[name], sub, dict(f.metadata))
+            choices = f.metadata.get("choices")
+            if choices is not None and kwargs[name] not in choices:
+                raise ConfigError(f"{sub}: expected one of {list(choices)}, got {kwargs[name]!r}")
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"{where or 'top level'}: missing required field '{name}'")
     try:

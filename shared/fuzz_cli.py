@@ -35,7 +35,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from shared.config import load_agent_config, load_ego_config
+from ego.config import load_ego_config
+from shared.config import load_agent_config
 from shared.errors import ConfigError, MessageError
 from shared.features import Features, Intrinsics, decode_features, encode_features
 from shared.messages import (

@@ -11,6 +11,8 @@ import time
 from dataclasses import dataclass
 
 STEP_S = 0.4
+OBS_STEPS = 8  # steps of history a forecaster sees (3.2 s)
+PRED_STEPS = 12  # steps it forecasts (4.8 s)
 
 
 def tick_of(t: float) -> int:

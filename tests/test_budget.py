@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from ego.budget import BudgetPlan, ForecastBudget, priority_order
-from ego.forecast.factory import MODELS_DIR
+from ego.config import BudgetConfig, EgoConfig, ForecasterConfig
 from ego.forecast.lstm_runtime import LstmForecaster
+from ego.forecast.registry import MODELS_DIR
 from ego.inbox import FairInbox
 from ego.pipeline import EgoPipeline, TickResult
 from ego.pose_registry import PoseEntry, PoseRegistry
-from shared.config import BudgetConfig, EgoConfig, ForecasterConfig
 from shared.messages import Header, Track, TrackBatch
 
 MODEL = MODELS_DIR / "default.pt" if (MODELS_DIR / "default.pt").is_file() else MODELS_DIR / "zara1.pt"

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from ego.experiments.sim_recording import load_sim_run
-from ego.forecast.metrics import NOMINAL_2SIGMA
+from ego.training.metrics import NOMINAL_2SIGMA
 from shared.recording import read_records
 
 pytestmark = pytest.mark.slow

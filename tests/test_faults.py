@@ -486,7 +486,7 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
             site.start_agent(cam, "--connect", site.endpoint, "--connect", obs_endpoint)
         obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
         before = obs.health()
-        code = ("import json; from ego.bench_load_cli import flood; "
+        code = ("import json; from ego.bench.load import flood; "
                 f"print(json.dumps(flood({site.endpoint!r}, 20000, 3.0, 'demo', 'cam3', 'cam1')))")
         t0 = time.monotonic()
         done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ego.forecast.constant_velocity import ConstantVelocityForecaster, constant_velocity_means
-from ego.forecast.eth_ucy import backward_velocities, cut_windows, load_split
-from ego.forecast.factory import make_forecaster
+from ego.forecast.registry import make_forecaster
+from ego.training.eth_ucy import backward_velocities, cut_windows, load_split
 from shared.errors import ConfigError
 
 # ANCHORS.md, constant velocity on all 20-frame windows (ADE/FDE, metres)

@@ -12,18 +12,17 @@ import pytest
 import torch
 from scipy.stats import ks_2samp
 
-from ego.forecast.eth_ucy import load_split
-from ego.forecast.evaluate import predictive_from_samples
-from ego.forecast.factory import make_forecaster
-from ego.forecast.lstm_model import LstmEncoderDecoder
-from ego.forecast.lstm_runtime import LstmForecaster
-from ego.forecast.train import (
+from ego.forecast.lstm_runtime import LstmForecaster, load_torchscript
+from ego.forecast.registry import make_forecaster
+from ego.training.eth_ucy import load_split
+from ego.training.evaluate import predictive_from_samples
+from ego.training.lstm_model import LstmEncoderDecoder
+from ego.training.train import (
     TrainConfig,
     canonical_tensors,
     evaluate_loss,
     export_torchscript,
     gaussian_nll,
-    load_torchscript,
     train,
     training_loss,
 )
@@ -88,8 +87,8 @@ def test_torchscript_file_gives_same_samples_in_another_process(tmp_path: Path) 
     np.save(tmp_path / "obs.npy", obs)
     script = textwrap.dedent(f"""
         import numpy as np, torch
-        from ego.forecast.lstm_model import LstmEncoderDecoder
-        from ego.forecast.train import export_torchscript
+        from ego.training.lstm_model import LstmEncoderDecoder
+        from ego.training.train import export_torchscript
         torch.set_num_threads(1)
         torch.manual_seed(5)
         export_torchscript(LstmEncoderDecoder(16, 16, 0.2), {str(tmp_path / "m.pt")!r})

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ego.forecast.eth_ucy import FOLDS, load_split
-from ego.forecast.factory import MODELS_DIR, make_forecaster
-from ego.forecast.metrics import ade_fde, gaussian_nll
+from ego.forecast.registry import MODELS_DIR, make_forecaster
+from ego.training.eth_ucy import FOLDS, load_split
+from ego.training.metrics import ade_fde, gaussian_nll
 
 torch.set_num_threads(1)
 

@@ -6,11 +6,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from ego.forecast.factory import make_forecaster
+from ego.config import EgoConfig, FusionConfig
+from ego.forecast.registry import make_forecaster
 from ego.fusion import observations_from_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseRegistry
-from shared.config import EgoConfig, FusionConfig
 from shared.messages import Header, Track, TrackBatch
 
 

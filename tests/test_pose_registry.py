@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from agent.render import render
+from ego.config import PoseRecoveryConfig
 from ego.pose.metrics import rotation_error_deg
 from ego.pose_recovery import recover_pose
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.bus import open_session
-from shared.config import DEMO_SCENARIO, BusConfig, PoseRecoveryConfig
+from shared.config import DEMO_SCENARIO, BusConfig
 from shared.errors import ConfigError
 from shared.features import Features, Intrinsics, extract_features
 from shared.geometry import euler_to_matrix

@@ -1,4 +1,4 @@
-"""`coop bench-load`: a whole site's traffic into one real coop-ego process, in real time, on loopback.
+"""A whole site's traffic into one real coop-ego process, in real time, on loopback (`coop bench-load`).
 
 Starts coop-ego (recording on, surveyed poses for every agent, clock at real speed) on a free port and one or
 two publisher processes that simulate `--agents` agents of `--tracks` walking pedestrians each: every 0.4 s
@@ -6,18 +6,17 @@ tick each agent publishes its TrackBatch (congestion control BLOCK) and holds it
 coop-agent does. The bench listens to the ego's forecasts and samples its CPU and memory from /proc. After
 `--duration` it stops everything and counts the track batches in the ego's MCAP files against those sent.
 
-Printed: tick latency (forecast publish minus the tick's instant, which includes waiting for the last agent)
+Measured (`RunResult`): tick latency (forecast publish minus the tick's instant, which includes waiting for the last agent)
 p50/p99, forecasts per tick, ticks without a forecast, how often and how far the ego degraded (its
 budget), ego CPU (% of one core) and peak RSS, batches recorded vs sent. A run keeps up in real time when
 every tick has its forecast, no tick was skipped or late, p99 latency stays inside the tick and nothing sent
-is missing from the record. `--sweep` repeats shorter runs with more agents until one does not keep up, and
-reports the largest site that did. `--flood RATE` adds a hostile sender (unknown agent, malformed batches on
+is missing from the record. The command's `--sweep` repeats shorter runs with more agents until one does not
+keep up, and reports the largest site that did. `--flood RATE` adds a hostile sender (unknown agent, malformed batches on
 a configured-but-absent agent's key, forged outputs of another ego) at RATE messages/s during the run.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -33,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ego.forecast.registry import default_model_path
 from shared import keys
 from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
@@ -43,7 +43,6 @@ from shared.timegrid import STEP_S, tick_of, time_of
 
 SITE = "bench"
 WARMUP_S = 6.0  # not measured: 8 ticks to fill the histories, and fusion's first association of everyone
-MODELS = PROJECT_ROOT / "ego" / "models"
 ABSENT = "absent"  # a configured agent that never runs: the flood's misbehaving sender uses its key
 
 
@@ -191,6 +190,21 @@ class RunResult:
                 and self.recorded >= self.sent and self.inputs_used >= 1.0)
 
 
+@dataclass(frozen=True)
+class SiteLoad:
+    """How a run is set up: `tracks` pedestrians per agent; the ego's `forecaster` config section (see
+    `forecaster_settings`) and `budget_ms` (budget.tick_budget_ms; None: the config's default); the simulated
+    agents spread over `publishers` processes; a hostile `flood` of that many messages/s (0: none) that with
+    `impersonate` also sends garbage on a real agent's key."""
+
+    tracks: int = 20
+    forecaster: dict[str, object] = field(default_factory=lambda: {"kind": "constant_velocity"})
+    budget_ms: float | None = None
+    publishers: int = 1
+    flood: float = 0.0
+    impersonate: bool = False
+
+
 def _free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_loopback_port()}"
 
@@ -220,13 +234,14 @@ def _wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], timeout: flo
     raise RuntimeError("coop-ego did not become ready")
 
 
-def forecaster_settings(args: argparse.Namespace) -> dict[str, object]:
-    kind = args.forecaster
+def forecaster_settings(kind: str, model: str | None, samples: int, threads: int) -> dict[str, object]:
+    """The ego config's `forecaster` section for `kind` ("auto": lstm when ego/models/default.pt exists, else
+    constant_velocity), its `model` file (None: the shipped one), MC `samples` and torch `threads`."""
     if kind == "auto":
-        kind = "lstm" if (MODELS / "default.pt").is_file() else "constant_velocity"
-    out: dict[str, object] = {"kind": kind, "threads": args.threads, "n_samples": args.samples}
-    if args.model:
-        out["model"] = str(Path(args.model).resolve())
+        kind = "lstm" if default_model_path("lstm").is_file() else "constant_velocity"
+    out: dict[str, object] = {"kind": kind, "threads": threads, "n_samples": samples}
+    if model:
+        out["model"] = str(Path(model).resolve())
     return out
 
 
@@ -237,11 +252,12 @@ def _health(session: object) -> dict[str, object]:
     return {}
 
 
-def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResult:
+def run_once(load: SiteLoad, agents: int, duration: float) -> RunResult:
+    """One run of `agents` simulated agents for `duration` s (after WARMUP_S) into a fresh coop-ego."""
     names = agent_names(agents)
     tmp = Path(tempfile.mkdtemp(prefix="coop-bench-load-"))
     endpoint = _free_endpoint()
-    ego_config(tmp / "ego.yaml", names, endpoint, tmp, forecaster_settings(args), args.budget_ms)
+    ego_config(tmp / "ego.yaml", names, endpoint, tmp, load.forecaster, load.budget_ms)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify_name = f"coop-bench-{uuid.uuid4().hex}"
     notify.bind("\0" + notify_name)
@@ -249,7 +265,7 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
     ego_log = (tmp / "ego.log").open("wb")
     ego = subprocess.Popen([sys.executable, "-m", "ego.daemon", "--config", str(tmp / "ego.yaml")],
                            cwd=PROJECT_ROOT, env=env, stdout=ego_log, stderr=subprocess.STDOUT)
-    result = RunResult(agents, args.tracks, duration)
+    result = RunResult(agents, load.tracks, duration)
     forecasts: list[tuple[float, int, float, int, str, list[list[object]]]] = []
     lock = threading.Lock()
 
@@ -261,14 +277,14 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
 
     try:
         _wait_ready(notify, ego, 120.0)
-        n_pub = max(1, min(args.publishers, agents))
+        n_pub = max(1, min(load.publishers, agents))
         per = math.ceil(agents / n_pub)
         pubs = []
         for k in range(n_pub):
             first, count = k * per, min(per, agents - k * per)
             out = tmp / f"sent-{k}.json"
-            code = ("import sys; from pathlib import Path; from ego.bench_load_cli import publish_agents; "
-                    f"publish_agents({endpoint!r}, {first}, {count}, {args.tracks}, {WARMUP_S + duration}, "
+            code = ("import sys; from pathlib import Path; from ego.bench.load import publish_agents; "
+                    f"publish_agents({endpoint!r}, {first}, {count}, {load.tracks}, {WARMUP_S + duration}, "
                     f"Path({str(out)!r}))")
             pubs.append((subprocess.Popen([sys.executable, "-c", code], cwd=PROJECT_ROOT, stdout=subprocess.PIPE), out))
         for p, _ in pubs:
@@ -279,10 +295,10 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
         with open_session(BusConfig(connect=[endpoint])) as session:
             session.declare_subscriber(keys.forecasts(SITE, "ego1"), on_forecast)
             time.sleep(WARMUP_S)
-            if args.flood > 0:
-                who = names[-1] if args.impersonate else None
-                code = ("import json; from ego.bench_load_cli import flood; "
-                        f"print(json.dumps(flood({endpoint!r}, {args.flood}, {duration}, impersonate={who!r})))")
+            if load.flood > 0:
+                who = names[-1] if load.impersonate else None
+                code = ("import json; from ego.bench.load import flood; "
+                        f"print(json.dumps(flood({endpoint!r}, {load.flood}, {duration}, impersonate={who!r})))")
                 flooder = subprocess.Popen([sys.executable, "-c", code], cwd=PROJECT_ROOT, stdout=subprocess.PIPE)
             before = _health(session).get("counters", {})
             cpu0, t0 = _proc_cpu_s(ego.pid), time.monotonic()
@@ -335,7 +351,7 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
     result.degraded_ticks = result.counters.get("budget_degraded_ticks", 0)
     result.samples_used = sorted({f[4] for f in degraded})
     used = {(a, s) for f in fc for a, s in f[5]}
-    victim = names[-1] if args.flood > 0 and args.impersonate else None  # its key is flooded: judged apart
+    victim = names[-1] if load.flood > 0 and load.impersonate else None  # its key is flooded: judged apart
     for victims, dest in ((False, "all"), (True, "victim")):
         mine = [x for x in sent if x[2] in window and (x[0] == victim) == victims]
         n_used = sum(1 for a, s, _ in mine if (a, s) in used)
@@ -346,82 +362,3 @@ def run_once(args: argparse.Namespace, agents: int, duration: float) -> RunResul
         elif mine:
             result.victim = (victim or "", len(mine), n_used, n_rec)
     return result
-
-
-def report(r: RunResult, full_tracks: int) -> None:
-    c = r.counters
-    due = r.agents * full_tracks
-    print(f"{r.agents} agents x {r.tracks} tracks at 2.5 Hz for {r.duration_s:.0f} s "
-          f"({r.agents * 2.5:.0f} batches/s, {due} pedestrians):")
-    print(f"  tick latency (forecast publish - tick): p50 {r.latency_ms['p50']:.0f} ms, p99 "
-          f"{r.latency_ms['p99']:.0f} ms, max {r.latency_ms['max']:.0f} ms (tick {STEP_S * 1e3:.0f} ms)")
-    print(f"  forecasts per tick: mean {r.forecasts_per_tick['mean']:.0f}, min {r.forecasts_per_tick['min']:.0f}, "
-          f"max {r.forecasts_per_tick['max']:.0f} of {due} pedestrians "
-          f"({r.forecasts_per_tick['mean'] / max(due, 1):.2f})")
-    print(f"  ticks: {r.ticks} in the window, {r.ticks_missing} without a forecast, "
-          f"{c.get('ticks_skipped', 0)} skipped; batches late {c.get('late', 0)}, "
-          f"dropped {c.get('dropped_queue_full', 0)}; agents' batches used in forecasts {r.inputs_used:.4f}"
-          + (" (all but the impersonated agent)" if r.victim else ""))
-    print(f"  budget: {r.degraded_ticks} degraded ticks ({c.get('budget_samples_reduced_ticks', 0)} with fewer "
-          f"samples: {', '.join(r.samples_used) or '-'}), {c.get('budget_tracks_deferred', 0)} track-ticks deferred")
-    print(f"  ego: CPU {r.cpu_pct:.0f} % of one core, peak RSS {r.rss_mb:.0f} MB; last tick "
-          + ", ".join(f"{k} {v:.0f}" for k, v in sorted(r.timings_ms.items())))
-    if r.publish_delay_ms:
-        print(f"  simulated agents: a tick's batches all put {r.publish_delay_ms['p50']:.0f} ms after the tick "
-              f"(p50), {r.publish_delay_ms['p99']:.0f} ms (p99)")
-    print(f"  recorder: {r.recorded} of {r.sent} batches sent are in the MCAP ({r.recorded / max(r.sent, 1):.4f})")
-    if r.flood_sent:
-        n = sum(r.flood_sent.values())
-        print(f"  flood: {n} hostile messages ({n / r.duration_s:.0f}/s): "
-              + ", ".join(f"{k} {v}" for k, v in r.flood_sent.items()))
-        print("  ego counted: " + ", ".join(f"{k} {c.get(k, 0)}" for k in (
-            "rejected_unknown_sender", "rejected_malformed", "rejected_invalid", "dropped_suspect",
-            "lane_suspected", "dropped_queue_full")))
-    if r.victim:
-        name, n, used, rec = r.victim
-        print(f"  impersonated agent {name}: {used} of its {n} batches used, {rec} recorded (lost among the junk "
-              f"on its key, as designed: the router's ACL keeps impersonators off)")
-    print(f"  keeps up in real time: {'yes' if r.keeps_up else 'NO'}; every pedestrian forecast with every sample "
-          f"on every tick: {'yes' if r.serves_everyone else 'no'}")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--agents", type=int, default=50)
-    p.add_argument("--tracks", type=int, default=20, help="pedestrians per agent")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds of traffic")
-    p.add_argument("--forecaster", choices=["auto", "constant_velocity", "lstm"], default="auto",
-                   help="auto: lstm with ego/models/default.pt when it exists, else constant_velocity")
-    p.add_argument("--model", default=None, help="TorchScript file for --forecaster lstm")
-    p.add_argument("--samples", type=int, default=50, help="MC samples per pedestrian (lstm)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads of the ego (lstm)")
-    p.add_argument("--budget-ms", type=float, default=None, help="budget.tick_budget_ms (default: the config's)")
-    p.add_argument("--publishers", type=int, default=1, help="processes the simulated agents are spread over")
-    p.add_argument("--flood", type=float, default=0.0, help="hostile messages per second during the run")
-    p.add_argument("--impersonate", action="store_true", help="the flood also sends garbage on a real agent's key")
-    p.add_argument("--sweep", action="store_true", help="then grow the site until the ego stops keeping up")
-    p.add_argument("--sweep-duration", type=float, default=20.0)
-    p.add_argument("--sweep-factor", type=float, default=1.5)
-
-
-def run(args: argparse.Namespace) -> int:
-    fc = forecaster_settings(args)
-    print(f"coop bench-load: forecaster {fc['kind']}" + (f" ({fc['n_samples']} samples, {fc['threads']} threads)"
-                                                        if fc["kind"] == "lstm" else "")
-          + f", {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    first = run_once(args, args.agents, args.duration)
-    report(first, args.tracks)
-    if not args.sweep:
-        return 0 if first.keeps_up else 1
-    results = [first]
-    agents = args.agents
-    while results[-1].keeps_up:
-        agents = int(math.ceil(agents * args.sweep_factor))
-        r = run_once(args, agents, args.sweep_duration)
-        report(r, args.tracks)
-        results.append(r)
-    good = [r.agents for r in results if r.keeps_up]
-    full = [r.agents for r in results if r.serves_everyone]
-    print(f"largest site kept up in real time: {max(good) if good else 'none'} agents x {args.tracks} tracks "
-          f"({(max(good) if good else 0) * args.tracks} pedestrians; {results[-1].agents} agents did not); "
-          f"largest served in full: {max(full) if full else 'none (the budget degraded every size tried)'}")
-    return 0

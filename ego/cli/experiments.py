@@ -1,4 +1,6 @@
-"""`coop experiments`: the paper's experiments as one command that writes a report.
+"""the paper's experiments (transform, KL, pose noise, occlusion, cooperation) as a report
+
+`coop experiments`: the paper's experiments as one command that writes a report (`ego.experiments`).
 
     coop experiments --out DIR [--scenario S.yaml ...] [--eth-ucy PATH] [--seed N] [--quick]
 
@@ -15,7 +17,7 @@ from pathlib import Path
 
 from ego.experiments.report import write_outputs
 from ego.experiments.suite import SuiteConfig, run_suite
-from ego.forecast.factory import default_model_path, make_forecaster
+from ego.forecast.registry import FORECASTERS, default_model_path, make_forecaster
 from shared.errors import CoopError
 from shared.paths import default_data_dir
 
@@ -35,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ETH/UCY folder (default ../shared/data/eth_ucy)")
     p.add_argument("--seed", type=int, default=1, help="seed of the pedestrian choice, placement and noise (default 1)")
     p.add_argument("--quick", action="store_true", help="the reduced run (two placements, five pedestrians, one layout)")
-    p.add_argument("--forecaster", choices=("lstm", "constant_velocity"), default=None,
+    p.add_argument("--forecaster", choices=list(FORECASTERS), default=None,
                    help="default: lstm if ego/models/default.pt exists, else constant_velocity")
     p.add_argument("--model", default=None, help="forecaster model file (default: the shipped one)")
     p.add_argument("--samples", type=int, default=50, help="MC-dropout samples per pedestrian (lstm; default 50)")

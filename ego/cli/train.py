@@ -1,6 +1,7 @@
-"""`coop train`: trains the LSTM forecaster on ETH/UCY and exports TorchScript files to ego/models/.
+"""train the MC-dropout LSTM forecaster on ETH/UCY, export TorchScript
 
-`--fold eth` trains without the eth scene (train/val of that fold); `--all-folds` does the five folds one
+`coop train` trains the LSTM forecaster on ETH/UCY and exports TorchScript files to ego/models/
+(`ego.training.runs.train_model` per model). `--fold eth` trains without the eth scene (train/val of that fold); `--all-folds` does the five folds one
 after another; `--default` trains the shipped default on every source's train split (validated on every
 source's val split). Each run writes `<name>.pt` (TorchScript) and `<name>.card.json` (what it was
 trained on, with which settings, and its loss history).
@@ -9,19 +10,17 @@ trained on, with which settings, and its loss history).
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
-import time
-from dataclasses import asdict
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
-from ego.forecast.eth_ucy import FOLDS, Windows, load_all_sources, load_split
-from ego.forecast.factory import MODELS_DIR
-from ego.forecast.lstm_model import LstmEncoderDecoder
-from ego.forecast.train import TrainConfig, canonical_tensors, export_torchscript, fit_cov_scale, train
+from ego.forecast.registry import MODELS_DIR
+from ego.training.eth_ucy import FOLDS
+from ego.training.runs import train_model
+from ego.training.train import TrainConfig
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT, default_data_dir
 
@@ -76,52 +75,14 @@ def run(args: argparse.Namespace) -> int:
                       schedule=args.schedule, beta=args.beta,
                       mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema)
     args.out_dir.mkdir(parents=True, exist_ok=True)
+    command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     for name in names:
-        train_one(name, args, cfg)
+        train_model(name, args.data, cfg, args.out_dir, args.checkpoint_dir, resume=args.resume,
+                    max_windows=args.max_windows, calibration_samples=args.calibration_samples,
+                    threads=args.threads, command=command, log=_prefixed(name))
     return 0
 
 
-def _data(args: argparse.Namespace, name: str) -> tuple[Windows, Windows, str]:
-    if name == "default":
-        return load_all_sources(args.data, "train"), load_all_sources(args.data, "val"), "train/val of every source"
-    return load_split(args.data, name, "train"), load_split(args.data, name, "val"), f"{name}/train, {name}/val"
-
-
-def _cap(w: Windows, n: int, seed: int) -> Windows:
-    if n <= 0 or len(w) <= n:
-        return w
-    idx = torch.randperm(len(w), generator=torch.Generator().manual_seed(seed))[:n].numpy()
-    return w.subset(idx)
-
-
-def train_one(name: str, args: argparse.Namespace, cfg: TrainConfig) -> None:
-    """Trains, calibrates and exports one model; prints per-epoch losses."""
-    t0 = time.perf_counter()
-    tr, va, described = _data(args, name)
-    tr, va = _cap(tr, args.max_windows, cfg.seed), _cap(va, args.max_windows, cfg.seed + 1)
-    print(f"[{name}] {len(tr)} train / {len(va)} val windows ({described}); {asdict(cfg)}", flush=True)
-    train_xy = canonical_tensors(tr.obs, tr.future)
-    val_xy = canonical_tensors(va.obs, va.future)
-    torch.manual_seed(cfg.seed)
-    model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
-    state = train(model, train_xy, val_xy, cfg, args.checkpoint_dir / name, resume=args.resume,
-                  log=lambda s: print(f"[{name}] {s}", flush=True))
-    if args.calibration_samples > 0:
-        scale = fit_cov_scale(model, *val_xy, n_samples=args.calibration_samples, seed=cfg.seed)
-        model.get_buffer("cov_scale").copy_(scale)
-        print(f"[{name}] covariance scale on val (2-sigma coverage 86.5 %): "
-              + " ".join(f"{s:.2f}" for s in scale.tolist()), flush=True)
-    out = args.out_dir / f"{name}.pt"
-    export_torchscript(model, out)
-    card = {
-        "model": name, "file": out.name, "trained_on": described,
-        "train_windows": len(tr), "val_windows": len(va), "config": asdict(cfg),
-        "best_epoch": state.best_epoch + 1, "best_val_nll": state.best_val, "epochs_run": state.epoch,
-        "cov_scale": model.get_buffer("cov_scale").tolist(), "calibration_samples": args.calibration_samples,
-        "threads": args.threads, "seconds": round(time.perf_counter() - t0, 1),
-        "command": "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-        "history": state.history,
-    }
-    (args.out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=1) + "\n")
-    print(f"[{name}] wrote {out} ({out.stat().st_size // 1024} KB), best epoch {state.best_epoch + 1}, "
-          f"val NLL {state.best_val:.4f}, {time.perf_counter() - t0:.0f} s", flush=True)
+def _prefixed(name: str) -> Callable[[str], None]:
+    """Prints a line of run `name`'s log as `[name] line`, at once (runs take minutes)."""
+    return lambda line: print(f"[{name}] {line}", flush=True)

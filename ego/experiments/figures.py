@@ -14,7 +14,7 @@ from matplotlib.patches import Ellipse  # noqa: E402
 
 from ego.experiments.occlusion import Example  # noqa: E402
 from ego.experiments.transform_accuracy import PedComparison  # noqa: E402
-from ego.forecast.figures import ellipse_axes  # noqa: E402
+from ego.training.figures import ellipse_axes  # noqa: E402
 
 DPI = 80
 

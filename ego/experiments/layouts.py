@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ego.forecast.eth_ucy import FOLDS, read_annotations
+from ego.training.eth_ucy import FOLDS, read_annotations
 from shared.errors import ConfigError
 from shared.scenario import Box, EthUcySource, Intrinsics, Scenario, SimCamera, world_to_camera
 

@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ego.forecast.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
+from ego.training.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
 
 PAPER_ADE_M = 0.23  # the paper's ADE up to sigma = 5 %
 

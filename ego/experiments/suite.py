@@ -24,7 +24,7 @@ from ego.experiments.ego_runs import run_ego
 from ego.experiments.pose_noise import pose_params
 from ego.experiments.sim_recording import SimRun, load_sim_run
 from ego.experiments.tracks import pedestrian_tracks, truth_ground
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.forecast.base import Forecaster
 from ego.pose.base import PoseResult
 from ego.pose.estimate import estimate_pose
 from ego.pose.metrics import rotation_error_deg
@@ -32,6 +32,7 @@ from ego.pose_registry import PoseEntry
 from shared.errors import CoopError
 from shared.geometry import rotation_angle_deg
 from shared.scenario import Scenario, load_scenario
+from shared.timegrid import OBS_STEPS
 
 SEGMENT_STEPS = 28  # 11.2 s per pedestrian: tracker start-up, 8 observed, 12 future, and some slack
 INTERMITTENT = "1:3"  # seconds after appearance the ego does not see a pedestrian (paper's intermittent case)
@@ -289,7 +290,7 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
         cov = [noise_sweep.coverage_sweep([c for c in cases if c.instants], list(cfg.coverage_levels), k,
                                           cfg.coverage_draws, forecaster, cfg.seed) for k in ("rotation", "translation")]
         out["q3_coverage"] = cov
-        from ego.forecast.metrics import NOMINAL_2SIGMA
+        from ego.training.metrics import NOMINAL_2SIGMA
 
         fig.coverage_figure(figures / "q3_coverage.png", cov, NOMINAL_2SIGMA)
         log(f"Q3 coverage sweep: {time.perf_counter() - t0:.1f} s")

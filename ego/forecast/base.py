@@ -6,10 +6,6 @@ from typing import Protocol
 
 import numpy as np
 
-OBS_STEPS = 8
-PRED_STEPS = 12
-STEP_S = 0.4
-
 
 class Forecaster(Protocol):
     """Maps observed states to per-step Gaussians, in the frame of the input.
@@ -17,9 +13,14 @@ class Forecaster(Protocol):
     `obs`: (P, 8, 4) float, {x, y, u, v} in metres and metres per second, oldest first, any 2-D frame;
     velocities are backward differences on the 0.4 s grid.
     `seed`: makes sampling forecasters repeatable (the ego derives it from its config seed and the tick).
+    `samples`: Monte Carlo samples per pedestrian for this call; None takes the forecaster's own `samples`.
+    `samples` (attribute): what a call draws when not told, or None for a forecaster that does not sample
+    (which ignores the argument); the tick budget (ego/budget.py) lowers the count only for one that samples.
     Returns `means` (P, 12, 2) metres and `covs` (P, 12, 2, 2) square metres, same frame as `obs`.
     """
 
     name: str
+    samples: int | None
 
-    def forecast(self, obs: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]: ...
+    def forecast(self, obs: np.ndarray, seed: int = 0,
+                 samples: int | None = None) -> tuple[np.ndarray, np.ndarray]: ...

@@ -2,7 +2,8 @@
 
 Mean: last position + last velocity * k * 0.4 s. Covariance: for each horizon step k, the second moment of
 the baseline's residuals on training windows, in the canonical frame (x along the observed heading, y
-across), rotated into the input frame at run time.
+across), rotated into the input frame at run time. The fit itself is training code (`ego.training.fit_cv`,
+`coop fit-cv`); this module only reads and applies it.
 """
 
 from __future__ import annotations
@@ -12,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ego.forecast.base import PRED_STEPS, STEP_S
-from ego.forecast.canonical import canonical_pose, from_canonical, positions_to_canonical
+from ego.forecast.canonical import canonical_pose, from_canonical
 from shared.errors import ConfigError
+from shared.timegrid import PRED_STEPS, STEP_S
 
 CV_SCHEMA = "coop.cv_covariance/1"
 
@@ -25,24 +26,11 @@ def constant_velocity_means(obs: np.ndarray, steps: int = PRED_STEPS) -> np.ndar
     return obs[:, -1, None, :2].astype(np.float64) + k * obs[:, -1, None, 2:4].astype(np.float64)
 
 
-def fit_canonical_covariance(obs: np.ndarray, future: np.ndarray) -> np.ndarray:
-    """Per-step residual second moment (12, 2, 2) m^2 in the canonical frame.
-
-    `obs` (W, 8, 4) and `future` (W, 12, 2) in any common frame.
-    """
-    if len(obs) == 0:
-        raise ConfigError("fit-cv: no training windows to fit the covariance on")
-    origin, rot = canonical_pose(obs)
-    resid = positions_to_canonical(future.astype(np.float64), origin, rot) - positions_to_canonical(
-        constant_velocity_means(obs), origin, rot
-    )
-    return np.einsum("wki,wkj->kij", resid, resid) / len(obs)
-
-
 class ConstantVelocityForecaster:
     """Forecaster protocol implementation; `canonical_covs` (12, 2, 2) m^2 in the canonical frame."""
 
     name = "constant_velocity"
+    samples: int | None = None  # it draws no samples
 
     def __init__(self, canonical_covs: np.ndarray) -> None:
         covs = np.asarray(canonical_covs, dtype=np.float64)
@@ -50,8 +38,10 @@ class ConstantVelocityForecaster:
             raise ConfigError(f"constant-velocity covariance: expected shape (12, 2, 2), got {covs.shape}")
         self.canonical_covs = covs
 
-    def forecast(self, obs: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """`obs` (P, 8, 4) -> means (P, 12, 2) m, covs (P, 12, 2, 2) m^2, frame of `obs`; `seed` unused."""
+    def forecast(self, obs: np.ndarray, seed: int = 0,
+                 samples: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """`obs` (P, 8, 4) -> means (P, 12, 2) m, covs (P, 12, 2, 2) m^2, frame of `obs`; `seed` and `samples`
+        unused (no sampling)."""
         obs = np.asarray(obs, dtype=np.float64)
         origin, rot = canonical_pose(obs)
         means = constant_velocity_means(obs)

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ego.forecast.base import OBS_STEPS, PRED_STEPS
-from ego.forecast.train import load_torchscript
 from shared.errors import ConfigError
+from shared.timegrid import OBS_STEPS, PRED_STEPS
+
+
+def load_torchscript(path: Path) -> torch.jit.ScriptModule:
+    """Loads a TorchScript forecaster file (CPU): the runtime needs no model code, only the file."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.load(str(path), map_location="cpu")
 
 
 def params_to_covs(params: np.ndarray) -> np.ndarray:
@@ -24,12 +31,14 @@ def params_to_covs(params: np.ndarray) -> np.ndarray:
 class LstmForecaster:
     """Forecaster protocol over a TorchScript file from `coop train` (or any file with the same methods).
 
-    `n_samples`: MC-dropout samples per pedestrian; `threads`: torch intra-op threads (process-wide);
+    `n_samples`: MC-dropout samples per pedestrian a call draws unless told otherwise (kept as `samples`);
+    `threads`: torch intra-op threads (process-wide);
     `spread_only`: the paper's covariance (spread of the sample means only) instead of the law of total
     variance; `mc_dropout=False` runs one deterministic pass (covariance = the model's own).
     """
 
     name = "lstm"
+    samples: int | None
 
     def __init__(self, path: Path, n_samples: int = 100, threads: int = 2, spread_only: bool = False,
                  mc_dropout: bool = True) -> None:
@@ -40,7 +49,8 @@ class LstmForecaster:
         for method in ("predictive", "deterministic"):
             if not hasattr(self.module, method):
                 raise ConfigError(f"forecaster.model_path '{path}': TorchScript module lacks '{method}'")
-        self.n_samples = n_samples
+        # one deterministic pass draws no samples: the budget then has none to trade
+        self.samples = n_samples if mc_dropout else None
         self.threads = threads
         self.spread_only = spread_only
         self.mc_dropout = mc_dropout
@@ -54,11 +64,13 @@ class LstmForecaster:
                 self.module.predictive(warm, n_samples, spread_only)
                 self.module.deterministic(warm)
 
-    def forecast(self, obs: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """`obs` (P, 8, 4) -> means (P, 12, 2) m and covs (P, 12, 2, 2) m^2 in the frame of `obs`.
+    def forecast(self, obs: np.ndarray, seed: int = 0,
+                 samples: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """`obs` (P, 8, 4) -> means (P, 12, 2) m and covs (P, 12, 2, 2) m^2 in the frame of `obs`, from
+        `samples` MC-dropout passes per pedestrian (None: `self.samples`; unused without MC dropout).
 
-        Same `obs` and `seed` give the same output (the dropout masks come from torch's generator,
-        seeded here on every call)."""
+        Same `obs`, `seed` and `samples` give the same output (the dropout masks come from torch's
+        generator, seeded here on every call)."""
         obs = np.asarray(obs)
         if obs.ndim != 3 or obs.shape[1:] != (OBS_STEPS, 4):
             raise ValueError(f"obs: expected shape (P, 8, 4), got {obs.shape}")
@@ -67,8 +79,9 @@ class LstmForecaster:
         x = torch.as_tensor(obs, dtype=torch.float32)
         torch.manual_seed(seed)
         with torch.inference_mode():
-            if self.mc_dropout:
-                out = self.module.predictive(x, self.n_samples, self.spread_only)
+            if self.samples is not None:
+                n = self.samples if samples is None else samples
+                out = self.module.predictive(x, n, self.spread_only)
             else:
                 out = self.module.deterministic(x)[:, 0]
         params = out.numpy().astype(np.float64)

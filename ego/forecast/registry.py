@@ -1,40 +1,70 @@
-"""Builds the forecaster coop-ego asks for by name."""
+"""Every forecaster coop-ego can run, by the name `forecaster.kind` gives it, and the factory that builds one.
+
+FORECASTERS is the one table the config (ego/config.py: which kinds are valid), `make_forecaster` and
+`coop-ego --forecaster` read. A new forecaster is a class following `ego.forecast.base.Forecaster`, its
+model file in ego/models/, and one entry here: the file it runs by default and a function building it. The
+build functions import their module when called, so a process loads only the kind it runs (torch only for
+the LSTM).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from ego.forecast.base import Forecaster
 from shared.errors import ConfigError
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-KINDS = ("constant_velocity", "lstm")
 
 
-def default_model_path(kind: str) -> Path:
-    """The shipped file for `kind`: ego/models/cv_default.json or ego/models/default.pt."""
-    return MODELS_DIR / ("cv_default.json" if kind == "constant_velocity" else "default.pt")
+@dataclass(frozen=True)
+class ForecasterKind:
+    """One kind of forecaster: `default_model`, its shipped file in ego/models/; `build(path, samples,
+    threads)`, the forecaster of model file `path` drawing `samples` per pedestrian on `threads` torch
+    threads (a kind uses what applies to it; ConfigError for a bad value or file)."""
+
+    default_model: str
+    build: Callable[[Path, int, int], Forecaster]
 
 
-def make_forecaster(kind: str, model_path: str | None, n_samples: int, threads: int) -> Forecaster:
-    """A forecaster of `kind` ('constant_velocity' or 'lstm').
+def _constant_velocity(path: Path, samples: int, threads: int) -> Forecaster:
+    from ego.forecast.constant_velocity import ConstantVelocityForecaster
 
-    `model_path`: the CV fit JSON or the TorchScript file; None takes the shipped default.
-    `n_samples`: MC-dropout samples per pedestrian (lstm only); `threads`: torch intra-op threads (lstm).
-    """
-    if kind not in KINDS:
-        raise ConfigError(f"forecaster.kind '{kind}': expected one of {', '.join(KINDS)}")
-    path = Path(model_path) if model_path else default_model_path(kind)
-    if not path.is_file():
-        raise ConfigError(f"forecaster.model_path '{path}': file not found (kind '{kind}')")
-    if kind == "constant_velocity":
-        from ego.forecast.constant_velocity import ConstantVelocityForecaster
+    return ConstantVelocityForecaster.load(path)
 
-        return ConstantVelocityForecaster.load(path)
-    if n_samples < 1:
-        raise ConfigError(f"forecaster.n_samples {n_samples}: expected an integer >= 1")
+
+def _lstm(path: Path, samples: int, threads: int) -> Forecaster:
+    if samples < 1:
+        raise ConfigError(f"forecaster.n_samples {samples}: expected an integer >= 1")
     if threads < 1:
         raise ConfigError(f"forecaster.threads {threads}: expected an integer >= 1")
     from ego.forecast.lstm_runtime import LstmForecaster
 
-    return LstmForecaster(path, n_samples=n_samples, threads=threads)
+    return LstmForecaster(path, n_samples=samples, threads=threads)
+
+
+FORECASTERS: dict[str, ForecasterKind] = {
+    "constant_velocity": ForecasterKind("cv_default.json", _constant_velocity),
+    "lstm": ForecasterKind("default.pt", _lstm),
+}
+
+
+def default_model_path(kind: str) -> Path:
+    """The shipped file for `kind` (e.g. ego/models/cv_default.json, ego/models/default.pt)."""
+    return MODELS_DIR / FORECASTERS[kind].default_model
+
+
+def make_forecaster(kind: str, model_path: str | None, n_samples: int, threads: int) -> Forecaster:
+    """A forecaster of `kind` (a name in FORECASTERS).
+
+    `model_path`: its model file (the CV fit JSON, the TorchScript file); None takes the shipped default.
+    `n_samples`: MC-dropout samples per pedestrian (lstm only); `threads`: torch intra-op threads (lstm).
+    """
+    if kind not in FORECASTERS:
+        raise ConfigError(f"forecaster.kind '{kind}': expected one of {', '.join(FORECASTERS)}")
+    path = Path(model_path) if model_path else default_model_path(kind)
+    if not path.is_file():
+        raise ConfigError(f"forecaster.model_path '{path}': file not found (kind '{kind}')")
+    return FORECASTERS[kind].build(path, n_samples, threads)

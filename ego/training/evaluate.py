@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ego.forecast.lstm_runtime import params_to_covs
-from ego.forecast.metrics import ade_fde, best_of_k, coverage, gaussian_nll
+from ego.training.metrics import ade_fde, best_of_k, coverage, gaussian_nll
 
 
 def predictive_from_samples(

@@ -1,6 +1,6 @@
 """Training of the LSTM encoder-decoder: Gaussian NLL, Adam, seeded, checkpoints, best-on-validation, resume.
 
-Functions here take arrays and a model; the `coop train` shell (train_cli.py) picks the data and files.
+Functions here take arrays and a model; `ego.training.runs` (behind `coop train`) picks the data and files.
 Training happens in the canonical frame (inputs and targets canonicalised once), with a random mirror
 (y -> -y) per window as augmentation: walking is left/right symmetric.
 """
@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ego.forecast.lstm_model import LstmEncoderDecoder, aggregate, rotate, to_canonical
+from ego.forecast.lstm_runtime import load_torchscript
+from ego.training.lstm_model import LstmEncoderDecoder, aggregate, rotate, to_canonical
 
 CHI2_2D_2SIGMA = -2.0 * math.log(1.0 - 0.8647)  # squared Mahalanobis radius of the 2-sigma ellipse: 4.0
 
@@ -255,13 +256,6 @@ def export_torchscript(model: LstmEncoderDecoder, path: Path) -> None:
         warnings.simplefilter("ignore", DeprecationWarning)
         scripted = torch.jit.script(model)
         torch.jit.save(scripted, str(path))
-
-
-def load_torchscript(path: Path) -> torch.jit.ScriptModule:
-    """Loads a TorchScript forecaster file (CPU)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return torch.jit.load(str(path), map_location="cpu")
 
 
 def eager_from_torchscript(path: Path) -> LstmEncoderDecoder:

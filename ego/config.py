@@ -1,0 +1,133 @@
+"""The ego's configuration: dataclasses loaded once at start-up from YAML (`load_ego_config`) and passed down.
+
+What the agent shares with it (bus, clock, recording) is in shared/config.py; which forecaster kinds are valid
+comes from the forecaster registry (ego/forecast/registry.py), so a new kind is added there only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from ego.forecast.registry import FORECASTERS
+from shared.config import (
+    DEFAULT_ENDPOINT,
+    BusConfig,
+    ClockConfig,
+    RecordingConfig,
+    resolve_bus_paths,
+    resolve_path,
+)
+from shared.config_loader import bounded, load_dataclass, one_of, read_yaml
+from shared.errors import ConfigError
+from shared.keys import check_name
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """A surveyed pose of an agent's camera relative to the ego camera: X_agent = R(rpy) X_ego + t."""
+
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ForecasterConfig:
+    """Which forecaster the ego runs: `kind`, a name of the registry; `model`, its file (None: the shipped
+    one); `n_samples` MC samples per pedestrian and `threads` torch threads where they apply; `seed` of the
+    per-tick sampling seeds."""
+
+    kind: str = one_of("lstm", FORECASTERS)
+    model: str | None = None
+    n_samples: int = bounded(50, 1, 1000)
+    threads: int = bounded(2, 1, 64)
+    seed: int = 7
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    gate_m: float = bounded(1.0, 0.05, 20.0)  # association gate in the ego ground plane
+    max_age_s: float = bounded(2.0, 0.0, 60.0)  # forecast tracks last seen at most this long ago
+    # add the uncertainty of the fused state (tracker covariance, pose uncertainty) to the forecast covariance
+    state_uncertainty: bool = True
+
+
+@dataclass(frozen=True)
+class PoseRecoveryConfig:
+    """Recovering other cameras' poses from shared features, and the bounds an estimate must pass."""
+
+    enabled: bool = True
+    method: Literal["auto", "rigid3d", "pnp", "essential", "paper"] = "auto"
+    min_inliers: int = bounded(15, 3, 100000)
+    max_rotation_sigma_deg: float = bounded(1.0, 0.001, 90.0)
+    max_translation_sigma_m: float = bounded(0.10, 0.0001, 100.0)
+    require_metric: bool = True  # a pose without metric scale cannot place a pedestrian
+    retry_s: float = bounded(5.0, 0.1, 3600.0)
+    query_timeout_s: float = bounded(3.0, 0.1, 60.0)
+
+
+@dataclass(frozen=True)
+class BudgetConfig:
+    """The ego's time budget per tick (ego/budget.py). When fusion, the forecasts and their output would take
+    longer than `tick_budget_ms` (wall time), the ego first lowers the MC samples per pedestrian down to
+    `min_samples`, then forecasts only the pedestrians hidden from the ego camera and nearest to it first
+    (at least `min_tracks`), and says so in its health, instead of falling behind the 0.4 s grid."""
+
+    enabled: bool = True
+    tick_budget_ms: float = bounded(250.0, 1.0, 60000.0)
+    min_samples: int = bounded(10, 1, 1000)
+    min_tracks: int = bounded(8, 0, 1024)
+
+
+@dataclass(frozen=True)
+class EgoConfig:
+    site: str = "demo"
+    name: str = "ego1"
+    camera: str = "cam2"
+    agents: list[str] = field(default_factory=lambda: ["cam1", "cam2"])
+    poses: dict[str, PoseConfig] = field(default_factory=dict)
+    poses_from_scenario: str | None = None
+    ground_pitch_down_deg: float = bounded(0.0, -89.0, 89.0)
+    bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[DEFAULT_ENDPOINT]))
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    forecaster: ForecasterConfig = field(default_factory=ForecasterConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
+    max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
+    state_dir: str = "state"
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
+
+    def __post_init__(self) -> None:
+        check_name("site", self.site)
+        check_name("ego", self.name)
+        for a in self.agents:
+            check_name("agent", a)
+        if self.camera not in self.agents:
+            raise ValueError(f"field 'camera': {self.camera!r} must be one of agents {self.agents}")
+        for a in self.poses:
+            if a not in self.agents:
+                raise ValueError(f"field 'poses': {a!r} is not one of agents {self.agents}")
+
+
+def load_ego_config(path: str | Path) -> EgoConfig:
+    """The ego's config from a YAML file, its relative paths resolved against the file's folder; ConfigError
+    naming the file, the field and the expectation when it is wrong."""
+    data = read_yaml(path)
+    cfg = load_dataclass(EgoConfig, data, path)
+    base = Path(path).resolve().parent
+    f = cfg.forecaster
+    r = cfg.recording
+    forecaster = ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed)
+    updates = {
+        "poses_from_scenario": resolve_path(base, cfg.poses_from_scenario),
+        "recording": RecordingConfig(r.enabled, str(resolve_path(base, r.dir)), r.rotate_mb, r.rotate_s, r.chunk_kb,
+                                     r.flush_s),
+        "state_dir": str(resolve_path(base, cfg.state_dir)),
+        "forecaster": forecaster,
+        "bus": resolve_bus_paths(base, cfg.bus),
+    }
+    if forecaster.model is not None and not Path(forecaster.model).exists():
+        raise ConfigError(f"{path}: forecaster.model: file {f.model} does not exist")
+    return EgoConfig(**{**cfg.__dict__, **updates})

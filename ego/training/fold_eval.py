@@ -1,0 +1,95 @@
+"""`coop eval`'s work: each fold's model and the constant-velocity baseline on the fold's test windows.
+
+For a fold, `ego/models/<fold>.pt` forecasts the test windows with N MC-dropout samples; the scores are ADE/FDE
+of the predictive mean, Gaussian NLL per step and 1/2-sigma ellipse coverage, beside the constant-velocity
+baseline (`cv_<fold>.json`) on the same windows, and best-of-K as an oracle. `markdown_table` lays the folds
+out as the per-scene table.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ego.forecast.constant_velocity import ConstantVelocityForecaster
+from ego.forecast.lstm_runtime import load_torchscript
+from ego.training.eth_ucy import load_split
+from ego.training.evaluate import gaussian_scores, predictive_from_samples, score_samples
+from ego.training.figures import plot_examples
+from ego.training.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
+from shared.errors import ConfigError
+
+
+def sample_windows(module: torch.jit.ScriptModule, obs: np.ndarray, n: int, seed: int, batch: int = 64) -> np.ndarray:
+    """MC-dropout samples (W, N, 12, 5) in the windows' frame, `batch` windows x N samples per call."""
+    torch.manual_seed(seed)
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(obs), batch):
+            out.append(module(torch.as_tensor(obs[i : i + batch]), n).numpy().astype(np.float64))
+    return np.concatenate(out, 0)
+
+
+def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of: int, seed: int,
+                  max_windows: int, figure: Path) -> dict[str, object]:
+    """Scores of `models_dir`/<fold>.pt (`samples` MC-dropout samples per window, best-of-`best_of`) and of
+    cv_<fold>.json on the test windows of `fold` (at most `max_windows`, 0: all, a `seed`ed subset), and a
+    PNG of four example forecasts at `figure`. Returns {windows, samples, scores, seconds}."""
+    t0 = time.perf_counter()
+    model_path = models_dir / f"{fold}.pt"
+    cv_path = models_dir / f"cv_{fold}.json"
+    for p in (model_path, cv_path):
+        if not p.is_file():
+            raise ConfigError(f"{p}: missing (run `coop train --fold {fold}` and `coop fit-cv`)")
+    module = load_torchscript(model_path)
+    test = load_split(data, fold, "test")
+    if max_windows and len(test) > max_windows:
+        test = test.subset(np.random.default_rng(seed).permutation(len(test))[:max_windows])
+    truth = test.future.astype(np.float64)
+    drawn = sample_windows(module, test.obs, samples, seed)
+    scale = module.cov_scale.numpy().astype(np.float64)
+    scores = score_samples(drawn, truth, scale, best_of)
+    cv_means, cv_covs = ConstantVelocityForecaster.load(cv_path).forecast(test.obs.astype(np.float64))
+    scores["constant_velocity"] = gaussian_scores(cv_means, cv_covs, truth)
+    result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores,
+                                 "seconds": round(time.perf_counter() - t0, 1)}
+    means, covs = predictive_from_samples(drawn, False, scale)
+    pick = np.random.default_rng(seed).choice(len(test), size=min(4, len(test)), replace=False)
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    plot_examples(figure, f"{fold}: {samples} MC-dropout samples, calibrated", test.obs[pick],
+                  truth[pick], means[pick], covs[pick], cv_means[pick])
+    return result
+
+
+def markdown_table(results: dict[str, dict[str, object]], samples: int) -> str:
+    """The per-scene table (and the average over scenes) as Markdown."""
+    rows = ["| scene | windows | LSTM ADE/FDE | CV ADE/FDE | LSTM NLL | CV NLL | LSTM cov 1σ/2σ | CV cov 1σ/2σ "
+            "| raw cov 2σ | paper-variant cov 2σ | best-of-20 ADE/FDE |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    keys = ("ade", "fde", "nll", "cov1", "cov2")
+    acc: dict[str, list[float]] = {}
+    for fold, r in results.items():
+        s = r["scores"]
+        assert isinstance(s, dict)
+        c, v, raw, paper = s["calibrated"], s["constant_velocity"], s["raw"], s["spread_only"]
+        bo = s.get("best_of", {"ade": float("nan"), "fde": float("nan")})
+        vals = [*(c[k] for k in keys), *(v[k] for k in keys), raw["cov2"], paper["cov2"], bo["ade"], bo["fde"]]
+        for i, x in enumerate(vals):
+            acc.setdefault(str(i), []).append(x)
+        rows.append(_row(fold, str(r["windows"]), vals))
+    if len(results) > 1:
+        rows.append(_row("**avg**", "", [float(np.mean(acc[str(i)])) for i in range(len(acc))]))
+    head = (f"Per-scene test windows (leave one scene out), predictive mean and calibrated covariance from "
+            f"N = {samples} MC-dropout samples; nominal coverage {100 * NOMINAL_1SIGMA:.1f} % / "
+            f"{100 * NOMINAL_2SIGMA:.1f} %. NLL in nats per step. 'raw': total variance before calibration; "
+            f"'paper variant': spread of the sample means only. Best-of-20 is an oracle metric.\n\n")
+    return head + "\n".join(rows) + "\n"
+
+
+def _row(name: str, windows: str, v: list[float]) -> str:
+    return (f"| {name} | {windows} | {v[0]:.3f}/{v[1]:.3f} | {v[5]:.3f}/{v[6]:.3f} | {v[2]:.3f} | {v[7]:.3f} "
+            f"| {100 * v[3]:.1f}/{100 * v[4]:.1f} % | {100 * v[8]:.1f}/{100 * v[9]:.1f} % | {100 * v[10]:.1f} % "
+            f"| {100 * v[11]:.1f} % | {v[12]:.3f}/{v[13]:.3f} |")

@@ -1,0 +1,73 @@
+"""One training run of `coop train`: a fold's windows, training, calibration, the TorchScript file and its card.
+
+`train_model` writes `<name>.pt` (TorchScript) and `<name>.card.json` (what it was trained on, with which
+settings, and its loss history) to the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from ego.training.eth_ucy import Windows, load_all_sources, load_split
+from ego.training.lstm_model import LstmEncoderDecoder
+from ego.training.train import TrainConfig, canonical_tensors, export_torchscript, fit_cov_scale, train
+
+
+def fold_data(data: Path, name: str) -> tuple[Windows, Windows, str]:
+    """Train and val windows of fold `name` (or of every source for 'default'), and a line saying which."""
+    if name == "default":
+        return load_all_sources(data, "train"), load_all_sources(data, "val"), "train/val of every source"
+    return load_split(data, name, "train"), load_split(data, name, "val"), f"{name}/train, {name}/val"
+
+
+def cap_windows(w: Windows, n: int, seed: int) -> Windows:
+    """At most `n` of the windows `w` (a seeded random subset; n <= 0: all of them)."""
+    if n <= 0 or len(w) <= n:
+        return w
+    idx = torch.randperm(len(w), generator=torch.Generator().manual_seed(seed))[:n].numpy()
+    return w.subset(idx)
+
+
+def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoint_dir: Path, resume: bool = False,
+                max_windows: int = 0, calibration_samples: int = 50, threads: int = 1, command: str = "",
+                log: Callable[[str], None] = print) -> Path:
+    """Trains, calibrates and exports model `name` (a fold, or 'default') from the ETH/UCY folder `data`.
+
+    Checkpoints go to `checkpoint_dir`/`name` (`resume` continues from the last one); at most `max_windows`
+    train and val windows are used (0: all); the covariance scale is fitted on val with
+    `calibration_samples` MC samples (0: none). `threads` and `command` are written to the card. Logs a
+    line per epoch through `log`; returns the TorchScript file written."""
+    t0 = time.perf_counter()
+    tr, va, described = fold_data(data, name)
+    tr, va = cap_windows(tr, max_windows, cfg.seed), cap_windows(va, max_windows, cfg.seed + 1)
+    log(f"{len(tr)} train / {len(va)} val windows ({described}); {asdict(cfg)}")
+    train_xy = canonical_tensors(tr.obs, tr.future)
+    val_xy = canonical_tensors(va.obs, va.future)
+    torch.manual_seed(cfg.seed)
+    model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
+    state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log)
+    if calibration_samples > 0:
+        scale = fit_cov_scale(model, *val_xy, n_samples=calibration_samples, seed=cfg.seed)
+        model.get_buffer("cov_scale").copy_(scale)
+        log("covariance scale on val (2-sigma coverage 86.5 %): " + " ".join(f"{s:.2f}" for s in scale.tolist()))
+    out = out_dir / f"{name}.pt"
+    export_torchscript(model, out)
+    card = {
+        "model": name, "file": out.name, "trained_on": described,
+        "train_windows": len(tr), "val_windows": len(va), "config": asdict(cfg),
+        "best_epoch": state.best_epoch + 1, "best_val_nll": state.best_val, "epochs_run": state.epoch,
+        "cov_scale": model.get_buffer("cov_scale").tolist(), "calibration_samples": calibration_samples,
+        "threads": threads, "seconds": round(time.perf_counter() - t0, 1),
+        "command": command,
+        "history": state.history,
+    }
+    (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=1) + "\n")
+    log(f"wrote {out} ({out.stat().st_size // 1024} KB), best epoch {state.best_epoch + 1}, "
+        f"val NLL {state.best_val:.4f}, {time.perf_counter() - t0:.0f} s")
+    return out

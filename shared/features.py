@@ -2,7 +2,7 @@
 
 An agent extracts features from its camera (keypoints, ORB descriptors, z-depth at the keypoints when it
 has a depth sensor, its intrinsics and image size) and serves them on its `features` queryable; the ego
-matches two such sets to recover the relative pose of the cameras (`ego.pose_estimation`).
+matches two such sets to recover the relative pose of the cameras (`ego.pose`).
 
 Frames and units: keypoints are pixel coordinates (x right, y down) of the *raw* image, i.e. still
 distorted when the intrinsics carry distortion; depth is z-depth in metres along the camera's optical

@@ -1,18 +1,18 @@
 """A whole site's traffic into one real coop-ego process, in real time, on loopback (`coop bench-load`).
 
-Starts coop-ego (recording on, surveyed poses for every agent, clock at real speed) on a free port and one or
-two publisher processes that simulate `--agents` agents of `--tracks` walking pedestrians each: every 0.4 s
-tick each agent publishes its TrackBatch (congestion control BLOCK) and holds its liveliness token, as
+`run_once` starts coop-ego (recording on, surveyed poses for every agent, clock at real speed) on a free port
+and one or more publisher processes that simulate the agents, each with its walking pedestrians: every
+0.4 s tick each agent publishes its TrackBatch (congestion control BLOCK) and holds its liveliness token, as
 coop-agent does. The bench listens to the ego's forecasts and samples its CPU and memory from /proc. After
-`--duration` it stops everything and counts the track batches in the ego's MCAP files against those sent.
+the run's duration it stops everything and counts the track batches in the ego's MCAP files against those
+sent.
 
-Measured (`RunResult`): tick latency (forecast publish minus the tick's instant, which includes waiting for the last agent)
-p50/p99, forecasts per tick, ticks without a forecast, how often and how far the ego degraded (its
-budget), ego CPU (% of one core) and peak RSS, batches recorded vs sent. A run keeps up in real time when
-every tick has its forecast, no tick was skipped or late, p99 latency stays inside the tick and nothing sent
-is missing from the record. The command's `--sweep` repeats shorter runs with more agents until one does not
-keep up, and reports the largest site that did. `--flood RATE` adds a hostile sender (unknown agent, malformed batches on
-a configured-but-absent agent's key, forged outputs of another ego) at RATE messages/s during the run.
+Measured (`RunResult`): tick latency (forecast publish minus the tick's instant, which includes waiting for
+the last agent) p50/p99, forecasts per tick, ticks without a forecast, how often and how far the ego
+degraded (its budget), ego CPU (% of one core) and peak RSS, batches recorded vs sent. A run keeps up in
+real time when every tick has its forecast, no tick was skipped or late, p99 latency stays inside the tick
+and nothing sent is missing from the record. `flood` is a hostile sender (unknown agent, malformed batches
+on a configured-but-absent agent's key, forged outputs of another ego) at a given rate during the run.
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ ABSENT = "absent"  # a configured agent that never runs: the flood's misbehaving
 
 
 def agent_names(n: int) -> list[str]:
+    """The names of `n` simulated agents: a000, a001, ..."""
     return [f"a{i:03d}" for i in range(n)]
 
 
@@ -156,6 +157,8 @@ def flood(endpoint: str, rate: float, duration: float, site: str = SITE, absent:
 # --- the bench ---
 @dataclass
 class RunResult:
+    """What one run measured (module docstring); `keeps_up` and `serves_everyone` are its verdicts."""
+
     agents: int
     tracks: int
     duration_s: float

@@ -2,7 +2,7 @@
 
 A pose (R, t) of camera C maps ego points to C's, X_C = R X_ego + t, so C's points come into the ego's
 ground plane as g(X_C; rpy, t) = ground(R(rpy)^T (X_C - t)). Euler angles follow the project's convention
-(`shared.geometry.euler_to_matrix`, also `rpy_deg` of `ego.pose_estimation`): roll, pitch, yaw in degrees of
+(`shared.geometry.euler_to_matrix`, also `rpy_deg` of `ego.pose`): roll, pitch, yaw in degrees of
 R itself, R = Rz(yaw) Ry(pitch) Rx(roll) about the OpenCV camera axes, so the pan of a level camera is the
 pitch slot.
 

@@ -266,7 +266,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     if ades:
         md += ["Noise: zero-mean Gaussian on each Euler angle with sigma = s x |angle| (rotation), or on each translation "
                f"component with sigma = s x |t_i| (translation), around the recovered pose; {ades[0]['draws']} draws per level. "
-               "Euler convention of `ego/pose_estimation.py`'s `rpy_deg` (= `shared.geometry`): roll, pitch, yaw in degrees of "
+               "Euler convention of `ego/pose/`'s `rpy_deg` (= `shared.geometry`): roll, pitch, yaw in degrees of "
                "R itself, R = Rz(yaw) Ry(pitch) Rx(roll) about the OpenCV camera axes, so a level camera's pan is the pitch "
                "slot (and, with level cameras, nominal roll and yaw are ~0 and get ~no noise). ADE = mean distance of camera "
                "1's transformed track to the truth, over all its samples; mean +- std over the draws.", ""]

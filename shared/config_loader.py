@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from collections.abc import Iterable
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -26,10 +26,11 @@ def bounded(default: Any, lo: float | None = None, hi: float | None = None, **kw
     return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi}, **kw)
 
 
-def one_of(default: Any, choices: Iterable[Any], **kw: Any) -> Any:
-    """A dataclass field whose value must be one of `choices`, checked on load as a Literal is: for a set of
-    names that lives in a registry (a Literal would repeat them), e.g. the forecaster kinds."""
-    return dataclasses.field(default=default, metadata={"choices": tuple(choices)}, **kw)
+def one_of(default: Any, choices: Collection[Any], **kw: Any) -> Any:
+    """A dataclass field whose value must be one of `choices`, checked on load as a Literal is: for names that
+    live in a registry (a Literal would repeat them), e.g. the forecaster kinds. `choices` is read at each
+    load, not copied, so a registry's dict passed here stays the one list of names."""
+    return dataclasses.field(default=default, metadata={"choices": choices}, **kw)
 
 
 MAX_CONFIG_CHARS = 1 << 20

@@ -1,0 +1,56 @@
+"""The forecaster's tools through the coop CLI on real ETH/UCY data: `coop fit-cv`, `coop train` and
+`coop eval` in a chain (tiny settings), and `coop bench-forecast` on the shipped model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ego.forecast.constant_velocity import ConstantVelocityForecaster
+from ego.forecast.registry import MODELS_DIR, make_forecaster
+from ego.training.eth_ucy import load_split
+from ego.training.fit_cv import fit_canonical_covariance
+from shared.cli import main as coop
+
+
+@pytest.mark.slow
+def test_fit_cv_train_eval_chain(eth_ucy_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert coop(["fit-cv", "--data", str(eth_ucy_dir), "--fold", "zara1", "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    train = load_split(eth_ucy_dir, "zara1", "train")
+    assert f"cv_zara1.json: {len(train)} windows, sd along/across step 1" in out
+    fitted = ConstantVelocityForecaster.load(tmp_path / "cv_zara1.json").canonical_covs
+    np.testing.assert_allclose(fitted, fit_canonical_covariance(train.obs, train.future), atol=1e-6)
+
+    assert coop(["train", "--data", str(eth_ucy_dir), "--fold", "zara1", "--epochs", "1", "--max-windows", "300",
+                 "--hidden", "16", "--embed", "16", "--calibration-samples", "5", "--out-dir", str(tmp_path),
+                 "--checkpoint-dir", str(tmp_path / "ck")]) == 0
+    out = capsys.readouterr().out
+    assert "[zara1] 300 train / 300 val windows (zara1/train, zara1/val)" in out and "[zara1] wrote " in out
+    card = json.loads((tmp_path / "zara1.card.json").read_text())
+    assert card["epochs_run"] == 1 and card["train_windows"] == 300 and card["config"]["hidden"] == 16
+    assert len(card["cov_scale"]) == 12 and card["calibration_samples"] == 5
+    fc = make_forecaster("lstm", str(tmp_path / "zara1.pt"), 4, 1)  # the runtime reads what training wrote
+    means, covs = fc.forecast(load_split(eth_ucy_dir, "zara1", "test").obs[:3], seed=0)
+    assert means.shape == (3, 12, 2) and np.all(np.linalg.eigvalsh(covs) > 0)
+
+    assert coop(["eval", "--data", str(eth_ucy_dir), "--fold", "zara1", "--models-dir", str(tmp_path),
+                 "--samples", "5", "--best-of", "3", "--max-windows", "50", "--threads", "1",
+                 "--out-dir", str(tmp_path / "eval")]) == 0
+    out = capsys.readouterr().out
+    assert "zara1: 50 windows in" in out and "| zara1 | 50 |" in out
+    scores = json.loads((tmp_path / "eval" / "EVAL.json").read_text())["zara1"]["scores"]
+    assert {"calibrated", "constant_velocity", "raw", "spread_only", "best_of"} <= set(scores)
+    assert scores["constant_velocity"]["ade"] > 0 and (tmp_path / "eval" / "figures" / "zara1.png").stat().st_size > 0
+
+
+def test_bench_forecast_times_shipped_and_naive(capsys: pytest.CaptureFixture[str]) -> None:
+    assert coop(["bench-forecast", "--model", str(MODELS_DIR / "default.pt"), "--peds", "1", "3", "--samples", "2",
+                 "--reps", "1", "--threads", "1", "--steps-at", "2", "2", "--naive-max-passes", "4"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| 1 | 2 |") or line.startswith("| 3 | 2 |")]
+    assert len(rows) == 2 and rows[0].endswith("x |") and "(skipped)" in rows[1]  # 3 x 2 passes > 4: skipped
+    assert "| shipped, 1 thread(s) |" in out and "per-sequence masks + embedding shared (shipped)" in out

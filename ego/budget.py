@@ -35,7 +35,7 @@ from ego.config import BudgetConfig
 from ego.forecast.base import Forecaster
 from ego.output import encode_forecast_batch
 from shared.messages import Forecast, ForecastBatch, Header
-from shared.timegrid import OBS_STEPS
+from shared.timegrid import OBS_STEPS, STEP_S
 
 PROBE_TRACKS = 16
 COST_WINDOW = 9
@@ -112,7 +112,7 @@ class ForecastBudget:
         rng = np.random.default_rng(0)
         obs = np.zeros((PROBE_TRACKS, OBS_STEPS, 4), np.float32)
         obs[:, :, 2] = 1.0 + 0.1 * rng.standard_normal((PROBE_TRACKS, 1))
-        obs[:, :, 0] = np.cumsum(obs[:, :, 2], axis=1) * 0.4
+        obs[:, :, 0] = np.cumsum(obs[:, :, 2], axis=1) * STEP_S
         for _ in range(2):  # warm-up: lazy initialisation, TorchScript's profiling runs
             means, covs = self.forecaster.forecast(obs, seed=0, samples=self.full_samples)
         for _ in range(3):

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.training.eth_ucy import load_split
 from ego.training.lstm_model import LstmEncoderDecoder
+from shared.timegrid import STEP_S
 
 
 def median_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> float:
@@ -94,7 +95,7 @@ def bench_inputs(data: Path | None, count: int) -> np.ndarray:
         return obs[np.random.default_rng(0).permutation(len(obs))[:count]]
     rng = np.random.default_rng(0)
     vel = 1.2 * np.array([1.0, 0.0]) + 0.1 * rng.standard_normal((count, 8, 2))
-    pos = np.cumsum(vel * 0.4, axis=1)
+    pos = np.cumsum(vel * STEP_S, axis=1)
     return np.concatenate([pos, vel], -1).astype(np.float32)
 
 

@@ -13,9 +13,9 @@ class Forecaster(Protocol):
     `obs`: (P, 8, 4) float, {x, y, u, v} in metres and metres per second, oldest first, any 2-D frame;
     velocities are backward differences on the 0.4 s grid.
     `seed`: makes sampling forecasters repeatable (the ego derives it from its config seed and the tick).
-    `samples`: Monte Carlo samples per pedestrian for this call; None takes the forecaster's own `samples`.
-    `samples` (attribute): what a call draws when not told, or None for a forecaster that does not sample
-    (which ignores the argument); the tick budget (ego/budget.py) lowers the count only for one that samples.
+    `samples` (argument): Monte Carlo samples per pedestrian for this call; None: the forecaster's own.
+    `samples` (attribute): the forecaster's own count, or None if it does not sample (it then ignores the
+    argument, and the tick budget, ego/budget.py, has no samples to lower).
     Returns `means` (P, 12, 2) metres and `covs` (P, 12, 2, 2) square metres, same frame as `obs`.
     """
 

@@ -15,9 +15,9 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 
+from ego.config import EgoConfig
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import PoseRegistry
-from shared.config import EgoConfig
 from shared.errors import MessageError
 from shared.features import Features
 

@@ -8,10 +8,10 @@ import time
 
 import numpy as np
 
+from ego.config import EgoConfig, PoseConfig
 from ego.pose_recovery import Outcome
 from ego.pose_registry import PoseEntry, PoseRegistry
 from ego.pose_worker import PoseWorker
-from shared.config import EgoConfig, PoseConfig
 from shared.errors import MessageError
 from shared.features import Features
 

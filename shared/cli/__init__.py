@@ -2,8 +2,8 @@
 
 A command is a module registered in the `coop.commands` entry-point group (pyproject.toml, one line per
 command: `name = "package.cli.module"`), so this umbrella never names the packages that provide the
-commands. A command module has `add_arguments(parser)` and `run(args) -> int`, and the first line of its
-docstring is its one-line help. `coop --help` reads those docstrings from the source files without importing
+commands. A command module has `add_arguments(parser)` and `run(args) -> int`, and the first paragraph of
+its docstring is its one-line help. `coop --help` reads those docstrings from the source files without importing
 them; only the chosen command's module is imported, so the sides stay independent and start-up stays fast.
 """
 
@@ -28,12 +28,12 @@ class Command:
     module: str  # dotted module path, from the entry point's value
 
     def help(self) -> str:
-        """The first line of the module's docstring, read from its source without importing it."""
+        """The first paragraph of the module's docstring, read from its source without importing it."""
         spec = importlib.util.find_spec(self.module)
         if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
             return ""
         doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8")))
-        first = doc.strip().splitlines()[0] if doc else ""
+        first = " ".join(doc.strip().split("\n\n")[0].split()) if doc else ""  # the first paragraph
         return re.sub(r"^`coop [^`]*`:\s*", "", first).rstrip(".")  # "`coop inspect LOG`: topics..." -> "topics..."
 
 

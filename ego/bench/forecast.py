@@ -1,19 +1,18 @@
-"""`coop bench-forecast`: time per tick of the shipped MC-dropout runtime vs the naive reading of the paper.
+"""Time per tick of the shipped MC-dropout runtime vs the naive reading of the paper (`coop bench-forecast`).
 
 Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N samples as one batch.
 Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
-Both run in one process, one after the other, for P in {1, 8, 32, 100} x N in {20, 50, 100}; the ratio is
-naive / shipped. A second table times the engineering steps at one (P, N) on same-shape random weights
-(time does not depend on the weights' values).
+`engineering_steps` times the steps from one to the other at one (P, N) on same-shape random weights (time
+does not depend on the weights' values). The measurements are generators: each row comes as it is measured.
 """
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -21,27 +20,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ego.forecast.eth_ucy import load_split
-from ego.forecast.factory import MODELS_DIR
-from ego.forecast.lstm_model import LstmEncoderDecoder
 from ego.forecast.lstm_runtime import LstmForecaster
-from ego.forecast.train import eager_from_torchscript
-from shared.paths import default_data_dir
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", type=Path, default=MODELS_DIR / "default.pt", help="TorchScript forecaster")
-    parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
-                        help="ETH/UCY folder: real observed windows as input (random walks if absent)")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--reps", type=int, default=7, help="repetitions of each shipped timing (median shown)")
-    parser.add_argument("--peds", type=int, nargs="+", default=[1, 8, 32, 100])
-    parser.add_argument("--samples", type=int, nargs="+", default=[20, 50, 100])
-    parser.add_argument("--naive-max-passes", type=int, default=10000,
-                        help="skip the naive timing when P x N exceeds this (it runs P x N forward passes)")
-    parser.add_argument("--steps-at", type=int, nargs=2, default=[32, 100], metavar=("P", "N"),
-                        help="(P, N) for the table of engineering steps")
-    parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
+from ego.training.eth_ucy import load_split
+from ego.training.lstm_model import LstmEncoderDecoder
+from shared.timegrid import STEP_S
 
 
 def median_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> float:
@@ -100,7 +82,7 @@ class PerStepDropout(LstmEncoderDecoder):
         return torch.cat([mean, cov], dim=-1)
 
 
-def _script(model: torch.nn.Module) -> torch.jit.ScriptModule:
+def script(model: torch.nn.Module) -> torch.jit.ScriptModule:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return torch.jit.script(model.eval())
@@ -113,49 +95,54 @@ def bench_inputs(data: Path | None, count: int) -> np.ndarray:
         return obs[np.random.default_rng(0).permutation(len(obs))[:count]]
     rng = np.random.default_rng(0)
     vel = 1.2 * np.array([1.0, 0.0]) + 0.1 * rng.standard_normal((count, 8, 2))
-    pos = np.cumsum(vel * 0.4, axis=1)
+    pos = np.cumsum(vel * STEP_S, axis=1)
     return np.concatenate([pos, vel], -1).astype(np.float32)
 
 
-def run(args: argparse.Namespace) -> int:
-    torch.set_num_threads(args.threads)
-    shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
-    eager = eager_from_torchscript(args.model)
-    obs_all = bench_inputs(args.data, max(args.peds))
-    print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
-          f"median of {args.reps} (naive: 1 run)")
-    print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
-    print("|---|---|---|---|---|---|")
-    for p in args.peds:
-        obs = obs_all[:p]
-        for n in args.samples:
-            shipped.n_samples = n
-            t_ship, t_min = timings_ms(partial(shipped.forecast, obs, 1), args.reps)
-            if p * n <= args.naive_max_passes:
-                x = torch.as_tensor(obs)
-                t_naive = median_ms(partial(_aggregate_naive, eager, x, n), 1, warmup=0)
-                print(f"| {p} | {n} | {t_ship:.1f} | {t_min:.1f} | {t_naive:.0f} | {t_naive / t_ship:.0f}x |", flush=True)
-            else:
-                print(f"| {p} | {n} | {t_ship:.1f} | {t_min:.1f} | (skipped) | |", flush=True)
-    if not args.no_steps:
-        steps_table(obs_all, eager, args.steps_at[0], args.steps_at[1], args.threads, args.reps)
-    return 0
-
-
-def _aggregate_naive(model: LstmEncoderDecoder, obs: torch.Tensor, n: int) -> np.ndarray:
+def aggregate_naive(model: LstmEncoderDecoder, obs: torch.Tensor, n: int) -> np.ndarray:
+    """Predictive means (P, 12, 2) of `naive_forecast`: what the naive reading computes per tick."""
     s = naive_forecast(model, obs, n)
     return s[..., 0:2].mean(1).numpy()
 
 
-def steps_table(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int, reps: int) -> None:
-    """Times the engineering steps one at a time at P pedestrians x N samples."""
+
+@dataclass(frozen=True)
+class TickTiming:
+    """One (P pedestrians, N samples) cell: the shipped forecaster's median and minimum ms per tick, and the
+    naive reading's ms (one run; None when skipped for taking P x N passes)."""
+
+    peds: int
+    samples: int
+    shipped_ms: float
+    shipped_min_ms: float
+    naive_ms: float | None
+
+
+def shipped_vs_naive(shipped: LstmForecaster, eager: LstmEncoderDecoder, obs_all: np.ndarray, peds: list[int],
+                     samples: list[int], reps: int, naive_max_passes: int) -> Iterator[TickTiming]:
+    """Times both on the first P windows of `obs_all` (count, 8, 4) for every P in `peds` x N in `samples`:
+    the shipped forecaster `reps` times (median), the naive one once when P x N <= `naive_max_passes`."""
+    for p in peds:
+        obs = obs_all[:p]
+        for n in samples:
+            t_ship, t_min = timings_ms(partial(shipped.forecast, obs, 1, n), reps)
+            t_naive = None
+            if p * n <= naive_max_passes:
+                t_naive = median_ms(partial(aggregate_naive, eager, torch.as_tensor(obs), n), 1, warmup=0)
+            yield TickTiming(p, n, t_ship, t_min, t_naive)
+
+
+def engineering_steps(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int,
+                      reps: int) -> Iterator[tuple[str, float]]:
+    """(step, median ms per tick) of the engineering steps one at a time at P pedestrians x N samples, then
+    the shipped model on 1 thread (when `threads` is not 1) and on `threads`; leaves torch on `threads`."""
     obs = torch.as_tensor(obs_all[:p])
     torch.manual_seed(0)
     h64_step = PerStepDropout(64, 64, shipped.p).eval()
     h64_var = LstmEncoderDecoder(64, 64, shipped.p).eval()
     small_step = PerStepDropout(shipped.hidden, shipped.embed_size, shipped.p).eval()
     small_var = LstmEncoderDecoder(shipped.hidden, shipped.embed_size, shipped.p).eval()
-    s_h64_step, s_h64_var, s_small_step, s_small_var = (_script(m) for m in (h64_step, h64_var, small_step, small_var))
+    s_h64_step, s_h64_var, s_small_step, s_small_var = (script(m) for m in (h64_step, h64_var, small_step, small_var))
     rows: list[tuple[str, Callable[[], object]]] = [
         ("hidden 64, eager, per-step dropout masks, one batch of P x N", lambda: h64_step(obs, n)),
         ("hidden 64, TorchScript, per-step masks", lambda: s_h64_step(obs, n)),
@@ -166,17 +153,10 @@ def steps_table(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int
         (f"hidden {shipped.hidden}, shipped + predictive aggregation inside TorchScript",
          lambda: s_small_var.predictive(obs, n, False)),
     ]
-    print(f"\nEngineering steps at P = {p}, N = {n} ({threads} threads unless noted; same-shape random weights):")
-    print("| step | ms/tick | vs first row |")
-    print("|---|---|---|")
-    first = None
     with torch.inference_mode():
         for name, fn in rows:
-            t = median_ms(fn, reps)
-            first = first or t
-            print(f"| {name} | {t:.1f} | {first / t:.1f}x |", flush=True)
+            yield name, median_ms(fn, reps)
         for th in ([1] if threads != 1 else []) + [threads]:
             torch.set_num_threads(th)
-            t = median_ms(lambda: s_small_var.predictive(obs, n, False), reps)
-            print(f"| shipped, {th} thread(s) | {t:.1f} | {(first or t) / t:.1f}x |", flush=True)
+            yield f"shipped, {th} thread(s)", median_ms(lambda: s_small_var.predictive(obs, n, False), reps)
     torch.set_num_threads(threads)

@@ -1,0 +1,65 @@
+"""time per tick of the MC-dropout forecaster vs the naive reading
+
+`coop bench-forecast`: time per tick of the shipped MC-dropout runtime vs the naive reading of the paper
+(`ego.bench.forecast`). Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N
+samples as one batch. Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
+Both run in one process, one after the other, for P in {1, 8, 32, 100} x N in {20, 50, 100}; the ratio is
+naive / shipped. A second table times the engineering steps at one (P, N) on same-shape random weights
+(time does not depend on the weights' values).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from ego.bench.forecast import bench_inputs, engineering_steps, shipped_vs_naive
+from ego.forecast.lstm_runtime import LstmForecaster
+from ego.forecast.registry import MODELS_DIR
+from ego.training.train import eager_from_torchscript
+from shared.paths import default_data_dir
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, default=MODELS_DIR / "default.pt", help="TorchScript forecaster")
+    parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
+                        help="ETH/UCY folder: real observed windows as input (random walks if absent)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--reps", type=int, default=7, help="repetitions of each shipped timing (median shown)")
+    parser.add_argument("--peds", type=int, nargs="+", default=[1, 8, 32, 100])
+    parser.add_argument("--samples", type=int, nargs="+", default=[20, 50, 100])
+    parser.add_argument("--naive-max-passes", type=int, default=10000,
+                        help="skip the naive timing when P x N exceeds this (it runs P x N forward passes)")
+    parser.add_argument("--steps-at", type=int, nargs=2, default=[32, 100], metavar=("P", "N"),
+                        help="(P, N) for the table of engineering steps")
+    parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
+    eager = eager_from_torchscript(args.model)
+    obs_all = bench_inputs(args.data, max(args.peds))
+    print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
+          f"median of {args.reps} (naive: 1 run)")
+    print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
+    print("|---|---|---|---|---|---|")
+    for r in shipped_vs_naive(shipped, eager, obs_all, args.peds, args.samples, args.reps, args.naive_max_passes):
+        if r.naive_ms is not None:
+            print(f"| {r.peds} | {r.samples} | {r.shipped_ms:.1f} | {r.shipped_min_ms:.1f} | {r.naive_ms:.0f} "
+                  f"| {r.naive_ms / r.shipped_ms:.0f}x |", flush=True)
+        else:
+            print(f"| {r.peds} | {r.samples} | {r.shipped_ms:.1f} | {r.shipped_min_ms:.1f} | (skipped) | |", flush=True)
+    if not args.no_steps:
+        p, n = args.steps_at
+        print(f"\nEngineering steps at P = {p}, N = {n} ({args.threads} threads unless noted; same-shape random "
+              "weights):")
+        print("| step | ms/tick | vs first row |")
+        print("|---|---|---|")
+        first = None
+        for name, t in engineering_steps(obs_all, eager, p, n, args.threads, args.reps):
+            first = first or t
+            print(f"| {name} | {t:.1f} | {first / t:.1f}x |", flush=True)
+    return 0

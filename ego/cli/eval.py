@@ -1,0 +1,55 @@
+"""per-scene ADE/FDE, NLL and coverage of every fold's forecaster vs CV
+
+`coop eval`: per-scene table of every fold's model against constant velocity, in one run
+(`ego.training.fold_eval`). For each fold, `ego/models/<fold>.pt` forecasts the fold's test windows with N
+MC-dropout samples; the table gives ADE/FDE of the predictive mean, Gaussian NLL per step and 1/2-sigma
+ellipse coverage, the constant-velocity baseline (`cv_<fold>.json`) on the same windows, and best-of-20 as
+an oracle column. Writes EVAL.md, EVAL.json and one PNG of example forecasts per fold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from ego.forecast.registry import MODELS_DIR
+from ego.training.eth_ucy import FOLDS
+from ego.training.fold_eval import evaluate_fold, markdown_table
+from shared.errors import ConfigError
+from shared.paths import default_data_dir
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
+                        help="ETH/UCY folder (default ../shared/data/eth_ucy)")
+    parser.add_argument("--models-dir", type=Path, default=MODELS_DIR, help="where <fold>.pt and cv_<fold>.json are")
+    parser.add_argument("--fold", choices=FOLDS, action="append", help="only these folds (default: all five)")
+    parser.add_argument("--samples", type=int, default=100, help="MC-dropout samples per window (N)")
+    parser.add_argument("--best-of", type=int, default=20, help="oracle best-of-K column (0: none)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-windows", type=int, default=0, help="evaluate at most this many windows per scene")
+    parser.add_argument("--out-dir", type=Path, default=MODELS_DIR, help="where EVAL.md/.json and figures go")
+    parser.add_argument("--name", default="EVAL", help="file stem of the Markdown/JSON outputs")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.data is None:
+        raise ConfigError("--data: ETH/UCY folder not given and ../shared/data/eth_ucy not found")
+    torch.set_num_threads(args.threads)
+    folds = args.fold or list(FOLDS)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, object]] = {}
+    for fold in folds:
+        results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,
+                                      args.max_windows, args.out_dir / "figures" / f"{fold}.png")
+        print(f"{fold}: {results[fold]['windows']} windows in {results[fold]['seconds']} s", flush=True)
+    table = markdown_table(results, args.samples)
+    print(table)
+    (args.out_dir / f"{args.name}.md").write_text(table)
+    (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {args.out_dir / (args.name + '.md')}, .json and figures/")
+    return 0

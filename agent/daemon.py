@@ -12,11 +12,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from agent.config import AgentConfig, load_agent_config
 from agent.pipeline import AgentPipeline
 from agent.source_factory import build_source
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
-from shared.config import AgentConfig, ClockConfig, load_agent_config
+from shared.config import ClockConfig
 from shared.errors import CoopError
 from shared.features import encode_features
 from shared.messages import encode

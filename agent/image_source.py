@@ -1,14 +1,11 @@
 """Image-pipeline detection sources for coop-agent: frames -> person detector -> metric positions with
-covariances, behind the same interface as `agent.sim_source.SimulatedSource` (`fps`, `frame`,
-`detections(t)`, `features(sender, stamp)`).
+covariances, behind the daemon's `DetectionSource` interface (`fps`, `frame`, `detections(t)`,
+`features(sender, stamp)`).
 
-Two kinds of frames:
-* `SimulatedImageSource`: the simulator's rendered RGB-D frames of one camera (`agent.footage`), so the
-  demo's agents can run the whole image pipeline instead of receiving detections.
-* `RecordedImageSource`: a video, an image folder or a TUM RGB-D folder (`agent.sources`), played on the
-  agent's clock: the recording's first frame is shown at the first call, and each later call takes the
-  frames that are due (at least one, skipping those more than half a frame late); live devices and
-  streams simply give their newest frame.
+`RecordedImageSource` plays a video, an image folder or a TUM RGB-D folder (`agent.sources`) on the agent's
+clock: the recording's first frame is shown at the first call, and each later call takes the frames that
+are due (at least one, skipping those more than half a frame late); live devices and streams simply give
+their newest frame. (The simulator's rendered frames are `agent.sim.sources.SimulatedImageSource`.)
 
 Covariances: a detection's point is uncertain by the sensor's noise propagated through the mapping
 (depth: sigma_z = a + b z^2 along the ray and the pixel noise across it; ground mappings: the pixel noise
@@ -24,20 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.detect_background import BackgroundDetector, DepthForegroundDetector, Detections
-from agent.detect_dnn import DnnDetector
-from agent.footage import SceneRenderer
+from agent.detect.base import Detections, Detector
 from agent.ground_mapping import GroundMapping, PositionFrame
-from agent.render import render
-from agent.simulator import EthUcyTracks, pedestrian_positions
 from agent.sources import Frame
 from shared.errors import ConfigError
 from shared.features import Features, Intrinsics, extract_features
-from shared.scenario import Scenario, SimCamera
 
 log = logging.getLogger("coop-agent")
-
-Detector = BackgroundDetector | DepthForegroundDetector | DnnDetector
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -136,50 +126,6 @@ def merge_close(positions: np.ndarray, covs: np.ndarray, confidence: np.ndarray,
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Ground mappings for low cameras
-
-
-@dataclass(frozen=True)
-class WithoutAreaLimit:
-    """`inner` with the blob's ground area left unmeasured (NaN), so no area limit applies.
-
-    Through a homography, the area of a person's image flattened onto the ground is a person's size only
-    for a camera looking down steeply. A low camera that sees the horizon flattens the upper body's
-    pixels, which lie near the horizon, onto tens of square metres: the limit would reject everyone.
-    Width across the vertical at the foot (and height, where measured) still apply.
-    """
-
-    inner: GroundMapping
-
-    @property
-    def frame(self) -> PositionFrame:
-        return self.inner.frame
-
-    def to_position(self, pixels: np.ndarray) -> np.ndarray:
-        return self.inner.to_position(pixels)
-
-    def down_direction(self, pixels: np.ndarray) -> np.ndarray:
-        return self.inner.down_direction(pixels)
-
-    def person_size(self, foot: np.ndarray, head: np.ndarray, width_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.inner.person_size(foot, head, width_px)
-
-    def pixel_area_m2(self, pixels: np.ndarray) -> np.ndarray:
-        return np.full(len(np.asarray(pixels).reshape(-1, 2)), np.nan)
-
-
-def horizon_in_view(h_uv: np.ndarray, width: int, height: int) -> bool:
-    """Whether the horizon of a (u, v, 1) -> ground homography crosses the image (or lies above it by less
-    than a tenth of its height): W changes sign between the bottom centre (ground) and some point of the
-    widened image top."""
-    w_of = lambda u, v: float(h_uv[2] @ np.array([u, v, 1.0]))  # noqa: E731
-    ground = w_of((width - 1) / 2.0, height - 1.0)
-    top = -0.1 * height
-    return any(np.sign(w_of(u, v)) != np.sign(ground) or abs(w_of(u, v)) < 1e-12
-               for u in (0.0, (width - 1) / 2.0, width - 1.0) for v in (top, 0.0))
-
-
-# ----------------------------------------------------------------------------------------------------------
 # Frames -> detections with covariances
 
 
@@ -198,14 +144,14 @@ class ImageDetections:
 
 
 class ImageDetector:
-    """A phase-1 person detector with its mapping, its covariance model and its centre correction.
+    """A person detector with its covariance model and its centre correction.
 
-    detector: BackgroundDetector (colour), DepthForegroundDetector (depth) or DnnDetector.
-    mapping: the ground mapping of colour detections (None for the depth detector).
-    k: (3, 3) intrinsics (depth covariances, DNN boxes with depth). up: the ground's up vector in the
-    camera frame (horizontal corrections). centre_offset_m: from the detected point (body surface or foot)
-    to the body's centre, moved away from the camera. anchor: the mapped blob point ("foot" gets the
-    correction; "head"/"centroid" are taken as the body's ground position already).
+    detector: any `Detector` (agent/detect/). mapping: the ground mapping its mapped (not depth)
+    detections came through, for their covariances. k: (3, 3) intrinsics of a source with depth (depth
+    covariances), else None. up: the ground's up vector in the camera frame (horizontal corrections).
+    surface_to_centre_m, foot_to_centre_m: from the detected point (the body's near surface for depth
+    detections, the foot point for mapped ones) to the body's centre, moved away from the camera. anchor: the mapped blob point ("foot" gets the correction; "head"/"centroid" are taken as
+    the body's ground position already).
     """
 
     def __init__(self, detector: Detector, *, mapping: GroundMapping | None, k: np.ndarray | None,
@@ -223,37 +169,24 @@ class ImageDetector:
         self.foot_to_centre_m = foot_to_centre_m
         self.anchor = anchor
         self.min_separation_m = min_separation_m
-        if isinstance(detector, DepthForegroundDetector):
-            self.frame: PositionFrame = "camera"
-        elif isinstance(detector, DnnDetector) and self.k is not None:
-            self.frame = "camera"  # boxes placed by depth: the factory gives k only to sources with depth
-        else:
-            assert mapping is not None
-            self.frame = mapping.frame
+        self.frame: PositionFrame = detector.frame
 
     def detect(self, frame: Frame) -> ImageDetections:
         """Detect the people of one frame (image BGR uint8; depth metres, NaN/0 = none, where the
         detector uses it)."""
-        det = self.detector
-        if isinstance(det, DepthForegroundDetector):
-            if frame.depth is None:
-                return self._empty()
-            raw = det.detect(frame.depth)
-        elif isinstance(det, DnnDetector):
-            raw = det.detect(frame.image, frame.depth if self.k is not None else None)
-        else:
-            raw = det.detect(frame.image)
+        raw = self.detector.detect_frame(frame)
         if len(raw) == 0:
             return ImageDetections(np.zeros((0, 3)), np.zeros((0, 3, 3)), raw.frame, raw)
         pos = raw.positions
-        from_depth = isinstance(det, DepthForegroundDetector) or (
-            isinstance(det, DnnDetector) and self.k is not None and frame.depth is not None)
-        if from_depth:
-            assert self.k is not None
+        if raw.from_depth:
+            if self.k is None:
+                raise ConfigError("source.intrinsics: positions from depth need [fx, fy, cx, cy]")
             pos = away_horizontally(pos, self.up, self.surface_to_centre_m)
             covs = depth_covariances(pos, self.k, self.pixel_std_px, *self.depth_noise, self.position_std_m)
         else:
-            assert self.mapping is not None
+            if self.mapping is None:
+                raise ConfigError("source: mapped detections need a homography, or intrinsics and "
+                                  "camera_height_m")
             if self.anchor == "foot":
                 if raw.frame == "ground":
                     pos = away_on_ground(self.mapping, raw.anchors_px, pos, self.foot_to_centre_m)
@@ -265,48 +198,9 @@ class ImageDetector:
                                     None if raw.frame == "ground" else self.up)
         return ImageDetections(pos, covs, raw.frame, raw)
 
-    def _empty(self) -> ImageDetections:
-        return ImageDetections(np.zeros((0, 3)), np.zeros((0, 3, 3)), self.frame, Detections.empty(self.frame))
-
 
 # ----------------------------------------------------------------------------------------------------------
 # Sources with the daemon's interface
-
-
-class SimulatedImageSource:
-    """Camera `cam` of `scenario` rendered with its pedestrians (RGB-D) and run through `detector`.
-
-    Times are seconds since the epoch; scenario time is t - epoch (as `SimulatedSource`). `last_frame` and
-    `last_detections` keep the latest rendered frame and its detections (for tests and diagnostics).
-    """
-
-    def __init__(self, scenario: Scenario, cam: SimCamera, renderer: SceneRenderer, detector: ImageDetector,
-                 epoch: float, eth: EthUcyTracks | None) -> None:
-        self.scenario = scenario
-        self.cam = cam
-        self.renderer = renderer
-        self.detector = detector
-        self.epoch = epoch
-        self.eth = eth
-        self.fps = cam.fps
-        self.frame: PositionFrame = detector.frame
-        self.last_frame: Frame | None = None
-        self.last_detections: ImageDetections | None = None
-
-    def detections(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (M, 3) m and covariances (M, 3, 3) m^2 in `frame`, from the frame rendered at time t."""
-        ts = t - self.epoch
-        rendered = self.renderer.render(pedestrian_positions(self.scenario, ts, self.eth), int(round(ts * self.fps)))
-        frame = Frame(t, rendered.image, rendered.depth)
-        out = self.detector.detect(frame)
-        self.last_frame, self.last_detections = frame, out
-        return out.positions, out.covs
-
-    def features(self, sender: str, stamp: float) -> Features:
-        """ORB features with depth of the camera's view of the static scene (as `SimulatedSource`)."""
-        image, depth, _ = render(self.scenario, self.cam)
-        k = self.cam.intrinsics
-        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=sender, stamp=stamp)
 
 
 class RecordedImageSource:

@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
+from agent.config import TrackerConfig
 from agent.resample import GridResampler
 from agent.tracker import Tracker
-from shared.config import TrackerConfig
 from shared.messages import Header, Track, TrackBatch
 from shared.timegrid import time_of
 

@@ -1,6 +1,6 @@
-"""The agent's detection source, built from its validated `SourceConfig`: the simulator's detections, its
-rendered frames through a detector, or a real recording / camera through the detector and ground mapping
-the config names."""
+"""The agent's detection source, built from its validated `SourceConfig` by kind (`SOURCES`): a real
+recording or camera through the detector and ground mapping the config names, or (imported only when
+configured) the simulator's detections or its rendered frames (`agent.sim`)."""
 
 from __future__ import annotations
 
@@ -8,18 +8,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Protocol
 
-import cv2
 import numpy as np
 
-from agent.detect_background import (
-    BackgroundDetector,
-    BackgroundDetectorConfig,
-    DepthDetectorConfig,
-    DepthForegroundDetector,
-    PersonSizeLimits,
-)
-from agent.detect_dnn import DnnDetector, DnnDetectorConfig
-from agent.footage import SceneRenderer, ground_homography
+from agent.config import AgentConfig, SourceConfig
+from agent.detect.base import DetectorContext
+from agent.detect.registry import build_detector
 from agent.ground_mapping import (
     CameraGroundMapping,
     GroundMapping,
@@ -28,31 +21,18 @@ from agent.ground_mapping import (
     ground_plane_from_tilt,
     read_homography,
 )
-from agent.image_source import (
-    Detector,
-    ImageDetector,
-    RecordedImageSource,
-    SimulatedImageSource,
-    WithoutAreaLimit,
-    horizon_in_view,
-)
-from agent.render import PERSON_RADIUS_M
-from agent.sim_source import SimulatedSource
-from agent.simulator import load_eth_ucy_tracks
+from agent.image_source import ImageDetector, RecordedImageSource
 from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource, parse_capture_spec
-from shared.config import AgentConfig, SourceConfig
 from shared.errors import ConfigError
 from shared.features import Features, Intrinsics
-from shared.scenario import load_scenario
 
 # From a detected point to the body's centre, metres, when the config leaves it unset. Depth: a body's
-# pixels show its near surface; for a real person the median lies about 0.1 m in front of the axis; the
-# simulator's people are cylinders of radius r, whose visible half's median depth lies 0.87 r in front
-# (the median of sqrt(1 - x^2) for x uniform in [-1, 1]). Foot points: the mean of a blob's lowest 5 %
-# of pixels sits a few rows above its front edge, which for the rendered cylinders lands on the axis
-# (measured bias +0.01 m along the viewing direction): no correction unless configured.
+# pixels show its near surface; for a real person the median lies about 0.1 m in front of the axis (the
+# simulator's cylinders have their own, `agent.sim.sources.SIM_SURFACE_TO_CENTRE_M`). Foot points: the
+# mean of a blob's lowest 5 % of pixels sits a few rows above its front edge, which for the rendered
+# cylinders lands on the axis (measured bias +0.01 m along the viewing direction): no correction unless
+# configured.
 REAL_SURFACE_TO_CENTRE_M = 0.1
-SIM_SURFACE_TO_CENTRE_M = round(0.866 * PERSON_RADIUS_M, 3)
 FOOT_TO_CENTRE_M = 0.0
 
 
@@ -79,129 +59,42 @@ class DetectionSource(Protocol):
         ...
 
 
-def _read_image(path: str, what: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    image = cv2.imread(path, flags)
-    if image is None:
-        raise ConfigError(f"source.detector.{what}: {path!r} is not a readable image")
-    return image
-
-
-def size_limits(src: SourceConfig) -> PersonSizeLimits:
-    d = src.detector
-    return PersonSizeLimits(d.min_height_m, d.max_height_m, d.min_width_m, d.max_width_m, d.min_area_m2,
-                            d.max_area_m2)
-
-
 def build_image_detector(
     src: SourceConfig,
     *,
     k: np.ndarray | None,
-    dist: np.ndarray | None,
     plane: GroundPlane,
     mapping: GroundMapping | None,
     background_image: np.ndarray | None = None,
     background_depth: np.ndarray | None = None,
     depth_noise: tuple[float, float] | None = None,
-    simulated: bool = False,
+    default_surface_to_centre_m: float = REAL_SURFACE_TO_CENTRE_M,
+    first_frame: Callable[[], Frame | None] = lambda: None,
 ) -> ImageDetector:
-    """The detector `src.detector` names, with its covariance model and centre corrections.
+    """The detector `src.detector` names (built through `agent.detect.registry`), with its covariance model
+    and centre corrections.
 
-    k, dist: intrinsics and distortion (depth detectors, DNN with depth); plane: the ground in the camera
-    frame (its `up` orients heights and horizontal corrections); mapping: the ground mapping for colour
-    detections; background_image / background_depth: the empty scene (else `src.detector.background`, or
-    learned); simulated: the defaults of the centre corrections are the simulator's cylinders'.
+    k: intrinsics (depth detectors, DNN with depth); plane: the ground in the camera frame (its `up`
+    orients heights and horizontal corrections); mapping: the ground mapping for colour detections;
+    background_image / background_depth: the empty scene (else `src.detector.background`, or learned);
+    depth_noise: the sensor's (a, b) of sigma_z = a + b z^2 (default: the config's);
+    default_surface_to_centre_m: the centre correction of depth detections when the config leaves it
+    unset; first_frame: a frame of the view, for detectors that judge it (None for live sources).
     """
-    d = src.detector
-    kind = src.detector_kind
-    limits = size_limits(src)
-    det: Detector
-    if kind == "depth":
-        if k is None:
-            raise ConfigError("source.intrinsics: the depth detector needs [fx, fy, cx, cy]")
-        depth_det = DepthForegroundDetector(
-            DepthDetectorConfig(min_diff_m=d.depth_min_diff_m, rel_diff=d.depth_rel_diff, step=d.depth_step,
-                                foreground_where_no_background=d.depth_where_no_background,
-                                size=limits), k, plane)
-        if background_depth is not None:
-            depth_det.set_background(background_depth)
-        det, mapping_used = depth_det, None
-    elif kind == "dnn":
-        assert d.model is not None
-        dnn_k = k if src.has_depth else None
-        det = DnnDetector(DnnDetectorConfig(model_path=d.model, input_size=d.input_size,
-                                            score_threshold=d.score_threshold, size=limits), mapping, dnn_k)
-        mapping_used = mapping
-        k = dnn_k
-    else:
-        if mapping is None:
-            raise ConfigError("source: the background detector needs a homography, or intrinsics and "
-                              "camera_height_m, to place people")
-        bg = background_image
-        if d.method == "image" and bg is None:
-            if d.background is None:
-                raise ConfigError("source.detector.background: method 'image' needs the empty scene's image")
-            bg = _read_image(d.background, "background")
-        roi = _read_image(d.roi, "roi", cv2.IMREAD_GRAYSCALE) if d.roi else None
-        cfg = BackgroundDetectorConfig(method=d.method, scale=d.scale, threshold=d.threshold,
-                                       low_threshold=d.low_threshold, history=d.history,
-                                       var_threshold=d.var_threshold, min_blob_px=d.min_blob_px,
-                                       anchor=src.anchor, size=limits)
-        det = BackgroundDetector(cfg, mapping, background=bg if d.method == "image" else None, roi=roi)
-        mapping_used = mapping
+    ctx = DetectorContext(plane=plane, k=k, has_depth=src.has_depth, mapping=mapping, anchor=src.anchor,
+                          background_image=background_image, background_depth=background_depth,
+                          first_frame=first_frame)
+    detector = build_detector(src.detector, ctx)
     surface = src.surface_to_centre_m
     foot = src.foot_to_centre_m
     return ImageDetector(
-        det, mapping=mapping_used, k=k, up=plane.up, pixel_std_px=src.pixel_std_px,
+        detector, mapping=mapping, k=k if src.has_depth else None, up=plane.up, pixel_std_px=src.pixel_std_px,
         position_std_m=src.position_std_m,
         depth_noise=depth_noise or (src.depth_noise_a, src.depth_noise_b),
-        surface_to_centre_m=surface if surface is not None else (
-            SIM_SURFACE_TO_CENTRE_M if simulated else REAL_SURFACE_TO_CENTRE_M),
+        surface_to_centre_m=surface if surface is not None else default_surface_to_centre_m,
         foot_to_centre_m=foot if foot is not None else FOOT_TO_CENTRE_M,
         anchor=src.anchor, min_separation_m=src.min_separation_m,
     )
-
-
-def area_limited(mapping: HomographyMapping, area_limit: str, first: Frame | None) -> GroundMapping:
-    """The homography mapping with or without the blob-area limit: "on", "off", or "auto" (off when the
-    first frame's view holds the horizon; on when there is no frame to tell)."""
-    if area_limit == "off":
-        return WithoutAreaLimit(mapping)
-    if area_limit == "auto" and first is not None:
-        h, w = first.image.shape[:2]
-        if horizon_in_view(mapping.h_uv, w, h):
-            return WithoutAreaLimit(mapping)
-    return mapping
-
-
-def simulated_background_depth(zdepth: np.ndarray) -> np.ndarray:
-    """The empty scene's depth for the depth detector of simulated_images: the rendered z-depth without
-    the range limit (a person before a wall beyond range is nearer than it, not compared with nothing),
-    and the sky (nothing hit) as 1 km, so a person before the sky is nearer than it too (with no value
-    there, the detector would learn the first person it sees there as background)."""
-    return np.where(zdepth > 0, zdepth, 1000.0).astype(np.float32)
-
-
-def build_simulated_images(src: SourceConfig, camera: str, epoch: float) -> SimulatedImageSource:
-    """Camera `camera` of the scenario rendered with its pedestrians and run through the configured detector.
-
-    The detector knows the camera as the simulator does: its intrinsics, its height and pitch over the
-    ground, and its empty scene (the rendered background image and depth)."""
-    scenario = load_scenario(src.scenario)
-    cam = scenario.camera(camera)
-    renderer = SceneRenderer(scenario, cam, seed=src.seed)
-    k = cam.intrinsics.matrix()
-    plane = ground_plane_from_tilt(cam.position[2], cam.pitch_down_deg)
-    mapping: GroundMapping
-    if src.published_frame == "ground":
-        mapping = HomographyMapping(ground_homography(cam) if src.homography is None
-                                    else read_homography(src.homography, src.homography_order))
-    else:
-        mapping = CameraGroundMapping(k, None, plane)
-    detector = build_image_detector(src, k=k, dist=None, plane=plane, mapping=mapping,
-                                    background_image=renderer.background,
-                                    background_depth=simulated_background_depth(renderer.background_depth),
-                                    depth_noise=(cam.depth_noise_a, cam.depth_noise_b), simulated=True)
-    return SimulatedImageSource(scenario, cam, renderer, detector, epoch, load_eth_ucy_tracks(scenario))
 
 
 def _median_fps(times: list[float], what: str) -> float:
@@ -269,19 +162,46 @@ def build_recorded(src: SourceConfig) -> RecordedImageSource:
     elif src.calibrated:
         assert k is not None
         mapping = CameraGroundMapping(k, dist, plane)
-    if isinstance(mapping, HomographyMapping) and src.detector.kind != "dnn":
-        mapping = area_limited(mapping, src.detector.area_limit, None if live else next(open_frames(), None))
-    detector = build_image_detector(src, k=k, dist=dist, plane=plane, mapping=mapping)
+
+    def first_frame() -> Frame | None:
+        return None if live else next(open_frames(), None)
+
+    detector = build_image_detector(src, k=k, plane=plane, mapping=mapping, first_frame=first_frame)
     return RecordedImageSource(open_frames, fps, detector, live=live, loop=src.loop, intrinsics=intr, name=name)
+
+
+def _recorded(cfg: AgentConfig) -> DetectionSource:
+    src = cfg.source
+    if src.path is not None and src.kind != "video" and not Path(src.path).exists():
+        raise ConfigError(f"source.path: {src.path!r} does not exist")
+    return build_recorded(src)
+
+
+def _simulated(cfg: AgentConfig) -> DetectionSource:
+    from agent.sim.sources import build_simulated  # the simulator is loaded only for a simulated source
+
+    return build_simulated(cfg)
+
+
+def _simulated_images(cfg: AgentConfig) -> DetectionSource:
+    from agent.sim.sources import build_simulated_images  # the renderer is loaded only when configured
+
+    return build_simulated_images(cfg.source, cfg.camera, cfg.clock.epoch)
+
+
+# source.kind -> factory (the keys are `agent.config.SourceKind`'s values)
+SOURCES: dict[str, Callable[[AgentConfig], DetectionSource]] = {
+    "simulated": _simulated,
+    "simulated_images": _simulated_images,
+    "video": _recorded,
+    "images": _recorded,
+    "tum_rgbd": _recorded,
+}
 
 
 def build_source(cfg: AgentConfig) -> DetectionSource:
     """The detection source of agent `cfg.camera` as `cfg.source` says."""
-    src = cfg.source
-    if src.kind == "simulated":
-        return SimulatedSource(load_scenario(src.scenario), cfg.camera, src.seed, cfg.clock.epoch)
-    if src.kind == "simulated_images":
-        return build_simulated_images(src, cfg.camera, cfg.clock.epoch)
-    if src.path is not None and src.kind != "video" and not Path(src.path).exists():
-        raise ConfigError(f"source.path: {src.path!r} does not exist")
-    return build_recorded(src)
+    factory = SOURCES.get(cfg.source.kind)
+    if factory is None:
+        raise ConfigError(f"source.kind: expected one of {list(SOURCES)}, got {cfg.source.kind!r}")
+    return factory(cfg)

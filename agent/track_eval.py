@@ -1,4 +1,6 @@
-"""Scoring ground-plane tracks against MOTChallenge 3-D ground truth with py-motmetrics.
+"""Scoring ground-plane tracks against MOTChallenge 3-D ground truth with py-motmetrics, and the run behind
+`coop track-eval` (`evaluate_recording`: a recording through the agent's background detector, foot point
+through a homography and tracker, scored).
 
 Ground truth rows: `frame, id, bb_left, bb_top, bb_width, bb_height, conf, X, Y, Z` (frames 1-based, X and Y
 on the ground plane in metres). Rows with conf 0 are "ignore" entries (people mostly hidden): a track on
@@ -12,20 +14,27 @@ MOTA, IDF1, precision, recall are py-motmetrics'; the ground error is the distan
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from agent.config import SourceConfig, TrackerConfig
+from agent.detect.background import BackgroundSettings
+from agent.ground_mapping import HomographyMapping, ground_plane_from_tilt, read_homography
 from agent.image_source import ImageDetector
-from agent.sources import Frame
+from agent.source_factory import build_image_detector
+from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource
 from agent.tracker import Tracker
-from shared.config import TrackerConfig
 from shared.errors import ConfigError
 
 MATCH_RADIUS_M = 1.0
+# the leading keys of `evaluate_recording`'s result, in this order
+KEYS = ("mota", "idf1", "precision", "recall", "ground_err_median_m", "ground_err_p90_m", "fps")
 
 
 def read_mot_gt(path: str | Path) -> np.ndarray:
@@ -178,3 +187,79 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
         out.append(FrameTracks(n, np.array([tr.id for tr in shown], dtype=np.int64),
                                np.array([tr.position[:2] for tr in shown], dtype=np.float64).reshape(-1, 2)))
     return out, time.perf_counter() - start
+
+
+# ----------------------------------------------------------------------------------------------------------
+# coop track-eval: a recording through the agent pipeline, scored
+
+
+def open_frames(path: Path, fps: float | None) -> Callable[[], Iterator[Frame]]:
+    """Frames of a video file, an image folder, or a TUM-layout folder (colour only)."""
+    if path.is_dir():
+        if (path / "rgb.txt").is_file():
+            tum = TumRgbdSource(path)
+            return lambda: (Frame(f.t, f.image) for f in _colour_only(tum))
+        folder = ImageFolderSource(path, fps=fps)
+        return lambda: iter(folder)
+    if not path.is_file():
+        raise ConfigError(f"VIDEO {path}: no such file or folder")
+    return lambda: iter(VideoSource(str(path), timestamps="fps" if fps else "auto", fps=fps))
+
+
+def _colour_only(tum: TumRgbdSource) -> Iterator[Frame]:
+    # colour is all a homography pipeline uses: skip reading the depth PNGs
+    for t, rgb_path, _ in tum.entries:
+        image = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ConfigError(f"{rgb_path}: not a readable image")
+        yield Frame(t, image)
+
+
+@dataclass(frozen=True)
+class TrackEvalResult:
+    """`evaluate_recording`'s outcome: the background method used, the frames processed, and the scores
+    (`KEYS` first, then the rest of `TrackScores.summary`; fps: frames per second of reading, detecting
+    and tracking, None if unmeasurable)."""
+
+    method: str
+    frames: int
+    scores: dict[str, float | int | None]
+
+
+def evaluate_recording(
+    video: Path, homography: Path, gt_path: Path, *, fps: float | None = None,
+    homography_order: Literal["uv", "rowcol"] = "uv", anchor: Literal["foot", "head", "centroid"] = "foot",
+    method: Literal["mog2", "knn", "image"] | None = None, background: Path | None = None, roi: Path | None = None,
+    area_limit: Literal["auto", "on", "off"] = "auto", threshold: float = 50.0, low_threshold: float = 40.0,
+    scale: float = 1.0, foot_to_centre_m: float | None = None, radius_m: float = MATCH_RADIUS_M,
+    include_coasting: bool = False,
+) -> TrackEvalResult:
+    """The agent pipeline (background detector, `anchor` point through the homography, Kalman tracker) on a
+    video, image folder or TUM folder (`open_frames`), scored against the MOTChallenge 3-D ground truth at
+    `gt_path` (`score_tracks`, match radius `radius_m`). method: the background model (default mog2, or
+    image when `background` is given); the other settings are the background detector's
+    (`BackgroundSettings`) and the source's (`SourceConfig`). Raises ConfigError for bad inputs."""
+    gt = read_mot_gt(gt_path)
+    h = read_homography(homography, homography_order)
+    chosen: Literal["mog2", "knn", "image"] = method or ("image" if background else "mog2")
+    if chosen == "image" and background is None:
+        raise ConfigError("--method image: needs --background (the empty scene's image)")
+    try:
+        settings = BackgroundSettings(method=chosen, background=str(background) if background else None,
+                                      roi=str(roi) if roi else None, scale=scale, threshold=threshold,
+                                      low_threshold=low_threshold, area_limit=area_limit)
+        src = SourceConfig(kind="images", path=str(video), homography=str(homography),
+                           homography_order=homography_order, anchor=anchor, frame="ground",
+                           detector=settings, foot_to_centre_m=foot_to_centre_m)
+    except ValueError as e:
+        raise ConfigError(f"track-eval: {e}") from None
+    frames = open_frames(video, fps)
+    detector = build_image_detector(src, k=None, plane=ground_plane_from_tilt(1.0), mapping=HomographyMapping(h),
+                                    first_frame=lambda: next(frames(), None))
+    tracks, seconds = track_frames(frames(), detector, TrackerConfig(), include_coasting=include_coasting)
+    if not tracks:
+        raise ConfigError(f"VIDEO {video}: no frames")
+    scores = score_tracks(gt, tracks, radius_m)
+    out = {**scores.summary(), "fps": len(tracks) / seconds if seconds > 0 else None}
+    result = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
+    return TrackEvalResult(chosen, len(tracks), result)

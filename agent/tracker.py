@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from shared.config import TrackerConfig
+from agent.config import TrackerConfig
 
 
 @dataclass

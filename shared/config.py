@@ -1,4 +1,5 @@
-"""Configuration dataclasses of the daemons; loaded once at start-up from YAML and passed down."""
+"""Configuration shared by the daemons (bus, clock) and the ego's configuration; loaded once at start-up
+from YAML and passed down. The agent's own configuration is `agent.config`."""
 
 from __future__ import annotations
 
@@ -46,233 +47,6 @@ class BusConfig:
 class ClockConfig:
     speed: float = bounded(1.0, 0.01, 100.0)
     epoch: float = bounded(0.0, 0.0, 1.0e11)
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Constant-velocity Kalman tracker in the camera frame."""
-
-    accel_std: float = bounded(3.0, 0.01, 50.0)  # m/s^2, white-acceleration process noise: people turn
-    meas_std: float = bounded(0.15, 0.001, 10.0)  # m, used when a detection has no covariance
-    gate_chi2: float = bounded(16.27, 1.0, 1000.0)  # 99.9 % of chi-square with 3 dof
-    min_hits: int = bounded(3, 1, 100)
-    max_coast_s: float = bounded(1.0, 0.0, 30.0)
-    tentative_max_misses: int = bounded(2, 1, 100)
-
-
-@dataclass(frozen=True)
-class DetectorSettings:
-    """Which person detector turns an image source's frames into detections, and its main settings (the
-    detectors are agent/detect_background.py and agent/detect_dnn.py; what is not here keeps their defaults).
-
-    kind: "background" (colour background subtraction, blobs, size filter in metres), "depth" (nearer than
-      the background depth, back-projected to 3-D), "dnn" (an ONNX YOLO model), or "auto": depth where the
-      source has depth (simulated_images, tum_rgbd), else background.
-    method: background model: "mog2"/"knn" learned over the frames, or "image" (difference to the empty
-      scene `background`; simulated_images renders its own).
-    background, roi: image files (relative to the config file): the empty scene, and a mask of where people
-      can be. model: the ONNX file for "dnn".
-    """
-
-    kind: Literal["auto", "background", "depth", "dnn"] = "auto"
-    method: Literal["mog2", "knn", "image"] = "mog2"
-    background: str | None = None
-    roi: str | None = None
-    scale: float = bounded(1.0, 0.05, 1.0)  # masks computed at this image scale
-    threshold: float = bounded(50.0, 0.0, 255.0)  # "image": grey-level difference that is foreground
-    low_threshold: float = bounded(40.0, 0.0, 255.0)  # "image": hysteresis low threshold
-    history: int = bounded(500, 1, 1_000_000)  # mog2/knn: frames of history
-    var_threshold: float = bounded(16.0, 0.01, 1.0e6)  # mog2 varThreshold / knn dist2Threshold
-    min_blob_px: int = bounded(60, 0, 10_000_000)  # smaller blobs are dropped before measuring
-    min_height_m: float = bounded(1.0, 0.0, 10.0)  # person size limits (metres), where measurable
-    max_height_m: float = bounded(2.3, 0.0, 10.0)
-    min_width_m: float = bounded(0.2, 0.0, 10.0)
-    max_width_m: float = bounded(1.2, 0.0, 10.0)
-    min_area_m2: float = bounded(0.08, 0.0, 100.0)
-    max_area_m2: float = bounded(2.5, 0.0, 100.0)
-    # the area limit through a homography: "auto" leaves it out when the camera sees the horizon (low
-    # cameras flatten a person's upper body onto tens of square metres), "on", "off"
-    area_limit: Literal["auto", "on", "off"] = "auto"
-    depth_min_diff_m: float = bounded(0.15, 0.001, 10.0)  # depth: nearer than the background by this much
-    depth_rel_diff: float = bounded(0.05, 0.0, 1.0)  # ... or by this share of the depth, whichever is more
-    depth_step: int = bounded(2, 1, 16)  # depth: every step-th pixel in both directions
-    # depth: pixels with depth where the empty scene has none (sky, beyond range) are foreground until
-    # the detector learns them (off by default: real sensors' holes flicker)
-    depth_where_no_background: bool = False
-    model: str | None = None
-    input_size: int = bounded(640, 32, 4096)  # dnn: square network input, a multiple of 32
-    score_threshold: float = bounded(0.4, 0.01, 0.99)  # dnn: person score
-
-    def __post_init__(self) -> None:
-        for lo, hi in (("min_height_m", "max_height_m"), ("min_width_m", "max_width_m"),
-                       ("min_area_m2", "max_area_m2")):
-            if not getattr(self, lo) < getattr(self, hi):
-                raise ValueError(f"field '{lo}': expected < {hi} ({getattr(self, hi)}), got {getattr(self, lo)}")
-        if self.low_threshold > self.threshold:
-            raise ValueError(f"field 'low_threshold': expected <= threshold ({self.threshold}), got "
-                             f"{self.low_threshold}")
-        if self.kind == "dnn" and not self.model:
-            raise ValueError("field 'model': kind 'dnn' needs the path of an ONNX model file")
-        if self.input_size % 32:
-            raise ValueError(f"field 'input_size': expected a multiple of 32, got {self.input_size}")
-
-
-SourceKind = Literal["simulated", "simulated_images", "video", "images", "tum_rgbd"]
-IMAGE_SOURCE_KINDS = ("simulated_images", "video", "images", "tum_rgbd")
-_TIMESTAMP_MODES = {
-    "video": ("auto", "container", "fps", "wallclock"),
-    "images": ("auto", "names", "fps"),
-    "tum_rgbd": ("auto",),
-    "simulated": ("auto",),
-    "simulated_images": ("auto",),
-}
-
-
-@dataclass(frozen=True)
-class SourceConfig:
-    """Where an agent's detections come from, and (for image sources) how frames become positions.
-
-    kind: "simulated": the simulator's noisy 3-D detections (no images); "simulated_images": the
-      simulator's rendered RGB-D frames through a detector (the whole image pipeline); "video": an OpenCV
-      VideoCapture `path` (file, device index "0", stream URL); "images": a folder of images; "tum_rgbd": a
-      TUM RGB-D folder (rgb/, depth/, rgb.txt, depth.txt).
-    scenario, seed: the simulated scene (simulated kinds).
-    path: the video / folder (relative to the config file unless a device index or URL).
-    fps: the frame rate for sources without timestamps (images not named by time, videos with
-      `timestamps: fps`); timestamps: how frame times are found (see agent/sources.py).
-    loop: play a recording again from its start when it ends (else the agent publishes nothing more).
-    depth_scale: tum_rgbd depth PNG values per metre (5000 for TUM, 1000 for `coop render-footage`).
-    homography, homography_order: a ground-plane homography file (pixels -> ground metres) and the pixel
-      order its matrix takes: "uv" (column, row) or "rowcol" (the ETH/UCY H.txt convention).
-    anchor: the image point of a blob that is mapped: "foot" (for a homography fit to the ground) or "head"
-      (for one fit at head height, as ETH/UCY annotations are), "centroid".
-    intrinsics (fx, fy, cx, cy, pixels), distortion (OpenCV k1 k2 p1 p2 [k3]): the camera; with
-      camera_height_m (and pitch/roll), pixel rays meet the ground plane in the camera frame.
-    frame: what the agent publishes: "camera" (3-D, OpenCV camera frame: from depth, or from the
-      calibrated camera over the ground) or "ground" (the homography's plane, Z = 0: colour cameras
-      with a homography; simulated_images: the scenario's world ground). Unset: "ground" for a colour
-      camera with a homography and no calibration, else "camera".
-    position_std_m: std (m) added in every direction to a detection's covariance: where in the body the
-      detected point falls. pixel_std_px: the detected point's pixel noise, propagated through the
-      mapping. depth_noise_a, depth_noise_b: the depth sensor's sigma = a + b z^2 (m) (simulated_images
-      uses its camera's).
-    surface_to_centre_m: depth detections see the body's near surface: moved this far away from the
-      camera (horizontally) to the body's centre; unset = 0.1 m (simulated_images: its cylinders' 0.22 m).
-    foot_to_centre_m: foot points are moved this far away from the camera on the ground, towards the
-      body's centre; unset = 0 (the blob's foot point, a mean over its lowest rows, is about central).
-    min_separation_m: detections horizontally nearer than this are one person (merged): 0 turns it off.
-    """
-
-    kind: SourceKind = "simulated"
-    scenario: str = str(DEMO_SCENARIO)
-    seed: int = 1
-    path: str | None = None
-    fps: float | None = bounded(None, 0.01, 1000.0)
-    timestamps: Literal["auto", "container", "fps", "wallclock", "names"] = "auto"
-    loop: bool = False
-    depth_scale: float = bounded(5000.0, 1.0e-6, 1.0e9)
-    detector: DetectorSettings = field(default_factory=DetectorSettings)
-    homography: str | None = None
-    homography_order: Literal["uv", "rowcol"] = "uv"
-    anchor: Literal["foot", "head", "centroid"] = "foot"
-    intrinsics: tuple[float, float, float, float] | None = None
-    distortion: list[float] = field(default_factory=list)
-    camera_height_m: float | None = bounded(None, 0.01, 1000.0)
-    camera_pitch_down_deg: float = bounded(0.0, -89.0, 89.0)
-    camera_roll_deg: float = bounded(0.0, -89.0, 89.0)
-    frame: Literal["camera", "ground"] | None = None
-    position_std_m: float = bounded(0.1, 0.001, 10.0)
-    pixel_std_px: float = bounded(2.0, 0.0, 100.0)
-    depth_noise_a: float = bounded(0.01, 0.0, 10.0)
-    depth_noise_b: float = bounded(0.0015, 0.0, 10.0)
-    surface_to_centre_m: float | None = bounded(None, 0.0, 2.0)
-    foot_to_centre_m: float | None = bounded(None, 0.0, 2.0)
-    min_separation_m: float = bounded(0.4, 0.0, 5.0)
-
-    def __post_init__(self) -> None:
-        kind = self.kind
-        if kind in ("video", "images", "tum_rgbd") and not self.path:
-            raise ValueError(f"field 'path': kind {kind!r} needs the path of its "
-                             + ("video (file, device index or URL)" if kind == "video" else "folder"))
-        if self.timestamps not in _TIMESTAMP_MODES[kind]:
-            raise ValueError(f"field 'timestamps': for kind {kind!r} expected one of "
-                             f"{list(_TIMESTAMP_MODES[kind])}, got {self.timestamps!r}")
-        if self.timestamps == "fps" and self.fps is None:
-            raise ValueError("field 'fps': timestamps 'fps' needs a frame rate")
-        if self.intrinsics is not None and not (self.intrinsics[0] > 0 and self.intrinsics[1] > 0):
-            raise ValueError(f"field 'intrinsics': expected [fx, fy, cx, cy] with fx, fy > 0, got "
-                             f"{list(self.intrinsics)}")
-        if self.distortion and len(self.distortion) not in (4, 5, 8, 12, 14):
-            raise ValueError(f"field 'distortion': expected 4, 5, 8, 12 or 14 OpenCV coefficients, got "
-                             f"{len(self.distortion)}")
-        if kind == "simulated":
-            return
-        det = self.detector
-        detector = self.detector_kind
-        if detector == "depth" and not self.has_depth:
-            raise ValueError(f"field 'detector.kind': 'depth' needs a source with depth (simulated_images, "
-                             f"tum_rgbd), not {kind!r}")
-        if kind == "tum_rgbd" and self.intrinsics is None and self.uses_depth:
-            raise ValueError("field 'intrinsics': a tum_rgbd source placing people by depth needs [fx, fy, cx, cy]")
-        if detector == "background" and det.method == "image" and not det.background and kind != "simulated_images":
-            raise ValueError("field 'detector.background': method 'image' needs an image of the empty scene")
-        if self.frame == "ground" and self.homography is None and kind != "simulated_images":
-            raise ValueError("field 'frame': 'ground' needs a 'homography' (image -> ground plane)")
-        if self.frame == "ground" and self.uses_depth:
-            raise ValueError("field 'frame': 'ground' positions come from a homography: use detector.kind "
-                             "'background' with it, or publish 'camera' from depth")
-        if self.frame == "camera" and not (self.uses_depth or self.calibrated):
-            raise ValueError("field 'frame': 'camera' needs depth (simulated_images, tum_rgbd) or a calibrated "
-                             "camera over the ground (intrinsics and camera_height_m)")
-        if not (self.uses_depth or self.calibrated or self.homography is not None):
-            raise ValueError(f"kind {kind!r}: no way to place people in metres: give a 'homography' (publishes "
-                             "the ground frame), or intrinsics and camera_height_m (camera frame)")
-
-    @property
-    def has_depth(self) -> bool:
-        """The source's frames come with depth."""
-        return self.kind in ("simulated_images", "tum_rgbd")
-
-    @property
-    def detector_kind(self) -> Literal["background", "depth", "dnn"]:
-        """The detector used: "auto" resolved (depth where the source has depth, else background)."""
-        if self.detector.kind == "auto":
-            return "depth" if self.has_depth else "background"
-        return self.detector.kind
-
-    @property
-    def uses_depth(self) -> bool:
-        """Positions come from depth (depth detector, or DNN boxes with depth) rather than a ground mapping."""
-        return self.has_depth and self.detector_kind in ("depth", "dnn")
-
-    @property
-    def calibrated(self) -> bool:
-        """The camera's intrinsics and pose over the ground are known (pixel rays -> ground, camera frame)."""
-        return self.kind == "simulated_images" or (self.intrinsics is not None and self.camera_height_m is not None)
-
-    @property
-    def published_frame(self) -> Literal["camera", "ground"]:
-        """The frame the agent's positions are in (see `frame`)."""
-        if self.frame is not None:
-            return self.frame
-        if self.kind != "simulated" and self.homography is not None and not (self.uses_depth or self.calibrated):
-            return "ground"
-        return "camera"
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    site: str = "demo"
-    camera: str = "cam1"
-    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
-    clock: ClockConfig = field(default_factory=ClockConfig)
-    source: SourceConfig = field(default_factory=SourceConfig)
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    publish_coasting_s: float = bounded(0.8, 0.0, 30.0)
-
-    def __post_init__(self) -> None:
-        check_name("site", self.site)
-        check_name("camera", self.camera)
 
 
 @dataclass(frozen=True)
@@ -368,7 +142,7 @@ class EgoConfig:
                 raise ValueError(f"field 'poses': {a!r} is not one of agents {self.agents}")
 
 
-def _resolve(base: Path, value: str | None) -> str | None:
+def resolve_path(base: Path, value: str | None) -> str | None:
     """Relative paths in a config file are relative to that file's folder."""
     if value is None:
         return None
@@ -376,28 +150,11 @@ def _resolve(base: Path, value: str | None) -> str | None:
     return str(p if p.is_absolute() else (base / p).resolve())
 
 
-def _resolve_bus(base: Path, bus: BusConfig) -> BusConfig:
+def resolve_bus(base: Path, bus: BusConfig) -> BusConfig:
     """The bus's file names (Zenoh config, TLS files) relative to the config file's folder."""
-    return replace(bus, zenoh_config=_resolve(base, bus.zenoh_config), tls_root_ca=_resolve(base, bus.tls_root_ca),
-                   tls_certificate=_resolve(base, bus.tls_certificate),
-                   tls_private_key=_resolve(base, bus.tls_private_key))
-
-
-def load_agent_config(path: str | Path) -> AgentConfig:
-    data = read_yaml(path)
-    cfg = load_dataclass(AgentConfig, data, path)
-    base = Path(path).resolve().parent
-    src = cfg.source
-    given = data.get("source") or {}
-    scenario = _resolve(base, src.scenario) if "scenario" in given else src.scenario
-    # a video path may be a device index or a stream URL: only file paths are resolved
-    video_spec = src.kind == "video" and src.path is not None and (src.path.strip().isdigit() or "://" in src.path)
-    det = src.detector
-    det = replace(det, background=_resolve(base, det.background), roi=_resolve(base, det.roi),
-                  model=_resolve(base, det.model))
-    src = replace(src, scenario=scenario or src.scenario, path=src.path if video_spec else _resolve(base, src.path),
-                  homography=_resolve(base, src.homography), detector=det)
-    return AgentConfig(**{**cfg.__dict__, "source": src, "bus": _resolve_bus(base, cfg.bus)})
+    return replace(bus, zenoh_config=resolve_path(base, bus.zenoh_config), tls_root_ca=resolve_path(base, bus.tls_root_ca),
+                   tls_certificate=resolve_path(base, bus.tls_certificate),
+                   tls_private_key=resolve_path(base, bus.tls_private_key))
 
 
 def load_ego_config(path: str | Path) -> EgoConfig:
@@ -407,11 +164,11 @@ def load_ego_config(path: str | Path) -> EgoConfig:
     f = cfg.forecaster
     r = cfg.recording
     updates = {
-        "poses_from_scenario": _resolve(base, cfg.poses_from_scenario),
-        "recording": RecordingConfig(r.enabled, str(_resolve(base, r.dir)), r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s),
-        "state_dir": str(_resolve(base, cfg.state_dir)),
-        "forecaster": ForecasterConfig(f.kind, _resolve(base, f.model), f.n_samples, f.threads, f.seed),
-        "bus": _resolve_bus(base, cfg.bus),
+        "poses_from_scenario": resolve_path(base, cfg.poses_from_scenario),
+        "recording": RecordingConfig(r.enabled, str(resolve_path(base, r.dir)), r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s),
+        "state_dir": str(resolve_path(base, cfg.state_dir)),
+        "forecaster": ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed),
+        "bus": resolve_bus(base, cfg.bus),
     }
     if cfg.forecaster.kind == "lstm" and f.model is not None and not Path(str(updates["forecaster"].model)).exists():  # type: ignore[union-attr]
         raise ConfigError(f"{path}: forecaster.model: file {f.model} does not exist")

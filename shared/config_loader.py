@@ -2,7 +2,8 @@
 
 A config dataclass declares its fields with types and defaults; `load_dataclass` walks the YAML mapping
 against them (nested dataclasses, lists, tuples, optionals, literals, numbers with optional bounds given in
-field metadata) and raises ConfigError on the first mismatch or on an unknown key.
+field metadata, and `tagged` fields: one of several dataclasses chosen by the mapping's `kind`) and raises
+ConfigError on the first mismatch or on an unknown key.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -23,6 +25,14 @@ T = TypeVar("T")
 def bounded(default: Any, lo: float | None = None, hi: float | None = None, **kw: Any) -> Any:
     """A dataclass field with an allowed closed range, checked on load."""
     return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi}, **kw)
+
+
+def tagged(table: Mapping[str, type], default: str, tag: str = "kind") -> Any:
+    """A dataclass field holding one of several dataclasses, chosen by the value of the mapping's `tag` key
+    (`default` when the key is absent) in `table` (tag value -> dataclass, whose own fields include `tag`).
+    The field's default is `table[default]()`. The caller gives the table, so the loader needs to know
+    none of the types."""
+    return dataclasses.field(default_factory=table[default], metadata={"tagged": (tag, default, table)})
 
 
 MAX_CONFIG_CHARS = 1 << 20
@@ -80,6 +90,14 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
     origin = get_origin(tp)
     if tp is Any:
         return value
+    if meta and "tagged" in meta:
+        tag, default, table = meta["tagged"]
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        chosen = value.get(tag, default)
+        if not isinstance(chosen, str) or chosen not in table:
+            raise ConfigError(f"{where}.{tag}: expected one of {list(table)}, got {chosen!r}")
+        return _build(table[chosen], value, where)
     if origin in (typing.Union, types.UnionType):
         args = get_args(tp)
         if value is None and type(None) in args:
@@ -173,6 +191,18 @@ def load_dataclass(cls: type[T], data: dict[str, Any], source: str | Path) -> T:
         return _build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
+
+
+LOADER_GROUP = "coop.config_loaders"
+
+
+def registered_loaders() -> dict[str, Callable[[str | Path], Any]]:
+    """The config loaders the packages register in the `coop.config_loaders` entry-point group of
+    pyproject.toml, by name (each takes a YAML path and returns its config, or raises ConfigError): how a
+    tool in shared/ (`coop fuzz`) reaches a package's config without importing that package by name."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.load() for ep in entry_points(group=LOADER_GROUP)}
 
 
 def load_file(cls: type[T], path: str | Path) -> T:

@@ -35,7 +35,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from shared.config import load_agent_config, load_ego_config
+from shared.config import load_ego_config
+from shared.config_loader import registered_loaders
 from shared.errors import ConfigError, MessageError
 from shared.features import Features, Intrinsics, decode_features, encode_features
 from shared.messages import (
@@ -297,7 +298,7 @@ def config_reason(message: str, path: Path) -> str:
 
 
 def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
-    loader = load_ego_config if kind == "ego" else load_agent_config
+    loader = load_ego_config if kind == "ego" else registered_loaders()[kind]
     path = workdir / f"{kind}.yaml"
 
     def run(data: bytes) -> str:

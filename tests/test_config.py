@@ -2,7 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import AgentConfig, EgoConfig, load_agent_config, load_ego_config
+from agent.config import AgentConfig, load_agent_config
+from shared.config import EgoConfig, load_ego_config
 from shared.config_loader import load_file
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT

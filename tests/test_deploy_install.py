@@ -22,7 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import load_agent_config, load_ego_config
+from agent.config import load_agent_config
+from shared.config import load_ego_config
 from shared.paths import PROJECT_ROOT
 
 DEPLOY = PROJECT_ROOT / "deploy"

@@ -11,15 +11,9 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from agent.detect_background import (
-    BackgroundDetector,
-    BackgroundDetectorConfig,
-    DepthDetectorConfig,
-    DepthForegroundDetector,
-    Detections,
-    PersonSizeLimits,
-    illumination_gain,
-)
+from agent.detect.background import BackgroundDetector, BackgroundDetectorConfig, illumination_gain
+from agent.detect.base import Detections, PersonSizeLimits
+from agent.detect.depth import DepthDetectorConfig, DepthForegroundDetector
 from agent.ground_mapping import (
     CameraGroundMapping,
     HomographyMapping,

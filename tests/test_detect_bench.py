@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from agent.bench_detect_cli import moving_people_frames, naive_centroids
+from agent.detect.bench import moving_people_frames
+from agent.detect.naive import naive_centroids
 from agent.ground_mapping import read_homography
 from shared.cli import main
 

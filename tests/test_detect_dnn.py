@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent.detect_dnn import DnnDetector, DnnDetectorConfig, decode_yolo, letterbox
+from agent.detect.dnn import DnnDetector, DnnDetectorConfig, decode_yolo, letterbox
 from agent.ground_mapping import HomographyMapping
 from shared.errors import ConfigError
 

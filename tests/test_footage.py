@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.footage import SceneRenderer, ground_homography, gt_rows
 from agent.ground_mapping import apply_homography
-from agent.render import render
-from agent.simulator import pedestrian_positions, project
+from agent.sim.footage import SceneRenderer, ground_homography, gt_rows
+from agent.sim.render import render
+from agent.sim.simulator import pedestrian_positions, project
 from agent.sources import ImageFolderSource, TumRgbdSource
 from agent.track_eval import read_mot_gt
 from shared.cli import main as coop

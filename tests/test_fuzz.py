@@ -20,10 +20,11 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agent.config import load_agent_config
 from ego.input import decode_track_batch
 from ego.output import encode_forecast_batch
 from ego.pose_registry import STATE_SCHEMA, PoseRegistry
-from shared.config import load_agent_config, load_ego_config
+from shared.config import load_ego_config
 from shared.errors import ConfigError, MessageError
 from shared.features import decode_features
 from shared.fuzz_cli import Target, case_input, config_reason, feature_seeds, fuzz, message_seeds

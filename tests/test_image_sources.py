@@ -12,19 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.footage import write_footage
+from agent.config import AgentConfig, SourceConfig, load_agent_config
+from agent.detect.background import BackgroundSettings
+from agent.detect.registry import AutoSettings
 from agent.ground_mapping import HomographyMapping, homography_jacobian, read_homography
-from agent.image_source import (
-    RecordedImageSource,
-    SimulatedImageSource,
-    depth_covariances,
-    mapped_covariances,
-    merge_close,
-)
-from agent.simulator import detection_covariance, pedestrian_positions, truth_in_camera
+from agent.image_source import RecordedImageSource, depth_covariances, mapped_covariances, merge_close
+from agent.sim.footage import write_footage
+from agent.sim.simulator import detection_covariance, pedestrian_positions, truth_in_camera
+from agent.sim.sources import SimulatedImageSource
 from agent.source_factory import build_source
 from agent.track_eval import read_mot_gt
-from shared.config import AgentConfig, DetectorSettings, SourceConfig, load_agent_config
 from shared.config_loader import read_yaml
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT
@@ -93,7 +90,7 @@ def test_simulated_images_with_the_colour_detector() -> None:
     """The colour variant: background difference, foot point through the calibrated camera over the
     ground (its height and pitch from the scenario): camera-frame points on the ground (y = +1.5 m)."""
     cfg = load_agent_config(IMAGES_CONFIG)
-    det = DetectorSettings(kind="background", method="image", threshold=25.0, low_threshold=15.0)
+    det = BackgroundSettings(method="image", threshold=25.0, low_threshold=15.0)
     src = build_source(replace(cfg, source=replace(cfg.source, detector=det)))
     assert isinstance(src, SimulatedImageSource) and src.frame == "camera"
     s = _score_sim(src, np.arange(2.0, 12.0, 0.2), min_px=600)
@@ -131,8 +128,8 @@ def _gt_xy(footage: Path, frame: int) -> np.ndarray:
 
 
 def test_image_folder_with_homography_publishes_the_ground_frame(footage: Path) -> None:
-    det = DetectorSettings(kind="background", method="image", background=str(footage / "background.png"),
-                           threshold=25.0, low_threshold=15.0)
+    det = BackgroundSettings(method="image", background=str(footage / "background.png"),
+                             threshold=25.0, low_threshold=15.0)
     src = build_source(_agent(SourceConfig(kind="images", path=str(footage / "rgb"),
                                            homography=str(footage / "H.txt"), detector=det)))
     assert isinstance(src, RecordedImageSource) and src.frame == "ground"
@@ -159,7 +156,7 @@ def test_tum_folder_through_the_depth_detector(footage: Path) -> None:
     k = np.loadtxt(footage / "K.txt")
     src = build_source(_agent(SourceConfig(kind="tum_rgbd", path=str(footage), depth_scale=1000.0,
                                            intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]),
-                                           detector=DetectorSettings(depth_where_no_background=True))))
+                                           detector=AutoSettings(depth_where_no_background=True))))
     assert isinstance(src, RecordedImageSource) and src.frame == "camera"
     scenario = load_scenario(PROJECT_ROOT / "configs" / "demo_scenario.yaml")
     cam = scenario.camera("cam1")
@@ -176,7 +173,7 @@ def test_tum_folder_through_the_depth_detector(footage: Path) -> None:
 
 
 def test_video_playback_skips_frames_it_cannot_keep_up_with(footage: Path) -> None:
-    det = DetectorSettings(kind="background", method="mog2")
+    det = BackgroundSettings(method="mog2")
     src = build_source(_agent(SourceConfig(kind="video", path=str(footage / "video.avi"),
                                            homography=str(footage / "H.txt"), detector=det)))
     assert isinstance(src, RecordedImageSource) and src.frame == "ground" and src.fps == pytest.approx(10.0)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.simulator import pedestrian_positions
+from agent.sim.simulator import pedestrian_positions
 from ego.replay import forecasts_equal
 from shared.bus import free_loopback_port
 from shared.config import DEMO_SCENARIO

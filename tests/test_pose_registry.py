@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.render import render
+from agent.sim.render import render
 from ego.pose_estimation import rotation_error_deg
 from ego.pose_recovery import recover_pose
 from ego.pose_registry import PoseEntry, PoseRegistry

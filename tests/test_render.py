@@ -1,7 +1,7 @@
 import numpy as np
 
-from agent.render import render
-from agent.simulator import pedestrian_positions
+from agent.sim.render import render
+from agent.sim.simulator import pedestrian_positions
 from shared.config import DEMO_SCENARIO
 from shared.scenario import load_scenario, world_to_camera
 

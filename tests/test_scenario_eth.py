@@ -2,7 +2,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.simulator import load_eth_ucy_tracks, pedestrian_positions
+from agent.sim.simulator import load_eth_ucy_tracks, pedestrian_positions
 from shared.scenario import load_scenario
 
 

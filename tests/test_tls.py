@@ -326,7 +326,7 @@ def test_bus_config_tls_files_are_checked(tmp_path: Path, pki: dict[str, Path]) 
     with pytest.raises(ValueError, match="give both or neither"):
         BusConfig(tls_certificate="a.crt")
     # in a daemon's YAML, relative paths are relative to the file, and one without the other is refused
-    from shared.config import load_agent_config
+    from agent.config import load_agent_config
 
     (tmp_path / "tls").mkdir()
     for name in ("ca.crt", "cam1.crt", "cam1.key"):

@@ -10,16 +10,19 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from agent.footage import SceneRenderer, ground_homography, gt_rows, write_footage
+from agent.config import SourceConfig, TrackerConfig
+from agent.detect.background import BackgroundSettings, WithoutAreaLimit
 from agent.ground_mapping import HomographyMapping, ground_plane_from_tilt
-from agent.image_source import ImageDetector, WithoutAreaLimit
-from agent.simulator import pedestrian_positions
-from agent.source_factory import build_image_detector, simulated_background_depth
+from agent.image_source import ImageDetector
+from agent.sim.footage import SceneRenderer, ground_homography, gt_rows, write_footage
+from agent.sim.simulator import pedestrian_positions
+from agent.sim.sources import SIM_SURFACE_TO_CENTRE_M, simulated_background_depth
+from agent.source_factory import build_image_detector
 from agent.sources import Frame, ImageFolderSource
 from agent.track_eval import FrameTracks, read_mot_gt, score_tracks, track_frames
 from agent.tracker import Tracker
 from shared.cli import main as coop
-from shared.config import DEMO_SCENARIO, DetectorSettings, SourceConfig, TrackerConfig
+from shared.config import DEMO_SCENARIO
 from shared.errors import ConfigError
 from shared.scenario import Scenario, SimCamera, Walker, camera_rotation, load_scenario
 
@@ -131,14 +134,16 @@ def test_identities_survive_a_crossing_and_a_short_occlusion(detector_kind: str)
     plane = ground_plane_from_tilt(cam.position[2])
     if detector_kind == "depth":
         src = SourceConfig(kind="simulated_images")
-        det = build_image_detector(src, k=k, dist=None, plane=plane, mapping=None,
-                                   background_depth=simulated_background_depth(renderer.background_depth), simulated=True)
+        det = build_image_detector(src, k=k, plane=plane, mapping=None,
+                                   background_depth=simulated_background_depth(renderer.background_depth),
+                                   default_surface_to_centre_m=SIM_SURFACE_TO_CENTRE_M)
     else:
-        src = SourceConfig(kind="simulated_images", frame="ground", detector=DetectorSettings(
-            kind="background", method="image", threshold=25.0, low_threshold=15.0))
-        det = build_image_detector(src, k=k, dist=None, plane=plane,
+        src = SourceConfig(kind="simulated_images", frame="ground", detector=BackgroundSettings(
+            method="image", threshold=25.0, low_threshold=15.0))
+        det = build_image_detector(src, k=k, plane=plane,
                                    mapping=WithoutAreaLimit(HomographyMapping(ground_homography(cam))),
-                                   background_image=renderer.background, simulated=True)
+                                   background_image=renderer.background,
+                                   default_surface_to_centre_m=SIM_SURFACE_TO_CENTRE_M)
     ids = _ids_per_person(_world_tracks(frames, det, cam), gt_a)
     assert set(ids) == {0, 1}
     for pid, seq in ids.items():
@@ -199,9 +204,9 @@ def test_track_eval_scores_react_to_wrong_truth(demo_footage: Path) -> None:
     gt = read_mot_gt(f / "gt.txt")
     det = build_image_detector(
         SourceConfig(kind="images", path=str(f / "rgb"), homography=str(f / "H.txt"), frame="ground",
-                     detector=DetectorSettings(kind="background", method="image", background=str(f / "background.png"),
-                                               threshold=25.0, low_threshold=15.0)),
-        k=None, dist=None, plane=ground_plane_from_tilt(1.0),
+                     detector=BackgroundSettings(method="image", background=str(f / "background.png"),
+                                                 threshold=25.0, low_threshold=15.0)),
+        k=None, plane=ground_plane_from_tilt(1.0),
         mapping=WithoutAreaLimit(HomographyMapping(np.loadtxt(f / "H.txt"))))
     tracks, _ = track_frames(ImageFolderSource(f / "rgb"), det, TrackerConfig())
     good = score_tracks(gt, tracks)

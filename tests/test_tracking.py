@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
+from agent.config import TrackerConfig
 from agent.pipeline import AgentPipeline
 from agent.resample import GridResampler, interpolate_at
-from agent.simulator import detect, detection_covariance, truth_in_camera, visible, walker_position
+from agent.sim.simulator import detect, detection_covariance, truth_in_camera, visible, walker_position
 from agent.tracker import Tracker
-from shared.config import DEMO_SCENARIO, TrackerConfig
+from shared.config import DEMO_SCENARIO
 from shared.scenario import Walker, load_scenario
 from shared.timegrid import STEP_S
 

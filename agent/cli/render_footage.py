@@ -1,4 +1,8 @@
-"""`coop render-footage`: write a simulated camera's rendered RGB-D footage with MOTChallenge 3-D ground truth."""
+"""render a simulated camera's RGB-D footage with MOTChallenge 3-D ground truth
+
+`coop render-footage`: a scenario camera's frames rendered by `agent.sim.footage.write_footage` in the TUM
+RGB-D layout, with its ground truth, homography and intrinsics; prints a summary (or info.json).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,7 @@ import json
 import time
 from pathlib import Path
 
-from agent.footage import write_footage
+from agent.sim.footage import write_footage
 from shared.config import DEMO_SCENARIO
 from shared.scenario import load_scenario
 

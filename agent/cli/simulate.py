@@ -1,8 +1,9 @@
-"""`coop simulate`: every camera of a scenario, simulated as fast as possible, written to one MCAP file.
+"""simulate every camera of a scenario offline and write tracks, features and truth to MCAP
 
     coop simulate --scenario S.yaml --duration 60 --seed 1 --out run.mcap [--occlusion cam2:1:3]
 
-Writes each camera's TrackBatches, features and ground truth (see `agent.simulate`) and prints a summary.
+Every camera of the scenario simulated as fast as possible (`agent.sim.simulate`): each camera's
+TrackBatches, features and ground truth written to one MCAP file, and a summary printed.
 """
 
 from __future__ import annotations
@@ -12,10 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-from agent.simulate import Occlusion, simulate
+from agent.sim.simulate import Occlusion, simulate, write_recording
 from shared.config import DEMO_SCENARIO
 from shared.errors import CoopError
-from shared.recording import Recorder
 from shared.scenario import load_scenario
 
 
@@ -31,18 +31,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="record a features message (fresh frame) every S seconds, from t = 0 (default 10; 0 = once)")
     p.add_argument("--no-depth-noise", action="store_true",
                    help="features from the noise-free rendered depth instead of the camera's depth noise model")
-
-
-def write_recording(records: list[tuple[int, str, bytes]], out: Path) -> None:
-    """Write (log time ns, key, payload) records to the MCAP file `out` (replaced if it exists)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    rec = Recorder(out.parent, prefix=f".{out.stem}", rotate_bytes=float("inf"), rotate_s=float("inf"),
-                   flush_s=float("inf"), fsync=False)
-    for ns, key, data in records:
-        rec.write(key, data, log_time_ns=ns, publish_time_ns=ns)
-    rec.close()
-    if rec.path is not None:
-        rec.path.replace(out)
 
 
 def run(args: argparse.Namespace) -> int:

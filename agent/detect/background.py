@@ -1,94 +1,29 @@
-"""Pedestrian detection for static cameras without downloaded weights: background subtraction and blobs.
+"""Pedestrian detection for static colour cameras without downloaded weights: background subtraction and
+blobs (`kind: background`).
 
-Colour cameras: a foreground mask (OpenCV MOG2 or KNN learned over the frames, or the difference against
-a static background image), morphological clean-up, connected components, then each blob is kept only if
-its size in metres, measured through the ground mapping, is that of a person. A blob's position is its
-anchor point mapped to metres: by default the FOOT point (the blob's extreme towards the image vertical's
-lower end), which is where a person touches the ground plane.
+A foreground mask (OpenCV MOG2 or KNN learned over the frames, or the difference against a static
+background image), morphological clean-up, connected components, then each blob is kept only if its size
+in metres, measured through the ground mapping, is that of a person. A blob's position is its anchor point
+mapped to metres: by default the FOOT point (the blob's extreme towards the image vertical's lower end),
+which is where a person touches the ground plane. Positions are in the mapping's frame: "ground" (the
+homography's plane, Z = 0) or "camera" (3-D camera frame, OpenCV axes, metres).
 
-RGB-D cameras: the foreground is what is nearer than the background depth; each blob's pixels are
-back-projected to 3-D and the blob kept if its 3-D height and width are a person's.
-
-Output of every detector: `Detections` with (M, 3) positions and (M,) confidences; `frame` says the frame:
-"ground" (the homography's plane, Z = 0) or "camera" (3-D camera frame, OpenCV axes, metres).
+The RGB-D variant (nearer than the background depth) is `agent.detect.depth`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import cv2
 import numpy as np
 
-from agent.ground_mapping import (
-    GroundMapping,
-    GroundPlane,
-    PositionFrame,
-    backproject_depth_image,
-)
+from agent.detect.base import Anchor, Detections, DetectorContext, DetectorSettings, PersonSizeLimits
+from agent.ground_mapping import GroundMapping, HomographyMapping, PositionFrame
+from agent.sources import Frame
+from shared.config_loader import bounded
 from shared.errors import ConfigError
-
-Anchor = Literal["foot", "head", "centroid"]
-
-
-@dataclass(frozen=True)
-class Detections:
-    """Detections in one frame.
-
-    positions: (M, 3) metres in `frame` ("ground": plane X, Y and 0; "camera": camera-frame x, y, z).
-    confidence: (M,) in (0, 1].
-    boxes_px: (M, 4) x, y, w, h of each detection's box in full-resolution pixels.
-    anchors_px: (M, 2) the (u, v) pixel that was mapped to the position (NaN for depth detections).
-    height_m, width_m: (M,) measured person size (NaN where the mapping cannot measure it).
-    """
-
-    positions: np.ndarray
-    confidence: np.ndarray
-    frame: PositionFrame
-    boxes_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
-    anchors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    height_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    width_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-    def __len__(self) -> int:
-        return int(len(self.positions))
-
-    @staticmethod
-    def empty(frame: PositionFrame) -> Detections:
-        return Detections(np.zeros((0, 3)), np.zeros(0), frame)
-
-
-@dataclass(frozen=True)
-class PersonSizeLimits:
-    """Plausible size of one person, metres; a limit is skipped where the mapping cannot measure it.
-
-    height: head to foot (calibrated camera or depth); width: across the image vertical at the foot;
-    area: the blob's area on the ground plane (homography only: the person's image footprint mapped flat).
-    """
-
-    min_height_m: float = 1.0
-    max_height_m: float = 2.3
-    min_width_m: float = 0.2
-    max_width_m: float = 1.2
-    min_area_m2: float = 0.08
-    max_area_m2: float = 2.5
-
-    def __post_init__(self) -> None:
-        for lo, hi in (("min_height_m", "max_height_m"), ("min_width_m", "max_width_m"),
-                       ("min_area_m2", "max_area_m2")):
-            a, b = getattr(self, lo), getattr(self, hi)
-            if not (np.isfinite(a) and np.isfinite(b) and 0 <= a < b):
-                raise ConfigError(f"person size: need 0 <= {lo} < {hi}, got {lo}={a}, {hi}={b}")
-
-    def accepts(self, height_m: np.ndarray, width_m: np.ndarray, area_m2: np.ndarray) -> np.ndarray:
-        """(N,) bool: every measured (non-NaN) size lies within its limits."""
-        def within(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-            return np.isnan(x) | ((x >= lo) & (x <= hi))
-
-        return (within(height_m, self.min_height_m, self.max_height_m)
-                & within(width_m, self.min_width_m, self.max_width_m)
-                & within(area_m2, self.min_area_m2, self.max_area_m2))
 
 
 @dataclass(frozen=True)
@@ -172,7 +107,8 @@ class BackgroundDetectorConfig:
 # Masks
 
 
-def _odd(n: int) -> int:
+def odd(n: int) -> int:
+    """n, or n + 1 if n is even: OpenCV kernel sides are odd."""
     return n if n % 2 == 1 else n + 1
 
 
@@ -201,7 +137,7 @@ def illumination_gain(image: np.ndarray, background: np.ndarray, cell_px: int, m
     # ratio coded in uint8 (gain 0..2.55 in steps of 0.01): medianBlur takes large windows only on uint8
     coded: np.ndarray = np.clip(100.0 * (si + 4.0) / (sb + 4.0), 0, 255).astype(np.uint8)
     if median_cells > 1:
-        coded = cv2.medianBlur(coded, _odd(median_cells))
+        coded = cv2.medianBlur(coded, odd(median_cells))
     return cv2.resize(coded.astype(np.float32) * 0.01, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
@@ -436,7 +372,7 @@ class BackgroundDetector:
             raise ConfigError(f"background detector: expected an (H, W, 3) uint8 BGR image, got "
                               f"{image.shape} {image.dtype}")
         small = self._resize(image)
-        b = _odd(max(1, int(round(self.config.blur_px * self.config.scale))))
+        b = odd(max(1, int(round(self.config.blur_px * self.config.scale))))
         return cv2.GaussianBlur(small, (b, b), 0) if b > 1 else small
 
     def foreground(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -463,8 +399,8 @@ class BackgroundDetector:
             raw = np.where(fg > 200, 255, 0).astype(np.uint8)  # 127 is a shadow
             certain = raw > 0
         s = c.scale
-        mask = clean_mask(raw, _odd(int(round(c.open_px * s))) if c.open_px else 0,
-                          _odd(int(round(c.close_px * s))) if c.close_px else 0)
+        mask = clean_mask(raw, odd(int(round(c.open_px * s))) if c.open_px else 0,
+                          odd(int(round(c.close_px * s))) if c.close_px else 0)
         if self._roi is not None:
             if self._roi.shape != mask.shape:
                 raise ConfigError(f"background detector: roi {self._roi.shape} does not match the frame "
@@ -472,7 +408,17 @@ class BackgroundDetector:
             mask = cv2.bitwise_and(mask, self._roi)
         return mask, certain
 
+    @property
+    def frame(self) -> PositionFrame:
+        """The frame of its positions: the mapping's."""
+        return self.mapping.frame
+
+    def detect_frame(self, frame: Frame) -> Detections:
+        """`detect` of the frame's colour image (the `Detector` protocol)."""
+        return self.detect(frame.image)
+
     def detect(self, image: np.ndarray) -> Detections:
+        """The people of one (H, W, 3) BGR uint8 frame, in `mapping.frame`."""
         mask, certain = self.foreground(image)
         c = self.config
         return blobs_to_detections(mask, self.mapping, c.size, scale=c.scale, min_blob_px=c.min_blob_px,
@@ -482,149 +428,127 @@ class BackgroundDetector:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# RGB-D: depth foreground
+# The blob-area limit through a homography
 
 
 @dataclass(frozen=True)
-class DepthDetectorConfig:
-    """Settings of `DepthForegroundDetector`.
+class WithoutAreaLimit:
+    """`inner` with the blob's ground area left unmeasured (NaN), so no area limit applies.
 
-    min_diff_m, rel_diff: a pixel is foreground where it is nearer than the background by more than
-      max(min_diff_m, rel_diff * depth) (depth noise grows with distance).
-    step: process every step-th pixel in both directions (2 = a quarter of the work).
-    open_px, close_px: clean-up sizes in full-resolution pixels.
-    min_points: blobs with fewer valid (sub-sampled) depth pixels are dropped.
-    foreground_where_no_background: pixels with depth where the background has none count as foreground.
+    Through a homography, the area of a person's image flattened onto the ground is a person's size only
+    for a camera looking down steeply. A low camera that sees the horizon flattens the upper body's
+    pixels, which lie near the horizon, onto tens of square metres: the limit would reject everyone.
+    Width across the vertical at the foot (and height, where measured) still apply.
     """
 
-    min_diff_m: float = 0.15
-    rel_diff: float = 0.05
-    step: int = 2
-    open_px: int = 5
-    close_px: int = 9
-    min_points: int = 40
-    foreground_where_no_background: bool = False
-    size: PersonSizeLimits = field(default_factory=PersonSizeLimits)
+    inner: GroundMapping
+
+    @property
+    def frame(self) -> PositionFrame:
+        return self.inner.frame
+
+    def to_position(self, pixels: np.ndarray) -> np.ndarray:
+        return self.inner.to_position(pixels)
+
+    def down_direction(self, pixels: np.ndarray) -> np.ndarray:
+        return self.inner.down_direction(pixels)
+
+    def person_size(self, foot: np.ndarray, head: np.ndarray, width_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.inner.person_size(foot, head, width_px)
+
+    def pixel_area_m2(self, pixels: np.ndarray) -> np.ndarray:
+        return np.full(len(np.asarray(pixels).reshape(-1, 2)), np.nan)
+
+
+def horizon_in_view(h_uv: np.ndarray, width: int, height: int) -> bool:
+    """Whether the horizon of a (u, v, 1) -> ground homography crosses the image (or lies above it by less
+    than a tenth of its height): W changes sign between the bottom centre (ground) and some point of the
+    widened image top."""
+    w_of = lambda u, v: float(h_uv[2] @ np.array([u, v, 1.0]))  # noqa: E731
+    ground = w_of((width - 1) / 2.0, height - 1.0)
+    top = -0.1 * height
+    return any(np.sign(w_of(u, v)) != np.sign(ground) or abs(w_of(u, v)) < 1e-12
+               for u in (0.0, (width - 1) / 2.0, width - 1.0) for v in (top, 0.0))
+
+
+def area_limited(mapping: HomographyMapping, area_limit: str, first: Frame | None) -> GroundMapping:
+    """The homography mapping with or without the blob-area limit: "on", "off", or "auto" (off when the
+    first frame's view holds the horizon; on when there is no frame to tell)."""
+    if area_limit == "off":
+        return WithoutAreaLimit(mapping)
+    if area_limit == "auto" and first is not None:
+        h, w = first.image.shape[:2]
+        if horizon_in_view(mapping.h_uv, w, h):
+            return WithoutAreaLimit(mapping)
+    return mapping
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Settings in the agent's config, and the factory
+
+
+@dataclass(frozen=True)
+class BackgroundSettings(DetectorSettings):
+    """`source.detector` with `kind: background`: colour background subtraction, blobs, size filter in
+    metres (what is not here keeps `BackgroundDetectorConfig`'s defaults).
+
+    method: "mog2"/"knn" learned over the frames, or "image" (difference to the empty scene `background`;
+    simulated_images renders its own). background, roi: image files (relative to the config file): the
+    empty scene, and a mask of where people can be. area_limit: the blob-area limit through a homography:
+    "auto" leaves it out when the camera sees the horizon (low cameras flatten a person's upper body onto
+    tens of square metres), "on", "off".
+    """
+
+    kind: Literal["background"] = "background"
+    method: Literal["mog2", "knn", "image"] = "mog2"
+    background: str | None = None
+    roi: str | None = None
+    scale: float = bounded(1.0, 0.05, 1.0)  # masks computed at this image scale
+    threshold: float = bounded(50.0, 0.0, 255.0)  # "image": grey-level difference that is foreground
+    low_threshold: float = bounded(40.0, 0.0, 255.0)  # "image": hysteresis low threshold
+    history: int = bounded(500, 1, 1_000_000)  # mog2/knn: frames of history
+    var_threshold: float = bounded(16.0, 0.01, 1.0e6)  # mog2 varThreshold / knn dist2Threshold
+    min_blob_px: int = bounded(60, 0, 10_000_000)  # smaller blobs are dropped before measuring
+    area_limit: Literal["auto", "on", "off"] = "auto"
+
+    path_fields: ClassVar[tuple[str, ...]] = ("background", "roi")
 
     def __post_init__(self) -> None:
-        if not (self.min_diff_m > 0 and self.rel_diff >= 0):
-            raise ConfigError(f"depth detector: need min_diff_m > 0 and rel_diff >= 0, got "
-                              f"{self.min_diff_m}, {self.rel_diff}")
-        if not (isinstance(self.step, int) and self.step >= 1):
-            raise ConfigError(f"depth detector: 'step' must be an integer >= 1, got {self.step!r}")
-        if self.min_points < 1:
-            raise ConfigError(f"depth detector: 'min_points' must be >= 1, got {self.min_points}")
+        super().__post_init__()
+        if self.low_threshold > self.threshold:
+            raise ValueError(f"field 'low_threshold': expected <= threshold ({self.threshold}), got "
+                             f"{self.low_threshold}")
+
+    def check_source(self, *, renders_background: bool) -> None:
+        if self.method == "image" and not self.background and not renders_background:
+            raise ValueError("field 'detector.background': method 'image' needs an image of the empty scene")
 
 
-def depth_foreground(
-    depth_m: np.ndarray, background_m: np.ndarray, min_diff_m: float, rel_diff: float,
-    where_no_background: bool = False,
-) -> np.ndarray:
-    """(H, W) uint8 mask (255): valid depth nearer than the background by max(min_diff_m, rel_diff * depth).
-
-    Both inputs are (H, W) float z-depth in metres with NaN (or <= 0) as "no measurement".
-    """
-    d = np.asarray(depth_m, dtype=np.float32)
-    bg = np.asarray(background_m, dtype=np.float32)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(d) & (d > 0)
-        bg_valid = np.isfinite(bg) & (bg > 0)
-        nearer = valid & bg_valid & (bg - d > np.maximum(min_diff_m, rel_diff * d))
-    if where_no_background:
-        nearer |= valid & ~bg_valid
-    return nearer.astype(np.uint8) * 255
+def _read_image(path: str, what: str, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    image = cv2.imread(path, flags)
+    if image is None:
+        raise ConfigError(f"source.detector.{what}: {path!r} is not a readable image")
+    return image
 
 
-class DepthForegroundDetector:
-    """Persons as blobs nearer than the background depth, back-projected to 3-D (camera frame).
-
-    k: (3, 3) intrinsics of the depth image (registered to colour); plane: the ground plane in the camera
-    frame, which says which way is up for measuring a blob's height (only its `up` is used); the
-    position is the per-axis median of the blob's 3-D points: the body's centre, camera frame, metres;
-    the confidence is the share of the blob's (cleaned-up) pixels that have depth.
-    The background is the depth image given to `set_background`, or else the first frame seen; after that
-    it is pushed farther wherever a frame sees farther than it (something that stood there has left).
-    """
-
-    def __init__(self, config: DepthDetectorConfig, k: np.ndarray, plane: GroundPlane) -> None:
-        self.config = config
-        self.k = np.asarray(k, dtype=np.float64)
-        self.plane = plane
-        self._background: np.ndarray | None = None
-        s = config.step
-        # intrinsics of the sub-sampled image: pixel (u, v) there is (s*u, s*v) here
-        self._k_small = self.k.copy()
-        self._k_small[:2] /= s
-
-    def _sub(self, depth: np.ndarray) -> np.ndarray:
-        d = np.asarray(depth, dtype=np.float32)
-        if d.ndim != 2:
-            raise ConfigError(f"depth detector: expected an (H, W) depth image in metres, got {d.shape}")
-        s = self.config.step
-        return d[::s, ::s] if s > 1 else d
-
-    def set_background(self, depth_m: np.ndarray) -> None:
-        """Use this (H, W) depth image (metres, NaN = none) as the empty scene."""
-        self._background = self._sub(depth_m).copy()
-
-    def detect(self, depth_m: np.ndarray) -> Detections:
-        d = self._sub(depth_m)
-        c = self.config
-        if self._background is None:
-            self._background = d.copy()
-            return Detections.empty("camera")
-        if d.shape != self._background.shape:
-            raise ConfigError(f"depth detector: depth {np.shape(depth_m)} does not match the background")
-        raw = depth_foreground(d, self._background, c.min_diff_m, c.rel_diff, c.foreground_where_no_background)
-        with np.errstate(invalid="ignore"):
-            farther = np.isfinite(d) & (~np.isfinite(self._background) | (d > self._background + c.min_diff_m))
-        self._background[farther] = d[farther]
-        s = c.step
-        mask = clean_mask(raw, _odd(max(1, c.open_px // s)) if c.open_px else 0,
-                          _odd(max(1, c.close_px // s)) if c.close_px else 0)
-        return self._blobs_3d(d, mask)
-
-    def _blobs_3d(self, d: np.ndarray, mask: np.ndarray) -> Detections:
-        c = self.config
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        up = self.plane.up
-        pos, conf, hgt, wid, boxes = [], [], [], [], []
-        s = c.step
-        for i in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[i])
-            if area < c.min_points:
-                continue
-            sub_mask = labels[y:y + h, x:x + w] == i
-            k = self._k_small.copy()
-            k[0, 2] -= x
-            k[1, 2] -= y
-            pts, _ = backproject_depth_image(d[y:y + h, x:x + w], k, sub_mask)
-            if len(pts) < c.min_points:
-                continue
-            centre = np.median(pts, axis=0)
-            heights = pts @ up
-            across_axis = np.cross(up, centre)
-            nrm = np.linalg.norm(across_axis)
-            if nrm < 1e-9:
-                continue
-            acr = pts @ (across_axis / nrm)
-            h_lo, h_hi = np.quantile(heights, [0.01, 0.99])
-            a_lo, a_hi = np.quantile(acr, [0.02, 0.98])
-            pos.append(centre)
-            hgt.append(h_hi - h_lo)
-            wid.append(a_hi - a_lo)
-            conf.append(len(pts) / float(area))
-            boxes.append([x * s, y * s, w * s, h * s])
-        if not pos:
-            return Detections.empty("camera")
-        height_m, width_m = np.array(hgt), np.array(wid)
-        keep = c.size.accepts(height_m, width_m, np.full(len(pos), np.nan))
-        return Detections(
-            positions=np.array(pos)[keep],
-            confidence=np.clip(np.array(conf), 1e-3, 1.0)[keep],
-            frame="camera",
-            boxes_px=np.array(boxes, dtype=np.float64)[keep],
-            anchors_px=np.full((int(keep.sum()), 2), np.nan),
-            height_m=height_m[keep],
-            width_m=width_m[keep],
-        )
+def build(settings: BackgroundSettings, ctx: DetectorContext) -> BackgroundDetector:
+    """The background detector `settings` describe, on the context's ground mapping (with the area limit
+    `settings.area_limit` says for a homography), placing the context's anchor point; the empty scene is
+    the context's (simulated sources) or else the `background` image file."""
+    if ctx.mapping is None:
+        raise ConfigError("source: the background detector needs a homography, or intrinsics and "
+                          "camera_height_m, to place people")
+    mapping = ctx.mapping
+    if isinstance(mapping, HomographyMapping):
+        mapping = area_limited(mapping, settings.area_limit, ctx.first_frame())
+    bg = ctx.background_image
+    if settings.method == "image" and bg is None:
+        if settings.background is None:
+            raise ConfigError("source.detector.background: method 'image' needs the empty scene's image")
+        bg = _read_image(settings.background, "background")
+    roi = _read_image(settings.roi, "roi", cv2.IMREAD_GRAYSCALE) if settings.roi else None
+    cfg = BackgroundDetectorConfig(method=settings.method, scale=settings.scale, threshold=settings.threshold,
+                                   low_threshold=settings.low_threshold, history=settings.history,
+                                   var_threshold=settings.var_threshold, min_blob_px=settings.min_blob_px,
+                                   anchor=ctx.anchor, size=settings.size_limits())
+    return BackgroundDetector(cfg, mapping, background=bg if settings.method == "image" else None, roi=roi)

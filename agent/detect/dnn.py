@@ -1,4 +1,5 @@
-"""Person detection with `cv2.dnn` on a user-supplied ONNX detector in the common YOLO output layout.
+"""Person detection with `cv2.dnn` on a user-supplied ONNX detector in the common YOLO output layout
+(`kind: dnn`).
 
 Supported outputs (one image, N candidate boxes, C classes, boxes as centre x, centre y, width, height in
 the network's input pixels):
@@ -18,13 +19,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import cv2
 import numpy as np
 
-from agent.detect_background import Detections, PersonSizeLimits
-from agent.ground_mapping import GroundMapping, backproject_depth
+from agent.detect.base import Detections, DetectorContext, DetectorSettings, PersonSizeLimits
+from agent.ground_mapping import GroundMapping, PositionFrame, backproject_depth
+from agent.sources import Frame
+from shared.config_loader import bounded
 from shared.errors import ConfigError
 
 YoloLayout = Literal["auto", "v5", "v8"]
@@ -155,6 +158,18 @@ class DnnDetector:
                       boxes[:, 3] / scale]
         return boxes.reshape(-1, 4), scores
 
+    @property
+    def frame(self) -> PositionFrame:
+        """The frame of its positions: "camera" when it places boxes by depth (given intrinsics), else the
+        mapping's."""
+        if self.k is not None or self.mapping is None:
+            return "camera"
+        return self.mapping.frame
+
+    def detect_frame(self, frame: Frame) -> Detections:
+        """`detect` of the frame's colour image and depth (the `Detector` protocol)."""
+        return self.detect(frame.image, frame.depth)
+
     def detect(self, image: np.ndarray, depth: np.ndarray | None = None) -> Detections:
         """Detections of one frame; with `depth` ((H, W) metres, NaN = none) and intrinsics, 3-D from depth."""
         boxes, scores = self.boxes(image)
@@ -191,4 +206,39 @@ class DnnDetector:
         n = int(keep.sum())
         return Detections(positions=positions[keep], confidence=scores[keep], frame="camera",
                           boxes_px=boxes[keep], anchors_px=c[keep], height_m=np.full(n, np.nan),
-                          width_m=np.full(n, np.nan))
+                          width_m=np.full(n, np.nan), from_depth=True)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Settings in the agent's config, and the factory
+
+
+@dataclass(frozen=True)
+class DnnSettings(DetectorSettings):
+    """`source.detector` with `kind: dnn`: an ONNX YOLO model (what is not here keeps `DnnDetectorConfig`'s
+    defaults). model: the ONNX file (relative to the config file). input_size: the square network input, a
+    multiple of 32. score_threshold: the person score a box needs. With depth, boxes are placed by depth."""
+
+    kind: Literal["dnn"] = "dnn"
+    model: str | None = None
+    input_size: int = bounded(640, 32, 4096)
+    score_threshold: float = bounded(0.4, 0.01, 0.99)
+
+    path_fields: ClassVar[tuple[str, ...]] = ("model",)
+    places_by_depth: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.model:
+            raise ValueError("field 'model': kind 'dnn' needs the path of an ONNX model file")
+        if self.input_size % 32:
+            raise ValueError(f"field 'input_size': expected a multiple of 32, got {self.input_size}")
+
+
+def build(settings: DnnSettings, ctx: DetectorContext) -> DnnDetector:
+    """The DNN detector `settings` describe: boxes placed by depth where the source has depth (with the
+    context's intrinsics), else their foot points through the context's ground mapping."""
+    assert settings.model is not None
+    return DnnDetector(DnnDetectorConfig(model_path=settings.model, input_size=settings.input_size,
+                                         score_threshold=settings.score_threshold, size=settings.size_limits()),
+                       ctx.mapping, ctx.k if ctx.has_depth else None)

@@ -1,10 +1,10 @@
 """Rendered footage of a simulated camera: RGB and depth frames with the pedestrians in them, fast enough
 for video, and its ground truth in the MOTChallenge 3-D format.
 
-Speed: the static scene (ground, walls, boxes) does not change, so it is ray-cast once (`agent.render`);
+Speed: the static scene (ground, walls, boxes) does not change, so it is ray-cast once (`agent.sim.render`);
 every frame then ray-casts only the pedestrians, each inside its own image bounding box, z-tested against
 the static scene and the pedestrians drawn before it. The result is the same image, depth and labels as
-`agent.render.render(scenario, cam, people, noise_seed=None)` (the test checks it pixel for pixel), plus
+`agent.sim.render.render(scenario, cam, people, noise_seed=None)` (the test checks it pixel for pixel), plus
 per-frame sensor noise.
 
 Ground frame of the ground truth and of the homography: the scenario's **world ground plane**: X, Y in
@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from agent.render import PERSON_HEIGHT_M, PERSON_RADIUS_M, _rays, person_hits, render
-from agent.simulator import EthUcyTracks, load_eth_ucy_tracks, pedestrian_positions
+from agent.sim.render import PERSON_HEIGHT_M, PERSON_RADIUS_M, _rays, person_hits, render
+from agent.sim.simulator import EthUcyTracks, load_eth_ucy_tracks, pedestrian_positions
 from shared.errors import ConfigError
 from shared.scenario import Scenario, SimCamera, camera_rotation, world_to_camera
 
@@ -79,7 +79,7 @@ def ground_homography(cam: SimCamera) -> np.ndarray:
 
 
 def _person_colours(pid: int) -> tuple[np.ndarray, np.ndarray]:
-    # the same draws as agent.render, so both renderers dress everyone alike
+    # the same draws as agent.sim.render, so both renderers dress everyone alike
     rng = np.random.default_rng(1000 + pid)
     shirt = rng.uniform(40, 230, 3)
     trousers = rng.uniform(20, 120, 3)
@@ -107,7 +107,7 @@ class SceneRenderer:
         self.background = image  # the empty scene, noise-free
         self._ray_c, self._dirs = _rays(cam)
         # the ray-cast renderer's depth buffer: ray parameter along a z = 1 ray, i.e. z-depth; inf = nothing
-        # (kept float64: the z-test must compare exactly as agent.render does)
+        # (kept float64: the z-test must compare exactly as agent.sim.render does)
         self._scene_t = np.where(zdepth > 0, zdepth.astype(np.float64), np.inf)
         self.background_depth = zdepth
         self._centre = np.asarray(cam.position, dtype=np.float64)
@@ -156,7 +156,7 @@ class SceneRenderer:
             x0, y0, x1, y1 = bb
             d = self._dirs[y0:y1, x0:x1]
             base = np.array([xy[0], xy[1]], dtype=np.float64)
-            t, z, hit = person_hits(c, d, base)  # exactly as agent.render does
+            t, z, hit = person_hits(c, d, base)  # exactly as agent.sim.render does
             n_full = int(np.count_nonzero(hit))
             if n_full == 0:
                 continue

@@ -1,6 +1,6 @@
 """Offline simulation of every camera of a scenario: the records `coop simulate` writes to an MCAP file.
 
-Each camera runs the simulated detector (`agent.simulator.detect`) through the same `AgentPipeline` the
+Each camera runs the simulated detector (`agent.sim.simulator.detect`) through the same `AgentPipeline` the
 daemon runs (Kalman tracker, 0.4 s grid), as fast as the CPU allows instead of on a clock. Per camera the
 records are, on the keys of the wire protocol:
 
@@ -29,14 +29,15 @@ import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from agent.config import TrackerConfig
 from agent.pipeline import AgentPipeline
-from agent.render import render
-from agent.sim_source import SimulatedSource
-from agent.simulator import (
+from agent.sim.render import render
+from agent.sim.simulator import (
     ETH_ID_BASE,
     EthUcyTracks,
     detect,
@@ -45,11 +46,12 @@ from agent.simulator import (
     pedestrian_positions,
     project,
 )
+from agent.sim.sources import SimulatedSource
 from shared import keys
-from shared.config import TrackerConfig
 from shared.errors import ConfigError
 from shared.features import Features, Intrinsics, encode_features, extract_features
 from shared.messages import encode
+from shared.recording import Recorder
 from shared.scenario import Scenario, SimCamera, relative_pose, world_to_camera
 from shared.timegrid import time_of
 
@@ -113,7 +115,7 @@ def noisy_depth(cam: SimCamera, depth: np.ndarray, seed: int, correlation_px: fl
     return out.astype(np.float32)
 
 
-IMAGE_NOISE = 2.0  # grey levels, as `agent.render.render` adds
+IMAGE_NOISE = 2.0  # grey levels, as `agent.sim.render.render` adds
 
 
 def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: bool = True, seq: int = 0,
@@ -225,3 +227,15 @@ def simulate(
             out.append((ns, ci, n, key, data))
     out.sort(key=lambda r: (r[0], r[1], r[2]))
     return [(ns, key, data) for ns, _, _, key, data in out]
+
+
+def write_recording(records: list[tuple[int, str, bytes]], out: Path) -> None:
+    """Write (log time ns, key, payload) records to the MCAP file `out` (replaced if it exists)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec = Recorder(out.parent, prefix=f".{out.stem}", rotate_bytes=float("inf"), rotate_s=float("inf"),
+                   flush_s=float("inf"), fsync=False)
+    for ns, key, data in records:
+        rec.write(key, data, log_time_ns=ns, publish_time_ns=ns)
+    rec.close()
+    if rec.path is not None:
+        rec.path.replace(out)

@@ -28,7 +28,6 @@ class TrackerConfig:
 
 
 SourceKind = Literal["simulated", "simulated_images", "video", "images", "tum_rgbd"]
-IMAGE_SOURCE_KINDS = ("simulated_images", "video", "images", "tum_rgbd")
 _TIMESTAMP_MODES = {
     "video": ("auto", "container", "fps", "wallclock"),
     "images": ("auto", "names", "fps"),

@@ -150,8 +150,9 @@ class ImageDetector:
     detections came through, for their covariances. k: (3, 3) intrinsics of a source with depth (depth
     covariances), else None. up: the ground's up vector in the camera frame (horizontal corrections).
     surface_to_centre_m, foot_to_centre_m: from the detected point (the body's near surface for depth
-    detections, the foot point for mapped ones) to the body's centre, moved away from the camera. anchor: the mapped blob point ("foot" gets the correction; "head"/"centroid" are taken as
-    the body's ground position already).
+    detections, the foot point for mapped ones) to the body's centre, moved away from the camera.
+    anchor: the mapped blob point ("foot" gets the correction; "head"/"centroid" are taken as the body's
+    ground position already).
     """
 
     def __init__(self, detector: Detector, *, mapping: GroundMapping | None, k: np.ndarray | None,

@@ -32,6 +32,7 @@ class AutoSettings(background.BackgroundSettings, depth.DepthSettings):
     """`source.detector` with `kind: auto` (the default): the depth detector where the source has depth
     (simulated_images, tum_rgbd), else the background detector; takes the settings of both."""
 
+    # narrows neither parent's one-value kind: auto is a rule over both, not a kind of either
     kind: Literal["auto"] = "auto"  # type: ignore[assignment]
 
     # what holds depends on the source: `resolve` gives the settings of the detector that runs

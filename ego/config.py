@@ -16,7 +16,7 @@ from shared.config import (
     BusConfig,
     ClockConfig,
     RecordingConfig,
-    resolve_bus_paths,
+    resolve_bus,
     resolve_path,
 )
 from shared.config_loader import bounded, load_dataclass, one_of, read_yaml
@@ -126,7 +126,7 @@ def load_ego_config(path: str | Path) -> EgoConfig:
                                      r.flush_s),
         "state_dir": str(resolve_path(base, cfg.state_dir)),
         "forecaster": forecaster,
-        "bus": resolve_bus_paths(base, cfg.bus),
+        "bus": resolve_bus(base, cfg.bus),
     }
     if forecaster.model is not None and not Path(forecaster.model).exists():
         raise ConfigError(f"{path}: forecaster.model: file {f.model} does not exist")

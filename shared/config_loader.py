@@ -2,7 +2,8 @@
 
 A config dataclass declares its fields with types and defaults; `load_dataclass` walks the YAML mapping
 against them (nested dataclasses, lists, tuples, optionals, literals, numbers with optional bounds and names
-from a registry given in field metadata) and raises ConfigError on the first mismatch or on an unknown key.
+from a registry given in field metadata, and `tagged` fields: one of several dataclasses chosen by the
+mapping's `kind`) and raises ConfigError on the first mismatch or on an unknown key.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from collections.abc import Collection
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
@@ -31,6 +32,14 @@ def one_of(default: Any, choices: Collection[Any], **kw: Any) -> Any:
     live in a registry (a Literal would repeat them), e.g. the forecaster kinds. `choices` is read at each
     load, not copied, so a registry's dict passed here stays the one list of names."""
     return dataclasses.field(default=default, metadata={"choices": choices}, **kw)
+
+
+def tagged(table: Mapping[str, type], default: str, tag: str = "kind") -> Any:
+    """A dataclass field holding one of several dataclasses, chosen by the value of the mapping's `tag` key
+    (`default` when the key is absent) in `table` (tag value -> dataclass, whose own fields include `tag`).
+    The field's default is `table[default]()`. The caller gives the table, so the loader needs to know
+    none of the types."""
+    return dataclasses.field(default_factory=table[default], metadata={"tagged": (tag, default, table)})
 
 
 MAX_CONFIG_CHARS = 1 << 20
@@ -88,6 +97,14 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
     origin = get_origin(tp)
     if tp is Any:
         return value
+    if meta and "tagged" in meta:
+        tag, default, table = meta["tagged"]
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        chosen = value.get(tag, default)
+        if not isinstance(chosen, str) or chosen not in table:
+            raise ConfigError(f"{where}.{tag}: expected one of {list(table)}, got {chosen!r}")
+        return _build(table[chosen], value, where)
     if origin in (typing.Union, types.UnionType):
         args = get_args(tp)
         if value is None and type(None) in args:
@@ -184,6 +201,18 @@ def load_dataclass(cls: type[T], data: dict[str, Any], source: str | Path) -> T:
         return _build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
+
+
+LOADER_GROUP = "coop.config_loaders"
+
+
+def registered_loaders() -> dict[str, Callable[[str | Path], Any]]:
+    """The config loaders the packages register in the `coop.config_loaders` entry-point group of
+    pyproject.toml, by name (each takes a YAML path and returns its config, or raises ConfigError): how a
+    tool in shared/ (`coop fuzz`) reaches a package's config without importing that package by name."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.load() for ep in entry_points(group=LOADER_GROUP)}
 
 
 def load_file(cls: type[T], path: str | Path) -> T:

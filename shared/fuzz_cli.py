@@ -1,7 +1,7 @@
 """`coop fuzz`: mutation fuzzing of every decoder of outside input, with a per-case time limit.
 
 Targets: `shared.messages.decode` for each message type, `shared.features.decode_features`, and the
-daemons' config loading (`load_ego_config`, `load_agent_config` on YAML files). Each case is a valid seed
+daemons' config loading (the loaders that agent/ and ego/ register as `coop.config_loaders` entry points, on YAML files). Each case is a valid seed
 (real encodings, the shipped configs) mutated at random: at the byte level (flips, interesting bytes,
 insertions, deletions, repeats, truncation, splices), at the structure level (a JSON or YAML value swapped for
 another type, a boundary number, NaN, deep nesting, a long string, a key removed or added), and for the
@@ -35,8 +35,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ego.config import load_ego_config
-from shared.config import load_agent_config
+from shared.config_loader import registered_loaders
 from shared.errors import ConfigError, MessageError
 from shared.features import Features, Intrinsics, decode_features, encode_features
 from shared.messages import (
@@ -298,7 +297,7 @@ def config_reason(message: str, path: Path) -> str:
 
 
 def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
-    loader = load_ego_config if kind == "ego" else load_agent_config
+    loader = registered_loaders()[kind]
     path = workdir / f"{kind}.yaml"
 
     def run(data: bytes) -> str:

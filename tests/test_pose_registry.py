@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.render import render
+from agent.sim.render import render
 from ego.config import PoseRecoveryConfig
 from ego.pose.metrics import rotation_error_deg
 from ego.pose_recovery import recover_pose

@@ -48,8 +48,6 @@ class ClockConfig:
 
 
 @dataclass(frozen=True)
-
-@dataclass(frozen=True)
 class RecordingConfig:
     enabled: bool = True
     dir: str = "recordings"

@@ -75,7 +75,7 @@ def test_layout_and_permissions(staged: Path) -> None:
 
 def test_installed_package_runs_from_the_venv(staged: Path) -> None:
     py = staged / "opt/coop/venv/bin/python"
-    where = subprocess.run([str(py), "-c", "import shared.router_cli as m; print(m.__file__)"],
+    where = subprocess.run([str(py), "-c", "import shared.cli.router as m; print(m.__file__)"],
                            cwd=staged, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
     assert Path(where.stdout.strip()).is_relative_to(staged / "opt/coop/venv")

@@ -18,9 +18,8 @@ from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import AgentConfig, ClockConfig, load_agent_config
 from shared.errors import CoopError
-from shared.features import encode_features
-from shared.messages import encode
 from shared.timegrid import Clock, tick_of
+from shared.wire import encode, encode_features
 
 log = logging.getLogger("coop-agent")
 

@@ -32,8 +32,9 @@ from agent.render import render
 from agent.simulator import EthUcyTracks, pedestrian_positions
 from agent.sources import Frame
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
 from shared.scenario import Scenario, SimCamera
+from shared.wire import Features, Intrinsics
 
 log = logging.getLogger("coop-agent")
 

@@ -9,8 +9,8 @@ import numpy as np
 from agent.resample import GridResampler
 from agent.tracker import Tracker
 from shared.config import TrackerConfig
-from shared.messages import Header, Track, TrackBatch
 from shared.timegrid import time_of
+from shared.wire import Header, Track, TrackBatch
 
 
 class AgentPipeline:

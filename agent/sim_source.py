@@ -6,8 +6,9 @@ import numpy as np
 
 from agent.render import render
 from agent.simulator import detect, detection_covariance, load_eth_ucy_tracks
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
 from shared.scenario import Scenario
+from shared.wire import Features, Intrinsics
 
 
 class SimulatedSource:

@@ -5,10 +5,10 @@ daemon runs (Kalman tracker, 0.4 s grid), as fast as the CPU allows instead of o
 records are, on the keys of the wire protocol:
 
 * `coop/<site>/<cam>/tracks`: one `coop.TrackBatch` per grid tick (JSON, camera frame);
-* `coop/<site>/<cam>/features`: ORB features messages (binary, `shared.features` wire format) of the
+* `coop/<site>/<cam>/features`: ORB features messages (binary, `shared.wire.features` wire format) of the
   camera's rendered view of the static scene, with z-depth at the keypoints, for the pose registry: one at
   t = 0 and one every `features_every_s` after, each from a fresh frame (fresh image and depth noise);
-* `coop/<site>/<cam>/truth`: per grid tick, the ground truth as JSON (`truth_message`): every pedestrian
+* `coop/<site>/<cam>/truth`: per grid tick, the ground truth (`truth_message`, a `coop.SimTruth`): every pedestrian
   present, in this camera's OpenCV frame (m), whether it is in the camera's field of view and range, and
   whether the camera can see it (in view, no wall in between, not hidden by an occlusion window); plus the
   true relative pose of every other camera, X_other = R X_this + t.
@@ -25,7 +25,6 @@ way a passing vehicle would: the camera's detector does not report them then.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -48,13 +47,10 @@ from agent.simulator import (
 from shared import keys
 from shared.config import TrackerConfig
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics, encode_features, extract_features
-from shared.messages import encode
+from shared.features import extract_features
 from shared.scenario import Scenario, SimCamera, relative_pose, world_to_camera
 from shared.timegrid import time_of
-
-TRUTH_SCHEMA = "coop.SimTruth"
-TRUTH_LEAF = "truth"
+from shared.wire import Features, Intrinsics, SimTruth, TruthPedestrian, encode, encode_features
 
 
 @dataclass(frozen=True)
@@ -133,11 +129,11 @@ def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: 
 def truth_message(
     scenario: Scenario, cam: SimCamera, tick: int, t: float, eth: EthUcyTracks | None,
     appear: dict[int, float], occlusions: list[Occlusion],
-) -> dict[str, object]:
-    """The ground truth of camera `cam` at grid tick `tick` (scenario time t, s) as a JSON-ready dict.
+) -> SimTruth:
+    """The ground truth of camera `cam` at grid tick `tick` (scenario time t, s).
 
     `pedestrians`: id, p (3,) in the camera's OpenCV frame (m, the tracked point at target height),
-    since_appear_s, in_view, visible. `poses`: other camera -> {R (9, row-major), t (3,) m} with
+    since_appear_s, in_view, visible. `poses`: other camera -> (R (3, 3), t (3,) m) with
     X_other = R X_this + t.
     """
     rows = []
@@ -149,19 +145,9 @@ def truth_message(
         visible = seen and line_of_sight(scenario, cam, world[:2]) and not any(
             o.camera == cam.name and o.hides(since) for o in occlusions
         )
-        rows.append({"id": int(pid), "p": [round(float(x), 6) for x in X], "since_appear_s": round(since, 6),
-                     "in_view": bool(seen), "visible": bool(visible)})
-    poses = {}
-    for other in scenario.cameras:
-        if other.name != cam.name:
-            R, tr = relative_pose(cam, other)
-            poses[other.name] = {"R": [float(x) for x in R.reshape(9)], "t": [float(x) for x in tr]}
-    return {"schema": TRUTH_SCHEMA, "version": 1, "sender": cam.name, "tick": tick, "t": round(t, 6),
-            "frame": "camera", "pedestrians": rows, "poses": poses}
-
-
-def truth_key(site: str, camera: str) -> str:
-    return f"coop/{site}/{camera}/{TRUTH_LEAF}"
+        rows.append(TruthPedestrian(int(pid), X, since, bool(seen), bool(visible)))
+    poses = {other.name: relative_pose(cam, other) for other in scenario.cameras if other.name != cam.name}
+    return SimTruth(cam.name, tick, t, rows, poses)
 
 
 def simulate_camera(
@@ -200,7 +186,7 @@ def simulate_camera(
             t_tick = time_of(tick)
             ns = int(round(t_tick * 1e9))
             truth = truth_message(scenario, cam, tick, t_tick, eth, appear, occlusions)
-            yield ns, truth_key(site, camera), json.dumps(truth, separators=(",", ":")).encode()
+            yield ns, keys.truth(site, camera), encode(truth)
             yield ns, keys.tracks(site, camera), encode(batch)
 
 

@@ -42,8 +42,8 @@ from agent.simulator import load_eth_ucy_tracks
 from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource, parse_capture_spec
 from shared.config import AgentConfig, SourceConfig
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics
 from shared.scenario import load_scenario
+from shared.wire import Features, Intrinsics
 
 # From a detected point to the body's centre, metres, when the config leaves it unset. Depth: a body's
 # pixels show its near surface; for a real person the median lies about 0.1 m in front of the axis; the

@@ -21,8 +21,8 @@ import numpy as np
 from shared import keys
 from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
-from shared.messages import Header, Health, Track, TrackBatch, decode, encode
 from shared.timegrid import tick_of
+from shared.wire import Header, Health, Track, TrackBatch, decode, encode
 
 HANDLED = ("tracks_accepted", "duplicate", "late", "from_future")
 

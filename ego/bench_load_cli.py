@@ -36,10 +36,10 @@ import numpy as np
 from shared import keys
 from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
-from shared.messages import Header, Track, TrackBatch, encode
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import STEP_S, tick_of, time_of
+from shared.wire import Header, Track, TrackBatch, encode
 
 SITE = "bench"
 WARMUP_S = 6.0  # not measured: 8 ticks to fill the histories, and fusion's first association of everyone

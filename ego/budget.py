@@ -31,10 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ego.forecast.base import OBS_STEPS, Forecaster
-from ego.output import encode_forecast_batch
+from ego.forecast.base import Forecaster
 from shared.config import BudgetConfig
-from shared.messages import Forecast, ForecastBatch, Header
+from shared.timegrid import OBS_STEPS
+from shared.wire import Forecast, ForecastBatch, Header, encode
 
 PROBE_TRACKS = 16
 COST_WINDOW = 9
@@ -143,7 +143,7 @@ class ForecastBudget:
             Forecast(i, ["probe"], False, 1, 0.0, obs[i, -1].astype(float), np.asarray(means[i], float),
                      np.asarray(covs[i], float)) for i in range(PROBE_TRACKS)], "probe")
         t1 = time.perf_counter()
-        encode_forecast_batch(probe)
+        encode(probe)
         self.observe_output(PROBE_TRACKS, (time.perf_counter() - t1) * 1e3)
 
     def observe_forecast(self, tracks: int, samples: int | None, ms: float) -> None:

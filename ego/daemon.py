@@ -43,19 +43,16 @@ from typing import TypeVar
 from ego.budget import BudgetDecision
 from ego.forecast.factory import make_forecaster
 from ego.inbox import FairInbox
-from ego.input import decode_track_batch
-from ego.output import encode_forecast_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import registry_from_config
-from shared import keys, sdnotify
+from shared import keys, sdnotify, wire
 from shared.bus import open_session, reliable_publisher
 from shared.config import ClockConfig, EgoConfig, load_ego_config
 from shared.errors import CoopError, MessageError
-from shared.features import Features, decode_features
-from shared.messages import MAX_BYTES, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
 from shared.recording import Recorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
+from shared.wire import Features, Header, Health, TrackBatch, decode, decode_features, encode
 
 log = logging.getLogger("coop-ego")
 T = TypeVar("T")
@@ -70,8 +67,7 @@ CLOCK_WINDOW = 16
 SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
 CLOCK_TOLERANCE_S = 0.1
 HEALTH_ENTRIES = 256  # the Health schema's limit per map
-OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
-    "forecasts": ForecastBatch, "poses": PoseEstimate, "health": Health}
+OTHER_SCHEMAS = wire.published_by("ego")  # leaf -> spec of the messages other egos publish
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -172,15 +168,15 @@ class EgoDaemon:
     # --- bus callbacks (Zenoh threads): sort into a lane, nothing else ---
     def lane_of(self, key: str) -> tuple[str | None, str]:
         """(inbox lane, or None to drop the sample; the counter to count a drop under)."""
-        parts = key.split("/")
-        if len(parts) == 4 and parts[2] != "ego":
-            if parts[3] != "tracks":
+        k = keys.parse(key)
+        if k is not None and k.publisher == "agent":
+            if k.leaf != wire.TRACK_BATCH.leaf:
                 return None, "ignored_keys"
-            return (parts[2], "") if parts[2] in self.agent_set else (None, "rejected_unknown_sender")
-        if len(parts) == 5 and parts[2] == "ego" and parts[4] in OTHER_SCHEMAS:
+            return (k.name, "") if k.name in self.agent_set else (None, "rejected_unknown_sender")
+        if k is not None and k.publisher == "ego" and k.leaf in OTHER_SCHEMAS:
             # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
             # or someone else's forgeries
-            return (None, "") if parts[3] == self.cfg.name else (OTHER, "")
+            return (None, "") if k.name == self.cfg.name else (OTHER, "")
         return None, "ignored_keys"
 
     def on_sample(self, sample: object) -> None:
@@ -190,7 +186,7 @@ class EgoDaemon:
             reason = "dropped_suspect"
         elif lane is not None:
             data = sample.payload.to_bytes()  # type: ignore[attr-defined]
-            limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
+            limit = (wire.TRACK_BATCH if lane != OTHER else wire.FORECAST_BATCH).max_bytes
             if len(data) > limit:
                 reason = "rejected_too_large"
             else:
@@ -295,7 +291,7 @@ class EgoDaemon:
         """Validate one sample of `lane`; record it if valid, and buffer it if it is an agent's batch."""
         if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
             try:
-                decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
+                OTHER_SCHEMAS[keys.leaf_of(key)].decode(data)
             except MessageError as exc:
                 self.counters[f"rejected_{exc.reason}"] += 1
                 self.note_reject(lane)
@@ -304,7 +300,7 @@ class EgoDaemon:
                 self.recorder.write(key, data, recv_ns)
             return
         try:
-            batch = decode_track_batch(data, self.agent_set)
+            batch = decode(data, TrackBatch, self.agent_set)
             if batch.header.sender != lane:
                 raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
         except MessageError as exc:
@@ -435,7 +431,7 @@ class EgoDaemon:
                     deadline = time.perf_counter() + self.clock.wall_of(time_of(tick) + 0.9 * STEP_S) - time.time()
                     result = self.pipeline.process_tick(tick, batches, deadline=deadline)
                     t_out = time.perf_counter()
-                    self.publish(fpub, encode_forecast_batch(result.batch))
+                    self.publish(fpub, encode(result.batch))
                     out_ms = (time.perf_counter() - t_out) * 1e3
                     self.pipeline.budget.observe_output(len(result.batch.forecasts), out_ms)
                 except (ValueError, CoopError) as exc:  # a forecast out of the wire's range: skip the tick

@@ -20,8 +20,8 @@ from shared.geometry import (
     rotate_covariances_into_reference,
     rotate_vectors_into_reference,
 )
-from shared.messages import TrackBatch
 from shared.timegrid import STEP_S
+from shared.wire import TrackBatch
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, forecast_with_samples, priority_order
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.forecast.base import Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
 from shared.config import EgoConfig
-from shared.messages import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
-from shared.timegrid import STEP_S
+from shared.timegrid import OBS_STEPS, STEP_S
+from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 
 
 def tick_seed(seed: int, tick: int) -> int:

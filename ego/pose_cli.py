@@ -33,8 +33,9 @@ from ego.pose_estimation import (
     translation_direction_error_deg,
 )
 from shared.errors import ConfigError, CoopError, MessageError
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
 from shared.paths import default_data_dir
+from shared.wire import Features, Intrinsics
 
 DEFAULT_N_FEATURES = 1500
 

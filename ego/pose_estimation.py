@@ -46,8 +46,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.features import Features, Intrinsics
 from shared.geometry import euler_to_matrix, matrix_to_euler, rotation_angle_deg
+from shared.wire import Features, Intrinsics
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
 DEFAULT_METHOD = "auto"

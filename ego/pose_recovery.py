@@ -16,7 +16,7 @@ import numpy as np
 from ego.pose_estimation import PoseResult, estimate_pose
 from ego.pose_registry import PoseEntry, PoseRegistry, compose
 from shared.config import PoseRecoveryConfig
-from shared.features import Features
+from shared.wire import Features
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,9 @@ from shared.config import EgoConfig
 from shared.errors import ConfigError
 from shared.geometry import euler_to_matrix, is_rotation
 from shared.keys import check_name
-from shared.messages import POSE_ESTIMATE_SCHEMA, Header, PoseEstimate
 from shared.scenario import load_scenario, relative_pose
+from shared.wire import Header, PoseEstimate
+from shared.wire.poses import MAXIMA
 
 log = logging.getLogger("coop-ego.registry")
 STATE_SCHEMA = "coop.pose_registry/1"
@@ -123,7 +124,7 @@ class PoseRegistry:
                 names = ("rot_std_deg", "trans_std_m", "residual", "estimated_at", "inliers")
                 figures = [float(p.get(k, 0.0)) for k in names]
                 # the PoseEstimate schema's ranges: a stored pose must be publishable
-                limits = [POSE_ESTIMATE_SCHEMA["properties"][k]["maximum"] for k in names]
+                limits = [MAXIMA[k] for k in names]
                 if not all(math.isfinite(x) and 0 <= x <= hi for x, hi in zip(figures, limits)):
                     raise ValueError(f"{', '.join(names)} must be finite and in [0, {limits}], got {figures}")
                 entry = PoseEntry(R, t, "stored", figures[0], figures[1], int(figures[4]), figures[2], figures[3],

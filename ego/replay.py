@@ -7,9 +7,8 @@ Otherwise every tick found in the agents' tracks is processed in order with all 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
-
-import numpy as np
 
 from ego.budget import BudgetPlan
 from ego.forecast.factory import make_forecaster
@@ -18,8 +17,8 @@ from ego.pose_registry import PoseEntry, registry_from_config
 from shared import keys
 from shared.config import EgoConfig
 from shared.errors import MessageError
-from shared.messages import ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 from shared.recording import Recorder, read_records
+from shared.wire import ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 
 
 def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], TrackBatch], list[ForecastBatch], list[PoseEstimate]]:
@@ -79,13 +78,10 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     return len(plan)
 
 
-def forecasts_equal(a: ForecastBatch, b: ForecastBatch, atol: float = 1e-6) -> bool:
-    """Same tick, same tracks, same means and covariances (to the wire's rounding)."""
-    if a.header.tick != b.header.tick or len(a.forecasts) != len(b.forecasts):
-        return False
-    for fa, fb in zip(a.forecasts, b.forecasts):
-        if fa.gid != fb.gid or fa.sources != fb.sources or fa.ego_sees != fb.ego_sees:
-            return False
-        if not (np.allclose(fa.means, fb.means, atol=atol) and np.allclose(fa.covs, fb.covs, atol=atol)):
-            return False
-    return True
+def forecasts_equal(a: ForecastBatch, b: ForecastBatch) -> bool:
+    """Every field the same, exactly as on the wire, but the header's `sent_at` (the wall clock at publish):
+    the two batches encode to the same bytes once their sent_at agree."""
+    def unstamped(x: ForecastBatch) -> bytes:
+        return encode(replace(x, header=replace(x.header, sent_at=0.0)))
+
+    return unstamped(a) == unstamped(b)

@@ -15,8 +15,8 @@ from shared import keys
 from shared.bus import free_loopback_port, open_session
 from shared.config import CONFIG_DIR, BusConfig
 from shared.errors import MessageError
-from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.timegrid import STEP_S
+from shared.wire import ForecastBatch, TrackBatch, decode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

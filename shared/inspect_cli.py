@@ -10,8 +10,8 @@ import numpy as np
 
 from shared import keys
 from shared.errors import MessageError
-from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.recording import channel_schemas, read_records
+from shared.wire import ForecastBatch, TrackBatch, decode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,10 +1,22 @@
-"""Zenoh key expressions of the wire protocol (DESIGN.md, "On the wire")."""
+"""Zenoh key expressions of the wire protocol.
+
+An agent publishes under `coop/<site>/<agent>/<leaf>`, an ego under `coop/<site>/ego/<ego>/<leaf>`; which
+leaf carries which message is the wire registry's (`shared.wire`, each message's `leaf` and `publisher`).
+Besides messages, each agent holds a liveliness token on `coop/<site>/<agent>/alive`.
+"""
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+from typing import Literal
 
-_NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+from shared.wire import FEATURES, FORECAST_BATCH, HEALTH, POSE_ESTIMATE, SIM_TRUTH, TRACK_BATCH
+from shared.wire.codec import NAME_PATTERN
+
+ALIVE = "alive"  # the leaf of an agent's liveliness token
+EGO = "ego"  # the third chunk of every ego key
+_NAME = re.compile(NAME_PATTERN)
 
 
 def check_name(kind: str, name: str) -> str:
@@ -14,36 +26,70 @@ def check_name(kind: str, name: str) -> str:
     return name
 
 
+@dataclass(frozen=True)
+class Key:
+    """A parsed key: its site, whose it is ("agent" or "ego"), that agent's or ego's name, and its leaf."""
+
+    site: str
+    publisher: Literal["agent", "ego"]
+    name: str
+    leaf: str
+
+
+def parse(key: str) -> Key | None:
+    """`coop/<site>/<agent>/<leaf>` or `coop/<site>/ego/<ego>/<leaf>` as a Key; None for any other shape."""
+    parts = key.split("/")
+    if parts[0] != "coop":
+        return None
+    if len(parts) == 4 and parts[2] != EGO:
+        return Key(parts[1], "agent", parts[2], parts[3])
+    if len(parts) == 5 and parts[2] == EGO:
+        return Key(parts[1], "ego", parts[3], parts[4])
+    return None
+
+
+def agent_key(site: str, agent: str, leaf: str) -> str:
+    return f"coop/{site}/{agent}/{leaf}"
+
+
+def ego_key(site: str, ego: str, leaf: str) -> str:
+    return f"coop/{site}/{EGO}/{ego}/{leaf}"
+
+
 def tracks(site: str, agent: str) -> str:
-    return f"coop/{site}/{agent}/tracks"
+    return agent_key(site, agent, TRACK_BATCH.leaf)
 
 
 def features(site: str, agent: str) -> str:
-    return f"coop/{site}/{agent}/features"
+    return agent_key(site, agent, FEATURES.leaf)
+
+
+def truth(site: str, camera: str) -> str:
+    return agent_key(site, camera, SIM_TRUTH.leaf)
 
 
 def alive(site: str, agent: str) -> str:
-    return f"coop/{site}/{agent}/alive"
+    return agent_key(site, agent, ALIVE)
 
 
 def forecasts(site: str, ego: str) -> str:
-    return f"coop/{site}/ego/{ego}/forecasts"
+    return ego_key(site, ego, FORECAST_BATCH.leaf)
 
 
 def poses(site: str, ego: str) -> str:
-    return f"coop/{site}/ego/{ego}/poses"
+    return ego_key(site, ego, POSE_ESTIMATE.leaf)
 
 
 def health(site: str, ego: str) -> str:
-    return f"coop/{site}/ego/{ego}/health"
+    return ego_key(site, ego, HEALTH.leaf)
 
 
 def all_tracks(site: str) -> str:
-    return f"coop/{site}/*/tracks"
+    return agent_key(site, "*", TRACK_BATCH.leaf)
 
 
 def all_alive(site: str) -> str:
-    return f"coop/{site}/*/alive"
+    return agent_key(site, "*", ALIVE)
 
 
 def everything(site: str) -> str:
@@ -52,12 +98,10 @@ def everything(site: str) -> str:
 
 def agent_of(key: str) -> str | None:
     """The agent chunk of `coop/<site>/<agent>/<leaf>`, or None for any other shape (ego keys included)."""
-    parts = key.split("/")
-    if len(parts) == 4 and parts[0] == "coop" and parts[2] != "ego":
-        return parts[2]
-    return None
+    k = parse(key)
+    return k.name if k is not None and k.publisher == "agent" else None
 
 
 def leaf_of(key: str) -> str:
-    """The last chunk of a key: 'tracks', 'forecasts', 'poses', 'health', 'features', 'alive'."""
+    """The last chunk of a key: 'tracks', 'forecasts', 'poses', 'health', 'features', 'truth', 'alive'."""
     return key.rsplit("/", 1)[-1]

@@ -1,7 +1,8 @@
 """MCAP recording and reading of bus traffic.
 
-Each key expression is one channel; JSON messages use the `jsonschema` schema encoding with the message's
-JSON Schema, so standard MCAP tools can read them. Files are chunked with CRCs and rotated by size or age;
+Each key expression is one channel; the wire registry (`shared.wire`) gives by the key's leaf the message
+and its encoding: JSON messages use the `jsonschema` schema encoding with the message's JSON Schema, so
+standard MCAP tools can read them; the binary features message names its format as the message encoding. Files are chunked with CRCs and rotated by size or age;
 the writer closes the open chunk every `flush_s`, so a daemon killed with SIGKILL leaves a file whose
 chunks up to the last flush are readable with `read_records(..., recover=True)` or `mcap recover`.
 """
@@ -19,19 +20,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from shared import keys
-from shared.messages import schema_json
-
-LEAF_SCHEMA = {
-    "tracks": "coop.TrackBatch",
-    "forecasts": "coop.ForecastBatch",
-    "poses": "coop.PoseEstimate",
-    "health": "coop.Health",
-}
-
-
-# Channels that do not carry JSON: their message encoding names the binary format.
-LEAF_ENCODING = {"features": "coop.features"}
+from shared import keys, wire
 
 
 @dataclass
@@ -93,13 +82,14 @@ class Recorder:
     def _channel(self, topic: str) -> int:
         assert self._writer is not None
         if topic not in self._channels:
-            name = LEAF_SCHEMA.get(keys.leaf_of(topic))
+            spec = wire.BY_LEAF.get(keys.leaf_of(topic))
+            schema = None if spec is None else spec.schema_json()
             schema_id = 0
-            if name is not None:
-                if name not in self._schemas:
-                    self._schemas[name] = self._writer.register_schema(name, "jsonschema", schema_json(name))
-                schema_id = self._schemas[name]
-            encoding = LEAF_ENCODING.get(keys.leaf_of(topic), "json")
+            if spec is not None and schema is not None:
+                if spec.name not in self._schemas:
+                    self._schemas[spec.name] = self._writer.register_schema(spec.name, "jsonschema", schema)
+                schema_id = self._schemas[spec.name]
+            encoding = "json" if spec is None else spec.encoding  # what is not a message: JSON, schema-less
             self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
         return self._channels[topic]
 

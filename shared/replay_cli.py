@@ -17,9 +17,9 @@ from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import MessageError
-from shared.messages import TrackBatch, decode, encode
 from shared.recording import read_records
 from shared.timegrid import Clock, tick_of, time_of
+from shared.wire import TrackBatch, decode, encode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,6 +1,7 @@
 """The shared 0.4 s grid and the (optionally accelerated) clock all processes agree on.
 
-Tick k is the instant k * 0.4 s since the Unix epoch. A simulated run may go faster than real time:
+Tick k is the instant k * STEP_S (0.4 s) since the Unix epoch; forecasters look OBS_STEPS ticks back and
+PRED_STEPS ticks ahead. A simulated run may go faster than real time:
 processes given the same `epoch` and `speed` compute the same simulated time, so ticks still line up.
 """
 
@@ -10,7 +11,9 @@ import math
 import time
 from dataclasses import dataclass
 
-STEP_S = 0.4
+STEP_S = 0.4  # s between grid ticks
+OBS_STEPS = 8  # ticks of history a forecaster sees
+PRED_STEPS = 12  # ticks a forecast covers
 
 
 def tick_of(t: float) -> int:

@@ -17,7 +17,7 @@ from ego.inbox import FairInbox
 from ego.pipeline import EgoPipeline, TickResult
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.config import BudgetConfig, EgoConfig, ForecasterConfig
-from shared.messages import Header, Track, TrackBatch
+from shared.wire import Header, Track, TrackBatch
 
 MODEL = MODELS_DIR / "default.pt" if (MODELS_DIR / "default.pt").is_file() else MODELS_DIR / "zara1.pt"
 

@@ -26,10 +26,10 @@ import zenoh
 from shared import keys
 from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
-from shared.messages import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import STEP_S, tick_of, time_of
+from shared.wire import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
 from tests.daemons import ROOT, Site, notifications_until, spawn_notified
 
 pytestmark = pytest.mark.slow

@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.errors import MessageError
-from shared.features import (
+from shared.features import extract_features, sample_depth
+from shared.wire.features import (
     HEADER_BYTES,
     MAX_KEYPOINTS,
     MAX_MESSAGE_BYTES,
@@ -20,8 +21,6 @@ from shared.features import (
     Intrinsics,
     decode_features,
     encode_features,
-    extract_features,
-    sample_depth,
 )
 
 TUM = Intrinsics(517.3, 516.5, 318.6, 255.3, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))

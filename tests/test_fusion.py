@@ -2,7 +2,7 @@ import numpy as np
 
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from shared.geometry import euler_to_matrix
-from shared.messages import Header, Track, TrackBatch
+from shared.wire import Header, Track, TrackBatch
 
 
 def obs(agent: str, lid: int, x: float, y: float, visible: bool = True) -> Observation:

@@ -1,8 +1,9 @@
 """Bad input: every decoder of outside input raises only its typed error, on generated and mutated input.
 
 Property-based (hypothesis) cases per decoder, a short run of `coop fuzz` (the benchmark runs >= 100k cases),
-the pose registry's state file, and the ego's fast paths (ego/input.py, ego/output.py) checked against
-`shared.messages` on the same inputs.
+the pose registry's state file, and the strictness of the one wire codec: on the same mutated inputs it
+accepts exactly what the message's JSON Schema (checked by the `jsonschema` package) and the checks a schema
+cannot state accept, with the same content, and it writes exactly the bytes the wire format prescribes.
 """
 
 from __future__ import annotations
@@ -14,23 +15,35 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jsonschema
 import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ego.input import decode_track_batch
-from ego.output import encode_forecast_batch
 from ego.pose_registry import STATE_SCHEMA, PoseRegistry
+from shared import wire
 from shared.config import load_agent_config, load_ego_config
 from shared.errors import ConfigError, MessageError
-from shared.features import decode_features
-from shared.fuzz_cli import Target, case_input, config_reason, feature_seeds, fuzz, message_seeds
-from shared.messages import Forecast, ForecastBatch, Header, Health, PoseEstimate, TrackBatch, decode, encode
+from shared.fuzz import Target, case_input, config_reason, feature_seeds, fuzz, message_seeds
+from shared.wire import (
+    Forecast,
+    ForecastBatch,
+    Header,
+    Health,
+    PoseEstimate,
+    SimTruth,
+    Track,
+    TrackBatch,
+    decode,
+    decode_features,
+    encode,
+)
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-TYPES = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health}
+TYPES = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health,
+         "SimTruth": SimTruth}
 SEEDS = message_seeds()
 
 scalars = st.one_of(
@@ -202,7 +215,7 @@ def test_coop_fuzz_short_run_finds_nothing(tmp_path: Path) -> None:
     assert totals.cases == 1050
     assert not totals.escapes, totals.escapes[:3]
     assert not totals.hangs
-    assert len(totals.reasons) == 7
+    assert len(totals.reasons) == len(wire.REGISTRY) + 2 == 8  # every message, the two configs
     for name, counts in totals.reasons.items():  # every target both accepts and refuses some inputs
         assert counts.get("ok", 0) > 0 and sum(counts.values()) - counts.get("ok", 0) > 0, (name, counts)
 
@@ -242,21 +255,47 @@ def test_config_reasons() -> None:
     assert config_reason(f"{path}: unknown field 'x' (allowed: a)", path) == "unknown_field"
 
 
-# --- the ego's fast paths agree with shared.messages ---
-def _outcome_decode(data: bytes) -> Any:
+# --- the one codec is strict: it accepts what the wire's definition accepts, and writes its bytes ---
+# The project's integers are written without a fraction (3, not 3.0): JSON Schema cannot say so.
+_TYPES = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine(
+    "integer", lambda _, x: isinstance(x, int) and not isinstance(x, bool))
+Validator = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=_TYPES)
+
+
+def _no_constants(name: str) -> Any:
+    raise ValueError(name)
+
+
+def _psd(c: np.ndarray) -> bool:
+    return bool(np.allclose(c, c.T, atol=1e-6) and np.linalg.eigvalsh((c + c.T) / 2).min() >= -1e-6)
+
+
+def _outcome_reference(data: bytes) -> Any:
+    """A TrackBatch by the definition: JSON without NaN, valid against the schema stored in recordings, from a
+    known sender, with unique track ids and symmetric positive semi-definite covariances; its content."""
+    try:
+        d = json.loads(data, parse_constant=_no_constants)
+    except (ValueError, RecursionError):
+        return "refused"
+    if not Validator(wire.TRACK_BATCH.schema).is_valid(d) or d["sender"] not in {"cam1", "cam2"}:
+        return "refused"
+    ids = [t["id"] for t in d["tracks"]]
+    if len(set(ids)) < len(ids) or any(t["cov"] is not None and not _psd(np.reshape(t["cov"], (3, 3)))
+                                       for t in d["tracks"]):
+        return "refused"
+    return (Header(d["sender"], d["seq"], d["tick"], float(d["sent_at"])), d["frame"],
+            [(t["id"], [float(x) for x in t["p"]], [float(x) for x in t["v"]],
+              None if t["cov"] is None else np.reshape(np.array(t["cov"], float), (3, 3)).tolist(), t["visible"])
+             for t in d["tracks"]])
+
+
+def _outcome_codec(data: bytes, reasons: list[str] | None = None) -> Any:
     try:
         b = decode(data, TrackBatch, {"cam1", "cam2"})
     except MessageError as exc:
-        return exc.reason
-    return (b.header, b.frame, [(t.id, t.p.tolist(), t.v.tolist(), None if t.cov is None else t.cov.tolist(),
-                                 t.visible) for t in b.tracks])
-
-
-def _outcome_fast(data: bytes) -> Any:
-    try:
-        b = decode_track_batch(data, {"cam1", "cam2"})
-    except MessageError as exc:
-        return exc.reason
+        if reasons is not None:
+            reasons.append(exc.reason)
+        return "refused"
     return (b.header, b.frame, [(t.id, t.p.tolist(), t.v.tolist(), None if t.cov is None else t.cov.tolist(),
                                  t.visible) for t in b.tracks])
 
@@ -267,7 +306,7 @@ track_numbers = st.one_of(st.floats(-2e4, 2e4), st.integers(-20000, 20000), scal
 @settings(max_examples=100, deadline=None)
 @given(which=st.integers(0, 10), path=st.lists(st.integers(0, 1000), min_size=1, max_size=5),
        value=st.one_of(track_numbers, json_values), mutate=st.booleans())
-def test_fast_track_batch_decoding_is_decode(which: int, path: list[int], value: Any, mutate: bool) -> None:
+def test_track_batch_decoding_is_the_definition(which: int, path: list[int], value: Any, mutate: bool) -> None:
     seeds = SEEDS["TrackBatch"]
     obj = json.loads(seeds[which % len(seeds)])
     if mutate:
@@ -276,13 +315,13 @@ def test_fast_track_batch_decoding_is_decode(which: int, path: list[int], value:
         data = _dumps(obj)
     except (ValueError, RecursionError):
         return
-    assert _outcome_fast(data) == _outcome_decode(data)
+    assert _outcome_codec(data) == _outcome_reference(data)
 
 
 @settings(max_examples=100, deadline=None)
 @given(cov=st.lists(st.floats(-2.0, 2.0), min_size=9, max_size=9), p=st.lists(st.floats(-1.2e4, 1.2e4), min_size=3,
                                                                              max_size=3))
-def test_fast_track_batch_decoding_on_covariances_and_bounds(cov: list[float], p: list[float]) -> None:
+def test_track_batch_decoding_on_covariances_and_bounds(cov: list[float], p: list[float]) -> None:
     """Near the PSD and range limits, where a vectorised check could disagree with the per-track one."""
     c = np.array(cov).reshape(3, 3)
     for m in (c, (c + c.T) / 2, c @ c.T, c @ c.T - 1e-6 * np.eye(3)):
@@ -290,16 +329,41 @@ def test_fast_track_batch_decoding_on_covariances_and_bounds(cov: list[float], p
         obj["tracks"][0]["cov"] = [round(float(x), 6) for x in m.reshape(9)]
         obj["tracks"][0]["p"] = [round(x, 6) for x in p]
         data = _dumps(obj)
-        assert _outcome_fast(data) == _outcome_decode(data)
+        reasons: list[str] = []
+        assert _outcome_codec(data, reasons) == _outcome_reference(data)
+        assert reasons in ([], ["out_of_range"])  # a bound or a covariance: both out of range
+
+
+def _r(x: float) -> float:
+    return round(float(x), 6)
+
+
+def _bytes_reference(batch: ForecastBatch) -> Any:
+    """The ForecastBatch as the wire format prescribes it: fields in this order, floats rounded to 1e-6,
+    compact json.dumps; refused (ValueError) if its schema refuses it."""
+    d = {"schema": "coop.ForecastBatch", "version": 1, "sender": batch.header.sender, "seq": batch.header.seq,
+         "tick": batch.header.tick, "sent_at": batch.header.sent_at, "frame": "ego_ground", "model": batch.model,
+         "inputs": [{"agent": a, "seq": int(s)} for a, s in batch.inputs],
+         "forecasts": [{"gid": int(f.gid), "sources": list(f.sources), "ego_sees": bool(f.ego_sees),
+                        "obs_tick": int(f.obs_tick), "age_s": _r(f.age_s), "state": [_r(x) for x in f.state],
+                        "means": [[_r(x), _r(y)] for x, y in f.means],
+                        "covs": [[_r(c[0, 0]), _r(c[0, 1]), _r(c[1, 1])] for c in f.covs]} for f in batch.forecasts]}
+    try:
+        data = json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return ValueError
+    return data if Validator(wire.FORECAST_BATCH.schema).is_valid(d) else ValueError
 
 
 @settings(max_examples=60, deadline=None)
 @given(n=st.integers(0, 40), scale=st.sampled_from([1.0, 100.0, 9000.0, 2e4]), age=st.floats(0, 10),
-       bad=st.sampled_from([None, "nan", "inf", "age"]))
-def test_fast_forecast_encoding_is_encode(n: int, scale: float, age: float, bad: str | None) -> None:
+       bad=st.sampled_from([None, "nan", "inf", "age"]), tiny=st.booleans())
+def test_forecast_encoding_is_the_wire_format(n: int, scale: float, age: float, bad: str | None, tiny: bool) -> None:
     rng = np.random.default_rng(n)
-    fs = [Forecast(i, ["cam1"], bool(i % 2), 10, age, rng.normal(size=4) * scale, rng.normal(size=(12, 2)) * scale,
-                   np.tile(np.eye(2) * scale, (12, 1, 1))) for i in range(n)]
+    unit = 1e-5 if tiny else 1.0  # numbers Python writes in exponent form, msgspec does not
+    fs = [Forecast(i, ["cam1"], bool(i % 2), 10, age, rng.normal(size=4) * scale * unit,
+                   rng.normal(size=(12, 2)) * scale * unit, np.tile(np.eye(2) * scale * unit, (12, 1, 1)))
+          for i in range(n)]
     if bad and fs:
         if bad == "age":
             fs[-1].age_s = -1.0
@@ -307,11 +371,24 @@ def test_fast_forecast_encoding_is_encode(n: int, scale: float, age: float, bad:
             fs[-1].means[3, 1] = math.nan if bad == "nan" else math.inf
     batch = ForecastBatch(Header("ego1", 1, 10, 1.6e9), fs, "lstm", [("cam1", 3)])
     try:
-        expected: Any = encode(batch)
-    except ValueError:
-        expected = ValueError
-    try:
-        got: Any = encode_forecast_batch(batch)
+        got: Any = encode(batch)
     except ValueError:
         got = ValueError
-    assert got == expected
+    assert got == _bytes_reference(batch)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(0, 30), scale=st.sampled_from([1e-6, 1e-5, 1.0, 300.0, 1.2e4]), cov=st.booleans())
+def test_track_encoding_round_trips(n: int, scale: float, cov: bool) -> None:
+    """What the encoder writes, the decoder takes back unchanged, or the encoder refuses what it would refuse."""
+    rng = np.random.default_rng(n)
+    tracks = [Track(i, rng.normal(size=3) * scale, np.clip(rng.normal(size=3) * scale, -100, 100),
+                    np.eye(3) * scale if cov and i % 2 else None, bool(i % 3)) for i in range(n)]
+    batch = TrackBatch(Header("cam1", 5, 7, 1.7e9), tracks)
+    try:
+        data = encode(batch)
+    except ValueError:
+        assert n and scale > 1e4  # positions beyond 1e4 m
+        return
+    assert _outcome_reference(data) == _outcome_codec(data) != "refused"
+    assert encode(decode(data, TrackBatch)) == data

@@ -13,8 +13,8 @@ import zenoh
 
 from shared.bus import open_session
 from shared.config import BusConfig
-from shared.messages import ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
 from shared.recording import read_records
+from shared.wire import ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
 from tests.daemons import Site
 
 pytestmark = pytest.mark.slow

@@ -306,8 +306,8 @@ def test_agent_daemon_runs_the_image_pipeline(free_port: Callable[[], int], tmp_
     from shared import keys
     from shared.bus import open_session
     from shared.config import BusConfig
-    from shared.messages import TrackBatch, decode
     from shared.timegrid import time_of
+    from shared.wire import TrackBatch, decode
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     epoch = time.time()

@@ -16,10 +16,10 @@ from ego.replay import forecasts_equal
 from shared.bus import free_loopback_port
 from shared.config import DEMO_SCENARIO
 from shared.geometry import camera_to_ground
-from shared.messages import ForecastBatch, TrackBatch, decode
 from shared.recording import read_records
 from shared.scenario import load_scenario, world_to_camera
 from shared.timegrid import STEP_S
+from shared.wire import ForecastBatch, TrackBatch, decode
 from tests.daemons import ROOT, Site
 
 pytestmark = pytest.mark.slow
@@ -95,8 +95,8 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
 
 def test_pose_of_cam1_is_recovered_from_features(demo_run: tuple[Site, Path]) -> None:
     from ego.pose_estimation import rotation_error_deg
-    from shared.messages import PoseEstimate
     from shared.scenario import relative_pose
+    from shared.wire import PoseEstimate
 
     _, path = demo_run
     poses = [decode(r.data, PoseEstimate) for r in read_records(path) if r.topic.endswith("/poses")]
@@ -116,7 +116,7 @@ def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path:
     _, live = load(path)
     replayed = [decode(x.data, ForecastBatch) for x in read_records(out)]
     assert len(replayed) == len(live)
-    assert all(forecasts_equal(a, b, atol=0.0) for a, b in zip(live, replayed))
+    assert all(forecasts_equal(a, b) for a, b in zip(live, replayed))
 
 
 def test_inspect_reports_topics(demo_run: tuple[Site, Path]) -> None:

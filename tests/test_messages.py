@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shared.errors import MessageError
-from shared.messages import (
+from shared.wire import (
     Forecast,
     ForecastBatch,
     Header,

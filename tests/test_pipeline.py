@@ -11,7 +11,7 @@ from ego.fusion import observations_from_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseRegistry
 from shared.config import EgoConfig, FusionConfig
-from shared.messages import Header, Track, TrackBatch
+from shared.wire import Header, Track, TrackBatch
 
 
 def batches(k: int, cov: float) -> dict[str, TrackBatch]:

@@ -26,8 +26,8 @@ from ego.pose_estimation import (
     translation_direction_error_deg,
     undistort_keypoints,
 )
-from shared.features import Features, Intrinsics
 from shared.geometry import euler_to_matrix, matrix_to_euler
+from shared.wire import Features, Intrinsics
 
 K = Intrinsics(500.0, 500.0, 320.0, 240.0)
 KD = Intrinsics(520.0, 518.0, 318.0, 250.0, (0.25, -0.9, -0.005, 0.003, 1.1))  # Kinect-like distortion

@@ -17,7 +17,7 @@ import pytest
 
 from ego.pose_cli import PairSpec, load_pairs, pair_features
 from ego.pose_estimation import PoseResult, estimate_pose, rotation_error_deg
-from shared.features import Features
+from shared.wire import Features
 
 # pair -> (method auto chooses, max rotation error deg, max metric translation error m); None = refused
 EXPECTED: dict[str, tuple[str, float, float] | None] = {

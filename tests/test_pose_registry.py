@@ -18,11 +18,11 @@ from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.bus import open_session
 from shared.config import DEMO_SCENARIO, BusConfig, PoseRecoveryConfig
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
 from shared.geometry import euler_to_matrix
-from shared.messages import Health, PoseEstimate, decode
 from shared.recording import read_records
 from shared.scenario import Scenario, SimCamera, load_scenario, relative_pose
+from shared.wire import Features, Health, Intrinsics, PoseEstimate, decode
 from tests.daemons import Site
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from shared.messages import Header, Track, TrackBatch, decode, encode
 from shared.recording import Recorder, channel_schemas, read_records
+from shared.wire import Header, Track, TrackBatch, decode, encode
 
 
 def batch(i: int) -> bytes:

@@ -17,8 +17,8 @@ import numpy as np
 from ego.experiments.ego_runs import ForecastRecord, match_forecasts
 from ego.experiments.sim_recording import SimRun
 from ego.experiments.tracks import pedestrian_tracks, truth_future
-from ego.forecast.base import OBS_STEPS, PRED_STEPS
 from ego.forecast.metrics import mahalanobis_sq
+from shared.timegrid import OBS_STEPS, PRED_STEPS
 
 CLASSES = ("ego_sees", "occluded_in_ego_view", "hidden_seen_by_other", "hidden_tracked_by_other", "hidden_from_ego")
 

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ego.experiments.ego_runs import ForecastRecord, match_forecasts
-from ego.forecast.base import OBS_STEPS, PRED_STEPS, STEP_S, Forecaster
+from ego.forecast.base import Forecaster
 from ego.forecast.metrics import ade_fde, coverage
 from shared.geometry import gaussian_entropy, gaussian_kl
+from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
 
 @dataclass

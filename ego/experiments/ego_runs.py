@@ -14,11 +14,12 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ego.experiments.sim_recording import SimRun
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.forecast.base import Forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.config import BudgetConfig, EgoConfig, ForecasterConfig, FusionConfig, RecordingConfig
-from shared.messages import Forecast
+from shared.timegrid import OBS_STEPS
+from shared.wire import Forecast
 
 
 @dataclass

@@ -22,7 +22,7 @@ from ego.experiments.pose_noise import (
     pose_from_params,
     propagated,
 )
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.forecast.base import Forecaster
 from ego.forecast.metrics import ade_fde, coverage, mahalanobis_sq
 from shared.geometry import (
     camera_cov_to_ground,
@@ -30,7 +30,7 @@ from shared.geometry import (
     level_from_camera,
     rotate_covariances_into_reference,
 )
-from shared.timegrid import STEP_S
+from shared.timegrid import OBS_STEPS, STEP_S
 
 
 @dataclass

@@ -17,9 +17,9 @@ import numpy as np
 from ego.experiments.ego_runs import ForecastRecord, match_forecasts
 from ego.experiments.sim_recording import SimRun
 from ego.experiments.tracks import pedestrian_tracks, truth_future
-from ego.forecast.base import PRED_STEPS
 from ego.forecast.metrics import mahalanobis_sq
 from shared.geometry import camera_to_ground
+from shared.timegrid import PRED_STEPS
 
 INSTANT_STEPS = 8  # T = 3.2 s after the pedestrian appears
 

@@ -1,14 +1,13 @@
 """Reading a `coop simulate` recording: per camera its TrackBatches, features and ground truth by tick.
 
-The truth channel (`coop/<site>/<cam>/truth`, JSON `coop.SimTruth` v1) holds per grid tick every
-pedestrian present, in that camera's OpenCV frame (m), with `in_view` (inside the image and range) and
-`visible` (in view, not behind a wall, not in an occlusion window), and the true relative pose of every other
-camera, X_other = R X_this + t.
+The truth channel (`coop/<site>/<cam>/truth`, `coop.SimTruth`, defined in `shared.wire.sim_truth`) holds
+per grid tick every pedestrian present, in that camera's OpenCV frame (m), with `in_view` (inside the image
+and range) and `visible` (in view, not behind a wall, not in an occlusion window), and the true relative pose
+of every other camera, X_other = R X_this + t.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,22 +15,8 @@ import numpy as np
 
 from shared import keys
 from shared.errors import ConfigError, MessageError
-from shared.features import Features, decode_features
-from shared.messages import TrackBatch, decode
 from shared.recording import read_records
-
-TRUTH_SCHEMA = "coop.SimTruth"
-
-
-@dataclass(frozen=True)
-class TruthPedestrian:
-    """One pedestrian at one tick in one camera's frame: p (3,) m, OpenCV camera frame."""
-
-    id: int
-    p: np.ndarray
-    since_appear_s: float
-    in_view: bool
-    visible: bool
+from shared.wire import Features, SimTruth, TrackBatch, TruthPedestrian, decode, decode_features
 
 
 @dataclass
@@ -63,25 +48,6 @@ class SimRun:
         return self.cameras[name]
 
 
-def _truth_from_json(data: bytes, where: str) -> tuple[int, dict[int, TruthPedestrian], dict[str, tuple[np.ndarray, np.ndarray]]]:
-    try:
-        d = json.loads(data)
-        if d.get("schema") != TRUTH_SCHEMA or d.get("version") != 1:
-            raise ValueError(f"schema {d.get('schema')!r} v{d.get('version')}, expected {TRUTH_SCHEMA} v1")
-        peds = {
-            int(p["id"]): TruthPedestrian(int(p["id"]), np.asarray(p["p"], dtype=float), float(p["since_appear_s"]),
-                                          bool(p["in_view"]), bool(p["visible"]))
-            for p in d["pedestrians"]
-        }
-        poses = {
-            name: (np.asarray(v["R"], dtype=float).reshape(3, 3), np.asarray(v["t"], dtype=float).reshape(3))
-            for name, v in d["poses"].items()
-        }
-        return int(d["tick"]), peds, poses
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        raise ConfigError(f"{where}: not a valid truth message ({exc})") from None
-
-
 def load_sim_run(path: str | Path) -> SimRun:
     """Read a recording written by `coop simulate`; ConfigError if it is not one."""
     path = Path(path)
@@ -107,9 +73,9 @@ def load_sim_run(path: str | Path) -> SimRun:
             elif leaf == "features":
                 cam.features.append(decode_features(rec.data))
             elif leaf == "truth":
-                tick, peds, poses = _truth_from_json(rec.data, where)
-                cam.truth[tick] = peds
-                cam.poses = poses
+                truth = decode(rec.data, SimTruth)
+                cam.truth[truth.tick] = {p.id: p for p in truth.pedestrians}
+                cam.poses = truth.poses
         except MessageError as exc:
             raise ConfigError(f"{where}: {exc}") from None
     if not cameras:

@@ -24,12 +24,13 @@ from ego.experiments.ego_runs import run_ego
 from ego.experiments.pose_noise import pose_params
 from ego.experiments.sim_recording import SimRun, load_sim_run
 from ego.experiments.tracks import pedestrian_tracks, truth_ground
-from ego.forecast.base import OBS_STEPS, Forecaster
+from ego.forecast.base import Forecaster
 from ego.pose_estimation import PoseResult, estimate_pose, rotation_error_deg
 from ego.pose_registry import PoseEntry
 from shared.errors import CoopError
 from shared.geometry import rotation_angle_deg
 from shared.scenario import Scenario, load_scenario
+from shared.timegrid import OBS_STEPS
 
 SEGMENT_STEPS = 28  # 11.2 s per pedestrian: tracker start-up, 8 observed, 12 future, and some slack
 INTERMITTENT = "1:3"  # seconds after appearance the ego does not see a pedestrian (paper's intermittent case)

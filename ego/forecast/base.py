@@ -6,10 +6,6 @@ from typing import Protocol
 
 import numpy as np
 
-OBS_STEPS = 8
-PRED_STEPS = 12
-STEP_S = 0.4
-
 
 class Forecaster(Protocol):
     """Maps observed states to per-step Gaussians, in the frame of the input.

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ego.forecast.base import PRED_STEPS, STEP_S
 from ego.forecast.canonical import canonical_pose, from_canonical, positions_to_canonical
 from shared.errors import ConfigError
+from shared.timegrid import PRED_STEPS, STEP_S
 
 CV_SCHEMA = "coop.cv_covariance/1"
 

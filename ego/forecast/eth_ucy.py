@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ego.forecast.base import OBS_STEPS, PRED_STEPS, STEP_S
 from shared.errors import ConfigError
+from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
 FOLDS = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")

@@ -14,9 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-OBS_STEPS = 8
-PRED_STEPS = 12
-STEP_S = 0.4
+from shared.timegrid import PRED_STEPS
+
 MIN_DISPLACEMENT_M = 1e-3
 VAR_FLOOR_M2 = 1e-4
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ego.forecast.base import OBS_STEPS, PRED_STEPS
 from ego.forecast.train import load_torchscript
 from shared.errors import ConfigError
+from shared.timegrid import OBS_STEPS, PRED_STEPS
 
 
 def params_to_covs(params: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from shared import keys
 from shared.config import EgoConfig
 from shared.errors import MessageError
 from shared.recording import Recorder, read_records
-from shared.wire import ForecastBatch, PoseEstimate, TrackBatch, decode, encode
+from shared.wire import TRACK_BATCH, ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 
 
 def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], TrackBatch], list[ForecastBatch], list[PoseEstimate]]:
@@ -29,7 +29,7 @@ def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], Tr
     for rec in read_records(path, recover=True):
         leaf = keys.leaf_of(rec.topic)
         try:
-            if leaf == "tracks":
+            if leaf == TRACK_BATCH.leaf:
                 b = decode(rec.data, TrackBatch, set(cfg.agents))
                 batches[(b.header.sender, b.header.seq)] = b
             elif rec.topic == keys.forecasts(cfg.site, cfg.name):

@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("shared.inspect_cli", "print topics, counts, time span and gaps of an MCAP recording"),
     "bench-ego": ("ego.bench_ego_cli", "measure how many TrackBatches per second a coop-ego process handles"),
     "bench-load": ("ego.bench_load_cli", "a site's traffic (50 agents x 20 tracks) into one real coop-ego: latency, CPU, degradation, largest real-time site"),
+    "bench-wire": ("shared.bench_wire_cli", "time decode + validate of a 20-track TrackBatch and encode of a 20-forecast ForecastBatch beside plain JSON"),
     "fuzz": ("shared.fuzz_cli", "fuzz every decoder (messages, features, configs) with mutated inputs: cases/s, rejections by reason"),
     "simulate": ("agent.simulate_cli", "simulate every camera of a scenario offline and write tracks, features and truth to MCAP"),
     "experiments": ("ego.experiments_cli", "the paper's experiments (transform, KL, pose noise, occlusion, cooperation) as a report"),

@@ -16,7 +16,7 @@ from shared.bus import free_loopback_port, open_session
 from shared.config import CONFIG_DIR, BusConfig
 from shared.errors import MessageError
 from shared.timegrid import STEP_S
-from shared.wire import ForecastBatch, TrackBatch, decode
+from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,11 +46,11 @@ class View:
         key = str(sample.key_expr)  # type: ignore[attr-defined]
         data = sample.payload.to_bytes()  # type: ignore[attr-defined]
         try:
-            if keys.leaf_of(key) == "tracks":
+            if keys.leaf_of(key) == TRACK_BATCH.leaf:
                 b = decode(data, TrackBatch)
                 with self.lock:
                     self.tracks[b.header.sender] = b
-            elif keys.leaf_of(key) == "forecasts":
+            elif keys.leaf_of(key) == FORECAST_BATCH.leaf:
                 f = decode(data, ForecastBatch)
                 with self.lock:
                     self.forecasts = f

@@ -11,7 +11,7 @@ import numpy as np
 from shared import keys
 from shared.errors import MessageError
 from shared.recording import channel_schemas, read_records
-from shared.wire import ForecastBatch, TrackBatch, decode
+from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,10 +67,10 @@ def forecast_latency(path: Path) -> dict[str, float] | None:
     lat = []
     for rec in read_records(path, recover=True):
         try:
-            if keys.leaf_of(rec.topic) == "tracks":
+            if keys.leaf_of(rec.topic) == TRACK_BATCH.leaf:
                 b = decode(rec.data, TrackBatch)
                 sent[(b.header.sender, b.header.seq)] = b.header.sent_at
-            elif keys.leaf_of(rec.topic) == "forecasts":
+            elif keys.leaf_of(rec.topic) == FORECAST_BATCH.leaf:
                 f = decode(rec.data, ForecastBatch)
                 inputs = [sent[i] for i in f.inputs if i in sent]
                 if inputs:

@@ -19,7 +19,7 @@ from shared.config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import MessageError
 from shared.recording import read_records
 from shared.timegrid import Clock, tick_of, time_of
-from shared.wire import TrackBatch, decode, encode
+from shared.wire import TRACK_BATCH, TrackBatch, decode, encode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    records = [r for r in read_records(Path(args.log), recover=True) if keys.leaf_of(r.topic) == "tracks"]
+    records = [r for r in read_records(Path(args.log), recover=True) if keys.leaf_of(r.topic) == TRACK_BATCH.leaf]
     if not records:
         print(f"{args.log}: no agent tracks to replay")
         return 1

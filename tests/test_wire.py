@@ -258,3 +258,17 @@ def test_the_decoder_refuses_what_the_old_one_refused_for_the_same_reasons() -> 
                 differ += 1
         assert digest.hexdigest() == target["inputs_sha256"], f"{name}: the mutators no longer make the same inputs"
         assert differ <= 10, (name, differ)
+
+
+def test_strings_that_look_like_numbers_are_left_alone() -> None:
+    """The float layout is mended on number tokens only: names and free text that read like numbers stay."""
+    for sender in ("1e-5", "2e16", "0-0", "-1e-7"):
+        data = wire.encode(wire.TrackBatch(wire.Header(sender, 1, 2, 1e-5), []))
+        assert json.loads(data)["sender"] == sender and b'"sent_at":1e-05' in data
+    for model in ("1e-5", "a]1e5]", "0.00001}", "x 1e-7 y", "v1:1e-5,[0.00001]"):
+        fb = wire.ForecastBatch(wire.Header("ego1", 1, 2, 3.0), [], model)
+        data = wire.encode(fb)
+        assert json.loads(data)["model"] == model
+        assert data == json.dumps({"schema": "coop.ForecastBatch", "version": 1, "sender": "ego1", "seq": 1, "tick": 2,
+                                   "sent_at": 3.0, "frame": "ego_ground", "model": model, "inputs": [],
+                                   "forecasts": []}, separators=(",", ":")).encode()

@@ -16,7 +16,17 @@ import numpy as np
 from shared import keys
 from shared.errors import ConfigError, MessageError
 from shared.recording import read_records
-from shared.wire import Features, SimTruth, TrackBatch, TruthPedestrian, decode, decode_features
+from shared.wire import (
+    FEATURES,
+    SIM_TRUTH,
+    TRACK_BATCH,
+    Features,
+    SimTruth,
+    TrackBatch,
+    TruthPedestrian,
+    decode,
+    decode_features,
+)
 
 
 @dataclass
@@ -67,12 +77,12 @@ def load_sim_run(path: str | Path) -> SimRun:
         leaf = keys.leaf_of(rec.topic)
         where = f"{path}: {rec.topic}"
         try:
-            if leaf == "tracks":
+            if leaf == TRACK_BATCH.leaf:
                 b = decode(rec.data, TrackBatch)
                 cam.batches[b.header.tick] = b
-            elif leaf == "features":
+            elif leaf == FEATURES.leaf:
                 cam.features.append(decode_features(rec.data))
-            elif leaf == "truth":
+            elif leaf == SIM_TRUTH.leaf:
                 truth = decode(rec.data, SimTruth)
                 cam.truth[truth.tick] = {p.id: p for p in truth.pedestrians}
                 cam.poses = truth.poses

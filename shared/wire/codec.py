@@ -171,24 +171,40 @@ def _oversized(v: Any) -> bool:
 
 # --- encoding ---
 _ENCODER = msgspec.json.Encoder()
-# A float msgspec writes unlike `repr`: in exponent form, or in fixed form with exponent -5 (0.0000ddd). Never
-# inside a string: a number is preceded by one of ,[: and the strings this is used on cannot contain those.
-_FLOAT = re.compile(rb"(?<=[,\[:])(-?)(?:(\d)(\.\d+)?e(-?)(\d+)|0\.0000([1-9])(\d*))(?=[,\]}])")
+# Floats msgspec writes unlike `repr`: in exponent form (its exponent unpadded, without +), and in fixed form
+# with exponent -5 (0.0000ddd). Two passes, each starting at a literal so the scan is fast; a match counts
+# only where a number token starts (after , [ or :), which no string this is used on can hold.
+_EXPONENT = re.compile(rb"e(-?)(\d+)(?=[,\]}])")
+_FIXED_E5 = re.compile(rb"0\.0000([1-9])(\d*)(?=[,\]}])")
+_TOKEN_START = frozenset(b",[:")
+_NUMBER_CHARS = frozenset(b"0123456789.-")
 _SAFE_TEXT = re.compile(r"[ !#-+\--9;-Z\]-~]*")  # printable ASCII but " \ , : [ (json.dumps writes it as is)
 
 
-def _python_float(m: re.Match[bytes]) -> bytes:
-    sign = m.group(1)
-    if m.group(2) is not None:
-        return sign + m.group(2) + (m.group(3) or b"") + b"e" + (m.group(4) or b"+") + m.group(5).rjust(2, b"0")
-    rest = m.group(7)
-    return sign + m.group(6) + (b"." + rest if rest else b"") + b"e-05"
+def _exponent(m: re.Match[bytes]) -> bytes:
+    data, i = m.string, m.start() - 1
+    j = i
+    while j >= 0 and data[j] in _NUMBER_CHARS:
+        j -= 1
+    if j == i or j < 0 or data[j] not in _TOKEN_START:
+        return m.group(0)
+    return b"e" + (m.group(1) or b"+") + m.group(2).rjust(2, b"0")
+
+
+def _fixed_e5(m: re.Match[bytes]) -> bytes:
+    data, i = m.string, m.start() - 1
+    if i >= 0 and data[i] == 45:  # a minus sign: it stays
+        i -= 1
+    if i < 0 or data[i] not in _TOKEN_START:
+        return m.group(0)
+    return m.group(1) + (b"." + m.group(2) if m.group(2) else b"") + b"e-05"
 
 
 def python_floats(data: bytes) -> bytes:
     """msgspec's JSON with every float written as Python's `repr` writes it; `data` must hold no string
     containing , : or [ (see `encode_json`)."""
-    return _FLOAT.sub(_python_float, data)
+    data = _EXPONENT.sub(_exponent, data)
+    return _FIXED_E5.sub(_fixed_e5, data) if b"0.0000" in data else data
 
 
 def encode_json(struct: msgspec.Struct, texts: tuple[str, ...], decoder: msgspec.json.Decoder[Any], name: str) -> bytes:

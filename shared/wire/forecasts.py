@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Annotated, Final, Literal
 
 import msgspec
@@ -97,6 +98,24 @@ SCHEMA = json_schema(ForecastBatchWire, NAME, DESCRIPTION)
 _DECODER = json_decoder(ForecastBatchWire)
 
 
+def not_psd(c: np.ndarray) -> np.ndarray:
+    """Indices of the (N, 3) covariances [sxx, sxy, syy] whose smallest eigenvalue is below -1e-6, exactly as
+    `np.linalg.eigvalsh` tells; those whose leading minors are positive beyond rounding are positive definite
+    without it (nearly all: the eigenvalues of thousands of small matrices are the cost otherwise)."""
+    sxx, sxy, syy = c[:, 0], c[:, 1], c[:, 2]
+    sure = (sxx > 0) & (sxx * syy - sxy * sxy > 1e-12 * (np.abs(sxx * syy) + sxy * sxy))
+    doubt = np.flatnonzero(~sure)
+    if not len(doubt):
+        return doubt
+    m = np.stack([sxx[doubt], sxy[doubt], sxy[doubt], syy[doubt]], axis=-1).reshape(-1, 2, 2)
+    return doubt[np.linalg.eigvalsh(m).min(axis=1) < -1e-6]
+
+
+def _flat(rows: list[list[list[float]]], count: int) -> np.ndarray:
+    """The numbers of lists of lists, in order, as one flat array (numpy reads nested lists slowly)."""
+    return np.fromiter(chain.from_iterable(chain.from_iterable(rows)), float, count)
+
+
 def decode_forecast_batch(payload: bytes, known_senders: AbstractSet[str] | None = None) -> ForecastBatch:
     """Bytes from the bus -> ForecastBatch; raises MessageError (reasons as in `shared.wire.codec`; a
     covariance that is not positive semi-definite is `out_of_range`)."""
@@ -105,15 +124,14 @@ def decode_forecast_batch(payload: bytes, known_senders: AbstractSet[str] | None
     fw = w.forecasts
     n = len(fw)
     state = np.array([f.state for f in fw], dtype=float).reshape(n, 4)
-    means = np.array([f.means for f in fw], dtype=float).reshape(n, PRED_STEPS, 2)
-    c = np.array([f.covs for f in fw], dtype=float).reshape(n, PRED_STEPS, 3)
+    means = _flat([f.means for f in fw], n * PRED_STEPS * 2).reshape(n, PRED_STEPS, 2)
+    c = _flat([f.covs for f in fw], n * PRED_STEPS * 3).reshape(n, PRED_STEPS, 3)
     covs = np.stack([c[..., 0], c[..., 1], c[..., 1], c[..., 2]], axis=-1).reshape(n, PRED_STEPS, 2, 2)
-    if n:
-        bad = np.flatnonzero(np.linalg.eigvalsh(covs.reshape(-1, 2, 2)).min(axis=1) < -1e-6)
-        if len(bad):
-            i, k = divmod(int(bad[0]), PRED_STEPS)
-            raise MessageError("out_of_range",
-                               f"$.forecasts[{i}].covs[{k}]: covariance is not symmetric positive semi-definite")
+    bad = not_psd(c.reshape(-1, 3))
+    if len(bad):
+        i, k = divmod(int(bad[0]), PRED_STEPS)
+        raise MessageError("out_of_range",
+                           f"$.forecasts[{i}].covs[{k}]: covariance is not symmetric positive semi-definite")
     out = [Forecast(f.gid, f.sources, f.ego_sees, f.obs_tick, f.age_s, state[i], means[i], covs[i])
            for i, f in enumerate(fw)]
     return ForecastBatch(w.header(), out, w.model, [(x.agent, x.seq) for x in w.inputs])

@@ -73,14 +73,27 @@ SCHEMA = json_schema(TrackBatchWire, NAME, DESCRIPTION)
 _DECODER = json_decoder(TrackBatchWire)
 
 
-def not_psd(covs: np.ndarray) -> np.ndarray:
-    """(N,) bool: which of the (N, 3, 3) covariances are not symmetric (to 1e-6 + 1e-5 relative) positive
-    semi-definite (to -1e-6)."""
-    if not len(covs):
-        return np.zeros(0, bool)
-    ct = covs.transpose(0, 2, 1)
-    symmetric = np.all(np.abs(covs - ct) <= 1e-6 + 1e-5 * np.abs(ct), axis=(1, 2))
-    return ~symmetric | (np.linalg.eigvalsh((covs + ct) / 2).min(axis=1) < -1e-6)
+def covariance_ok(c: list[float]) -> bool:
+    """Whether a 3 x 3 covariance (row-major) is symmetric (to 1e-6 + 1e-5 relative) and positive
+    semi-definite (smallest eigenvalue of its symmetric part >= -1e-6).
+
+    Exactly `np.allclose(C, C.T, atol=1e-6) and np.linalg.eigvalsh((C + C.T) / 2).min() >= -1e-6`, faster: a
+    matrix whose leading minors are positive by more than their rounding errors is positive definite, so
+    only the others need the eigenvalues (on a batch's 20 small matrices numpy's overhead is the cost)."""
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = c
+    for x, y in ((c01, c10), (c02, c20), (c12, c21)):
+        if not (abs(x - y) <= 1e-6 + 1e-5 * abs(y) and abs(y - x) <= 1e-6 + 1e-5 * abs(x)):
+            return False
+    s01, s02, s12 = (c01 + c10) / 2, (c02 + c20) / 2, (c12 + c21) / 2  # the symmetric part, as numpy has it
+    m2 = c00 * c11 - s01 * s01
+    e2 = abs(c00 * c11) + s01 * s01  # the size of the terms: rounding errors are ~1e-16 of it
+    m3 = c00 * (c11 * c22 - s12 * s12) - s01 * (s01 * c22 - s12 * s02) + s02 * (s01 * s12 - c11 * s02)
+    e3 = (abs(c00) * (abs(c11 * c22) + s12 * s12) + abs(s01) * (abs(s01 * c22) + abs(s12 * s02))
+          + abs(s02) * (abs(s01 * s12) + abs(c11 * s02)))
+    if c00 > 0 and m2 > 1e-12 * e2 and m3 > 1e-12 * e3:
+        return True
+    s = np.array([[c00, s01, s02], [s01, c11, s12], [s02, s12, c22]])
+    return bool(np.linalg.eigvalsh(s).min() >= -1e-6)
 
 
 def first_repeat(ids: list[int]) -> int:
@@ -93,6 +106,9 @@ def first_repeat(ids: list[int]) -> int:
     return len(ids)
 
 
+_NO_COV = [0.0] * 9
+
+
 def decode_track_batch(payload: bytes, known_senders: AbstractSet[str] | None = None) -> TrackBatch:
     """Bytes from the bus -> TrackBatch; raises MessageError (reasons as in `shared.wire.codec`; a repeated
     track id is `invalid`, a covariance that is not positive semi-definite `out_of_range`)."""
@@ -100,20 +116,18 @@ def decode_track_batch(payload: bytes, known_senders: AbstractSet[str] | None = 
     check_sender(w.sender, known_senders)
     tw = w.tracks
     n = len(tw)
-    pos = np.array([t.p for t in tw], dtype=float).reshape(n, 3)
-    vel = np.array([t.v for t in tw], dtype=float).reshape(n, 3)
-    with_cov = [j for j, t in enumerate(tw) if t.cov is not None]
-    covs = np.array([tw[j].cov for j in with_cov], dtype=float).reshape(-1, 3, 3)
     # the first faulty track decides, a repeated id before a bad covariance of the same track
     dup = n if len({t.id for t in tw}) == n else first_repeat([t.id for t in tw])
-    bad = np.flatnonzero(not_psd(covs))
-    psd = with_cov[bad[0]] if len(bad) else n
-    if dup < n and dup <= psd:
+    bad = next((j for j, t in enumerate(tw) if t.cov is not None and not covariance_ok(t.cov)), n)
+    if dup < n and dup <= bad:
         raise MessageError("invalid", f"$.tracks[{dup}]: duplicate track id {tw[dup].id}")
-    if psd < n:
-        raise MessageError("out_of_range", f"$.tracks[{psd}].cov: covariance is not symmetric positive semi-definite")
-    cov_of = dict(zip(with_cov, covs))
-    tracks = [Track(t.id, pos[j], vel[j], cov_of.get(j), t.visible) for j, t in enumerate(tw)]
+    if bad < n:
+        raise MessageError("out_of_range", f"$.tracks[{bad}].cov: covariance is not symmetric positive semi-definite")
+    # one array for all numbers of the batch; each track's p, v and cov are views of its row
+    rows = np.array([t.p + t.v + (_NO_COV if t.cov is None else t.cov) for t in tw], dtype=float).reshape(n, 15)
+    covs = rows[:, 6:].reshape(n, 3, 3)
+    tracks = [Track(t.id, rows[j, 0:3], rows[j, 3:6], None if t.cov is None else covs[j], t.visible)
+              for j, t in enumerate(tw)]
     return TrackBatch(w.header(), tracks, w.frame)
 
 

@@ -25,7 +25,8 @@ from agent.detect.base import Detections, Detector
 from agent.ground_mapping import GroundMapping, PositionFrame
 from agent.sources import Frame
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
+from shared.wire import Features, Intrinsics
 
 log = logging.getLogger("coop-agent")
 

@@ -24,7 +24,7 @@ from agent.ground_mapping import (
 from agent.image_source import ImageDetector, RecordedImageSource
 from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource, parse_capture_spec
 from shared.errors import ConfigError
-from shared.features import Features, Intrinsics
+from shared.wire import Features, Intrinsics
 
 # From a detected point to the body's centre, metres, when the config leaves it unset. Depth: a body's
 # pixels show its near surface; for a real person the median lies about 0.1 m in front of the axis (the

@@ -30,7 +30,6 @@ from ego.config import EgoConfig, load_ego_config
 from ego.forecast.registry import FORECASTERS, make_forecaster
 from ego.health import build_health, clock_timings, health_status
 from ego.intake import Intake
-from ego.output import encode_forecast_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
 from ego.pose_worker import PoseWorker
@@ -38,10 +37,9 @@ from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import ClockConfig
 from shared.errors import CoopError, MessageError
-from shared.features import Features, decode_features
-from shared.messages import encode
 from shared.recording import Recorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
+from shared.wire import Features, decode_features, encode
 
 log = logging.getLogger("coop-ego")
 
@@ -190,7 +188,7 @@ class EgoDaemon:
                     deadline = time.perf_counter() + self.clock.wall_of(time_of(tick) + 0.9 * STEP_S) - time.time()
                     result = self.pipeline.process_tick(tick, batches, deadline=deadline)
                     t_out = time.perf_counter()
-                    self.publish(fpub, encode_forecast_batch(result.batch))
+                    self.publish(fpub, encode(result.batch))
                     out_ms = (time.perf_counter() - t_out) * 1e3
                     self.pipeline.budget.observe_output(len(result.batch.forecasts), out_ms)
                 except (ValueError, CoopError) as exc:  # a forecast out of the wire's range: skip the tick

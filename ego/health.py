@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import TypeVar
 
-from shared.messages import Header, Health
+from shared.wire import Header, Health
 
 T = TypeVar("T")
 HEALTH_ENTRIES = 256  # the Health schema's limit per map

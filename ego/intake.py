@@ -31,11 +31,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from ego.inbox import FairInbox
-from ego.input import decode_track_batch
-from shared import keys
+from shared import keys, wire
 from shared.errors import MessageError
-from shared.messages import MAX_BYTES, ForecastBatch, Health, PoseEstimate, TrackBatch, decode
 from shared.timegrid import STEP_S
+from shared.wire import TrackBatch, decode
 
 log = logging.getLogger("coop-ego")
 LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
@@ -48,8 +47,7 @@ STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even i
 CLOCK_WINDOW = 16
 SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
 CLOCK_TOLERANCE_S = 0.1
-OTHER_SCHEMAS: dict[str, type[ForecastBatch] | type[PoseEstimate] | type[Health]] = {
-    "forecasts": ForecastBatch, "poses": PoseEstimate, "health": Health}
+OTHER_SCHEMAS = wire.published_by("ego")  # leaf -> spec of the messages other egos publish
 
 InboxItem = tuple[str, bytes, int]  # (key, payload, arrival time in ns since the epoch)
 
@@ -103,15 +101,15 @@ class Intake:
     # --- bus threads: sort into a lane, nothing else ---
     def lane_of(self, key: str) -> tuple[str | None, str]:
         """(inbox lane, or None to drop the sample; the counter to count a drop under)."""
-        parts = key.split("/")
-        if len(parts) == 4 and parts[2] != "ego":
-            if parts[3] != "tracks":
+        k = keys.parse(key)
+        if k is not None and k.publisher == "agent":
+            if k.leaf != wire.TRACK_BATCH.leaf:
                 return None, "ignored_keys"
-            return (parts[2], "") if parts[2] in self.agent_set else (None, "rejected_unknown_sender")
-        if len(parts) == 5 and parts[2] == "ego" and parts[4] in OTHER_SCHEMAS:
+            return (k.name, "") if k.name in self.agent_set else (None, "rejected_unknown_sender")
+        if k is not None and k.publisher == "ego" and k.leaf in OTHER_SCHEMAS:
             # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
             # or someone else's forgeries
-            return (None, "") if parts[3] == self.name else (OTHER, "")
+            return (None, "") if k.name == self.name else (OTHER, "")
         return None, "ignored_keys"
 
     def admit(self, key: str) -> str | None:
@@ -125,7 +123,7 @@ class Intake:
 
     def offer(self, lane: str, key: str, data: bytes, recv_ns: int) -> None:
         """Queue a sample `admit` gave `lane` (recv_ns: its arrival, ns since the epoch), unless oversized."""
-        limit = MAX_BYTES["coop.TrackBatch" if lane != OTHER else "coop.ForecastBatch"]
+        limit = (wire.TRACK_BATCH if lane != OTHER else wire.FORECAST_BATCH).max_bytes
         if len(data) > limit:
             self.count_bus("rejected_too_large")
             return
@@ -159,14 +157,14 @@ class Intake:
         the caller records it (a record only holds messages that passed validation)."""
         if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
             try:
-                decode(data, OTHER_SCHEMAS[keys.leaf_of(key)])  # type: ignore[type-var]
+                OTHER_SCHEMAS[keys.leaf_of(key)].decode(data)
             except MessageError as exc:
                 self.counters[f"rejected_{exc.reason}"] += 1
                 self.note_reject(lane)
                 return False
             return True
         try:
-            batch = decode_track_batch(data, self.agent_set)
+            batch = decode(data, TrackBatch, self.agent_set)
             if batch.header.sender != lane:
                 raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
         except MessageError as exc:

@@ -12,8 +12,8 @@ from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
-from shared.messages import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 from shared.timegrid import OBS_STEPS, STEP_S
+from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 
 
 def tick_seed(seed: int, tick: int) -> int:

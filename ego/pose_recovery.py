@@ -17,7 +17,7 @@ from ego.config import PoseRecoveryConfig
 from ego.pose.base import PoseResult
 from ego.pose.estimate import estimate_pose
 from ego.pose_registry import PoseEntry, PoseRegistry, compose
-from shared.features import Features
+from shared.wire import Features
 
 
 @dataclass(frozen=True)

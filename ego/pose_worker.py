@@ -19,7 +19,7 @@ from ego.config import EgoConfig
 from ego.pose_recovery import Outcome, recover_pose
 from ego.pose_registry import PoseRegistry
 from shared.errors import MessageError
-from shared.features import Features
+from shared.wire import Features
 
 log = logging.getLogger("coop-ego")
 

@@ -19,7 +19,7 @@ from ego.pose_registry import PoseRegistry
 from ego.training.lstm_model import LstmEncoderDecoder
 from ego.training.train import export_torchscript
 from shared.errors import ConfigError
-from shared.messages import Header, Track, TrackBatch
+from shared.wire import Header, Track, TrackBatch
 
 
 class StandStill:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from ego.health import HEALTH_ENTRIES, build_health, clock_timings, health_map, health_status
-from shared.messages import Health, decode, encode
+from shared.wire import Health, decode, encode
 
 
 def test_health_map_keeps_a_small_map_as_it_is() -> None:

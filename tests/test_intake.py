@@ -18,7 +18,7 @@ from ego.intake import (
     Intake,
 )
 from shared import keys
-from shared.messages import MAX_BYTES, ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
+from shared.wire import TRACK_BATCH, ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
 
 SITE = "demo"
 T0 = 1_000.0  # wall clock, s since the epoch, at the start of each test
@@ -236,8 +236,8 @@ def test_lanes_unknown_senders_ignored_keys_and_own_echoes() -> None:
         intake.receive(keys.tracks(SITE, "cam9"), good, ns(T0))
     intake.receive(keys.forecasts(SITE, "ego1"), b"{}", ns(T0))
     intake.receive(keys.features(SITE, "cam1"), b"{}", ns(T0))
-    intake.receive(keys.tracks(SITE, "cam1"), b" " * (MAX_BYTES["coop.TrackBatch"] + 1), ns(T0))
-    intake.receive(keys.tracks(SITE, "cam1"), b" " * MAX_BYTES["coop.TrackBatch"], ns(T0))  # at the limit: queued
+    intake.receive(keys.tracks(SITE, "cam1"), b" " * (TRACK_BATCH.max_bytes + 1), ns(T0))
+    intake.receive(keys.tracks(SITE, "cam1"), b" " * TRACK_BATCH.max_bytes, ns(T0))  # at the limit: queued
     assert intake.inbox.backlog() == {"cam1": 1, "cam2": 0, OTHER: 0}
     assert pump(intake, 100) == 0
     # on a configured agent's key: claiming another configured agent, or one nobody configured

@@ -19,7 +19,7 @@ from ego.pose.base import PoseResult
 from ego.pose.datasets import PairSpec, load_pairs, pair_features
 from ego.pose.estimate import estimate_pose
 from ego.pose.metrics import rotation_error_deg
-from shared.features import Features
+from shared.wire import Features
 
 # pair -> (method auto chooses, max rotation error deg, max metric translation error m); None = refused
 EXPECTED: dict[str, tuple[str, float, float] | None] = {

@@ -13,7 +13,7 @@ from ego.pose_recovery import Outcome
 from ego.pose_registry import PoseEntry, PoseRegistry
 from ego.pose_worker import PoseWorker
 from shared.errors import MessageError
-from shared.features import Features
+from shared.wire import Features
 
 CFG = EgoConfig(camera="cam2", agents=["cam1", "cam2", "cam3", "cam4"],
                 poses={"cam4": PoseConfig(rpy_deg=(0.0, 0.0, 0.0), t=(1.0, 0.0, 0.0))})

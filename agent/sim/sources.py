@@ -34,8 +34,9 @@ from agent.sim.simulator import (
 )
 from agent.source_factory import build_image_detector
 from agent.sources import Frame
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
 from shared.scenario import Scenario, SimCamera, load_scenario
+from shared.wire import Features, Intrinsics
 
 # From a depth detection (the body's near surface) to its centre: the simulator's people are cylinders of
 # radius r, whose visible half's median depth lies 0.87 r in front of the axis (the median of

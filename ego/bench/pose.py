@@ -13,8 +13,9 @@ from ego.pose.base import PoseConfig, PoseResult
 from ego.pose.datasets import parse_intrinsics, read_depth, read_image
 from ego.pose.estimate import estimate_pose
 from shared.errors import ConfigError
-from shared.features import Features, extract_features
+from shared.features import extract_features
 from shared.paths import default_data_dir
+from shared.wire import Features
 
 
 @dataclass

@@ -19,8 +19,8 @@ from ego.forecast.base import Forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, PoseRegistry
 from shared.config import RecordingConfig
-from shared.messages import Forecast
 from shared.timegrid import OBS_STEPS
+from shared.wire import Forecast
 
 
 @dataclass

@@ -15,8 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.features import Features, Intrinsics
 from shared.geometry import euler_to_matrix, matrix_to_euler
+from shared.wire import Features, Intrinsics
 
 MATCHERS = ("bf", "flann")
 ESSENTIAL_ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE}

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from shared.errors import ConfigError, MessageError
-from shared.features import Features, Intrinsics, extract_features
+from shared.features import extract_features
+from shared.wire import Features, Intrinsics
 
 DEFAULT_N_FEATURES = 1500
 

@@ -26,8 +26,8 @@ from ego.pose.base import (
     match_descriptors,
     prepare_matches,
 )
-from shared.features import Features
 from shared.geometry import matrix_to_euler
+from shared.wire import Features
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
 DEFAULT_METHOD = "auto"

@@ -17,9 +17,9 @@ from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import MessageError
-from shared.messages import TrackBatch, decode, encode
 from shared.recording import read_records
 from shared.timegrid import Clock, tick_of, time_of
+from shared.wire import TRACK_BATCH, TrackBatch, decode, encode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    records = [r for r in read_records(Path(args.log), recover=True) if keys.leaf_of(r.topic) == "tracks"]
+    records = [r for r in read_records(Path(args.log), recover=True) if keys.leaf_of(r.topic) == TRACK_BATCH.leaf]
     if not records:
         print(f"{args.log}: no agent tracks to replay")
         return 1

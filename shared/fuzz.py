@@ -1,23 +1,25 @@
-"""`coop fuzz`: mutation fuzzing of every decoder of outside input, with a per-case time limit.
+"""The fuzz engine behind `coop fuzz`: mutation fuzzing of every decoder of outside input, in a watched worker.
 
-Targets: `shared.messages.decode` for each message type, `shared.features.decode_features`, and the
-daemons' config loading (the loaders that agent/ and ego/ register as `coop.config_loaders` entry points, on YAML files). Each case is a valid seed
-(real encodings, the shipped configs) mutated at random: at the byte level (flips, interesting bytes,
-insertions, deletions, repeats, truncation, splices), at the structure level (a JSON or YAML value swapped for
-another type, a boundary number, NaN, deep nesting, a long string, a key removed or added), and for the
-binary features message at its header fields. A case passes if the decoder returns, or raises the project's
-typed error (`MessageError` for messages and features, `ConfigError` for configs); its reason (the error's
-`reason`, or the config error's field) is counted. Any other exception is a finding: its type, the target
-and the case number are printed, and the input is written to `--findings`.
+Targets: the codec of every message in the wire registry (`shared.wire`: the one production uses), and the
+daemons' config loading (on YAML files, through the loaders that agent/ and ego/ register as
+`coop.config_loaders` entry points, so this module names neither). A target is any object with a
+`name`, `generate(rng) -> bytes` and `run(bytes) -> reason` (`FuzzTarget`); `fuzz` takes a function that
+builds them, so targets can come from outside this module. Each case is a valid seed (real encodings, the
+shipped configs) mutated at random: at the byte level (flips, interesting bytes, insertions, deletions,
+repeats, truncation, splices), at the structure level (a JSON or YAML value swapped for another type, a
+boundary number, NaN, deep nesting, a long string, a key removed or added), and for the binary features
+message at its header fields. A case passes if the decoder returns, or raises the project's typed error
+(`MessageError` for messages and features, `ConfigError` for configs); its reason (the error's `reason`, or
+the config error's field) is counted. Any other exception is a finding: its type, the target and the case
+number are reported, and the input is written to the findings directory.
 
-The cases run in a worker process that the parent watches: a case that runs longer than `--time-limit`
-seconds is a hang; the worker is killed, the case written out, and the run goes on with a new worker. Cases
-are reproducible from (`--seed`, case number).
+The cases run in a worker process that the parent watches: a case that runs longer than the time limit is a
+hang; the worker is killed, the case written out, and the run goes on with a new worker. Cases are
+reproducible from (seed, case number).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import random
@@ -27,29 +29,34 @@ import tempfile
 import time
 import traceback
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import yaml
 
+from shared import wire
 from shared.config_loader import registered_loaders
 from shared.errors import ConfigError, MessageError
-from shared.features import Features, Intrinsics, decode_features, encode_features
-from shared.messages import (
+from shared.paths import PROJECT_ROOT
+from shared.wire import (
+    Features,
     Forecast,
     ForecastBatch,
     Header,
     Health,
+    Intrinsics,
+    MessageSpec,
     PoseEstimate,
+    SimTruth,
     Track,
     TrackBatch,
-    decode,
+    TruthPedestrian,
     encode,
+    encode_features,
 )
-from shared.paths import PROJECT_ROOT
 
 INTERESTING_BYTES = b'\x00\xff"{}[],:-.0123456789eE\\nNtf \n\t\x7f\x80\xc0'
 BOUNDARY_NUMBERS: list[Any] = [0, -1, 1, 2**31, 2**31 + 1, 2**40 + 1, 2**53, 2**63, 2**64, -(2**63), 10**400,
@@ -59,6 +66,7 @@ BOUNDARY_NUMBERS: list[Any] = [0, -1, 1, 2**31, 2**31 + 1, 2**40 + 1, 2**53, 2**
 
 # --- seeds ---
 def message_seeds() -> dict[str, list[bytes]]:
+    """Valid encodings of each JSON message, by type name."""
     rng = np.random.default_rng(0)
     cov = np.diag([0.02, 0.02, 0.05])
     tb = [TrackBatch(Header("cam1", 7, 4_000_000_000, 1.6e9), [
@@ -72,11 +80,15 @@ def message_seeds() -> dict[str, list[bytes]]:
     pe = [PoseEstimate(Header("ego1", 1, 5, 1.6e9), "cam1", "cam2", R, np.array([1.0, 0.0, 0.5]), "estimated",
                        True, 0.2, 0.01, 120, 0.7, 1.6e9)]
     he = [Health(Header("ego1", 2, 5, 1.6e9), {"ticks": 10, "late": 1}, {"cam1": 0.01}, {"fuse_ms": 0.3}, "ok")]
+    peds = [TruthPedestrian(i, rng.normal(size=3), 0.4 * i, bool(i % 2), bool(i % 3)) for i in range(3)]
+    st = [SimTruth("cam1", 5, 2.0, peds[:n], {"cam2": (R, np.array([1.0, 0.0, 0.5]))} if n else {}) for n in (0, 3)]
     return {"TrackBatch": [encode(m) for m in tb], "ForecastBatch": [encode(m) for m in fb],
-            "PoseEstimate": [encode(m) for m in pe], "Health": [encode(m) for m in he]}
+            "PoseEstimate": [encode(m) for m in pe], "Health": [encode(m) for m in he],
+            "SimTruth": [encode(m) for m in st]}
 
 
 def feature_seeds() -> list[bytes]:
+    """Valid features messages: without keypoints, with and without depth and distortion."""
     rng = np.random.default_rng(1)
     out = []
     for n, depth, dist in ((0, False, ()), (3, True, ()), (20, True, (0.1, -0.05, 0.001, 0.0, 0.01)),
@@ -250,33 +262,51 @@ def mutate_yaml(rng: random.Random, seed: str) -> bytes:
 
 
 # --- the targets ---
+class FuzzTarget(Protocol):
+    """What the engine fuzzes: `generate(rng)` makes one input; `run(data)` feeds it to the code under test and
+    returns the outcome's reason ("ok" if accepted), raising anything but the typed error on an escape."""
+
+    name: str
+
+    def generate(self, rng: random.Random) -> bytes: ...
+
+    def run(self, data: bytes) -> str: ...
+
+
 @dataclass
 class Target:
+    """A FuzzTarget made of two functions."""
+
     name: str
     generate: Callable[[random.Random], bytes]
     run: Callable[[bytes], str]  # the outcome's reason ("ok" if accepted); raises on an escape
 
 
-def _message_target(name: str, cls: type, seeds: list[bytes], all_seeds: list[bytes]) -> Target:
+SENDERS = {"cam1", "cam2", "ego1"}  # the senders the TrackBatch target knows (the ego checks its agents')
+
+
+def message_target(spec: MessageSpec[Any], seeds: list[bytes], all_seeds: list[bytes]) -> Target:
+    """The codec of one wire message, on mutations of `seeds` (`all_seeds` for splices)."""
+    senders = SENDERS if spec is wire.TRACK_BATCH else None
+
     def run(data: bytes) -> str:
         try:
-            decode(data, cls, {"cam1", "cam2", "ego1"} if cls is TrackBatch else None)
+            spec.decode(data, senders)
         except MessageError as exc:
             return exc.reason
         return "ok"
 
-    return Target(f"messages.decode[{name}]", lambda rng: mutate_json(rng, rng.choice(seeds), all_seeds), run)
+    if spec.schema is None:  # the binary features message
+        return Target(f"wire.decode[{spec.name}]", lambda rng: mutate_features(rng, rng.choice(seeds), seeds), run)
+    return Target(f"wire.decode[{spec.name}]", lambda rng: mutate_json(rng, rng.choice(seeds), all_seeds), run)
 
 
-def _features_target(seeds: list[bytes]) -> Target:
-    def run(data: bytes) -> str:
-        try:
-            decode_features(data)
-        except MessageError as exc:
-            return exc.reason
-        return "ok"
-
-    return Target("features.decode_features", lambda rng: mutate_features(rng, rng.choice(seeds), seeds), run)
+def message_targets() -> list[Target]:
+    """One target per message of the wire registry, in registry order."""
+    msgs = message_seeds()
+    everything = [s for v in msgs.values() for s in v]
+    return [message_target(spec, feature_seeds() if spec is wire.FEATURES else msgs[spec.type.__name__], everything)
+            for spec in wire.REGISTRY]
 
 
 _FIELD = re.compile(r"([A-Za-z_]\w*)(\[\d+\])?[.:\[]")
@@ -296,7 +326,8 @@ def config_reason(message: str, path: Path) -> str:
     return f"field:{m.group(1)}" if m else "other"
 
 
-def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
+def config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
+    """Loading an ego or agent config from a YAML file in `workdir`, on mutations of the shipped configs."""
     loader = registered_loaders()[kind]
     path = workdir / f"{kind}.yaml"
 
@@ -311,18 +342,14 @@ def _config_target(kind: str, seeds: list[str], workdir: Path) -> Target:
     return Target(f"config.load_{kind}_config", lambda rng: mutate_yaml(rng, rng.choice(seeds)), run)
 
 
-def build_targets(workdir: Path) -> list[Target]:
-    msgs = message_seeds()
-    everything = [s for v in msgs.values() for s in v]
-    classes = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health}
-    targets = [_message_target(n, classes[n], msgs[n], everything) for n in classes]
-    targets.append(_features_target(feature_seeds()))
+def build_targets(workdir: Path) -> Sequence[FuzzTarget]:
+    """Every decoder of outside input: the wire registry's messages, then the ego and agent configs."""
     cfg = config_seeds()
-    targets += [_config_target("ego", cfg["ego"], workdir), _config_target("agent", cfg["agent"], workdir)]
-    return targets
+    configs = [config_target("ego", cfg["ego"], workdir), config_target("agent", cfg["agent"], workdir)]
+    return [*message_targets(), *configs]
 
 
-def case_input(targets: list[Target], seed: int, i: int) -> tuple[Target, bytes]:
+def case_input(targets: Sequence[FuzzTarget], seed: int, i: int) -> tuple[FuzzTarget, bytes]:
     """Case `i` of a run with `seed`: its target (round-robin) and input (from a per-case generator)."""
     rng = random.Random(seed * 1_000_003 + i)
     t = targets[i % len(targets)]
@@ -347,7 +374,7 @@ REPORT_EVERY = 500  # cases per report from the worker: what a killed worker los
 
 
 def _worker(seed: int, start: int, end: int, skip: frozenset[int], current: Any, out: Any, workdir: str,
-            make_targets: Callable[[Path], list[Target]]) -> None:
+            make_targets: Callable[[Path], Sequence[FuzzTarget]]) -> None:
     """Cases start..end-1 but `skip`; sends ("chunk", upto, cases, reasons, escapes, max_s, slowest) every
     REPORT_EVERY cases and ("done",) at the end. `current` holds the case running (for the watchdog)."""
     targets = make_targets(Path(workdir))
@@ -381,7 +408,7 @@ def _worker(seed: int, start: int, end: int, skip: frozenset[int], current: Any,
 
 
 def fuzz(cases: int, seed: int = 0, time_limit: float = 2.0, findings: Path | None = None,
-         make_targets: Callable[[Path], list[Target]] = build_targets) -> Totals:
+         make_targets: Callable[[Path], Sequence[FuzzTarget]] = build_targets) -> Totals:
     """Run `cases` cases in a watched worker process; returns the totals (see the module docstring).
     `make_targets(workdir)` builds the targets (in the worker, and again to write out a finding).
 
@@ -446,36 +473,3 @@ def _save(findings: Path | None, name: str, data: bytes) -> None:
     if findings is not None:
         findings.mkdir(parents=True, exist_ok=True)
         (findings / re.sub(r"[^\w.\-\[\]]", "_", name)).write_bytes(data)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cases", type=int, default=100_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-limit", type=float, default=2.0, help="seconds a case may take before it is a hang")
-    p.add_argument("--findings", default="fuzz-findings", help="where inputs that escaped or hung are written")
-    p.add_argument("--top", type=int, default=8, help="rejection reasons shown per target")
-
-
-def run(args: argparse.Namespace) -> int:
-    t0 = time.perf_counter()
-    totals = fuzz(args.cases, args.seed, args.time_limit, Path(args.findings))
-    dt = time.perf_counter() - t0
-    print(f"coop fuzz: {totals.cases} cases in {dt:.1f} s = {totals.cases / dt:.0f} cases/s "
-          f"(seed {args.seed}, time limit {args.time_limit} s per case)")
-    for name, counts in sorted(totals.reasons.items()):
-        n = sum(counts.values())
-        ok = counts.get("ok", 0)
-        rejected = sorted(((k, v) for k, v in counts.items() if k != "ok"), key=lambda kv: -kv[1])
-        print(f"  {name:32s} {n:7d} cases, {ok:6d} accepted ({ok / max(n, 1):.2f}), rejected by reason:")
-        shown = ", ".join(f"{k} {v}" for k, v in rejected[:args.top])
-        more = len(rejected) - args.top
-        print(f"      {shown}" + (f", ... {more} more reasons" if more > 0 else ""))
-    print(f"  slowest case: {totals.max_case_s * 1e3:.1f} ms (case {totals.slowest[0]}, {totals.slowest[1]})")
-    print(f"  escaped (not a typed error): {len(totals.escapes)}; hung (> {args.time_limit} s): {len(totals.hangs)}")
-    for i, name, typ, tb in totals.escapes[:5]:
-        print(f"    case {i} {name}: {typ}\n      " + tb.strip().replace("\n", "\n      "))
-    for i, name in totals.hangs[:5]:
-        print(f"    case {i} {name}: hung")
-    if totals.escapes or totals.hangs:
-        print(f"  inputs written to {args.findings}/")
-    return 1 if totals.escapes or totals.hangs else 0

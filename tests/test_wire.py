@@ -20,8 +20,8 @@ import jsonschema
 import msgspec
 import numpy as np
 import pytest
-from agent.simulate import simulate
 
+from agent.sim.simulate import simulate
 from shared import keys, wire
 from shared.config import DEMO_SCENARIO
 from shared.errors import MessageError

@@ -85,7 +85,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     orb_ref = med(b.orb_reference_ms)
     print(
-        f"orientation: ORB 2000 features {orb_ref:.2f} ms in this run (ANCHORS.md: about {IDLE_ORB_2000_MS:.0f} ms)"
+        f"orientation: ORB 2000 features {orb_ref:.2f} ms in this run (about {IDLE_ORB_2000_MS:.0f} ms measured once on an idle 2-core machine of this class)"
     )
     ps = stage_ms["paper"]
     to_e = med([sum(v) for v in zip(ps["match"], ps["undistort"], ps["essential"], strict=True)])

@@ -44,7 +44,12 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(0)
     try:
         with open_session(BusConfig(connect=[endpoint])) as session:
-            time.sleep(1.5)
+            # publish only once the ego answers: it subscribes before it declares its health queryable
+            t_up = time.perf_counter()
+            while not any(r.ok is not None for r in session.get(keys.health("bench", "ego1"), timeout=1.0)):
+                if time.perf_counter() - t_up > 60 or ego.poll() is not None:
+                    raise RuntimeError("coop-ego did not come up")
+                time.sleep(0.2)
             pubs = [reliable_publisher(session, keys.tracks("bench", n)) for n in names]
             tracks = [Track(i, rng.normal(size=3), rng.normal(size=3), None, True) for i in range(args.tracks)]
             payloads = []

@@ -1,1 +1,1 @@
-"""What both the agent and the ego import: messages, keys, geometry, config, bus, recording."""
+"""What both the agent and the ego import: the wire messages (shared.wire), keys, geometry, config, bus, recording."""

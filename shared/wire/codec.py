@@ -23,6 +23,7 @@ schema.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from typing import Annotated, Any, TypeVar
@@ -104,7 +105,7 @@ def _reason(text: str, doc: dict[str, Any], struct: Any) -> MessageError:
     at = text.rpartition(" - at `")[2].rstrip("`") if " - at `" in text else ""
     if at.startswith("key` in `"):  # a map key: the fault is about the map
         at = at[len("key` in `"):]
-    kind: Any = mi.type_info(struct)
+    kind: Any = _type_info(struct)
     value: Any = doc
     where = "$"
     for name, index in [*_PATH.findall(at.removeprefix("$")), ("", "")]:
@@ -116,7 +117,7 @@ def _reason(text: str, doc: dict[str, Any], struct: Any) -> MessageError:
         if not (name or index):
             break
         if name and isinstance(kind, mi.StructType) and isinstance(value, dict):
-            kind = next(f.type for f in kind.fields if f.encode_name == name)
+            kind = next((f.type for f in kind.fields if f.encode_name == name), None)
             value = value.get(name)
             where += f".{name}"
         elif index == "..." and isinstance(kind, mi.DictType) and isinstance(value, dict):
@@ -141,6 +142,11 @@ def _reason(text: str, doc: dict[str, Any], struct: Any) -> MessageError:
             return MessageError("non_finite" if isinstance(kind, mi.FloatType) else "invalid", text[:200])
         return MessageError("out_of_range" if isinstance(kind, mi.FloatType | mi.IntType) else "invalid", text[:200])
     return MessageError("invalid", text[:200])
+
+
+@functools.cache
+def _type_info(struct: Any) -> Any:
+    return mi.type_info(struct)
 
 
 def _container_fault(value: Any, kind: Any, where: str) -> MessageError | None:

@@ -7,19 +7,16 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
-import sys
 from pathlib import Path
 
 import cv2
 
 from ego.bench.pose import bench_pose, default_bench_pair
-from ego.cli.pose import add_estimator_arguments
+from ego.cli.pose import add_estimator_arguments, exit_2_on_bad_input, fmt
 from ego.pose.base import PoseConfig
 from ego.pose.estimate import DEFAULT_METHOD, METHODS
-from shared.errors import CoopError
 
 # ORB on 2000 features takes about this long (ms) on an idle machine of the class this was developed on;
 # absolute times move several-fold with the load of a shared machine, so it is printed for orientation only.
@@ -46,15 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Exit status: 0 done, 2 bad input (message on stderr)."""
-    try:
-        return _run(args)
-    except CoopError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+    return exit_2_on_bad_input(_run, args)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -77,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
     for s in stages:
         a = stage_ms[args.method].get(s)
         p = stage_ms["paper"].get(s)
-        print(f"{s:16s} {_fmt(med(a) if a else None):>14s} {_fmt(med(p) if p else None):>10s}")
+        print(f"{s:16s} {fmt(med(a) if a else None):>14s} {fmt(med(p) if p else None):>10s}")
     ta, tp = med(totals[args.method]), med(totals["paper"])
     print(f"{'estimate':16s} {ta:14.2f} {tp:10.2f}   features -> pose; ratio {label}/paper = {ta / tp:.2f}")
     print(

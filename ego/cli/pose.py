@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -60,13 +61,24 @@ def add_estimator_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    """Exit status: 0 pose accepted, 1 pose refused, 2 bad input (message on stderr)."""
+def exit_2_on_bad_input(body: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """`body(args)`, or 2 with the error on stderr when the input is bad (a CoopError): the exit status of
+    the pose commands."""
     try:
-        return _run(args)
+        return body(args)
     except CoopError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+def fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    """A table cell: `x * scale` with `digits` decimals, "-" where there is no finite value."""
+    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Exit status: 0 pose accepted, 1 pose refused, 2 bad input (message on stderr)."""
+    return exit_2_on_bad_input(_run, args)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -8,16 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import sys
 from pathlib import Path
 
-from ego.cli.pose import add_estimator_arguments
+from ego.cli.pose import add_estimator_arguments, exit_2_on_bad_input, fmt
 from ego.pose.base import PoseConfig
 from ego.pose.datasets import load_pairs
 from ego.pose.estimate import METHODS
 from ego.pose.evaluation import evaluate_pairs, row_dict, summarize
-from shared.errors import ConfigError, CoopError
+from shared.errors import ConfigError
 from shared.paths import default_data_dir
 
 
@@ -44,15 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Exit status: 0 done, 2 bad input (message on stderr)."""
-    try:
-        return _run(args)
-    except CoopError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
-    return "-" if x is None or not math.isfinite(x) else f"{x * scale:.{digits}f}"
+    return exit_2_on_bad_input(_run, args)
 
 
 
@@ -82,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         used = r.result.method if r.result.method == r.method else f"{r.method}:{r.result.method}"
         print(
             f"{name:{w}s} {r.gt_rot_deg:7.2f} {r.gt_baseline_m:7.3f}  {used:15s} {r.result.status:8s} {r.result.matches:5d} {r.result.inliers:4d} "
-            f"{_fmt(r.rot_err_deg):>6s} {_fmt(r.dir_err_deg, digits=1):>6s} {_fmt(r.t_err_m, 100):>7s} {r.time_ms:6.1f}  {r.result.reason}"
+            f"{fmt(r.rot_err_deg):>6s} {fmt(r.dir_err_deg, digits=1):>6s} {fmt(r.t_err_m, 100):>7s} {r.time_ms:6.1f}  {r.result.reason}"
         )
     print()
     print(
@@ -96,8 +86,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     for m, s in summary.items():
         print(
-            f"{m:10s} {s['accepted']:3d} {s['refused']:7d} {_fmt(s['median_rot_err_deg']):>6s} {_fmt(s['max_rot_err_deg']):>6s} "
-            f"{_fmt(s['median_dir_err_deg'], digits=1):>7s} {_fmt(s['median_t_err_m'], 100):>6s} {_fmt(s['max_t_err_m'], 100):>6s} "
+            f"{m:10s} {s['accepted']:3d} {s['refused']:7d} {fmt(s['median_rot_err_deg']):>6s} {fmt(s['max_rot_err_deg']):>6s} "
+            f"{fmt(s['median_dir_err_deg'], digits=1):>7s} {fmt(s['median_t_err_m'], 100):>6s} {fmt(s['max_t_err_m'], 100):>6s} "
             f"{s['wrong_accepted']:5d} {s['median_time_ms']:7.1f}"
         )
     return 0

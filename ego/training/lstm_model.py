@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from shared.timegrid import PRED_STEPS
+from shared.timegrid import PRED_STEPS, STEP_S
 
 MIN_DISPLACEMENT_M = 1e-3
 VAR_FLOOR_M2 = 1e-4
@@ -78,6 +78,7 @@ class LstmEncoderDecoder(nn.Module):
         self.hidden = hidden
         self.embed_size = embed
         self.p = dropout
+        self.step_s = STEP_S  # s between grid ticks: TorchScript keeps module attributes, not globals
         self.embed = nn.Linear(4, embed)
         self.enc1 = nn.LSTM(embed, hidden, batch_first=True)
         self.enc2 = nn.LSTM(hidden, hidden, batch_first=True)
@@ -109,7 +110,7 @@ class LstmEncoderDecoder(nn.Module):
         out = self.head(d2)
         # mean = constant-velocity extrapolation + learned offset; covariance from a Cholesky factor
         k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(1, 12, 1)
-        cv = (x[:, -1:, 2:4] * (k * 0.4)).unsqueeze(1).expand(b, n_samples, 12, 2).reshape(rows, 12, 2)  # STEP_S
+        cv = (x[:, -1:, 2:4] * (k * self.step_s)).unsqueeze(1).expand(b, n_samples, 12, 2).reshape(rows, 12, 2)
         mean = cv + out[..., 0:2]
         la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
         lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))

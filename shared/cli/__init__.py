@@ -60,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     wanted = next((a for a in argv if not a.startswith("-")), None)
     modules = {}
+    listing = wanted not in commands  # only a listing (`coop --help`, a typo) shows every command's help line
     for name, command in commands.items():
-        text = command.help()
+        text = command.help() if listing or name == wanted else None
         p = sub.add_parser(name, help=text, description=text)
         if name == wanted:  # only the chosen subcommand pays for its imports
             module = importlib.import_module(command.module)

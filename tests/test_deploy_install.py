@@ -221,8 +221,14 @@ def test_reinstall_keeps_local_config_and_uninstall_keeps_data_unless_purged(sta
     assert not (staged / "etc/coop").exists() and not (staged / "var/lib/coop").exists()
 
 
-@pytest.mark.skipif(shutil.which("shellcheck") is None, reason="shellcheck not installed")
 def test_scripts_pass_shellcheck() -> None:
-    scripts = [DEPLOY / "install.sh", DEPLOY / "uninstall.sh", DEPLOY / "tls" / "make-certs.sh"]
+    if shutil.which("shellcheck") is None:
+        if os.environ.get("COOP_REQUIRE_DATA") == "1":
+            pytest.fail("shellcheck not installed (COOP_REQUIRE_DATA=1: .ci/run installs it)")
+        pytest.skip("shellcheck not installed (Debian package shellcheck)")
+    scripts = sorted([*DEPLOY.glob("*.sh"), *DEPLOY.glob("tls/*.sh")])
+    assert {p.name for p in scripts} >= {"install.sh", "uninstall.sh", "make-certs.sh"}
     done = subprocess.run(["shellcheck", "--shell=sh", *map(str, scripts)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout
+    ci = subprocess.run(["shellcheck", str(PROJECT_ROOT / ".ci" / "run")], capture_output=True, text=True, timeout=60)
+    assert ci.returncode == 0, ci.stdout  # bash, from its #! line

@@ -22,7 +22,6 @@ under COOP_REQUIRE_DATA=1 (set by .ci/run: CI must run it).
 
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import shutil
@@ -61,14 +60,11 @@ def _cannot_boot() -> str | None:
         return "systemd-nspawn needs root"
     if shutil.which("systemd-nspawn") is None:
         return "systemd-nspawn not installed (Debian package systemd-container)"
+    if shutil.which("nsenter") is None or shutil.which("setpriv") is None:
+        return "nsenter or setpriv missing (util-linux)"
     if not Path("/usr/lib/systemd/systemd").exists():
         return "no systemd in /usr/lib/systemd to boot"
     return None
-
-
-def _parent_death_signal() -> None:
-    """In the child before exec: SIGTERM (a clean power-off) if pytest dies without tearing down."""
-    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 @dataclass
@@ -115,7 +111,9 @@ class Container:
 
 
 def _boot(machine: str, binds: list[str], log: Path) -> Container:
-    cmd = ["systemd-nspawn", "--quiet", "--volatile=yes", "--directory=/", "--boot", f"--machine={machine}",
+    # setpriv: should pytest die without tearing down, nspawn gets SIGTERM (a clean power-off)
+    cmd = ["setpriv", "--pdeathsig", "TERM",
+           "systemd-nspawn", "--quiet", "--volatile=yes", "--directory=/", "--boot", f"--machine={machine}",
            # no systemd-machined on a host whose PID 1 is not systemd: run in our own cgroup, unregistered
            "--register=no", "--keep-unit", "--console=passive",
            # nspawn's own seccomp filter refuses mlock() unless the container holds CAP_IPC_LOCK; a node's
@@ -124,23 +122,26 @@ def _boot(machine: str, binds: list[str], log: Path) -> Container:
            *binds,
            # the init's own arguments: no first-boot questions on the console, no graphical target
            "systemd.firstboot=off", "systemd.unit=multi-user.target"]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log.open("wb"), stderr=subprocess.STDOUT,
-                            preexec_fn=_parent_death_signal)
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log.open("wb"), stderr=subprocess.STDOUT)
     box = Container(machine, proc, log=log)
-    deadline = time.monotonic() + 30
-    while not box.leader:
-        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
-        for child in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split():
-            if Path(f"/proc/{child}/comm").read_text().strip() == "systemd":
-                box.leader = int(child)
-        time.sleep(0.05)
-    box.pid_ns = os.readlink(f"/proc/{box.leader}/ns/pid")
-    while True:  # until systemd answers and the boot is done
-        state = box.run("systemctl", "is-system-running", "--wait", check=False).stdout.strip()
-        if state in ("running", "degraded"):
-            return box
-        assert proc.poll() is None and time.monotonic() < deadline, f"{state}\n{log.read_text()}"
-        time.sleep(0.1)
+    try:
+        deadline = time.monotonic() + 30
+        while not box.leader:
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            for child in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split():
+                if Path(f"/proc/{child}/comm").read_text().strip() == "systemd":
+                    box.leader = int(child)
+            time.sleep(0.05)
+        box.pid_ns = os.readlink(f"/proc/{box.leader}/ns/pid")
+        while True:  # until systemd answers and the boot is done
+            state = box.run("systemctl", "is-system-running", "--wait", check=False).stdout.strip()
+            if state in ("running", "degraded"):
+                return box
+            assert proc.poll() is None and time.monotonic() < deadline, f"{state}\n{log.read_text()}"
+            time.sleep(0.1)
+    except BaseException:
+        _power_off(box)
+        raise
 
 
 def _power_off(box: Container) -> None:
@@ -255,8 +256,10 @@ def test_units_are_active_only_after_ready(started: Started, unit: str, up_line:
     # The daemon logs `up_line` just before it sends READY: systemd turned the unit active after that, not
     # when it started the process (as it would for Type=simple). The line's own time stamp (wall clock, ms)
     # is put on the monotonic clock of systemd's time stamps (one kernel: the same clocks inside and out).
-    (up,) = [e["MESSAGE"] for e in box.journal("-u", unit, "_PID=" + s["MainPID"]) if up_line in e["MESSAGE"]]
-    logged = _logged_at(up) - (time.time() - time.monotonic())
+    (up,) = [e for e in box.journal("-u", unit, "_PID=" + s["MainPID"]) if up_line in e["MESSAGE"]]
+    logged_wall = _logged_at(up["MESSAGE"])
+    assert abs(logged_wall - int(up["__REALTIME_TIMESTAMP"]) / 1e6) < 5, "time zones differ?"  # journald's own
+    logged = logged_wall - (time.time() - time.monotonic())
     exec_start = int(s["ExecMainStartTimestampMonotonic"]) / 1e6
     active = int(s["ActiveEnterTimestampMonotonic"]) / 1e6
     assert exec_start - 0.002 <= logged <= active + 0.002, (exec_start, logged, active)
@@ -269,7 +272,8 @@ def test_logs_are_in_the_journal(started: Started) -> None:
     coop = box.run("id", "-u", "coop").stdout.strip()
     for unit, ident, line in [("coop-ego.service", "coop-ego", "ego ego1 up on camera cam2"),
                               ("coop-agent@cam1.service", "coop-agent-cam1", "agent cam1 up: site demo")]:
-        entries = [e for e in box.journal("-u", unit) if e.get("_PID") == box.show(unit, "MainPID")["MainPID"]]
+        pid = box.show(unit, "MainPID")["MainPID"]
+        entries = [e for e in box.journal("-u", unit) if e.get("_PID") == pid]
         assert any(line in e["MESSAGE"] for e in entries), unit
         # the daemon's own output, as the unit's SyslogIdentifier, from the service user
         assert {(e["SYSLOG_IDENTIFIER"], e["_SYSTEMD_UNIT"], e["_UID"]) for e in entries} == {(ident, unit, coop)}
@@ -329,8 +333,8 @@ _PRIVATE = ["/tmp", "/var/tmp"]  # PrivateTmp=: writable, but the daemon's own
 
 def _probe_writes(box: Container, python: str, pid: str | None) -> dict[str, str]:
     enter = [] if pid is None else ["nsenter", "-t", pid, "-m", "--"]
-    done = json.loads(box.run(*enter, python, "-c", _WRITE_PROBE, *_PROBED).stdout)
-    return done  # type: ignore[no-any-return]
+    seen: dict[str, str] = json.loads(box.run(*enter, python, "-c", _WRITE_PROBE, *_PROBED).stdout)
+    return seen
 
 
 @pytest.mark.parametrize(("unit", "writable"), [
@@ -406,8 +410,8 @@ def test_a_frozen_ego_is_restarted_by_the_watchdog(started: Started) -> None:
     (timeout_at,) = [t for t, m in said if m.startswith(f"{unit}: Watchdog timeout")]
     assert f"{unit}: Failed with result 'watchdog'." in [m for _, m in said] and "watchdog" in results
     assert int(box.show(unit, "NRestarts")["NRestarts"]) == int(s["NRestarts"]) + 1
-    # The last WATCHDOG=1 came at most 10 s before the stop; nothing may kill it before a full 10 s without one
-    # minus the half-period the daemon pings at (5 s).
+    # The daemon pings at least every half WatchdogSec (5 s; in fact every 2.5 s), so the timeout comes 5-10 s
+    # after the SIGSTOP (12: slack for a loaded machine's journal).
     assert 5.0 <= timeout_at - t0 <= 12.0, timeout_at - t0
     # and the new ego is linked to the agents again: its forecasts reach the host
     traffic, _ = _forecasts_on_the_host(started.port, timeout=30)

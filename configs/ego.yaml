@@ -34,3 +34,7 @@ recording:
   rotate_s: 3600
   chunk_kb: 256
   flush_s: 1.0
+  # Foxglove scene channels beside the coop channels (cameras, tracks, forecasts in 3-D; README "Viewing a
+  # recording"). Off by default; `coop export-scene` adds them to any recording afterwards.
+  scene: true
+  frustum: {hfov_deg: 62.7, vfov_deg: 49.1, range_m: 14.0}   # drawn for every camera

@@ -6,7 +6,7 @@ comes from the forecaster registry (ego/forecast/registry.py), so a new kind is 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -81,6 +81,26 @@ class BudgetConfig:
 
 
 @dataclass(frozen=True)
+class FrustumConfig:
+    """The view drawn for every camera in the scene channels: horizontal and vertical field of view and the
+    range it reaches (the defaults are the demo's cameras: 640 x 480 pixels, f = 525 px, 14 m)."""
+
+    hfov_deg: float = bounded(62.7, 1.0, 179.0)
+    vfov_deg: float = bounded(49.1, 1.0, 179.0)
+    range_m: float = bounded(14.0, 0.1, 1000.0)
+
+
+@dataclass(frozen=True)
+class EgoRecordingConfig(RecordingConfig):
+    """The recording (shared/config.py) and, with `scene`, the Foxglove scene channels beside the coop channels
+    (ego/scene/): off unless asked for, as they add to the file and to every tick's work, and `coop
+    export-scene` builds them from any recording afterwards."""
+
+    scene: bool = False
+    frustum: FrustumConfig = field(default_factory=FrustumConfig)
+
+
+@dataclass(frozen=True)
 class EgoConfig:
     site: str = "demo"
     name: str = "ego1"
@@ -93,7 +113,7 @@ class EgoConfig:
     clock: ClockConfig = field(default_factory=ClockConfig)
     forecaster: ForecasterConfig = field(default_factory=ForecasterConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    recording: EgoRecordingConfig = field(default_factory=EgoRecordingConfig)
     pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
     max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
     state_dir: str = "state"
@@ -122,8 +142,7 @@ def load_ego_config(path: str | Path) -> EgoConfig:
     forecaster = ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed)
     updates = {
         "poses_from_scenario": resolve_path(base, cfg.poses_from_scenario),
-        "recording": RecordingConfig(r.enabled, str(resolve_path(base, r.dir)), r.rotate_mb, r.rotate_s, r.chunk_kb,
-                                     r.flush_s),
+        "recording": replace(r, dir=str(resolve_path(base, r.dir))),
         "state_dir": str(resolve_path(base, cfg.state_dir)),
         "forecaster": forecaster,
         "bus": resolve_bus(base, cfg.bus),

@@ -24,6 +24,7 @@ import time
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ego.budget import BudgetDecision
 from ego.config import EgoConfig, load_ego_config
@@ -40,6 +41,9 @@ from shared.errors import CoopError, MessageError
 from shared.recording import Recorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Features, decode_features, encode
+
+if TYPE_CHECKING:
+    from ego.scene.build import SceneStream
 
 log = logging.getLogger("coop-ego")
 
@@ -62,8 +66,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def build_config(args: argparse.Namespace) -> EgoConfig:
-    from shared.config import RecordingConfig
-
     cfg = load_ego_config(args.config) if args.config else EgoConfig()
     if args.state_dir:
         cfg = replace(cfg, state_dir=args.state_dir)
@@ -78,8 +80,7 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
     if args.forecaster:
         cfg = replace(cfg, forecaster=replace(cfg.forecaster, kind=args.forecaster, model=None))
     if args.record_dir:
-        r = cfg.recording
-        cfg = replace(cfg, recording=RecordingConfig(r.enabled, args.record_dir, r.rotate_mb, r.rotate_s, r.chunk_kb, r.flush_s))
+        cfg = replace(cfg, recording=replace(cfg.recording, dir=args.record_dir))
     return cfg
 
 
@@ -109,6 +110,11 @@ class EgoDaemon:
             self.recorder = Recorder(
                 r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
             )
+        self.scene: SceneStream | None = None
+        if cfg.recording.enabled and cfg.recording.scene:
+            from ego.scene.build import SceneSettings, SceneStream
+
+            self.scene = SceneStream(cfg.site, cfg.name, SceneSettings(cfg.ground_pitch_down_deg, cfg.recording.frustum))
 
     # --- bus callbacks (Zenoh threads): hand over to the intake, nothing else ---
     def on_sample(self, sample: object) -> None:
@@ -157,8 +163,8 @@ class EgoDaemon:
             if got is None:
                 continue
             lane, (key, data, recv_ns) = got
-            if intake.handle(lane, key, data, recv_ns, tick) and self.recorder is not None:
-                self.recorder.write(key, data, recv_ns)
+            if intake.handle(lane, key, data, recv_ns, tick):
+                self.record(key, data, recv_ns)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg
@@ -236,8 +242,23 @@ class EgoDaemon:
     def publish(self, pub: object, data: bytes) -> None:
         """Put one of our outputs on the bus and into the record."""
         pub.put(data)  # type: ignore[attr-defined]
-        if self.recorder is not None:
-            self.recorder.write(str(pub.key_expr), data)  # type: ignore[attr-defined]
+        self.record(str(pub.key_expr), data)  # type: ignore[attr-defined]
+
+    def record(self, key: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """Write one message to the recording and, with `recording.scene`, the scene messages it completes
+        (ego/scene/build.py: a ForecastBatch completes its tick's scene), at the same log time."""
+        if self.recorder is None:
+            return
+        now = time.time_ns() if log_time_ns is None else log_time_ns
+        self.recorder.write(key, data, now)
+        if self.scene is None:
+            return
+        try:
+            for m in self.scene.feed(key, data, now):
+                self.recorder.write(m.topic, m.data, m.log_time_ns, schema=m.schema)
+        except Exception as exc:  # the scene is a viewer's aid: no fault in it may stop the ego or its record
+            self.counters["scene_failed"] += 1
+            log.warning("scene of %s not built: %s", key, exc)
 
     def note_budget(self, decision: BudgetDecision | None) -> None:
         """Count a tick the budget degraded; keep its description for the health status."""

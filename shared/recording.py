@@ -23,6 +23,15 @@ from mcap.writer import CompressionType, Writer
 from shared import keys, wire
 
 
+@dataclass(frozen=True)
+class ChannelSchema:
+    """The schema of a channel that is no wire message (a viewer's scene, say): its name and its JSON Schema
+    as bytes, stored with the `jsonschema` encoding; its messages are JSON."""
+
+    name: str
+    schema: bytes
+
+
 @dataclass
 class Record:
     topic: str
@@ -79,9 +88,13 @@ class Recorder:
         self._opened_at = self._last_flush = time.monotonic()
         self.files.append(path)
 
-    def _channel(self, topic: str) -> int:
+    def _channel(self, topic: str, extra: ChannelSchema | None = None) -> int:
         assert self._writer is not None
-        if topic not in self._channels:
+        if topic not in self._channels and extra is not None:
+            if extra.name not in self._schemas:
+                self._schemas[extra.name] = self._writer.register_schema(extra.name, "jsonschema", extra.schema)
+            self._channels[topic] = self._writer.register_channel(topic, "json", self._schemas[extra.name])
+        elif topic not in self._channels:
             spec = wire.BY_LEAF.get(keys.leaf_of(topic))
             schema = None if spec is None else spec.schema_json()
             schema_id = 0
@@ -93,8 +106,10 @@ class Recorder:
             self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
         return self._channels[topic]
 
-    def write(self, topic: str, data: bytes, log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
-        """Append one message; rotates and flushes as configured."""
+    def write(self, topic: str, data: bytes, log_time_ns: int | None = None, publish_time_ns: int | None = None,
+              schema: ChannelSchema | None = None) -> None:
+        """Append one message; rotates and flushes as configured. A topic's channel takes its schema from the
+        wire registry by the key's leaf, or from `schema` for a channel that is no wire message."""
         if self._writer is None:
             self._open()
         elif self._file is not None and (
@@ -105,7 +120,7 @@ class Recorder:
         assert self._writer is not None
         now = time.time_ns() if log_time_ns is None else log_time_ns
         self._writer.add_message(
-            self._channel(topic), log_time=now, data=data, publish_time=publish_time_ns or now, sequence=self.messages
+            self._channel(topic, schema), log_time=now, data=data, publish_time=publish_time_ns or now, sequence=self.messages
         )
         self.messages += 1
         self.maybe_flush()

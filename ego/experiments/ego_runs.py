@@ -13,12 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ego.config import BudgetConfig, EgoConfig, ForecasterConfig, FusionConfig
+from ego.config import BudgetConfig, EgoConfig, EgoRecordingConfig, ForecasterConfig, FusionConfig
 from ego.experiments.sim_recording import SimRun
 from ego.forecast.base import Forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, PoseRegistry
-from shared.config import RecordingConfig
 from shared.timegrid import OBS_STEPS
 from shared.wire import Forecast
 
@@ -50,7 +49,7 @@ def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_do
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),
-        fusion=FusionConfig(max_age_s=max_age_s), recording=RecordingConfig(enabled=False),
+        fusion=FusionConfig(max_age_s=max_age_s), recording=EgoRecordingConfig(enabled=False),
         budget=BudgetConfig(enabled=False),
     )
 

@@ -91,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
     record_dir = Path(args.record_dir).resolve()
     record_dir.mkdir(parents=True, exist_ok=True)
     clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
-    ego_cmd = [*program_argv("coop-ego"), "--listen", endpoint, "--record-dir", str(record_dir),
-               "--state-dir", str(record_dir / "state"), *clock]
+    # configs/ego.yaml: the built-in ego with the Foxglove scene channels recorded
+    ego_cmd = [*program_argv("coop-ego"), "--config", str(CONFIG_DIR / "ego.yaml"), "--listen", endpoint,
+               "--record-dir", str(record_dir), "--state-dir", str(record_dir / "state"), *clock]
     if args.forecaster:
         ego_cmd += ["--forecaster", args.forecaster]
     procs = [subprocess.Popen(ego_cmd)]

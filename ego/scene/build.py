@@ -48,10 +48,13 @@ VISIBLE: Final = (0.18, 0.80, 0.25)
 HIDDEN: Final = (1.00, 0.33, 0.10)
 EGO_CAMERA: Final = (1.00, 1.00, 1.00)
 OTHER_CAMERA: Final = (0.55, 0.75, 1.00)
-AGENT_PALETTE: Final = ((0.25, 0.55, 1.00), (0.95, 0.80, 0.15), (0.80, 0.35, 0.95), (0.20, 0.85, 0.85),
-                        (0.95, 0.50, 0.70), (0.60, 0.60, 0.60), (0.55, 0.90, 0.40), (0.95, 0.60, 0.20))
-SIGMAS: Final = (2.0, 1.0)  # the ellipses drawn per forecast step, outer first: Mahalanobis radii 2 and 1
-SIGMA_ALPHA: Final = {1.0: 0.35, 2.0: 0.15}
+# no green, orange or red among the agents' colours: those say seen / hidden
+AGENT_PALETTE: Final = ((1.00, 0.55, 0.80), (0.20, 0.85, 0.95), (0.75, 0.40, 1.00), (0.90, 0.90, 0.60),
+                        (0.95, 0.85, 0.20), (0.70, 0.70, 0.70), (0.30, 0.55, 1.00), (0.50, 0.35, 0.90))
+# per forecast step: the 1-sigma ellipse (Mahalanobis radius 1) as a flat disc, the 2-sigma one as its outline
+ONE_SIGMA_ALPHA: Final = 0.22
+TWO_SIGMA_ALPHA: Final = 0.55
+_LOOP: Final = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)  # the points of an outline
 
 # ground-plane coordinates (x right, y forward, z up) from the level camera frame (x right, y down, z forward)
 _GROUND_FROM_LEVEL: Final = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -139,8 +142,8 @@ def _arrow(x: float, y: float, u: float, v: float, seconds: float, rgb: tuple[fl
 
 
 def _line(points: list[dict[str, float]], rgb: tuple[float, float, float], kind: int = 0,
-          thickness: float = 0.05, a: float = 1.0) -> dict[str, Any]:
-    return {"type": kind, "pose": _pose(), "thickness": thickness, "scale_invariant": False, "points": points,
+          thickness: float = 0.05, a: float = 1.0, pose: dict[str, Any] | None = None) -> dict[str, Any]:
+    return {"type": kind, "pose": pose or _pose(), "thickness": thickness, "scale_invariant": False, "points": points,
             "color": _colour(rgb, a), "colors": [], "indices": []}
 
 
@@ -258,7 +261,7 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
     fs = forecast.forecasts
     if fs:
         covs = np.array([f.covs for f in fs], dtype=float)
-        axes = {k: ellipses(covs, k) for k in SIGMAS}
+        major, minor, angle = ellipses(covs, 1.0)
     for i, f in enumerate(fs):
         rgb = VISIBLE if f.ego_sees else HIDDEN
         x, y, u, v = (float(c) for c in f.state)
@@ -268,17 +271,18 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
             "spheres": [_sphere(x, y, 0.4, rgb, 1.0 if f.age_s == 0 else 0.5)],
             "arrows": [_arrow(x, y, u, v, 1.0, rgb)] if np.hypot(u, v) > 0.05 else [],
             "texts": [_text(x, y, 0.45, str(f.gid), rgb, 0.25)]}))
-        cylinders = []
-        for k in SIGMAS:
-            major, minor, angle = axes[k]
-            for step in range(len(f.means)):
-                mx, my = f.means[step]
-                cylinders.append({"pose": _pose(mx, my, 0.01 * (2.0 - k), _yaw(float(angle[i, step]))),
-                                  "size": _vec(max(major[i, step], 0.01), max(minor[i, step], 0.01), 0.01),
-                                  "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour(rgb, SIGMA_ALPHA[k])})
+        discs, outlines = [], []
+        for step, (mx, my) in enumerate(f.means):
+            yaw = _yaw(float(angle[i, step]))
+            a1, b1 = max(major[i, step], 0.01), max(minor[i, step], 0.01)  # full axes, 1 sigma
+            discs.append({"pose": _pose(mx, my, 0.01, yaw), "size": _vec(a1, b1, 0.01), "bottom_scale": 1.0,
+                          "top_scale": 1.0, "color": _colour(rgb, ONE_SIGMA_ALPHA)})
+            # the 2-sigma ellipse: semi-axes twice the 1-sigma ones, i.e. the full 1-sigma axes
+            loop = [_vec(a1 * np.cos(t), b1 * np.sin(t), 0.0) for t in _LOOP]
+            outlines.append(_line(loop, rgb, kind=1, thickness=0.02, a=TWO_SIGMA_ALPHA, pose=_pose(mx, my, 0.02, yaw)))
         path = [_vec(x, y, 0.03)] + [_vec(mx, my, 0.03) for mx, my in f.means]
         paths.append(_entity(stamp_ns, ROOT_FRAME, f"forecast/{f.gid}", meta,
-                             {"lines": [_line(path, rgb)], "cylinders": cylinders}))
+                             {"lines": [_line(path, rgb), *outlines], "cylinders": discs}))
     out.append(SceneMessage(FUSED_TOPIC, SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, fused)), stamp_ns))
     out.append(SceneMessage(FORECASTS_TOPIC, SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, paths)), stamp_ns))
     return out

@@ -206,15 +206,26 @@ def _transform(stamp_ns: int, parent: str, child: str, R: np.ndarray, t: np.ndar
             "translation": _vec(*t), "rotation": _quat(quaternion(R))}
 
 
-def _encode(obj: dict[str, Any]) -> bytes:
+def encode_scene(obj: dict[str, Any]) -> bytes:
+    """A scene message's compact JSON bytes (msgspec: the same bytes for the same dict, every time)."""
     return msgspec.json.encode(obj)
+
+
+_encode = encode_scene
 
 
 # --- one tick ---
 
 def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch], poses: dict[str, PoseEstimate],
                 ego_camera: str | None, settings: SceneSettings) -> list[SceneMessage]:
-    """The scene of one ego tick, a pure function of its messages.
+    """The scene of one ego tick as encoded messages (compact JSON); see `scene_dicts`."""
+    return [SceneMessage(topic, schema, _encode(obj), stamp_ns)
+            for topic, schema, obj in scene_dicts(stamp_ns, forecast, batches, poses, ego_camera, settings)]
+
+
+def scene_dicts(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch], poses: dict[str, PoseEstimate],
+                ego_camera: str | None, settings: SceneSettings) -> list[tuple[str, ChannelSchema, dict[str, Any]]]:
+    """The scene of one ego tick, a pure function of its messages: (topic, schema, message as a dict).
 
     stamp_ns: the log time of the ForecastBatch (every message and entity is stamped with it); batches: the
     TrackBatches the tick used (the batch's `inputs`); poses: the latest PoseEstimate per camera, X_camera =
@@ -222,7 +233,7 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
     and then no camera, frame or agent track is drawn). Returns, in this order: /tf, /scene/cameras, one
     /scene/<agent>_tracks per camera with a pose, /scene/fused_tracks, /scene/forecast_paths.
     """
-    out: list[SceneMessage] = []
+    out: list[tuple[str, ChannelSchema, dict[str, Any]]] = []
     placed = dict(sorted(poses.items()))
     if ego_camera is not None:
         tf = [_transform(stamp_ns, ROOT_FRAME, ego_camera,
@@ -238,8 +249,8 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
                      "texts": [_text(0.0, -0.3, 0.0, label, rgb)]}
             cams.append(_entity(stamp_ns, cam, f"camera/{cam}", {"camera": cam, "pose": p.source}, prims,
                                 frame_locked=True))
-        out.append(SceneMessage(TF_TOPIC, FRAME_TRANSFORMS_SCHEMA, _encode({"transforms": tf}), stamp_ns))
-        out.append(SceneMessage(CAMERAS_TOPIC, SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, cams)), stamp_ns))
+        out.append((TF_TOPIC, FRAME_TRANSFORMS_SCHEMA, {"transforms": tf}))
+        out.append((CAMERAS_TOPIC, SCENE_UPDATE_SCHEMA, _update(stamp_ns, cams)))
         by_agent = {b.header.sender: b for b in batches}
         for cam, p in placed.items():
             entities = []
@@ -256,12 +267,18 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
                     entities.append(_entity(stamp_ns, ROOT_FRAME, f"{cam}/{o.local_id}",
                                             {"agent": cam, "id": str(o.local_id), "visible": str(o.visible).lower(),
                                              "tick": str(b.header.tick)}, prims))
-            out.append(SceneMessage(tracks_topic(cam), SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, entities)), stamp_ns))
+            out.append((tracks_topic(cam), SCENE_UPDATE_SCHEMA, _update(stamp_ns, entities)))
     fused, paths = [], []
     fs = forecast.forecasts
     if fs:
+        # every number of the ellipses at once, rounded as arrays (Python's round() per float is the cost else)
         covs = np.array([f.covs for f in fs], dtype=float)
-        major, minor, angle = ellipses(covs, 1.0)
+        major, minor, angle = ellipses(covs, 1.0)  # full 1-sigma axes = the 2-sigma ellipse's semi-axes
+        a1, b1 = np.maximum(major, 0.01), np.maximum(minor, 0.01)
+        means = np.round(np.array([f.means for f in fs], dtype=float), 3).tolist()
+        loops = np.round(np.stack([a1[..., None] * np.cos(_LOOP), b1[..., None] * np.sin(_LOOP)], -1), 3).tolist()
+        qz, qw = np.round(np.sin(angle / 2), 4).tolist(), np.round(np.cos(angle / 2), 4).tolist()
+        axes = np.round(np.stack([a1, b1], -1), 3).tolist()
     for i, f in enumerate(fs):
         rgb = VISIBLE if f.ego_sees else HIDDEN
         x, y, u, v = (float(c) for c in f.state)
@@ -271,20 +288,23 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
             "spheres": [_sphere(x, y, 0.4, rgb, 1.0 if f.age_s == 0 else 0.5)],
             "arrows": [_arrow(x, y, u, v, 1.0, rgb)] if np.hypot(u, v) > 0.05 else [],
             "texts": [_text(x, y, 0.45, str(f.gid), rgb, 0.25)]}))
+        disc_colour, loop_colour = _colour(rgb, ONE_SIGMA_ALPHA), _colour(rgb, TWO_SIGMA_ALPHA)
         discs, outlines = [], []
-        for step, (mx, my) in enumerate(f.means):
-            yaw = _yaw(float(angle[i, step]))
-            a1, b1 = max(major[i, step], 0.01), max(minor[i, step], 0.01)  # full axes, 1 sigma
-            discs.append({"pose": _pose(mx, my, 0.01, yaw), "size": _vec(a1, b1, 0.01), "bottom_scale": 1.0,
-                          "top_scale": 1.0, "color": _colour(rgb, ONE_SIGMA_ALPHA)})
-            # the 2-sigma ellipse: semi-axes twice the 1-sigma ones, i.e. the full 1-sigma axes
-            loop = [_vec(a1 * np.cos(t), b1 * np.sin(t), 0.0) for t in _LOOP]
-            outlines.append(_line(loop, rgb, kind=1, thickness=0.02, a=TWO_SIGMA_ALPHA, pose=_pose(mx, my, 0.02, yaw)))
-        path = [_vec(x, y, 0.03)] + [_vec(mx, my, 0.03) for mx, my in f.means]
+        for step, (mx, my) in enumerate(means[i]):
+            yaw = {"x": 0.0, "y": 0.0, "z": qz[i][step], "w": qw[i][step]}
+            ax, bx = axes[i][step]
+            discs.append({"pose": {"position": {"x": mx, "y": my, "z": 0.01}, "orientation": yaw},
+                          "size": {"x": ax, "y": bx, "z": 0.01}, "bottom_scale": 1.0, "top_scale": 1.0,
+                          "color": disc_colour})
+            outlines.append({"type": 1, "pose": {"position": {"x": mx, "y": my, "z": 0.02}, "orientation": yaw},
+                             "thickness": 0.02, "scale_invariant": False,
+                             "points": [{"x": px, "y": py, "z": 0.0} for px, py in loops[i][step]],
+                             "color": loop_colour, "colors": [], "indices": []})
+        path = [_vec(x, y, 0.03)] + [{"x": mx, "y": my, "z": 0.03} for mx, my in means[i]]
         paths.append(_entity(stamp_ns, ROOT_FRAME, f"forecast/{f.gid}", meta,
                              {"lines": [_line(path, rgb), *outlines], "cylinders": discs}))
-    out.append(SceneMessage(FUSED_TOPIC, SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, fused)), stamp_ns))
-    out.append(SceneMessage(FORECASTS_TOPIC, SCENE_UPDATE_SCHEMA, _encode(_update(stamp_ns, paths)), stamp_ns))
+    out.append((FUSED_TOPIC, SCENE_UPDATE_SCHEMA, _update(stamp_ns, fused)))
+    out.append((FORECASTS_TOPIC, SCENE_UPDATE_SCHEMA, _update(stamp_ns, paths)))
     return out
 
 

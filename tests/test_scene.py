@@ -129,7 +129,7 @@ def test_forecast_ellipses_are_the_1_and_2_sigma_contours() -> None:
         vals = np.linalg.eigvalsh(covs[step])
         assert disc["size"]["x"] == pytest.approx(2 * np.sqrt(vals[1]), abs=2e-3)
         assert disc["size"]["y"] == pytest.approx(2 * np.sqrt(vals[0]), abs=2e-3)
-        for shape, k in ((disc, 1.0), (loop, 2.0)):
+        for shape in (disc, loop):
             centre = shape["pose"]["position"]
             assert (centre["x"], centre["y"]) == pytest.approx(tuple(f.means[step]), abs=1e-3)
         # every point of the outline, placed by its pose, is at Mahalanobis distance 2 from the mean

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 
 from ego.config import EgoConfig, load_ego_config
-from ego.scene.build import HIDDEN, VISIBLE, SceneSettings
+from ego.scene.build import FUSED_TOPIC, HIDDEN, VISIBLE, SceneSettings, agent_colour
 from ego.scene.picture import busiest, draw_frame, legend, scene_frames
 from shared.errors import CoopError
 
@@ -51,14 +51,17 @@ def run(args: argparse.Namespace) -> int:
         frame = min(frames, key=lambda f: abs(f.log_time_ns - t))
     at = (frame.log_time_ns - frames[0].log_time_ns) / 1e9
     img = draw_frame(frame, args.width, tuple(args.bounds) if args.bounds else None)
+    agents = sorted(t[len("/scene/"):-len("_tracks")] for t in frame.messages if t.endswith("_tracks")
+                    and t not in (FUSED_TOPIC,))
     img = legend(img, [
         (f"{Path(args.recording).name} at +{at:.1f} s, seen from above; grid 1 m; frame ego_ground", (200, 200, 200)),
-        ("fused track and forecast: seen by the ego camera", _bgr(VISIBLE)),
-        ("fused track and forecast: hidden from the ego camera (known from another camera)", _bgr(HIDDEN)),
-        ("small dots: each camera's own tracks; per forecast step: 1-sigma ellipse filled, 2-sigma outlined",
-         (200, 200, 200)),
+        ("fused track (big dot) and forecast: seen by the ego camera", _bgr(VISIBLE)),
+        ("fused track and forecast: hidden from the ego camera, known from another camera", _bgr(HIDDEN)),
+        ("per forecast step: the 1-sigma ellipse filled, the 2-sigma one outlined", (200, 200, 200)),
+        *((f"{a}: its view (lines from its label) and its own tracks (small dots; arrows: 1 s at their velocity)",
+           _bgr(agent_colour(a))) for a in agents),
     ])
-    if not cv2.imwrite(args.output, img):
+    if not cv2.imwrite(args.output, img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         print(f"coop scene-picture: cannot write {args.output}", file=sys.stderr)
         return 2
     print(f"{args.output}: the scene at +{at:.1f} s ({len(frame.forecasts())} forecasts), {img.shape[1]}x{img.shape[0]}")

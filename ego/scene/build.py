@@ -14,8 +14,11 @@ own frame. Every message is stamped with the log time of the ForecastBatch it co
 
 from __future__ import annotations
 
+import gc
 import zlib
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -43,11 +46,9 @@ def tracks_topic(agent: str) -> str:
     return f"/scene/{agent}_tracks"
 
 
-# colours (r, g, b): what the ego camera sees, what it does not, the cameras, and one per agent's tracks
+# colours (r, g, b): what the ego camera sees, what it does not, and one per camera (its view and tracks)
 VISIBLE: Final = (0.18, 0.80, 0.25)
 HIDDEN: Final = (1.00, 0.33, 0.10)
-EGO_CAMERA: Final = (1.00, 1.00, 1.00)
-OTHER_CAMERA: Final = (0.55, 0.75, 1.00)
 # no green, orange or red among the agents' colours: those say seen / hidden
 AGENT_PALETTE: Final = ((1.00, 0.55, 0.80), (0.20, 0.85, 0.95), (0.75, 0.40, 1.00), (0.90, 0.90, 0.60),
                         (0.95, 0.85, 0.20), (0.70, 0.70, 0.70), (0.30, 0.55, 1.00), (0.50, 0.35, 0.90))
@@ -223,8 +224,28 @@ def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
             for topic, schema, obj in scene_dicts(stamp_ns, forecast, batches, poses, ego_camera, settings)]
 
 
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """A scene is thousands of small dicts without cycles: while they are built, the cyclic garbage collector
+    would walk them again and again to free nothing (half the time of a 100-pedestrian tick)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def scene_dicts(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch], poses: dict[str, PoseEstimate],
                 ego_camera: str | None, settings: SceneSettings) -> list[tuple[str, ChannelSchema, dict[str, Any]]]:
+    """The scene of one ego tick (see `_scene_dicts`), built with the garbage collector paused."""
+    with _collector_paused():
+        return _scene_dicts(stamp_ns, forecast, batches, poses, ego_camera, settings)
+
+
+def _scene_dicts(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch], poses: dict[str, PoseEstimate],
+                 ego_camera: str | None, settings: SceneSettings) -> list[tuple[str, ChannelSchema, dict[str, Any]]]:
     """The scene of one ego tick, a pure function of its messages: (topic, schema, message as a dict).
 
     stamp_ns: the log time of the ForecastBatch (every message and entity is stamped with it); batches: the
@@ -243,7 +264,7 @@ def scene_dicts(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
             if cam != ego_camera:
                 R = np.asarray(p.R, dtype=float).reshape(3, 3)
                 tf.append(_transform(stamp_ns, ego_camera, cam, R.T, -R.T @ np.asarray(p.t, dtype=float)))
-            rgb = EGO_CAMERA if cam == ego_camera else OTHER_CAMERA
+            rgb = agent_colour(cam)
             label = f"{cam} (ego)" if cam == ego_camera else cam
             prims = {"lines": [_line(frustum_points(settings.frustum), rgb, kind=2, thickness=0.03, a=0.8)],
                      "texts": [_text(0.0, -0.3, 0.0, label, rgb)]}
@@ -285,7 +306,8 @@ def scene_dicts(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch
         meta = {"gid": str(f.gid), "sources": ",".join(f.sources), "ego_sees": str(f.ego_sees).lower(),
                 "age_s": f"{f.age_s:.1f}", "obs_tick": str(f.obs_tick)}
         fused.append(_entity(stamp_ns, ROOT_FRAME, f"fused/{f.gid}", meta, {
-            "spheres": [_sphere(x, y, 0.4, rgb, 1.0 if f.age_s == 0 else 0.5)],
+            # translucent, so that the cameras' own tracks show inside it
+            "spheres": [_sphere(x, y, 0.4, rgb, 0.6 if f.age_s == 0 else 0.3)],
             "arrows": [_arrow(x, y, u, v, 1.0, rgb)] if np.hypot(u, v) > 0.05 else [],
             "texts": [_text(x, y, 0.45, str(f.gid), rgb, 0.25)]}))
         disc_colour, loop_colour = _colour(rgb, ONE_SIGMA_ALPHA), _colour(rgb, TWO_SIGMA_ALPHA)

@@ -191,9 +191,10 @@ def draw_frame(frame: Frame, width: int = 900, bounds: tuple[float, float, float
         bounds = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
     view = TopDown(bounds, width)
     view.grid()
-    # what lies underneath first: the cameras, then the forecasts' ellipses and paths, then the tracks
-    order = {"camera": 0, "forecast": 1}
-    for e in sorted(entities, key=lambda e: order.get(e["id"].split("/", 1)[0], 2)):
+    # what lies underneath first: the cameras, the forecasts' ellipses and paths, the fused tracks, then the
+    # cameras' own tracks (which a 3-D view shows inside the translucent fused ones)
+    order = {"camera": 0, "forecast": 1, "fused": 2}
+    for e in sorted(entities, key=lambda e: order.get(e["id"].split("/", 1)[0], 3)):
         draw_entity(view, e, to_root)
     return view.img
 

@@ -41,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     except CoopError as exc:
         print(f"coop scene-picture: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"coop scene-picture: {args.recording}: cannot read ({exc.strerror})", file=sys.stderr)
+        return 2
     if not frames:
         print(f"coop scene-picture: {args.recording}: no scene to draw", file=sys.stderr)
         return 2

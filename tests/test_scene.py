@@ -296,3 +296,14 @@ def test_scene_config_errors_name_file_field_and_expectation(tmp_path: Path, tex
     with pytest.raises(CoopError) as e:
         load_ego_config(p)
     assert str(e.value).startswith(f"{p}: ") and expect in str(e.value)
+
+
+def test_the_bench_times_the_scene_the_ego_writes() -> None:
+    """coop bench-scene's JSON figures are of exactly the bytes build_scene gives for its tick."""
+    from ego.bench.scene import bench_tick
+
+    fb, batches, ps = synthetic_tick(3)
+    written = build_scene(1_760_000_000_000_000_000, fb, batches, ps, "cam2", SceneSettings())
+    r = bench_tick(3, 1, None)
+    assert r["json_bytes"] == sum(len(m.data) for m in written)
+    assert all(r[k] > 0 for k in ("build_ms", "msgspec_ms", "stdlib_json_ms")) and "sdk_build_ms" not in r

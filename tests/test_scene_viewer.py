@@ -59,7 +59,8 @@ def node(checker: Path, *args: str) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("demo")
-    r = coop("demo", "--duration", "20", "--speed", "3", "--no-view", "--record-dir", str(d))
+    # 30 s: coop-ego takes 8-17 s to come up on a loaded 2-core machine, forecasts need 8 ticks after that
+    r = coop("demo", "--duration", "30", "--speed", "3", "--no-view", "--record-dir", str(d))
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     files = sorted(d.glob("demo-ego1-*.mcap"))
     assert len(files) == 1, files

@@ -185,6 +185,10 @@ def test_the_stream_draws_exactly_the_batches_a_tick_used() -> None:
     fb = ForecastBatch(Header(ego, 1, 10, 0.0), [], "cv", [("cam1", 5)])
     scene = decoded(stream.feed(keys.forecasts(site, ego), encode(fb), 5))
     assert [e["id"] for e in scene[tracks_topic("cam1")]["entities"]] == ["cam1/50"]
+    # a restarted agent counts from 0 again: the tick's batch is the latest of that seq
+    stream.feed(keys.tracks(site, "cam1"), encode(one_track("cam1", 5, [2.0, 0.0, 5.0], tid=55)), 5)
+    scene = decoded(stream.feed(keys.forecasts(site, ego), encode(fb), 6))
+    assert [e["id"] for e in scene[tracks_topic("cam1")]["entities"]] == ["cam1/55"]
     assert stream.feed(keys.forecasts(site, ego), b'{"schema": "coop.ForecastBatch"', 6) == []
     assert stream.skipped == 1
 

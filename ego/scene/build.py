@@ -355,9 +355,12 @@ class SceneStream:
         try:
             if topic == self.forecasts_topic:
                 fb = decode(data, ForecastBatch)
-                wanted = set(fb.inputs)
-                used = [b for agent, q in sorted(self.batches.items()) for b in q
-                        if (agent, b.header.seq) in wanted]
+                used = []
+                for agent, seq in fb.inputs:
+                    # the latest batch of that (agent, seq): a restarted agent counts its seq from 0 again
+                    b = next((b for b in reversed(self.batches.get(agent, ())) if b.header.seq == seq), None)
+                    if b is not None:
+                        used.append(b)
                 return build_scene(log_time_ns, fb, used, self.poses, self.ego_camera, self.settings)
             if topic == self.poses_topic:
                 p = decode(data, PoseEstimate)

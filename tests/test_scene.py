@@ -311,3 +311,25 @@ def test_the_bench_times_the_scene_the_ego_writes() -> None:
     r = bench_tick(3, 1, None)
     assert r["json_bytes"] == sum(len(m.data) for m in written)
     assert all(r[k] > 0 for k in ("build_ms", "msgspec_ms", "stdlib_json_ms")) and "sdk_build_ms" not in r
+
+
+class BrokenStream(SceneStream):
+    """A scene stream with a fault in it (the scene code has a bug): what the ego must survive."""
+
+    def feed(self, topic: str, data: bytes, log_time_ns: int) -> list:
+        raise ZeroDivisionError("a bug in the scene")
+
+
+def test_a_fault_in_the_scene_is_counted_and_the_message_still_recorded(tmp_path: Path) -> None:
+    cfg = EgoConfig(forecaster=ForecasterConfig(kind="constant_velocity"), state_dir=str(tmp_path / "state"),
+                    recording=EgoRecordingConfig(dir=str(tmp_path / "rec"), scene=True))
+    daemon = EgoDaemon(cfg)
+    daemon.scene = BrokenStream(cfg.site, cfg.name, SceneSettings())
+    data = encode(one_track("cam1", 0, [0.0, 0.0, 5.0]))
+    daemon.record(keys.tracks(cfg.site, "cam1"), data, 123)
+    assert daemon.counters["scene_failed"] == 1
+    assert daemon.recorder is not None
+    daemon.recorder.close()
+    assert daemon.recorder.path is not None
+    assert [(r.topic, r.log_time_ns, r.data) for r in read_records(daemon.recorder.path)] == [
+        (keys.tracks(cfg.site, "cam1"), 123, data)]

@@ -7,7 +7,7 @@ Otherwise every tick found in the agents' tracks is processed in order with all 
 
 from __future__ import annotations
 
-from dataclasses import replace
+import re
 from pathlib import Path
 
 from ego.budget import BudgetPlan
@@ -78,10 +78,20 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     return len(plan)
 
 
-def forecasts_equal(a: ForecastBatch, b: ForecastBatch) -> bool:
-    """Every field the same, exactly as on the wire, but the header's `sent_at` (the wall clock at publish):
-    the two batches encode to the same bytes once their sent_at agree."""
-    def unstamped(x: ForecastBatch) -> bytes:
-        return encode(replace(x, header=replace(x.header, sent_at=0.0)))
+_SENT_AT = re.compile(rb'"sent_at":[-+.0-9eE]+,')
 
-    return unstamped(a) == unstamped(b)
+
+def unstamped(data: bytes) -> bytes:
+    """A message's wire bytes with its header's `sent_at` (the wall clock at publish, the one field a replay
+    cannot reproduce) set to 0; ValueError if `data` has no header sent_at. The header leads every message,
+    so the first `"sent_at":` is its own."""
+    out, n = _SENT_AT.subn(b'"sent_at":0,', data, count=1)
+    if n != 1:
+        raise ValueError(f"no header sent_at in {data[:120]!r}")
+    return out
+
+
+def forecasts_equal(a: ForecastBatch, b: ForecastBatch) -> bool:
+    """Every field the same, exactly as on the wire, but the header's `sent_at`: the two batches encode to
+    the same bytes once their sent_at agree."""
+    return unstamped(encode(a)) == unstamped(encode(b))

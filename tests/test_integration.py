@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agent.sim.simulator import pedestrian_positions
-from ego.replay import forecasts_equal
+from ego.replay import unstamped
+from shared import keys
 from shared.bus import free_loopback_port
 from shared.config import DEMO_SCENARIO
 from shared.geometry import camera_to_ground
@@ -113,10 +114,14 @@ def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path:
     r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(path), "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    _, live = load(path)
-    replayed = [decode(x.data, ForecastBatch) for x in read_records(out)]
+    # the bytes as recorded, live and replayed, every field but the header's sent_at (the wall clock)
+    topic = keys.forecasts("demo", "ego1")
+    live = [unstamped(x.data) for x in read_records(path) if x.topic == topic]
+    replayed = [unstamped(x.data) for x in read_records(out) if x.topic == topic]
+    assert len(live) > 80 and sum(b'"gid"' in x for x in live) > 40
+    first_diff = next((i for i, (a, b) in enumerate(zip(live, replayed)) if a != b), None)
+    assert first_diff is None, (live[first_diff][:300], replayed[first_diff][:300])  # type: ignore[index]
     assert len(replayed) == len(live)
-    assert all(forecasts_equal(a, b) for a, b in zip(live, replayed))
 
 
 def test_inspect_reports_topics(demo_run: tuple[Site, Path]) -> None:

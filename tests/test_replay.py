@@ -1,32 +1,89 @@
 """Replay reproduces a recording made before the wire package (tests/fixtures/pre-wire.mcap: a 45 s `coop demo`
 run of the code at commit 356e7cd, LSTM forecaster, cam1's pose recovered from features during the run): the
-replayed ForecastBatches are the recorded ones byte for byte, but for their `sent_at` (the wall clock)."""
+replayed ForecastBatches are the recorded ones byte for byte, but for their `sent_at` (the wall clock). And the
+comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batches that differ in any field."""
 
 from __future__ import annotations
 
-import re
+import copy
 import subprocess
 import sys
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from ego.replay import forecasts_equal, unstamped
 from shared import keys
 from shared.recording import channel_schemas, read_records
+from shared.wire import Forecast, ForecastBatch, Header, decode, encode
 from tests.daemons import ROOT
 
-pytestmark = pytest.mark.slow
 RECORDING = Path(__file__).resolve().parent / "fixtures" / "pre-wire.mcap"
-_SENT_AT = re.compile(rb'"sent_at":[-+.0-9eE]+,')
 
 
-def unstamped(data: bytes) -> bytes:
-    """The message with its header's sent_at set to 0 (the only field a replay cannot reproduce)."""
-    out, n = _SENT_AT.subn(b'"sent_at":0,', data, count=1)
-    assert n == 1, data[:120]
-    return out
+def _batch() -> ForecastBatch:
+    """Two forecasts of the size the demo gives (means 2-9 m, covariances 0.01-1 m^2), as a live ego sends."""
+    rng = np.random.default_rng(7)
+    fs = []
+    for gid in (3, 8):
+        a = rng.uniform(0.05, 0.3, (12, 2, 2))
+        covs = a @ np.swapaxes(a, 1, 2) + 0.01 * np.eye(2)
+        fs.append(Forecast(gid, ["cam1", "cam2"], gid == 3, 1_000, 0.4, rng.uniform(2, 9, 4),
+                           rng.uniform(2, 9, (12, 2)), covs))
+    return ForecastBatch(Header("ego1", 41, 1_001, 1.7e9), fs, "lstm@50", [("cam1", 40), ("cam2", 39)])
 
 
+def _scaled_means(b: ForecastBatch) -> None:
+    b.forecasts[0].means = b.forecasts[0].means * (1 + 5e-6)
+
+
+CHANGES: dict[str, Callable[[ForecastBatch], None]] = {
+    "means x (1 + 5e-6)": _scaled_means,
+    "one covariance": lambda b: b.forecasts[1].covs.__setitem__((11, 0, 0), b.forecasts[1].covs[11, 0, 0] + 1e-5),
+    "state": lambda b: b.forecasts[0].state.__setitem__(2, b.forecasts[0].state[2] + 1e-5),
+    "age_s": lambda b: setattr(b.forecasts[1], "age_s", 0.8),
+    "obs_tick": lambda b: setattr(b.forecasts[0], "obs_tick", 999),
+    "gid": lambda b: setattr(b.forecasts[1], "gid", 9),
+    "sources": lambda b: setattr(b.forecasts[0], "sources", ["cam2"]),
+    "ego_sees": lambda b: setattr(b.forecasts[1], "ego_sees", True),
+    "model": lambda b: setattr(b, "model", "lstm@10"),
+    "inputs": lambda b: setattr(b, "inputs", [("cam1", 40)]),
+    "input seq": lambda b: setattr(b, "inputs", [("cam1", 40), ("cam2", 38)]),
+    "forecast order": lambda b: b.forecasts.reverse(),
+    "one forecast fewer": lambda b: b.forecasts.pop(),
+    "header seq": lambda b: setattr(b, "header", replace(b.header, seq=42)),
+    "header tick": lambda b: setattr(b, "header", replace(b.header, tick=1_002)),
+}
+
+
+@pytest.mark.parametrize("change", sorted(CHANGES))
+def test_batches_that_differ_in_any_field_compare_unequal(change: str) -> None:
+    live = _batch()
+    other = copy.deepcopy(live)
+    CHANGES[change](other)
+    assert encode(other) != encode(live)  # the change is visible on the wire (floats are rounded to 1e-6)
+    assert not forecasts_equal(live, other) and not forecasts_equal(other, live)
+    assert unstamped(encode(live)) != unstamped(encode(other))
+
+
+def test_only_sent_at_is_ignored() -> None:
+    live = _batch()
+    later = copy.deepcopy(live)
+    later.header = replace(live.header, sent_at=live.header.sent_at + 0.123)
+    assert forecasts_equal(live, later) and forecasts_equal(live, decode(encode(later), ForecastBatch))
+    assert unstamped(encode(live)) == unstamped(encode(later)) != encode(live)
+    # the tolerance the old comparison allowed (np.allclose, rtol 1e-5) would have passed the means change
+    scaled = copy.deepcopy(live)
+    _scaled_means(scaled)
+    assert np.allclose(scaled.forecasts[0].means, live.forecasts[0].means)
+    with pytest.raises(ValueError):
+        unstamped(b'{"schema":"coop.ForecastBatch"}')
+
+
+@pytest.mark.slow
 def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Path) -> None:
     out = tmp_path / "replayed.mcap"
     r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(RECORDING), "--out", str(out)],

@@ -39,11 +39,24 @@ def test_moving_people_frames_move(video_dir: Path) -> None:
     assert float(np.mean(cv2.absdiff(frames[0], ref))) < float(np.mean(cv2.absdiff(frames[2], ref)))
 
 
+BENCH_DETECTORS = ["naive: diff>50, blob centroids", "naive: MOG2 default, blob centroids", "image scale 1",
+                   "image scale 0.5", "mog2 scale 1", "mog2 scale 0.5", "knn scale 0.5"]
+
+
 def test_bench_detect_command_runs(video_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench-detect", "--data", str(video_dir), "--sizes", "192x144", "--frames", "3",
+    """Two sizes (tiny): every detector timed at each, its speed stated against the naive baseline of the
+    same size, and the detectors that need no learning find the moving people of the generated frames."""
+    assert main(["bench-detect", "--data", str(video_dir), "--sizes", "192x144,256x192", "--frames", "3",
                  "--warmup", "2", "--sequence", "4", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    names = [r["detector"] for r in out["results"]]
-    assert names[0].startswith("naive") and any(n.startswith("mog2") for n in names)
-    assert all(r["fps"] > 0 and r["size"] == "192x144" for r in out["results"])
-    assert out["results"][0]["vs_naive"] == pytest.approx(1.0)
+    for size in ("192x144", "256x192"):
+        rows = [r for r in out["results"] if r["size"] == size]
+        assert [r["detector"] for r in rows] == BENCH_DETECTORS
+        for r in rows:
+            assert r["fps"] > 0 and r["fps"] == pytest.approx(1e3 / r["ms"])
+            assert r["vs_naive"] == pytest.approx(r["fps"] / rows[0]["fps"]), (size, r)
+        found = {r["detector"]: r["detections_per_frame"] for r in rows}
+        # the reference frame holds 10 people (fewer separate blobs at these sizes: 4-11 per frame measured)
+        for name in ("naive: diff>50, blob centroids", "image scale 1", "image scale 0.5"):
+            assert 3 <= found[name] <= 15, (size, found)
+    assert len(out["results"]) == 2 * len(BENCH_DETECTORS)

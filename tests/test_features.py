@@ -180,30 +180,57 @@ def test_encode_validates_too() -> None:
         Intrinsics(float("nan"), 500.0, 320.0, 240.0)
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=400))
-def test_random_bytes_never_crash(data: bytes) -> None:
-    try:
-        decode_features(data)
-    except MessageError:
-        pass
-
-
+# What decoding refuses bytes from the bus with (shared/wire/features.py; the ego counts them by name)
+DECODE_REASONS = {"bad_type", "too_large", "truncated", "bad_magic", "bad_version", "bad_header", "bad_sender",
+                  "bad_length", "non_finite", "out_of_range"}
 _GOOD = _valid_message(n=20)
+
+
+def _decoded_or_reason(data: bytes) -> str:
+    """'ok' if `data` decodes (and then it must be exactly what re-encodes to `data`), else the reason,
+    which must be one of DECODE_REASONS."""
+    try:
+        f = decode_features(data)
+    except MessageError as exc:
+        assert exc.reason in DECODE_REASONS, exc
+        return exc.reason
+    assert encode_features(f) == data  # whatever is accepted is fully valid
+    return "ok"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.binary(max_size=400), st.binary(max_size=400).map(lambda tail: _GOOD[:HEADER_BYTES] + tail)))
+def test_random_bytes_are_refused_with_a_named_reason(data: bytes) -> None:
+    """Random bytes, alone or after a valid header: refused for a listed reason (never accepted: a header
+    that passes fixes the length, which a random tail does not meet)."""
+    assert _decoded_or_reason(data) != "ok"
 
 
 @settings(max_examples=400, deadline=None)
 @given(
     st.lists(st.tuples(st.integers(0, len(_GOOD) - 1), st.integers(0, 255)), min_size=1, max_size=8),
-    st.integers(0, len(_GOOD)),
+    st.one_of(st.none(), st.integers(0, len(_GOOD) - 1)),
 )
-def test_mutated_messages_never_crash(edits: list[tuple[int, int]], cut: int) -> None:
+def test_mutated_messages_are_refused_with_a_named_reason_or_fully_valid(edits: list[tuple[int, int]],
+                                                                         cut: int | None) -> None:
+    """Bytes edited, and half the time cut short (cut None: whole)."""
     b = bytearray(_GOOD)
     for i, v in edits:
         b[i] = v
-    try:
-        f = decode_features(bytes(b[:cut]) if cut < len(b) else bytes(b))
-    except MessageError:
-        return
-    # Whatever is accepted is fully valid: it re-encodes to the same bytes.
-    assert encode_features(f) == bytes(b)
+    outcome = _decoded_or_reason(bytes(b[:cut]))  # what is accepted re-encodes to exactly these bytes
+    if cut is not None:
+        assert outcome != "ok"  # the header's counts fix the length: a cut message is never accepted
+
+
+def test_single_byte_edits_reach_both_outcomes() -> None:
+    """The edits above are not all refused: a flipped byte of the seq or of a keypoint gives a valid message,
+    one of each header field its own reason (a fixed sample, so both sides of the decoder are seen)."""
+    expected = {0: "bad_magic", 4: "bad_version", 6: "bad_header", 8: "truncated", 12: "bad_header",
+                16: "bad_sender", 20: "out_of_range", 24: "ok", HEADER_BYTES + 20: "ok",
+                len(_GOOD) - 1: "out_of_range"}  # 8: more keypoints than bytes; the last: a depth's sign
+    outcomes = {}
+    for offset in expected:
+        b = bytearray(_GOOD)
+        b[offset] ^= 0xFF
+        outcomes[offset] = _decoded_or_reason(bytes(b))
+    assert outcomes == expected

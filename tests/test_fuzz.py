@@ -40,7 +40,10 @@ from shared.wire import (
     decode,
     decode_features,
     encode,
+    encode_features,
 )
+from tests.test_features import DECODE_REASONS as FEATURE_REASONS
+from tests.test_messages import WIRE_REASONS
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 TYPES = {"TrackBatch": TrackBatch, "ForecastBatch": ForecastBatch, "PoseEstimate": PoseEstimate, "Health": Health,
@@ -92,10 +95,14 @@ def test_decode_mutated_message(name: str, which: int, path: list[int], value: A
         data = _dumps(obj)
     except (ValueError, RecursionError):
         return
+    senders = {"cam1", "cam2"} if name == "TrackBatch" else None
     try:
-        decode(data, TYPES[name], {"cam1", "cam2"} if name == "TrackBatch" else None)
+        msg = decode(data, TYPES[name], senders)
     except MessageError as exc:
-        assert exc.reason
+        assert exc.reason in WIRE_REASONS, exc
+        return
+    again = encode(msg)  # what is accepted is valid through and through
+    assert encode(decode(again, TYPES[name], senders)) == again
 
 
 @FAST
@@ -109,9 +116,11 @@ def test_decode_features_mutated(which: int, cuts: list[tuple[int, int]], trunc:
     if trunc % 3 == 0:
         b = b[: trunc % (len(b) + 1)]
     try:
-        decode_features(bytes(b))
+        f = decode_features(bytes(b))
     except MessageError as exc:
-        assert exc.reason
+        assert exc.reason in FEATURE_REASONS, exc
+        return
+    assert encode_features(f) == bytes(b)
 
 
 EGO_FIELDS = ["site", "name", "camera", "agents", "poses", "bus", "clock", "forecaster", "fusion", "recording",

@@ -115,15 +115,38 @@ def test_encode_refuses_invalid_message() -> None:
         encode(tb)
 
 
-def test_fuzz_decoder_never_crashes() -> None:
-    """Random byte mutations of valid payloads: every outcome is a message or a MessageError."""
+# The refusal reasons of the JSON messages, as the README's "On the wire" lists them
+WIRE_REASONS = {"too_large", "malformed", "non_finite", "wrong_schema", "version", "invalid", "out_of_range",
+                "unknown_sender", "sender_mismatch"}
+
+
+def test_fuzz_decoder_accepts_only_valid_messages_and_refuses_with_a_listed_reason() -> None:
+    """Random byte mutations of a valid payload (any byte to any value, or a digit to another digit, which
+    mostly gives valid messages): each is refused with one of the listed reasons, or accepted as a message
+    that is valid through and through (it encodes, and its bytes decode to the same message)."""
     rng = np.random.default_rng(0)
     base = encode(track_batch(3))
+    digits = np.flatnonzero(np.isin(np.frombuffer(base, np.uint8), np.frombuffer(b"0123456789", np.uint8)))
+    reasons: dict[str, int] = {}
+    accepted = 0
     for _ in range(3000):
         b = bytearray(base)
         for _ in range(rng.integers(1, 6)):
-            b[rng.integers(len(b))] = rng.integers(256)
+            if rng.random() < 0.5:
+                b[rng.integers(len(b))] = rng.integers(256)
+            else:
+                b[rng.choice(digits)] = ord("0") + rng.integers(10)
         try:
-            decode(bytes(b), TrackBatch)
-        except MessageError:
-            pass
+            msg = decode(bytes(b), TrackBatch)
+        except MessageError as exc:
+            assert exc.reason in WIRE_REASONS, (exc.reason, bytes(b))
+            reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
+            continue
+        accepted += 1
+        again = encode(msg)
+        assert encode(decode(again, TrackBatch)) == again, bytes(b)
+        assert json.loads(again) == json.loads(bytes(b)), bytes(b)  # nothing read differently from what was sent
+    # the mutations reach both sides of the decoder and five of its checks (this seed: 360 accepted, 2640
+    # refused: malformed, out_of_range, invalid, wrong_schema, version)
+    assert accepted >= 100 and sum(reasons.values()) >= 1000, (accepted, reasons)
+    assert {"malformed", "out_of_range", "invalid", "wrong_schema", "version"} <= set(reasons), reasons

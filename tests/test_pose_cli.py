@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -51,17 +52,52 @@ def test_pose_json_on_the_tum_rgbd_pair(multiview_dir: Path, capsys: pytest.Capt
     assert len(j["rpy_deg"]) == 3 and len(j["extract_ms"]) == 2
 
 
+def _numbers(text: str) -> list[float]:
+    return [float(x) for x in re.findall(r"-?\d+(?:\.\d+)?(?:e-?\d+)?", text)]
+
+
+def _fields(out: str) -> dict[str, str]:
+    """The text report of `coop pose` as label -> rest of the line (the R rows joined into one)."""
+    fields: dict[str, str] = {}
+    label = ""
+    for line in out.splitlines():
+        head, rest = line[:14].strip(), line[14:]
+        label = head or label
+        fields[label] = (fields[label] + " " + rest) if not head else rest
+    return fields
+
+
 def test_pose_text_with_inline_intrinsics(multiview_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The text report says what --json says, figure for figure (to its printed digits)."""
     d = multiview_dir / "tum_fr1_xyz"
-    rc, out, _ = _run(
-        capsys, "pose", str(d / "rgb/1305031102.175304.png"), str(d / "rgb/1305031102.311267.png"),
-        "--intrinsics", "517.3,516.5,318.6,255.3", "--dist", "0.2624,-0.9531,-0.0054,0.0026,1.1633",
-        "--depth-a", str(d / "depth/1305031102.160407.png"), "--depth-scale", "5000",
-    )  # fmt: skip
+    argv = ["pose", str(d / "rgb/1305031102.175304.png"), str(d / "rgb/1305031102.311267.png"),
+            "--intrinsics", "517.3,516.5,318.6,255.3", "--dist", "0.2624,-0.9531,-0.0054,0.0026,1.1633",
+            "--depth-a", str(d / "depth/1305031102.160407.png"), "--depth-scale", "5000"]
+    rc, out, _ = _run(capsys, *argv)
     assert rc == 0
-    assert "method        pnp (chosen by auto)" in out and "status        ok" in out
-    for word in ("R  ", "t  ", "rpy_deg", "matches", "inliers", "residual", "uncertainty", "time"):
-        assert word in out
+    rc, js, _ = _run(capsys, *argv, "--json")
+    assert rc == 0
+    j = json.loads(js)
+    f = _fields(out)
+    assert f["method"] == "pnp (chosen by auto)" and j["method"] == "pnp"
+    assert f["status"] == "ok" == j["status"]
+    np.testing.assert_allclose(np.reshape(_numbers(f["R"]), (3, 3)), j["R"], atol=1e-6)
+    assert f["t"].endswith(" m") and np.allclose(_numbers(f["t"]), j["t"], atol=1e-6)
+    np.testing.assert_allclose(_numbers(f["rpy_deg"])[:3], j["rpy_deg"], atol=1e-3)
+    np.testing.assert_allclose(_numbers(f["body rpy"])[:3], j["body_rpy_deg"], atol=1e-3)
+    assert _numbers(f["features"]) == [j["features_a"], j["features_b"], j["matches"], j["inliers"]]
+    residual, parallax = _numbers(f["residual"])
+    assert residual == pytest.approx(j["residual_px"], abs=1e-3)
+    assert parallax == pytest.approx(j["parallax_deg"], abs=1e-2)
+    rot, trans_cm, direction = _numbers(f["uncertainty"])[:3]
+    assert rot == pytest.approx(j["rotation_sigma_deg"], abs=1e-3)
+    assert trans_cm == pytest.approx(100 * j["translation_sigma_m"], abs=1e-2)
+    assert direction == pytest.approx(j["translation_dir_sigma_deg"], abs=1e-2)
+    total, ea, eb, est = _numbers(f["time"])[:4]  # the total is the sum of its parts (each run times its own)
+    assert total == pytest.approx(ea + eb + est, abs=0.2) and min(ea, eb, est) > 0
+    # and it is the right pose (TUM ground truth)
+    T = next(p.T_ba for p in load_pairs(d) if p.name.endswith("175304->1305031102.311267"))
+    assert rotation_error_deg(np.array(j["R"]), T[:3, :3]) < 0.7 and np.linalg.norm(np.array(j["t"]) - T[:3, 3]) < 0.01
 
 
 def test_pose_refuses_a_scannet_pair(multiview_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -135,18 +171,63 @@ def test_pose_eval_on_all_folders(multiview_dir: Path, capsys: pytest.CaptureFix
 
 
 def test_pose_eval_text_on_one_folder(multiview_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The text table: a row per pair and method, errors exactly where a pose was accepted, and a summary
+    that counts and takes the medians of those rows."""
     rc, out, _ = _run(
         capsys, "pose-eval", str(multiview_dir / "icl_nuim_living_room"), "--methods", "auto,pnp"
     )
     assert rc == 0
-    assert "summary over 10 pairs" in out
-    assert "R err" in out and "t err" in out and "refused" in out
+    lines = out.splitlines()
+    assert lines[0].split()[:4] == ["pair", "gt", "rot", "gt"] and "R err" in lines[0] and "t err" in lines[0]
+    row = re.compile(r"^(?P<pair>.*?)\s+(?P<rot>[\d.]+)\s+(?P<base>[\d.]+)\s+(?P<method>auto(?::\w+)?|pnp)\s+"
+                     r"(?P<status>ok|refused)\s+(?P<match>\d+)\s+(?P<inl>\d+)\s+(?P<rerr>[\d.]+|-)\s+"
+                     r"(?P<dir>[\d.]+|-)\s+(?P<terr>[\d.]+|-)\s+(?P<ms>[\d.]+)\s*(?P<reason>\w*)$")
+    rows = [m.groupdict() for m in map(row.match, lines[2:]) if m]
+    assert len(rows) == 20  # 10 pairs x 2 methods
+    for r in rows:
+        accepted = r["status"] == "ok"
+        assert (r["rerr"] != "-") == accepted and (r["terr"] != "-") == accepted, r
+        assert bool(r["reason"]) != accepted and int(r["inl"]) <= int(r["match"]), r
+    i = lines.index("summary over 10 pairs (errors of accepted poses; 'wrong' = accepted with rotation error > 5.0 deg)")
+    summary = {ln.split()[0]: ln.split()[1:] for ln in lines[i + 3:] if ln.strip()}
+    assert set(summary) == {"auto", "pnp"}
+    for method, cells in summary.items():
+        mine = [r for r in rows if r["method"].split(":")[0] == method]
+        ok = [r for r in mine if r["status"] == "ok"]
+        assert [int(cells[0]), int(cells[1])] == [len(ok), len(mine) - len(ok)], (method, cells)
+        errs = [float(r["rerr"]) for r in ok]
+        assert float(cells[2]) == pytest.approx(float(np.median(errs)), abs=0.006)
+        assert float(cells[3]) == pytest.approx(max(errs), abs=0.006)
+        assert int(cells[7]) == sum(e > 5.0 for e in errs)
+    # the pair the README names: ICL 1->3, accepted at 0.58 deg / 1.4 cm
+    r13 = next(r for r in rows if r["pair"] == "icl_nuim_living_room 1->3")
+    assert r13["method"] == "auto:rigid3d" and r13["status"] == "ok"
+    assert float(r13["rerr"]) < 1.0 and float(r13["terr"]) < 3.0
 
 
 def test_bench_pose_prints_stages_beside_the_paper(
     multiview_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """Each method's own stages timed, the others '-'; the estimate, pair total and ratios add up; both
+    methods place the (easy) default pair."""
     rc, out, _ = _run(capsys, "bench-pose", "--repeat", "2")
     assert rc == 0
-    for word in ("extract", "match", "ransac", "essential", "recover_pose", "estimate", "ratio", "paper"):
-        assert word in out
+    cells = {ln[:16].strip(): ln[16:].split() for ln in out.splitlines()[2:] if ln[:16].strip()}
+    assert out.splitlines()[1].split() == ["stage", "auto:rigid3d", "paper"]
+    own = {"auto": ["match", "undistort", "ransac", "refine", "bootstrap"],
+           "paper": ["match", "undistort", "essential", "recover_pose", "scale"]}
+    for col, method in enumerate(("auto", "paper")):
+        for stage in ("match", "undistort", "ransac", "refine", "bootstrap", "essential", "recover_pose", "scale"):
+            value = cells[stage][col]
+            assert (value != "-") == (stage in own[method]), (method, stage, value)
+            assert value == "-" or float(value) > 0
+    ex = float(cells["extract (1 img)"][0])
+    ta, tp = float(cells["estimate"][0]), float(cells["estimate"][1])
+    assert float(cells["estimate"][-1]) == pytest.approx(ta / tp, abs=0.011)
+    total_a, total_p = float(cells["pair total"][0]), float(cells["pair total"][1])
+    assert total_a == pytest.approx(ta + 2 * ex, abs=0.02) and total_p == pytest.approx(tp + 2 * ex, abs=0.02)
+    assert float(cells["pair total"][-1]) == pytest.approx(total_a / total_p, abs=0.011)
+    outcomes = [ln.split() for ln in out.splitlines() if ln.startswith("  ")]
+    assert [o[:3] for o in outcomes] == [["auto", "rigid3d", "ok"], ["paper", "paper", "ok"]]
+    for o in outcomes:
+        assert o[3] == "matches" and o[5] == "inliers" and 0 < int(o[6]) <= int(o[4])

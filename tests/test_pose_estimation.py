@@ -17,6 +17,9 @@ from ego.pose.base import (
     LOW_PARALLAX,
     NO_DEPTH,
     NO_OVERLAP,
+    TOO_FEW_INLIERS,
+    UNCERTAIN_ROTATION,
+    UNCERTAIN_TRANSLATION,
     PoseConfig,
     body_rpy_deg,
     match_descriptors,
@@ -48,6 +51,7 @@ def synthetic_pair(
     depth_b: bool = True,
     depth_noise: float = 0.005,
     planar: bool = False,
+    depth_range: tuple[float, float] = (2.5, 7.0),
     K_a: Intrinsics = K,
     K_b: Intrinsics = K,
     seed: int = 0,
@@ -55,13 +59,14 @@ def synthetic_pair(
     """Features of two cameras seeing the same random 3-D points; X_B = R X_A + t.
 
     Matched points share a random descriptor; a fraction `outliers` of B's keypoints is shuffled among
-    themselves (wrong correspondences with valid descriptors). Depth is z-depth with relative noise."""
+    themselves (wrong correspondences with valid descriptors). Depth is z-depth with relative noise; the
+    points lie at `depth_range` (m) from A, or on a wall 4 m ahead (`planar`)."""
     rng = np.random.default_rng(seed)
     m = 4 * n
     if planar:  # a wall 4 m ahead
         XA = np.column_stack((rng.uniform(-3, 3, m), rng.uniform(-2, 2, m), np.full(m, 4.0)))
     else:
-        XA = np.column_stack((rng.uniform(-3, 3, m), rng.uniform(-2, 2, m), rng.uniform(2.5, 7.0, m)))
+        XA = np.column_stack((rng.uniform(-3, 3, m), rng.uniform(-2, 2, m), rng.uniform(*depth_range, m)))
     XB = XA @ R.T + t
     ua, ub = _project(K_a, XA), _project(K_b, XB)
     inside = (
@@ -282,6 +287,42 @@ def test_far_too_noisy_keypoints_are_refused() -> None:
         a, b = synthetic_pair(R_TRUE, T_TRUE, n=60, noise_px=8.0, depth_b=False, seed=seed)
         r = estimate_pose(a, b, "pnp")
         assert r.status == "refused", (r.rotation_sigma_deg, r.translation_sigma_m)
+
+
+@pytest.mark.parametrize("method", ["rigid3d", "pnp", "essential"])
+def test_too_few_agreeing_matches_are_refused_as_too_few_inliers(method: str) -> None:
+    # 60 correspondences, 80 % of them shuffled: about 12 true ones, under the floor of 15 inliers
+    a, b = synthetic_pair(R_TRUE, T_TRUE, n=60, outliers=0.8, depth_a=method != "essential",
+                          depth_b=method == "rigid3d")
+    r = estimate_pose(a, b, method)
+    assert r.method == method and r.status == "refused" and r.reason == TOO_FEW_INLIERS, (r.reason, r.detail)
+    need = int(r.detail.rsplit("need ", 1)[1])
+    assert r.inliers < need and need >= PoseConfig().min_inliers and r.R is None
+
+
+def test_noisy_keypoints_without_depth_are_refused_as_uncertain_rotation() -> None:
+    # essential only (no depth), keypoints 4 px noisy where the model says 1 px: enough inliers and parallax,
+    # but the bootstrap spreads the rotation over 2.3-2.5 deg, beyond the 1 deg limit
+    limit = PoseConfig().max_rotation_sigma_deg
+    for seed in range(2):
+        a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=4.0, depth_a=False, depth_b=False, seed=seed)
+        r = estimate_pose(a, b, "essential")
+        assert r.status == "refused" and r.reason == UNCERTAIN_ROTATION, (seed, r.reason, r.detail)
+        assert r.rotation_sigma_deg > 2 * limit and r.R is None and r.candidate_R is not None
+
+
+@pytest.mark.parametrize("method", ["rigid3d", "pnp"])
+def test_a_distant_scene_is_refused_as_uncertain_translation(method: str) -> None:
+    # every point 25-40 m away, 1 px noise: the rotation is well determined (sigma 0.25-0.33 deg), the metric
+    # translation is not (sigma 0.13-0.19 m against the 0.05 m limit)
+    cfg = PoseConfig()
+    for seed in range(2):
+        a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=1.0, depth_range=(25.0, 40.0),
+                              depth_b=method == "rigid3d", seed=seed)
+        r = estimate_pose(a, b, method)
+        assert r.status == "refused" and r.reason == UNCERTAIN_TRANSLATION, (seed, r.reason, r.detail)
+        assert r.rotation_sigma_deg < cfg.max_rotation_sigma_deg / 2
+        assert r.translation_sigma_m > 2 * cfg.max_translation_sigma_m and r.t is None
 
 
 def test_bad_arguments_raise() -> None:

@@ -14,7 +14,7 @@ from agent.config import SourceConfig, TrackerConfig
 from agent.detect.background import BackgroundSettings, WithoutAreaLimit
 from agent.ground_mapping import HomographyMapping, ground_plane_from_tilt
 from agent.image_source import ImageDetector
-from agent.sim.footage import SceneRenderer, ground_homography, gt_rows, write_footage
+from agent.sim.footage import SceneRenderer, gt_rows, write_footage
 from agent.sim.simulator import pedestrian_positions
 from agent.sim.sources import SIM_SURFACE_TO_CENTRE_M, simulated_background_depth
 from agent.source_factory import build_image_detector
@@ -105,8 +105,7 @@ def _ids_per_person(tracks: list[FrameTracks], gt: np.ndarray, radius: float = 0
     return out
 
 
-@pytest.mark.parametrize("detector_kind", ["depth"])
-def test_identities_survive_a_crossing_and_a_short_occlusion(detector_kind: str) -> None:
+def test_identities_survive_a_crossing_and_a_short_occlusion() -> None:
     """The depth detector separates A and B until A covers B, the tracker coasts B through the crossing
     and the pillar. (The colour detector is not asked to: while the two overlap in the image their blobs
     merge, and the merged foot point lies between them; on the demo footage that costs identities, see
@@ -132,18 +131,9 @@ def test_identities_survive_a_crossing_and_a_short_occlusion(detector_kind: str)
         assert all(2 <= b - a <= 9 for a, b in runs), (pid, runs)
     k = cam.intrinsics.matrix()
     plane = ground_plane_from_tilt(cam.position[2])
-    if detector_kind == "depth":
-        src = SourceConfig(kind="simulated_images")
-        det = build_image_detector(src, k=k, plane=plane, mapping=None,
-                                   background_depth=simulated_background_depth(renderer.background_depth),
-                                   default_surface_to_centre_m=SIM_SURFACE_TO_CENTRE_M)
-    else:
-        src = SourceConfig(kind="simulated_images", frame="ground", detector=BackgroundSettings(
-            method="image", threshold=25.0, low_threshold=15.0))
-        det = build_image_detector(src, k=k, plane=plane,
-                                   mapping=WithoutAreaLimit(HomographyMapping(ground_homography(cam))),
-                                   background_image=renderer.background,
-                                   default_surface_to_centre_m=SIM_SURFACE_TO_CENTRE_M)
+    det = build_image_detector(SourceConfig(kind="simulated_images"), k=k, plane=plane, mapping=None,
+                               background_depth=simulated_background_depth(renderer.background_depth),
+                               default_surface_to_centre_m=SIM_SURFACE_TO_CENTRE_M)
     ids = _ids_per_person(_world_tracks(frames, det, cam), gt_a)
     assert set(ids) == {0, 1}
     for pid, seq in ids.items():
@@ -153,9 +143,9 @@ def test_identities_survive_a_crossing_and_a_short_occlusion(detector_kind: str)
 
 
 def _world_tracks(frames: list[Frame], det: ImageDetector, cam: SimCamera) -> list[FrameTracks]:
-    """The tracker's visible tracks per frame on the world ground (camera-frame tracks mapped there)."""
-    if det.frame == "ground":
-        return track_frames(frames, det, TrackerConfig())[0]
+    """The tracker's visible tracks per frame on the world ground (the detector's camera-frame tracks mapped
+    there)."""
+    assert det.frame == "camera"
     trk = Tracker(TrackerConfig())
     r, c = camera_rotation(cam), np.asarray(cam.position, dtype=float)
     out = []

@@ -5,16 +5,25 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from mcap.writer import MCAP0_MAGIC
 
 from shared import keys
-from shared.errors import MessageError
+from shared.errors import CoopError, MessageError
 from shared.recording import channel_schemas, read_records
 from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
 
 
 def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
     """Per topic: count, schema, first/last log time (s), median interval and gaps; `truncated` if the file
-    had to be recovered (a crash before the summary was written)."""
+    had to be recovered (a crash before the summary was written). Raises CoopError if the file cannot be read
+    or is not an MCAP file (a truncated one still starts with as much of the MCAP magic as it kept)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP0_MAGIC))
+    except OSError as exc:
+        raise CoopError(f"{path}: cannot read ({exc.strerror})") from None
+    if head != MCAP0_MAGIC[:len(head)]:
+        raise CoopError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
     times: dict[str, list[int]] = {}
     sizes: dict[str, int] = {}
     schema_of: dict[str, str] = {}

@@ -9,9 +9,38 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
+
+import zenoh
+
+from shared import keys
+from shared.wire import Health, decode
 
 ROOT = Path(__file__).resolve().parents[1]
+T = TypeVar("T")
+
+
+def wait_until(condition: Callable[[], T], timeout: float, what: str, period: float = 0.05) -> T:
+    """The first truthy value of `condition()`, polled every `period` s: a test waits on what it needs instead
+    of sleeping a fixed time. AssertionError naming `what` (and the last value) after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout} s (last: {value!r})")
+        time.sleep(period)
+
+
+def query_health(session: zenoh.Session, site: str = "demo", ego: str = "ego1") -> Health | None:
+    """The ego's Health from its queryable, or None if it did not answer within a second."""
+    for r in session.get(keys.health(site, ego), timeout=1.0):
+        if r.ok is not None:
+            return decode(r.ok.payload.to_bytes(), Health)
+    return None
 
 
 def spawn_notified(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:

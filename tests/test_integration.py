@@ -2,42 +2,81 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
+from mcap.reader import breakup_chunk, make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader
 
 from agent.sim.simulator import pedestrian_positions
 from ego.replay import unstamped
 from shared import keys
-from shared.bus import free_loopback_port
-from shared.config import DEMO_SCENARIO
+from shared.bus import free_loopback_port, open_session
+from shared.config import DEMO_SCENARIO, BusConfig
 from shared.geometry import camera_to_ground
 from shared.recording import read_records
 from shared.scenario import load_scenario, world_to_camera
 from shared.timegrid import STEP_S
-from shared.wire import ForecastBatch, TrackBatch, decode
-from tests.daemons import ROOT, Site
+from shared.wire import ForecastBatch, Health, PoseEstimate, TrackBatch, decode
+from tests.daemons import ROOT, Site, query_health, wait_until
 
 pytestmark = pytest.mark.slow
 
 
+@dataclass
+class DemoRun:
+    site: Site
+    path: Path  # the ego's recording
+    poses_replies: list[PoseEstimate]  # what the poses queryable answered to ?refresh=cam1
+    refreshed_health: Health  # the ego's health once the refreshed pose of cam1 was accepted
+    ignored_health: Health  # ... and after ?refresh= of its own camera and of one not configured
+
+
+BATCHES = 120  # per agent: 48 s of simulated time (16 s at speed 3)
+
+
 @pytest.fixture(scope="module")
-def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Site, Path]:
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
+    """The demo site (speed 3) until the ego has taken BATCHES batches of each agent. On the way, once cam1's
+    pose is recovered from the agents' features, the poses queryable is asked `?refresh=cam1`."""
     site = Site(free_loopback_port(), tmp_path_factory.mktemp("demo"), speed=3.0)
-    site.start_ego()
-    time.sleep(1.0)
-    site.start_agent("cam1")
-    site.start_agent("cam2")
-    time.sleep(16.0)  # 48 s of simulated time
-    codes = site.stop()
+    try:
+        site.start_ego()
+        site.start_agent("cam1")
+        site.start_agent("cam2")
+        with open_session(BusConfig(connect=[site.endpoint])) as s:
+            def health_when(pred: Callable[[dict[str, int]], bool], timeout: float) -> Health:
+                """The first health whose counters satisfy `pred`, or the last one after `timeout` s (the
+                tests then say what is missing)."""
+                last = wait_until(lambda: query_health(s), 10.0, "the ego's health")
+                deadline = time.monotonic() + timeout
+                while not pred(last.counters) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    last = query_health(s) or last
+                return last
+
+            health_when(lambda c: c.get("pose_accepted_cam1", 0) >= 1, 60.0)
+            replies = [decode(r.ok.payload.to_bytes(), PoseEstimate)
+                       for r in s.get(keys.poses("demo", "ego1") + "?refresh=cam1", timeout=5.0,
+                                      consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+            refreshed = health_when(lambda c: c.get("pose_accepted_cam1", 0) >= 2, 30.0)
+            for cam in ("cam2", "cam9"):  # the ego's own camera, a camera not configured: nothing to do
+                list(s.get(keys.poses("demo", "ego1") + f"?refresh={cam}", timeout=5.0))
+            ignored = health_when(lambda c: c.get("tracks_accepted", 0) >= 2 * BATCHES, 90.0)
+    finally:
+        codes = site.stop()
     assert codes == {"ego": 0, "cam1": 0, "cam2": 0}, {k: site.log(k)[-2000:] for k in codes}
     (path,) = site.recordings()
-    return site, path
+    return DemoRun(site, path, replies, refreshed, ignored)
 
 
 def load(path: Path) -> tuple[dict[str, list[TrackBatch]], list[ForecastBatch]]:
@@ -52,8 +91,8 @@ def load(path: Path) -> tuple[dict[str, list[TrackBatch]], list[ForecastBatch]]:
     return tracks, forecasts
 
 
-def test_tracks_from_both_agents_and_forecasts_every_tick(demo_run: tuple[Site, Path]) -> None:
-    _, path = demo_run
+def test_tracks_from_both_agents_and_forecasts_every_tick(demo_run: DemoRun) -> None:
+    path = demo_run.path
     tracks, forecasts = load(path)
     assert set(tracks) == {"cam1", "cam2"}
     for cam, batches in tracks.items():
@@ -65,7 +104,7 @@ def test_tracks_from_both_agents_and_forecasts_every_tick(demo_run: tuple[Site, 
     assert sum(len(f.forecasts) for f in forecasts) > 150
 
 
-def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Site, Path]) -> None:
+def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: DemoRun) -> None:
     """While walker 2 is behind the wall for the ego (cam2), the ego still forecasts it from cam1, and its
     transformed positions match the simulator's truth.
 
@@ -74,7 +113,7 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
     recovered from the rendered views (0.1-0.3 deg, under 1 cm here), which adds at most 0.06 m at 12 m. So
     the median error should stay under 0.15 m and the 95th percentile under 0.4 m.
     """
-    site, path = demo_run
+    site, path = demo_run.site, demo_run.path
     _, forecasts = load(path)
     sc = load_scenario(DEMO_SCENARIO)
     ego_cam = sc.camera("cam2")
@@ -94,12 +133,12 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: tuple[Sit
     assert np.median(errors) < 0.15 and np.percentile(errors, 95) < 0.4, (np.median(errors), np.percentile(errors, 95))
 
 
-def test_pose_of_cam1_is_recovered_from_features(demo_run: tuple[Site, Path]) -> None:
+def test_pose_of_cam1_is_recovered_from_features(demo_run: DemoRun) -> None:
     from ego.pose.metrics import rotation_error_deg
     from shared.scenario import relative_pose
     from shared.wire import PoseEstimate
 
-    _, path = demo_run
+    path = demo_run.path
     poses = [decode(r.data, PoseEstimate) for r in read_records(path) if r.topic.endswith("/poses")]
     cam1 = [p for p in poses if p.camera == "cam1"]
     assert cam1 and cam1[-1].source == "estimated"
@@ -108,8 +147,25 @@ def test_pose_of_cam1_is_recovered_from_features(demo_run: tuple[Site, Path]) ->
     assert rotation_error_deg(cam1[-1].R, R) < 0.5 and np.linalg.norm(cam1[-1].t - t) < 0.05
 
 
-def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path: Path) -> None:
-    _, path = demo_run
+def test_poses_queryable_answers_and_refresh_estimates_again(demo_run: DemoRun) -> None:
+    """README: a query on coop/<site>/ego/<ego>/poses returns the current poses; `?refresh=cam1` asks for
+    cam1 to be estimated again. Refreshing the ego's own camera or one not configured asks for nothing."""
+    replies = {p.camera: p for p in demo_run.poses_replies}
+    assert set(replies) == {"cam1", "cam2"} and replies["cam1"].source == "estimated", replies
+    assert all(p.reference == "cam2" for p in replies.values())
+    c = demo_run.refreshed_health.counters
+    assert c["pose_accepted_cam1"] == 2 and not [k for k in c if k.startswith("pose_refused")], c
+    c = demo_run.ignored_health.counters  # long after the ?refresh=cam2 and ?refresh=cam9
+    assert c["pose_accepted_cam1"] == 2, c
+    assert not [k for k in c if k.startswith("pose_") and k != "pose_accepted_cam1"], c
+    # the refreshed estimate was published (and so recorded) as a second pose of cam1, a later one
+    poses = [decode(r.data, PoseEstimate) for r in read_records(demo_run.path) if r.topic.endswith("/poses")]
+    cam1 = [p for p in poses if p.camera == "cam1" and p.source == "estimated"]
+    assert len(cam1) == 2 and cam1[0].header.tick < cam1[1].header.tick, [p.header for p in cam1]
+
+
+def test_replay_reproduces_live_forecasts(demo_run: DemoRun, tmp_path: Path) -> None:
+    path = demo_run.path
     out = tmp_path / "replayed.mcap"
     r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(path), "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -124,8 +180,8 @@ def test_replay_reproduces_live_forecasts(demo_run: tuple[Site, Path], tmp_path:
     assert len(replayed) == len(live)
 
 
-def test_inspect_reports_topics(demo_run: tuple[Site, Path]) -> None:
-    _, path = demo_run
+def test_inspect_reports_topics(demo_run: DemoRun) -> None:
+    path = demo_run.path
     r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(path), "--json"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
@@ -137,6 +193,50 @@ def test_inspect_reports_topics(demo_run: tuple[Site, Path]) -> None:
     assert s["topics"]["coop/demo/ego/ego1/forecasts"]["gaps"] == []
 
 
+def _messages_per_chunk(path: Path) -> tuple[list[int], list[int]]:
+    """(end offset, message count) of every chunk of an intact MCAP file, in file order."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    ends = [c.chunk_start_offset + c.chunk_length for c in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)]
+    with open(path, "rb") as f:
+        counts = [sum(isinstance(r, Message) for r in breakup_chunk(rec))
+                  for rec in StreamReader(f, emit_chunks=True).records if isinstance(rec, Chunk)]
+    return ends, counts
+
+
+def test_inspect_on_a_truncated_file_reads_every_intact_chunk(demo_run: DemoRun, tmp_path: Path) -> None:
+    """README: a file cut short (a SIGKILL, a full disk) is read up to its last intact chunk, and `coop inspect`
+    says it was truncated. Cut at the end of a chunk, one byte before it, and inside the next chunk."""
+    data = demo_run.path.read_bytes()
+    full = [(r.topic, r.data) for r in read_records(demo_run.path)]
+    ends, counts = _messages_per_chunk(demo_run.path)
+    assert len(ends) >= 6 and sum(counts) == len(full)
+    k = len(ends) // 2
+    for cut, intact in ((ends[k], k + 1), (ends[k] - 1, k), ((ends[k] + ends[k + 1]) // 2, k + 1), (8, 0)):
+        cut_file = tmp_path / f"cut-{cut}.mcap"
+        cut_file.write_bytes(data[:cut])
+        n = sum(counts[:intact])
+        assert [(r.topic, r.data) for r in read_records(cut_file, recover=True)] == full[:n], (cut, intact)
+        with pytest.raises(Exception):  # noqa: B017 - a strict reader refuses the torn file
+            list(read_records(cut_file))
+    cut_file = tmp_path / f"cut-{ends[k] - 1}.mcap"
+    r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(cut_file), "--json"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["truncated"] and s["messages"] == sum(counts[:k])
+    assert sum(t["count"] for t in s["topics"].values()) == sum(counts[:k])
+    r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(cut_file)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "(TRUNCATED: recovered up to the last intact chunk)" in r.stdout.splitlines()[0]
+    # a file that is not an MCAP recording at all is refused, not reported as truncated
+    (tmp_path / "notes.mcap").write_text("not a recording\n")
+    r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(tmp_path / "notes.mcap")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "notes.mcap: not an MCAP file" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_agent_without_ego_keeps_running(free_port: Callable[[], int], tmp_path: Path) -> None:
     """An agent whose ego is not there yet does not crash; it exits cleanly on SIGTERM."""
     site = Site(free_port(), tmp_path)
@@ -146,10 +246,10 @@ def test_agent_without_ego_keeps_running(free_port: Callable[[], int], tmp_path:
     assert site.stop()["cam1"] == 0
 
 
-def test_coop_replay_feeds_a_fresh_ego(demo_run: tuple[Site, Path], free_port: Callable[[], int], tmp_path: Path) -> None:
+def test_coop_replay_feeds_a_fresh_ego(demo_run: DemoRun, free_port: Callable[[], int], tmp_path: Path) -> None:
     """`coop replay` republishes a recording's agent traffic (retimed to now) into a new ego, which forecasts it.
     The new ego runs on the first one's pose registry state, as when an incident is replayed on its node."""
-    live_site, path = demo_run
+    live_site, path = demo_run.site, demo_run.path
     site = Site(free_port(), tmp_path, speed=3.0)
     site.start_ego("--state-dir", str(live_site.record_dir / "state"))
     time.sleep(1.5)

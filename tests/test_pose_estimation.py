@@ -253,10 +253,13 @@ def test_unrelated_views_are_refused() -> None:
 def test_mostly_wrong_matches_are_refused() -> None:
     # 90 % of 200 correspondences shuffled: the 20 true ones do not reach the required evidence.
     a, b = synthetic_pair(R_TRUE, T_TRUE, n=200, outliers=0.9)
+    accepted = []
     for method in ("rigid3d", "pnp", "essential"):
         r = estimate_pose(a, b, method)
         if r.ok:  # if accepted, it must be right
             assert r.R is not None and rotation_error_deg(r.R, R_TRUE) < 1.0, method
+            accepted.append(method)
+    assert accepted == ["pnp"]  # (so the check above runs: pnp finds 22 inliers, the others refuse)
     a, b = synthetic_pair(R_TRUE, T_TRUE, n=200, outliers=0.97)
     for method in ("rigid3d", "pnp", "essential"):
         assert estimate_pose(a, b, method).status == "refused", method

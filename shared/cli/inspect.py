@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
+from shared.errors import CoopError
 from shared.recording_summary import summarize
 
 
@@ -17,7 +19,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    s = summarize(Path(args.log), args.gap_factor)
+    """Exit status: 0 done (a truncated file too: it says so), 2 a file that cannot be read or is no MCAP."""
+    try:
+        s = summarize(Path(args.log), args.gap_factor)
+    except CoopError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(s, indent=2))
         return 0

@@ -177,7 +177,8 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = [k for k in data if k not in fields]
     if unknown:
-        raise ConfigError(f"{where}: unknown field '{unknown[0]}' (allowed: {', '.join(fields)})")
+        inside = f"{where}: " if where else ""  # a top-level key: the file name alone says where
+        raise ConfigError(f"{inside}unknown field '{unknown[0]}' (allowed: {', '.join(fields)})")
     kwargs = {}
     for name, f in fields.items():
         sub = f"{where}.{name}" if where else name

@@ -318,7 +318,7 @@ _PHRASES = [("not valid YAML", "yaml"), ("not UTF-8", "encoding"), ("expected a 
 def config_reason(message: str, path: Path) -> str:
     """A short key for a ConfigError: the kind of problem, or the top-level field it is about."""
     rest = message[len(str(path)):] if message.startswith(str(path)) else message
-    rest = rest.lstrip(": ")  # a top-level error reads "<file>: : unknown field ..."
+    rest = rest.lstrip(": ")
     for phrase, key in _PHRASES:
         if rest.startswith(phrase):
             return key

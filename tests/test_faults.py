@@ -9,6 +9,7 @@ deploy/README.md; the assertions hold them to about twice that, since the tests 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -30,12 +31,13 @@ from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import STEP_S, tick_of, time_of
 from shared.wire import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
-from tests.daemons import ROOT, Site, notifications_until, spawn_notified
+from tests.daemons import ROOT, Site, notifications_until, query_health, spawn_notified, wait_until
 
 pytestmark = pytest.mark.slow
 LEASE_S = 2.0
 SPEED = 2.0  # the fault site's simulated clock: a tick is 0.2 s of wall time
 MAX_AGE_WALL_S = 2.0 / SPEED  # fusion.max_age_s (2 s) on that clock
+LATE_FORECASTS = 6  # forecast batches looked at after the killed agent's tracks should be gone
 
 
 class Observer:
@@ -79,19 +81,31 @@ class Observer:
             time.sleep(period)
         raise AssertionError(f"health never satisfied the condition in {timeout} s; last: {last}")
 
+    def health_when(self, pred: Callable[[Health], bool], timeout: float) -> Health | None:
+        """The first health that satisfies `pred`, or the last one heard after `timeout` s (the test then
+        says what is wrong with it)."""
+        deadline = time.monotonic() + timeout
+        last = None
+        while True:
+            h = self.health()
+            last = h or last
+            if (h is not None and pred(h)) or time.monotonic() > deadline:
+                return last
+            time.sleep(0.05)
+
     def forecasts_between(self, t0: float, t1: float) -> list[ForecastBatch]:
         with self.lock:
             return [fb for t, fb in self.forecasts if t0 <= t < t1]
 
+    def forecasts_after(self, t0: float, count: int, timeout: float) -> list[ForecastBatch]:
+        """The forecasts heard since `t0` once there are `count` of them, or those heard by `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while len(got := self.forecasts_between(t0, math.inf)) < count and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return got
+
     def close(self) -> None:
         self.session.close()
-
-
-def query_health(session: zenoh.Session, site: str) -> Health | None:
-    for r in session.get(keys.health(site, "ego1"), timeout=1.0):
-        if r.ok is not None:
-            return decode(r.ok.payload.to_bytes(), Health)
-    return None
 
 
 def accepted(h: Health) -> int:
@@ -153,16 +167,16 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
         site.procs["cam1"].kill()
         t_kill = time.monotonic()
         fig["kill_stale_s"] = obs.wait_health(lambda h: "cam1" in stale_list(h), 5.0, 0.02)
-        time.sleep(MAX_AGE_WALL_S + 1.5)
-        run.forecasts_after_kill = obs.forecasts_between(t_kill + 2 * STEP_S / SPEED, time.monotonic())
-        run.forecasts_late_after_kill = obs.forecasts_between(t_kill + MAX_AGE_WALL_S + 3 * STEP_S / SPEED,
-                                                              time.monotonic())
+        # the forecasts of 6 ticks after max_age_s has run out for cam1's tracks (and all those before)
+        late = t_kill + MAX_AGE_WALL_S + 3 * STEP_S / SPEED
+        run.forecasts_late_after_kill = obs.forecasts_after(late, LATE_FORECASTS, 20.0)
+        run.forecasts_after_kill = obs.forecasts_between(t_kill + 2 * STEP_S / SPEED, math.inf)
         t_start = time.monotonic()
         site.start_agent("cam1", *agent_args)  # returns once it is READY (its first frame went through)
         fig["agent_start_s"] = time.monotonic() - t_start
         fig["kill_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1") and accepted(h) > base, 30.0, 0.02)
-        time.sleep(1.0)
-        run.health_after_return = obs.health()
+        run.health_after_return = obs.health_when(lambda h: fresh(h, "cam1") and h.counters.get(
+            "agent_restarted_cam1", 0) >= 1 and h.counters.get("agent_lost_cam1", 0) >= 1, 10.0)
 
         # --- an agent frozen (SIGSTOP: the link stays up, nothing moves), then continued ---
         os.kill(site.procs["cam1"].pid, signal.SIGSTOP)
@@ -217,7 +231,7 @@ def test_killed_agents_tracks_age_then_disappear(fault_run: FaultRun) -> None:
     assert all(f.age_s > 0 for f in seen), [(f.gid, f.age_s) for f in seen if f.age_s == 0]
     assert all(f.age_s <= 2.0 + 1e-6 for f in seen)
     assert not [f for fb in fault_run.forecasts_late_after_kill for f in fb.forecasts if "cam1" in f.sources]
-    assert len(fault_run.forecasts_late_after_kill) >= 4  # the ego kept forecasting (cam2's view) meanwhile
+    assert len(fault_run.forecasts_late_after_kill) >= LATE_FORECASTS  # the ego kept forecasting meanwhile
 
 
 def test_killed_agent_resumes_when_it_returns(fault_run: FaultRun) -> None:
@@ -280,6 +294,9 @@ pose_recovery: {enabled: false}
 # the shipped LSTM with a budget it cannot meet: the ego must say in its health that it degrades
 forecaster: {kind: lstm, n_samples: 50, threads: 1}
 budget: {tick_budget_ms: 1.0, min_samples: 4, min_tracks: 1}
+# the slow agent's batches come 202 ms after their tick: the default 250 ms would leave them 48 ms to arrive
+# on a loaded machine, this leaves 300
+max_wait_s: 0.5
 """
 SKEW = {"cam1": -0.2, "cam2": 0.0, "cam3": +0.2}  # each fake agent's clock minus the true time
 
@@ -293,18 +310,21 @@ def batch(agent: str, seq: int, tick: int, skew: float) -> bytes:
 def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_counted(tmp_path: Path) -> None:
     """Three fake agents on real sessions: cam1's clock 200 ms slow, cam3's 200 ms fast, cam2 on time and
     misbehaving once of each kind. Every regular batch is used in a forecast; each fault is counted once.
-    (The ego's tick budget is set too small for its LSTM: it degrades, and says so in its health.)"""
+    (The ego's tick budget is set too small for its LSTM: it degrades, and says so in its health. Its
+    max_wait_s is 0.5 s: see ORDER_EGO.)"""
     cfg = tmp_path / "ego.yaml"
     cfg.write_text(ORDER_EGO)
     site = Site(free_port(), tmp_path, speed=1.0)
     site.start_ego("--config", str(cfg))
     used: set[tuple[str, int]] = set()
+    forecast_ticks: set[int] = set()
     lock = threading.Lock()
 
     def on_forecast(sample: zenoh.Sample) -> None:
         fb = decode(sample.payload.to_bytes(), ForecastBatch)
         with lock:
             used.update(fb.inputs)
+            forecast_ticks.add(fb.header.tick)
 
     try:
         with open_session(BusConfig(connect=[site.endpoint])) as s:
@@ -342,21 +362,23 @@ def test_duplicates_reorders_late_future_and_skewed_clocks_are_handled_and_count
                     pubs[a].put(data)  # duplicate
                     pubs[a].put(cam2_sent[j - 3])  # late: an old batch again
                     pubs[a].put(batch(a, 999, j + 10, 0.0))  # from the future
-            time.sleep(0.6)
-            health = query_health(s, "demo")
+            # until the last tick is forecast, and the ego's health is that of the last tick or later
+            last_tick = k0 + n - 1
+            wait_until(lambda: last_tick in forecast_ticks, 10.0, "the forecast of the last tick")
+            health = wait_until(lambda: (h if (h := query_health(s)) and h.header.tick >= last_tick else None),
+                                10.0, "the health of the last tick")
             for t in tokens:
                 t.undeclare()
     finally:
         site.stop()
-    assert health is not None
     c = health.counters
     counts = {k: c.get(k, 0) for k in ("duplicate", "late", "from_future", "reordered", "seq_gap")}
     print(f"\nfault counters: {counts}; clock offsets (ms): "
           + ", ".join(f"{k} {v:.0f}" for k, v in health.timings_ms.items() if k.startswith("clock_")))
     assert counts == {"duplicate": 1, "late": 1, "from_future": 1, "reordered": 1, "seq_gap": 1}
-    # +-200 ms of skew lose nothing: every regular batch of the run (but the last tick's) went into a forecast
-    last = {a: s for a, s in regular}
-    missing = [x for x in regular if x not in used and x[1] < last[x[0]]]
+    # +-200 ms of skew lose nothing: every regular batch of the run went into a forecast
+    with lock:
+        missing = [x for x in regular if x not in used]
     assert not missing, missing
     assert c.get("clock_skewed_cam1", 0) > 10 and c.get("clock_skewed_cam3", 0) > 10
     assert "clock_skewed_cam2" not in c
@@ -470,57 +492,78 @@ forecaster: {kind: constant_velocity}
 """
 
 
+# where the ego counts a hostile message: refused for its reason, dropped unread on a suspect lane, or pushed
+# out of a full lane
+FLOOD_S = 6.0
+HOSTILE = ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid", "dropped_suspect", "dropped_queue_full")
+
+
 def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
-    """20k hostile messages/s (asked for) from another process while cam1 and cam2 run: a well-formed batch
-    of an unknown agent, junk on the key of the configured but absent cam3, forged outputs of another ego,
+    """20k hostile messages/s (asked for) from another process for 6 s while cam1 and cam2 run: a well-formed
+    batch of an unknown agent, junk on the key of the configured but absent cam3, forged outputs of another ego,
     and junk on cam1's own key (an impersonator). Every tick still has its forecast and every batch of cam2
-    is used in one; cam1's are lost among the junk on its key, and its lane is named suspect."""
+    is used in one; every hostile message is counted, once; cam1's are lost among the junk on its key, and its
+    lane is named suspect.
+
+    Real time (clock speed 1), as the README's flood figure: an agent's batch leaves about 0.1 s after its
+    tick and the ego waits max_wait_s (0.25 s) for it, which on a doubled clock would be 0.05 s and 0.125 s of
+    wall time, too little for a 2-core machine that also runs the flood. The flood's puts block instead of
+    dropping (`flood(block=True)`), so every message it counts reached the ego and must be counted there."""
     cfg = tmp_path / "ego.yaml"
     cfg.write_text(FLOOD_EGO)
-    site = Site(free_port(), tmp_path, speed=SPEED)
+    site = Site(free_port(), tmp_path, speed=1.0)
     site.start_ego("--config", str(cfg))
     obs_endpoint = f"tcp/127.0.0.1:{free_port()}"
-    obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]))
+    # cam2's tracks and the forecasts: the junk on cam1's key would cost this process a core to decode
+    obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]), agents=("cam2",))
     try:
         for cam in ("cam1", "cam2"):
             site.start_agent(cam, "--connect", site.endpoint, "--connect", obs_endpoint)
         obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
         before = obs.health()
-        code = ("import json; from ego.bench.load import flood; "
-                f"print(json.dumps(flood({site.endpoint!r}, 20000, 3.0, 'demo', 'cam3', 'cam1')))")
-        t0 = time.monotonic()
-        done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
-        t1 = time.monotonic()
+        assert before is not None
+        t_before = time.monotonic()
+        code = ("import json, time; from ego.bench.load import flood; t0 = time.monotonic(); "
+                f"sent = flood({site.endpoint!r}, 20000, {FLOOD_S}, 'demo', 'cam3', 'cam1', block=True); "
+                "print(json.dumps({'start': t0, 'sent': sent}))")
+        done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=90)
         assert done.returncode == 0, done.stderr
-        sent = json.loads(done.stdout.strip().splitlines()[-1])
-        time.sleep(1.0)
-        after = obs.health()
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+        # the flood runs FLOOD_S from the moment its session is open, within a second of `start` (monotonic:
+        # one clock for all processes)
+        t0, n = report["start"], sum(report["sent"].values())
+        t1 = t0 + FLOOD_S
+
+        def counted(h: Health) -> int:
+            return sum(h.counters.get(k, 0) - before.counters.get(k, 0) for k in HOSTILE)
+
+        after = obs.health_when(lambda h: counted(h) >= n, 20.0)  # what is still in the ego's inbox is counted
+        t_after = time.monotonic()
+        with obs.lock:  # every batch of cam2 sent while the flood surely ran
+            real = [(b.header.sender, b.header.seq, b.header.tick) for t, b in obs.tracks if t0 + 1.0 <= t <= t1 - 0.5]
+        last_tick = max((tick for _, _, tick in real), default=0)
+        wait_until(lambda: any(fb.header.tick >= last_tick for fb in obs.forecasts_between(t0, math.inf)), 10.0,
+                   "the forecast of the last tick of the flood")
         assert site.procs["ego"].poll() is None, site.log("ego")
     finally:
         obs.close()
         codes = site.stop()
     assert codes["ego"] == 0
-    assert before is not None and after is not None
+    assert after is not None
     c0, c1 = before.counters, after.counters
-    with obs.lock:
-        window = [(t, b) for t, b in obs.tracks if t0 + 0.5 <= t <= t1 - 0.5]
-        forecasts = [fb for t, fb in obs.forecasts if t0 <= t <= t1 + 1.0]
-    used = {x for fb in forecasts for x in fb.inputs}
-    real = [(b.header.sender, b.header.seq) for _, b in window if b.header.sender == "cam2"]
-    unused = [x for x in real if x not in used]
+    forecasts = obs.forecasts_between(t0, math.inf)
+    by_tick = {fb.header.tick: fb for fb in forecasts}
+    unused = [(a, seq) for a, seq, tick in real if tick not in by_tick or (a, seq) not in by_tick[tick].inputs]
     ticks = sorted(fb.header.tick for fb in forecasts)
-    n = sum(sent.values())
-    got = {k: c1.get(k, 0) - c0.get(k, 0) for k in ("rejected_unknown_sender", "rejected_malformed",
-                                                    "rejected_invalid", "dropped_suspect", "dropped_queue_full",
-                                                    "tracks_accepted")}
+    got = {k: c1.get(k, 0) - c0.get(k, 0) for k in (*HOSTILE, "tracks_accepted")}
     print(f"\nflood: {n} hostile messages in {t1 - t0:.1f} s ({n / (t1 - t0):.0f}/s sent); the ego counted {got}; "
           f"{len(real) - len(unused)} of {len(real)} batches of cam2 used, {len(ticks)} forecast ticks in a row, "
           f"suspect lanes {c1.get('lane_suspected', 0) - c0.get('lane_suspected', 0)}")
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
-    assert len(real) > 8 and not unused, unused
-    # every hostile message that reached the ego is counted: refused by its reason, or dropped unread on a
-    # lane made suspect by a flood of refusals
-    assert sum(got[k] for k in ("rejected_unknown_sender", "rejected_malformed", "rejected_invalid",
-                                "dropped_suspect")) >= 0.95 * n
+    assert len(real) >= 9 and not unused, unused
+    # every hostile message is counted once (HOSTILE); besides them only cam1's own batches can be, dropped
+    # while its lane was suspect
+    cam1_batches = math.ceil((t_after - t_before) / STEP_S) + 1
+    assert n <= counted(after) <= n + cam1_batches, (n, got)
     assert c1.get("lane_suspected", 0) - c0.get("lane_suspected", 0) >= 2  # cam1's and cam3's at least
     assert got["tracks_accepted"] >= len(real)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from ego.forecast.registry import default_model_path
 from shared import keys
@@ -126,11 +127,13 @@ def publish_agents(endpoint: str, first: int, count: int, tracks: int, duration:
 
 # --- the hostile sender ---
 def flood(endpoint: str, rate: float, duration: float, site: str = SITE, absent: str = ABSENT,
-          impersonate: str | None = None) -> dict[str, int]:
+          impersonate: str | None = None, block: bool = False) -> dict[str, int]:
     """Publish hostile messages at about `rate` per second for `duration` s, round-robin over: a well-formed
     batch from an unknown agent, garbage on the key of a configured agent that does not run (`absent`), a
     forged forecast of another ego, and with `impersonate`, garbage on that real agent's own key. Returns how
-    many of each were sent."""
+    many of each were sent. Zenoh drops what a congested link cannot take, as an attacker would have it;
+    with `block` a put waits instead, and the session stays open until the site's egos have read every message
+    (a query of their health, which travels behind the puts), so every message counted here reached them."""
     good = encode(TrackBatch(Header("intruder", 1, tick_of(time.time()), time.time()),
                              [Track(i, np.ones(3), np.zeros(3), None, True) for i in range(20)]))
     kinds = [(keys.tracks(site, "intruder"), good), (keys.tracks(site, absent), b'{"schema":' + b"[" * 64),
@@ -140,7 +143,8 @@ def flood(endpoint: str, rate: float, duration: float, site: str = SITE, absent:
                       .replace(b'"frame"', b'"frame":"ground","extra"')))
     sent = dict.fromkeys((k for k, _ in kinds), 0)
     with open_session(BusConfig(connect=[endpoint])) as session:
-        pubs = [(k, session.declare_publisher(k), data) for k, data in kinds]
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        pubs = [(k, session.declare_publisher(k, congestion_control=congestion), data) for k, data in kinds]
         t0 = time.monotonic()
         n = 0
         while (now := time.monotonic() - t0) < duration:
@@ -151,6 +155,8 @@ def flood(endpoint: str, rate: float, duration: float, site: str = SITE, absent:
                 sent[k] += 1
                 n += 1
             time.sleep(0.001)
+        if block:  # closing now would reset the link and discard what is still on its way
+            list(session.get(keys.health(site, "*"), timeout=60.0))
     return sent
 
 

@@ -43,6 +43,20 @@ def query_health(session: zenoh.Session, site: str = "demo", ego: str = "ego1") 
     return None
 
 
+def health_when(session: zenoh.Session, pred: Callable[[Health], bool], timeout: float, site: str = "demo",
+                ego: str = "ego1") -> Health | None:
+    """The first Health of the ego that satisfies `pred` (polled every 50 ms), or the last one it gave after
+    `timeout` s (None if it never answered): the test's assertions then say what is wrong with it."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while True:
+        h = query_health(session, site, ego)
+        last = h or last
+        if (h is not None and pred(h)) or time.monotonic() > deadline:
+            return last
+        time.sleep(0.05)
+
+
 def spawn_notified(args: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:
     """A Python child with its own $NOTIFY_SOCKET (abstract datagram socket), as systemd would start it."""
     name = f"coop-test-{uuid.uuid4().hex}"

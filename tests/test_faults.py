@@ -31,7 +31,15 @@ from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import STEP_S, tick_of, time_of
 from shared.wire import ForecastBatch, Header, Health, PoseEstimate, Track, TrackBatch, decode, encode
-from tests.daemons import ROOT, Site, notifications_until, query_health, spawn_notified, wait_until
+from tests.daemons import (
+    ROOT,
+    Site,
+    health_when,
+    notifications_until,
+    query_health,
+    spawn_notified,
+    wait_until,
+)
 
 pytestmark = pytest.mark.slow
 LEASE_S = 2.0
@@ -82,16 +90,8 @@ class Observer:
         raise AssertionError(f"health never satisfied the condition in {timeout} s; last: {last}")
 
     def health_when(self, pred: Callable[[Health], bool], timeout: float) -> Health | None:
-        """The first health that satisfies `pred`, or the last one heard after `timeout` s (the test then
-        says what is wrong with it)."""
-        deadline = time.monotonic() + timeout
-        last = None
-        while True:
-            h = self.health()
-            last = h or last
-            if (h is not None and pred(h)) or time.monotonic() > deadline:
-                return last
-            time.sleep(0.05)
+        """The first health that satisfies `pred`, or the last one heard after `timeout` s."""
+        return health_when(self.session, pred, timeout, self.site)
 
     def forecasts_between(self, t0: float, t1: float) -> list[ForecastBatch]:
         with self.lock:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from shared.bus import open_session
 from shared.config import BusConfig
 from shared.recording import read_records
 from shared.wire import ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
-from tests.daemons import Site
+from tests.daemons import Site, health_when, query_health, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -38,22 +37,31 @@ def hostile_payloads() -> list[tuple[str, bytes]]:
     return out
 
 
+EXPECTED = {"rejected_malformed": 100, "rejected_too_large": 5, "rejected_version": 50, "rejected_non_finite": 50,
+            "rejected_out_of_range": 50, "rejected_unknown_sender": 50, "rejected_sender_mismatch": 50}
+
+
 def test_ego_survives_hostile_stream(free_port: Callable[[], int], tmp_path: Path) -> None:
     site = Site(free_port(), tmp_path, speed=2.0)
     site.start_ego()
-    time.sleep(1.0)
     site.start_agent("cam1")
     try:
         with open_session(BusConfig(connect=[site.endpoint])) as s:
-            time.sleep(2.0)
+            # the ego answers: its subscriber (declared before its queryables) is known to this session
+            wait_until(lambda: query_health(s), 20.0, "the ego's health")
             payloads = hostile_payloads()
             pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in {k for k, _ in payloads}}
             for k, data in payloads:
                 pubs[k].put(data)
-            time.sleep(3.0)
+
+            def all_counted(h: Health) -> bool:
+                c = h.counters
+                return all(c.get(k, 0) >= n for k, n in EXPECTED.items()) and c.get("ticks", 0) > 10 \
+                    and c.get("tracks_accepted", 0) > 5
+
+            health = health_when(s, all_counted, 30.0)  # (each counted once: checked below)
             assert site.procs["ego"].poll() is None, site.log("ego")
-            replies = list(s.get("coop/demo/ego/ego1/health", timeout=5.0))
-            health = decode(replies[0].ok.payload.to_bytes(), Health)
+        assert health is not None
         c = health.counters
         assert c.get("rejected_malformed", 0) >= 100
         assert c.get("rejected_too_large", 0) >= 5

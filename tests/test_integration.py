@@ -27,7 +27,7 @@ from shared.recording import read_records
 from shared.scenario import load_scenario, world_to_camera
 from shared.timegrid import STEP_S
 from shared.wire import ForecastBatch, Health, PoseEstimate, TrackBatch, decode
-from tests.daemons import ROOT, Site, query_health, wait_until
+from tests.daemons import ROOT, Site, health_when
 
 pytestmark = pytest.mark.slow
 
@@ -54,24 +54,19 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
         site.start_agent("cam1")
         site.start_agent("cam2")
         with open_session(BusConfig(connect=[site.endpoint])) as s:
-            def health_when(pred: Callable[[dict[str, int]], bool], timeout: float) -> Health:
-                """The first health whose counters satisfy `pred`, or the last one after `timeout` s (the
-                tests then say what is missing)."""
-                last = wait_until(lambda: query_health(s), 10.0, "the ego's health")
-                deadline = time.monotonic() + timeout
-                while not pred(last.counters) and time.monotonic() < deadline:
-                    time.sleep(0.05)
-                    last = query_health(s) or last
-                return last
+            def counted(name: str, at_least: int, timeout: float) -> Health:
+                h = health_when(s, lambda h: h.counters.get(name, 0) >= at_least, timeout)
+                assert h is not None, site.log("ego")[-3000:]
+                return h
 
-            health_when(lambda c: c.get("pose_accepted_cam1", 0) >= 1, 60.0)
+            counted("pose_accepted_cam1", 1, 60.0)
             replies = [decode(r.ok.payload.to_bytes(), PoseEstimate)
                        for r in s.get(keys.poses("demo", "ego1") + "?refresh=cam1", timeout=5.0,
                                       consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
-            refreshed = health_when(lambda c: c.get("pose_accepted_cam1", 0) >= 2, 30.0)
+            refreshed = counted("pose_accepted_cam1", 2, 30.0)
             for cam in ("cam2", "cam9"):  # the ego's own camera, a camera not configured: nothing to do
                 list(s.get(keys.poses("demo", "ego1") + f"?refresh={cam}", timeout=5.0))
-            ignored = health_when(lambda c: c.get("tracks_accepted", 0) >= 2 * BATCHES, 90.0)
+            ignored = counted("tracks_accepted", 2 * BATCHES, 90.0)
     finally:
         codes = site.stop()
     assert codes == {"ego": 0, "cam1": 0, "cam2": 0}, {k: site.log(k)[-2000:] for k in codes}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -23,8 +22,8 @@ from shared.features import extract_features
 from shared.geometry import euler_to_matrix
 from shared.recording import read_records
 from shared.scenario import Scenario, SimCamera, load_scenario, relative_pose
-from shared.wire import Features, Health, Intrinsics, PoseEstimate, decode
-from tests.daemons import Site
+from shared.wire import Features, Intrinsics, PoseEstimate, decode
+from tests.daemons import Site, health_when
 
 
 def features_of(sc: Scenario, cam: SimCamera) -> Features:
@@ -112,11 +111,12 @@ def test_ego_recovers_then_restarts_from_its_state_file(free_port: Callable[[], 
     (tmp_path / "run1").mkdir()
     site.record_dir.joinpath("state").mkdir()
     site.start_ego()
-    time.sleep(1.0)
     site.start_agent("cam1")
     site.start_agent("cam2")
-    time.sleep(8.0)
+    with open_session(BusConfig(connect=[site.endpoint])) as s:  # (the pose is published before it is counted)
+        h = health_when(s, lambda h: h.counters.get("pose_accepted_cam1", 0) >= 1, 60.0)
     assert site.stop()["ego"] == 0
+    assert h is not None and h.counters.get("pose_accepted_cam1") == 1, h
     (rec,) = site.recordings()
     est = [p for p in poses_in(rec) if p.camera == "cam1"]
     assert est and est[-1].source == "estimated"
@@ -127,8 +127,10 @@ def test_ego_recovers_then_restarts_from_its_state_file(free_port: Callable[[], 
     (tmp_path / "run2").mkdir()
     site2.start_ego("--state-dir", str(state))
     site2.start_agent("cam2")
-    time.sleep(4.0)
+    with open_session(BusConfig(connect=[site2.endpoint])) as s:  # the poses go out at the first tick
+        h = health_when(s, lambda h: h.counters.get("ticks", 0) >= 2 and "cam2" in h.staleness_s, 30.0)
     assert site2.stop()["ego"] == 0
+    assert h is not None and not [k for k in h.counters if k.startswith("pose_")], h
     (rec2,) = site2.recordings()
     stored = [p for p in poses_in(rec2) if p.camera == "cam1"]
     assert stored and stored[0].source == "stored"
@@ -141,18 +143,17 @@ def test_malformed_features_reply_is_refused_without_harm(free_port: Callable[[]
     site = Site(free_port(), tmp_path, speed=2.0)
     site.start_ego()
     try:
-        time.sleep(1.0)
         with open_session(BusConfig(connect=[site.endpoint])) as s:
             # a fake cam1: alive, but its features are garbage
             key = "coop/demo/cam1/features"
             q = s.declare_queryable(key, lambda query: query.reply(key, b"\x00garbage" * 10))
             tok = s.liveliness().declare_token("coop/demo/cam1/alive")
             site.start_agent("cam2")
-            time.sleep(6.0)
+            h = health_when(s, lambda h: any(k.startswith("pose_refused_features_") for k in h.counters), 30.0)
             assert site.procs["ego"].poll() is None, site.log("ego")
-            h = decode(list(s.get("coop/demo/ego/ego1/health", timeout=5.0))[0].ok.payload.to_bytes(), Health)
             tok.undeclare()
             q.undeclare()
+        assert h is not None
         refused = {k: v for k, v in h.counters.items() if k.startswith("pose_refused_features_")}
         assert refused and not any(k.startswith("pose_accepted") for k in h.counters), h.counters
     finally:

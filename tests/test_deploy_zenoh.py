@@ -239,18 +239,21 @@ def test_redundant_routers_route_between_them_and_survive_a_frozen_router(free_p
         ego.declare_subscriber("coop/lab/*/tracks", got)
         pub = agent.declare_publisher("coop/lab/cam1/tracks")
         assert _put_until(lambda: pub.put(b"before"), got, 1)
-        time.sleep(0.2)  # let the last warm-up samples land before counting
-        before = len(got.got)
         os.kill(a.proc.pid, signal.SIGSTOP)
         frozen = time.monotonic()
         n = 0
+
+        def after_the_freeze(g: list[tuple[str, bytes, float]]) -> list[float]:
+            return [t for _, payload, t in g if payload != b"before"]  # (a late warm-up sample is no resumption)
+
         # The agent keeps publishing every 0.1 s; traffic resumes once both clients moved to B.
-        while time.monotonic() - frozen < 15.0 and not got.wait(lambda g: len(g) > before, timeout=0.1):
+        while time.monotonic() - frozen < 15.0 and not got.wait(after_the_freeze, timeout=0.1):
             n += 1
             pub.put(str(n).encode())
         os.kill(a.proc.pid, signal.SIGKILL)
-        assert len(got.got) > before, "traffic never resumed through router B"
-        resumed = got.got[before][2] - frozen
+        arrived = after_the_freeze(got.got)
+        assert arrived, "traffic never resumed through router B"
+        resumed = arrived[0] - frozen
         print(f"\nrouter A frozen: traffic resumed through router B after {resumed:.2f} s "
               f"(lease {LEASE_S:.1f} s + reconnection)")
         assert [str(z) for z in ego.info.routers_zid()] == [b.zid]

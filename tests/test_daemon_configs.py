@@ -64,7 +64,7 @@ def test_a_bad_config_stops_the_daemon_with_the_config_status_naming_file_and_fi
 
 
 def test_recording_rotates_by_age_and_loses_nothing(tmp_path: Path) -> None:
-    """A real coop-ego with `recording.rotate_s: 1` for 5 s of wall time (no agents: it records its own
+    """A real coop-ego with `recording.rotate_s: 1` for 6 s of wall time (no agents: it records its own
     empty forecast every tick and its health): a new file after each second, every one closed and readable on
     its own with its schemas, and across them every message the ego says it recorded, once, in order."""
     rec_dir = tmp_path / "rec"
@@ -73,14 +73,16 @@ def test_recording_rotates_by_age_and_loses_nothing(tmp_path: Path) -> None:
                    f"bus: {{listen: ['tcp/127.0.0.1:{free_loopback_port()}'], connect: []}}\n"
                    f"recording: {{dir: {str(rec_dir)!r}, rotate_s: 1.0}}\nstate_dir: {str(tmp_path / 'state')!r}\n")
     rotate_s = 1.0
-    r = subprocess.run([*program_argv("coop-ego"), "--config", str(cfg), "--duration", "5"], cwd=ROOT,
+    r = subprocess.run([*program_argv("coop-ego"), "--config", str(cfg), "--duration", "6"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
     recorded = re.search(r"recorded (\d+) messages to ", r.stderr)
     assert recorded, r.stderr[-2000:]
     files = sorted(rec_dir.glob("demo-ego1-*.mcap"))
     assert [int(f.stem.rsplit("-", 1)[1]) for f in files] == list(range(len(files)))  # -0000, -0001, ...
-    assert len(files) >= 4, files  # 5 s at 1 s per file (the first write opens the first file)
+    # a forecast every 0.4 s: a file every 1.2 s, 4 of them once the writes span 3.6 s of the 6 (a slow start
+    # included)
+    assert len(files) >= 4, files
     topic = keys.forecasts("demo", "ego1")
     records = []
     starts = []

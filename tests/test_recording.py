@@ -75,3 +75,20 @@ def test_sigkill_leaves_a_recoverable_file(tmp_path: Path) -> None:
     # flushed every 0.2 s at about 400 messages/s: at most the last 0.2 s (plus a margin) may be lost
     assert len(recovered) >= written
     assert recovered == list(range(len(recovered)))  # an intact prefix, in order
+
+
+def test_inspect_piped_into_a_reader_that_leaves_ends_quietly() -> None:
+    """`coop inspect FILE | head`: no BrokenPipe traceback when the reader closes the pipe early."""
+    import subprocess
+    import sys
+
+    from shared.paths import PROJECT_ROOT
+
+    fixture = PROJECT_ROOT / "tests" / "fixtures" / "pre-wire.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "inspect", str(fixture)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=PROJECT_ROOT)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader leaves before reading, as `head -0` does: every write meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) in (0, 141)
+    assert "Traceback" not in err and "BrokenPipe" not in err, err

@@ -13,6 +13,7 @@ import argparse
 import ast
 import importlib
 import importlib.util
+import os
 import re
 import sys
 from dataclasses import dataclass
@@ -69,4 +70,10 @@ def main(argv: list[str] | None = None) -> int:
             module.add_arguments(p)
             modules[name] = module
     args = parser.parse_args(argv)
-    return int(modules[args.command].run(args) or 0)
+    try:
+        code = int(modules[args.command].run(args) or 0)
+        sys.stdout.flush()  # here, not at exit, so a closed pipe is seen below
+        return code
+    except BrokenPipeError:  # `coop inspect FILE | head`: the reader left; say nothing more, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141

@@ -36,8 +36,10 @@ def run(args: argparse.Namespace) -> int:
               f"over {lt['n']} ticks; {s['bytes_per_minute']} bytes per minute")  # type: ignore[index]
     topics = s["topics"]
     assert isinstance(topics, dict)
+    tw = max((len(topic) for topic in topics), default=0)
+    sw = max((len(t["schema"]) for t in topics.values()), default=0)
     for topic, t in topics.items():
-        print(f"  {topic:40s} {t['schema']:20s} {t['count']:7d} msgs  every {t['median_interval_s']:.3f} s  "
+        print(f"  {topic:{tw}s}  {t['schema']:{sw}s} {t['count']:7d} msgs  every {t['median_interval_s']:.3f} s  "
               f"{len(t['gaps'])} gaps")
         for g in t["gaps"][:5]:
             print(f"      gap of {g['length_s']} s at +{g['after_s']} s")

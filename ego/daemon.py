@@ -126,6 +126,21 @@ class EgoDaemon:
     def on_alive(self, sample: object) -> None:
         self.intake.liveliness(str(sample.key_expr), str(sample.kind).endswith("PUT"))  # type: ignore[attr-defined]
 
+    def on_alive_reply(self, reply: object) -> None:
+        """A reply to the liveliness query of `resync_liveliness`: a token that exists now."""
+        sample = getattr(reply, "ok", None)
+        if sample is not None:
+            self.intake.liveliness(str(sample.key_expr), True)
+
+    def resync_liveliness(self, session: object, now: float) -> None:
+        """Ask for the agents' tokens again when an agent's batches arrive but its token is not known (a
+        missed PUT would otherwise keep it stale, and its batches late, for as long as it runs)."""
+        missing = self.intake.heard_but_not_alive(now)
+        if missing:
+            self.counters["liveliness_queries"] += 1
+            log.info("batches of %s arrive without a liveliness token: asking for the tokens", ",".join(missing))
+            session.liveliness().get(keys.all_alive(self.cfg.site), self.on_alive_reply, timeout=1.0)  # type: ignore[attr-defined]
+
     def on_health_query(self, query: object) -> None:
         query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
 
@@ -221,6 +236,7 @@ class EgoDaemon:
                 self.update_health(tick)
                 if tick % 5 == 0:
                     self.publish(hpub, self.health_bytes)
+                    self.resync_liveliness(session, time.time())
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
                 sdnotify.watchdog()

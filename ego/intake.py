@@ -276,6 +276,12 @@ class Intake:
         now: wall clock, s since the epoch."""
         return sorted(a for a, t in self.last_seen.items() if a not in self.alive or now - t > self.stale_after_s)
 
+    def heard_but_not_alive(self, now: float) -> list[str]:
+        """Configured agents whose batches still arrive (within STALE_TICKS) while their liveliness token is
+        not known: the token's return was missed (e.g. after a freeze, the agent reached the ego again through
+        another peer first), so the daemon asks for the tokens again. now: wall clock, s since the epoch."""
+        return sorted(a for a, t in self.last_seen.items() if a not in self.alive and now - t <= self.stale_after_s)
+
     def staleness_s(self, now: float) -> dict[str, float]:
         """agent -> seconds since its last valid batch (wall clock `now`), for every agent heard from."""
         return {a: now - t for a, t in sorted(self.last_seen.items())}

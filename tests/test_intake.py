@@ -390,3 +390,21 @@ def test_the_intake_figures_make_an_encodable_health() -> None:
     assert back.counters == {"tracks_accepted": 1, "duplicate": 1, "clock_skewed": 2, "clock_skewed_cam1": 2}
     assert back.staleness_s == {"cam1": pytest.approx(0.5)}
     assert back.timings_ms == {"clock_ahead_ms_cam1": pytest.approx(200, abs=1e-3)}
+
+
+# --- liveliness ---
+
+def test_an_agent_heard_without_its_token_is_asked_for_it_until_the_token_is_back() -> None:
+    clock = ManualClock()
+    intake = make_intake(clock)
+    intake.liveliness(keys.alive(SITE, "cam1"), True)
+    send(intake, "cam1", 0, 0)
+    assert intake.heard_but_not_alive(clock.wall()) == []
+    intake.liveliness(keys.alive(SITE, "cam1"), False)  # frozen past the lease: the token is gone
+    assert intake.heard_but_not_alive(clock.wall()) == ["cam1"]  # its last batch is still recent
+    clock.advance(2.0)  # silent for 5 ticks: stale, and nothing to ask about
+    assert intake.heard_but_not_alive(clock.wall()) == [] and intake.stale_agents(clock.wall()) == ["cam1"]
+    send(intake, "cam1", 1, 5)  # continued: batches again, but the token's return was missed
+    assert intake.heard_but_not_alive(clock.wall()) == ["cam1"] and intake.stale_agents(clock.wall()) == ["cam1"]
+    intake.liveliness(keys.alive(SITE, "cam1"), True)  # the reply to the daemon's query
+    assert intake.heard_but_not_alive(clock.wall()) == [] and intake.stale_agents(clock.wall()) == []

@@ -2,8 +2,8 @@
 
 Each key expression is one channel; the wire registry (`shared.wire`) gives by the key's leaf the message
 and its encoding: JSON messages use the `jsonschema` schema encoding with the message's JSON Schema, so
-standard MCAP tools can read them; the binary features message names its format as the message encoding. Files are chunked with CRCs and rotated by size or age;
-the writer closes the open chunk every `flush_s`, so a daemon killed with SIGKILL leaves a file whose
+standard MCAP tools can read them; the binary features message names its format as the message encoding.
+Files are chunked with CRCs and rotated by size or age; the writer closes the open chunk every `flush_s`, so a daemon killed with SIGKILL leaves a file whose
 chunks up to the last flush are readable with `read_records(..., recover=True)` or `mcap recover`.
 """
 
@@ -90,19 +90,18 @@ class Recorder:
 
     def _channel(self, topic: str, extra: ChannelSchema | None = None) -> int:
         assert self._writer is not None
-        if topic not in self._channels and extra is not None:
-            if extra.name not in self._schemas:
-                self._schemas[extra.name] = self._writer.register_schema(extra.name, "jsonschema", extra.schema)
-            self._channels[topic] = self._writer.register_channel(topic, "json", self._schemas[extra.name])
-        elif topic not in self._channels:
-            spec = wire.BY_LEAF.get(keys.leaf_of(topic))
-            schema = None if spec is None else spec.schema_json()
+        if topic not in self._channels:
+            schema: bytes | None
+            if extra is not None:
+                name, encoding, schema = extra.name, "json", extra.schema
+            else:
+                spec = wire.BY_LEAF.get(keys.leaf_of(topic))  # what is not a message: JSON, schema-less
+                name, encoding, schema = ("", "json", None) if spec is None else (spec.name, spec.encoding, spec.schema_json())
             schema_id = 0
-            if spec is not None and schema is not None:
-                if spec.name not in self._schemas:
-                    self._schemas[spec.name] = self._writer.register_schema(spec.name, "jsonschema", schema)
-                schema_id = self._schemas[spec.name]
-            encoding = "json" if spec is None else spec.encoding  # what is not a message: JSON, schema-less
+            if schema is not None:
+                if name not in self._schemas:
+                    self._schemas[name] = self._writer.register_schema(name, "jsonschema", schema)
+                schema_id = self._schemas[name]
             self._channels[topic] = self._writer.register_channel(topic, encoding, schema_id)
         return self._channels[topic]
 

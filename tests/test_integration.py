@@ -18,7 +18,6 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 
 from agent.sim.simulator import pedestrian_positions
-from ego.replay import unstamped
 from shared import keys
 from shared.bus import free_loopback_port, open_session
 from shared.config import DEMO_SCENARIO, BusConfig
@@ -27,7 +26,7 @@ from shared.recording import read_records
 from shared.scenario import load_scenario, world_to_camera
 from shared.timegrid import STEP_S
 from shared.wire import ForecastBatch, Health, PoseEstimate, TrackBatch, decode
-from tests.daemons import ROOT, Site, health_when
+from tests.daemons import ROOT, Site, health_when, replay_forecasts
 
 pytestmark = pytest.mark.slow
 
@@ -161,14 +160,8 @@ def test_poses_queryable_answers_and_refresh_estimates_again(demo_run: DemoRun) 
 
 def test_replay_reproduces_live_forecasts(demo_run: DemoRun, tmp_path: Path) -> None:
     path = demo_run.path
-    out = tmp_path / "replayed.mcap"
-    r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(path), "--out", str(out)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
     # the bytes as recorded, live and replayed, every field but the header's sent_at (the wall clock)
-    topic = keys.forecasts("demo", "ego1")
-    live = [unstamped(x.data) for x in read_records(path) if x.topic == topic]
-    replayed = [unstamped(x.data) for x in read_records(out) if x.topic == topic]
+    live, replayed = replay_forecasts(path, tmp_path / "replayed.mcap", timeout=120)
     assert len(live) > 80 and sum(b'"gid"' in x for x in live) > 40
     first_diff = next((i for i, (a, b) in enumerate(zip(live, replayed)) if a != b), None)
     assert first_diff is None, (live[first_diff][:300], replayed[first_diff][:300])  # type: ignore[index]

@@ -6,8 +6,6 @@ comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batche
 from __future__ import annotations
 
 import copy
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -19,7 +17,7 @@ from ego.replay import forecasts_equal, unstamped
 from shared import keys
 from shared.recording import channel_schemas, read_records
 from shared.wire import Forecast, ForecastBatch, Header, decode, encode
-from tests.daemons import ROOT
+from tests.daemons import replay_forecasts
 
 RECORDING = Path(__file__).resolve().parent / "fixtures" / "pre-wire.mcap"
 
@@ -86,12 +84,8 @@ def test_only_sent_at_is_ignored() -> None:
 @pytest.mark.slow
 def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Path) -> None:
     out = tmp_path / "replayed.mcap"
-    r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(RECORDING), "--out", str(out)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    live, replayed = replay_forecasts(RECORDING, out, timeout=300)
     topic = keys.forecasts("demo", "ego1")
-    live = [unstamped(x.data) for x in read_records(RECORDING) if x.topic == topic]
-    replayed = [unstamped(x.data) for x in read_records(out) if x.topic == topic]
     assert len(live) > 60 and sum(b'"gid"' in x for x in live) > 30  # ticks with forecasts in them
     assert replayed == live
     assert channel_schemas(out)[topic][:2] == ("coop.ForecastBatch", "jsonschema")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -408,6 +409,23 @@ class SampsonModel(ResidualModel):
         num = np.sum(self.xb * Ex, 1)
         den = np.sqrt(Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2) + 1e-15
         return (num / den * self.w)[:, None]
+
+
+def refine_on_inliers(
+    gate: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, float]],
+    model_of: Callable[[np.ndarray], ResidualModel],
+    R: np.ndarray, t: np.ndarray, min_points: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Gate, then twice: refine on the inliers (`model_of(inliers)`, ROUND_ITERATIONS) and gate again; stops
+    early when fewer than `min_points` (the minimal sample) are left. gate(R, t) -> (inlier indices, noise
+    scale). Returns R, t, the inliers and their scale."""
+    inl, scale = gate(R, t)
+    for _ in range(2):
+        if len(inl) < min_points:
+            break
+        R, t, _, _ = refine(model_of(inl), R, t, ROUND_ITERATIONS)
+        inl, scale = gate(R, t)
+    return R, t, inl, scale
 
 
 def refine(

@@ -17,7 +17,6 @@ from ego.pose.base import (
     ESSENTIAL_ESTIMATORS,
     LOW_PARALLAX,
     MEDIAN_CHI2_1D,
-    ROUND_ITERATIONS,
     SOLVER_FAILED,
     TOO_FEW_INLIERS,
     Matched,
@@ -29,6 +28,7 @@ from ego.pose.base import (
     noise_scale,
     parallax_deg,
     refine,
+    refine_on_inliers,
     required_inliers,
     spread,
 )
@@ -158,12 +158,10 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         scale = noise_scale(e, cfg.essential_gate_sigmas, MEDIAN_CHI2_1D, cfg)
         return np.nonzero(e < cfg.essential_gate_sigmas * scale)[0], scale
 
-    inl, scale = gated(R, t)
-    for _ in range(2):
-        if len(inl) < 6:
-            break
-        R, t, _, _ = refine(SampsonModel(m.ua[inl], m.ub[inl], f / s[inl]), R, t, ROUND_ITERATIONS)
-        inl, scale = gated(R, t)
+    def model_of(inl: np.ndarray) -> SampsonModel:
+        return SampsonModel(m.ua[inl], m.ub[inl], f / s[inl])
+
+    R, t, inl, scale = refine_on_inliers(gated, model_of, R, t, 6)
     out.R, out.t, out.inliers = R, t, len(inl)
     out.parallax = parallax_deg(R, m.ua[inl], m.ub[inl])
     timer.lap("refine")
@@ -173,7 +171,7 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} matches are inliers, need {need}"
         return out
-    model = SampsonModel(m.ua[inl], m.ub[inl], f / s[inl])
+    model = model_of(inl)
     R, t, r, _ = refine(model, R, t, cfg.refine_iterations)
     out.R, out.t = R, t
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))

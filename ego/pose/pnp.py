@@ -14,7 +14,6 @@ import numpy as np
 from ego.pose.base import (
     MEDIAN_CHI2_2D,
     NO_DEPTH,
-    ROUND_ITERATIONS,
     SOLVER_FAILED,
     TOO_FEW_INLIERS,
     Matched,
@@ -27,7 +26,7 @@ from ego.pose.base import (
     noise_scale,
     parallax_deg,
     project,
-    refine,
+    refine_on_inliers,
     required_inliers,
 )
 
@@ -70,12 +69,10 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         scale = noise_scale(e, cfg.gate_sigmas, MEDIAN_CHI2_2D, cfg)
         return np.nonzero(e < cfg.gate_sigmas * scale)[0], scale
 
-    inl, scale = gated(Rs, ts)
-    for _ in range(2):
-        if len(inl) < 4:
-            break
-        Rs, ts, _, _ = refine(PnPModel(X[inl], u[inl], f / s[inl]), Rs, ts, ROUND_ITERATIONS)
-        inl, scale = gated(Rs, ts)
+    def model_of(inl: np.ndarray) -> PnPModel:
+        return PnPModel(X[inl], u[inl], f / s[inl])
+
+    Rs, ts, inl, scale = refine_on_inliers(gated, model_of, Rs, ts, 4)
     out.R, out.t = (Rs, ts) if from_a else (Rs.T, -Rs.T @ ts)
     out.inliers = len(inl)
     timer.lap("refine")
@@ -87,7 +84,7 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
             f"{len(inl)} of {len(valid)} depth matches are inliers, need {need}",
         )
         return out
-    model = PnPModel(X[inl], u[inl], f / s[inl])
+    model = model_of(inl)
     out = metric_quality(out, model, s[inl, None], Rs, ts, cfg, invert=not from_a)
     assert out.R is not None
     out.parallax = parallax_deg(out.R, m.ua[valid[inl]], m.ub[valid[inl]])

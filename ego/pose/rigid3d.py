@@ -14,7 +14,6 @@ import numpy as np
 from ego.pose.base import (
     MEDIAN_CHI2_2D,
     NO_DEPTH,
-    ROUND_ITERATIONS,
     TOO_FEW_INLIERS,
     Matched,
     Outcome,
@@ -26,7 +25,7 @@ from ego.pose.base import (
     noise_scale,
     parallax_deg,
     project,
-    refine,
+    refine_on_inliers,
     required_inliers,
 )
 
@@ -113,15 +112,10 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         scale = noise_scale(np.concatenate((ea, eb)), cfg.gate_sigmas, MEDIAN_CHI2_2D, cfg)
         return np.nonzero(np.maximum(ea, eb) < cfg.gate_sigmas * scale)[0], scale
 
-    inl, scale = gate(R, t)
-    for _ in range(2):  # refine on the inliers, re-gate, refine again
-        if len(inl) < 3:
-            break
-        model = SymmetricModel(
-            XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
-        )
-        R, t, _, _ = refine(model, R, t, ROUND_ITERATIONS)
-        inl, scale = gate(R, t)
+    def model_of(inl: np.ndarray) -> SymmetricModel:
+        return SymmetricModel(XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]])
+
+    R, t, inl, scale = refine_on_inliers(gate, model_of, R, t, 3)
     out.R, out.t, out.inliers = R, t, len(inl)
     timer.lap("refine")
     # A wrong model keeps its 3 sample points plus the points that fall inside both gates by chance.
@@ -130,9 +124,7 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} depth matches are inliers, need {need}"
         return out
-    model = SymmetricModel(
-        XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]]
-    )
+    model = model_of(inl)
     out = metric_quality(out, model, np.column_stack((m.sb[valid[inl]], m.sa[valid[inl]])), R, t, cfg)
     out.parallax = parallax_deg(out.R if out.R is not None else R, ua[inl], ub[inl])
     timer.lap("bootstrap")

@@ -212,15 +212,13 @@ def encode_scene(obj: dict[str, Any]) -> bytes:
     return msgspec.json.encode(obj)
 
 
-_encode = encode_scene
-
 
 # --- one tick ---
 
 def build_scene(stamp_ns: int, forecast: ForecastBatch, batches: list[TrackBatch], poses: dict[str, PoseEstimate],
                 ego_camera: str | None, settings: SceneSettings) -> list[SceneMessage]:
     """The scene of one ego tick as encoded messages (compact JSON); see `scene_dicts`."""
-    return [SceneMessage(topic, schema, _encode(obj), stamp_ns)
+    return [SceneMessage(topic, schema, encode_scene(obj), stamp_ns)
             for topic, schema, obj in scene_dicts(stamp_ns, forecast, batches, poses, ego_camera, settings)]
 
 
@@ -377,7 +375,6 @@ class SceneStream:
         except MessageError:
             self.skipped += 1
         return []
-
 
 
 def is_scene_topic(topic: str) -> bool:

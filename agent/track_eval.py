@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 from typing import Literal
 
@@ -25,6 +26,7 @@ from scipy.optimize import linear_sum_assignment
 
 from agent.config import SourceConfig, TrackerConfig
 from agent.detect.background import BackgroundSettings
+from agent.detect.naive import PlainPipeline
 from agent.ground_mapping import HomographyMapping, ground_plane_from_tilt, read_homography
 from agent.image_source import ImageDetector
 from agent.source_factory import build_image_detector
@@ -232,13 +234,14 @@ def evaluate_recording(
     method: Literal["mog2", "knn", "image"] | None = None, background: Path | None = None, roi: Path | None = None,
     area_limit: Literal["auto", "on", "off"] = "auto", threshold: float = 50.0, low_threshold: float = 40.0,
     scale: float = 1.0, foot_to_centre_m: float | None = None, radius_m: float = MATCH_RADIUS_M,
-    include_coasting: bool = False,
+    include_coasting: bool = False, max_frames: int | None = None,
 ) -> TrackEvalResult:
     """The agent pipeline (background detector, `anchor` point through the homography, Kalman tracker) on a
     video, image folder or TUM folder (`open_frames`), scored against the MOTChallenge 3-D ground truth at
     `gt_path` (`score_tracks`, match radius `radius_m`). method: the background model (default mog2, or
     image when `background` is given); the other settings are the background detector's
-    (`BackgroundSettings`) and the source's (`SourceConfig`). Raises ConfigError for bad inputs."""
+    (`BackgroundSettings`) and the source's (`SourceConfig`). max_frames: only the first so many frames (the
+    ground truth is scored on the processed frames only). Raises ConfigError for bad inputs."""
     gt = read_mot_gt(gt_path)
     h = read_homography(homography, homography_order)
     chosen: Literal["mog2", "knn", "image"] = method or ("image" if background else "mog2")
@@ -256,10 +259,40 @@ def evaluate_recording(
     frames = open_frames(video, fps)
     detector = build_image_detector(src, k=None, plane=ground_plane_from_tilt(1.0), mapping=HomographyMapping(h),
                                     first_frame=lambda: next(frames(), None))
-    tracks, seconds = track_frames(frames(), detector, TrackerConfig(), include_coasting=include_coasting)
+    tracks, seconds = track_frames(islice(frames(), max_frames), detector, TrackerConfig(),
+                                   include_coasting=include_coasting)
     if not tracks:
         raise ConfigError(f"VIDEO {video}: no frames")
     scores = score_tracks(gt, tracks, radius_m)
     out = {**scores.summary(), "fps": len(tracks) / seconds if seconds > 0 else None}
     result = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
     return TrackEvalResult(chosen, len(tracks), result)
+
+
+def evaluate_plain(
+    video: Path, homography: Path, gt_path: Path, *, fps: float | None = None,
+    homography_order: Literal["uv", "rowcol"] = "uv", radius_m: float = MATCH_RADIUS_M,
+    max_frames: int | None = None,
+) -> TrackEvalResult:
+    """The plain pipeline (`agent.detect.naive.PlainPipeline`: MOG2 blobs, bottom-centre through the
+    homography, nearest-blob ids) on the same inputs as `evaluate_recording`, scored the same way: method
+    "plain", fps of reading, detecting and tracking. max_frames: only the first so many frames (the ground
+    truth is scored on the processed frames only). Raises ConfigError for bad inputs."""
+    gt = read_mot_gt(gt_path)
+    pipeline = PlainPipeline(read_homography(homography, homography_order))
+    tracks: list[FrameTracks] = []
+    start = time.perf_counter()
+    for n, frame in enumerate(islice(open_frames(video, fps)(), max_frames), start=1):
+        ids, xy = pipeline.step(frame.image)
+        tracks.append(FrameTracks(n, ids, xy))
+    seconds = time.perf_counter() - start
+    if not tracks:
+        raise ConfigError(f"VIDEO {video}: no frames")
+    return _result("plain", tracks, seconds, score_tracks(gt, tracks, radius_m))
+
+
+def _result(method: str, tracks: list[FrameTracks], seconds: float, scores: TrackScores) -> TrackEvalResult:
+    """A run's scores as `TrackEvalResult` (KEYS first, then the rest of `TrackScores.summary`)."""
+    out = {**scores.summary(), "fps": len(tracks) / seconds if seconds > 0 else None}
+    result = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
+    return TrackEvalResult(method, len(tracks), result)

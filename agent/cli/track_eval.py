@@ -1,8 +1,10 @@
 """run the agent pipeline on a video or image folder, score it against MOT 3-D truth
 
-`coop track-eval VIDEO --homography H.txt --gt gt.txt [--fps F] [--json]`: the agent pipeline (background
-detector, foot point through the homography, Kalman tracker) on a video or image folder, scored against
-MOTChallenge 3-D ground truth on the ground plane (match radius 1 m), by `agent.track_eval.evaluate_recording`.
+`coop track-eval VIDEO --homography H.txt --gt gt.txt [--fps F] [--frames N] [--baseline] [--json]`: the agent
+pipeline (background detector, foot point through the homography, Kalman tracker) on a video or image folder,
+scored against MOTChallenge 3-D ground truth on the ground plane (match radius 1 m), by
+`agent.track_eval.evaluate_recording`; with `--baseline`, the plain pipeline (`agent.track_eval.evaluate_plain`)
+on the same frames in the same run, both rows in one table.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pathlib import Path
 
 import cv2
 
-from agent.track_eval import MATCH_RADIUS_M, evaluate_recording
+from agent.track_eval import MATCH_RADIUS_M, TrackEvalResult, evaluate_plain, evaluate_recording
 from shared.errors import ConfigError
 
 
@@ -44,6 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--radius", type=float, default=MATCH_RADIUS_M, help="match radius on the ground, m")
     parser.add_argument("--coasting", action="store_true", help="also score tracks coasting on prediction")
     parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: one core)")
+    parser.add_argument("--frames", type=int, default=None, metavar="N",
+                        help="process only the first N frames (scored against the ground truth of those frames)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="also run the plain pipeline (MOG2 blobs, bottom-centre, nearest-blob ids) on the "
+                             "same frames and print both rows")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,15 +60,27 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--radius: expected > 0 metres, got {args.radius}")
     if args.fps is not None and not (args.fps > 0):
         raise ConfigError(f"--fps: expected > 0, got {args.fps}")
+    if args.frames is not None and args.frames < 1:
+        raise ConfigError(f"--frames: expected >= 1, got {args.frames}")
     cv2.setNumThreads(args.threads)
     evaluated = evaluate_recording(
         args.video, args.homography, args.gt, fps=args.fps, homography_order=args.homography_order,
         anchor=args.anchor, method=args.method, background=args.background, roi=args.roi,
         area_limit=args.area_limit, threshold=args.threshold, low_threshold=args.low_threshold, scale=args.scale,
-        foot_to_centre_m=args.foot_to_centre, radius_m=args.radius, include_coasting=args.coasting)
+        foot_to_centre_m=args.foot_to_centre, radius_m=args.radius, include_coasting=args.coasting,
+        max_frames=args.frames)
+    # (name, result) of every pipeline scored in this run, the product first; more rows (stages) append here
+    rows: list[tuple[str, TrackEvalResult]] = [("product", evaluated)]
+    if args.baseline:
+        rows.append(("baseline", evaluate_plain(args.video, args.homography, args.gt, fps=args.fps,
+                                                homography_order=args.homography_order, radius_m=args.radius,
+                                                max_frames=args.frames)))
     result = evaluated.scores
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(result if len(rows) == 1 else {name: r.scores for name, r in rows}))
+        return 0
+    if len(rows) > 1:
+        _print_table(args, rows)
         return 0
     print(f"track-eval: {evaluated.frames} frames of {args.video}, {evaluated.method} background, {args.anchor} point through "
           f"{args.homography.name}, match radius {args.radius:g} m on the ground plane")
@@ -77,3 +96,24 @@ def run(args: argparse.Namespace) -> int:
           f"false positives, {result['id_switches']} identity switches")
     print(f"  {fmt(result['fps'])} frames per second (reading, detection and tracking; {args.threads} OpenCV thread)")
     return 0
+
+
+def _print_table(args: argparse.Namespace, rows: list[tuple[str, TrackEvalResult]]) -> None:
+    """One line per pipeline: MOTA, IDF1, precision, recall, ground error median / p90, fps."""
+    print(f"track-eval: {rows[0][1].frames} frames of {args.video}, match radius {args.radius:g} m on the ground "
+          f"plane, {args.threads} OpenCV thread")
+    labels = {"product": f"product ({rows[0][1].method} background, {args.anchor} point, Kalman tracker)",
+              "baseline": "baseline (plain: MOG2 blobs, bottom-centre, nearest-blob ids)"}
+    names = [labels.get(name, name) for name, _ in rows]
+    width = max(len("pipeline"), *(len(n) for n in names))
+
+    def num(v: object, digits: int = 3) -> str:
+        return "n/a" if v is None else f"{v:.{digits}f}"  # type: ignore[str-format]
+
+    print(f"  {'pipeline':<{width}}  {'MOTA':>6}  {'IDF1':>6}  {'prec':>6}  {'recall':>6}  "
+          f"{'ground err med / p90 m':>22}  {'fps':>5}")
+    for name, (_, r) in zip(names, rows, strict=True):
+        s = r.scores
+        err = f"{num(s['ground_err_median_m'])} / {num(s['ground_err_p90_m'])}"
+        print(f"  {name:<{width}}  {num(s['mota']):>6}  {num(s['idf1']):>6}  {num(s['precision']):>6}  "
+              f"{num(s['recall']):>6}  {err:>22}  {num(s['fps'], 1):>5}")

@@ -37,6 +37,12 @@ def video_dir() -> Path:
     return _data("video")
 
 
+@pytest.fixture(scope="session")
+def pets_dir() -> Path:
+    """PETS 2009 S2.L1 View_001, frames 0-399 (the development half): frames/, gt/gt.txt, calibration/."""
+    return _data("video/pets2009_s2l1_view001_dev")
+
+
 @pytest.fixture
 def free_port() -> Callable[[], int]:
     """Returns a function giving a fresh free TCP port on 127.0.0.1."""

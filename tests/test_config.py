@@ -22,6 +22,9 @@ def test_shipped_configs_load() -> None:
     for cam in ("cam1", "cam2"):
         agent = load_agent_config(PROJECT_ROOT / "configs" / f"agent-{cam}.yaml")
         assert agent.camera == cam and Path(agent.source.scenario).is_file()
+    pets = load_agent_config(PROJECT_ROOT / "configs" / "agent-pets.yaml")  # real footage in the shared data
+    assert (pets.camera, pets.source.kind, pets.source.frame, pets.source.fps) == ("pets", "images", "ground", 7)
+    assert Path(pets.source.path or "") == PROJECT_ROOT.parent / "shared/data/video/pets2009_s2l1_view001_dev/frames"
     assert len(load_scenario(PROJECT_ROOT / "configs" / "demo_scenario.yaml").cameras) == 2
 
 

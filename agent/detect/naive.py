@@ -70,9 +70,9 @@ class PlainPipeline:
 
     It knows no person model and no motion: it is the floor the product's front-end must beat. On the
     PETS 2009 S2.L1 development frames (400) this gives MOTA 0.609, IDF1 0.407, precision 0.893, recall 0.719,
-    ground error median 0.226 / p90 0.522 m with the OpenCV of this project; the data set's README, written
-    with another OpenCV version, gives 0.617 / 0.416 / 0.891 / 0.735 / 0.236 / 0.604 m (MOG2 differs
-    slightly between versions)."""
+    ground error median 0.226 / p90 0.522 m with this project's OpenCV (5.1, one thread or the default
+    number alike); the data set's README gives 0.617 / 0.416 / 0.891 / 0.735 / 0.236 / 0.604 m
+    for the same steps, a difference put down to OpenCV versions (MOG2's output differs between them)."""
 
     def __init__(self, h_uv: np.ndarray, settings: PlainSettings = PlainSettings()) -> None:
         self.h_uv = np.asarray(h_uv, dtype=np.float64)

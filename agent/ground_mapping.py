@@ -92,6 +92,48 @@ def homography_jacobian(h: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     return jac
 
 
+
+def camera_from_ground_homography(h_uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(3, 4) projection matrix world (X, Y, Z, 1) -> pixel (u, v, w) of a camera known only by its ground
+    homography `h_uv` ((u, v, 1) -> (X, Y, W), metres; Z up, ground Z = 0), for a `width` x `height` image.
+
+    A plane homography fixes the camera up to its focal length when the pixels are square and the principal
+    point is the image centre (Zhang's two constraints on the plane's axes: orthogonal and of equal length,
+    least squares over both for the one unknown 1/f^2). Ground points project exactly through h_uv's
+    inverse; the third column (height) follows from the recovered rotation, signed so that the camera is
+    above the ground. Raises ConfigError when no such camera fits (e.g. an affine homography)."""
+    g = np.linalg.inv(np.asarray(h_uv, dtype=np.float64))
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    a = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]]) @ g
+    a1, a2 = a[:, 0], a[:, 1]
+    # with K = diag(f, f, 1):  (a1x a2x + a1y a2y) / f^2 + a1z a2z = 0  and  |r1|^2 = |r2|^2
+    coef = np.array([a1[0] * a2[0] + a1[1] * a2[1], a1[0] ** 2 + a1[1] ** 2 - a2[0] ** 2 - a2[1] ** 2])
+    rhs = -np.array([a1[2] * a2[2], a1[2] ** 2 - a2[2] ** 2])
+    inv_f2 = float(coef @ rhs / (coef @ coef)) if float(coef @ coef) > 0 else -1.0
+    if not (np.isfinite(inv_f2) and inv_f2 > 0):
+        raise ConfigError("homography: no camera with square pixels and a centred principal point fits it "
+                          "(is it the ground-plane homography of a perspective camera?)")
+    f = 1.0 / np.sqrt(inv_f2)
+    k = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    m = np.linalg.solve(k, g)
+    s = 2.0 / (np.linalg.norm(m[:, 0]) + np.linalg.norm(m[:, 1]))  # g = K [r1 r2 t] / s
+    r3 = np.cross(m[:, 0], m[:, 1])
+    p = np.c_[g[:, 0], g[:, 1], k @ (r3 / np.linalg.norm(r3)) / s, g[:, 2]]
+    # the camera is above the ground: a point lifted 1 m above the image centre's ground point rises
+    centre = apply_homography(h_uv, np.array([[cx, cy]]))[0]
+    lo, hi = p @ np.r_[centre, 0.0, 1.0], p @ np.r_[centre, 1.0, 1.0]
+    if hi[1] / hi[2] > lo[1] / lo[2]:
+        p[:, 2] = -p[:, 2]
+    return p
+
+
+def project(p: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of (N, 3) world points through a (3, 4) projection matrix (NaN behind the camera)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    q = np.c_[pts, np.ones(len(pts))] @ np.asarray(p, dtype=np.float64).T
+    w = q[:, 2:3]
+    return np.where(w > 1e-12, q[:, :2] / np.where(np.abs(w) > 1e-12, w, 1.0), np.nan)
+
 # ----------------------------------------------------------------------------------------------------------
 # Calibrated camera over a ground plane
 

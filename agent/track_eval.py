@@ -27,11 +27,12 @@ from scipy.optimize import linear_sum_assignment
 from agent.config import SourceConfig, TrackerConfig
 from agent.detect.background import BackgroundSettings
 from agent.detect.naive import PlainPipeline
+from agent.detect.silhouette import SilhouetteSettings
 from agent.ground_mapping import HomographyMapping, ground_plane_from_tilt, read_homography
 from agent.image_source import ImageDetector
 from agent.source_factory import build_image_detector
 from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource
-from agent.tracker import Tracker
+from agent.tracker import Track, Tracker
 from shared.errors import ConfigError
 
 MATCH_RADIUS_M = 1.0
@@ -165,16 +166,44 @@ def score_tracks(gt: np.ndarray, tracks: Iterable[FrameTracks], radius_m: float 
 
 
 
+@dataclass
+class StageTracks:
+    """What each stage of the image pipeline reported, frame by frame (frame n = the n-th, 1-based).
+
+    blobs: the foreground blobs' bottom-centre points (detectors that expose them; else empty), and
+    detections: the detector's people, each a fresh id per frame (scored for placement, not identity);
+    tracked: confirmed tracks updated by this frame's detections; coasting: confirmed tracks updated or
+    coasting on prediction for at most the reporting window (what the product reports).
+    """
+
+    blobs: list[FrameTracks] = field(default_factory=list)
+    detections: list[FrameTracks] = field(default_factory=list)
+    tracked: list[FrameTracks] = field(default_factory=list)
+    coasting: list[FrameTracks] = field(default_factory=list)
+
+
+def _fresh(n: int, xy: np.ndarray, first_id: int) -> FrameTracks:
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    return FrameTracks(n, np.arange(first_id, first_id + len(xy), dtype=np.int64), xy)
+
+
+def _shown(n: int, tracks: list[Track]) -> FrameTracks:
+    return FrameTracks(n, np.array([tr.id for tr in tracks], dtype=np.int64),
+                       np.array([tr.position[:2] for tr in tracks], dtype=np.float64).reshape(-1, 2))
+
+
 def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: TrackerConfig,
-                 include_coasting: bool = False) -> tuple[list[FrameTracks], float]:
+                 coasting_s: float = 0.0) -> tuple[StageTracks, float]:
     """Run detector and tracker over frames in order: the agent pipeline before its 0.4 s resampling.
 
-    Returns the confirmed tracks of every frame (frame n = the n-th, 1-based), as ground positions (the
-    first two coordinates of the detector's frame), and the seconds spent reading, detecting and
-    tracking. include_coasting: also report tracks not updated by this frame's detections (predictions).
-    """
+    Returns every stage's output (`StageTracks`; positions are the first two coordinates of the detector's
+    frame) and the seconds spent reading, detecting and tracking. coasting_s: the reporting window of
+    tracks not updated by the latest frame (s; `inf` reports every confirmed track)."""
     trk = Tracker(tracker)
-    out: list[FrameTracks] = []
+    out = StageTracks()
+    blobs_of = getattr(detector.detector, "last_blobs_px", None) is not None
+    mapping = detector.mapping
+    next_id = 1
     it = iter(frames)
     start = time.perf_counter()
     n = 0
@@ -185,9 +214,15 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
         n += 1
         det = detector.detect(frame)
         confirmed = trk.update(frame.t, det.positions, det.covs)
-        shown = [tr for tr in confirmed if include_coasting or tr.updated]
-        out.append(FrameTracks(n, np.array([tr.id for tr in shown], dtype=np.int64),
-                               np.array([tr.position[:2] for tr in shown], dtype=np.float64).reshape(-1, 2)))
+        blobs = getattr(detector.detector, "last_blobs_px", np.zeros((0, 2))) if blobs_of else np.zeros((0, 2))
+        blob_xy = mapping.to_position(blobs)[:, :2] if len(blobs) and mapping is not None else np.zeros((0, 2))
+        out.blobs.append(_fresh(n, blob_xy, next_id))
+        next_id += len(blob_xy)
+        out.detections.append(_fresh(n, det.positions[:, :2], next_id))
+        next_id += len(det)
+        out.tracked.append(_shown(n, [tr for tr in confirmed if tr.updated]))
+        out.coasting.append(_shown(n, [tr for tr in confirmed
+                                        if tr.updated or frame.t - tr.last_update <= coasting_s + 1e-9]))
     return out, time.perf_counter() - start
 
 
@@ -219,54 +254,90 @@ def _colour_only(tum: TumRgbdSource) -> Iterator[Frame]:
 
 @dataclass(frozen=True)
 class TrackEvalResult:
-    """`evaluate_recording`'s outcome: the background method used, the frames processed, and the scores
-    (`KEYS` first, then the rest of `TrackScores.summary`; fps: frames per second of reading, detecting
-    and tracking, None if unmeasurable)."""
+    """`evaluate_recording`'s outcome: the detector (and background method) used, the frames processed, and
+    the scores of what the product reports (`KEYS` first, then the rest of `TrackScores.summary`; fps:
+    frames per second of reading, detecting and tracking, None if unmeasurable). stages: the scores of each
+    stage of the pipeline (`StageTracks`' fields, in order), when asked for."""
 
     method: str
     frames: int
     scores: dict[str, float | int | None]
+    stages: dict[str, dict[str, float | int | None]] = field(default_factory=dict)
+
+
+# The tracker and noise model of ground-plane tracking of walkers (silhouette detector): people accelerate
+# about 1 m/s^2, a foot point is good to about 2.5 px plus 0.2 m of where in the body it falls, identities
+# are kept through 2 s of occlusion, and a coasting track is reported for 0.3 s (two frames at 7 fps).
+GROUND_TRACKER = TrackerConfig(accel_std=1.0, max_coast_s=2.0)
+GROUND_PIXEL_STD_PX = 2.5
+GROUND_POSITION_STD_M = 0.2
+GROUND_COASTING_S = 0.3
 
 
 def evaluate_recording(
     video: Path, homography: Path, gt_path: Path, *, fps: float | None = None,
     homography_order: Literal["uv", "rowcol"] = "uv", anchor: Literal["foot", "head", "centroid"] = "foot",
+    detector: Literal["silhouette", "background"] | None = None,
     method: Literal["mog2", "knn", "image"] | None = None, background: Path | None = None, roi: Path | None = None,
     area_limit: Literal["auto", "on", "off"] = "auto", threshold: float = 50.0, low_threshold: float = 40.0,
-    scale: float = 1.0, foot_to_centre_m: float | None = None, radius_m: float = MATCH_RADIUS_M,
-    include_coasting: bool = False, max_frames: int | None = None,
+    scale: float | None = None, foot_to_centre_m: float | None = None, radius_m: float = MATCH_RADIUS_M,
+    include_coasting: bool = False, max_frames: int | None = None, stages: bool = False,
 ) -> TrackEvalResult:
-    """The agent pipeline (background detector, `anchor` point through the homography, Kalman tracker) on a
+    """The agent pipeline (detector, foot point through the homography, Kalman tracker on the ground) on a
     video, image folder or TUM folder (`open_frames`), scored against the MOTChallenge 3-D ground truth at
-    `gt_path` (`score_tracks`, match radius `radius_m`). method: the background model (default mog2, or
-    image when `background` is given); the other settings are the background detector's
-    (`BackgroundSettings`) and the source's (`SourceConfig`). max_frames: only the first so many frames (the
-    ground truth is scored on the processed frames only). Raises ConfigError for bad inputs."""
+    `gt_path` (`score_tracks`, match radius `radius_m`).
+
+    detector: "silhouette" (`agent.detect.silhouette`, with `GROUND_TRACKER`) or "background" (blobs,
+    `agent.detect.background`, with the default tracker); None picks silhouette unless a background-only
+    setting (method, background image, a head or centroid anchor) asks for the blob detector. method: the
+    background model of the blob detector (default mog2, or image when `background` is given); the other
+    settings are that detector's (`BackgroundSettings`) and the source's (`SourceConfig`).
+    include_coasting: report every confirmed track (else silhouette reports coasting tracks for
+    `GROUND_COASTING_S`, the blob detector none). max_frames: only the first so many frames (the ground
+    truth is scored on the processed frames only). stages: also score every stage (`StageTracks`).
+    Raises ConfigError for bad inputs."""
     gt = read_mot_gt(gt_path)
     h = read_homography(homography, homography_order)
+    wants_blobs = method is not None or background is not None or anchor != "foot"
+    kind = detector or ("background" if wants_blobs else "silhouette")
+    if kind == "silhouette" and wants_blobs:
+        raise ConfigError("track-eval: --method, --background and --anchor head/centroid are settings of "
+                          "--detector background")
     chosen: Literal["mog2", "knn", "image"] = method or ("image" if background else "mog2")
     if chosen == "image" and background is None:
         raise ConfigError("--method image: needs --background (the empty scene's image)")
     try:
-        settings = BackgroundSettings(method=chosen, background=str(background) if background else None,
-                                      roi=str(roi) if roi else None, scale=scale, threshold=threshold,
-                                      low_threshold=low_threshold, area_limit=area_limit)
+        if kind == "silhouette":
+            settings: SilhouetteSettings | BackgroundSettings = (
+                SilhouetteSettings() if scale is None else SilhouetteSettings(scale=scale))
+            pixel_std, position_std = GROUND_PIXEL_STD_PX, GROUND_POSITION_STD_M
+        else:
+            settings = BackgroundSettings(method=chosen, background=str(background) if background else None,
+                                          roi=str(roi) if roi else None, scale=1.0 if scale is None else scale,
+                                          threshold=threshold, low_threshold=low_threshold, area_limit=area_limit)
+            default = SourceConfig()
+            pixel_std, position_std = default.pixel_std_px, default.position_std_m
         src = SourceConfig(kind="images", path=str(video), homography=str(homography),
                            homography_order=homography_order, anchor=anchor, frame="ground",
-                           detector=settings, foot_to_centre_m=foot_to_centre_m)
+                           detector=settings, foot_to_centre_m=foot_to_centre_m, pixel_std_px=pixel_std,
+                           position_std_m=position_std)
     except ValueError as e:
         raise ConfigError(f"track-eval: {e}") from None
     frames = open_frames(video, fps)
-    detector = build_image_detector(src, k=None, plane=ground_plane_from_tilt(1.0), mapping=HomographyMapping(h),
-                                    first_frame=lambda: next(frames(), None))
-    tracks, seconds = track_frames(islice(frames(), max_frames), detector, TrackerConfig(),
-                                   include_coasting=include_coasting)
-    if not tracks:
+    image_detector = build_image_detector(src, k=None, plane=ground_plane_from_tilt(1.0),
+                                          mapping=HomographyMapping(h), first_frame=lambda: next(frames(), None))
+    tracker, coasting_s = (GROUND_TRACKER, GROUND_COASTING_S) if kind == "silhouette" else (TrackerConfig(), 0.0)
+    out, seconds = track_frames(islice(frames(), max_frames), image_detector, tracker,
+                                coasting_s=float("inf") if include_coasting else coasting_s)
+    if not out.coasting:
         raise ConfigError(f"VIDEO {video}: no frames")
-    scores = score_tracks(gt, tracks, radius_m)
-    out = {**scores.summary(), "fps": len(tracks) / seconds if seconds > 0 else None}
-    result = {k: out[k] for k in KEYS} | {k: v for k, v in out.items() if k not in KEYS}
-    return TrackEvalResult(chosen, len(tracks), result)
+    label = "silhouette" if kind == "silhouette" else f"{chosen} background"
+    result = _result(label, out.coasting, seconds, score_tracks(gt, out.coasting, radius_m))
+    if not stages:
+        return result
+    scored = {name: score_tracks(gt, getattr(out, name), radius_m).summary()
+              for name in ("blobs", "detections", "tracked", "coasting")}
+    return TrackEvalResult(result.method, result.frames, result.scores, scored)
 
 
 def evaluate_plain(

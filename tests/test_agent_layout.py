@@ -126,7 +126,8 @@ def test_fields_of_another_detector_are_refused(tmp_path: Path) -> None:
     p.write_text("source: {kind: images, path: f, homography: H.txt, detector: {kind: yolo}}\n")
     with pytest.raises(ConfigError) as e:
         load_agent_config(p)
-    assert str(e.value) == (f"{p}: source.detector.kind: expected one of ['auto', 'background', 'depth', 'dnn'], "
+    assert str(e.value) == (f"{p}: source.detector.kind: expected one of ['auto', 'background', 'depth', 'dnn', "
+                            "'silhouette'], "
                             "got 'yolo'")
 
 

@@ -198,7 +198,7 @@ def test_track_eval_scores_react_to_wrong_truth(demo_footage: Path) -> None:
                                                  threshold=25.0, low_threshold=15.0)),
         k=None, plane=ground_plane_from_tilt(1.0),
         mapping=WithoutAreaLimit(HomographyMapping(np.loadtxt(f / "H.txt"))))
-    tracks, _ = track_frames(ImageFolderSource(f / "rgb"), det, TrackerConfig())
+    tracks = track_frames(ImageFolderSource(f / "rgb"), det, TrackerConfig())[0].tracked
     good = score_tracks(gt, tracks)
     shifted = gt.copy()
     shifted[:, 7] += 1.5

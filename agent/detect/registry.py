@@ -16,7 +16,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from agent.detect import background, depth, dnn
+from agent.detect import background, depth, dnn, silhouette
 from agent.detect.base import Detector, DetectorContext, DetectorKind, DetectorSettings
 from shared.errors import ConfigError
 
@@ -24,6 +24,7 @@ DETECTORS: dict[str, DetectorKind[Any]] = {
     "background": DetectorKind(background.BackgroundSettings, background.build),
     "depth": DetectorKind(depth.DepthSettings, depth.build),
     "dnn": DetectorKind(dnn.DnnSettings, dnn.build),
+    "silhouette": DetectorKind(silhouette.SilhouetteSettings, silhouette.build),
 }
 
 

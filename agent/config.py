@@ -25,6 +25,9 @@ class TrackerConfig:
     min_hits: int = bounded(3, 1, 100)
     max_coast_s: float = bounded(1.0, 0.0, 30.0)
     tentative_max_misses: int = bounded(2, 1, 100)
+    appearance_weight: float = bounded(0.0, 0.0, 100.0)  # cost of looking different (0: position only)
+    appearance_scale: float = bounded(20.0, 0.01, 1000.0)  # descriptor distance that costs one weight
+    appearance_memory: float = bounded(0.9, 0.0, 1.0)  # a track's descriptor: running mean, this much old
 
 
 SourceKind = Literal["simulated", "simulated_images", "video", "images", "tum_rgbd"]

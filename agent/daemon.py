@@ -91,7 +91,7 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
                 next_frame += n * frame_dt
                 skipped += n
             positions, covs = source.detections(t)
-            for batch in pipeline.add_frame(t, positions, covs):
+            for batch in pipeline.add_frame(t, positions, covs, source.appearance()):
                 pub.put(encode(batch))
                 published += 1
             if first_frame:  # READY once the session is open and the first frame went through

@@ -104,6 +104,10 @@ def camera_from_ground_homography(h_uv: np.ndarray, width: int, height: int) -> 
     above the ground. Raises ConfigError when no such camera fits (e.g. an affine homography)."""
     g = np.linalg.inv(np.asarray(h_uv, dtype=np.float64))
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    # sign: the ground seen at the bottom centre is in front of the camera (w > 0)
+    seen = apply_homography(h_uv, np.array([[cx, height - 1.0]]))[0]
+    if (g @ np.r_[seen, 1.0])[2] < 0:
+        g = -g
     a = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]]) @ g
     a1, a2 = a[:, 0], a[:, 1]
     # with K = diag(f, f, 1):  (a1x a2x + a1y a2y) / f^2 + a1z a2z = 0  and  |r1|^2 = |r2|^2
@@ -119,9 +123,8 @@ def camera_from_ground_homography(h_uv: np.ndarray, width: int, height: int) -> 
     s = 2.0 / (np.linalg.norm(m[:, 0]) + np.linalg.norm(m[:, 1]))  # g = K [r1 r2 t] / s
     r3 = np.cross(m[:, 0], m[:, 1])
     p = np.c_[g[:, 0], g[:, 1], k @ (r3 / np.linalg.norm(r3)) / s, g[:, 2]]
-    # the camera is above the ground: a point lifted 1 m above the image centre's ground point rises
-    centre = apply_homography(h_uv, np.array([[cx, cy]]))[0]
-    lo, hi = p @ np.r_[centre, 0.0, 1.0], p @ np.r_[centre, 1.0, 1.0]
+    # the camera is above the ground: a point lifted 1 m above the ground seen at the bottom centre rises
+    lo, hi = p @ np.r_[seen, 0.0, 1.0], p @ np.r_[seen, 1.0, 1.0]
     if hi[1] / hi[2] > lo[1] / lo[2]:
         p[:, 2] = -p[:, 2]
     return p

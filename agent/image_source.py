@@ -99,23 +99,23 @@ def away_on_ground(mapping: GroundMapping, anchors: np.ndarray, positions: np.nd
 
 
 def merge_close(positions: np.ndarray, covs: np.ndarray, confidence: np.ndarray, min_separation_m: float,
-                up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Detections nearer each other than `min_separation_m` merged into one: two people's centres are never
     that close, so such pairs are one person seen as two blobs (a blob split across the vertical, a body
     in two parts). Distances are horizontal: along the plane for ground positions (Z = 0), or with the
     component along `up` removed for camera-frame points. Greedy, most confident first; a merged detection
     is the confidence-weighted mean of its parts with the most confident part's covariance.
-    Returns (positions (K, 3), covs (K, 3, 3))."""
+    Returns (positions (K, 3), covs (K, 3, 3), leaders (K,): the index of each group's most confident part)."""
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     cov = np.asarray(covs, dtype=np.float64).reshape(-1, 3, 3)
     n = len(pos)
     if n < 2 or min_separation_m <= 0:
-        return pos.copy(), cov.copy()
+        return pos.copy(), cov.copy(), np.arange(n)
     flat = pos if up is None else pos - np.outer(pos @ up, up)
     d = np.linalg.norm(flat[:, None, :] - flat[None, :, :], axis=2)
     w = np.maximum(np.asarray(confidence, dtype=np.float64).reshape(-1), 1e-6)
     taken = np.zeros(n, dtype=bool)
-    out_p, out_c = [], []
+    out_p, out_c, leaders = [], [], []
     for i in np.argsort(-w, kind="stable"):
         if taken[i]:
             continue
@@ -123,7 +123,8 @@ def merge_close(positions: np.ndarray, covs: np.ndarray, confidence: np.ndarray,
         taken[group] = True
         out_p.append((w[group, None] * pos[group]).sum(axis=0) / w[group].sum())
         out_c.append(cov[i])
-    return np.array(out_p), np.array(out_c)
+        leaders.append(int(i))
+    return np.array(out_p), np.array(out_c), np.array(leaders, dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -132,13 +133,15 @@ def merge_close(positions: np.ndarray, covs: np.ndarray, confidence: np.ndarray,
 
 @dataclass(frozen=True)
 class ImageDetections:
-    """One frame's detections: positions (M, 3) metres in `frame`, covariances (M, 3, 3) m^2, and the
-    detector's raw output (boxes, anchors, sizes; positions before the centre correction)."""
+    """One frame's detections: positions (M, 3) metres in `frame`, covariances (M, 3, 3) m^2, appearance
+    descriptors (M, D) or None where the detector gives none, and the detector's raw output (boxes,
+    anchors, sizes; positions before the centre correction and merging)."""
 
     positions: np.ndarray
     covs: np.ndarray
     frame: PositionFrame
     raw: Detections
+    appearance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(len(self.positions))
@@ -177,6 +180,7 @@ class ImageDetector:
         """Detect the people of one frame (image BGR uint8; depth metres, NaN/0 = none, where the
         detector uses it)."""
         raw = self.detector.detect_frame(frame)
+        looks = raw.appearance if len(raw.appearance) == len(raw) and len(raw) else None
         if len(raw) == 0:
             return ImageDetections(np.zeros((0, 3)), np.zeros((0, 3, 3)), raw.frame, raw)
         pos = raw.positions
@@ -196,9 +200,10 @@ class ImageDetector:
                     pos = away_horizontally(pos, self.up, self.foot_to_centre_m)
             covs = mapped_covariances(self.mapping, raw.anchors_px, self.pixel_std_px, self.position_std_m)
         if self.min_separation_m > 0 and len(pos) > 1:
-            pos, covs = merge_close(pos, covs, raw.confidence, self.min_separation_m,
-                                    None if raw.frame == "ground" else self.up)
-        return ImageDetections(pos, covs, raw.frame, raw)
+            pos, covs, leaders = merge_close(pos, covs, raw.confidence, self.min_separation_m,
+                                             None if raw.frame == "ground" else self.up)
+            looks = None if looks is None else looks[leaders]
+        return ImageDetections(pos, covs, raw.frame, raw, looks)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -231,6 +236,7 @@ class RecordedImageSource:
         self.frames_skipped = 0
         self.last_frame: Frame | None = None
         self.last_detections: ImageDetections | None = None
+        self._appearance: np.ndarray | None = None
         self._it: Iterator[Frame] | None = None
         self._next: Frame | None = None
         self._offset: float | None = None  # agent time - recording time
@@ -272,10 +278,16 @@ class RecordedImageSource:
         """Positions (M, 3) m and covariances (M, 3, 3) m^2 in `frame`, from the frame due at agent time t."""
         frame = self._due(t)
         if frame is None:
+            self._appearance = None
             return np.zeros((0, 3)), np.zeros((0, 3, 3))
         out = self.detector.detect(frame)
         self.last_frame, self.last_detections = frame, out
+        self._appearance = out.appearance
         return out.positions, out.covs
+
+    def appearance(self) -> np.ndarray | None:
+        """The appearance descriptors of what the latest `detections` call returned (None: none given)."""
+        return self._appearance
 
     def features(self, sender: str, stamp: float) -> Features:
         """ORB features (with depth where the source has it) of the recording's first frame (live: of the

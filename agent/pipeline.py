@@ -30,9 +30,11 @@ class AgentPipeline:
         self.seq = 0
         self.last_frame_t: float | None = None
 
-    def add_frame(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None) -> list[TrackBatch]:
-        """One frame at time t (s since the epoch); returns the batches of every tick now in the past."""
-        confirmed = self.tracker.update(t, positions, covs)
+    def add_frame(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None,
+                  appearance: np.ndarray | None = None) -> list[TrackBatch]:
+        """One frame at time t (s since the epoch), its detections with covariances and (where the detector
+        describes them) appearance descriptors; returns the batches of every tick now in the past."""
+        confirmed = self.tracker.update(t, positions, covs, appearance)
         self.last_frame_t = t
         out = []
         while time_of(self.next_tick) <= t:

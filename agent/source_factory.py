@@ -54,6 +54,11 @@ class DetectionSource(Protocol):
         """Positions (M, 3) m and covariances (M, 3, 3) m^2 in `frame`, for the frame at time t (s)."""
         ...
 
+    def appearance(self) -> np.ndarray | None:
+        """(M, D) appearance descriptors of the detections the latest `detections` call returned, or None
+        where the detector does not describe them."""
+        ...
+
     def features(self, sender: str, stamp: float) -> Features:
         """ORB features of the camera's view."""
         ...

@@ -75,6 +75,16 @@ def read_mot_gt(path: str | Path) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
+def from_frame(gt: np.ndarray, start: int) -> np.ndarray:
+    """Ground-truth rows of a recording whose first `start` frames are skipped, renumbered so that the first
+    frame processed is frame 1."""
+    if start < 0:
+        raise ConfigError(f"--start: expected >= 0 frames, got {start}")
+    kept = gt[gt[:, 0] > start].copy()
+    kept[:, 0] -= start
+    return kept
+
+
 @dataclass(frozen=True)
 class FrameTracks:
     """The tracks reported for one frame: ids (K,) and ground positions xy (K, 2) metres."""
@@ -213,7 +223,7 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
             break
         n += 1
         det = detector.detect(frame)
-        confirmed = trk.update(frame.t, det.positions, det.covs)
+        confirmed = trk.update(frame.t, det.positions, det.covs, det.appearance)
         blobs = getattr(detector.detector, "last_blobs_px", np.zeros((0, 2))) if blobs_of else np.zeros((0, 2))
         blob_xy = mapping.to_position(blobs)[:, :2] if len(blobs) and mapping is not None else np.zeros((0, 2))
         out.blobs.append(_fresh(n, blob_xy, next_id))
@@ -267,8 +277,9 @@ class TrackEvalResult:
 
 # The tracker and noise model of ground-plane tracking of walkers (silhouette detector): people accelerate
 # about 1 m/s^2, a foot point is good to about 2.5 px plus 0.2 m of where in the body it falls, identities
-# are kept through 2 s of occlusion, and a coasting track is reported for 0.3 s (two frames at 7 fps).
-GROUND_TRACKER = TrackerConfig(accel_std=1.0, max_coast_s=2.0)
+# are kept through 2 s of occlusion and by what people wear (appearance weight 1 per 20 Lab units). The
+# stage "coasting" reports tracks coasting for up to 0.3 s (two frames at 7 fps) beside those updated.
+GROUND_TRACKER = TrackerConfig(accel_std=1.0, max_coast_s=2.0, appearance_weight=1.0)
 GROUND_PIXEL_STD_PX = 2.5
 GROUND_POSITION_STD_M = 0.2
 GROUND_COASTING_S = 0.3
@@ -281,7 +292,7 @@ def evaluate_recording(
     method: Literal["mog2", "knn", "image"] | None = None, background: Path | None = None, roi: Path | None = None,
     area_limit: Literal["auto", "on", "off"] = "auto", threshold: float = 50.0, low_threshold: float = 40.0,
     scale: float | None = None, foot_to_centre_m: float | None = None, radius_m: float = MATCH_RADIUS_M,
-    include_coasting: bool = False, max_frames: int | None = None, stages: bool = False,
+    include_coasting: bool = False, max_frames: int | None = None, stages: bool = False, start: int = 0,
 ) -> TrackEvalResult:
     """The agent pipeline (detector, foot point through the homography, Kalman tracker on the ground) on a
     video, image folder or TUM folder (`open_frames`), scored against the MOTChallenge 3-D ground truth at
@@ -292,11 +303,13 @@ def evaluate_recording(
     setting (method, background image, a head or centroid anchor) asks for the blob detector. method: the
     background model of the blob detector (default mog2, or image when `background` is given); the other
     settings are that detector's (`BackgroundSettings`) and the source's (`SourceConfig`).
-    include_coasting: report every confirmed track (else silhouette reports coasting tracks for
-    `GROUND_COASTING_S`, the blob detector none). max_frames: only the first so many frames (the ground
-    truth is scored on the processed frames only). stages: also score every stage (`StageTracks`).
+    The product reports the confirmed tracks a detection updated in that frame (what an agent marks
+    `visible`); include_coasting: every confirmed track, also those coasting on prediction (the stage
+    "coasting" shows a window of `GROUND_COASTING_S`). max_frames: only the first so many frames (the ground
+    truth is scored on the processed frames only); start: skip the recording's first so many frames (the
+    pipeline starts cold there, with people in view). stages: also score every stage (`StageTracks`).
     Raises ConfigError for bad inputs."""
-    gt = read_mot_gt(gt_path)
+    gt = from_frame(read_mot_gt(gt_path), start)
     h = read_homography(homography, homography_order)
     wants_blobs = method is not None or background is not None or anchor != "foot"
     kind = detector or ("background" if wants_blobs else "silhouette")
@@ -326,13 +339,15 @@ def evaluate_recording(
     frames = open_frames(video, fps)
     image_detector = build_image_detector(src, k=None, plane=ground_plane_from_tilt(1.0),
                                           mapping=HomographyMapping(h), first_frame=lambda: next(frames(), None))
-    tracker, coasting_s = (GROUND_TRACKER, GROUND_COASTING_S) if kind == "silhouette" else (TrackerConfig(), 0.0)
-    out, seconds = track_frames(islice(frames(), max_frames), image_detector, tracker,
-                                coasting_s=float("inf") if include_coasting else coasting_s)
-    if not out.coasting:
+    tracker = GROUND_TRACKER if kind == "silhouette" else TrackerConfig()
+    played = _skipped(frames(), start)
+    out, seconds = track_frames(islice(played, max_frames), image_detector, tracker,
+                                coasting_s=float("inf") if include_coasting else GROUND_COASTING_S)
+    if not out.tracked:
         raise ConfigError(f"VIDEO {video}: no frames")
     label = "silhouette" if kind == "silhouette" else f"{chosen} background"
-    result = _result(label, out.coasting, seconds, score_tracks(gt, out.coasting, radius_m))
+    reported = out.coasting if include_coasting else out.tracked
+    result = _result(label, reported, seconds, score_tracks(gt, reported, radius_m))
     if not stages:
         return result
     scored = {name: score_tracks(gt, getattr(out, name), radius_m).summary()
@@ -343,23 +358,33 @@ def evaluate_recording(
 def evaluate_plain(
     video: Path, homography: Path, gt_path: Path, *, fps: float | None = None,
     homography_order: Literal["uv", "rowcol"] = "uv", radius_m: float = MATCH_RADIUS_M,
-    max_frames: int | None = None,
+    max_frames: int | None = None, start: int = 0,
 ) -> TrackEvalResult:
     """The plain pipeline (`agent.detect.naive.PlainPipeline`: MOG2 blobs, bottom-centre through the
     homography, nearest-blob ids) on the same inputs as `evaluate_recording`, scored the same way: method
     "plain", fps of reading, detecting and tracking. max_frames: only the first so many frames (the ground
-    truth is scored on the processed frames only). Raises ConfigError for bad inputs."""
-    gt = read_mot_gt(gt_path)
+    truth is scored on the processed frames only); start: skip the first so many frames. Raises ConfigError
+    for bad inputs."""
+    gt = from_frame(read_mot_gt(gt_path), start)
     pipeline = PlainPipeline(read_homography(homography, homography_order))
     tracks: list[FrameTracks] = []
-    start = time.perf_counter()
-    for n, frame in enumerate(islice(open_frames(video, fps)(), max_frames), start=1):
+    played = _skipped(open_frames(video, fps)(), start)
+    began = time.perf_counter()
+    for n, frame in enumerate(islice(played, max_frames), start=1):
         ids, xy = pipeline.step(frame.image)
         tracks.append(FrameTracks(n, ids, xy))
-    seconds = time.perf_counter() - start
+    seconds = time.perf_counter() - began
     if not tracks:
         raise ConfigError(f"VIDEO {video}: no frames")
     return _result("plain", tracks, seconds, score_tracks(gt, tracks, radius_m))
+
+
+def _skipped(frames: Iterator[Frame], n: int) -> Iterator[Frame]:
+    """`frames` after its first n (read before any timing starts)."""
+    for _ in range(n):
+        if next(frames, None) is None:
+            break
+    return frames
 
 
 def _result(method: str, tracks: list[FrameTracks], seconds: float, scores: TrackScores) -> TrackEvalResult:

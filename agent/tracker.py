@@ -3,7 +3,10 @@
 State per track: [x, y, z, vx, vy, vz] in the camera frame (m, m/s). Detections are associated by the
 Hungarian method on Mahalanobis distances, gated at a chi-square bound; unmatched detections start
 tentative tracks, confirmed after `min_hits` updates; confirmed tracks coast on prediction and die after
-`max_coast_s` without an update.
+`max_coast_s` without an update. Where detections come with an appearance descriptor (colour of coat and
+trousers), a track keeps a running mean of its own and a gated pair costs also
+`appearance_weight * min(|a_track - a_det|^2 / appearance_scale^2, 25)`: two people who pass close keep
+their identities by what they look like (off by default: weight 0).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ class Track:
     confirmed: bool = False
     updated: bool = True  # updated by a detection in the latest frame
     history: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, position) after each frame
+    appearance: np.ndarray | None = None  # running mean of its detections' appearance descriptors
 
     @property
     def position(self) -> np.ndarray:
@@ -69,10 +73,15 @@ class Tracker:
         track.P = F @ track.P @ F.T + Q
         track.t = t
 
-    def update(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None) -> list[Track]:
-        """One frame at time t (s): detections `positions` (M, 3) with optional covariances (M, 3, 3)."""
+    def update(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None,
+               appearance: np.ndarray | None = None) -> list[Track]:
+        """One frame at time t (s): detections `positions` (M, 3) with optional covariances (M, 3, 3) and
+        appearance descriptors (M, D)."""
         cfg = self.config
         positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        looks = None
+        if appearance is not None and cfg.appearance_weight > 0:
+            looks = np.asarray(appearance, dtype=float).reshape(len(positions), -1)
         R_default = cfg.meas_std**2 * np.eye(3)
         Rs = np.asarray(covs, dtype=float) if covs is not None else np.broadcast_to(R_default, (len(positions), 3, 3))
         for tr in self.tracks:
@@ -89,6 +98,9 @@ class Tracker:
                     if m <= cfg.gate_chi2:
                         # prefer confirmed tracks over tentative ones at equal distance
                         cost[i, j] = m + (0.0 if tr.confirmed else 1.0)
+                        if looks is not None and tr.appearance is not None:
+                            a = float(np.sum((tr.appearance - looks[j]) ** 2)) / cfg.appearance_scale**2
+                            cost[i, j] += cfg.appearance_weight * min(a, 25.0)
             rows, cols = linear_sum_assignment(cost)
             matches = [(int(i), int(j)) for i, j in zip(rows, cols) if cost[i, j] < 1e9]
         matched_dets = {j for _, j in matches}
@@ -102,6 +114,9 @@ class Tracker:
             tr.misses = 0
             tr.updated = True
             tr.last_update = t
+            if looks is not None:
+                m_ = cfg.appearance_memory
+                tr.appearance = looks[j].copy() if tr.appearance is None else m_ * tr.appearance + (1 - m_) * looks[j]
             if tr.hits >= cfg.min_hits:
                 tr.confirmed = True
         survivors = []
@@ -122,7 +137,8 @@ class Tracker:
             P0[:3, :3] = Rs[j]
             P0[3:, 3:] = 1.5**2 * np.eye(3)  # walking speed is unknown at birth: about 1.5 m/s either way
             self.tracks.append(Track(self._next_id, np.concatenate([z, np.zeros(3)]), P0, t, t,
-                                     confirmed=cfg.min_hits <= 1))
+                                     confirmed=cfg.min_hits <= 1,
+                                     appearance=None if looks is None else looks[j].copy()))
             self._next_id += 1
         for tr in self.tracks:
             tr.history.append((t, tr.position.copy()))

@@ -219,11 +219,12 @@ def test_mapped_covariance_follows_the_homography_jacobian(footage: Path) -> Non
 def test_merge_close() -> None:
     pos = np.array([[5.0, 1.0, 0.0], [5.2, 1.0, 0.0], [6.0, 1.0, 0.0]])
     covs = np.stack([np.eye(3) * v for v in (0.1, 0.2, 0.3)])
-    merged, mc = merge_close(pos, covs, np.array([0.75, 0.25, 1.0]), 0.4)
+    merged, mc, leaders = merge_close(pos, covs, np.array([0.75, 0.25, 1.0]), 0.4)
     assert len(merged) == 2
     np.testing.assert_allclose(merged[0], [6.0, 1.0, 0.0])
     np.testing.assert_allclose(merged[1], [5.05, 1.0, 0.0])  # confidence-weighted
     np.testing.assert_allclose(mc[1], covs[0])
+    assert leaders.tolist() == [2, 0]  # each merged detection names its most confident part
     # camera frame: heights differ (a torso and a leg) but the horizontal distance is what counts
     up = np.array([0.0, -1.0, 0.0])
     cam = np.array([[0.0, -0.2, 6.0], [0.1, 0.6, 6.1]])

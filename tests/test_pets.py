@@ -68,6 +68,30 @@ def test_track_eval_baseline_json_on_a_slice(pets_dir: Path, capsys: pytest.Capt
     assert table[2].lstrip().startswith("product") and table[3].lstrip().startswith("baseline")
 
 
+def test_the_product_beats_the_plain_pipeline_on_the_first_100_frames(pets_dir: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """`--baseline --stages` on frames 1-100, while the background is learned with 4-6 people in the square:
+    the product is better than the plain pipeline on every score, and each stage shows where it gains:
+    person boxes place people nearer the truth and report fewer false ones than the raw blobs, tracking
+    gives identities, coasting adds recall at some precision."""
+    frames, h, gt = _inputs(pets_dir)
+    assert coop(["track-eval", str(frames), "--homography", str(h), "--gt", str(gt), "--fps", "7",
+                 "--frames", "100", "--baseline", "--stages", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["product", "blobs", "detections", "tracked", "coasting", "baseline"]
+    product, plain = out["product"], out["baseline"]
+    for key in ("mota", "idf1", "precision", "recall"):
+        assert product[key] > plain[key], (key, product, plain)
+    for key in ("ground_err_median_m", "ground_err_p90_m"):
+        assert product[key] < plain[key], (key, product, plain)
+    assert {k: v for k, v in out["tracked"].items() if k != "fps"} == {k: v for k, v in product.items() if k != "fps"}
+    blobs, people = out["blobs"], out["detections"]
+    assert people["precision"] > blobs["precision"] + 0.1 and people["recall"] > blobs["recall"]
+    assert people["ground_err_median_m"] < blobs["ground_err_median_m"] - 0.03
+    assert out["tracked"]["idf1"] > 0.8 > people["idf1"]
+    assert out["coasting"]["recall"] > out["tracked"]["recall"] and out["coasting"]["precision"] < out["tracked"]["precision"]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The footage as a real camera of a site
 

@@ -1,10 +1,11 @@
 """run the agent pipeline on a video or image folder, score it against MOT 3-D truth
 
-`coop track-eval VIDEO --homography H.txt --gt gt.txt [--fps F] [--frames N] [--baseline] [--json]`: the agent
-pipeline (background detector, foot point through the homography, Kalman tracker) on a video or image folder,
-scored against MOTChallenge 3-D ground truth on the ground plane (match radius 1 m), by
-`agent.track_eval.evaluate_recording`; with `--baseline`, the plain pipeline (`agent.track_eval.evaluate_plain`)
-on the same frames in the same run, both rows in one table.
+`coop track-eval VIDEO --homography H.txt --gt gt.txt [--fps F] [--frames N] [--baseline] [--stages] [--json]`:
+the agent pipeline (silhouette detector, or `--detector background` blobs; foot point through the homography;
+Kalman tracker on the ground) on a video or image folder, scored against MOTChallenge 3-D ground truth on the
+ground plane (match radius 1 m), by `agent.track_eval.evaluate_recording`; `--stages` adds a row per stage
+(foreground blobs, person detections, tracked, tracked with coasting) and `--baseline` the plain pipeline
+(`agent.track_eval.evaluate_plain`) on the same frames in the same run, all rows in one table.
 """
 
 from __future__ import annotations
@@ -15,7 +16,13 @@ from pathlib import Path
 
 import cv2
 
-from agent.track_eval import MATCH_RADIUS_M, TrackEvalResult, evaluate_plain, evaluate_recording
+from agent.track_eval import (
+    GROUND_COASTING_S,
+    MATCH_RADIUS_M,
+    TrackEvalResult,
+    evaluate_plain,
+    evaluate_recording,
+)
 from shared.errors import ConfigError
 
 
@@ -28,10 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--homography-order", choices=["uv", "rowcol"], default="uv",
                         help="pixel order the homography takes (rowcol: ETH/UCY H.txt)")
+    parser.add_argument("--detector", choices=["silhouette", "background"], default=None,
+                        help="silhouette (default: person boxes through the camera the homography implies) or "
+                             "background (blobs; implied by --method, --background and --anchor head/centroid)")
     parser.add_argument("--anchor", choices=["foot", "head", "centroid"], default="foot",
                         help="blob point mapped by the homography (head: for ETH/UCY annotations)")
     parser.add_argument("--method", choices=["mog2", "knn", "image"], default=None,
-                        help="background model (default mog2; image when --background is given)")
+                        help="background detector's model (default mog2; image when --background is given)")
     parser.add_argument("--background", type=Path, default=None, help="image of the empty scene (method image)")
     parser.add_argument("--roi", type=Path, default=None, help="mask image: non-zero where people can be")
     parser.add_argument("--area-limit", choices=["auto", "on", "off"], default="auto",
@@ -40,14 +50,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="method image: grey-level difference that is foreground (default 50)")
     parser.add_argument("--low-threshold", type=float, default=40.0,
                         help="method image: hysteresis low threshold (default 40)")
-    parser.add_argument("--scale", type=float, default=1.0, help="compute masks at this image scale")
+    parser.add_argument("--scale", type=float, default=None,
+                        help="compute masks at this image scale (default: silhouette 0.5, background 1)")
     parser.add_argument("--foot-to-centre", type=float, default=None,
                         help="move foot points this far (m) away from the camera, to the body's centre (default 0)")
     parser.add_argument("--radius", type=float, default=MATCH_RADIUS_M, help="match radius on the ground, m")
-    parser.add_argument("--coasting", action="store_true", help="also score tracks coasting on prediction")
+    parser.add_argument("--coasting", action="store_true",
+                        help="also score every track coasting on prediction (default: tracks updated by the frame)")
+    parser.add_argument("--stages", action="store_true",
+                        help="also score each stage: foreground blobs, person detections, tracked, with coasting")
     parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: one core)")
     parser.add_argument("--frames", type=int, default=None, metavar="N",
                         help="process only the first N frames (scored against the ground truth of those frames)")
+    parser.add_argument("--start", type=int, default=0, metavar="N",
+                        help="skip the first N frames: start cold with people in view (truth renumbered)")
     parser.add_argument("--baseline", action="store_true",
                         help="also run the plain pipeline (MOG2 blobs, bottom-centre, nearest-blob ids) on the "
                              "same frames and print both rows")
@@ -65,16 +81,18 @@ def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(args.threads)
     evaluated = evaluate_recording(
         args.video, args.homography, args.gt, fps=args.fps, homography_order=args.homography_order,
-        anchor=args.anchor, method=args.method, background=args.background, roi=args.roi,
+        anchor=args.anchor, detector=args.detector, method=args.method, background=args.background, roi=args.roi,
         area_limit=args.area_limit, threshold=args.threshold, low_threshold=args.low_threshold, scale=args.scale,
         foot_to_centre_m=args.foot_to_centre, radius_m=args.radius, include_coasting=args.coasting,
-        max_frames=args.frames)
-    # (name, result) of every pipeline scored in this run, the product first; more rows (stages) append here
+        max_frames=args.frames, stages=args.stages, start=args.start)
+    # (name, result) of every pipeline scored in this run, the product first, then its stages, the baseline
     rows: list[tuple[str, TrackEvalResult]] = [("product", evaluated)]
+    for stage, scores in evaluated.stages.items():
+        rows.append((stage, TrackEvalResult(evaluated.method, evaluated.frames, {**scores, "fps": None})))
     if args.baseline:
         rows.append(("baseline", evaluate_plain(args.video, args.homography, args.gt, fps=args.fps,
                                                 homography_order=args.homography_order, radius_m=args.radius,
-                                                max_frames=args.frames)))
+                                                max_frames=args.frames, start=args.start)))
     result = evaluated.scores
     if args.json:
         print(json.dumps(result if len(rows) == 1 else {name: r.scores for name, r in rows}))
@@ -102,7 +120,11 @@ def _print_table(args: argparse.Namespace, rows: list[tuple[str, TrackEvalResult
     """One line per pipeline: MOTA, IDF1, precision, recall, ground error median / p90, fps."""
     print(f"track-eval: {rows[0][1].frames} frames of {args.video}, match radius {args.radius:g} m on the ground "
           f"plane, {args.threads} OpenCV thread")
-    labels = {"product": f"product ({rows[0][1].method} background, {args.anchor} point, Kalman tracker)",
+    labels = {"product": f"product ({rows[0][1].method}, {args.anchor} point, Kalman tracker)",
+              "blobs": "  stage 1: foreground blobs, bottom-centre",
+              "detections": "  stage 2: person detections",
+              "tracked": "  stage 3: tracks updated by the frame",
+              "coasting": f"  stage 4: and tracks coasting <= {'inf' if args.coasting else f'{GROUND_COASTING_S:g}'} s",
               "baseline": "baseline (plain: MOG2 blobs, bottom-centre, nearest-blob ids)"}
     names = [labels.get(name, name) for name, _ in rows]
     width = max(len("pipeline"), *(len(n) for n in names))

@@ -35,6 +35,8 @@ class Detections:
     height_m, width_m: (M,) measured person size (NaN where the mapping cannot measure it).
     from_depth: the positions were measured by depth (camera frame), not through a ground mapping: their
       uncertainty is the depth sensor's (see `agent.image_source.depth_covariances`).
+    appearance: (M, D) what each person looks like, for telling people apart when they pass close (the
+      tracker compares it along a track), or (0, 0) from detectors that do not describe it.
     """
 
     positions: np.ndarray
@@ -45,6 +47,7 @@ class Detections:
     height_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     width_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     from_depth: bool = False
+    appearance: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def __len__(self) -> int:
         return int(len(self.positions))

@@ -124,6 +124,22 @@ def foot_in_box(mask01: np.ndarray, box: np.ndarray, scale: float) -> np.ndarray
     return (np.array([float(np.median(xs[low])) + x0, bottom + y0]) + 0.5) / scale - 0.5
 
 
+def appearance(lab: np.ndarray, mask01: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N, 6) mean CIE Lab colour (OpenCV's 8-bit scaling) of the foreground in the upper and the lower half
+    of each box (x0, y0, x1, y1 at the mask's scale): coat and trousers, what tells two walkers apart. A
+    half without foreground takes the whole box's mean."""
+    out = np.zeros((len(boxes), 6))
+    for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.int64).reshape(-1, 4)):
+        mid = (y0 + y1) // 2
+        for j, (a, b) in enumerate(((y0, mid), (mid, y1))):
+            region, fg = lab[a:b, x0:x1].reshape(-1, 3), mask01[a:b, x0:x1].reshape(-1) > 0
+            if fg.any():
+                out[i, 3 * j:3 * j + 3] = region[fg].mean(axis=0)
+            elif len(region):
+                out[i, 3 * j:3 * j + 3] = region.mean(axis=0)
+    return out
+
+
 def fit_people(mask01: np.ndarray, grid: PersonGrid, min_fill: float, max_people: int) -> list[tuple[int, float]]:
     """Greedy explanation of a 0/1 foreground mask by person boxes: [(candidate index, fill)], best first.
 
@@ -295,10 +311,13 @@ class SilhouetteDetector:
         xy = apply_homography(self.h_uv, anchors) if len(anchors) else np.zeros((0, 2))
         self._remember(xy, grid.boxes[ks] if ks else np.zeros((0, 4), dtype=np.int64), t)
         inv = 1.0 / grid.scale
-        b = grid.boxes[ks].astype(np.float64).reshape(-1, 4) * inv
+        boxes = grid.boxes[ks].reshape(-1, 4)
+        looks = appearance(cv2.cvtColor(small, cv2.COLOR_BGR2LAB), mask, boxes) if ks else np.zeros((0, 6))
+        b = boxes.astype(np.float64) * inv
         return Detections(positions=np.c_[xy, np.zeros(len(xy))], confidence=np.clip(np.array(fills), 1e-3, 1.0),
                           frame="ground", boxes_px=np.c_[b[:, :2], b[:, 2:] - b[:, :2]], anchors_px=anchors,
-                          height_m=np.full(len(xy), c.person_height_m), width_m=np.full(len(xy), c.person_width_m))
+                          height_m=np.full(len(xy), c.person_height_m), width_m=np.full(len(xy), c.person_width_m),
+                          appearance=looks)
 
     def _remember(self, xy: np.ndarray, boxes: np.ndarray, t: float) -> None:
         """Link this frame's people to the previous frame's (nearest within link_m, one each): a person who

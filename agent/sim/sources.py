@@ -63,6 +63,10 @@ class SimulatedSource:
         covs = np.array([detection_covariance(self.cam, p) for p in dets.positions]).reshape(-1, 3, 3)
         return dets.positions, covs
 
+    def appearance(self) -> np.ndarray | None:
+        """Simulated detections carry no appearance."""
+        return None
+
     def features(self, sender: str, stamp: float) -> Features:
         """ORB features with depth of the camera's view of the static scene (for the pose registry)."""
         image, depth, _ = render(self.scenario, self.cam)
@@ -98,6 +102,10 @@ class SimulatedImageSource:
         out = self.detector.detect(frame)
         self.last_frame, self.last_detections = frame, out
         return out.positions, out.covs
+
+    def appearance(self) -> np.ndarray | None:
+        """The appearance descriptors of the latest frame's detections (None: the detector gives none)."""
+        return self.last_detections.appearance if self.last_detections is not None else None
 
     def features(self, sender: str, stamp: float) -> Features:
         """ORB features with depth of the camera's view of the static scene (as `SimulatedSource`)."""

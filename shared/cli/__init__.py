@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, entry_points, version
 from pathlib import Path
 
+from shared.errors import CoopError
+
 GROUP = "coop.commands"
 
 
@@ -74,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         code = int(modules[args.command].run(args) or 0)
         sys.stdout.flush()  # here, not at exit, so a closed pipe is seen below
         return code
+    except CoopError as e:  # bad input a user can fix: one line naming it, exit 2, no traceback
+        print(f"coop {args.command}: {e}", file=sys.stderr)
+        return 2
     except BrokenPipeError:  # `coop inspect FILE | head`: the reader left; say nothing more, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141

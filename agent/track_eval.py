@@ -203,15 +203,16 @@ def _shown(n: int, tracks: list[Track]) -> FrameTracks:
 
 
 def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: TrackerConfig,
-                 coasting_s: float = 0.0) -> tuple[StageTracks, float]:
+                 coasting_s: float = 0.0, blobs: bool = False) -> tuple[StageTracks, float]:
     """Run detector and tracker over frames in order: the agent pipeline before its 0.4 s resampling.
 
     Returns every stage's output (`StageTracks`; positions are the first two coordinates of the detector's
     frame) and the seconds spent reading, detecting and tracking. coasting_s: the reporting window of
-    tracks not updated by the latest frame (s; `inf` reports every confirmed track)."""
+    tracks not updated by the latest frame (s; `inf` reports every confirmed track). blobs: also collect
+    the foreground blobs of detectors that expose them (`last_blobs_px`; timed with the rest)."""
     trk = Tracker(tracker)
     out = StageTracks()
-    blobs_of = getattr(detector.detector, "last_blobs_px", None) is not None
+    blobs_of = blobs and hasattr(detector.detector, "last_blobs_px")
     mapping = detector.mapping
     next_id = 1
     it = iter(frames)
@@ -224,8 +225,9 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
         n += 1
         det = detector.detect(frame)
         confirmed = trk.update(frame.t, det.positions, det.covs, det.appearance)
-        blobs = getattr(detector.detector, "last_blobs_px", np.zeros((0, 2))) if blobs_of else np.zeros((0, 2))
-        blob_xy = mapping.to_position(blobs)[:, :2] if len(blobs) and mapping is not None else np.zeros((0, 2))
+        bottoms = getattr(detector.detector, "last_blobs_px", None) if blobs_of else None
+        bottoms = np.zeros((0, 2)) if bottoms is None else bottoms
+        blob_xy = mapping.to_position(bottoms)[:, :2] if len(bottoms) and mapping is not None else np.zeros((0, 2))
         out.blobs.append(_fresh(n, blob_xy, next_id))
         next_id += len(blob_xy)
         out.detections.append(_fresh(n, det.positions[:, :2], next_id))
@@ -342,7 +344,7 @@ def evaluate_recording(
     tracker = GROUND_TRACKER if kind == "silhouette" else TrackerConfig()
     played = _skipped(frames(), start)
     out, seconds = track_frames(islice(played, max_frames), image_detector, tracker,
-                                coasting_s=float("inf") if include_coasting else GROUND_COASTING_S)
+                                coasting_s=float("inf") if include_coasting else GROUND_COASTING_S, blobs=stages)
     if not out.tracked:
         raise ConfigError(f"VIDEO {video}: no frames")
     label = "silhouette" if kind == "silhouette" else f"{chosen} background"

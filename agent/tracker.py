@@ -89,18 +89,20 @@ class Tracker:
             tr.updated = False
         matches: list[tuple[int, int]] = []
         if self.tracks and len(positions):
-            cost = np.full((len(self.tracks), len(positions)), 1e9)
-            for i, tr in enumerate(self.tracks):
-                for j, z in enumerate(positions):
-                    S = H @ tr.P @ H.T + Rs[j]
-                    d = z - tr.position
-                    m = float(d @ np.linalg.solve(S, d))
-                    if m <= cfg.gate_chi2:
-                        # prefer confirmed tracks over tentative ones at equal distance
-                        cost[i, j] = m + (0.0 if tr.confirmed else 1.0)
-                        if looks is not None and tr.appearance is not None:
-                            a = float(np.sum((tr.appearance - looks[j]) ** 2)) / cfg.appearance_scale**2
-                            cost[i, j] += cfg.appearance_weight * min(a, 25.0)
+            # every (track, detection) pair at once: innovation covariance S, squared Mahalanobis distance m
+            pos_cov = np.array([tr.P[:3, :3] for tr in self.tracks])
+            pred = np.array([tr.position for tr in self.tracks])
+            S = pos_cov[:, None, :, :] + Rs[None, :, :, :]
+            d = positions[None, :, :] - pred[:, None, :]
+            m = np.einsum("tmi,tmi->tm", d, np.linalg.solve(S, d[..., None])[..., 0])
+            # prefer confirmed tracks over tentative ones at equal distance
+            cost = m + np.array([0.0 if tr.confirmed else 1.0 for tr in self.tracks])[:, None]
+            if looks is not None:
+                for i, tr in enumerate(self.tracks):
+                    if tr.appearance is not None:
+                        a = np.sum((tr.appearance[None, :] - looks) ** 2, axis=1) / cfg.appearance_scale**2
+                        cost[i] += cfg.appearance_weight * np.minimum(a, 25.0)
+            cost = np.where(m <= cfg.gate_chi2, cost, 1e9)
             rows, cols = linear_sum_assignment(cost)
             matches = [(int(i), int(j)) for i, j in zip(rows, cols) if cost[i, j] < 1e9]
         matched_dets = {j for _, j in matches}

@@ -192,11 +192,14 @@ def test_walking_people_are_placed_where_they_stand() -> None:
 
 
 def test_appearance_describes_coat_and_trousers() -> None:
-    lab = np.zeros((40, 20, 3), np.uint8)
-    lab[:20] = (100, 140, 120)
-    lab[20:] = (50, 110, 160)
+    bgr = np.zeros((40, 20, 3), np.uint8)
+    bgr[:20] = (40, 40, 170)  # red coat
+    bgr[20:] = (150, 60, 20)  # blue trousers
     mask = np.ones((40, 20), np.uint8)
-    np.testing.assert_allclose(appearance(lab, mask, np.array([[0, 0, 20, 40]])), [[100, 140, 120, 50, 110, 160]])
+    mask[:, :5] = 0
+    bgr[:, :5] = 255  # background left of the person: not part of the description
+    want = np.r_[cv2.cvtColor(bgr[:1, 10:11], cv2.COLOR_BGR2LAB)[0, 0], cv2.cvtColor(bgr[39:, 10:11], cv2.COLOR_BGR2LAB)[0, 0]]
+    np.testing.assert_allclose(appearance(bgr, mask, np.array([[0, 0, 20, 40]])), [want])
 
 
 def test_the_tracker_tells_people_apart_by_what_they_wear() -> None:

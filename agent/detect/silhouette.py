@@ -124,15 +124,18 @@ def foot_in_box(mask01: np.ndarray, box: np.ndarray, scale: float) -> np.ndarray
     return (np.array([float(np.median(xs[low])) + x0, bottom + y0]) + 0.5) / scale - 0.5
 
 
-def appearance(lab: np.ndarray, mask01: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+def appearance(bgr: np.ndarray, mask01: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(N, 6) mean CIE Lab colour (OpenCV's 8-bit scaling) of the foreground in the upper and the lower half
-    of each box (x0, y0, x1, y1 at the mask's scale): coat and trousers, what tells two walkers apart. A
-    half without foreground takes the whole box's mean."""
+    of each box (x0, y0, x1, y1) of a BGR image and its 0/1 mask: coat and trousers, what tells two walkers
+    apart. A half without foreground takes the whole half's mean."""
     out = np.zeros((len(boxes), 6))
     for i, (x0, y0, x1, y1) in enumerate(np.asarray(boxes, dtype=np.int64).reshape(-1, 4)):
-        mid = (y0 + y1) // 2
-        for j, (a, b) in enumerate(((y0, mid), (mid, y1))):
-            region, fg = lab[a:b, x0:x1].reshape(-1, 3), mask01[a:b, x0:x1].reshape(-1) > 0
+        if x1 <= x0 or y1 <= y0:
+            continue
+        lab = cv2.cvtColor(np.ascontiguousarray(bgr[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB)
+        mid = (y1 - y0) // 2
+        for j, (a, b) in enumerate(((0, mid), (mid, y1 - y0))):
+            region, fg = lab[a:b].reshape(-1, 3), mask01[y0 + a:y0 + b, x0:x1].reshape(-1) > 0
             if fg.any():
                 out[i, 3 * j:3 * j + 3] = region[fg].mean(axis=0)
             elif len(region):
@@ -222,11 +225,19 @@ class SilhouetteDetector:
         self._t = -0.1
         self._walkers: list[_Walker] = []
         self._kernel = np.ones((max(1, round(config.close_px * config.scale)),) * 2, np.uint8)
-        self.last_blobs_px = np.zeros((0, 2))
+        self._last_mask: np.ndarray | None = None
 
     @property
     def frame(self) -> PositionFrame:
         return "ground"
+
+    @property
+    def last_blobs_px(self) -> np.ndarray:
+        """(M, 2) bottom-centre pixels (full resolution) of the latest frame's foreground blobs, before the
+        person model (for scoring the stages of the pipeline)."""
+        if self._last_mask is None or self.grid is None:
+            return np.zeros((0, 2))
+        return _blob_bottoms(self._last_mask, self.grid.scale)
 
     def detect_frame(self, frame: Frame) -> Detections:
         return self.detect(frame.image, frame.t)
@@ -298,7 +309,7 @@ class SilhouetteDetector:
         grid = self._grid_for(image)
         small = cv2.resize(image, (grid.shape[1], grid.shape[0]), interpolation=cv2.INTER_AREA)
         mask = cv2.morphologyEx(self.foreground(small, t), cv2.MORPH_CLOSE, self._kernel)
-        self.last_blobs_px = _blob_bottoms(mask, grid.scale)
+        self._last_mask = mask
         feet, fills, ks = [], [], []
         for k, fill in fit_people(mask, grid, c.min_fill, c.max_people):
             if not grid.usable[k]:
@@ -312,7 +323,7 @@ class SilhouetteDetector:
         self._remember(xy, grid.boxes[ks] if ks else np.zeros((0, 4), dtype=np.int64), t)
         inv = 1.0 / grid.scale
         boxes = grid.boxes[ks].reshape(-1, 4)
-        looks = appearance(cv2.cvtColor(small, cv2.COLOR_BGR2LAB), mask, boxes) if ks else np.zeros((0, 6))
+        looks = appearance(small, mask, boxes) if ks else np.zeros((0, 6))
         b = boxes.astype(np.float64) * inv
         return Detections(positions=np.c_[xy, np.zeros(len(xy))], confidence=np.clip(np.array(fills), 1e-3, 1.0),
                           frame="ground", boxes_px=np.c_[b[:, :2], b[:, 2:] - b[:, :2]], anchors_px=anchors,

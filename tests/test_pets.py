@@ -13,6 +13,7 @@ import pytest
 import yaml
 
 from agent.config import load_agent_config
+from agent.ground_mapping import camera_from_ground_homography, read_homography
 from agent.track_eval import KEYS, evaluate_plain
 from shared import keys
 from shared.bus import open_session
@@ -66,6 +67,16 @@ def test_track_eval_baseline_json_on_a_slice(pets_dir: Path, capsys: pytest.Capt
     table = capsys.readouterr().out.splitlines()
     assert table[1].split()[:5] == ["pipeline", "MOTA", "IDF1", "prec", "recall"]
     assert table[2].lstrip().startswith("product") and table[3].lstrip().startswith("baseline")
+
+
+def test_the_camera_recovered_from_the_homography_is_the_calibrated_one(pets_dir: Path) -> None:
+    """From the image -> ground homography alone (square pixels, centred principal point), the camera centre
+    comes out where the PETS Tsai calibration puts it: C = -R^T T = (-28.94, -19.53, 7.07) m."""
+    h = read_homography(_inputs(pets_dir)[1])
+    p = camera_from_ground_homography(h, 768, 576)
+    centre = np.linalg.svd(p)[2][-1]
+    centre = centre[:3] / centre[3]
+    assert np.linalg.norm(centre - [-28.94, -19.53, 7.07]) < 1.0 and abs(centre[2] - 7.07) < 0.1, centre
 
 
 def test_the_product_beats_the_plain_pipeline_on_the_first_100_frames(pets_dir: Path,

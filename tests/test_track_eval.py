@@ -19,7 +19,7 @@ from agent.sim.simulator import pedestrian_positions
 from agent.sim.sources import SIM_SURFACE_TO_CENTRE_M, simulated_background_depth
 from agent.source_factory import build_image_detector
 from agent.sources import Frame, ImageFolderSource
-from agent.track_eval import FrameTracks, read_mot_gt, score_tracks, track_frames
+from agent.track_eval import FrameTracks, from_frame, read_mot_gt, score_tracks, track_frames
 from agent.tracker import Tracker
 from shared.cli import main as coop
 from shared.config import DEMO_SCENARIO
@@ -60,6 +60,16 @@ def test_scores_of_known_cases() -> None:
     far = [FrameTracks(f, np.array([7]), np.array([[1.2, 0.0]])) for f in range(1, 11)]
     s = score_tracks(gt[gt[:, 1] == 1], far)
     assert s.recall == 0.0 and s.false_positives == 10 and len(s.ground_errors_m) == 0
+
+
+def test_starting_later_renumbers_the_truth() -> None:
+    """--start N: the first processed frame is frame 1 of the truth; frames before it are gone."""
+    gt = _gt([(f, 1, float(f), 0.0, 1) for f in range(1, 11)])
+    later = from_frame(gt, 4)
+    assert later[:, 0].tolist() == list(range(1, 7)) and later[0, 7] == 5.0
+    assert len(from_frame(gt, 0)) == 10 and len(from_frame(gt, 10)) == 0
+    with pytest.raises(ConfigError, match="--start"):
+        from_frame(gt, -1)
 
 
 def test_ground_truth_file_errors(tmp_path: Path) -> None:

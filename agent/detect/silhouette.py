@@ -366,7 +366,8 @@ def _blob_bottoms(mask01: np.ndarray, scale: float, min_px: int = 20) -> np.ndar
 class SilhouetteSettings(DetectorSettings):
     """`source.detector` with `kind: silhouette`: MOG2 foreground explained by standing-person boxes, for a
     colour camera with a ground `homography` (see the module docstring; what is not here keeps
-    `SilhouetteConfig`'s defaults)."""
+    `SilhouetteConfig`'s defaults). The person size limits every detector's settings carry are not used:
+    the person is the nominal box of person_height_m x person_width_m."""
 
     kind: Literal["silhouette"] = "silhouette"
     scale: float = bounded(0.5, 0.1, 1.0)  # masks computed at this image scale

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import islice
 from pathlib import Path
 from typing import Literal
@@ -182,8 +182,8 @@ class StageTracks:
 
     blobs: the foreground blobs' bottom-centre points (detectors that expose them; else empty), and
     detections: the detector's people, each a fresh id per frame (scored for placement, not identity);
-    tracked: confirmed tracks updated by this frame's detections; coasting: confirmed tracks updated or
-    coasting on prediction for at most the reporting window (what the product reports).
+    tracked: confirmed tracks updated by this frame's detections (what the product reports); coasting:
+    confirmed tracks updated or coasting on prediction for at most the reporting window.
     """
 
     blobs: list[FrameTracks] = field(default_factory=list)
@@ -212,7 +212,6 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
     the foreground blobs of detectors that expose them (`last_blobs_px`; timed with the rest)."""
     trk = Tracker(tracker)
     out = StageTracks()
-    blobs_of = blobs and hasattr(detector.detector, "last_blobs_px")
     mapping = detector.mapping
     next_id = 1
     it = iter(frames)
@@ -225,9 +224,10 @@ def track_frames(frames: Iterable[Frame], detector: ImageDetector, tracker: Trac
         n += 1
         det = detector.detect(frame)
         confirmed = trk.update(frame.t, det.positions, det.covs, det.appearance)
-        bottoms = getattr(detector.detector, "last_blobs_px", None) if blobs_of else None
-        bottoms = np.zeros((0, 2)) if bottoms is None else bottoms
-        blob_xy = mapping.to_position(bottoms)[:, :2] if len(bottoms) and mapping is not None else np.zeros((0, 2))
+        bottoms = getattr(detector.detector, "last_blobs_px", None) if blobs else None
+        blob_xy = np.zeros((0, 2))
+        if bottoms is not None and len(bottoms) and mapping is not None:
+            blob_xy = mapping.to_position(bottoms)[:, :2]
         out.blobs.append(_fresh(n, blob_xy, next_id))
         next_id += len(blob_xy)
         out.detections.append(_fresh(n, det.positions[:, :2], next_id))
@@ -354,7 +354,7 @@ def evaluate_recording(
         return result
     scored = {name: score_tracks(gt, getattr(out, name), radius_m).summary()
               for name in ("blobs", "detections", "tracked", "coasting")}
-    return TrackEvalResult(result.method, result.frames, result.scores, scored)
+    return replace(result, stages=scored)
 
 
 def evaluate_plain(

@@ -117,8 +117,8 @@ class Tracker:
             tr.updated = True
             tr.last_update = t
             if looks is not None:
-                m_ = cfg.appearance_memory
-                tr.appearance = looks[j].copy() if tr.appearance is None else m_ * tr.appearance + (1 - m_) * looks[j]
+                keep = cfg.appearance_memory
+                tr.appearance = looks[j].copy() if tr.appearance is None else keep * tr.appearance + (1 - keep) * looks[j]
             if tr.hits >= cfg.min_hits:
                 tr.confirmed = True
         survivors = []

@@ -3,8 +3,9 @@
 Each key expression is one channel; the wire registry (`shared.wire`) gives by the key's leaf the message
 and its encoding: JSON messages use the `jsonschema` schema encoding with the message's JSON Schema, so
 standard MCAP tools can read them; the binary features message names its format as the message encoding.
-Files are chunked with CRCs and rotated by size or age; the writer closes the open chunk every `flush_s`, so a daemon killed with SIGKILL leaves a file whose
-chunks up to the last flush are readable with `read_records(..., recover=True)` or `mcap recover`.
+Files are chunked with CRCs and rotated by size or age; the writer closes the open chunk every `flush_s`, so
+a daemon killed with SIGKILL leaves a file whose chunks up to the last flush are readable with
+`read_records(..., recover=True)` or `mcap recover`.
 """
 
 from __future__ import annotations

@@ -208,7 +208,7 @@ class SilhouetteConfig:
 class SilhouetteDetector:
     """MOG2 foreground with held backgrounds for people who stop, explained by person boxes.
 
-    `detect(image)` takes (H, W, 3) BGR uint8 frames in order and returns ground-frame `Detections`;
+    `detect(image, t)` takes (H, W, 3) BGR uint8 frames in order and returns ground-frame `Detections`;
     `last_blobs_px` holds the bottom-centre pixels of the frame's foreground blobs (before the person
     model), for scoring the stages of the pipeline.
     """
@@ -222,7 +222,6 @@ class SilhouetteDetector:
         self._held: np.ndarray | None = None
         self._frames = 0
         self._previous: np.ndarray | None = None
-        self._t = -0.1
         self._walkers: list[_Walker] = []
         self._kernel = np.ones((max(1, round(config.close_px * config.scale)),) * 2, np.uint8)
         self._last_mask: np.ndarray | None = None
@@ -297,11 +296,8 @@ class SilhouetteDetector:
             sub |= (diff > c.hold_threshold).astype(np.uint8) & held[y:y + h, x:x + w]
         return mask
 
-    def detect(self, image: np.ndarray, t: float | None = None) -> Detections:
-        """The people of one (H, W, 3) BGR uint8 frame taken at time t (s; None: 0.1 s after the previous
-        one), ground frame."""
-        t = self._t + 0.1 if t is None else float(t)
-        self._t = t
+    def detect(self, image: np.ndarray, t: float) -> Detections:
+        """The people of one (H, W, 3) BGR uint8 frame taken at time t (s), ground frame."""
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ConfigError(f"silhouette detector: expected an (H, W, 3) uint8 BGR image, got "
                               f"{image.shape} {image.dtype}")

@@ -8,8 +8,6 @@ does not depend on the weights' values). The measurements are generators: each r
 
 from __future__ import annotations
 
-import statistics
-import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,27 +18,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ego.bench.timing import median_ms, timings_ms
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.training.eth_ucy import load_split
 from ego.training.lstm_model import LstmEncoderDecoder
 from shared.timegrid import STEP_S
-
-
-def median_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> float:
-    """Median wall time of `fn` in milliseconds."""
-    return timings_ms(fn, reps, warmup)[0]
-
-
-def timings_ms(fn: Callable[[], object], reps: int, warmup: int = 2) -> tuple[float, float]:
-    """Median and minimum wall time of `fn` in milliseconds (the minimum is least disturbed by other load)."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000.0)
-    return statistics.median(times), min(times)
 
 
 def naive_forecast(model: LstmEncoderDecoder, obs: torch.Tensor, n_samples: int) -> torch.Tensor:

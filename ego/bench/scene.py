@@ -14,12 +14,12 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from importlib import metadata
 from typing import Any
 
 import numpy as np
 
+from ego.bench.timing import median_ms
 from ego.scene.build import SceneSettings, encode_scene, scene_dicts
 from ego.scene.schemas import ENUMS, MESSAGES
 from shared.geometry import euler_to_matrix
@@ -76,16 +76,6 @@ def _value(fx: Any, kind: str, v: Any) -> Any:
     return v
 
 
-def _median_ms(fn: Callable[[], Any], reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
-
-
 def bench_tick(pedestrians: int, reps: int, fx: Any | None) -> dict[str, float]:
     """Median ms per tick of each step, and the bytes of the tick's scene in each encoding."""
     fb, batches, poses = synthetic_tick(pedestrians)
@@ -96,9 +86,9 @@ def bench_tick(pedestrians: int, reps: int, fx: Any | None) -> dict[str, float]:
 
     dicts = [d for _, _, d in build()]
     out = {
-        "build_ms": _median_ms(build, reps),
-        "msgspec_ms": _median_ms(lambda: [encode_scene(d) for d in dicts], reps),
-        "stdlib_json_ms": _median_ms(lambda: [json.dumps(d).encode() for d in dicts], reps),
+        "build_ms": median_ms(build, reps, warmup=1),
+        "msgspec_ms": median_ms(lambda: [encode_scene(d) for d in dicts], reps, warmup=1),
+        "stdlib_json_ms": median_ms(lambda: [json.dumps(d).encode() for d in dicts], reps, warmup=1),
         "json_bytes": float(sum(len(encode_scene(d)) for d in dicts)),
     }
     if fx is not None:
@@ -108,8 +98,8 @@ def bench_tick(pedestrians: int, reps: int, fx: Any | None) -> dict[str, float]:
             return [_to_sdk(fx, n, d) for n, d in zip(names, dicts)]
 
         objs = sdk_objects()
-        out["sdk_build_ms"] = _median_ms(sdk_objects, reps)
-        out["sdk_encode_ms"] = _median_ms(lambda: [o.encode() for o in objs], reps)
+        out["sdk_build_ms"] = median_ms(sdk_objects, reps, warmup=1)
+        out["sdk_encode_ms"] = median_ms(lambda: [o.encode() for o in objs], reps, warmup=1)
         out["protobuf_bytes"] = float(sum(len(o.encode()) for o in objs))
     return out
 

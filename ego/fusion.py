@@ -2,7 +2,9 @@
 
 `observations_from_batch` applies the pose (X_ego = R^T (X_C - t), v_ego = R^T v_C, S_ego = R^T S_C R) and
 drops to the ego's ground plane. `TrackFusion.step` associates each tick's observations with global tracks
-(persisting (agent, local id) links, gated Hungarian assignment for new ones, the ego's own camera first) and
+(persisting (agent, local id) links, gated Hungarian assignment for new ones, the ego's own camera first; a
+link is broken when its visible observation lies beyond the gate from another camera's visible observation of
+the track at the same tick, as when a camera's tracker swapped two people) and
 keeps one history per global track, preferring the ego's own visible observation, then another camera's.
 """
 
@@ -103,6 +105,13 @@ class TrackFusion:
         order = {(True, True): 0, (False, True): 1, (True, False): 2, (False, False): 3}[(own, o.visible)]
         return order, float(np.trace(o.cov))
 
+    def _contradicts(self, o: Observation, others: list[Observation]) -> bool:
+        """Whether a visible observation lies beyond the gate from another camera's visible one of the same
+        global track and tick: two measurements that cannot be one person. (A coasting observation is a
+        camera's guess and may drift; it never breaks a link.)"""
+        seen = [a for a in others if a.visible]
+        return o.visible and bool(seen) and bool(np.linalg.norm(o.position - min(seen, key=self._rank).position) > self.gate_m)
+
     def step(self, tick: int, observations: list[Observation]) -> None:
         """Associate this tick's observations and append one fused sample per observed global track."""
         agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
@@ -114,7 +123,8 @@ class TrackFusion:
                 link = self.links.get((agent, o.local_id))
                 if link is not None and link[0] in self.tracks and link[0] not in assigned:
                     assigned.setdefault(link[0], []).append(o)
-                elif link is not None and link[0] in assigned and all(a.agent != agent for a in assigned[link[0]]):
+                elif (link is not None and link[0] in assigned and all(a.agent != agent for a in assigned[link[0]])
+                      and not self._contradicts(o, assigned[link[0]])):
                     assigned[link[0]].append(o)
                 else:
                     free.append(o)
@@ -188,19 +198,19 @@ class TrackFusion:
             if tick - tr.last_tick > self.max_age_ticks:
                 continue
             ticks = list(range(tr.last_tick - obs_steps + 1, tr.last_tick + 1))
-            have = [k for k in ticks if k in tr.history]
-            if ticks[0] not in tr.history:
+            # samples of the window and, for a hole at its start, up to max_gap ticks before it
+            have = [k for k in range(ticks[0] - max_gap, tr.last_tick + 1) if k in tr.history]
+            if have[0] > ticks[0] or np.max(np.diff(have), initial=1) - 1 > max_gap:
                 continue
-            if len(have) < obs_steps and np.max(np.diff(have)) - 1 > max_gap:
-                continue
-            if len(have) == obs_steps:
+            if all(k in tr.history for k in ticks):
                 arr = np.array([np.concatenate([tr.history[k].position, tr.history[k].velocity]) for k in ticks])
             else:
                 known = np.array([tr.history[k].position for k in have])
-                pos = np.stack([np.interp(ticks, have, known[:, i]) for i in range(2)], axis=1)
-                vel = np.empty_like(pos)
-                vel[1:] = np.diff(pos, axis=0) / STEP_S
-                vel[0] = tr.history[ticks[0]].velocity
-                arr = np.concatenate([pos, vel], axis=1)
+                at = [ticks[0] - 1, *ticks]
+                pos = np.stack([np.interp(at, have, known[:, i]) for i in range(2)], axis=1)
+                vel = np.diff(pos, axis=0) / STEP_S
+                if ticks[0] in tr.history:
+                    vel[0] = tr.history[ticks[0]].velocity
+                arr = np.concatenate([pos[1:], vel], axis=1)
             out.append((tr, arr))
         return out

@@ -59,7 +59,8 @@ def test_coop_demo_on_a_terminal(tmp_path: Path) -> None:
     frames = [f for f in text.split(CLEAR) if f.startswith("coop demo   site demo")]
     elapsed = [float(re.match(r"coop demo   site demo +([\d.]+) s", f).group(1)) for f in frames]  # type: ignore[union-attr]
     assert len(frames) > 40 and elapsed == sorted(elapsed)  # redrawn every tick of simulated time
-    assert DURATION_S - 1.0 < elapsed[-1] < DURATION_S  # and it stopped after --duration
+    # and it stopped after --duration (the view prints one decimal: 11.96 s shows as 12.0)
+    assert DURATION_S - 1.0 < elapsed[-1] <= DURATION_S
     # what the view showed is what went over the bus: the recording holds the same batches
     rec = Path(re.search(r"^recording: (.+\.mcap)$", text, re.M).group(1))  # type: ignore[union-attr]
     assert rec.parent == tmp_path / "rec"

@@ -78,6 +78,12 @@ def test_a_missing_tick_is_interpolated_not_a_reason_to_stop_forecasting() -> No
     for k in range(12):
         f2.step(k, [] if k in (6, 7, 8) else [obs("ego", 1, 0.4 * k, 0.0)])
     assert f2.due(11, 8) == []  # a hole of 3 ticks is too long to fill
+    f3 = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(12):
+        f3.step(k, [] if k == 4 else [obs("ego", 1, 0.4 * k, 0.0)])
+    (tr, arr), = f3.due(11, 8)  # the hole is the window's first tick: filled from tick 3
+    np.testing.assert_allclose(arr[:, 0], 0.4 * np.arange(4, 12), atol=1e-12)
+    np.testing.assert_allclose(arr[:, 2], 1.0, atol=1e-9)
 
 
 def test_velocity_is_not_differenced_across_a_switch_of_cameras() -> None:
@@ -92,3 +98,33 @@ def test_velocity_is_not_differenced_across_a_switch_of_cameras() -> None:
     assert tr.history[2].agent == "ego" and tr.history[3].agent == "cam1"
     np.testing.assert_allclose(tr.history[3].velocity, [1.0, 0.0])  # kept across the switch, not (0.3 + 0.4) / 0.4
     np.testing.assert_allclose(tr.history[4].velocity, [1.0, 0.0])
+
+
+def test_a_link_is_broken_when_its_camera_strays_from_the_ego_s_observation() -> None:
+    # cam1's track 5 follows the ego's pedestrian A, then (its tracker swapped people) follows B 5 m away,
+    # whom the ego cannot see: B must become a track of its own, not vanish inside A's
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(5):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 5, 0.4 * k, 0.2)])
+    assert len(f.tracks) == 1
+    (a,) = f.tracks
+    for k in range(5, 9):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 5, 0.4 * k, 5.0)])
+    assert len(f.tracks) == 2
+    b = next(g for g in f.tracks if g != a)
+    assert f.tracks[a].history[8].sources == ("ego",) and f.tracks[a].history[8].position[1] == 0.0
+    assert f.tracks[b].history[8].sources == ("cam1",) and f.tracks[b].history[8].position[1] == 5.0
+    assert f.links[("cam1", 5)][0] == b
+
+
+def test_a_coasting_observation_that_drifts_does_not_break_a_link() -> None:
+    # the ego loses A behind a wall and its tracker coasts on, drifting away; cam1 still sees A: cam1's
+    # observation stays on A's track, whose history (and so its forecast) goes on
+    f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5)
+    for k in range(5):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 5, 0.4 * k, 0.2)])
+    for k in range(5, 9):
+        f.step(k, [obs("ego", 1, 0.4 * k, 0.5 * (k - 4), visible=False), obs("cam1", 5, 0.4 * k, 0.2)])
+    assert len(f.tracks) == 1
+    tr = next(iter(f.tracks.values()))
+    assert tr.history[8].agent == "cam1" and len(f.due(8, 8)) == 1

@@ -17,14 +17,14 @@ from mcap.reader import breakup_chunk, make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 
-from agent.sim.simulator import pedestrian_positions
+from agent.sim.simulator import pedestrian_positions, visible
 from shared import keys
 from shared.bus import free_loopback_port, open_session
 from shared.config import DEMO_SCENARIO, BusConfig
 from shared.geometry import camera_to_ground
 from shared.recording import read_records
 from shared.scenario import load_scenario, world_to_camera
-from shared.timegrid import STEP_S
+from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import ForecastBatch, Health, PoseEstimate, TrackBatch, decode
 from tests.daemons import ROOT, Site, health_when, replay_forecasts
 
@@ -102,29 +102,55 @@ def test_hidden_pedestrian_is_forecast_from_the_other_camera(demo_run: DemoRun) 
     """While walker 2 is behind the wall for the ego (cam2), the ego still forecasts it from cam1, and its
     transformed positions match the simulator's truth.
 
+    Which ticks count: those at which cam1's recorded batch holds a track updated near walker 2 while the ego's
+    camera cannot see it, a track cam1 has reported for the 8 ticks a forecast needs, since the ego knew its pose,
+    in batches that reached the ego in time. A loaded machine costs ticks on both sides: an agent short of CPU
+    skips frames and so reports the walker less often, and a batch that comes late is not fused. At (nearly)
+    every tick left the ego must forecast the walker, fresh from that tick's batch.
+
     Tolerance: cam1 sees walker 2 at 6-12 m, where its depth noise (0.01 + 0.0015 z^2) is 0.06-0.23 m
     (1 sigma), mostly along cam1's ray; the Kalman filter averages over about 4 frames, halving it. The pose is
     recovered from the rendered views (0.1-0.3 deg, under 1 cm here), which adds at most 0.06 m at 12 m. So
     the median error should stay under 0.15 m and the 95th percentile under 0.4 m.
     """
     site, path = demo_run.site, demo_run.path
-    _, forecasts = load(path)
+    tracks, forecasts = load(path)
     sc = load_scenario(DEMO_SCENARIO)
-    ego_cam = sc.camera("cam2")
-    errors = []
+    ego_cam, cam1 = sc.camera("cam2"), sc.camera("cam1")
+
+    def walker2(tick: int) -> np.ndarray:
+        xy = pedestrian_positions(sc, tick * STEP_S - site.epoch)[2]
+        return np.array([xy[0], xy[1], sc.target_height_m])
+
+    # from the first tick the ego could place cam1's tracks (it then knew cam1's pose); ForecastBatch.inputs
+    # says which agents' batches each tick used
+    first = min(fb.header.tick for fb in forecasts if any("cam1" in f.sources for f in fb.forecasts))
+    ids = {b.header.tick: {t.id for t in b.tracks} for b in tracks["cam1"]}
+    used = {fb.header.tick: {a for a, _ in fb.inputs} for fb in forecasts}
+    reported = set()
+    for b in tracks["cam1"]:
+        k = b.header.tick
+        if k - OBS_STEPS + 1 < first or visible(sc, ego_cam, walker2(k)):
+            continue
+        at = world_to_camera(cam1, walker2(k)[None])[0]
+        if any(t.visible and np.linalg.norm(t.p - at) < 0.5
+               and all(t.id in ids.get(j, ()) and "cam1" in used.get(j, ()) for j in range(k - OBS_STEPS + 1, k + 1))
+               for t in b.tracks):
+            reported.add(k)
+    errors = {}
     for fb in forecasts:
         for f in fb.forecasts:
-            if f.ego_sees or f.sources != ["cam1"] or f.age_s > 0:
+            if f.ego_sees or f.sources != ["cam1"] or f.age_s > 0 or f.obs_tick not in reported:
                 continue
-            t_sim = f.obs_tick * STEP_S - site.epoch
-            truth = pedestrian_positions(sc, t_sim)
+            truth = pedestrian_positions(sc, f.obs_tick * STEP_S - site.epoch)
             world = np.array([[xy[0], xy[1], sc.target_height_m] for xy in truth.values()])
-            truth_ego = camera_to_ground(world_to_camera(ego_cam, world))
-            d = np.linalg.norm(truth_ego - f.state[:2], axis=1)
+            d = np.linalg.norm(camera_to_ground(world_to_camera(ego_cam, world)) - f.state[:2], axis=1)
             if list(truth)[int(np.argmin(d))] == 2:
-                errors.append(float(d.min()))
-    assert len(errors) >= 40, f"only {len(errors)} forecasts of the hidden walker"
-    assert np.median(errors) < 0.15 and np.percentile(errors, 95) < 0.4, (np.median(errors), np.percentile(errors, 95))
+                errors[f.obs_tick] = float(d.min())
+    assert len(reported) >= 15, f"cam1 reported the hidden walker at only {len(reported)} ticks"
+    assert len(errors) >= 0.9 * len(reported), f"forecast at {len(errors)} of the {len(reported)} ticks cam1 reported it"
+    e = list(errors.values())
+    assert np.median(e) < 0.15 and np.percentile(e, 95) < 0.4, (np.median(e), np.percentile(e, 95))
 
 
 def test_pose_of_cam1_is_recovered_from_features(demo_run: DemoRun) -> None:

@@ -98,6 +98,9 @@ class EgoRecordingConfig(RecordingConfig):
 
     scene: bool = False
     frustum: FrustumConfig = field(default_factory=FrustumConfig)
+    # on stop, what still waits in the inbox is validated and recorded for at most this long (systemd's
+    # TimeoutStopSec for coop-ego is 20 s); what is left then is counted `unrecorded_at_stop`
+    stop_drain_s: float = bounded(10.0, 0.0, 600.0)
 
 
 @dataclass(frozen=True)

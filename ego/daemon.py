@@ -247,10 +247,12 @@ class EgoDaemon:
                     tick += behind
             sdnotify.stopping("finishing the tick and closing the recording")
             self.drain(time.time() + 0.2, tick)  # record what the agents sent for the tick we stopped in
+            self.drain_backlog(time.time() + cfg.recording.stop_drain_s, tick)
             for ent in (sub, live, health_q, poses_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()
+            self.counters["recorded"] = self.recorder.messages
             log.info("recorded %d messages to %s", self.recorder.messages, self.recorder.path)
         log.info("ego stopped: %s", json.dumps(dict(self.all_counters()), sort_keys=True))
         return 0
@@ -259,6 +261,23 @@ class EgoDaemon:
         """Put one of our outputs on the bus and into the record."""
         pub.put(data)  # type: ignore[attr-defined]
         self.record(str(pub.key_expr), data)  # type: ignore[attr-defined]
+
+    def drain_backlog(self, until_wall: float, tick: int) -> None:
+        """On stop: validate and record everything still waiting in the inbox (an overloaded ego may hold
+        many ticks of batches), until it is empty or `until_wall`; what is left is counted and logged."""
+        intake = self.intake
+        while time.time() < until_wall:
+            got = intake.inbox.get(timeout=0.0)
+            if got is None:
+                break
+            lane, (key, data, recv_ns) = got
+            if intake.handle(lane, key, data, recv_ns, tick):
+                self.record(key, data, recv_ns)
+        left = len(intake.inbox)
+        if left:
+            self.counters["unrecorded_at_stop"] += left
+            log.warning("stopping with %d received messages not recorded (recording.stop_drain_s %.1f s)",
+                        left, self.cfg.recording.stop_drain_s)
 
     def record(self, key: str, data: bytes, log_time_ns: int | None = None) -> None:
         """Write one message to the recording and, with `recording.scene`, the scene messages it completes
@@ -296,8 +315,12 @@ class EgoDaemon:
         """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
         now = time.time()
         stale = self.intake.update_stale(now)
-        timings = {**self.timings, **clock_timings(self.intake.clock_offset_s())}
-        status = health_status(stale, self.budget_status, self.intake.current_suspects())
+        backlog_ms = self.intake.backlog_ms(time.time_ns())
+        timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
+        behind = f"behind: {len(self.intake.inbox)} received messages wait, the oldest {backlog_ms / 1e3:.1f} s" \
+            if backlog_ms > STEP_S * 1e3 else ""
+        status = health_status(stale, "; ".join(x for x in (self.budget_status, behind) if x),
+                               self.intake.current_suspects())
         try:
             self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
                                                     self.intake.staleness_s(now), timings, status,

@@ -94,6 +94,11 @@ class FairInbox(Generic[T]):
         with self._cond:
             return self._size
 
+    def heads(self) -> list[T]:
+        """The oldest waiting item of every non-empty lane (left in place)."""
+        with self._cond:
+            return [q[0][0] for q in self._queues.values() if q]
+
     def backlog(self) -> dict[str, int]:
         """Items waiting per lane."""
         with self._cond:

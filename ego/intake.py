@@ -128,6 +128,7 @@ class Intake:
             self.count_bus("rejected_too_large")
             return
         self.inbox.put(lane, (key, data, recv_ns), len(data))
+        self.count_bus("queued")
 
     def receive(self, key: str, data: bytes, recv_ns: int) -> None:
         """`admit` and `offer` in one, for a payload already in hand."""
@@ -296,6 +297,11 @@ class Intake:
             log.info("agent %s is back", a)
         self.stale = set(stale)
         return stale
+
+    def backlog_ms(self, now_ns: int) -> float:
+        """How long the oldest sample waiting in the inbox has waited (ms; 0 when none waits)."""
+        heads = self.inbox.heads()
+        return max(0.0, (now_ns - min(h[2] for h in heads)) * 1e-6) if heads else 0.0
 
     def all_counters(self) -> Counter[str]:
         """The main thread's counters with those of the bus callbacks and the inbox's drops."""

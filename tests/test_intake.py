@@ -366,7 +366,7 @@ def test_an_agent_is_stale_once_silent_for_stale_ticks_or_its_token_gone() -> No
     assert counts(intake, "agent_stale", "agent_lost_cam1") == {"agent_stale": 2, "agent_lost_cam1": 1}
     intake.liveliness(keys.alive(SITE, "cam9"), False)  # not configured: nothing counted
     intake.liveliness(keys.forecasts(SITE, "ego2"), False)  # not an agent's key
-    assert set(intake.all_counters()) == {"tracks_accepted", "agent_stale", "agent_lost_cam1"}
+    assert set(intake.all_counters()) == {"queued", "tracks_accepted", "agent_stale", "agent_lost_cam1"}
 
 
 def test_stale_time_follows_the_simulated_clock_speed() -> None:
@@ -387,7 +387,7 @@ def test_the_intake_figures_make_an_encodable_health() -> None:
     h = build_health("ego1", 100, T0 + 0.5, intake.all_counters(), intake.staleness_s(T0 + 0.5),
                      clock_timings(intake.clock_offset_s()), "ok", intake.agent_set)
     back = decode(encode(h), Health)
-    assert back.counters == {"tracks_accepted": 1, "duplicate": 1, "clock_skewed": 2, "clock_skewed_cam1": 2}
+    assert back.counters == {"queued": 2, "tracks_accepted": 1, "duplicate": 1, "clock_skewed": 2, "clock_skewed_cam1": 2}
     assert back.staleness_s == {"cam1": pytest.approx(0.5)}
     assert back.timings_ms == {"clock_ahead_ms_cam1": pytest.approx(200, abs=1e-3)}
 

@@ -119,6 +119,10 @@ class EgoConfig:
     recording: EgoRecordingConfig = field(default_factory=EgoRecordingConfig)
     pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
     max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
+    # what the ego subscribes to: "site", everything under coop/<site>/** (unknown senders and other egos'
+    # outputs are counted, and the latter recorded); "agents", only its configured agents' tracks, so that
+    # on a site shared by several egos the bus brings each one its neighbourhood and nothing else
+    subscribe: Literal["site", "agents"] = "site"
     state_dir: str = "state"
     budget: BudgetConfig = field(default_factory=BudgetConfig)
 

@@ -1,8 +1,9 @@
 """coop-ego: pose registry, cross-camera fusion and forecasting on the 0.4 s grid, with MCAP recording.
 
-Live: subscribes to every agent's tracks, forecasts each tick once every live agent has delivered it or
-`max_wait_s` after the tick, whichever comes first, and publishes a ForecastBatch. Everything under
-coop/<site>/** that passes validation is recorded, with the ego's own outputs. `--replay LOG --out OUT`
+Live: subscribes to every key of its site (or, with `subscribe: agents`, to its agents' tracks only),
+forecasts each tick once every live agent has delivered it or `max_wait_s` after the tick, whichever comes
+first, and publishes a ForecastBatch. Everything it receives that passes validation is recorded, with the
+ego's own outputs. `--replay LOG --out OUT`
 runs the same pipeline on a recording, offline.
 
 This module is the loop and its wiring to the bus (subscribers, queryables, liveliness, publishers). What
@@ -82,6 +83,13 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
     if args.record_dir:
         cfg = replace(cfg, recording=replace(cfg.recording, dir=args.record_dir))
     return cfg
+
+
+def subscriptions(cfg: EgoConfig) -> list[str]:
+    """The key expressions the ego subscribes to (EgoConfig.subscribe)."""
+    if cfg.subscribe == "site":
+        return [keys.everything(cfg.site)]
+    return [keys.tracks(cfg.site, a) for a in cfg.agents]
 
 
 class EgoDaemon:
@@ -187,7 +195,7 @@ class EgoDaemon:
         with open_session(cfg.bus) as session:
             self.session = session
             self.pose.start(stop)
-            sub = session.declare_subscriber(keys.everything(cfg.site), self.on_sample)
+            subs = [session.declare_subscriber(k, self.on_sample) for k in subscriptions(cfg)]
             live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
             health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
             poses_q = session.declare_queryable(keys.poses(cfg.site, cfg.name), self.on_poses_query)
@@ -248,7 +256,9 @@ class EgoDaemon:
             sdnotify.stopping("finishing the tick and closing the recording")
             self.drain(time.time() + 0.2, tick)  # record what the agents sent for the tick we stopped in
             self.drain_backlog(time.time() + cfg.recording.stop_drain_s, tick)
-            for ent in (sub, live, health_q, poses_q, fpub, ppub, hpub):
+            for sub in subs:
+                sub.undeclare()
+            for ent in (live, health_q, poses_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()

@@ -87,13 +87,18 @@ def ego_config(path: Path, names: list[str], endpoint: str, record_dir: Path, fo
 
 
 # --- the simulated agents (a publisher process) ---
-def publish_agents(endpoint: str, first: int, count: int, tracks: int, duration: float, out: Path) -> None:
+def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: int, duration: float, out: Path,
+                   mode: str = "peer") -> None:
     """Agents first..first+count-1 publish one TrackBatch per tick for `duration` s; writes the (agent, seq,
-    tick) of every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON."""
+    tick) of every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON.
+    `endpoint`: the ego's (a peer), or with `mode` "client" the routers to connect to."""
     names = agent_names(first + count)[first:]
     sent: list[tuple[str, int, int]] = []
     spread: list[float] = []
-    with open_session(BusConfig(connect=[endpoint])) as session:
+    connect = [endpoint] if isinstance(endpoint, str) else endpoint
+    bus = BusConfig(connect=connect) if mode == "peer" else BusConfig(
+        mode="client", zenoh_config=str(PROJECT_ROOT / "deploy" / "zenoh" / "client-redundant.json5"), connect=connect)
+    with open_session(bus) as session:
         tokens = [session.liveliness().declare_token(keys.alive(SITE, n)) for n in names]
         pubs = [reliable_publisher(session, keys.tracks(SITE, n)) for n in names]
         print("up", flush=True)

@@ -13,6 +13,7 @@ import argparse
 import math
 import os
 
+from ego.bench import multi_ego
 from ego.bench.load import RunResult, SiteLoad, forecaster_settings, run_once
 from ego.forecast.registry import FORECASTERS
 from shared.timegrid import STEP_S
@@ -69,13 +70,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--publishers", type=int, default=1, help="processes the simulated agents are spread over")
     p.add_argument("--flood", type=float, default=0.0, help="hostile messages per second during the run")
     p.add_argument("--impersonate", action="store_true", help="the flood also sends garbage on a real agent's key")
+    p.add_argument("--egos", type=int, default=0,
+                   help="instead: the --agents split over this many egos behind two routers, against one ego "
+                        "with all of them (ego/bench/multi_ego.py)")
     p.add_argument("--sweep", action="store_true", help="then grow the site until the ego stops keeping up")
     p.add_argument("--sweep-duration", type=float, default=20.0)
     p.add_argument("--sweep-factor", type=float, default=1.5)
 
 
+def run_egos(args: argparse.Namespace, fc: dict[str, object]) -> int:
+    """--egos: one ego with every agent, then the agents split over --egos egos subscribing to their own
+    agents, then the same egos subscribing to the whole site; all through two routers, one after the other."""
+    per, rest = divmod(args.agents, args.egos)
+    if rest or per < 1:
+        raise SystemExit(f"--agents {args.agents} must split evenly over --egos {args.egos}")
+    for egos, subscribe in ((1, "agents"), (args.egos, "agents"), (args.egos, "site")):
+        multi_ego.report(multi_ego.run_site(egos, args.agents // egos, args.tracks, args.duration, subscribe, fc,
+                                            max(2, args.publishers)))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     fc = forecaster_settings(args.forecaster, args.model, args.samples, args.threads)
+    if args.egos:
+        return run_egos(args, fc)
     load = SiteLoad(args.tracks, fc, args.budget_ms, args.publishers, args.flood, args.impersonate)
     print(f"coop bench-load: forecaster {fc['kind']}" + (f" ({fc['n_samples']} samples, {fc['threads']} threads)"
                                                         if fc["kind"] == "lstm" else "")

@@ -39,7 +39,7 @@ from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
-from shared.timegrid import STEP_S, tick_of, time_of
+from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Header, Track, TrackBatch, encode
 
 SITE = "bench"
@@ -88,41 +88,45 @@ def ego_config(path: Path, names: list[str], endpoint: str, record_dir: Path, fo
 
 # --- the simulated agents (a publisher process) ---
 def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: int, duration: float, out: Path,
-                   mode: str = "peer") -> None:
+                   mode: str = "peer", speed: float = 1.0, epoch: float = 0.0, site: str = SITE,
+                   prefix: str = "") -> None:
     """Agents first..first+count-1 publish one TrackBatch per tick for `duration` s; writes the (agent, seq,
     tick) of every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON.
-    `endpoint`: the ego's (a peer), or with `mode` "client" the routers to connect to."""
-    names = agent_names(first + count)[first:]
+    `endpoint`: the ego's (a peer), or with `mode` "client" the routers to connect to. `speed`, `epoch`: the
+    site's simulated clock (shared.timegrid.Clock); `duration` is wall seconds. `site`, and `prefix` before
+    each agent's name (a000, ...)."""
+    clock = Clock(speed, epoch)
+    names = [prefix + n for n in agent_names(first + count)[first:]]
     sent: list[tuple[str, int, int]] = []
     spread: list[float] = []
     connect = [endpoint] if isinstance(endpoint, str) else endpoint
     bus = BusConfig(connect=connect) if mode == "peer" else BusConfig(
         mode="client", zenoh_config=str(PROJECT_ROOT / "deploy" / "zenoh" / "client-redundant.json5"), connect=connect)
     with open_session(bus) as session:
-        tokens = [session.liveliness().declare_token(keys.alive(SITE, n)) for n in names]
-        pubs = [reliable_publisher(session, keys.tracks(SITE, n)) for n in names]
+        tokens = [session.liveliness().declare_token(keys.alive(site, n)) for n in names]
+        pubs = [reliable_publisher(session, keys.tracks(site, n)) for n in names]
         print("up", flush=True)
-        tick = tick_of(time.time()) + 2
+        tick = tick_of(clock.now()) + 2
         end = time.time() + duration
         seq = 0
         cov = np.diag([0.02, 0.02, 0.05])
-        while time_of(tick) < end:
+        while clock.wall_of(time_of(tick)) < end:
             # Many agents on separate machines publish at their tick all at once; one process encoding them
             # one after the other would spread them over 100 ms. So the batches are encoded ahead (stamped
             # with their publish time, the tick) and put together when the tick comes.
             ready = []
             for i, name in enumerate(names):
                 p, v = walkers(first + i, tracks, time_of(tick))
-                batch = TrackBatch(Header(name, seq, tick, time_of(tick)),
+                batch = TrackBatch(Header(name, seq, tick, clock.wall_of(time_of(tick))),
                                    [Track(j, p[j], v[j], cov, True) for j in range(tracks)])
                 ready.append(encode(batch))
-            delay = time_of(tick) - time.time()
+            delay = clock.wall_of(time_of(tick)) - time.time()
             if delay > 0:
                 time.sleep(delay)
             for name, pub, data in zip(names, pubs, ready):
                 pub.put(data)
                 sent.append((name, seq, tick))
-            spread.append((time.time() - time_of(tick)) * 1e3)
+            spread.append((time.time() - clock.wall_of(time_of(tick))) * 1e3)
             seq += 1
             tick += 1
         for t in tokens:
@@ -259,8 +263,8 @@ def forecaster_settings(kind: str, model: str | None, samples: int, threads: int
     return out
 
 
-def _health(session: object) -> dict[str, object]:
-    for r in session.get(keys.health(SITE, "ego1"), timeout=5.0):  # type: ignore[attr-defined]
+def _health(session: object, site: str = SITE, ego: str = "ego1") -> dict[str, object]:
+    for r in session.get(keys.health(site, ego), timeout=5.0):  # type: ignore[attr-defined]
         if r.ok is not None:
             return dict(json.loads(r.ok.payload.to_bytes()))
     return {}

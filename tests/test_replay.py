@@ -1,6 +1,7 @@
 """Replay reproduces a recording made before the wire package (tests/fixtures/pre-wire.mcap: a 45 s `coop demo`
 run of the code at commit 356e7cd, LSTM forecaster, cam1's pose recovered from features during the run): the
-replayed ForecastBatches are the recorded ones byte for byte, but for their `sent_at` (the wall clock). And the
+replayed ForecastBatches are the recorded ones byte for byte, but for their `sent_at` (the wall clock), up to
+the tick where today's fusion keeps two passing walkers apart and the recorded one swapped them. And the
 comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batches that differ in any field."""
 
 from __future__ import annotations
@@ -87,7 +88,25 @@ def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Pa
     live, replayed = replay_forecasts(RECORDING, out, timeout=300)
     topic = keys.forecasts("demo", "ego1")
     assert len(live) > 60 and sum(b'"gid"' in x for x in live) > 30  # ticks with forecasts in them
-    assert replayed == live
+    # Since this recording was made, fusion breaks a link whose camera contradicts another camera's visible
+    # observation (ego/fusion.py). Here two walkers pass close by: at the 56th tick the recording's gid 1
+    # jumps 2.5 m onto gid 2's walker, as cam1's stale link carried it; the replay's gid 1 walks on. Until
+    # then the replay is the recording, byte for byte; after it, every track of the replay moves by at most
+    # 1 m a tick (2.5 m/s), and the recording's did not.
+    first = next(i for i, (a, b) in enumerate(zip(live, replayed)) if a != b)
+    assert first == 55 and replayed[:first] == live[:first] and len(replayed) == len(live)
+
+    def largest_step(batches: list[bytes]) -> float:
+        last: dict[int, np.ndarray] = {}
+        steps = [0.0]
+        for b in batches[first - 1:]:
+            for f in decode(b, ForecastBatch).forecasts:
+                if f.gid in last:
+                    steps.append(float(np.linalg.norm(f.state[:2] - last[f.gid])))
+                last[f.gid] = f.state[:2]
+        return max(steps)
+
+    assert largest_step(replayed) < 1.0 < 2.0 < largest_step(live)
     assert channel_schemas(out)[topic][:2] == ("coop.ForecastBatch", "jsonschema")
     poses = [x for x in read_records(RECORDING) if x.topic == keys.poses("demo", "ego1")]
     assert any(b'"source":"estimated"' in x.data for x in poses)  # the replay applied a recovered pose

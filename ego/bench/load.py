@@ -193,6 +193,8 @@ class RunResult:
     publish_delay_ms: dict[str, float] = field(default_factory=dict)
     victim: tuple[str, int, int, int] | None = None  # impersonated agent: batches sent, used, recorded
     timings_ms: dict[str, float] = field(default_factory=dict)
+    mcap_mb_per_min: float = 0.0  # the ego's recording: bytes on disk per minute of the run (warm-up included)
+    unrecorded_at_stop: int = 0  # what the ego received but could not record before it stopped (its last log line)
 
     @property
     def serves_everyone(self) -> bool:
@@ -349,7 +351,12 @@ def run_once(load: SiteLoad, agents: int, duration: float) -> RunResult:
     result.publish_delay_ms = {"p50": float(np.percentile(spread, 50)), "p99": float(np.percentile(spread, 99))}
     sent_ticks = sorted({t for _, _, t in sent})
     recorded = set()
-    for path in sorted(tmp.glob(f"{SITE}-ego1-*.mcap")):
+    files = sorted(tmp.glob(f"{SITE}-ego1-*.mcap"))
+    result.mcap_mb_per_min = sum(f.stat().st_size for f in files) / 1e6 / ((WARMUP_S + duration) / 60.0)
+    stopped = [line for line in (tmp / "ego.log").read_text(errors="replace").splitlines() if "ego stopped: {" in line]
+    if stopped:
+        result.unrecorded_at_stop = int(json.loads(stopped[-1].split("ego stopped: ", 1)[1]).get("unrecorded_at_stop", 0))
+    for path in files:
         for rec in read_records(path, recover=True):
             if rec.topic.endswith("/tracks"):
                 d = json.loads(rec.data)

@@ -41,7 +41,8 @@ def report(r: RunResult, full_tracks: int) -> None:
     if r.publish_delay_ms:
         print(f"  simulated agents: a tick's batches all put {r.publish_delay_ms['p50']:.0f} ms after the tick "
               f"(p50), {r.publish_delay_ms['p99']:.0f} ms (p99)")
-    print(f"  recorder: {r.recorded} of {r.sent} batches sent are in the MCAP ({r.recorded / max(r.sent, 1):.4f})")
+    print(f"  recorder: {r.recorded} of {r.sent} batches sent are in the MCAP ({r.recorded / max(r.sent, 1):.4f}), "
+          f"{r.mcap_mb_per_min:.1f} MB/min; not recorded at stop (counted): {r.unrecorded_at_stop}")
     if r.flood_sent:
         n = sum(r.flood_sent.values())
         print(f"  flood: {n} hostile messages ({n / r.duration_s:.0f}/s): "

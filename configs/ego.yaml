@@ -3,6 +3,9 @@ site: demo
 name: ego1
 camera: cam2
 agents: [cam1, cam2]
+# What the ego subscribes to: site (everything under coop/<site>/**) or agents (only the listed agents'
+# tracks: give this to every ego of a site that runs several; deploy/README.md, "Several egos").
+subscribe: site
 # Poses of the other cameras are recovered from their shared ORB features (pose_recovery below) and kept in
 # state_dir. Surveyed poses, if you have them, override recovery:
 #   poses: {cam1: {rpy_deg: [0.0, 0.0, 30.0], t: [1.5, 0.0, 0.4]}}

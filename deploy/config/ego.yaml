@@ -5,6 +5,9 @@ site: demo
 name: ego1
 camera: cam2
 agents: [cam1, cam2]
+# What the ego subscribes to: site (everything under coop/<site>/**) or agents (only the listed agents'
+# tracks: give this to every ego of a site that runs several; deploy/README.md, "Several egos").
+subscribe: site
 # Surveyed poses of the demo (its scenario's camera placement); a real site lists them under `poses:`.
 poses_from_scenario: demo_scenario.yaml
 bus:

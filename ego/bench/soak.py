@@ -80,10 +80,14 @@ def _proc_figures(pid: int) -> tuple[float, int, int, int]:
     return rss, fds, sockets, int(threads)
 
 
-def soak_ego_config(path: Path, names: list[str], record_dir: Path, rotate_s: float) -> None:
+def soak_ego_config(path: Path, names: list[str], record_dir: Path, rotate_s: float,
+                    forecaster: str | None = None) -> None:
     """configs/ego.yaml with the load's agents added (surveyed poses: each agent's walkers in a square of its
-    own, away from the demo's) and its recording in `record_dir`, rotated every `rotate_s` s."""
+    own, away from the demo's), its recording in `record_dir`, rotated every `rotate_s` s, and `forecaster`
+    as forecaster.kind (None: the file's)."""
     cfg = yaml.safe_load((PROJECT_ROOT / "configs" / "ego.yaml").read_text())
+    if forecaster:
+        cfg["forecaster"]["kind"] = forecaster
     cfg["agents"] = [*cfg["agents"], *names]
     cfg["poses"] = {n: {"rpy_deg": [0, 0, 0], "t": list(agent_offset(i + 1))} for i, n in enumerate(names)}
     cfg["recording"].update(dir=str(record_dir), rotate_s=rotate_s)
@@ -92,14 +96,15 @@ def soak_ego_config(path: Path, names: list[str], record_dir: Path, rotate_s: fl
 
 
 def run_soak(duration_s: float, speed: float, load_agents: int, load_tracks: int, rotate_s: float,
-             sample_s: float, out_dir: Path | None = None, on_sample: object = None) -> SoakResult:
+             sample_s: float, out_dir: Path | None = None, on_sample: object = None,
+             forecaster: str | None = None) -> SoakResult:
     """One soak of `duration_s` wall seconds (module docstring); `on_sample(sample)` is called as each comes."""
     tmp = out_dir or Path(tempfile.mkdtemp(prefix="coop-soak-"))
     tmp.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     epoch = time.time()
     names = [f"load{n}" for n in agent_names(load_agents)]  # as publish_agents names them with prefix "load"
-    soak_ego_config(tmp / "ego.yaml", names, tmp / "rec", rotate_s)
+    soak_ego_config(tmp / "ego.yaml", names, tmp / "rec", rotate_s, forecaster)
     clock = ["--clock-speed", str(speed), "--clock-epoch", repr(epoch)]
     logs = {p: (tmp / f"{p}.log").open("wb") for p in PROCESSES}
     procs: dict[str, subprocess.Popen[bytes]] = {}

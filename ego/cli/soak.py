@@ -22,12 +22,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--load-tracks", type=int, default=5, help="pedestrians per load agent")
     p.add_argument("--rotate-s", type=float, default=300.0, help="recording.rotate_s of the ego (wall s)")
     p.add_argument("--sample-s", type=float, default=30.0, help="wall seconds between samples")
+    p.add_argument("--forecaster", default=None, help="the ego's forecaster.kind (default: configs/ego.yaml's)")
     p.add_argument("--out", default=None, help="folder for the recordings and logs (default: a temporary one)")
 
 
 def run(args: argparse.Namespace) -> int:
     r = run_soak(args.duration, args.speed, args.load_agents, args.load_tracks, args.rotate_s, args.sample_s,
-                 Path(args.out) if args.out else None, on_sample=lambda s: print(sample_line(s), flush=True))
+                 Path(args.out) if args.out else None, on_sample=lambda s: print(sample_line(s), flush=True),
+                 forecaster=args.forecaster)
     if not r.samples:
         print("no samples: a process exited at once (see the logs)")
         return 1

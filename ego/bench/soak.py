@@ -12,6 +12,7 @@ warm-up, so a start-up cost is not mistaken for a leak.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -52,6 +53,7 @@ class SoakResult:
     samples: list[Sample] = field(default_factory=list)
     files: list[tuple[str, int, bool]] = field(default_factory=list)  # (name, messages, readable strictly)
     exit_codes: dict[str, int] = field(default_factory=dict)
+    final_counters: dict[str, int] = field(default_factory=dict)  # the ego's last log line ("ego stopped: {...}")
 
     def growth(self, what: str, proc: str) -> tuple[float, float]:
         """(early, late) median of `what` ("rss_mb", "fds", "sockets", "threads") of `proc`: the first and
@@ -154,6 +156,9 @@ def run_soak(duration_s: float, speed: float, load_agents: int, load_tracks: int
                 result.exit_codes[name] = status
         for f in logs.values():
             f.close()
+    stopped = [x for x in (tmp / "ego.log").read_text(errors="replace").splitlines() if "ego stopped: {" in x]
+    if stopped:
+        result.final_counters = json.loads(stopped[-1].split("ego stopped: ", 1)[1])
     for path in sorted((tmp / "rec").glob("*.mcap")):
         try:
             n = sum(1 for _ in read_records(path))
@@ -186,6 +191,8 @@ def report(r: SoakResult) -> None:
     d = {k: last.get(k, 0) - first.get(k, 0) for k in ("ticks", "ticks_skipped", "late", "budget_degraded_ticks",
                                                        "forecasts", "dropped_queue_full")}
     print("  after the warm-up: " + ", ".join(f"{k} {v}" for k, v in d.items()))
+    print(f"  at stop: recorded {r.final_counters.get('recorded', 0)} messages, "
+          f"{r.final_counters.get('unrecorded_at_stop', 0)} received but not recorded")
     bad = [f for f in r.files if not f[2]]
     print(f"  recordings: {len(r.files)} files, {sum(f[1] for f in r.files)} messages, "
           f"{len(r.files) - len(bad)} readable strictly" + (f"; NOT: {', '.join(f[0] for f in bad)}" if bad else ""))

@@ -6,11 +6,14 @@ drops to the ego's ground plane. `TrackFusion.step` associates each tick's obser
 link is broken when its visible observation lies beyond the gate from another camera's visible observation of
 the track at the same tick, as when a camera's tracker swapped two people) and
 keeps one history per global track, preferring the ego's own visible observation, then another camera's.
+A tick is handled as arrays (gating, assignment, the histories' rings, the due windows); the results are those
+of the per-observation implementation it replaced (ego/bench/fusion_reference.py), figure for figure.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -88,8 +91,162 @@ class GlobalTrack:
         return s.position + s.velocity * (tick - self.last_tick) * STEP_S
 
 
+_NO_TICK = np.iinfo(np.int64).min  # the stamp of a history slot that holds no sample
+
+
+def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distances of broadcast (..., 2) arrays a - b, m: sqrt of the same dot product as
+    np.linalg.norm of one 2-vector, so each figure is bit for bit the per-pair one."""
+    d = a - b
+    return np.sqrt(np.vecdot(d, d))
+
+
+def preference_ranks(visible: np.ndarray, own: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Where each observation stands in the order fusion prefers them, smaller first: by class (0 the ego
+    camera's visible, 1 another camera's visible, 2 the ego's coasting, 3 another's coasting), then by the
+    trace of cov (N, 2, 2) m^2. (N,) int, equal for equal (class, trace)."""
+    cls = 2 * (~visible) + (~own)
+    trace = cov[:, 0, 0] + cov[:, 1, 1]
+    order = np.lexsort((trace, cls))
+    step = np.ones(len(cls), np.int64)
+    step[1:] = (cls[order][1:] != cls[order][:-1]) | (trace[order][1:] != trace[order][:-1])
+    ranks = np.empty(len(cls), np.int64)
+    ranks[order] = np.cumsum(step)
+    return ranks
+
+
+def stacked(arrays: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """(N, *shape) float array of N float arrays of `shape`: joined as bytes when they are all float64 (3x
+    faster than np.array for thousands of small arrays), the same figures either way."""
+    if all(x.dtype == np.float64 and x.shape == shape for x in arrays):
+        return np.frombuffer(b"".join([x.tobytes() for x in arrays]), np.float64).reshape(-1, *shape)
+    return np.array(arrays, float).reshape(-1, *shape)
+
+
+def window_rejected(present: np.ndarray, max_gap: int) -> np.ndarray:
+    """Tracks whose window cannot be filled: present (P, max_gap + obs_steps) bool, whether each tick from
+    max_gap ticks before the window's first to its last has a sample. Rejected (P,) bool: no sample in the
+    max_gap + 1 ticks up to the window's first, or a hole of more than max_gap ticks between two samples."""
+    col = np.arange(present.shape[1])
+    latest = np.maximum.accumulate(np.where(present, col, -1), axis=1)  # last column with a sample, up to j
+    before = np.concatenate([np.full((len(present), 1), -1), latest[:, :-1]], axis=1)
+    gap = np.where(present & (before >= 0), col - before, 1)
+    return ~present[:, : max_gap + 1].any(axis=1) | (gap.max(axis=1, initial=1) - 1 > max_gap)
+
+
+def filled_windows(ticks: np.ndarray, present: np.ndarray, pos: np.ndarray, vel: np.ndarray, max_gap: int) -> np.ndarray:
+    """Windows with holes, filled as np.interp fills them, figure for figure: ticks (P, L) from max_gap ticks
+    before each window's first to its last (L = max_gap + obs_steps, max_gap >= 1), present (P, L) bool which
+    have a sample, pos, vel (P, L, 2) the samples' positions (m) and velocities (m/s), anything where absent;
+    the last tick has one. Returns (P, obs_steps, 4) {x, y, u, v}: positions interpolated linearly between
+    the samples around a hole (before the first sample: the first's), velocities the backward differences of
+    the filled positions but at a window's first tick with a sample, where they are the sample's."""
+    n, width = present.shape
+    col = np.arange(width)
+    before = np.maximum.accumulate(np.where(present, col, -1), axis=1)
+    after = np.minimum.accumulate(np.where(present, col, width)[:, ::-1], axis=1)[:, ::-1]
+    lo = np.where(before >= 0, before, after)
+    hi = np.where(after < width, after, before)
+    rows = np.arange(n)[:, None]
+    t = ticks.astype(float)
+    t_lo, t_hi = t[rows, lo], t[rows, hi]
+    y_lo, y_hi = pos[rows, lo], pos[rows, hi]
+    inside = ~present & (before >= 0) & (after < width)
+    slope = (y_hi - y_lo) / np.where(inside, t_hi - t_lo, 1.0)[..., None]
+    filled = np.where(inside[..., None], slope * (t - t_lo)[..., None] + y_lo, np.where(present[..., None], pos, y_lo))
+    at = filled[:, max_gap - 1:]
+    v = np.diff(at, axis=1) / STEP_S
+    v[:, 0] = np.where(present[:, max_gap, None], vel[:, max_gap], v[:, 0])
+    return np.concatenate([at[:, 1:], v], axis=2)
+
+
+class _TickAssignment:
+    """One tick's assignment of observations to global-track rows, built agent by agent.
+
+    Rows are the existing tracks in gid order, then the tracks born this tick (their gids increasing). The
+    observations are the tick's, sorted by agent (the ego camera first) then local id; index `n` (-1) is a
+    sentinel that ranks after every observation, so "no observation" indexes like one. For each row: its
+    best-ranked assigned observation, overall and among the visible ones (-1 none)."""
+
+    def __init__(self, gids: np.ndarray, pred: np.ndarray, pred_ok: np.ndarray, pos: np.ndarray,
+                 visible: np.ndarray, ranks: np.ndarray, gate_m: float) -> None:
+        m, n = len(gids), len(visible)
+        cap = m + n + 1  # each observation makes at most one row; the last row is a sentinel
+        self.rows = m
+        self.gids = np.zeros(cap, np.int64)
+        self.gids[:m] = gids
+        self.pred = np.zeros((cap, 2))  # (cap, 2) m where an unassigned track is predicted at this tick
+        self.pred[:m] = pred
+        self.pred_ok = np.zeros(cap, bool)  # seen within the age limit: a candidate while unassigned
+        self.pred_ok[:m] = pred_ok
+        self.best = np.full(cap, -1)
+        self.best_vis = np.full(cap, -1)
+        self.claim = np.full(cap, -1)  # scratch: which of one agent's observations linked a row first
+        self.row_of = np.full(n, -1)  # (n,) each observation's row once assigned
+        self.pos = np.concatenate([pos, np.zeros((1, 2))])  # (n + 1, 2) m
+        self.visible = visible
+        self.ranks = np.concatenate([ranks, [n + 1]])
+        self.gate_m = gate_m
+
+    def linked(self, s: int, e: int, rows: np.ndarray) -> np.ndarray:
+        """Which of one agent's observations s:e keep the row their link names (rows (e - s,), -1 none):
+        not one whose visible position lies beyond the gate from the row's best visible one (two people),
+        and of several linked to one row, the first. (e - s,) bool."""
+        ref = self.best_vis[rows]
+        far = self.visible[s:e] & (ref >= 0) & (distances(self.pos[s:e], self.pos[ref]) > self.gate_m)
+        ok = np.flatnonzero((rows >= 0) & ~far)
+        self.claim[rows[ok[::-1]]] = ok[::-1]  # the last write wins: the first observation of each row
+        keep = np.zeros(e - s, bool)
+        keep[ok] = self.claim[rows[ok]] == ok
+        return keep
+
+    def associate(self, free: np.ndarray, taken: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gated Hungarian assignment of one agent's unlinked observations (indices `free`, increasing) to
+        the rows it has not `taken` by its links: an assigned row is where its best-ranked observation is,
+        another where it is predicted. Returns (observations, rows) matched."""
+        candidate = (self.best[: self.rows] >= 0) | self.pred_ok[: self.rows]
+        candidate[taken] = False
+        cols = np.flatnonzero(candidate)
+        none = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if not len(cols):
+            return none
+        best = self.best[cols]
+        ref = np.where((best >= 0)[:, None], self.pos[best], self.pred[cols])
+        cost = distances(self.pos[free][:, None, :], ref[None, :, :])
+        within = cost <= self.gate_m
+        i, j = np.nonzero(within)
+        if len(np.unique(i)) == len(i) and len(np.unique(j)) == len(j):
+            # no observation and no track with two pairs within the gate: any assignment that minimises the
+            # cost keeps all of them (leaving one out costs 1e6 - its cost), as the Hungarian one would
+            return free[i], cols[j]
+        i, j = linear_sum_assignment(np.where(within, cost, 1e6))
+        keep = within[i, j]
+        return free[i[keep]], cols[j[keep]]
+
+    def born(self, obs: np.ndarray, first_gid: int) -> np.ndarray:
+        """New rows for observations `obs`, gids from `first_gid` on; returns the rows."""
+        rows = np.arange(self.rows, self.rows + len(obs))
+        self.gids[rows] = first_gid + np.arange(len(obs))
+        self.rows += len(obs)
+        return rows
+
+    def commit(self, obs: np.ndarray, rows: np.ndarray) -> None:
+        """Assign observations `obs` to `rows` (distinct) and keep each row's best-ranked ones."""
+        self.row_of[obs] = rows
+        up = self.ranks[obs] < self.ranks[self.best[rows]]
+        self.best[rows[up]] = obs[up]
+        up = self.visible[obs] & (self.ranks[obs] < self.ranks[self.best_vis[rows]])
+        self.best_vis[rows[up]] = obs[up]
+
+
 class TrackFusion:
-    """Keeps global tracks across ticks. Deterministic: same observations in, same tracks out."""
+    """Keeps global tracks across ticks. Deterministic: same observations in, same tracks out.
+
+    Ticks are stepped in increasing order. Each tick's observations are handled as arrays, agent by agent
+    (the ego camera first, then by name), as each agent's links and association depend on those before it.
+    Besides the public `tracks` (gid -> GlobalTrack, its `history` tick -> Sample) and `links`, every track
+    keeps its retained history in a ring of `keep_ticks + max_age_ticks + 1` ticks (positions, velocities,
+    source camera), from which `due` builds the windows and `step` the velocities."""
 
     def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8) -> None:
         self.ego_camera = ego_camera
@@ -99,91 +256,139 @@ class TrackFusion:
         self.tracks: dict[int, GlobalTrack] = {}
         self.links: dict[tuple[str, int], tuple[int, int]] = {}  # (agent, local id) -> (gid, last tick seen)
         self._next_gid = 1
-
-    def _rank(self, o: Observation) -> tuple[int, float]:
-        own = o.agent == self.ego_camera
-        order = {(True, True): 0, (False, True): 1, (True, False): 2, (False, False): 3}[(own, o.visible)]
-        return order, float(np.trace(o.cov))
-
-    def _contradicts(self, o: Observation, others: list[Observation]) -> bool:
-        """Whether a visible observation lies beyond the gate from another camera's visible one of the same
-        global track and tick: two measurements that cannot be one person. (A coasting observation is a
-        camera's guess and may drift; it never breaks a link.)"""
-        seen = [a for a in others if a.visible]
-        return o.visible and bool(seen) and bool(np.linalg.norm(o.position - min(seen, key=self._rank).position) > self.gate_m)
+        self._ring = keep_ticks + max_age_ticks + 1  # a history keeps the ticks [last - ring + 1, last]
+        self._slot: dict[int, int] = {}  # gid -> its row in the ring arrays
+        self._free_slots: list[int] = []
+        self._pos = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m
+        self._vel = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m/s
+        self._stamp = np.zeros((0, self._ring), np.int64)  # (slots, ring) the tick held, _NO_TICK none
+        self._source = np.zeros((0, self._ring), np.int64)  # (slots, ring) code of the sample's camera
+        self._last = np.zeros(0, np.int64)  # (slots,) last tick with a sample
+        self._codes: dict[str, int] = {}  # camera name -> code
 
     def step(self, tick: int, observations: list[Observation]) -> None:
-        """Associate this tick's observations and append one fused sample per observed global track."""
-        agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
-        assigned: dict[int, list[Observation]] = {}
-        for agent in agents:
-            obs = sorted((o for o in observations if o.agent == agent), key=lambda o: o.local_id)
-            free: list[Observation] = []
-            for o in obs:
-                link = self.links.get((agent, o.local_id))
-                if link is not None and link[0] in self.tracks and link[0] not in assigned:
-                    assigned.setdefault(link[0], []).append(o)
-                elif (link is not None and link[0] in assigned and all(a.agent != agent for a in assigned[link[0]])
-                      and not self._contradicts(o, assigned[link[0]])):
-                    assigned[link[0]].append(o)
-                else:
-                    free.append(o)
-            if free:
-                self._associate(tick, agent, free, assigned)
-        for gid, obs in assigned.items():
-            for o in obs:
-                self.links[(o.agent, o.local_id)] = (gid, tick)
-            best = min(obs, key=self._rank)
-            tr = self.tracks[gid]
-            prev = tr.history.get(tick - 1)
-            # Backward difference within one camera only: across a switch of cameras the difference would
-            # measure the two cameras' disagreement (pose and detection error), not motion; and the new
-            # camera's own velocity may be a newborn track's guess. A person does not change pace because
-            # another camera took over, so a switch keeps the fused velocity of the tick before.
-            if prev is None:
-                vel = best.velocity
-            elif prev.agent == best.agent:
-                vel = (best.position - prev.position) / STEP_S
-            else:
-                vel = prev.velocity
-            tr.history[tick] = Sample(
-                best.position, vel, best.cov, best.agent, best.visible,
-                tuple(sorted({o.agent for o in obs})),
-                any(o.agent == self.ego_camera and o.visible for o in obs),
-            )
-            tr.last_tick = tick
-            for old in [k for k in tr.history if k < tick - self.keep_ticks - self.max_age_ticks]:
-                del tr.history[old]
+        """Associate this tick's observations and append one fused sample per observed global track.
+
+        A camera's local ids are unique within the tick (as TrackBatch validation guarantees)."""
+        if observations:
+            self._fuse(tick, observations)
         horizon = tick - self.max_age_ticks - 1
-        self.tracks = {g: t for g, t in self.tracks.items() if t.last_tick >= horizon}
+        old = [g for g, t in self.tracks.items() if t.last_tick < horizon]
+        if old:
+            for g in old:
+                self._free_slots.append(self._slot.pop(g))
+            self.tracks = {g: t for g, t in self.tracks.items() if t.last_tick >= horizon}
         self.links = {k: v for k, v in self.links.items() if v[1] >= horizon and v[0] in self.tracks}
 
-    def _associate(self, tick: int, agent: str, free: list[Observation], assigned: dict[int, list[Observation]]) -> None:
-        candidates = []
-        for gid, tr in sorted(self.tracks.items()):
-            if any(o.agent == agent for o in assigned.get(gid, [])):
-                continue  # one camera cannot see one pedestrian twice
-            if gid in assigned:
-                ref = min(assigned[gid], key=self._rank).position
-            elif tr.last_tick >= 0 and tick - tr.last_tick <= self.max_age_ticks:
-                ref = tr.predicted(tick)
-            else:
+    def _fuse(self, tick: int, observations: list[Observation]) -> None:
+        """Link, gate and assign one tick's (non-empty) observations, agent by agent, then record them."""
+        agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
+        index = {a: i for i, a in enumerate(agents)}
+        of_agent = np.array([index[o.agent] for o in observations])
+        order = np.lexsort((np.array([o.local_id for o in observations]), of_agent))
+        obs = [observations[i] for i in order.tolist()]  # by agent, then local id
+        starts = np.searchsorted(of_agent[order], np.arange(len(agents) + 1)).tolist()
+        keys = [(o.agent, o.local_id) for o in obs]
+        pos = stacked([o.position for o in obs], (2,))
+        visible = np.array([o.visible for o in obs], bool)
+        own = np.zeros(len(obs), bool)
+        if agents[0] == self.ego_camera:
+            own[: starts[1]] = True
+        ranks = preference_ranks(visible, own, stacked([o.cov for o in obs], (2, 2)))
+
+        gids = sorted(self.tracks)
+        slots = np.array([self._slot[g] for g in gids], np.int64)
+        last = self._last[slots]
+        at = last % self._ring
+        age = tick - last
+        pred = (self._pos[slots, at] + self._vel[slots, at] * age[:, None] * STEP_S).reshape(-1, 2)
+        tab = _TickAssignment(np.array(gids, np.int64), pred, (last >= 0) & (age <= self.max_age_ticks),
+                              pos, visible, ranks, self.gate_m)
+        row_of = dict(zip(gids, range(len(gids))))
+        no_link = (0, 0)  # gid 0 is never given
+        linked = np.array([row_of.get(self.links.get(k, no_link)[0], -1) for k in keys], np.int64)
+        for s, e in zip(starts[:-1], starts[1:]):
+            rows = linked[s:e]
+            keep = tab.linked(s, e, rows)
+            kept = s + np.flatnonzero(keep)
+            tab.commit(kept, rows[keep])
+            if keep.all():
                 continue
-            candidates.append((gid, ref))
-        taken: set[int] = set()
-        if candidates:
-            cost = np.array([[np.linalg.norm(o.position - ref) for _, ref in candidates] for o in free])
-            rows, cols = linear_sum_assignment(np.where(cost <= self.gate_m, cost, 1e6))
-            for i, j in zip(rows, cols):
-                if cost[i, j] <= self.gate_m:
-                    assigned.setdefault(candidates[j][0], []).append(free[i])
-                    taken.add(i)
-        for i, o in enumerate(free):
-            if i not in taken:
-                gid = self._next_gid
-                self._next_gid += 1
-                self.tracks[gid] = GlobalTrack(gid)
-                assigned[gid] = [o]
+            free = s + np.flatnonzero(~keep)
+            matched, to = tab.associate(free, rows[keep])
+            tab.commit(matched, to)
+            new = free[~np.isin(free, matched)]
+            tab.commit(new, tab.born(new, self._next_gid))
+            self._next_gid += len(new)
+        self._record(tick, obs, keys, pos, own & visible, [agents[i] for i in of_agent[order].tolist()], tab)
+
+    def _record(self, tick: int, obs: list[Observation], keys: list[tuple[str, int]], pos: np.ndarray,
+                ego_visible: np.ndarray, names: list[str], tab: _TickAssignment) -> None:
+        """Append each assigned track's fused sample (its best-ranked observation; the velocity a backward
+        difference within one camera, else the tick before's) to its history and ring, and renew the links.
+        obs, keys, pos (N, 2) m, ego_visible (N,), names: the tick's observations in the assignment's order."""
+        rows = np.flatnonzero(tab.best[: tab.rows] >= 0)
+        gids = tab.gids[rows].tolist()
+        slots = np.array([self._slot[g] if g in self._slot else self._new_slot(g) for g in gids], np.int64)
+        best = tab.best[rows]
+        best_list = best.tolist()
+        bpos = pos[best]
+        obs_vel = stacked([obs[b].velocity for b in best_list], (2,))
+        source = np.array([self._code(a) for a in names], np.int64)[best]
+        prev_at = (tick - 1) % self._ring
+        has_prev = (self._stamp[slots, prev_at] == tick - 1) & (self._last[slots] - self._ring + 1 <= tick - 1)
+        same = self._source[slots, prev_at] == source
+        vel = np.where(~has_prev[:, None], obs_vel,
+                       np.where(same[:, None], (bpos - self._pos[slots, prev_at]) / STEP_S, self._vel[slots, prev_at]))
+        at = tick % self._ring
+        self._pos[slots, at] = bpos
+        self._vel[slots, at] = vel
+        self._stamp[slots, at] = tick
+        self._source[slots, at] = source
+        self._last[slots] = tick
+
+        track_of = np.searchsorted(rows, tab.row_of)  # each observation's index among `rows`
+        alphabetical = {a: i for i, a in enumerate(sorted(set(names)))}
+        by_track = np.lexsort((np.array([alphabetical[a] for a in names]), track_of)).tolist()
+        sorted_names = [names[i] for i in by_track]
+        bounds = np.searchsorted(track_of[by_track], np.arange(len(rows) + 1)).tolist()
+        sees = (np.bincount(track_of[ego_visible], minlength=len(rows)) > 0).tolist()
+        cut = tick - self._ring + 1  # the first tick a history keeps
+        tracks = self.tracks
+        for k, (g, b, v) in enumerate(zip(gids, best_list, vel)):
+            o = obs[b]
+            tr = tracks.get(g)
+            if tr is None:
+                tr = tracks[g] = GlobalTrack(g)
+            elif tr.last_tick == tick - 1:
+                tr.history.pop(cut - 1, None)
+            else:
+                for old in range(tr.last_tick - self._ring + 1, cut):  # the ticks that fell out of it
+                    tr.history.pop(old, None)
+            tr.history[tick] = Sample(o.position, v, o.cov, o.agent, o.visible,
+                                      tuple(sorted_names[bounds[k]:bounds[k + 1]]), sees[k])
+            tr.last_tick = tick
+        self.links.update(zip(keys, zip(tab.gids[tab.row_of].tolist(), repeat(tick))))
+
+    def _code(self, name: str) -> int:
+        return self._codes.setdefault(name, len(self._codes))
+
+    def _new_slot(self, gid: int) -> int:
+        """A ring row for the new track `gid`, empty."""
+        if not self._free_slots:
+            n = len(self._last)
+            grow = max(n, 16)
+            self._pos = np.concatenate([self._pos, np.zeros((grow, self._ring, 2))])
+            self._vel = np.concatenate([self._vel, np.zeros((grow, self._ring, 2))])
+            self._stamp = np.concatenate([self._stamp, np.full((grow, self._ring), _NO_TICK)])
+            self._source = np.concatenate([self._source, np.zeros((grow, self._ring), np.int64)])
+            self._last = np.concatenate([self._last, np.full(grow, -1)])
+            self._free_slots = list(range(n + grow - 1, n - 1, -1))
+        s = self._free_slots.pop()
+        self._stamp[s] = _NO_TICK
+        self._last[s] = -1
+        self._slot[gid] = s
+        return s
 
     def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
@@ -192,25 +397,19 @@ class TrackFusion:
         A tick with no sample (a batch that came late, a tick the ego had to skip) is filled by linear
         interpolation between its neighbours if the hole is at most `max_gap` ticks; velocities are then
         backward differences of the filled positions, as on the wire."""
-        out = []
-        for gid in sorted(self.tracks):
-            tr = self.tracks[gid]
-            if tick - tr.last_tick > self.max_age_ticks:
-                continue
-            ticks = list(range(tr.last_tick - obs_steps + 1, tr.last_tick + 1))
-            # samples of the window and, for a hole at its start, up to max_gap ticks before it
-            have = [k for k in range(ticks[0] - max_gap, tr.last_tick + 1) if k in tr.history]
-            if have[0] > ticks[0] or np.max(np.diff(have), initial=1) - 1 > max_gap:
-                continue
-            if all(k in tr.history for k in ticks):
-                arr = np.array([np.concatenate([tr.history[k].position, tr.history[k].velocity]) for k in ticks])
-            else:
-                known = np.array([tr.history[k].position for k in have])
-                at = [ticks[0] - 1, *ticks]
-                pos = np.stack([np.interp(at, have, known[:, i]) for i in range(2)], axis=1)
-                vel = np.diff(pos, axis=0) / STEP_S
-                if ticks[0] in tr.history:
-                    vel[0] = tr.history[ticks[0]].velocity
-                arr = np.concatenate([pos[1:], vel], axis=1)
-            out.append((tr, arr))
-        return out
+        gids = [g for g in sorted(self.tracks) if tick - self.tracks[g].last_tick <= self.max_age_ticks]
+        if not gids:
+            return []
+        slots = np.array([self._slot[g] for g in gids], np.int64)
+        last = self._last[slots]
+        ticks = last[:, None] + np.arange(-(obs_steps + max_gap) + 1, 1)  # (P, max_gap + obs_steps)
+        at = ticks % self._ring
+        present = (self._stamp[slots[:, None], at] == ticks) & (ticks >= (last - self._ring + 1)[:, None])
+        rejected = window_rejected(present, max_gap)
+        full = present[:, max_gap:].all(axis=1)
+        arrs = np.concatenate([self._pos[slots[:, None], at], self._vel[slots[:, None], at]], axis=2)[:, max_gap:]
+        holes = np.flatnonzero(~rejected & ~full)
+        if len(holes):
+            arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
+                                         self._vel[slots[holes, None], at[holes]], max_gap)
+        return [(self.tracks[gids[k]], arrs[k]) for k in np.flatnonzero(~rejected).tolist()]

@@ -1,0 +1,139 @@
+"""Time per tick of cross-camera fusion, vectorised vs per observation (`coop bench-fusion`).
+
+A synthetic site (`synthetic_site`): groups of walkers far apart from each other, each camera seeing two
+neighbouring groups, so every walker is seen by two cameras with their own noise; walkers cross inside a
+group, coast (visible False, drifting), leave and are replaced; cameras' trackers swap two ids, cameras drop
+out for a while and come back with new ids, and whole ticks are lost. `bench_sites` times `step` + `due`
+per tick of `ego.fusion.TrackFusion` and of the per-observation reference (`ego.bench.fusion_reference`) on
+the same ticks, and checks that both give the same due windows.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
+from ego.fusion import Observation, TrackFusion
+from shared.timegrid import OBS_STEPS, STEP_S
+
+GROUP_SPACING_M = 40.0  # groups this far apart never come within a gate of each other
+GROUP_RADIUS_M = 6.0  # walkers of a group stay this close to its centre (they reflect at the edge)
+TRACE_LEVELS = np.array([0.01, 0.02, 0.04])  # m^2 per axis: few distinct traces, so ranks tie often
+
+
+@dataclass(frozen=True)
+class SiteSpec:
+    """A synthetic site: `agents` cameras (`ego` the ego camera's index), each with `tracks` local tracks."""
+
+    agents: int
+    tracks: int = 20
+    ego: int = 1
+    swap_p: float = 0.01  # per camera and tick: its tracker swaps two of its ids
+    coast_p: float = 0.05  # per observation: visible False, the position drifting from the truth
+    leave_p: float = 0.01  # per walker and tick: leaves, a new walker (new ids) takes its place
+    dropout_p: float = 0.005  # per camera and tick: its batches stop for 1-6 ticks, ids renewed after
+    lost_tick_p: float = 0.02  # per tick: no batch reaches the ego at all
+    noise_m: float = 0.08  # 1-sigma position noise of a camera's observation
+
+
+def camera_names(agents: int) -> list[str]:
+    return [f"cam{i:03d}" for i in range(agents)]
+
+
+def synthetic_site(spec: SiteSpec, ticks: int, seed: int = 0) -> Iterator[list[Observation]]:
+    """The observations of each of `ticks` ticks (an empty list: a lost tick), ego ground frame (m, m/s).
+
+    Camera c sees groups c and c + 1 (mod agents) of tracks // 2 walkers each."""
+    rng = np.random.default_rng(seed)
+    names = camera_names(spec.agents)
+    per_group = spec.tracks // 2
+    centres = np.stack([np.arange(spec.agents) * GROUP_SPACING_M, np.zeros(spec.agents)], axis=1)
+    walkers = spec.agents * per_group
+    group = np.repeat(np.arange(spec.agents), per_group)
+    pos = centres[group] + rng.uniform(-GROUP_RADIUS_M, GROUP_RADIUS_M, (walkers, 2)) / np.sqrt(2)
+    vel = rng.normal(0.0, 1.0, (walkers, 2))
+    sees = [np.flatnonzero((group == c) | (group == (c + 1) % spec.agents)) for c in range(spec.agents)]
+    ids = [rng.permutation(1000)[: len(w)] for w in sees]  # camera c's local id of its k-th walker
+    next_id = 1000
+    drift = np.zeros((spec.agents, walkers, 2))
+    away = np.zeros(spec.agents, int)  # ticks a camera is still out
+    for _ in range(ticks):
+        vel += rng.normal(0.0, 0.15, vel.shape)
+        pos += vel * STEP_S
+        off = pos - centres[group]
+        out = np.linalg.norm(off, axis=1) > GROUP_RADIUS_M
+        vel[out] = -vel[out]  # walk back in: walkers keep crossing each other
+        for w in np.flatnonzero(rng.random(walkers) < spec.leave_p):
+            pos[w] = centres[group[w]] + rng.uniform(-1.0, 1.0, 2)
+            for c in range(spec.agents):
+                k = np.flatnonzero(sees[c] == w)
+                if len(k):
+                    ids[c][k[0]], next_id = next_id, next_id + 1
+        lost = rng.random() < spec.lost_tick_p
+        obs: list[Observation] = []
+        for c in range(spec.agents):
+            if away[c] > 0:
+                away[c] -= 1
+                if away[c] == 0:  # back, restarted: new ids
+                    ids[c] = next_id + np.arange(len(sees[c]))
+                    next_id += len(sees[c])
+                continue
+            if rng.random() < spec.dropout_p:
+                away[c] = rng.integers(1, 7)
+                continue
+            if rng.random() < spec.swap_p:
+                a, b = rng.choice(len(sees[c]), 2, replace=False)
+                ids[c][a], ids[c][b] = ids[c][b], ids[c][a]
+            seen = sees[c]
+            coast = rng.random(len(seen)) < spec.coast_p
+            drift[c, seen] = np.where(coast[:, None], drift[c, seen] + rng.normal(0.0, 0.3, (len(seen), 2)), 0.0)
+            p = pos[seen] + rng.normal(0.0, spec.noise_m, (len(seen), 2)) + drift[c, seen]
+            v = vel[seen] + rng.normal(0.0, 0.2, (len(seen), 2))
+            var = rng.choice(TRACE_LEVELS, len(seen))
+            if lost:
+                continue
+            obs += [Observation(names[c], int(ids[c][k]), p[k], v[k], var[k] * np.eye(2), not bool(coast[k]))
+                    for k in range(len(seen))]
+        yield obs
+
+
+@dataclass(frozen=True)
+class FusionTiming:
+    agents: int
+    tracks: int
+    observations: float  # median observations per tick
+    reference_ms: float  # median per tick, step + due
+    vectorised_ms: float
+    same: bool  # every tick's due windows identical (gids, arrays)
+
+
+def _time_tick(f: TrackFusion | ReferenceFusion, tick: int, obs: list[Observation]) -> tuple[float, list]:
+    t0 = time.perf_counter()
+    f.step(tick, obs)
+    due = f.due(tick, OBS_STEPS)
+    return (time.perf_counter() - t0) * 1e3, [(tr.gid, arr) for tr, arr in due]
+
+
+def bench_site(spec: SiteSpec, ticks: int, warmup: int, seed: int = 0, gate_m: float = 1.0,
+               max_age_ticks: int = 5) -> FusionTiming:
+    """Both implementations over the same `ticks` ticks; medians of the ticks after `warmup` (the first
+    association of everyone and the filling of the histories are not the steady state)."""
+    ego = camera_names(spec.agents)[spec.ego]
+    ref, vec = ReferenceFusion(ego, gate_m, max_age_ticks), TrackFusion(ego, gate_m, max_age_ticks)
+    t_ref, t_vec, n_obs, same = [], [], [], True
+    for tick, obs in enumerate(synthetic_site(spec, ticks, seed)):
+        a, due_ref = _time_tick(ref, tick, obs)
+        b, due_vec = _time_tick(vec, tick, obs)
+        same &= len(due_ref) == len(due_vec) and all(
+            g == h and np.array_equal(x, y) for (g, x), (h, y) in zip(due_ref, due_vec))
+        if tick >= warmup:
+            t_ref.append(a)
+            t_vec.append(b)
+            n_obs.append(len(obs))
+    return FusionTiming(spec.agents, spec.tracks, statistics.median(n_obs), statistics.median(t_ref),
+                        statistics.median(t_vec), same)

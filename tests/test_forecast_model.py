@@ -12,6 +12,7 @@ import pytest
 import torch
 from scipy.stats import ks_2samp
 
+from ego.bench.forecast import OneBatchModel, script
 from ego.forecast.lstm_runtime import LstmForecaster, load_torchscript
 from ego.forecast.registry import make_forecaster
 from ego.training.eth_ucy import load_split
@@ -67,6 +68,37 @@ def test_mc_dropout_samples_differ_and_dropout_off_repeats(module: torch.jit.Scr
     d1, d2 = module.deterministic(obs), module.deterministic(obs)
     assert d1.shape == (3, 1, 12, 5)
     assert torch.equal(d1, d2)
+
+
+def test_blocked_module_equals_the_one_batch_formulation() -> None:
+    # the blocks (here 2 windows x 3 samples, the last block 1 window), the time-major LSTMs and the single
+    # torch.rand draw change neither the function nor the random stream: same seed, same samples as the
+    # formulation shipped before; embed != hidden checks the layout of the masks in the one draw
+    torch.manual_seed(0)
+    new = LstmEncoderDecoder(hidden=16, embed=24, dropout=0.3, chunk_rows=7)
+    new.get_buffer("cov_scale").copy_(torch.linspace(0.5, 1.5, 12))
+    old = OneBatchModel(hidden=16, embed=24, dropout=0.3)
+    old.load_state_dict(new.state_dict())
+    s_new, s_old = script(new), script(old)
+    obs = torch.as_tensor(walks(5, seed=3))
+    with torch.no_grad():
+        torch.testing.assert_close(s_new.deterministic(obs), s_old.deterministic(obs), rtol=1e-5, atol=1e-5)
+        for method in ("forward", "predictive"):
+            torch.manual_seed(7)
+            a = getattr(s_new, method)(obs, 3)
+            torch.manual_seed(7)
+            b = getattr(s_old, method)(obs, 3)
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        torch.manual_seed(8)
+        other = s_new.predictive(obs, 3)
+    assert float((other - a).abs().max()) > 1e-3  # another seed, other masks: the comparison can fail
+    # training runs the same code with autograd (one block): the gradient reaches the first layer
+    torch.manual_seed(7)
+    x, _ = canonical_tensors(walks(4), np.zeros((4, 12, 2), np.float32))
+    new.train()
+    new.core(x, 2, True)[..., 0:2].sum().backward()
+    weight = new.get_parameter("embed.weight")
+    assert weight.grad is not None and float(weight.grad.abs().sum()) > 0
 
 
 @torch.no_grad()

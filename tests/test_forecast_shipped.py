@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ego.bench.forecast import OneBatchModel, script
+from ego.forecast.lstm_runtime import load_torchscript
 from ego.forecast.registry import MODELS_DIR, make_forecaster
 from ego.training.eth_ucy import FOLDS, load_split
 from ego.training.metrics import ade_fde, gaussian_nll
@@ -59,3 +61,22 @@ def test_shipped_files_load_without_this_project(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_shipped_files_sample_as_the_one_batch_formulation_of_their_weights(eth_ucy_dir: Path) -> None:
+    # the files were re-exported (coop export-model) with the blocked module code: from each file's own
+    # state dict, the formulation shipped before gives the same forecasts, MC-dropout samples included
+    obs = torch.as_tensor(load_split(eth_ucy_dir, "zara1", "test").obs[:150])  # x 20 samples: 2 blocks
+    for name in ["default", *FOLDS]:
+        shipped = load_torchscript(MODELS_DIR / f"{name}.pt")
+        assert int(shipped.chunk_rows) < 150 * 20
+        old = OneBatchModel(int(shipped.hidden), int(shipped.embed_size), float(shipped.p))
+        old.load_state_dict(shipped.state_dict())
+        ref = script(old)
+        with torch.inference_mode():
+            torch.testing.assert_close(shipped.deterministic(obs), ref.deterministic(obs), rtol=1e-5, atol=1e-5)
+            torch.manual_seed(3)
+            a = shipped.predictive(obs, 20, False)
+            torch.manual_seed(3)
+            b = ref.predictive(obs, 20, False)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

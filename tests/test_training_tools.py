@@ -49,8 +49,13 @@ def test_fit_cv_train_eval_chain(eth_ucy_dir: Path, tmp_path: Path, capsys: pyte
 
 def test_bench_forecast_times_shipped_and_naive(capsys: pytest.CaptureFixture[str]) -> None:
     assert coop(["bench-forecast", "--model", str(MODELS_DIR / "default.pt"), "--peds", "1", "3", "--samples", "2",
-                 "--reps", "1", "--threads", "1", "--steps-at", "2", "2", "--naive-max-passes", "4"]) == 0
+                 "--reps", "1", "--threads", "1", "--steps-at", "2", "2", "--naive-max-passes", "4",
+                 "--compare", "5x2"]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| 1 | 2 |") or line.startswith("| 3 | 2 |")]
     assert len(rows) == 2 and rows[0].endswith("x |") and "(skipped)" in rows[1]  # 3 x 2 passes > 4: skipped
-    assert "| shipped, 1 thread(s) |" in out and "per-sequence masks + embedding shared (shipped)" in out
+    compared = [line for line in out.splitlines() if line.startswith("| 5 | 2 |")]
+    assert len(compared) == 1 and len(compared[0].split("|")) == 9 and compared[0].endswith("x |")
+    assert "| shipped, 1 thread(s) |" in out and "(shipped before)" in out
+    assert "rows through the whole network (shipped)" in out and "tried: eager, int8" in out
+    assert coop(["bench-forecast", "--compare", "1000"]) == 2  # a cell is P x N

@@ -1,13 +1,15 @@
 """Time per tick of the shipped MC-dropout runtime vs the naive reading of the paper (`coop bench-forecast`).
 
-Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N samples as one batch.
+Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N samples in one call.
 Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
 `engineering_steps` times the steps from one to the other at one (P, N) on same-shape random weights (time
-does not depend on the weights' values). The measurements are generators: each row comes as it is measured.
+does not depend on the weights' values); `old_vs_new` times the runtime on the formulation shipped before
+(`OneBatchModel`) against the shipped one with the same weights. The measurements are generators: each row comes as it is measured.
 """
 
 from __future__ import annotations
 
+import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -18,10 +20,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ego.bench.timing import median_ms, timings_ms
+from ego.bench.timing import alternating_ms, median_ms, timings_ms
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.training.eth_ucy import load_split
 from ego.training.lstm_model import LstmEncoderDecoder
+from ego.training.train import eager_from_torchscript, export_torchscript
 from shared.timegrid import STEP_S
 
 
@@ -36,7 +39,55 @@ def naive_forecast(model: LstmEncoderDecoder, obs: torch.Tensor, n_samples: int)
     return torch.cat(out, 0)
 
 
-class PerStepDropout(LstmEncoderDecoder):
+class OneBatchModel(LstmEncoderDecoder):
+    """The formulation shipped before the row blocks: batch-major LSTMs over all P x N rows at once, the
+    embedding expanded to the rows by a copy, one `torch.rand` call per dropout mask (the same random
+    stream as `dropout_masks`). Same weights and state dict as `LstmEncoderDecoder`: the reference the
+    blocked module is tested and timed against."""
+
+    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1) -> None:
+        super().__init__(hidden, embed, dropout)
+        for lstm in (self.enc1, self.enc2, self.dec1, self.dec2):
+            lstm.batch_first = True
+
+    def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
+        p = self.p
+        b = x.shape[0]
+        rows = b * n_samples
+        e = F.relu(self.embed(x))
+        e = e.unsqueeze(1).expand(b, n_samples, 8, self.embed_size).reshape(rows, 8, self.embed_size)
+        e = seq_dropout(e, p, sample)
+        o1, (h1, c1) = self.enc1(e)
+        o1 = seq_dropout(F.relu(o1), p, sample)
+        _, (h2, c2) = self.enc2(o1)
+        z = seq_dropout(F.relu(h2[0]).unsqueeze(1), p, sample)
+        d_in = z.expand(rows, 12, self.hidden)
+        d1, _ = self.dec1(d_in, (h1, c1))
+        d1 = seq_dropout(F.relu(d1), p, sample)
+        d2, _ = self.dec2(d1, (h2, c2))
+        d2 = seq_dropout(F.relu(d2), p, sample)
+        out = self.head(d2)
+        k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(1, 12, 1)
+        cv = (x[:, -1:, 2:4] * (k * self.step_s)).unsqueeze(1).expand(b, n_samples, 12, 2).reshape(rows, 12, 2)
+        mean = cv + out[..., 0:2]
+        la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
+        lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
+        lb = out[..., 3]
+        sxx = la * la + 1e-4
+        sxy = la * lb
+        syy = lb * lb + lc * lc + 1e-4
+        return torch.cat([mean, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1)
+
+
+def seq_dropout(x: torch.Tensor, p: float, sample: bool) -> torch.Tensor:
+    """`OneBatchModel`'s dropout: one mask per sequence of `x` (B, T, F), kept units scaled by 1 / (1 - p)."""
+    if not sample or p <= 0.0:
+        return x
+    keep = (torch.rand(x.shape[0], 1, x.shape[2], dtype=x.dtype, device=x.device) >= p).to(x.dtype)
+    return x * (keep * (1.0 / (1.0 - p)))
+
+
+class PerStepDropout(OneBatchModel):
     """Reference for the steps table: a fresh dropout mask at every time step and element (`F.dropout`),
     the input expanded to P x N rows before the embedding, as a direct batched reading would do."""
 
@@ -64,7 +115,58 @@ class PerStepDropout(LstmEncoderDecoder):
         return torch.cat([mean, cov], dim=-1)
 
 
+class HoistedDecoderInput(LstmEncoderDecoder):
+    """Tried and kept out: decoder 1's input is the same vector z at all 12 steps, so its input projection
+    W_ih z + b is computed once per row and the recurrence is written out (12 x (h W_hh^T + gx), then the
+    gates). Same function as `LstmEncoderDecoder.block` to float rounding; op by op it loses to the fused
+    kernel, which runs the 12 projections as one GEMM and the gates in one pass."""
+
+    def block(self, e: torch.Tensor, cv: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor,
+              n_samples: int, drop: bool) -> torch.Tensor:
+        t, w, f = e.shape
+        rows = w * n_samples
+        if drop:
+            xin = (e.unsqueeze(2) * e_mask.view(1, w, n_samples, f)).view(t, rows, f)
+        else:
+            xin = e.unsqueeze(2).expand(t, w, n_samples, f).reshape(t, rows, f)
+        o1, (h1, c1) = self.enc1(xin)
+        o1 = F.relu(o1)
+        if drop:
+            o1 = o1 * h_mask[0]
+        _, (h2, c2) = self.enc2(o1)
+        z = F.relu(h2[0])
+        if drop:
+            z = z * h_mask[1]
+        # nn.Module.__getattr__ types the LSTM's parameters Tensor | Module
+        gx = torch.addmm(self.dec1.bias_ih_l0 + self.dec1.bias_hh_l0,  # type: ignore[operator]
+                         z, self.dec1.weight_ih_l0.t())  # type: ignore[operator]
+        w_hh = self.dec1.weight_hh_l0.t()  # type: ignore[operator]
+        h = h1[0]
+        c = c1[0]
+        steps: list[torch.Tensor] = []
+        for _step in range(12):
+            i, fg, g, o = torch.addmm(gx, h, w_hh).chunk(4, 1)
+            c = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            steps.append(h)
+        d1 = F.relu(torch.stack(steps, 0))
+        if drop:
+            d1 = d1 * h_mask[2]
+        d2, _ = self.dec2(d1, (h2, c2))
+        d2 = F.relu(d2)
+        if drop:
+            d2 = d2 * h_mask[3]
+        out = self.head(d2)
+        mean = (out[..., 0:2].view(12, w, n_samples, 2) + cv.unsqueeze(2)).view(12, rows, 2)
+        la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
+        lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
+        lb = out[..., 3]
+        cov = torch.stack([la * la + 1e-4, la * lb, lb * lb + lc * lc + 1e-4], dim=-1)
+        return torch.cat([mean, cov], dim=-1).transpose(0, 1)
+
+
 def script(model: torch.nn.Module) -> torch.jit.ScriptModule:
+    """`model` in eval mode, scripted (torch.jit's DeprecationWarning filtered)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return torch.jit.script(model.eval())
@@ -85,7 +187,6 @@ def aggregate_naive(model: LstmEncoderDecoder, obs: torch.Tensor, n: int) -> np.
     """Predictive means (P, 12, 2) of `naive_forecast`: what the naive reading computes per tick."""
     s = naive_forecast(model, obs, n)
     return s[..., 0:2].mean(1).numpy()
-
 
 
 @dataclass(frozen=True)
@@ -114,31 +215,87 @@ def shipped_vs_naive(shipped: LstmForecaster, eager: LstmEncoderDecoder, obs_all
             yield TickTiming(p, n, t_ship, t_min, t_naive)
 
 
+@dataclass(frozen=True)
+class OldNewTiming:
+    """One (P, N) cell of `LstmForecaster.forecast` on the formulation shipped before (`OneBatchModel`) and
+    on the shipped one, same weights, timed alternately: median and minimum ms per tick of each."""
+
+    peds: int
+    samples: int
+    old_ms: float
+    old_min_ms: float
+    new_ms: float
+    new_min_ms: float
+
+
+def old_vs_new(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int]], threads: int,
+               reps: int) -> Iterator[OldNewTiming]:
+    """Times the forecaster of `model_path` against the same weights in `OneBatchModel` (written to a
+    temporary TorchScript file, loaded by the same runtime) on the first P windows of `obs_all` for every
+    (P, N) in `cells`, the two alternating within each of `reps` rounds."""
+    eager = eager_from_torchscript(model_path)
+    old = OneBatchModel(eager.hidden, eager.embed_size, eager.p)
+    old.load_state_dict(eager.state_dict())
+    with tempfile.TemporaryDirectory() as tmp:
+        old_path = Path(tmp) / "one_batch.pt"
+        export_torchscript(old, old_path)
+        old_fc = LstmForecaster(old_path, n_samples=1, threads=threads)
+        new_fc = LstmForecaster(model_path, n_samples=1, threads=threads)
+        for p, n in cells:
+            obs = obs_all[:p]
+            (o_med, o_min), (n_med, n_min) = alternating_ms(
+                [partial(old_fc.forecast, obs, 1, n), partial(new_fc.forecast, obs, 1, n)], reps)
+            yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
+
+
 def engineering_steps(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int,
                       reps: int) -> Iterator[tuple[str, float]]:
-    """(step, median ms per tick) of the engineering steps one at a time at P pedestrians x N samples, then
-    the shipped model on 1 thread (when `threads` is not 1) and on `threads`; leaves torch on `threads`."""
+    """(step, median ms per tick) of the engineering steps at P pedestrians x N samples, all timed in turn
+    within each of `reps` rounds, then the shipped model on 1 thread (when `threads` is not 1) and on
+    `threads`; leaves torch on `threads`. Rows marked "tried" are measured alternatives not shipped."""
     obs = torch.as_tensor(obs_all[:p])
     torch.manual_seed(0)
-    h64_step = PerStepDropout(64, 64, shipped.p).eval()
-    h64_var = LstmEncoderDecoder(64, 64, shipped.p).eval()
-    small_step = PerStepDropout(shipped.hidden, shipped.embed_size, shipped.p).eval()
-    small_var = LstmEncoderDecoder(shipped.hidden, shipped.embed_size, shipped.p).eval()
-    s_h64_step, s_h64_var, s_small_step, s_small_var = (script(m) for m in (h64_step, h64_var, small_step, small_var))
+    hid, emb, drop = shipped.hidden, shipped.embed_size, shipped.p
+    h64_step = PerStepDropout(64, 64, drop).eval()
+    h64_var = OneBatchModel(64, 64, drop).eval()
+    small_step = PerStepDropout(hid, emb, drop).eval()
+    small_var = OneBatchModel(hid, emb, drop).eval()
+    weights = small_var.state_dict()
+    one_block = LstmEncoderDecoder(hid, emb, drop, chunk_rows=p * n)
+    blocked = LstmEncoderDecoder(hid, emb, drop)
+    hoisted = HoistedDecoderInput(hid, emb, drop)
+    for m in (one_block, blocked, hoisted):
+        m.load_state_dict(weights)
+    s_h64_step, s_h64_var, s_small_step, s_small_var, s_one, s_blocked, s_hoisted = (
+        script(m) for m in (h64_step, h64_var, small_step, small_var, one_block, blocked, hoisted))
+    eager_fp32 = blocked.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", UserWarning)  # torch's notice that quantized tensors are deprecated
+        eager_int8 = torch.ao.quantization.quantize_dynamic(LstmEncoderDecoder(hid, emb, drop).eval(),
+                                                            {torch.nn.LSTM, torch.nn.Linear}, dtype=torch.qint8)
     rows: list[tuple[str, Callable[[], object]]] = [
         ("hidden 64, eager, per-step dropout masks, one batch of P x N", lambda: h64_step(obs, n)),
         ("hidden 64, TorchScript, per-step masks", lambda: s_h64_step(obs, n)),
         ("hidden 64, TorchScript, per-sequence masks + embedding shared", lambda: s_h64_var(obs, n)),
-        (f"hidden {shipped.hidden}, TorchScript, per-step masks", lambda: s_small_step(obs, n)),
-        (f"hidden {shipped.hidden}, TorchScript, per-sequence masks + embedding shared (shipped)",
-         lambda: s_small_var(obs, n)),
-        (f"hidden {shipped.hidden}, shipped + predictive aggregation inside TorchScript",
+        (f"hidden {hid}, TorchScript, per-step masks", lambda: s_small_step(obs, n)),
+        (f"hidden {hid}, TorchScript, per-sequence masks + embedding shared", lambda: s_small_var(obs, n)),
+        (f"hidden {hid}, + predictive aggregation inside TorchScript (shipped before)",
          lambda: s_small_var.predictive(obs, n, False)),
+        ("+ time-major LSTMs, masks broadcast over the window's embedding (no copy), one torch.rand",
+         lambda: s_one.predictive(obs, n, False)),
+        (f"+ blocks of {blocked.chunk_rows} rows through the whole network (shipped)",
+         lambda: s_blocked.predictive(obs, n, False)),
+        ("tried: + decoder 1's W_ih z + b once per row, hand-written recurrence",
+         lambda: s_hoisted.predictive(obs, n, False)),
+        ("tried: shipped code eager (reference for the next row)", lambda: eager_fp32.predictive(obs, n, False)),
+        ("tried: eager, int8 dynamic quantization of the LSTMs and Linears",
+         lambda: eager_int8.predictive(obs, n, False)),
     ]
     with torch.inference_mode():
-        for name, fn in rows:
-            yield name, median_ms(fn, reps)
+        for (name, _), (t, _) in zip(rows, alternating_ms([fn for _, fn in rows], reps), strict=True):
+            yield name, t
         for th in ([1] if threads != 1 else []) + [threads]:
             torch.set_num_threads(th)
-            yield f"shipped, {th} thread(s)", median_ms(lambda: s_small_var.predictive(obs, n, False), reps)
+            yield f"shipped, {th} thread(s)", median_ms(lambda: s_blocked.predictive(obs, n, False), reps)
     torch.set_num_threads(threads)

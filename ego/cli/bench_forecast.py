@@ -2,10 +2,12 @@
 
 `coop bench-forecast`: time per tick of the shipped MC-dropout runtime vs the naive reading of the paper
 (`ego.bench.forecast`). Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N
-samples as one batch. Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
+samples in one call. Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
 Both run in one process, one after the other, for P in {1, 8, 32, 100} x N in {20, 50, 100}; the ratio is
-naive / shipped. A second table times the engineering steps at one (P, N) on same-shape random weights
-(time does not depend on the weights' values).
+naive / shipped. A second table times, in the same runtime, the formulation shipped before (one batch of
+P x N rows) against the shipped one (blocks of rows) with the same weights, at P x N in {1000 x 20,
+1000 x 50, 100 x 100}. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
+random weights (time does not depend on the weights' values), the rows timed in turn.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from pathlib import Path
 
 import torch
 
-from ego.bench.forecast import bench_inputs, engineering_steps, shipped_vs_naive
+from ego.bench.forecast import bench_inputs, engineering_steps, old_vs_new, shipped_vs_naive
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.registry import MODELS_DIR
 from ego.training.train import eager_from_torchscript
+from shared.errors import ConfigError
 from shared.paths import default_data_dir
 
 
@@ -32,16 +35,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, nargs="+", default=[20, 50, 100])
     parser.add_argument("--naive-max-passes", type=int, default=10000,
                         help="skip the naive timing when P x N exceeds this (it runs P x N forward passes)")
-    parser.add_argument("--steps-at", type=int, nargs=2, default=[32, 100], metavar=("P", "N"),
+    parser.add_argument("--compare", nargs="*", default=["1000x20", "1000x50", "100x100"], metavar="PxN",
+                        help="cells timed on the formulation shipped before vs the shipped one (none: skip)")
+    parser.add_argument("--steps-at", type=int, nargs=2, default=[1000, 20], metavar=("P", "N"),
                         help="(P, N) for the table of engineering steps")
     parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
 
 
+def parse_cell(text: str) -> tuple[int, int]:
+    """'1000x20' -> (1000, 20); ConfigError naming --compare otherwise."""
+    p, sep, n = text.partition("x")
+    if not sep or not p.isdigit() or not n.isdigit() or int(p) < 1 or int(n) < 1:
+        raise ConfigError(f"--compare: expected cells like 1000x20 (P pedestrians x N samples), got '{text}'")
+    return int(p), int(n)
+
+
 def run(args: argparse.Namespace) -> int:
+    cells = [parse_cell(c) for c in args.compare]
     torch.set_num_threads(args.threads)
     shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
     eager = eager_from_torchscript(args.model)
-    obs_all = bench_inputs(args.data, max(args.peds))
+    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells), args.steps_at[0]]))
     print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
           f"median of {args.reps} (naive: 1 run)")
     print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
@@ -52,10 +66,18 @@ def run(args: argparse.Namespace) -> int:
                   f"| {r.naive_ms / r.shipped_ms:.0f}x |", flush=True)
         else:
             print(f"| {r.peds} | {r.samples} | {r.shipped_ms:.1f} | {r.shipped_min_ms:.1f} | (skipped) | |", flush=True)
+    if cells:
+        print(f"\nBefore (one batch of P x N rows) vs shipped (blocks of rows), same weights, same runtime, timed "
+              f"alternately, median of {args.reps}:")
+        print("| P | N | before ms/tick (median) | before min | shipped ms/tick (median) | shipped min | before / shipped |")
+        print("|---|---|---|---|---|---|---|")
+        for c in old_vs_new(args.model, obs_all, cells, args.threads, args.reps):
+            print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
+                  f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
     if not args.no_steps:
         p, n = args.steps_at
         print(f"\nEngineering steps at P = {p}, N = {n} ({args.threads} threads unless noted; same-shape random "
-              "weights):")
+              f"weights; the rows timed in turn, median of {args.reps}):")
         print("| step | ms/tick | vs first row |")
         print("|---|---|---|")
         first = None

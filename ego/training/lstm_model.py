@@ -71,19 +71,26 @@ def params_from_canonical(
 
 
 class LstmEncoderDecoder(nn.Module):
-    """`core` maps canonical states (B, 8, 4) to canonical per-step Gaussians (B, 12, 5) {x, y, sxx, sxy, syy}."""
+    """`core` maps canonical states (B, 8, 4) to canonical per-step Gaussians (B, 12, 5) {x, y, sxx, sxy, syy}.
 
-    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1) -> None:
+    The LSTMs run time-major (T, rows, F), the layout of the CPU's fused (oneDNN) kernel, so no transposes go
+    in or out of them; `chunk_rows` bounds the rows run through the network at once (whole windows, each
+    with all its samples), which keeps one block's activations in the CPU's L2 cache. Neither is part of
+    the state dict: files exported by older code load into this module unchanged.
+    """
+
+    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1, chunk_rows: int = 2048) -> None:
         super().__init__()
         self.hidden = hidden
         self.embed_size = embed
         self.p = dropout
+        self.chunk_rows = chunk_rows
         self.step_s = STEP_S  # s between grid ticks: TorchScript keeps module attributes, not globals
         self.embed = nn.Linear(4, embed)
-        self.enc1 = nn.LSTM(embed, hidden, batch_first=True)
-        self.enc2 = nn.LSTM(hidden, hidden, batch_first=True)
-        self.dec1 = nn.LSTM(hidden, hidden, batch_first=True)
-        self.dec2 = nn.LSTM(hidden, hidden, batch_first=True)
+        self.enc1 = nn.LSTM(embed, hidden)
+        self.enc2 = nn.LSTM(hidden, hidden)
+        self.dec1 = nn.LSTM(hidden, hidden)
+        self.dec2 = nn.LSTM(hidden, hidden)
         self.head = nn.Linear(hidden, 5)
         # per-step scale of the predictive covariance, fitted on validation data (1 = uncalibrated)
         self.register_buffer("cov_scale", torch.ones(PRED_STEPS))
@@ -91,39 +98,76 @@ class LstmEncoderDecoder(nn.Module):
     def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
         """`x` (B, 8, 4) canonical states; `n_samples` passes per row (dropout masks differ between them);
         `sample` keeps dropout on. Returns (B * n_samples, 12, 5) canonical, row b * n_samples + i being
-        pass i of window b. The embedding (deterministic before its dropout) runs once per window."""
-        p = self.p
+        pass i of window b. The embedding (deterministic before its dropout) and the constant-velocity
+        extrapolation run once per window. Every dropout mask of the call comes from one `torch.rand`
+        draw, in the order the layers use them (embedding, encoder 1, encoded vector, decoder 1, decoder 2;
+        within a layer row by row): the same random stream as one draw per layer."""
         b = x.shape[0]
         rows = b * n_samples
-        e = F.relu(self.embed(x))
-        e = e.unsqueeze(1).expand(b, n_samples, 8, self.embed_size).reshape(rows, 8, self.embed_size)
-        e = seq_dropout(e, p, sample)
-        o1, (h1, c1) = self.enc1(e)
-        o1 = seq_dropout(F.relu(o1), p, sample)
+        drop = sample and self.p > 0.0
+        e = F.relu(self.embed(x.transpose(0, 1)))  # (8, B, E)
+        k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(12, 1, 1)
+        cv = x[:, -1, 2:4].unsqueeze(0) * (k * self.step_s)  # (12, B, 2)
+        if drop:
+            masks = dropout_masks(rows, self.embed_size, self.hidden, self.p, x.dtype, x.device)
+            e_mask = masks[: rows * self.embed_size].view(rows, self.embed_size)
+            h_mask = masks[rows * self.embed_size :].view(4, rows, self.hidden)
+        else:
+            e_mask = torch.empty(0, dtype=x.dtype, device=x.device)
+            h_mask = e_mask
+        per = max(1, self.chunk_rows // max(n_samples, 1))  # windows per block
+        out: list[torch.Tensor] = []
+        for w0 in range(0, b, per):
+            w1 = min(b, w0 + per)
+            r0 = w0 * n_samples
+            r1 = w1 * n_samples
+            out.append(self.block(e[:, w0:w1], cv[:, w0:w1], e_mask[r0:r1] if drop else e_mask,
+                                  h_mask[:, r0:r1] if drop else h_mask, n_samples, drop))
+        # contiguous as before: the aggregation's sums then add in the same order, to the last bit
+        return torch.cat(out, 0) if len(out) > 1 else out[0].contiguous()
+
+    def block(self, e: torch.Tensor, cv: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor,
+              n_samples: int, drop: bool) -> torch.Tensor:
+        """One block of W windows: embeddings `e` (8, W, E), constant-velocity means `cv` (12, W, 2), masks
+        `e_mask` (W * N, E) and `h_mask` (4, W * N, H) already scaled by 1 / (1 - p) (unused unless
+        `drop`). Returns (W * N, 12, 5) canonical (a transposed view)."""
+        t, w, f = e.shape
+        rows = w * n_samples
+        if drop:  # the product broadcasts the window's embedding over its samples: no expanded copy
+            xin = (e.unsqueeze(2) * e_mask.view(1, w, n_samples, f)).view(t, rows, f)
+        else:
+            xin = e.unsqueeze(2).expand(t, w, n_samples, f).reshape(t, rows, f)
+        o1, (h1, c1) = self.enc1(xin)
+        o1 = F.relu(o1)
+        if drop:
+            o1 = o1 * h_mask[0]
         _, (h2, c2) = self.enc2(o1)
-        z = seq_dropout(F.relu(h2[0]).unsqueeze(1), p, sample)
-        d_in = z.expand(rows, 12, self.hidden)
-        d1, _ = self.dec1(d_in, (h1, c1))
-        d1 = seq_dropout(F.relu(d1), p, sample)
+        z = F.relu(h2[0])
+        if drop:
+            z = z * h_mask[1]
+        d1, _ = self.dec1(z.expand(12, rows, self.hidden), (h1, c1))
+        d1 = F.relu(d1)
+        if drop:
+            d1 = d1 * h_mask[2]
         d2, _ = self.dec2(d1, (h2, c2))
-        d2 = seq_dropout(F.relu(d2), p, sample)
-        out = self.head(d2)
+        d2 = F.relu(d2)
+        if drop:
+            d2 = d2 * h_mask[3]
+        out = self.head(d2)  # (12, rows, 5)
         # mean = constant-velocity extrapolation + learned offset; covariance from a Cholesky factor
-        k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(1, 12, 1)
-        cv = (x[:, -1:, 2:4] * (k * self.step_s)).unsqueeze(1).expand(b, n_samples, 12, 2).reshape(rows, 12, 2)
-        mean = cv + out[..., 0:2]
+        mean = (out[..., 0:2].view(12, w, n_samples, 2) + cv.unsqueeze(2)).view(12, rows, 2)
         la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
         lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
         lb = out[..., 3]
         sxx = la * la + 1e-4  # VAR_FLOOR_M2
         sxy = la * lb
         syy = lb * lb + lc * lc + 1e-4
-        return torch.cat([mean, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1)
+        return torch.cat([mean, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1).transpose(0, 1)
 
     def forward(self, obs: torch.Tensor, n_samples: int) -> torch.Tensor:
         """MC-dropout samples. `obs` (P, 8, 4) float32 {x, y, u, v} m and m/s, any frame. Returns
         (P, N, 12, 5) {x, y, sxx, sxy, syy} (m, m^2) in the input frame, one row per dropout sample;
-        the P x N passes run as one batch. Seed with torch.manual_seed for repeatable samples."""
+        the P x N passes run in blocks of `chunk_rows`. Seed with torch.manual_seed for repeatable samples."""
         x, origin, cos, sin = to_canonical(obs)
         out = self.core(x, n_samples, True).reshape(x.shape[0], n_samples, 12, 5)
         return params_from_canonical(out, origin, cos, sin)
@@ -148,13 +192,14 @@ class LstmEncoderDecoder(nn.Module):
         return params_from_canonical(aggregate(s, spread_only, scale), origin, cos, sin)  # type: ignore[arg-type]
 
 
-def seq_dropout(x: torch.Tensor, p: float, sample: bool) -> torch.Tensor:
-    """Dropout with one mask per sequence, shared by its time steps (Gal & Ghahramani 2016, the variational
-    RNN dropout MC dropout is grounded on): `x` (B, T, F); kept units scaled by 1 / (1 - p)."""
-    if not sample or p <= 0.0:
-        return x
-    keep = (torch.rand(x.shape[0], 1, x.shape[2], dtype=x.dtype, device=x.device) >= p).to(x.dtype)
-    return x * (keep * (1.0 / (1.0 - p)))
+def dropout_masks(rows: int, embed: int, hidden: int, p: float, dtype: torch.dtype,
+                  device: torch.device) -> torch.Tensor:
+    """Every variational dropout mask of one pass (Gal & Ghahramani 2016, the RNN dropout MC dropout is
+    grounded on: one mask per sequence, shared by its time steps), flat: rows x `embed` for the embedding,
+    then 4 x rows x `hidden` (encoder 1's output, the encoded vector, decoder 1, decoder 2). Kept units
+    are 1 / (1 - p), dropped ones 0. One `torch.rand` call, the same stream as one call per mask in turn."""
+    u = torch.rand(rows * (embed + 4 * hidden), dtype=dtype, device=device)
+    return (u >= p) * (1.0 / (1.0 - p))  # bool x float: the kept units in one pass
 
 
 def aggregate(samples: torch.Tensor, spread_only: bool, cov_scale: torch.Tensor) -> torch.Tensor:

@@ -264,3 +264,12 @@ def eager_from_torchscript(path: Path) -> LstmEncoderDecoder:
     model = LstmEncoderDecoder(int(scripted.hidden), int(scripted.embed_size), float(scripted.p))
     model.load_state_dict(scripted.state_dict())
     return model.eval()
+
+
+def reexport_torchscript(path: Path) -> LstmEncoderDecoder:
+    """Rewrites the TorchScript file at `path` with this project's module code and the file's own weights
+    and calibration (state dict, hidden, embedding size, dropout): how the shipped files take up a change of
+    the code that leaves the function unchanged. Returns the eager module that was written."""
+    model = eager_from_torchscript(path)
+    export_torchscript(model, path)
+    return model

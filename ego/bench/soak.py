@@ -1,7 +1,7 @@
 """Days of running in an hour: the demo site plus a load of simulated agents at N x clock speed (`coop soak`).
 
 `run_soak` starts the demo's coop-ego (configs/ego.yaml, its recording rotated every `rotate_s` wall
-seconds) and its two coop-agents with a shared simulated clock running `speed` times faster than the wall,
+seconds, without the scene channels) and its two coop-agents with a shared simulated clock running `speed` times faster than the wall,
 plus `load_agents` simulated agents of `load_tracks` pedestrians each (ego/bench/load.py's publisher, on the
 same clock), all on loopback. Every `sample_s` it reads, for each process, the resident memory, open file
 descriptors, open sockets (the Zenoh links among them) and threads from /proc, and the ego's health
@@ -92,7 +92,9 @@ def soak_ego_config(path: Path, names: list[str], record_dir: Path, rotate_s: fl
         cfg["forecaster"]["kind"] = forecaster
     cfg["agents"] = [*cfg["agents"], *names]
     cfg["poses"] = {n: {"rpy_deg": [0, 0, 0], "t": list(agent_offset(i + 1))} for i, n in enumerate(names)}
-    cfg["recording"].update(dir=str(record_dir), rotate_s=rotate_s)
+    # without the Foxglove scene channels: building them costs tens of ms a tick at 100 pedestrians (README,
+    # "Viewing a recording"), more than a tick lasts at 10x; `coop export-scene` adds them afterwards
+    cfg["recording"].update(dir=str(record_dir), rotate_s=rotate_s, scene=False)
     cfg["state_dir"] = str(record_dir / "state")
     path.write_text(yaml.safe_dump(cfg))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 from shared.bus import free_loopback_port
 from shared.paths import default_data_dir
+from shared.programs import program_argv
 
 
 def _data(name: str) -> Path:
@@ -47,3 +49,17 @@ def pets_dir() -> Path:
 def free_port() -> Callable[[], int]:
     """Returns a function giving a fresh free TCP port on 127.0.0.1."""
     return free_loopback_port
+
+
+@pytest.fixture(scope="session")
+def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ego's recording of one `coop demo --duration 30 --speed 3 --no-view` (the Quick start's command,
+    configs/ego.yaml with its scene channels), made once per session for the tests that read one."""
+    d = tmp_path_factory.mktemp("demo")
+    # 30 s: coop-ego takes 8-17 s to come up on a loaded 2-core machine, forecasts need 8 ticks after that
+    r = subprocess.run([*program_argv("coop"), "demo", "--duration", "30", "--speed", "3", "--no-view",
+                        "--record-dir", str(d)], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    files = sorted(d.glob("demo-ego1-*.mcap"))
+    assert len(files) == 1, files
+    return files[0]

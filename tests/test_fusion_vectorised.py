@@ -6,8 +6,6 @@ crossings, coasting, id swaps, cameras dropping out and back, lost ticks)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -77,17 +75,6 @@ def replay_both(recording: Path) -> tuple[int, int, int]:
         with_due += bool(vec.fusion.due(tick, OBS_STEPS))
         widest = max([widest, *(len(t.history[t.last_tick].sources) for t in vec.fusion.tracks.values())])
     return len(plan), with_due, widest
-
-
-@pytest.fixture(scope="module")
-def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fresh `coop demo` recording (every agent's TrackBatches and the ego's forecasts)."""
-    out = tmp_path_factory.mktemp("demo")
-    r = subprocess.run([sys.executable, "-m", "shared.cli", "demo", "--duration", "30", "--speed", "3", "--no-view",
-                        "--record-dir", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stderr
-    (path,) = out.glob("demo-ego1-*.mcap")
-    return path
 
 
 def test_replay_of_a_demo_recording_fuses_exactly_as_before(demo_recording: Path) -> None:

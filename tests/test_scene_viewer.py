@@ -3,7 +3,7 @@ scene message valid against the @foxglove/schemas package's JSON Schema, every c
 schema stored on its channel; the live scene equals what `coop export-scene` builds; the picture.
 
 The npm packages are installed once per session into a temporary folder (skipped when node or npm is
-missing); the demo runs once per module (`coop demo`, the Quick start, with configs/ego.yaml).
+missing); the demo recording is the session's (tests/conftest.py: `coop demo`, the Quick start, with configs/ego.yaml).
 """
 
 from __future__ import annotations
@@ -54,17 +54,6 @@ def node(checker: Path, *args: str) -> dict[str, Any]:
     assert r.returncode == 0, r.stderr
     out: dict[str, Any] = json.loads(r.stdout)
     return out
-
-
-@pytest.fixture(scope="module")
-def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("demo")
-    # 30 s: coop-ego takes 8-17 s to come up on a loaded 2-core machine, forecasts need 8 ticks after that
-    r = coop("demo", "--duration", "30", "--speed", "3", "--no-view", "--record-dir", str(d))
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
-    files = sorted(d.glob("demo-ego1-*.mcap"))
-    assert len(files) == 1, files
-    return files[0]
 
 
 def _without(obj: Any, keys_: tuple[str, ...] = ("description", "$comment")) -> Any:

@@ -30,7 +30,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ego.bench.load import SITE, WARMUP_S, _proc_cpu_s, _proc_rss_mb, _wait_ready, agent_names, agent_offset
+from ego.bench.load import (
+    SITE,
+    WARMUP_S,
+    _health,
+    _proc_cpu_s,
+    _proc_rss_mb,
+    _wait_ready,
+    agent_names,
+    agent_offset,
+)
 from shared import keys
 from shared.bus import free_loopback_port, open_session
 from shared.config import BusConfig
@@ -93,6 +102,11 @@ def _ego_config(path: Path, k: int, names: list[str], routers: list[str], record
         "recording": {"dir": str(record_dir)}, "state_dir": str(record_dir / "state"),
     }
     path.write_text(json.dumps(cfg))
+
+
+def _counters(session: object, ego: str) -> dict[str, int]:
+    counters = _health(session, SITE, ego).get("counters", {})
+    return dict(counters) if isinstance(counters, dict) else {}
 
 
 def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subscribe: str = "agents",
@@ -172,7 +186,7 @@ def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subsc
         with open_session(bus) as session:
             session.declare_subscriber(keys.ego_key(SITE, "*", "forecasts"), on_forecast)
             time.sleep(WARMUP_S)
-            before = [_ego_health(session, f.name) for f in run.egos]
+            before = [_counters(session, f.name) for f in run.egos]
             watched = [p for p, _ in ego_procs] + [ra, rb]
             cpu0, t0 = [_proc_cpu_s(p.pid) for p in watched], time.monotonic()
             rss = [0.0] * len(ego_procs)
@@ -182,7 +196,7 @@ def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subsc
             elapsed = time.monotonic() - t0
             cpu = [100.0 * (_proc_cpu_s(p.pid) - c) / elapsed for p, c in zip(watched, cpu0)]
             time.sleep(1.0)
-            after = [_ego_health(session, f.name) for f in run.egos]
+            after = [_counters(session, f.name) for f in run.egos]
         for f, c, r, b, a in zip(run.egos, cpu, rss, before, after):
             f.cpu_pct, f.rss_mb = c, r
             delta = {k: v - b.get(k, 0) for k, v in a.items()}
@@ -209,14 +223,6 @@ def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subsc
                     recorded.add((d["sender"], d["seq"]))
         f.recorded = len(mine & recorded)
     return run
-
-
-def _ego_health(session: object, name: str) -> dict[str, int]:
-    for r in session.get(keys.health(SITE, name), timeout=5.0):  # type: ignore[attr-defined]
-        if r.ok is not None:
-            counters = json.loads(r.ok.payload.to_bytes()).get("counters", {})
-            return dict(counters)
-    return {}
 
 
 def report(run: SiteRun) -> None:

@@ -183,11 +183,14 @@ class EgoDaemon:
             if timeout <= 0:
                 return
             got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects)
-            if got is None:
-                continue
-            lane, (key, data, recv_ns) = got
-            if intake.handle(lane, key, data, recv_ns, tick):
-                self.record(key, data, recv_ns)
+            if got is not None:
+                self.take(got, tick)
+
+    def take(self, got: tuple[str, tuple[str, bytes, int]], tick: int) -> None:
+        """Validate one inbox item while working on `tick`; record it if it passes."""
+        lane, (key, data, recv_ns) = got
+        if self.intake.handle(lane, key, data, recv_ns, tick):
+            self.record(key, data, recv_ns)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg
@@ -280,9 +283,7 @@ class EgoDaemon:
             got = intake.inbox.get(timeout=0.0)
             if got is None:
                 break
-            lane, (key, data, recv_ns) = got
-            if intake.handle(lane, key, data, recv_ns, tick):
-                self.record(key, data, recv_ns)
+            self.take(got, tick)
         left = len(intake.inbox)
         if left:
             self.counters["unrecorded_at_stop"] += left
@@ -327,10 +328,8 @@ class EgoDaemon:
         stale = self.intake.update_stale(now)
         backlog_ms = self.intake.backlog_ms(time.time_ns())
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
-        behind = f"behind: {len(self.intake.inbox)} received messages wait, the oldest {backlog_ms / 1e3:.1f} s" \
-            if backlog_ms > STEP_S * 1e3 else ""
-        status = health_status(stale, "; ".join(x for x in (self.budget_status, behind) if x),
-                               self.intake.current_suspects())
+        behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
+        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms)
         try:
             self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
                                                     self.intake.staleness_s(now), timings, status,

@@ -43,6 +43,7 @@ from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Header, Track, TrackBatch, encode
 
 SITE = "bench"
+ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"  # the shipped Zenoh configs (routers, clients)
 WARMUP_S = 6.0  # not measured: 8 ticks to fill the histories, and fusion's first association of everyone
 ABSENT = "absent"  # a configured agent that never runs: the flood's misbehaving sender uses its key
 
@@ -101,7 +102,7 @@ def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: in
     spread: list[float] = []
     connect = [endpoint] if isinstance(endpoint, str) else endpoint
     bus = BusConfig(connect=connect) if mode == "peer" else BusConfig(
-        mode="client", zenoh_config=str(PROJECT_ROOT / "deploy" / "zenoh" / "client-redundant.json5"), connect=connect)
+        mode="client", zenoh_config=str(ZENOH_DIR / "client-redundant.json5"), connect=connect)
     with open_session(bus) as session:
         tokens = [session.liveliness().declare_token(keys.alive(site, n)) for n in names]
         pubs = [reliable_publisher(session, keys.tracks(site, n)) for n in names]
@@ -229,6 +230,18 @@ def _free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_loopback_port()}"
 
 
+def spawn_notified(argv: list[str], log: Path) -> tuple[subprocess.Popen[bytes], socket.socket]:
+    """Starts `argv` from the project root, its output into the file `log`, with an sd_notify socket of its
+    own; returns the process and that socket (`_wait_ready` reads its READY)."""
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    name = f"coop-bench-{uuid.uuid4().hex}"
+    notify.bind("\0" + name)
+    with log.open("wb") as out:  # the child keeps its own descriptor
+        proc = subprocess.Popen(argv, cwd=PROJECT_ROOT, env={**os.environ, "NOTIFY_SOCKET": "@" + name},
+                                stdout=out, stderr=subprocess.STDOUT)
+    return proc, notify
+
+
 def _proc_cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -241,7 +254,7 @@ def _proc_rss_mb(pid: int) -> float:
     return 0.0
 
 
-def _wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], timeout: float) -> None:
+def _wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], timeout: float, what: str = "coop-ego") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         sock.settimeout(max(0.05, deadline - time.monotonic()))
@@ -251,7 +264,7 @@ def _wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], timeout: flo
         except TimeoutError:
             break
     proc.kill()
-    raise RuntimeError("coop-ego did not become ready")
+    raise RuntimeError(f"{what} did not become ready")
 
 
 def forecaster_settings(kind: str, model: str | None, samples: int, threads: int) -> dict[str, object]:
@@ -278,13 +291,8 @@ def run_once(load: SiteLoad, agents: int, duration: float) -> RunResult:
     tmp = Path(tempfile.mkdtemp(prefix="coop-bench-load-"))
     endpoint = _free_endpoint()
     ego_config(tmp / "ego.yaml", names, endpoint, tmp, load.forecaster, load.budget_ms)
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify_name = f"coop-bench-{uuid.uuid4().hex}"
-    notify.bind("\0" + notify_name)
-    env = {**os.environ, "NOTIFY_SOCKET": "@" + notify_name}
-    ego_log = (tmp / "ego.log").open("wb")
-    ego = subprocess.Popen([sys.executable, "-m", "ego.daemon", "--config", str(tmp / "ego.yaml")],
-                           cwd=PROJECT_ROOT, env=env, stdout=ego_log, stderr=subprocess.STDOUT)
+    ego, notify = spawn_notified([sys.executable, "-m", "ego.daemon", "--config", str(tmp / "ego.yaml")],
+                                 tmp / "ego.log")
     result = RunResult(agents, load.tracks, duration)
     forecasts: list[tuple[float, int, float, int, str, list[list[object]]]] = []
     lock = threading.Lock()
@@ -344,7 +352,6 @@ def run_once(load: SiteLoad, agents: int, duration: float) -> RunResult:
             ego.terminate()
         ego.wait(timeout=60)
         notify.close()
-        ego_log.close()
     published = [json.loads(out.read_text()) for _, out in pubs]
     sent = [tuple(x) for p in published for x in p["sent"]]
     spread = [x for p in published for x in p["spread_ms"]]

@@ -16,14 +16,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import uuid
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,12 +31,14 @@ import numpy as np
 from ego.bench.load import (
     SITE,
     WARMUP_S,
+    ZENOH_DIR,
     _health,
     _proc_cpu_s,
     _proc_rss_mb,
     _wait_ready,
     agent_names,
     agent_offset,
+    spawn_notified,
 )
 from shared import keys
 from shared.bus import free_loopback_port, open_session
@@ -46,8 +46,6 @@ from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
 from shared.timegrid import time_of
-
-ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
 
 
 @dataclass
@@ -79,16 +77,10 @@ class SiteRun:
 
 
 def _spawn_router(tmp: Path, name: str, listen: str, peer: str) -> tuple[subprocess.Popen[bytes], socket.socket]:
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock = f"coop-bench-router-{uuid.uuid4().hex}"
-    notify.bind("\0" + sock)
-    log = (tmp / f"{name}.log").open("wb")
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "router", "--config", str(ZENOH_DIR / f"{name}.json5"),
-                             "--listen", listen, "--connect", peer], cwd=PROJECT_ROOT,
-                            env={**os.environ, "NOTIFY_SOCKET": "@" + sock}, stdout=log, stderr=subprocess.STDOUT)
-    notify.settimeout(60.0)
-    if b"READY=1" not in notify.recv(4096):
-        raise RuntimeError(f"{name} did not become ready")
+    proc, notify = spawn_notified([sys.executable, "-m", "shared.cli", "router", "--config",
+                                   str(ZENOH_DIR / f"{name}.json5"), "--listen", listen, "--connect", peer],
+                                  tmp / f"{name}.log")
+    _wait_ready(notify, proc, 60.0, name)
     return proc, notify
 
 
@@ -153,15 +145,9 @@ def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subsc
             d = tmp / f"ego{k}"
             d.mkdir()
             _ego_config(d / "ego.yaml", k, names, routers, d, subscribe, forecaster)
-            notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            sock = f"coop-bench-{uuid.uuid4().hex}"
-            notify.bind("\0" + sock)
+            p, notify = spawn_notified([sys.executable, "-m", "ego.daemon", "--config", str(d / "ego.yaml")],
+                                       d / "ego.log")
             stack.callback(notify.close)
-            log = (d / "ego.log").open("wb")
-            stack.callback(log.close)
-            p = subprocess.Popen([sys.executable, "-m", "ego.daemon", "--config", str(d / "ego.yaml")],
-                                 cwd=PROJECT_ROOT, env={**os.environ, "NOTIFY_SOCKET": "@" + sock},
-                                 stdout=log, stderr=subprocess.STDOUT)
             procs.append(p)
             ego_procs.append((p, notify))
         for p, notify in ego_procs:

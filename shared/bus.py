@@ -13,7 +13,8 @@ from shared.errors import ConfigError
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
-    """A zenoh.Config: the optional JSON5 file first, then mode, endpoints, scouting off and the lease."""
+    """A zenoh.Config: the optional JSON5 file first, then mode, endpoints (none to listen on unless given),
+    scouting off and the lease."""
     if bus.zenoh_config:
         path = Path(bus.zenoh_config)
         if not path.is_file():
@@ -25,7 +26,9 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
-    if bus.listen:
+    if bus.listen or not bus.zenoh_config:
+        # Without a JSON5 file a node listens only where its YAML says: Zenoh's own default would be
+        # tcp/[::]:0 for a peer (every interface, a random port) and tcp/[::]:7447 for a router.
         conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
     if bus.connect:
         conf.insert_json5("connect/endpoints", json.dumps(bus.connect))

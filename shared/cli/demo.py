@@ -84,31 +84,47 @@ class View:
             return "\n".join(lines)
 
 
+def wait_until_up(session: object, proc: subprocess.Popen[bytes], health_key: str, timeout_s: float) -> bool:
+    """True once the daemon's health queryable answers; False if it exits or `timeout_s` passes first."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None:
+        if any(r.ok is not None for r in session.get(health_key, timeout=1.0)):  # type: ignore[attr-defined]
+            return True
+        time.sleep(0.2)
+    return False
+
+
 def run(args: argparse.Namespace) -> int:
-    port = args.port or free_loopback_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{args.port or free_loopback_port()}"
+    view_endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     epoch = time.time()
     record_dir = Path(args.record_dir).resolve()
     record_dir.mkdir(parents=True, exist_ok=True)
     clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
-    # configs/ego.yaml: the built-in ego with the Foxglove scene channels recorded
-    ego_cmd = [*program_argv("coop-ego"), "--config", str(CONFIG_DIR / "ego.yaml"), "--listen", endpoint,
-               "--record-dir", str(record_dir), "--state-dir", str(record_dir / "state"), *clock]
-    if args.forecaster:
-        ego_cmd += ["--forecaster", args.forecaster]
-    procs = [subprocess.Popen(ego_cmd)]
-    time.sleep(1.0)  # let the ego listen before the agents connect (they would retry anyway)
-    for cam in ("cam1", "cam2"):
-        extra = ["--config", str(CONFIG_DIR / "agent-cam1-images.yaml")] if args.images else []
-        procs.append(subprocess.Popen([*program_argv("coop-agent"), *extra, "--camera", cam, "--connect", endpoint, *clock]))
     view = View("demo", "cam2")
     stopping = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stopping.set())
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())
     tty = sys.stdout.isatty() and not args.no_view
-    start = time.time()
-    with open_session(BusConfig(connect=[endpoint])) as session:
+    # Zenoh peers do not forward for each other: the view connects to the ego for the forecasts, and each
+    # agent connects to the ego and to the view, so the view sees its tracks on a link of its own.
+    with open_session(BusConfig(listen=[view_endpoint], connect=[endpoint])) as session:
         sub = session.declare_subscriber(keys.everything("demo"), view.on_sample)
+        # configs/ego.yaml: the built-in ego with the Foxglove scene channels recorded
+        ego_cmd = [*program_argv("coop-ego"), "--config", str(CONFIG_DIR / "ego.yaml"), "--listen", endpoint,
+                   "--record-dir", str(record_dir), "--state-dir", str(record_dir / "state"), *clock]
+        if args.forecaster:
+            ego_cmd += ["--forecaster", args.forecaster]
+        procs = [subprocess.Popen(ego_cmd)]
+        # the agents start once the ego answers its health query, i.e. once it has subscribed: what the
+        # view shows is then also in the ego's recording (loading the model takes seconds on a slow node)
+        if not wait_until_up(session, procs[0], keys.health("demo", "ego1"), timeout_s=120.0):
+            print("the ego did not come up; stopping the demo", file=sys.stderr)
+        for cam in ("cam1", "cam2"):
+            extra = ["--config", str(CONFIG_DIR / "agent-cam1-images.yaml")] if args.images else []
+            procs.append(subprocess.Popen([*program_argv("coop-agent"), *extra, "--camera", cam,
+                                           "--connect", endpoint, "--connect", view_endpoint, *clock]))
+        start = time.time()
         while not stopping.is_set():
             elapsed = time.time() - start
             if args.duration and elapsed >= args.duration:
@@ -128,26 +144,26 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{elapsed:5.1f} s: {n} forecasts, {hidden} hidden from the ego", flush=True)
                 time.sleep(1.0)
         sub.undeclare()
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    codes = []
-    cpu = {}
-    deadline = time.time() + 20
-    for name, p in zip(("ego", "cam1", "cam2"), procs):
-        # wait4 reports the child's own CPU time (user + system), the honest figure for "CPU use"
-        try:
-            while True:
-                pid, status, usage = os.wait4(p.pid, os.WNOHANG)
-                if pid:
-                    codes.append(os.waitstatus_to_exitcode(status))
-                    cpu[name] = usage.ru_utime + usage.ru_stime
-                    break
-                if time.time() > deadline:
-                    p.kill()
-                time.sleep(0.05)
-        except ChildProcessError:  # already reaped by poll() after an early exit
-            codes.append(p.returncode or 0)
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        codes = []
+        cpu = {}
+        deadline = time.time() + 20
+        for name, p in zip(("ego", "cam1", "cam2"), procs):
+            # wait4 reports the child's own CPU time (user + system), the honest figure for "CPU use"
+            try:
+                while True:
+                    pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+                    if pid:
+                        codes.append(os.waitstatus_to_exitcode(status))
+                        cpu[name] = usage.ru_utime + usage.ru_stime
+                        break
+                    if time.time() > deadline:
+                        p.kill()
+                    time.sleep(0.05)
+            except ChildProcessError:  # already reaped by poll() after an early exit
+                codes.append(p.returncode or 0)
     wall = time.time() - start
     if cpu:
         print(f"CPU use over {wall:.0f} s: " + ", ".join(f"{n} {c / wall * 100:.1f} %" for n, c in cpu.items()))

@@ -65,15 +65,16 @@ def test_demo_listens_on_loopback_only(tmp_path: Path) -> None:
                              str(tmp_path / "rec")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True)
     try:
-        assert proc.stdout is not None
-        wait_until(lambda: "forecasts" in proc.stdout.readline(), 120, "the demo's first status line")
+        out = proc.stdout
+        assert out is not None
+        wait_until(lambda: "forecasts" in out.readline(), 120, "the demo's first status line")
 
         def family() -> list[int]:
             kids = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
             return [proc.pid, *map(int, kids)]
 
-        pids = wait_until(lambda: len(family()) == 4 and family(), 60, "the ego and both agents started")
-        sockets = {pid: listening(pid) for pid in pids}
+        wait_until(lambda: len(family()) == 4, 60, "the ego and both agents started")
+        sockets = {pid: listening(pid) for pid in family()}
         assert all(addr == "127.0.0.1" for s in sockets.values() for addr, _ in s), sockets
         assert sum(len(s) for s in sockets.values()) == 2, sockets  # the ego's port and the view's
     finally:

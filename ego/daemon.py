@@ -3,7 +3,8 @@
 Live: subscribes to every key of its site (or, with `subscribe: agents`, to its agents' tracks only),
 forecasts each tick once every live agent has delivered it or `max_wait_s` after the tick, whichever comes
 first, and publishes a ForecastBatch. Everything it receives that passes validation is recorded, with the
-ego's own outputs. `--replay LOG --out OUT`
+ego's own outputs; a valid batch it does not use (late, duplicate, from the future) under
+`coop/<site>/<agent>/unused/tracks`, so that replay uses exactly what the live ego used. `--replay LOG --out OUT`
 runs the same pipeline on a recording, offline.
 
 This module is the loop and its wiring to the bus (subscribers, queryables, liveliness, publishers). What
@@ -187,10 +188,12 @@ class EgoDaemon:
                 self.take(got, tick)
 
     def take(self, got: tuple[str, tuple[str, bytes, int]], tick: int) -> None:
-        """Validate one inbox item while working on `tick`; record it if it passes."""
+        """Validate one inbox item while working on `tick`; record it if it passes, under the topic that says
+        whether this tick's forecast uses it (Intake.handle)."""
         lane, (key, data, recv_ns) = got
-        if self.intake.handle(lane, key, data, recv_ns, tick):
-            self.record(key, data, recv_ns)
+        topic = self.intake.handle(lane, key, data, recv_ns, tick)
+        if topic is not None:
+            self.record(topic, data, recv_ns)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg

@@ -152,18 +152,20 @@ class Intake:
             self.bus_counters[reason] += 1
 
     # --- main thread ---
-    def handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> bool:
+    def handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> str | None:
         """Validate one sample of `lane` (as the inbox gave it) while the ego works on `current_tick`, and
-        buffer it if it is an agent's batch for an open tick. Returns True if the sample passed validation:
-        the caller records it (a record only holds messages that passed validation)."""
+        buffer it if it is an agent's batch for an open tick. Returns the topic the caller records it under:
+        `key` for a batch buffered for its tick (or another ego's valid output), `keys.unused(key)` for a
+        valid batch the ego will not use (late, duplicate, from the future), None if it failed validation (a
+        record holds only valid messages, and replay takes exactly the batches recorded under their key)."""
         if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
             try:
                 OTHER_SCHEMAS[keys.leaf_of(key)].decode(data)
             except MessageError as exc:
                 self.counters[f"rejected_{exc.reason}"] += 1
                 self.note_reject(lane)
-                return False
-            return True
+                return None
+            return key
         try:
             batch = decode(data, TrackBatch, self.agent_set)
             if batch.header.sender != lane:
@@ -171,13 +173,13 @@ class Intake:
         except MessageError as exc:
             self.counters[f"rejected_{exc.reason}"] += 1
             self.note_reject(lane)
-            return False
-        self.classify(lane, batch, recv_ns, current_tick)
-        return True
+            return None
+        return key if self.classify(lane, batch, recv_ns, current_tick) else keys.unused(key)
 
-    def classify(self, agent: str, batch: TrackBatch, recv_ns: int, current_tick: int) -> None:
+    def classify(self, agent: str, batch: TrackBatch, recv_ns: int, current_tick: int) -> bool:
         """Book a valid batch of `agent` and buffer it for its tick if that is still open (see the module
-        docstring for the counters: from_future, late, duplicate, reordered, tracks_accepted)."""
+        docstring for the counters: from_future, late, duplicate, reordered, tracks_accepted); True if it was
+        buffered (the tick's forecast will use it)."""
         h = batch.header
         self.last_seen[agent] = self.wall()  # heard from, whether in time or not
         self.observe_clock(agent, h.sent_at, recv_ns)
@@ -185,19 +187,20 @@ class Intake:
         # the real agent, and reordered batches within the wait window are still used.
         if h.tick > current_tick + FUTURE_TICKS:
             self.counters["from_future"] += 1
-            return
+            return False
         newest = self.observe_seq(agent, h.seq, h.tick)
         if h.tick < current_tick:
             self.counters["late"] += 1
-            return
+            return False
         slot = self.pending.setdefault(h.tick, {})
         if agent in slot:
             self.counters["duplicate"] += 1
-            return
+            return False
         if h.tick < newest:
             self.counters["reordered"] += 1  # overtaken by a newer batch, still in time
         slot[agent] = batch
         self.counters["tracks_accepted"] += 1
+        return True
 
     def observe_seq(self, agent: str, seq: int, tick: int) -> int:
         """Follow the agent's sequence numbers; returns the newest tick seen from it before this batch.

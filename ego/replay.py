@@ -1,7 +1,9 @@
 """Offline replay: the ego pipeline run on a recording, deterministically.
 
 If the recording holds the live ego's forecasts, each of their ticks is replayed with exactly the batches
-the live ego used (the `inputs` list of each ForecastBatch), so the replay reproduces the live forecasts.
+the live ego used (the `inputs` list of each ForecastBatch: (agent, seq) for the batch's tick, among the
+batches recorded under their agent's key), so the replay reproduces the live forecasts. Valid batches the
+live ego did not use (late, duplicate, from the future) are recorded apart (`keys.unused`) and never replayed.
 Otherwise every tick found in the agents' tracks is processed in order with all its batches.
 """
 
@@ -21,17 +23,20 @@ from shared.recording import Recorder, read_records
 from shared.wire import TRACK_BATCH, ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 
 
-def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], TrackBatch], list[ForecastBatch], list[PoseEstimate]]:
-    """Valid track batches by (agent, seq), this ego's forecasts and poses, in file order."""
-    batches: dict[tuple[str, int], TrackBatch] = {}
+def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int, int], TrackBatch], list[ForecastBatch], list[PoseEstimate]]:
+    """Valid track batches recorded under their agent's key (not those the live ego marked unused:
+    `keys.unused`), by (agent, seq, tick), the first of each in file order as the live ego took the first;
+    this ego's forecasts and poses, in file order."""
+    batches: dict[tuple[str, int, int], TrackBatch] = {}
     forecasts: list[ForecastBatch] = []
     poses: list[PoseEstimate] = []
+    agents = set(cfg.agents)
     for rec in read_records(path, recover=True):
-        leaf = keys.leaf_of(rec.topic)
         try:
-            if leaf == TRACK_BATCH.leaf:
-                b = decode(rec.data, TrackBatch, set(cfg.agents))
-                batches[(b.header.sender, b.header.seq)] = b
+            k = keys.parse(rec.topic)
+            if k is not None and k.publisher == "agent" and k.leaf == TRACK_BATCH.leaf and k.name in agents:
+                b = decode(rec.data, TrackBatch, agents)
+                batches.setdefault((b.header.sender, b.header.seq, b.header.tick), b)
             elif rec.topic == keys.forecasts(cfg.site, cfg.name):
                 forecasts.append(decode(rec.data, ForecastBatch))
             elif rec.topic == keys.poses(cfg.site, cfg.name):
@@ -39,6 +44,13 @@ def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], Tr
         except MessageError:
             continue
     return batches, forecasts, poses
+
+
+def used_batches(batches: dict[tuple[str, int, int], TrackBatch], fb: ForecastBatch) -> dict[str, TrackBatch]:
+    """agent -> the batch a live ForecastBatch `fb` used of it: its (agent, seq) in `fb.inputs`, for the
+    tick of `fb` (a batch with the same seq for another tick was not the one used)."""
+    tick = fb.header.tick
+    return {a: batches[(a, s, tick)] for a, s in fb.inputs if (a, s, tick) in batches}
 
 
 def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
@@ -53,15 +65,14 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
     if live:
         # each tick with exactly the batches and the budget plan (samples, tracks served) the live ego used
         plan: list[tuple[int, dict[str, TrackBatch], BudgetPlan | None]] = [
-            (fb.header.tick, {a: batches[(a, s)] for a, s in fb.inputs if (a, s) in batches}, BudgetPlan.from_batch(fb))
-            for fb in live
+            (fb.header.tick, used_batches(batches, fb), BudgetPlan.from_batch(fb)) for fb in live
         ]
         pipeline.seq = live[0].header.seq
     else:
         by_tick: dict[int, dict[str, TrackBatch]] = {}
-        for (agent, _), b in sorted(batches.items()):
-            by_tick.setdefault(b.header.tick, {})[agent] = b
-        plan = [(tick, b, None) for tick, b in sorted(by_tick.items())]
+        for (agent, _, tick), b in batches.items():  # file order: the first of an (agent, tick) is kept
+            by_tick.setdefault(tick, {}).setdefault(agent, b)
+        plan = [(tick, dict(sorted(b.items())), None) for tick, b in sorted(by_tick.items())]
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rec = Recorder(out_path.parent, prefix=out_path.stem, fsync=False)
     topic = keys.forecasts(cfg.site, cfg.name)

@@ -16,6 +16,7 @@ from shared.wire.codec import NAME_PATTERN
 
 ALIVE = "alive"  # the leaf of an agent's liveliness token
 EGO = "ego"  # the third chunk of every ego key
+UNUSED = "unused"  # the chunk that marks a recorded message the ego did not use (`unused`)
 _NAME = re.compile(NAME_PATTERN)
 
 
@@ -82,6 +83,14 @@ def poses(site: str, ego: str) -> str:
 
 def health(site: str, ego: str) -> str:
     return ego_key(site, ego, HEALTH.leaf)
+
+
+def unused(key: str) -> str:
+    """The recording topic of a valid message on `key` that the ego did not use (a batch late, duplicate or
+    from the future): `coop/<site>/<agent>/unused/<leaf>`. It keeps the leaf (and so the channel's schema),
+    and `parse` gives None for it, so no reader takes it for a message of the key itself."""
+    head, leaf = key.rsplit("/", 1)
+    return f"{head}/{UNUSED}/{leaf}"
 
 
 def all_tracks(site: str) -> str:

@@ -149,13 +149,13 @@ class Site:
         return sorted(self.record_dir.glob("demo-ego1-*.mcap"))
 
 
-def replay_forecasts(recording: Path, out: Path, timeout: float) -> tuple[list[bytes], list[bytes]]:
-    """`coop-ego --replay recording --out out` (the demo site's ego1); the ForecastBatches as recorded and as
-    replayed, each as its wire bytes less the header's sent_at (`ego.replay.unstamped`)."""
+def replay_forecasts(recording: Path, out: Path, timeout: float, *extra: str) -> tuple[list[bytes], list[bytes]]:
+    """`coop-ego --replay recording --out out *extra` (the demo site's ego1); the ForecastBatches as recorded
+    and as replayed, each as its wire bytes less the header's sent_at (`ego.replay.unstamped`)."""
     from ego.replay import unstamped
     from shared.recording import read_records
 
-    r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(recording), "--out", str(out)],
+    r = subprocess.run([sys.executable, "-m", "ego.daemon", "--replay", str(recording), "--out", str(out), *extra],
                        cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr
     topic = keys.forecasts("demo", "ego1")

@@ -60,7 +60,7 @@ def pump(intake: Intake, tick: int) -> int:
     valid = 0
     while (got := intake.inbox.get(timeout=0.0, demoted=intake.suspects)) is not None:
         lane, (key, data, recv_ns) = got
-        valid += intake.handle(lane, key, data, recv_ns, tick)
+        valid += intake.handle(lane, key, data, recv_ns, tick) is not None
     return valid
 
 

@@ -7,18 +7,22 @@ comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batche
 from __future__ import annotations
 
 import copy
+import threading
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from ego.replay import forecasts_equal, unstamped
 from shared import keys
+from shared.bus import open_session, reliable_publisher
+from shared.config import BusConfig
 from shared.recording import channel_schemas, read_records
-from shared.wire import Forecast, ForecastBatch, Header, decode, encode
-from tests.daemons import replay_forecasts
+from shared.wire import Forecast, ForecastBatch, Header, TrackBatch, decode, encode
+from tests.daemons import Site, health_when, replay_forecasts, wait_until
 
 RECORDING = Path(__file__).resolve().parent / "fixtures" / "pre-wire.mcap"
 
@@ -110,3 +114,63 @@ def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Pa
     assert channel_schemas(out)[topic][:2] == ("coop.ForecastBatch", "jsonschema")
     poses = [x for x in read_records(RECORDING) if x.topic == keys.poses("demo", "ego1")]
     assert any(b'"source":"estimated"' in x.data for x in poses)  # the replay applied a recovered pose
+
+
+INJECTED = 8  # hostile batches: cam1's current seq, an old tick, its pedestrians moved
+
+
+@pytest.mark.slow
+def test_replay_matches_live_byte_for_byte_after_hostile_batches(free_port: Callable[[], int], tmp_path: Path) -> None:
+    """A process that sees cam1's batches publishes, right after each of INJECTED of them, a valid batch with
+    the same seq, a tick 3 older and every pedestrian 2 m away. The live ego counts each `late` and uses the
+    real one; it records the hostile ones apart (`keys.unused`), and the replay of its recording gives the
+    live forecasts byte for byte (but for sent_at). Before, replay took the last batch of each (agent, seq):
+    the hostile one."""
+    site = Site(free_port(), tmp_path, speed=2.0)
+    inject_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    site.start_ego("--forecaster", "constant_velocity")
+    injected: list[tuple[int, int]] = []  # (seq, tick) of the real batches copied
+    lock = threading.Lock()
+    with open_session(BusConfig(listen=[inject_endpoint], connect=[site.endpoint])) as s:
+        pub = reliable_publisher(s, keys.tracks("demo", "cam1"))
+
+        def on_tracks(sample: zenoh.Sample) -> None:
+            b = decode(sample.payload.to_bytes(), TrackBatch)
+            with lock:
+                if len(injected) >= INJECTED or not b.tracks or b.header.tick < first_tick:
+                    return
+                injected.append((b.header.seq, b.header.tick))
+            tracks = [replace(t, p=t.p + 2.0) for t in b.tracks]
+            pub.put(encode(TrackBatch(replace(b.header, tick=b.header.tick - 3), tracks, b.frame)))
+
+        first_tick = 1 << 40
+        forecasts: list[ForecastBatch] = []
+        sub = s.declare_subscriber(keys.tracks("demo", "cam1"), on_tracks)
+        fsub = s.declare_subscriber(keys.forecasts("demo", "ego1"),
+                                    lambda sample: forecasts.append(decode(sample.payload.to_bytes(), ForecastBatch)))
+        try:
+            for cam in ("cam1", "cam2"):
+                site.start_agent(cam, "--connect", site.endpoint, "--connect", inject_endpoint)
+            # once the ego forecasts from cam1's tracks (its pose is known), copy cam1's next batches
+            wait_until(lambda: any("cam1" in f.sources for fb in forecasts for f in fb.forecasts), 60.0,
+                       "a forecast from cam1's tracks")
+            first_tick = 0
+            wait_until(lambda: len(injected) >= INJECTED, 20.0, "cam1's batches to copy")
+            health = health_when(s, lambda h: h.counters.get("late", 0) >= INJECTED, 10.0)
+            assert health is not None and health.counters.get("late", 0) >= INJECTED, health
+        finally:
+            sub.undeclare()
+            fsub.undeclare()
+            codes = site.stop()
+    assert codes["ego"] == 0, site.log("ego")
+    (recording,) = site.recordings()
+    recs = list(read_records(recording))
+    live_batches = [decode(r.data, ForecastBatch) for r in recs if r.topic == keys.forecasts("demo", "ego1")]
+    used = {(a, seq) for fb in live_batches for a, seq in fb.inputs}
+    assert {("cam1", seq) for seq, _ in injected} <= used  # the real batches were used live
+    live, replayed = replay_forecasts(recording, tmp_path / "replayed.mcap", 120, "--forecaster", "constant_velocity")
+    assert len(live) > 20 and len(replayed) == len(live)
+    diff = [i for i, (a, b) in enumerate(zip(live, replayed)) if a != b]
+    assert not diff, f"{len(diff)} of {len(live)} ticks differ, the first at {diff[0]}"
+    unused = [decode(r.data, TrackBatch) for r in recs if r.topic == keys.unused(keys.tracks("demo", "cam1"))]
+    assert {(b.header.seq, b.header.tick + 3) for b in unused} >= set(injected)  # recorded, marked unused

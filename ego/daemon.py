@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING
 from ego.budget import BudgetDecision
 from ego.config import EgoConfig, load_ego_config
 from ego.forecast.registry import FORECASTERS, make_forecaster
-from ego.health import build_health, clock_timings, health_status
+from ego.health import build_health, clock_timings, encode_health_or_failure, health_status
 from ego.intake import Intake
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
@@ -333,13 +333,14 @@ class EgoDaemon:
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
         status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms)
-        try:
-            self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
-                                                    self.intake.staleness_s(now), timings, status,
-                                                    self.intake.agent_set))
-        except ValueError as exc:  # a figure out of the schema's range must not stop the ego
+        health = build_health(self.cfg.name, tick, now, self.all_counters(), self.intake.staleness_s(now), timings,
+                              status, self.intake.agent_set)
+        # what cannot be encoded is served as such, never an older snapshot instead
+        self.health_bytes, failure = encode_health_or_failure(health, self.counters["health_failed"] + 1)
+        if failure:
             self.counters["health_failed"] += 1
-            log.warning("health not encodable: %s", exc)
+            if self.counters["health_failed"] % 100 == 1:  # each tick would flood the log
+                log.warning("%s (%d times)", failure, self.counters["health_failed"])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,10 +9,13 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import TypeVar
 
-from shared.wire import Header, Health
+from shared.wire import Header, Health, encode
 
 T = TypeVar("T")
 HEALTH_ENTRIES = 256  # the Health schema's limit per map
+COUNT_MAX = 2**53  # the schema's limits of a counter, a staleness (s) and a timing (ms)
+STALENESS_MAX_S = 1.0e11
+TIMING_MAX_MS = 1.0e9
 
 
 def health_map(values: Mapping[str, T], agents: frozenset[str] | set[str] = frozenset()) -> dict[str, T]:
@@ -49,9 +52,29 @@ def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[s
     return "; ".join(parts) or "ok"
 
 
+def saturated(values: Mapping[str, T], top: T) -> dict[str, T]:
+    """`values` with every value above `top` (the schema's limit) set to `top`: a counter pushed past the
+    limit by hostile input reads as the limit instead of making the whole Health unencodable."""
+    return {k: min(v, top) for k, v in values.items()}  # type: ignore[type-var]
+
+
 def build_health(name: str, tick: int, now: float, counters: Mapping[str, int], staleness_s: Mapping[str, float],
                  timings_ms: Mapping[str, float], status: str, agents: frozenset[str] | set[str]) -> Health:
     """The Health of ego `name` at `tick` (now: wall clock, s since the epoch, its sent_at), each map cut to
-    the schema's limit by `health_map` (agents: the configured agents, whose entries go last)."""
-    return Health(Header(name, tick, tick, now), health_map(counters, agents), health_map(staleness_s),
-                  health_map(timings_ms, agents), status)
+    the schema's limit by `health_map` (agents: the configured agents, whose entries go last) and its values
+    saturated at the schema's limits (COUNT_MAX, STALENESS_MAX_S, TIMING_MAX_MS)."""
+    return Health(Header(name, tick, tick, now), health_map(saturated(counters, COUNT_MAX), agents),
+                  health_map(saturated(staleness_s, STALENESS_MAX_S)),
+                  health_map(saturated(timings_ms, TIMING_MAX_MS), agents), status)
+
+
+def encode_health_or_failure(health: Health, failures: int) -> tuple[bytes, str]:
+    """(wire bytes, "") of `health`; if it cannot be encoded (ValueError), the bytes of a Health of the same
+    header whose status says so and why, with only the `health_failed` counter (`failures`, this one
+    included), and that status: a reader then sees that health is broken, never an older snapshot that may
+    say 'ok'."""
+    try:
+        return encode(health), ""
+    except ValueError as exc:
+        status = f"health not encodable: {exc}"
+        return encode(Health(health.header, {"health_failed": min(failures, COUNT_MAX)}, {}, {}, status)), status

@@ -15,7 +15,8 @@ already processed `late`, a second one for the same (agent, tick) `duplicate`; a
 the highest seen from its agent (but whose tick is still open) counts `reordered`, seq numbers that never
 arrive count `seq_gap`. Each agent's clock offset is estimated from its `sent_at` against the
 arrival time (the largest difference of the last CLOCK_WINDOW batches: the one with the least delay);
-batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`. An agent is stale when its
+batches of an agent off by more than CLOCK_TOLERANCE_S count `clock_skewed`; a batch whose `sent_at` is
+MAX_CLOCK_ERROR_S or more off its arrival is refused (`rejected_sent_at`), not booked. An agent is stale when its
 liveliness token is gone or its last batch is more than STALE_TICKS old: health lists it.
 
 `Intake` reads no clock of its own: the wall clock (seconds since the epoch) and a monotonic clock are
@@ -47,6 +48,9 @@ STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even i
 CLOCK_WINDOW = 16
 SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
 CLOCK_TOLERANCE_S = 0.1
+# a batch whose sent_at is further than this from its arrival is refused (`rejected_sent_at`) before its
+# clock is booked: one forged timestamp then cannot blame the agent (clock_skewed) for CLOCK_WINDOW batches
+MAX_CLOCK_ERROR_S = 30.0
 OTHER_SCHEMAS = wire.published_by("ego")  # leaf -> spec of the messages other egos publish
 
 InboxItem = tuple[str, bytes, int]  # (key, payload, arrival time in ns since the epoch)
@@ -170,6 +174,9 @@ class Intake:
             batch = decode(data, TrackBatch, self.agent_set)
             if batch.header.sender != lane:
                 raise MessageError("sender_mismatch", f"{batch.header.sender} published on {key}")
+            if abs(batch.header.sent_at - recv_ns * 1e-9) > MAX_CLOCK_ERROR_S:
+                raise MessageError("sent_at", f"{key}: sent_at {batch.header.sent_at} is more than "
+                                              f"{MAX_CLOCK_ERROR_S:.0f} s from its arrival {recv_ns * 1e-9:.3f}")
         except MessageError as exc:
             self.counters[f"rejected_{exc.reason}"] += 1
             self.note_reject(lane)

@@ -5,7 +5,17 @@ from __future__ import annotations
 
 import pytest
 
-from ego.health import HEALTH_ENTRIES, build_health, clock_timings, health_map, health_status
+from ego.health import (
+    COUNT_MAX,
+    HEALTH_ENTRIES,
+    STALENESS_MAX_S,
+    TIMING_MAX_MS,
+    build_health,
+    clock_timings,
+    encode_health_or_failure,
+    health_map,
+    health_status,
+)
 from shared.wire import Health, decode, encode
 
 
@@ -52,3 +62,22 @@ def test_a_large_sites_health_is_encodable_and_reads_back() -> None:
     assert h.counters["ticks"] == 7 and h.timings_ms["fuse_ms"] == 1.5
     assert h.timings_ms["clock_behind_ms_cam000"] == pytest.approx(250)
     assert h.status == "stale: cam000"
+
+
+def test_figures_past_the_schemas_limits_saturate() -> None:
+    h = build_health("ego1", 9, 1000.0, {"seq_gap": 2**54, "ticks": 7}, {"cam1": 3e11},
+                     {"clock_ahead_ms_cam1": 9.7e13}, "ok", {"cam1"})
+    back = decode(encode(h), Health)
+    assert back.counters == {"seq_gap": COUNT_MAX, "ticks": 7}
+    assert back.staleness_s == {"cam1": STALENESS_MAX_S} and back.timings_ms == {"clock_ahead_ms_cam1": TIMING_MAX_MS}
+
+
+def test_a_health_that_cannot_be_encoded_says_so_instead_of_an_older_one() -> None:
+    good = build_health("ego1", 9, 1000.0, {"ticks": 7}, {}, {}, "ok", {"cam1"})
+    data, failure = encode_health_or_failure(good, 1)
+    assert failure == "" and decode(data, Health).counters == {"ticks": 7}
+    bad = build_health("ego1", 10, 1000.4, {"x" * 65: 1, "ticks": 8}, {}, {}, "ok", {"cam1"})  # key too long
+    data, failure = encode_health_or_failure(bad, 3)
+    h = decode(data, Health)
+    assert failure.startswith("health not encodable: ") and h.status == failure[:256]
+    assert h.header.tick == 10 and h.counters == {"health_failed": 3} and h.status != "ok"

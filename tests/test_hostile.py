@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -10,9 +11,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.bus import open_session
+from shared import keys
+from shared.bus import open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.recording import read_records
+from shared.timegrid import Clock, tick_of
 from shared.wire import ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
 from tests.daemons import Site, health_when, query_health, wait_until
 
@@ -83,3 +86,41 @@ def test_ego_survives_hostile_stream(free_port: Callable[[], int], tmp_path: Pat
     forecasts = [decode(r.data, ForecastBatch) for r in recs if r.topic.endswith("/forecasts")]
     ticks = [f.header.tick for f in forecasts]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # it kept forecasting through the flood
+
+
+def test_health_stays_live_after_huge_seqs_and_a_forged_sent_at(free_port: Callable[[], int], tmp_path: Path) -> None:
+    """Two batches on cam1's key with seq 2^53 (the schema's limit) push `seq_gap` past what the Health schema
+    holds, and one with sent_at 9.9e10 would put cam1's clock 3000 years ahead for CLOCK_WINDOW batches. The
+    ego's health still answers, tick after tick (seq_gap saturated at 2^53); the forged timestamp is refused
+    (`rejected_sent_at`) and does not blame cam1 (`clock_skewed_cam1`). Before, health froze on an older
+    snapshot saying `status: ok`."""
+    site = Site(free_port(), tmp_path, speed=2.0)
+    site.start_ego()
+    site.start_agent("cam1")
+    clock = Clock(site.speed, site.epoch)
+    tracks = [Track(1, np.array([0.5, 0.0, 4.0]), np.zeros(3), None, True)]
+    try:
+        with open_session(BusConfig(connect=[site.endpoint])) as s:
+            before = health_when(s, lambda h: h.counters.get("tracks_accepted", 0) > 5, 30.0)
+            assert before is not None and before.counters.get("tracks_accepted", 0) > 5, before
+            pub = reliable_publisher(s, keys.tracks("demo", "cam1"))
+
+            def forged(seq: int, sent_at: float) -> bytes:
+                return encode(TrackBatch(Header("cam1", seq, tick_of(clock.now()) + 1, sent_at), tracks))
+
+            for i in range(2):  # the real cam1's next batch restarts its seq books in between
+                pub.put(forged(2**53, time.time()))
+                health_when(s, lambda h, i=i: h.counters.get("agent_restarted", 0) > i, 10.0)
+            pub.put(forged(1, 9.9e10))
+            first = health_when(s, lambda h: h.counters.get("seq_gap", 0) >= 2**53, 10.0)
+            assert first is not None and first.counters.get("seq_gap", 0) == 2**53, first  # saturated
+            later = health_when(s, lambda h: h.header.tick >= first.header.tick + 10, 20.0)
+            assert later is not None and later.header.tick >= first.header.tick + 10, "health froze"
+            assert later.status == "ok" and later.counters.get("rejected_sent_at", 0) == 1, later
+            skewed = later.counters.get("clock_skewed_cam1", 0) - before.counters.get("clock_skewed_cam1", 0)
+            assert skewed == 0, later.counters
+            assert later.counters.get("health_failed", 0) == 0
+            assert site.procs["ego"].poll() is None, site.log("ego")
+    finally:
+        codes = site.stop()
+    assert codes["ego"] == 0, site.log("ego")

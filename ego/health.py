@@ -12,6 +12,7 @@ from typing import TypeVar
 from shared.wire import Header, Health, encode
 
 T = TypeVar("T")
+N = TypeVar("N", int, float)
 HEALTH_ENTRIES = 256  # the Health schema's limit per map
 COUNT_MAX = 2**53  # the schema's limits of a counter, a staleness (s) and a timing (ms)
 STALENESS_MAX_S = 1.0e11
@@ -52,10 +53,10 @@ def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[s
     return "; ".join(parts) or "ok"
 
 
-def saturated(values: Mapping[str, T], top: T) -> dict[str, T]:
+def saturated(values: Mapping[str, N], top: N) -> dict[str, N]:
     """`values` with every value above `top` (the schema's limit) set to `top`: a counter pushed past the
     limit by hostile input reads as the limit instead of making the whole Health unencodable."""
-    return {k: min(v, top) for k, v in values.items()}  # type: ignore[type-var]
+    return {k: min(v, top) for k, v in values.items()}
 
 
 def build_health(name: str, tick: int, now: float, counters: Mapping[str, int], staleness_s: Mapping[str, float],

@@ -120,9 +120,12 @@ class EgoConfig:
     pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
     max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
     # what the ego subscribes to: "site", everything under coop/<site>/** (unknown senders and other egos'
-    # outputs are counted, and the latter recorded); "agents", only its configured agents' tracks, so that
+    # outputs are counted, and those of its `peer_egos` recorded); "agents", only its configured agents' tracks, so that
     # on a site shared by several egos the bus brings each one its neighbourhood and nothing else
     subscribe: Literal["site", "agents"] = "site"
+    # other egos of the site whose outputs (forecasts, poses, health) this ego validates and records; those
+    # of any other ego are counted (`rejected_unknown_sender`) and dropped unread
+    peer_egos: list[str] = field(default_factory=list)
     state_dir: str = "state"
     budget: BudgetConfig = field(default_factory=BudgetConfig)
 
@@ -131,6 +134,10 @@ class EgoConfig:
         check_name("ego", self.name)
         for a in self.agents:
             check_name("agent", a)
+        for e in self.peer_egos:
+            check_name("ego", e)
+            if e == self.name:
+                raise ValueError(f"field 'peer_egos': {e!r} is this ego's own name")
         if self.camera not in self.agents:
             raise ValueError(f"field 'camera': {self.camera!r} must be one of agents {self.agents}")
         for a in self.poses:

@@ -104,7 +104,7 @@ class EgoDaemon:
         forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
         self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
         self.intake = Intake(cfg.name, cfg.agents, wall=time.time, monotonic=time.monotonic,
-                             clock_speed=cfg.clock.speed)
+                             clock_speed=cfg.clock.speed, peers=cfg.peer_egos)
         # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
         self.pose = PoseWorker(cfg, self.registry, self.fetch_features)
         self.counters: Counter[str] = Counter()  # the loop's own (ticks, forecasts, budget, health)
@@ -183,7 +183,9 @@ class EgoDaemon:
             timeout = until_wall - time.time()
             if timeout <= 0:
                 return
-            got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects)
+            # lanes over their work budget go last, and one whose items take longer than is left waits
+            got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects | intake.over_budget(),
+                                   skip=intake.too_costly(timeout))
             if got is not None:
                 self.take(got, tick)
 

@@ -5,7 +5,7 @@ Zenoh delivers samples on its own threads; the callback only decides the lane (a
 one item from each non-empty lane in turn, so a sender that floods its lane delays the others by at most
 one item per round and can push out only its own backlog (a full lane drops its oldest item, counted).
 Lanes the caller names as demoted are served only when every other lane is empty: a lane full of junk then
-costs the good lanes nothing, and still gets whatever time is left.
+costs the good lanes nothing, and still gets whatever time is left; lanes it names as skipped wait.
 """
 
 from __future__ import annotations
@@ -59,24 +59,29 @@ class FairInbox(Generic[T]):
             self._cond.notify()
             return not pushed_out
 
-    def get(self, timeout: float, demoted: frozenset[str] | set[str] = frozenset()) -> tuple[str, T] | None:
+    def get(self, timeout: float, demoted: frozenset[str] | set[str] = frozenset(),
+            skip: frozenset[str] | set[str] = frozenset()) -> tuple[str, T] | None:
         """(lane, item) from the next non-empty lane after the last one served, lanes in `demoted` only when
-        all others are empty; None after `timeout` s."""
+        all others are empty, lanes in `skip` not at all (their items stay); None after `timeout` s."""
         with self._cond:
-            if self._size == 0 and not self._cond.wait_for(lambda: self._size > 0, timeout):
+            if not self._cond.wait_for(lambda: self._servable(skip), timeout):
                 return None
             n = len(self._order)
             for last_resort in (False, True):
                 for i in range(n):
                     lane = self._order[(self._next + i) % n]
                     q = self._queues[lane]
-                    if q and (lane in demoted) == last_resort:
+                    if q and (lane in demoted) == last_resort and lane not in skip:
                         self._next = (self._next + i + 1) % n
                         self._size -= 1
                         item, size = q.popleft()
                         self._bytes[lane] -= size
                         return lane, item
-            return None  # unreachable: _size > 0 means some lane holds an item
+            return None  # unreachable: _servable means some lane not skipped holds an item
+
+    def _servable(self, skip: frozenset[str] | set[str]) -> bool:
+        """Some lane outside `skip` holds an item (call with the lock held)."""
+        return self._size > 0 and (not skip or any(q for lane, q in self._queues.items() if lane not in skip))
 
     def clear(self, lane: str) -> int:
         """Drop every item waiting in `lane`; returns how many (they are not counted in `dropped`)."""

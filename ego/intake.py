@@ -1,8 +1,11 @@
 """The ego's receiving side: which lane a sample goes to, and the bookkeeping of every agent's batches.
 
-Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one for anything
-else worth a look) of a fair inbox (ego/inbox.py) and does nothing else; tracks of an unknown agent and
-oversized payloads are dropped right there. The main thread serves the lanes round-robin, so a flood on one
+Receiving: the Zenoh callback sorts each sample into a lane (one per configured agent, one per configured
+peer ego, whose outputs are recorded) of a fair inbox (ego/inbox.py) and does nothing else; the outputs of an
+ego that is no peer, tracks of an unknown agent and oversized payloads are counted and dropped right there,
+unread. A lane that took more than LANE_WORK_S of the main thread within a second (valid but large
+messages, many of them) is served only when the other lanes are empty, and an item of it is not started
+when its lane's last one took longer than what is left of the tick's wait. The main thread serves the lanes round-robin, so a flood on one
 key cannot delay a real agent's batch by more than one item per lane. A lane that brings more than
 SUSPECT_REJECTS refusals within a second (a real agent sends 2.5 batches a second) is suspect for SUSPECT_S:
 its backlog is dropped, the callback drops what comes on it without a look (`dropped_suspect`), and the ego
@@ -40,7 +43,7 @@ from shared.wire import TrackBatch, decode
 log = logging.getLogger("coop-ego")
 LANE_ITEMS = 4096  # per inbox lane: a real agent sends 2.5 batches a second
 LANE_BYTES = 8 << 20
-OTHER = "~other"  # the inbox lane of other egos' outputs (agent names cannot contain '~')
+PEER = "~"  # a peer ego's inbox lane is PEER + its name (agent names cannot contain '~')
 FUTURE_TICKS = 2  # a batch more than this far ahead of the ego's clock is a clock fault
 SUSPECT_REJECTS = 500  # a short burst of junk is still counted reason by reason (tests/test_hostile.py)
 SUSPECT_S = 2.0  # then its items are taken again: SUSPECT_REJECTS more refusals and it is suspect again
@@ -48,6 +51,7 @@ STALE_TICKS = 3  # an agent without a batch for this many ticks is stale (even i
 CLOCK_WINDOW = 16
 SEQ_WINDOW = 8  # a seq number missing while this many newer ones arrived is lost
 CLOCK_TOLERANCE_S = 0.1
+LANE_WORK_S = 0.05  # a lane that took more of the main thread than this within a second is served last
 # a batch whose sent_at is further than this from its arrival is refused (`rejected_sent_at`) before its
 # clock is booked: one forged timestamp then cannot blame the agent (clock_skewed) for CLOCK_WINDOW batches
 MAX_CLOCK_ERROR_S = 30.0
@@ -82,13 +86,17 @@ class Intake:
     """
 
     def __init__(self, name: str, agents: Sequence[str], *, wall: Callable[[], float],
-                 monotonic: Callable[[], float], clock_speed: float = 1.0) -> None:
+                 monotonic: Callable[[], float], clock_speed: float = 1.0, peers: Sequence[str] = ()) -> None:
         self.name = name
         self.wall = wall
         self.monotonic = monotonic
         self.agent_set = set(agents)
+        self.peer_set = set(peers) - {name}
         self.stale_after_s = STALE_TICKS * STEP_S / clock_speed
-        self.inbox: FairInbox[InboxItem] = FairInbox([*agents, OTHER], LANE_ITEMS, LANE_BYTES)
+        self.inbox: FairInbox[InboxItem] = FairInbox([*agents, *(PEER + p for p in sorted(self.peer_set))],
+                                                     LANE_ITEMS, LANE_BYTES)
+        self.work: dict[str, tuple[float, float]] = {}  # lane -> (start of its one-second window, s spent)
+        self.item_s: dict[str, float] = {}  # lane -> main-thread seconds its last item took
         self.counters: Counter[str] = Counter()  # counted on the main thread
         self.bus_counters: Counter[str] = Counter()  # counted in the bus callbacks, under bus_lock
         self.bus_lock = threading.Lock()
@@ -112,8 +120,11 @@ class Intake:
             return (k.name, "") if k.name in self.agent_set else (None, "rejected_unknown_sender")
         if k is not None and k.publisher == "ego" and k.leaf in OTHER_SCHEMAS:
             # our own outputs are recorded where we publish them; on our keys, the bus brings only echoes
-            # or someone else's forgeries
-            return (None, "") if k.name == self.name else (OTHER, "")
+            # or someone else's forgeries. Of other egos, only the configured peers' outputs are read (to
+            # record them): any other ego's cost nothing but this count, however large or many.
+            if k.name == self.name:
+                return None, ""
+            return (PEER + k.name, "") if k.name in self.peer_set else (None, "rejected_unknown_sender")
         return None, "ignored_keys"
 
     def admit(self, key: str) -> str | None:
@@ -127,7 +138,7 @@ class Intake:
 
     def offer(self, lane: str, key: str, data: bytes, recv_ns: int) -> None:
         """Queue a sample `admit` gave `lane` (recv_ns: its arrival, ns since the epoch), unless oversized."""
-        limit = (wire.TRACK_BATCH if lane != OTHER else wire.FORECAST_BATCH).max_bytes
+        limit = OTHER_SCHEMAS[keys.leaf_of(key)].max_bytes if lane.startswith(PEER) else wire.TRACK_BATCH.max_bytes
         if len(data) > limit:
             self.count_bus("rejected_too_large")
             return
@@ -161,8 +172,16 @@ class Intake:
         buffer it if it is an agent's batch for an open tick. Returns the topic the caller records it under:
         `key` for a batch buffered for its tick (or another ego's valid output), `keys.unused(key)` for a
         valid batch the ego will not use (late, duplicate, from the future), None if it failed validation (a
-        record holds only valid messages, and replay takes exactly the batches recorded under their key)."""
-        if lane == OTHER:  # another ego's output: kept in the record if valid, used for nothing
+        record holds only valid messages, and replay takes exactly the batches recorded under their key).
+        The main-thread time it took is booked to `lane` (`over_budget`)."""
+        t0 = self.monotonic()
+        try:
+            return self._handle(lane, key, data, recv_ns, current_tick)
+        finally:
+            self.note_work(lane, self.monotonic() - t0)
+
+    def _handle(self, lane: str, key: str, data: bytes, recv_ns: int, current_tick: int) -> str | None:
+        if lane.startswith(PEER):  # a peer ego's output: kept in the record if valid, used for nothing
             try:
                 OTHER_SCHEMAS[keys.leaf_of(key)].decode(data)
             except MessageError as exc:
@@ -259,6 +278,28 @@ class Intake:
             log.warning("inbox lane %s is suspect: %d refusals in a second", lane, n + 1)
             self.suspect_until[lane] = now + SUSPECT_S
             self.suspects = self.suspects | {lane}
+
+    def note_work(self, lane: str, spent_s: float) -> None:
+        """Book `spent_s` of main-thread time to `lane`, in its one-second window (monotonic clock)."""
+        now = self.monotonic()
+        start, total = self.work.get(lane, (now, 0.0))
+        if now - start > 1.0:
+            start, total = now, 0.0
+        self.work[lane] = (start, total + spent_s)
+        self.item_s[lane] = spent_s
+
+    def over_budget(self) -> set[str]:
+        """The lanes that took more than LANE_WORK_S of the main thread in their current one-second window:
+        the inbox serves them only when every other lane is empty, so a sender of valid but costly messages
+        delays the real agents by at most one of them a second, and no more once it is over."""
+        now = self.monotonic()
+        return {lane for lane, (start, total) in self.work.items() if total > LANE_WORK_S and now - start <= 1.0}
+
+    def too_costly(self, left_s: float) -> set[str]:
+        """The lanes whose last item took longer than LANE_WORK_S and than half of `left_s`, the time left of
+        the tick's wait: not started now (their items wait for a longer wait, or the stop). Half, as the next
+        may take longer on a loaded machine and the agents' batches arrive meanwhile."""
+        return {lane for lane, spent in self.item_s.items() if spent > max(left_s / 2, LANE_WORK_S)}
 
     def current_suspects(self) -> set[str]:
         """The lanes suspect now (those whose SUSPECT_S have passed are let in again)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,8 +16,8 @@ from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.recording import read_records
-from shared.timegrid import Clock, tick_of
-from shared.wire import ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
+from shared.timegrid import STEP_S, Clock, tick_of
+from shared.wire import Forecast, ForecastBatch, Header, Health, Track, TrackBatch, decode, encode
 from tests.daemons import Site, health_when, query_health, wait_until
 
 pytestmark = pytest.mark.slow
@@ -124,3 +125,86 @@ def test_health_stays_live_after_huge_seqs_and_a_forged_sent_at(free_port: Calla
     finally:
         codes = site.stop()
     assert codes["ego"] == 0, site.log("ego")
+
+
+LARGE_EGO = """
+site: demo
+camera: cam2
+agents: [cam1, cam2]
+forecaster: {kind: constant_velocity}
+peer_egos: [ego2]
+"""
+LARGE_FLOOD_S = 8.0
+LARGE_RATE = 25.0  # per key and second
+INVENTED = ("evil", "evil2")  # egos nobody configured
+
+
+def large_forecast_batch(sender: str) -> bytes:
+    """A valid ForecastBatch of 1024 forecasts (the wire's most), about 740 KB."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.05, 0.3, (12, 2, 2))
+    covs = a @ np.swapaxes(a, 1, 2) + 0.01 * np.eye(2)
+    fs = [Forecast(g, ["cam1"], False, 1_000, 0.4, rng.uniform(2, 9, 4), rng.uniform(2, 9, (12, 2)), covs)
+          for g in range(1024)]
+    return encode(ForecastBatch(Header(sender, 1, 1_000, time.time()), fs, "constant_velocity", [("cam1", 1)]))
+
+
+def test_large_valid_messages_of_other_egos_do_not_starve_the_agents(free_port: Callable[[], int],
+                                                                     tmp_path: Path) -> None:
+    """LARGE_RATE valid 740 KB ForecastBatches a second on each of two invented egos' keys and as many on the
+    key of a configured peer ego (ego2), for LARGE_FLOOD_S, while cam1 and cam2 run on a real-time clock. The
+    invented egos' cost nothing but a count (`rejected_unknown_sender`: none decoded, none recorded); the peer's lane
+    goes over its work budget and is served only when the agents' lanes are empty and there is time left. Every
+    tick of the flood has its forecast and nearly all of them use both agents' batches. Before, each one was
+    decoded on the ego's only thread between the agents' batches."""
+    cfg = tmp_path / "ego.yaml"
+    cfg.write_text(LARGE_EGO)
+    site = Site(free_port(), tmp_path, speed=1.0)
+    site.start_ego("--config", str(cfg))
+    for cam in ("cam1", "cam2"):
+        site.start_agent(cam)
+    forecasts: list[tuple[float, ForecastBatch]] = []
+    try:
+        with open_session(BusConfig(connect=[site.endpoint])) as s:
+            s.declare_subscriber(keys.forecasts("demo", "ego1"), lambda sample: forecasts.append(
+                (time.monotonic(), decode(sample.payload.to_bytes(), ForecastBatch))))
+            wait_until(lambda: any({"cam1", "cam2"} <= {a for a, _ in fb.inputs} for _, fb in forecasts), 30.0,
+                       "a forecast from both agents' batches")
+            before = query_health(s)
+            assert before is not None
+            pubs = {who: s.declare_publisher(keys.forecasts("demo", who), congestion_control=zenoh.CongestionControl.BLOCK)
+                    for who in (*INVENTED, "ego2")}
+            data = {who: large_forecast_batch(who) for who in pubs}
+            sent = dict.fromkeys(pubs, 0)
+            t0 = time.monotonic()
+            while (now := time.monotonic() - t0) < LARGE_FLOOD_S:
+                for who, pub in pubs.items():
+                    if sent[who] < now * LARGE_RATE:
+                        pub.put(data[who])
+                        sent[who] += 1
+                time.sleep(0.005)
+            t1 = time.monotonic()
+            invented = sum(sent[who] for who in INVENTED)
+            after = health_when(s, lambda h: h.counters.get("rejected_unknown_sender", 0)
+                                - before.counters.get("rejected_unknown_sender", 0) >= invented, 20.0)
+            assert after is not None
+            assert site.procs["ego"].poll() is None, site.log("ego")
+    finally:
+        codes = site.stop()
+    assert codes["ego"] == 0, site.log("ego")
+    during = [fb for t, fb in forecasts if t0 + 0.5 <= t <= t1]
+    ticks = [fb.header.tick for fb in during]
+    both = sum({"cam1", "cam2"} <= {a for a, _ in fb.inputs} for fb in during)
+    c0, c1 = before.counters, after.counters
+    print(f"\nlarge flood: {sent} in {t1 - t0:.1f} s; {len(ticks)} forecast ticks, {both} with both agents' batches; "
+          f"{len(ticks) / (t1 - t0 - 0.5):.2f} forecast batches/s; counters "
+          f"{ {k: c1.get(k, 0) - c0.get(k, 0) for k in ('rejected_unknown_sender', 'late', 'dropped_queue_full')} }")
+    assert sum(sent.values()) >= len(sent) * LARGE_RATE * LARGE_FLOOD_S * 0.9  # the flood went out
+    assert ticks and ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick without its forecast
+    assert len(ticks) >= (t1 - t0 - 0.5) / STEP_S - 2
+    assert both >= 0.9 * len(ticks), (both, len(ticks))
+    assert c1.get("rejected_unknown_sender", 0) - c0.get("rejected_unknown_sender", 0) == invented
+    (path,) = site.recordings()
+    topics = Counter(r.topic for r in read_records(path))
+    assert all(topics[keys.forecasts("demo", who)] == 0 for who in INVENTED)  # the invented egos': not recorded
+    assert 0 < topics[keys.forecasts("demo", "ego2")] <= sent["ego2"]  # the peer's: recorded, as far as valid

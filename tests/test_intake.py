@@ -11,7 +11,7 @@ from ego.health import build_health, clock_timings
 from ego.intake import (
     CLOCK_WINDOW,
     FUTURE_TICKS,
-    OTHER,
+    PEER,
     SEQ_WINDOW,
     SUSPECT_REJECTS,
     SUSPECT_S,
@@ -43,7 +43,12 @@ class ManualClock:
 
 
 def make_intake(clock: ManualClock, agents: tuple[str, ...] = ("cam1", "cam2"), speed: float = 1.0) -> Intake:
-    return Intake("ego1", list(agents), wall=clock.wall, monotonic=clock.monotonic, clock_speed=speed)
+    """An intake of ego1 with `agents` and one peer ego, ego2."""
+    return Intake("ego1", list(agents), wall=clock.wall, monotonic=clock.monotonic, clock_speed=speed,
+                  peers=["ego2"])
+
+
+OTHER = PEER + "ego2"  # the peer's lane
 
 
 def batch_bytes(sender: str, seq: int, tick: int, sent_at: float = T0) -> bytes:
@@ -228,6 +233,7 @@ def test_lanes_unknown_senders_ignored_keys_and_own_echoes() -> None:
     assert intake.lane_of(keys.forecasts(SITE, "ego1")) == (None, "")  # our own output, echoed
     assert intake.lane_of(keys.forecasts(SITE, "ego2")) == (OTHER, "")
     assert intake.lane_of(keys.health(SITE, "ego2")) == (OTHER, "")
+    assert intake.lane_of(keys.forecasts(SITE, "ego3")) == (None, "rejected_unknown_sender")  # no peer
     assert intake.lane_of(f"coop/{SITE}/ego/ego2/features") == (None, "ignored_keys")
     assert intake.lane_of("somewhere/else") == (None, "ignored_keys")
 
@@ -235,6 +241,7 @@ def test_lanes_unknown_senders_ignored_keys_and_own_echoes() -> None:
     for _ in range(3):  # a well-formed batch of an agent nobody configured, on its own key
         intake.receive(keys.tracks(SITE, "cam9"), good, ns(T0))
     intake.receive(keys.forecasts(SITE, "ego1"), b"{}", ns(T0))
+    intake.receive(keys.forecasts(SITE, "ego3"), b"{}", ns(T0))  # an ego that is no peer: counted, unread
     intake.receive(keys.features(SITE, "cam1"), b"{}", ns(T0))
     intake.receive(keys.tracks(SITE, "cam1"), b" " * (TRACK_BATCH.max_bytes + 1), ns(T0))
     intake.receive(keys.tracks(SITE, "cam1"), b" " * TRACK_BATCH.max_bytes, ns(T0))  # at the limit: queued
@@ -246,7 +253,7 @@ def test_lanes_unknown_senders_ignored_keys_and_own_echoes() -> None:
     assert send(intake, "cam1", 2, 100) == 1
     c = intake.all_counters()
     assert {k: c[k] for k in c if k.startswith(("rejected", "ignored"))} == {
-        "rejected_unknown_sender": 4, "rejected_too_large": 1, "ignored_keys": 1, "rejected_sender_mismatch": 1,
+        "rejected_unknown_sender": 5, "rejected_too_large": 1, "ignored_keys": 1, "rejected_sender_mismatch": 1,
         "rejected_malformed": 1}
     assert c["tracks_accepted"] == 1 and intake.last_seen == {"cam1": T0}
 
@@ -408,3 +415,29 @@ def test_an_agent_heard_without_its_token_is_asked_for_it_until_the_token_is_bac
     assert intake.heard_but_not_alive(clock.wall()) == ["cam1"] and intake.stale_agents(clock.wall()) == ["cam1"]
     intake.liveliness(keys.alive(SITE, "cam1"), True)  # the reply to the daemon's query
     assert intake.heard_but_not_alive(clock.wall()) == [] and intake.stale_agents(clock.wall()) == []
+
+
+# --- work budgets ---
+
+
+def test_a_lane_over_its_work_budget_goes_last_and_a_costly_one_waits_for_time() -> None:
+    clock = ManualClock()
+    intake = make_intake(clock)
+    intake.note_work("cam1", 0.001)
+    intake.note_work(OTHER, 0.6)  # one 740 KB forecast batch of the peer
+    assert intake.over_budget() == {OTHER}
+    assert intake.too_costly(0.3) == {OTHER} and intake.too_costly(1.2) == set()
+    intake.receive(keys.forecasts(SITE, "ego2"), b"[1]", ns(T0))
+    for seq in range(2):
+        intake.receive(keys.tracks(SITE, "cam1"), batch_bytes("cam1", seq, 100), ns(T0))
+    # the peer's item is skipped while its cost exceeds the time left, the agent's go first when it is over budget
+    got = intake.inbox.get(0.0, demoted=intake.over_budget(), skip=intake.too_costly(0.3))
+    assert got is not None and got[0] == "cam1"
+    assert intake.inbox.get(0.0, demoted=intake.over_budget(), skip=intake.too_costly(0.3))[0] == "cam1"  # type: ignore[index]
+    assert intake.inbox.get(0.0, skip=intake.too_costly(0.3)) is None and intake.inbox.backlog()[OTHER] == 1
+    assert intake.inbox.get(0.0, demoted=intake.over_budget(), skip=intake.too_costly(1.2))[0] == OTHER  # type: ignore[index]
+    clock.advance(1.1)  # a new window: the budget is fresh
+    assert intake.over_budget() == set()
+    for _ in range(100):  # a real agent's cost: far below the budget
+        intake.note_work("cam2", 0.0002)
+    assert intake.over_budget() == set() and intake.too_costly(0.0) == {OTHER}

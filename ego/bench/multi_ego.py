@@ -61,7 +61,7 @@ class EgoFigures:
     ticks_missing: int = 0
     forecasts_per_tick: float = 0.0
     delivered: int = 0  # messages its Zenoh callback was handed (its own agents' and, with `site`, others')
-    unknown_dropped: int = 0  # of those, tracks of agents not its own (dropped unread)
+    unknown_dropped: int = 0  # of those, tracks of agents not its own and outputs of egos not its peers (unread)
     sent: int = 0  # its agents' batches sent in the window
     used: int = 0
     recorded: int = 0

@@ -19,7 +19,7 @@ from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import ClockConfig
 from shared.errors import CoopError
-from shared.timegrid import Clock, tick_of
+from shared.timegrid import STEP_S, Clock, tick_of
 from shared.wire import encode, encode_features
 
 log = logging.getLogger("coop-agent")
@@ -69,7 +69,7 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
     t0 = clock.now()
     pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1, source.frame)
     started = time.monotonic()
-    skipped = published = 0
+    skipped = published = stale_ticks = 0
     with open_session(cfg.bus) as session:
         token = session.liveliness().declare_token(keys.alive(cfg.site, cfg.camera))
         pub = reliable_publisher(session, keys.tracks(cfg.site, cfg.camera))
@@ -83,6 +83,14 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
             if duration is not None and time.monotonic() - started >= duration:
                 break
             clock.sleep_until(next_frame)
+            stalled = clock.now() - next_frame
+            if stalled > STEP_S:  # resumed after a stall (SIGSTOP, a suspended host): the missed ticks are stale
+                n = math.floor(stalled / frame_dt)
+                next_frame += n * frame_dt
+                skipped += n
+                stale = pipeline.skip_to(tick_of(next_frame))
+                stale_ticks += stale
+                log.warning("agent %s resumed %.1f s late: %d stale ticks not published", cfg.camera, stalled, stale)
             t = next_frame
             next_frame += frame_dt
             behind = clock.now() - next_frame
@@ -102,7 +110,8 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
         queryable.undeclare()
         pub.undeclare()
         token.undeclare()
-    log.info("agent %s stopped: %d batches published, %d frames skipped", cfg.camera, published, skipped)
+    log.info("agent %s stopped: %d batches published, %d frames skipped, %d stale ticks not published", cfg.camera,
+             published, skipped, stale_ticks)
     return 0
 
 

@@ -30,6 +30,14 @@ class AgentPipeline:
         self.seq = 0
         self.last_frame_t: float | None = None
 
+    def skip_to(self, tick: int) -> int:
+        """Publish nothing for the ticks before `tick` not yet published (they are stale: the agent was
+        stopped or starved past them); returns how many were skipped. The seq numbers go on without a hole
+        (nothing was lost on the way), and the tracker keeps its ids."""
+        skipped = max(0, tick - self.next_tick)
+        self.next_tick += skipped
+        return skipped
+
     def add_frame(self, t: float, positions: np.ndarray, covs: np.ndarray | None = None,
                   appearance: np.ndarray | None = None) -> list[TrackBatch]:
         """One frame at time t (s since the epoch), its detections with covariances and (where the detector

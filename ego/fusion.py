@@ -3,7 +3,8 @@
 `observations_from_batch` applies the pose (X_ego = R^T (X_C - t), v_ego = R^T v_C, S_ego = R^T S_C R) and
 drops to the ego's ground plane. `TrackFusion.step` associates each tick's observations with global tracks
 (persisting (agent, local id) links, gated Hungarian assignment for new ones, the ego's own camera first; a
-link is broken when its visible observation lies beyond the gate from another camera's visible observation of
+link outlives its track by RELINK_TICKS, so a track a camera brings back after a short gap under the same local
+id is born again with its old global id; a link is broken when its visible observation lies beyond the gate from another camera's visible observation of
 the track at the same tick, as when a camera's tracker swapped two people) and
 keeps one history per global track, preferring the ego's own visible observation, then another camera's.
 A tick is handled as arrays (gating, assignment, the histories' rings, the due windows); the results are those
@@ -27,6 +28,10 @@ from shared.geometry import (
 )
 from shared.timegrid import STEP_S
 from shared.wire import TrackBatch
+
+# a link (agent, local id) -> gid outlives its track by this many ticks: a camera back after a short pause
+# (frozen, restarted its link) with the same local id gets its pedestrian's global id back, not a new one
+RELINK_TICKS = 25
 
 
 @dataclass(frozen=True)
@@ -163,7 +168,7 @@ def filled_windows(ticks: np.ndarray, present: np.ndarray, pos: np.ndarray, vel:
 class _TickAssignment:
     """One tick's assignment of observations to global-track rows, built agent by agent.
 
-    Rows are the existing tracks in gid order, then the tracks born this tick (their gids increasing). The
+    Rows are the existing tracks in gid order, then the tracks born this tick (in the order of birth). The
     observations are the tick's, sorted by agent (the ego camera first) then local id; index `n` (-1) is a
     sentinel that ranks after every observation, so "no observation" indexes like one. For each row: its
     best-ranked assigned observation, overall and among the visible ones (-1 none)."""
@@ -223,11 +228,11 @@ class _TickAssignment:
         keep = within[i, j]
         return free[i[keep]], cols[j[keep]]
 
-    def born(self, obs: np.ndarray, first_gid: int) -> np.ndarray:
-        """New rows for observations `obs`, gids from `first_gid` on; returns the rows."""
-        rows = np.arange(self.rows, self.rows + len(obs))
-        self.gids[rows] = first_gid + np.arange(len(obs))
-        self.rows += len(obs)
+    def born(self, gids: np.ndarray) -> np.ndarray:
+        """New rows with `gids` (one per new observation, none a row's already); returns the rows."""
+        rows = np.arange(self.rows, self.rows + len(gids))
+        self.gids[rows] = gids
+        self.rows += len(gids)
         return rows
 
     def commit(self, obs: np.ndarray, rows: np.ndarray) -> None:
@@ -248,11 +253,13 @@ class TrackFusion:
     keeps its retained history in a ring of `keep_ticks + max_age_ticks + 1` ticks (positions, velocities,
     source camera), from which `due` builds the windows and `step` the velocities."""
 
-    def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8) -> None:
+    def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8,
+                 relink_ticks: int = RELINK_TICKS) -> None:
         self.ego_camera = ego_camera
         self.gate_m = gate_m
         self.max_age_ticks = max_age_ticks
         self.keep_ticks = keep_ticks
+        self.relink_ticks = max(relink_ticks, max_age_ticks)
         self.tracks: dict[int, GlobalTrack] = {}
         self.links: dict[tuple[str, int], tuple[int, int]] = {}  # (agent, local id) -> (gid, last tick seen)
         self._next_gid = 1
@@ -278,7 +285,23 @@ class TrackFusion:
             for g in old:
                 self._free_slots.append(self._slot.pop(g))
             self.tracks = {g: t for g, t in self.tracks.items() if t.last_tick >= horizon}
-        self.links = {k: v for k, v in self.links.items() if v[1] >= horizon and v[0] in self.tracks}
+        relink = tick - self.relink_ticks - 1
+        self.links = {k: v for k, v in self.links.items() if v[1] >= relink and (v[1] >= horizon or v[0] not in self.tracks)}
+
+    def _reborn(self, keys: list[tuple[str, int]], reborn: set[int]) -> np.ndarray:
+        """Gids for new tracks of the observations of `keys`: the gid an observation's link still names when
+        that track has expired (its camera paused, and kept its local id) and is not `reborn` yet this tick
+        (the set is updated); else a fresh one."""
+        gids = []
+        for k in keys:
+            old = self.links.get(k, (0, 0))[0]
+            if old and old not in self.tracks and old not in reborn:
+                reborn.add(old)
+                gids.append(old)
+            else:
+                gids.append(self._next_gid)
+                self._next_gid += 1
+        return np.array(gids, np.int64)
 
     def _fuse(self, tick: int, observations: list[Observation]) -> None:
         """Link, gate and assign one tick's (non-empty) observations, agent by agent, then record them."""
@@ -306,6 +329,7 @@ class TrackFusion:
                               pos, visible, ranks, self.gate_m)
         row_of = dict(zip(gids, range(len(gids))))
         no_link = (0, 0)  # gid 0 is never given
+        reborn: set[int] = set()
         linked = np.array([row_of.get(self.links.get(k, no_link)[0], -1) for k in keys], np.int64)
         for s, e in zip(starts[:-1], starts[1:]):
             rows = linked[s:e]
@@ -318,8 +342,7 @@ class TrackFusion:
             matched, to = tab.associate(free, rows[keep])
             tab.commit(matched, to)
             new = free[~np.isin(free, matched)]
-            tab.commit(new, tab.born(new, self._next_gid))
-            self._next_gid += len(new)
+            tab.commit(new, tab.born(self._reborn([keys[i] for i in new.tolist()], reborn)))
         self._record(tick, obs, keys, pos, own & visible, [agents[i] for i in of_agent[order].tolist()], tab)
 
     def _record(self, tick: int, obs: list[Observation], keys: list[tuple[str, int]], pos: np.ndarray,

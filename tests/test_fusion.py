@@ -128,3 +128,30 @@ def test_a_coasting_observation_that_drifts_does_not_break_a_link() -> None:
     assert len(f.tracks) == 1
     tr = next(iter(f.tracks.values()))
     assert tr.history[8].agent == "cam1" and len(f.due(8, 8)) == 1
+
+
+def test_a_camera_back_after_a_short_pause_keeps_its_pedestrians_global_ids() -> None:
+    """cam1 alone sees two people (local ids 7 and 8); it pauses for 10 ticks (its tracks expire after
+    max_age_ticks 5) and comes back with the same local ids, and a third person (9): 7 and 8 get their global
+    ids back (links outlive their tracks by relink_ticks), 9 a new one; the reference implementation agrees.
+    After a pause longer than relink_ticks, they are new tracks."""
+    from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
+
+    for impl in (TrackFusion, ReferenceFusion):
+        f = impl("ego", gate_m=1.0, max_age_ticks=5, relink_ticks=25)
+        for k in range(10):
+            f.step(k, [obs("cam1", 7, 0.4 * k, 0.0), obs("cam1", 8, 0.4 * k, 3.0), obs("ego", 1, 0.0, -5.0)])
+        before = {lid: f.links[("cam1", lid)][0] for lid in (7, 8)}
+        for k in range(10, 20):
+            f.step(k, [obs("ego", 1, 0.0, -5.0)])
+        assert ("cam1", 7) in f.links and before[7] not in f.tracks  # expired, its link kept
+        f.step(20, [obs("cam1", 7, 8.0, 0.0), obs("cam1", 8, 8.0, 3.0), obs("cam1", 9, 8.0, 6.0),
+                    obs("ego", 1, 0.0, -5.0)])
+        after = {lid: f.links[("cam1", lid)][0] for lid in (7, 8, 9)}
+        assert after[7] == before[7] and after[8] == before[8], impl
+        assert after[9] not in before.values() and len(f.tracks) == 4
+        assert f.tracks[before[7]].history[20].position.tolist() == [8.0, 0.0] and len(f.tracks[before[7]].history) == 1
+        for k in range(21, 50):  # a pause longer than relink_ticks: new tracks
+            f.step(k, [obs("ego", 1, 0.0, -5.0)])
+        f.step(50, [obs("cam1", 7, 8.0, 0.0)])
+        assert f.links[("cam1", 7)][0] not in (*before.values(), after[9])

@@ -18,7 +18,7 @@ from ego.forecast.registry import make_forecaster
 from ego.fusion import TrackFusion
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, registry_from_config
-from ego.replay import load_recording
+from ego.replay import load_recording, used_batches
 from shared.timegrid import OBS_STEPS
 from shared.wire import TrackBatch
 
@@ -57,12 +57,12 @@ def replay_both(recording: Path) -> tuple[int, int, int]:
     vec, ref = (EgoPipeline(cfg, make_forecaster("constant_velocity", None, 1, 1), registry) for _ in range(2))
     ref.fusion = ReferenceFusion(cfg.camera, cfg.fusion.gate_m, vec.fusion.max_age_ticks)  # type: ignore[assignment]
     if live:
-        plan = [(fb.header.tick, {a: batches[(a, s)] for a, s in fb.inputs if (a, s) in batches}) for fb in live]
+        plan = [(fb.header.tick, used_batches(batches, fb)) for fb in live]
     else:
         by_tick: dict[int, dict[str, TrackBatch]] = {}
-        for (agent, _), b in sorted(batches.items()):
-            by_tick.setdefault(b.header.tick, {})[agent] = b
-        plan = sorted(by_tick.items())
+        for (agent, _, tick), b in batches.items():
+            by_tick.setdefault(tick, {}).setdefault(agent, b)
+        plan = [(tick, dict(sorted(b.items()))) for tick, b in sorted(by_tick.items())]
     with_due = widest = 0
     for tick, tick_batches in plan:
         while pending and pending[0].header.tick < tick:

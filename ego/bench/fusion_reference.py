@@ -1,7 +1,9 @@
 """The per-observation implementation of ego/fusion.py as of commit 1e4deec, kept to check the vectorised one
 against (tests/test_fusion_vectorised.py) and to time it beside it (`coop bench-fusion`).
 
-Verbatim but for this docstring and the imports: `observations_from_batch`, `Observation`, `Sample` and
+Verbatim but for this docstring, the imports and links that outlive their track by `relink_ticks` (a track
+a camera brings back under the same local id after a short gap is born again with its old gid; added to both
+implementations with issue 15's item 26): `observations_from_batch`, `Observation`, `Sample` and
 `GlobalTrack` are ego/fusion.py's own, so both implementations take and give the same objects.
 """
 
@@ -10,18 +12,20 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ego.fusion import GlobalTrack, Observation, Sample
+from ego.fusion import RELINK_TICKS, GlobalTrack, Observation, Sample
 from shared.timegrid import STEP_S
 
 
 class TrackFusion:
     """Keeps global tracks across ticks. Deterministic: same observations in, same tracks out."""
 
-    def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8) -> None:
+    def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8,
+                 relink_ticks: int = RELINK_TICKS) -> None:
         self.ego_camera = ego_camera
         self.gate_m = gate_m
         self.max_age_ticks = max_age_ticks
         self.keep_ticks = keep_ticks
+        self.relink_ticks = max(relink_ticks, max_age_ticks)
         self.tracks: dict[int, GlobalTrack] = {}
         self.links: dict[tuple[str, int], tuple[int, int]] = {}  # (agent, local id) -> (gid, last tick seen)
         self._next_gid = 1
@@ -42,14 +46,16 @@ class TrackFusion:
         """Associate this tick's observations and append one fused sample per observed global track."""
         agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
         assigned: dict[int, list[Observation]] = {}
+        alive = set(self.tracks)  # a link to a track expired before this tick only gives its gid back at birth
         for agent in agents:
             obs = sorted((o for o in observations if o.agent == agent), key=lambda o: o.local_id)
             free: list[Observation] = []
             for o in obs:
                 link = self.links.get((agent, o.local_id))
-                if link is not None and link[0] in self.tracks and link[0] not in assigned:
+                if link is not None and link[0] in alive and link[0] not in assigned:
                     assigned.setdefault(link[0], []).append(o)
-                elif (link is not None and link[0] in assigned and all(a.agent != agent for a in assigned[link[0]])
+                elif (link is not None and link[0] in alive and link[0] in assigned
+                      and all(a.agent != agent for a in assigned[link[0]])
                       and not self._contradicts(o, assigned[link[0]])):
                     assigned[link[0]].append(o)
                 else:
@@ -82,7 +88,9 @@ class TrackFusion:
                 del tr.history[old]
         horizon = tick - self.max_age_ticks - 1
         self.tracks = {g: t for g, t in self.tracks.items() if t.last_tick >= horizon}
-        self.links = {k: v for k, v in self.links.items() if v[1] >= horizon and v[0] in self.tracks}
+        relink = tick - self.relink_ticks - 1  # links to expired tracks are kept this long
+        self.links = {k: v for k, v in self.links.items()
+                      if (v[1] >= horizon and v[0] in self.tracks) or (v[1] >= relink and v[0] not in self.tracks)}
 
     def _associate(self, tick: int, agent: str, free: list[Observation], assigned: dict[int, list[Observation]]) -> None:
         candidates = []
@@ -106,8 +114,12 @@ class TrackFusion:
                     taken.add(i)
         for i, o in enumerate(free):
             if i not in taken:
-                gid = self._next_gid
-                self._next_gid += 1
+                old = self.links.get((o.agent, o.local_id), (0, 0))[0]
+                if old and old not in self.tracks:  # its track expired: born again under its gid
+                    gid = old
+                else:
+                    gid = self._next_gid
+                    self._next_gid += 1
                 self.tracks[gid] = GlobalTrack(gid)
                 assigned[gid] = [o]
 

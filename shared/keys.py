@@ -93,6 +93,14 @@ def unused(key: str) -> str:
     return f"{head}/{UNUSED}/{leaf}"
 
 
+def key_of_topic(topic: str) -> str:
+    """The key a recorded message came on: its topic, but for one marked `unused`, the key without the mark."""
+    parts = topic.split("/")
+    if len(parts) == 5 and parts[2] != EGO and parts[3] == UNUSED:
+        return "/".join(parts[:3] + parts[4:])
+    return topic
+
+
 def all_tracks(site: str) -> str:
     return agent_key(site, "*", TRACK_BATCH.leaf)
 

@@ -47,11 +47,12 @@ def run(args: argparse.Namespace) -> int:
     with open_session(bus) as session:
         pubs = {}
         tokens = {}
-        for topic in sorted({r.topic for r in records}):
-            pubs[topic] = reliable_publisher(session, topic)
-            agent = keys.agent_of(topic)
-            site = topic.split("/")[1]
-            if agent:
+        # a batch the recording ego did not use (keys.unused) was agent traffic too: sent on the agent's key
+        for key in sorted({keys.key_of_topic(r.topic) for r in records}):
+            pubs[key] = reliable_publisher(session, key)
+            agent = keys.agent_of(key)
+            site = key.split("/")[1]
+            if agent and agent not in tokens:
                 tokens[agent] = session.liveliness().declare_token(keys.alive(site, agent))
         time.sleep(0.5)  # let subscribers see the publishers and liveliness tokens
         t0_log = records[0].log_time_ns
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
                 tick = b.header.tick + shift
                 clock.sleep_until(time_of(tick) + 0.02)  # just after its tick, as a live agent would send it
                 data = encode(replace(b, header=replace(b.header, tick=tick, sent_at=time.time())))
-            pubs[r.topic].put(data)
+            pubs[keys.key_of_topic(r.topic)].put(data)
             sent += 1
         for tok in tokens.values():
             tok.undeclare()

@@ -11,6 +11,7 @@ from ego.health import build_health, clock_timings
 from ego.intake import (
     CLOCK_WINDOW,
     FUTURE_TICKS,
+    MAX_CLOCK_ERROR_S,
     PEER,
     SEQ_WINDOW,
     SUSPECT_REJECTS,
@@ -441,3 +442,25 @@ def test_a_lane_over_its_work_budget_goes_last_and_a_costly_one_waits_for_time()
     for _ in range(100):  # a real agent's cost: far below the budget
         intake.note_work("cam2", 0.0002)
     assert intake.over_budget() == set() and intake.too_costly(0.0) == {OTHER}
+
+
+def test_handle_names_the_topic_a_sample_is_recorded_under() -> None:
+    """A batch buffered for its tick is recorded under its key, a valid one the ego will not use (late,
+    duplicate, from the future) under keys.unused(key), a refused one not at all; a sent_at more than
+    MAX_CLOCK_ERROR_S off its arrival is refused before its clock is booked."""
+    intake = make_intake(ManualClock())
+    key = keys.tracks(SITE, "cam1")
+
+    def handle(seq: int, tick: int, sent_at: float = T0) -> str | None:
+        return intake.handle("cam1", key, batch_bytes("cam1", seq, tick, sent_at), ns(T0), 100)
+
+    assert handle(0, 100) == key
+    assert handle(1, 100) == keys.unused(key)  # duplicate
+    assert handle(2, 99) == keys.unused(key)  # late
+    assert handle(3, 100 + FUTURE_TICKS + 1) == keys.unused(key)  # from the future
+    assert handle(4, 101, sent_at=T0 + MAX_CLOCK_ERROR_S + 1) is None
+    assert handle(5, 101, sent_at=T0 - MAX_CLOCK_ERROR_S - 1) is None
+    assert handle(6, 101, sent_at=T0 + MAX_CLOCK_ERROR_S - 1) == key
+    assert counts(intake, "duplicate", "late", "from_future", "rejected_sent_at", "tracks_accepted") == {
+        "duplicate": 1, "late": 1, "from_future": 1, "rejected_sent_at": 2, "tracks_accepted": 2}
+    assert keys.parse(keys.unused(key)) is None and keys.key_of_topic(keys.unused(key)) == key

@@ -3,7 +3,8 @@
 Live: subscribes to every key of its site (or, with `subscribe: agents`, to its agents' tracks only),
 forecasts each tick once every live agent has delivered it or `max_wait_s` after the tick, whichever comes
 first, and publishes a ForecastBatch. Everything it receives that passes validation is recorded, with the
-ego's own outputs. `--replay LOG --out OUT`
+ego's own outputs; a valid batch it does not use (late, duplicate, from the future) under
+`coop/<site>/<agent>/unused/tracks`, so that replay uses exactly what the live ego used. `--replay LOG --out OUT`
 runs the same pipeline on a recording, offline.
 
 This module is the loop and its wiring to the bus (subscribers, queryables, liveliness, publishers). What
@@ -30,7 +31,7 @@ from typing import TYPE_CHECKING
 from ego.budget import BudgetDecision
 from ego.config import EgoConfig, load_ego_config
 from ego.forecast.registry import FORECASTERS, make_forecaster
-from ego.health import build_health, clock_timings, health_status
+from ego.health import build_health, clock_timings, encode_health_or_failure, health_status
 from ego.intake import Intake
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
@@ -103,7 +104,7 @@ class EgoDaemon:
         forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
         self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
         self.intake = Intake(cfg.name, cfg.agents, wall=time.time, monotonic=time.monotonic,
-                             clock_speed=cfg.clock.speed)
+                             clock_speed=cfg.clock.speed, peers=cfg.peer_egos)
         # pose recovery: the main thread decides what to ask; a worker thread fetches and estimates
         self.pose = PoseWorker(cfg, self.registry, self.fetch_features)
         self.counters: Counter[str] = Counter()  # the loop's own (ticks, forecasts, budget, health)
@@ -182,15 +183,19 @@ class EgoDaemon:
             timeout = until_wall - time.time()
             if timeout <= 0:
                 return
-            got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects)
+            # lanes over their work budget go last, and one whose items take longer than is left waits
+            got = intake.inbox.get(timeout=min(timeout, 0.05), demoted=intake.suspects | intake.over_budget(),
+                                   skip=intake.too_costly(timeout))
             if got is not None:
                 self.take(got, tick)
 
     def take(self, got: tuple[str, tuple[str, bytes, int]], tick: int) -> None:
-        """Validate one inbox item while working on `tick`; record it if it passes."""
+        """Validate one inbox item while working on `tick`; record it if it passes, under the topic that says
+        whether this tick's forecast uses it (Intake.handle)."""
         lane, (key, data, recv_ns) = got
-        if self.intake.handle(lane, key, data, recv_ns, tick):
-            self.record(key, data, recv_ns)
+        topic = self.intake.handle(lane, key, data, recv_ns, tick)
+        if topic is not None:
+            self.record(topic, data, recv_ns)
 
     def run(self, stop: threading.Event, duration: float | None = None) -> int:
         cfg = self.cfg
@@ -330,13 +335,14 @@ class EgoDaemon:
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
         status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms)
-        try:
-            self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
-                                                    self.intake.staleness_s(now), timings, status,
-                                                    self.intake.agent_set))
-        except ValueError as exc:  # a figure out of the schema's range must not stop the ego
+        health = build_health(self.cfg.name, tick, now, self.all_counters(), self.intake.staleness_s(now), timings,
+                              status, self.intake.agent_set)
+        # what cannot be encoded is served as such, never an older snapshot instead
+        self.health_bytes, failure = encode_health_or_failure(health, self.counters["health_failed"] + 1)
+        if failure:
             self.counters["health_failed"] += 1
-            log.warning("health not encodable: %s", exc)
+            if self.counters["health_failed"] % 100 == 1:  # each tick would flood the log
+                log.warning("%s (%d times)", failure, self.counters["health_failed"])
 
 
 def main(argv: list[str] | None = None) -> int:

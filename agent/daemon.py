@@ -17,8 +17,10 @@ from agent.pipeline import AgentPipeline
 from agent.source_factory import build_source
 from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
+from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
-from shared.errors import CoopError
+from shared.errors import ConfigError, CoopError
+from shared.keys import check_name
 from shared.timegrid import Clock, tick_of
 from shared.wire import encode, encode_features
 
@@ -30,14 +32,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--camera", default=None, help="camera name (default: the config's, else cam1)")
     p.add_argument("--config", default=None, help="agent YAML; without it, the built-in demo scenario")
     p.add_argument("--scenario", default=None, help="scenario YAML for the simulated source")
-    p.add_argument("--site", default=None)
+    p.add_argument("--site", default=None, help="site name, the bus's coop/<site>/ prefix (default: the config's, else demo)")
     p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--clock-speed", type=float, default=None, help="simulated time runs this many times faster")
     p.add_argument("--clock-epoch", type=float, default=None, help="shared epoch of the simulated clock (s)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, default="INFO", help="log verbosity")
+    p.add_argument("--version", action="version", version=f"coop-agent {package_version()}")
     return p.parse_args(argv)
+
+
+def name_arg(option: str, kind: str, value: str | None) -> str | None:
+    """A name given on the command line (None: not given), checked as the config's names are."""
+    if value is None:
+        return None
+    try:
+        return check_name(kind, value)
+    except ValueError as exc:
+        raise ConfigError(f"{option}: {exc}") from None
 
 
 def build_config(args: argparse.Namespace) -> AgentConfig:
@@ -52,8 +65,10 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
     source = cfg.source
     if args.scenario:
         source = replace(source, scenario=str(Path(args.scenario).resolve()))
+    site = name_arg("--site", "site", args.site) or cfg.site
+    camera = name_arg("--camera", "camera", args.camera) or cfg.camera
     return AgentConfig(
-        args.site or cfg.site, args.camera or cfg.camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
+        site, camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
     )
 
 

@@ -46,6 +46,16 @@ def homography_uv_from_rowcol(h_rowcol: np.ndarray) -> np.ndarray:
     return h @ SWAP_ROW_COL
 
 
+MIN_SINGULAR_RATIO = 1e-9  # real ground homographies sit near 1e-4 (the demo's 6e-4, ETH's 3e-4)
+
+
+def homography_is_singular(h: np.ndarray) -> bool:
+    """Whether the 3x3 `h` is singular at double precision: its smallest singular value is below
+    MIN_SINGULAR_RATIO of its largest (scale-free; the zero matrix too)."""
+    s = np.linalg.svd(h, compute_uv=False)
+    return not bool(s[-1] > MIN_SINGULAR_RATIO * s[0])
+
+
 def read_homography(path: str | Path, order: Literal["uv", "rowcol"] = "uv") -> np.ndarray:
     """Read a 3x3 image -> plane homography from a whitespace text file; returns it as taking (u, v, 1).
 
@@ -59,8 +69,8 @@ def read_homography(path: str | Path, order: Literal["uv", "rowcol"] = "uv") -> 
         raise ConfigError(f"{p}: cannot read a 3x3 homography ({e})") from e
     if h.shape != (3, 3) or not np.all(np.isfinite(h)):
         raise ConfigError(f"{p}: expected a finite 3x3 homography matrix, got shape {h.shape}")
-    if abs(np.linalg.det(h)) < 1e-12 * float(np.abs(h).max()) ** 3:
-        raise ConfigError(f"{p}: homography is singular")
+    if homography_is_singular(h):
+        raise ConfigError(f"{p}: homography is singular (it maps the image onto a line or a point, not a plane)")
     if order == "rowcol":
         return homography_uv_from_rowcol(h)
     if order != "uv":

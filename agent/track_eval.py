@@ -302,7 +302,7 @@ def evaluate_recording(
 
     detector: "silhouette" (`agent.detect.silhouette`, with `GROUND_TRACKER`) or "background" (blobs,
     `agent.detect.background`, with the default tracker); None picks silhouette unless a background-only
-    setting (method, background image, a head or centroid anchor) asks for the blob detector. method: the
+    setting (method, background image, region of interest, a head or centroid anchor) asks for the blob detector. method: the
     background model of the blob detector (default mog2, or image when `background` is given); the other
     settings are that detector's (`BackgroundSettings`) and the source's (`SourceConfig`).
     The product reports the confirmed tracks a detection updated in that frame (what an agent marks
@@ -313,10 +313,10 @@ def evaluate_recording(
     Raises ConfigError for bad inputs."""
     gt = from_frame(read_mot_gt(gt_path), start)
     h = read_homography(homography, homography_order)
-    wants_blobs = method is not None or background is not None or anchor != "foot"
+    wants_blobs = method is not None or background is not None or roi is not None or anchor != "foot"
     kind = detector or ("background" if wants_blobs else "silhouette")
     if kind == "silhouette" and wants_blobs:
-        raise ConfigError("track-eval: --method, --background and --anchor head/centroid are settings of "
+        raise ConfigError("track-eval: --method, --background, --roi and --anchor head/centroid are settings of "
                           "--detector background")
     chosen: Literal["mog2", "knn", "image"] = method or ("image" if background else "mog2")
     if chosen == "image" and background is None:

@@ -24,8 +24,9 @@ import threading
 import time
 from collections import Counter
 from dataclasses import replace
-from pathlib import Path
 from typing import TYPE_CHECKING
+
+import zenoh
 
 from ego.budget import BudgetDecision
 from ego.config import EgoConfig, load_ego_config
@@ -36,9 +37,11 @@ from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
 from ego.pose_worker import PoseWorker
 from shared import keys, sdnotify
-from shared.bus import open_session, reliable_publisher
+from shared.bus import endpoints_text, open_session, reliable_publisher
+from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
 from shared.errors import CoopError, MessageError
+from shared.path_args import folder, input_file, output_file
 from shared.recording import Recorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Features, decode_features, encode
@@ -56,13 +59,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--record-dir", default=None, help="where MCAP files go (overrides recording.dir)")
     p.add_argument("--state-dir", default=None, help="where the pose registry keeps its state (overrides state_dir)")
-    p.add_argument("--clock-speed", type=float, default=None)
-    p.add_argument("--clock-epoch", type=float, default=None)
+    p.add_argument("--clock-speed", type=float, default=None,
+                   help="simulated time runs this many times faster (overrides clock.speed; agents must match)")
+    p.add_argument("--clock-epoch", type=float, default=None,
+                   help="shared epoch of the simulated clock, s (overrides clock.epoch; agents must match)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
     p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, default="INFO", help="log verbosity")
+    p.add_argument("--version", action="version", version=f"coop-ego {package_version()}")
     return p.parse_args(argv)
 
 
@@ -192,10 +198,12 @@ class EgoDaemon:
         if self.intake.handle(lane, key, data, recv_ns, tick):
             self.record(key, data, recv_ns)
 
-    def run(self, stop: threading.Event, duration: float | None = None) -> int:
+    def run(self, session: zenoh.Session, stop: threading.Event, duration: float | None = None) -> int:
+        """The loop on an open `session` (opened by the caller, before the forecaster is loaded, so a bad
+        endpoint fails fast); closes the session and the recording when `stop` is set or after `duration`."""
         cfg = self.cfg
         started = time.monotonic()
-        with open_session(cfg.bus) as session:
+        with session:
             self.session = session
             self.pose.start(stop)
             subs = [session.declare_subscriber(k, self.on_sample) for k in subscriptions(cfg)]
@@ -208,7 +216,9 @@ class EgoDaemon:
             tick = tick_of(self.clock.now())
             pose_version = -1
             pose_seq = 0
-            log.info("ego %s up on camera %s, forecaster %s", cfg.name, cfg.camera, self.pipeline.forecaster.name)
+            log.info("ego %s up on camera %s, forecaster %s; %s; recording %s", cfg.name, cfg.camera,
+                     self.pipeline.forecaster.name, endpoints_text(cfg.bus),
+                     self.recorder.path if self.recorder is not None else "off")
             sdnotify.ready(f"ego {cfg.name}: subscribed to {keys.everything(cfg.site)}")
             while not stop.is_set():
                 if duration is not None and time.monotonic() - started >= duration:
@@ -340,26 +350,40 @@ class EgoDaemon:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit status: 0 done, 2 bad input (configuration, files, bus), logged in one line."""
     args = parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        cfg = build_config(args)
-        if args.replay:
-            from ego.replay import replay_file
-
-            if not args.out:
-                raise CoopError("--replay needs --out OUT.mcap")
-            n = replay_file(cfg, Path(args.replay), Path(args.out))
-            print(f"replayed {n} ticks from {args.replay} -> {args.out}")
-            return 0
-        daemon = EgoDaemon(cfg)
-    except CoopError as exc:
-        log.error("%s", exc)
-        return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    return daemon.run(stop, args.duration)
+    try:
+        cfg = build_config(args)
+        if args.replay:
+            return replay(cfg, args.replay, args.out)
+        if cfg.recording.enabled:
+            folder(cfg.recording.dir, "recording.dir")
+        folder(cfg.state_dir, "state_dir")
+        session = open_session(cfg.bus)  # before the forecaster loads torch: a bad endpoint fails in a second
+        try:
+            daemon = EgoDaemon(cfg)
+        except BaseException:
+            session.close()
+            raise
+        return daemon.run(session, stop, args.duration)
+    except CoopError as exc:
+        log.error("%s", exc)
+        return 2
+
+
+def replay(cfg: EgoConfig, log_path: str, out: str | None) -> int:
+    """`--replay LOG --out OUT`: the pipeline on a recording, offline; prints what it did."""
+    from ego.replay import replay_file
+
+    if not out:
+        raise CoopError("--replay needs --out OUT.mcap")
+    n = replay_file(cfg, input_file(log_path, "--replay"), output_file(out, "--out"))
+    print(f"replayed {n} ticks from {log_path} -> {out}")
+    return 0
 
 
 if __name__ == "__main__":

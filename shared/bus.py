@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import socket
 from pathlib import Path
 
@@ -60,6 +61,24 @@ def tls_settings(bus: BusConfig) -> dict[str, str]:
     return out
 
 
+def configured_endpoints(bus: BusConfig) -> tuple[list[str], list[str]]:
+    """(listen, connect): the endpoints the session of `bus` will use, from its Zenoh config (JSON5 file
+    included; a per-mode table gives this node's mode's list)."""
+    conf = zenoh_config(bus)
+    out = []
+    for key in ("listen/endpoints", "connect/endpoints"):
+        value = json.loads(conf.get_json(key))
+        out.append(list(value.get(bus.mode, [])) if isinstance(value, dict) else list(value))
+    return out[0], out[1]
+
+
+def endpoints_text(bus: BusConfig) -> str:
+    """A log line's part saying where the node listens and what it dials: "listens on tcp/127.0.0.1:7447,
+    connects to nothing"."""
+    listen, connect = configured_endpoints(bus)
+    return f"listens on {', '.join(listen) or 'nothing'}, connects to {', '.join(connect) or 'nothing'}"
+
+
 def open_session(bus: BusConfig) -> zenoh.Session:
     """Open the session (use it as a context manager: `with open_session(cfg) as s:`)."""
     try:
@@ -67,7 +86,12 @@ def open_session(bus: BusConfig) -> zenoh.Session:
     except ConfigError:
         raise
     except Exception as exc:
-        raise ConfigError(f"bus: cannot open Zenoh session ({exc})") from None
+        raise ConfigError(f"bus: cannot open Zenoh session ({zenoh_error_text(exc)})") from None
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """Zenoh's error text without the Rust source locations it appends (" at /root/.cargo/...rs:62.")."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
 
 
 def free_loopback_port() -> int:

@@ -9,6 +9,7 @@ mapping's `kind`) and raises ConfigError on the first mismatch or on an unknown 
 from __future__ import annotations
 
 import dataclasses
+import reprlib
 import types
 import typing
 from collections.abc import Callable, Collection, Mapping
@@ -58,6 +59,55 @@ def _flow_depth(text: str) -> int:
     return deepest
 
 
+MAX_EXPANDED_NODES = 100_000  # a config holds a few hundred values; a billion laughs holds 10^9
+
+
+def expanded_size(node: yaml.Node, limit: int) -> int:
+    """How many values `node` stands for once its aliases are expanded (a node reached twice counts
+    twice), counted over the graph without expanding it; stops as soon as the count passes `limit`. A
+    recursive alias counts as more than `limit`."""
+    sizes: dict[int, int] = {}
+
+    def size(n: yaml.Node) -> int:
+        key = id(n)
+        if key in sizes:
+            if sizes[key] < 0:  # still being counted: the node contains itself
+                return limit + 1
+            return sizes[key]
+        sizes[key] = -1
+        total = 1
+        children: list[yaml.Node] = []
+        if isinstance(n, yaml.SequenceNode):
+            children = list(n.value)
+        elif isinstance(n, yaml.MappingNode):
+            children = [c for pair in n.value for c in pair]
+        for c in children:
+            total += size(c)
+            if total > limit:
+                break
+        sizes[key] = total
+        return total
+
+    return size(node)
+
+
+def _load_bounded(text: str, p: Path) -> Any:
+    """`yaml.safe_load(text)`, refusing a document whose aliases expand beyond MAX_EXPANDED_NODES values
+    (PyYAML shares an aliased node, but walking or printing the result expands it: a "billion laughs"
+    takes gigabytes)."""
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        if expanded_size(node, MAX_EXPANDED_NODES) > MAX_EXPANDED_NODES:
+            raise ConfigError(f"{p}: not valid YAML: its aliases (*name) expand to more than "
+                              f"{MAX_EXPANDED_NODES} values")
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a YAML file; ConfigError if unreadable or not a mapping."""
     p = Path(path)
@@ -73,7 +123,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         # PyYAML parses nesting recursively: 20 000 '[' take it most of a second to refuse (found by `coop fuzz`)
         raise ConfigError(f"{p}: not valid YAML: nested deeper than {MAX_FLOW_DEPTH} levels")
     try:
-        data = yaml.safe_load(text)
+        data = _load_bounded(text, p)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML: {exc}") from None
     except RecursionError:  # found by `coop fuzz`: PyYAML parses nesting recursively
@@ -85,6 +135,15 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
     return data
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 2, 60, 60
+
+
+def _shown(value: Any) -> str:
+    """`repr(value)` cut short (a few items of a list, 60 characters of a string): an error stays one line."""
+    return _REPR.repr(value)
 
 
 def _describe(tp: Any) -> str:
@@ -103,7 +162,7 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
         chosen = value.get(tag, default)
         if not isinstance(chosen, str) or chosen not in table:
-            raise ConfigError(f"{where}.{tag}: expected one of {list(table)}, got {chosen!r}")
+            raise ConfigError(f"{where}.{tag}: expected one of {list(table)}, got {_shown(chosen)}")
         return _build(table[chosen], value, where)
     if origin in (typing.Union, types.UnionType):
         args = get_args(tp)
@@ -117,10 +176,10 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
                 return _convert(value, arg, where, meta)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: expected {_describe(tp)}, got {value!r}")
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: expected {_describe(tp)}, got {_shown(value)}")
     if origin is Literal:
         if value not in get_args(tp):
-            raise ConfigError(f"{where}: expected one of {list(get_args(tp))}, got {value!r}")
+            raise ConfigError(f"{where}: expected one of {list(get_args(tp))}, got {_shown(value)}")
         return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
@@ -144,18 +203,18 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
         return {_convert(k, kt, where): _convert(v, vt, f"{where}.{k}") for k, v in value.items()}
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+            raise ConfigError(f"{where}: expected true or false, got {_shown(value)}")
         return value
     if tp in (int, float):
         ok = isinstance(value, int) if tp is int else isinstance(value, (int, float))
         if isinstance(value, bool) or not ok:
-            raise ConfigError(f"{where}: expected {'an integer' if tp is int else 'a number'}, got {value!r}")
+            raise ConfigError(f"{where}: expected {'an integer' if tp is int else 'a number'}, got {_shown(value)}")
         try:
             value = tp(value)
         except OverflowError:  # found by `coop fuzz`: an integer too large for a float
             raise ConfigError(f"{where}: expected a finite number, got an integer of {value.bit_length()} bits") from None
         if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+            raise ConfigError(f"{where}: expected a finite number, got {_shown(value)}")
         lo = (meta or {}).get("lo")
         hi = (meta or {}).get("hi")
         if lo is not None and value < lo:
@@ -165,7 +224,7 @@ def _convert(value: Any, tp: Any, where: str, meta: dict[str, Any] | None = None
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {_shown(value)}")
         if "\0" in value:  # found by `coop fuzz`: no name or path may hold one (the OS refuses them)
             raise ConfigError(f"{where}: expected a string without NUL characters")
         return value
@@ -186,7 +245,7 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
             kwargs[name] = _convert(data[name], hints[name], sub, dict(f.metadata))
             choices = f.metadata.get("choices")
             if choices is not None and kwargs[name] not in choices:
-                raise ConfigError(f"{sub}: expected one of {list(choices)}, got {kwargs[name]!r}")
+                raise ConfigError(f"{sub}: expected one of {list(choices)}, got {_shown(kwargs[name])}")
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(f"{where or 'top level'}: missing required field '{name}'")
     try:

@@ -1,3 +1,4 @@
+import time
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,42 @@ def test_scenario_needs_two_cameras(tmp_path: Path) -> None:
     p.write_text("cameras: [{name: a, position: [0, 0, 1]}]\n")
     with pytest.raises(ConfigError, match="at least two cameras"):
         load_file(Scenario, p)
+
+
+def _alias_bomb(levels: int) -> str:
+    """A "billion laughs" in the typed field `agents` (list of names): each level lists the one below 10 times,
+    so it stands for 10**levels strings in a few hundred bytes."""
+    parts = ['&a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    parts += [f"&a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, levels)]
+    return f"agents: [{', '.join(parts)}]\n"
+
+
+@pytest.mark.parametrize("levels", [6, 9])
+def test_an_alias_bomb_is_refused_at_once_in_one_line(tmp_path: Path, levels: int) -> None:
+    """Issue 15 item 14: 10**9 strings ran the loader out of memory (28 s, 3 GB) and the error repr()'d them."""
+    p = write(tmp_path, _alias_bomb(levels))
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError) as e:
+        load_ego_config(p)
+    assert time.monotonic() - t0 < 2.0
+    message = str(e.value)
+    assert "aliases" in message and "expand to more than 100000 values" in message and str(p) in message
+    assert len(message) < 300 and "\n" not in message
+
+
+def test_a_few_aliases_still_load(tmp_path: Path) -> None:
+    p = write(tmp_path, "agents: [cam1, cam2]\nposes: {cam1: {rpy_deg: &zero [0.0, 0.0, 0.0], t: *zero}}\n")
+    assert load_ego_config(p).poses["cam1"].t == (0.0, 0.0, 0.0)
+
+
+def test_a_recursive_alias_is_refused(tmp_path: Path) -> None:
+    p = write(tmp_path, "agents: &self [cam1, *self]\n")
+    with pytest.raises(ConfigError, match="aliases"):
+        load_ego_config(p)
+
+
+def test_a_long_wrong_value_is_shown_cut_short(tmp_path: Path) -> None:
+    p = write(tmp_path, f"site: [{', '.join(str(i) for i in range(5000))}]\n")
+    with pytest.raises(ConfigError) as e:
+        load_ego_config(p)
+    assert "site: expected a string, got [0, 1, 2, 3, 4, 5, ...]" in str(e.value) and len(str(e.value)) < 200

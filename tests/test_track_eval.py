@@ -221,3 +221,20 @@ def test_track_eval_scores_react_to_wrong_truth(demo_footage: Path) -> None:
     s = score_tracks(swapped, tracks)
     assert s.recall == pytest.approx(good.recall) and s.id_switches >= good.id_switches + 1
     assert s.idf1 < good.idf1 - 0.1
+
+
+@pytest.mark.parametrize("matrix", [np.zeros((3, 3)), np.diag([1.0, 1.0, 1e-11]),
+                                    np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [1.0, 1.0, 1.0]])],
+                         ids=["zero", "near-singular", "rank-2"])
+def test_track_eval_refuses_a_singular_homography(demo_footage: Path, tmp_path: Path, matrix: np.ndarray,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 15 item 21: a singular homography ran and reported MOTA 0 (the zero matrix passed the old
+    determinant test, a 1e-11-conditioned one too); it maps the image onto a line or a point: exit 2."""
+    f = demo_footage
+    h = tmp_path / "H.txt"
+    np.savetxt(h, matrix)
+    code = coop(["track-eval", str(f / "rgb"), "--homography", str(h), "--gt", str(f / "gt.txt"),
+                 "--background", str(f / "background.png"), "--frames", "5", "--json"])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    assert captured.err.strip() == f"coop track-eval: {h}: homography is singular (it maps the image onto a line or a point, not a plane)"

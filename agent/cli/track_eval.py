@@ -24,6 +24,7 @@ from agent.track_eval import (
     evaluate_recording,
 )
 from shared.errors import ConfigError
+from shared.path_args import input_file
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,6 +79,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--fps: expected > 0, got {args.fps}")
     if args.frames is not None and args.frames < 1:
         raise ConfigError(f"--frames: expected >= 1, got {args.frames}")
+    if args.scale is not None and not (0.05 <= args.scale <= 1):
+        raise ConfigError(f"--scale: expected an image scale in [0.05, 1], got {args.scale}")
+    if args.foot_to_centre is not None and not (0 <= args.foot_to_centre <= 2):
+        raise ConfigError(f"--foot-to-centre: expected 0 to 2 m, got {args.foot_to_centre}")
+    if not args.video.exists():
+        raise ConfigError(f"VIDEO {args.video}: no such file or folder")
+    input_file(args.homography, "--homography")
+    input_file(args.gt, "--gt")
+    for option, path in (("--background", args.background), ("--roi", args.roi)):
+        if path is not None:
+            input_file(path, option)
     cv2.setNumThreads(args.threads)
     evaluated = evaluate_recording(
         args.video, args.homography, args.gt, fps=args.fps, homography_order=args.homography_order,

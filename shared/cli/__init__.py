@@ -46,7 +46,11 @@ def discover(group: str = GROUP) -> dict[str, Command]:
     return dict(sorted(found.items()))
 
 
-def _version() -> str:
+LOG_LEVELS = ["DEBUG", "INFO", "WARNING", "ERROR"]  # --log-level of the daemons and tools
+
+
+def package_version() -> str:
+    """The installed coop's version (what `--version` prints)."""
     try:
         return version("coop")
     except PackageNotFoundError:
@@ -56,7 +60,7 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     commands = discover()
     parser = argparse.ArgumentParser(prog="coop", description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--version", action="version", version=f"coop {_version()}")
+    parser.add_argument("--version", action="version", version=f"coop {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     if not commands:  # an install without metadata (e.g. a bare source tree on sys.path)
         parser.error("no commands are registered: install the project (pip install -e .) to register them")

@@ -9,30 +9,65 @@ their recorded log times divided by `--speed`.
 from __future__ import annotations
 
 import argparse
+import math
+import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 from shared import keys
 from shared.bus import open_session, reliable_publisher
 from shared.config import DEFAULT_ENDPOINT, BusConfig
-from shared.errors import MessageError
+from shared.errors import CoopError, MessageError
+from shared.path_args import input_file
 from shared.recording import read_records
 from shared.timegrid import Clock, tick_of, time_of
 from shared.wire import TRACK_BATCH, TrackBatch, decode, encode
 
 
+class Progress:
+    """When to say how far a run of `total` items is: every tenth of it and at least every 5 s."""
+
+    def __init__(self, total: int, every_s: float = 5.0) -> None:
+        self.total = total
+        self.every_s = every_s
+        self.last_tenth = 0
+        self.last_t = time.monotonic()
+
+    def due(self, done: int) -> bool:
+        tenth = done * 10 // max(self.total, 1)
+        now = time.monotonic()
+        if tenth > self.last_tenth or now - self.last_t >= self.every_s:
+            self.last_tenth, self.last_t = tenth, now
+            return True
+        return False
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="MCAP file")
-    p.add_argument("--speed", type=float, default=1.0, help="with --raw: timing factor (2 = twice as fast)")
+    p.add_argument("--speed", type=float, default=None,
+                   help="with --raw only: timing factor (2 = twice as fast; default 1); retimed batches follow "
+                        "--clock-speed")
     p.add_argument("--clock-speed", type=float, default=1.0, help="the target ego's simulated clock speed")
     p.add_argument("--clock-epoch", type=float, default=0.0, help="the target ego's simulated clock epoch")
     p.add_argument("--connect", action="append", default=None, help=f"Zenoh endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--raw", action="store_true", help="send recorded bytes as they are (no retiming)")
 
 
+def check_speed(speed: float | None, raw: bool) -> float:
+    """The --raw timing factor; CoopError when given without --raw (it would be ignored) or not > 0."""
+    if speed is None:
+        return 1.0
+    if not raw:
+        raise CoopError("--speed: only with --raw; retimed batches follow the target's clock (--clock-speed)")
+    if not (math.isfinite(speed) and speed > 0):
+        raise CoopError(f"--speed: expected a factor > 0, got {speed}")
+    return speed
+
+
 def run(args: argparse.Namespace) -> int:
-    records = [r for r in read_records(Path(args.log), recover=True) if keys.leaf_of(r.topic) == TRACK_BATCH.leaf]
+    speed = check_speed(args.speed, args.raw)
+    log_path = input_file(args.log, "LOG")
+    records = [r for r in read_records(log_path, recover=True) if keys.leaf_of(r.topic) == TRACK_BATCH.leaf]
     if not records:
         print(f"{args.log}: no agent tracks to replay")
         return 1
@@ -54,12 +89,13 @@ def run(args: argparse.Namespace) -> int:
             if agent:
                 tokens[agent] = session.liveliness().declare_token(keys.alive(site, agent))
         time.sleep(0.5)  # let subscribers see the publishers and liveliness tokens
+        progress = Progress(len(records))
         t0_log = records[0].log_time_ns
         t0 = time.monotonic()
         for r in records:
             data = r.data
             if args.raw:
-                delay = (r.log_time_ns - t0_log) / 1e9 / args.speed - (time.monotonic() - t0)
+                delay = (r.log_time_ns - t0_log) / 1e9 / speed - (time.monotonic() - t0)
                 if delay > 0:
                     time.sleep(delay)
             else:
@@ -73,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
                 data = encode(replace(b, header=replace(b.header, tick=tick, sent_at=time.time())))
             pubs[r.topic].put(data)
             sent += 1
+            if progress.due(sent):
+                print(f"replay: {sent} of {len(records)} track batches sent", file=sys.stderr, flush=True)
         for tok in tokens.values():
             tok.undeclare()
     print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else ""))

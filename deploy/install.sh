@@ -80,7 +80,7 @@ fi
 build=$(mktemp -d)
 trap 'rm -rf "$build"' EXIT
 (cd "$src" && tar -cf - --exclude=__pycache__ --exclude='*.egg-info' --exclude=build \
-    pyproject.toml README.md agent ego shared) | (mkdir -p "$build/src" && cd "$build/src" && tar -xf -)
+    pyproject.toml README.md agent ego shared configs) | (mkdir -p "$build/src" && cd "$build/src" && tar -xf -)
 if [ ! -x "$opt/venv/bin/python" ]; then
     # shellcheck disable=SC2086  # $site_packages is empty or one flag
     "$python" -m venv $site_packages "$opt/venv"

@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Literal
 
 from shared.config_loader import bounded
-from shared.paths import PROJECT_ROOT
 
-CONFIG_DIR = PROJECT_ROOT / "configs"
+# configs/ ships in the package as shared/configs (a link to it in the checkout): the defaults need it installed
+CONFIG_DIR = (Path(__file__).parent / "configs").resolve()
 DEMO_SCENARIO = CONFIG_DIR / "demo_scenario.yaml"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

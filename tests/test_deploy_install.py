@@ -81,6 +81,23 @@ def test_installed_package_runs_from_the_venv(staged: Path) -> None:
     assert Path(where.stdout.strip()).is_relative_to(staged / "opt/coop/venv")
 
 
+def test_installed_agent_runs_on_the_builtin_defaults(staged: Path, tmp_path: Path,
+                                                     free_port: Callable[[], int]) -> None:
+    """Issue 15 item 25: the wheel lacked configs/demo_scenario.yaml, which the built-in defaults name, so
+    `coop-agent --camera cam1` failed from an install. Run from an empty folder, nothing of the checkout
+    in reach; it dials a loopback port nobody listens on."""
+    venv = staged / "opt/coop/venv"
+    done = subprocess.run([str(venv / "bin/coop-agent"), "--camera", "cam1", "--duration", "3",
+                           "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "agent cam1 up" in done.stderr and "batches published" in done.stderr, done.stderr
+    shipped = subprocess.run([str(venv / "bin/python"), "-c", "from shared.config import DEMO_SCENARIO as s; print(s)"],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    scenario = Path(shipped.stdout.strip())
+    assert scenario.is_relative_to(venv) and scenario.read_text() == (PROJECT_ROOT / "configs/demo_scenario.yaml").read_text()
+
+
 def test_installed_router_serves_as_the_unit_would_start_it(staged: Path, free_port: Callable[[], int]) -> None:
     # The unit's ExecStart, with the staging root in front of its paths and a loopback listener.
     name = f"coop-test-install-{uuid.uuid4().hex}"

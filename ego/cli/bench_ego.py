@@ -13,9 +13,9 @@ from ego.bench.throughput import measure_throughput
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--agents", type=int, default=50)
+    p.add_argument("--agents", type=int, default=50, help="simulated agents publishing (default 50)")
     p.add_argument("--tracks", type=int, default=20, help="tracks per batch")
-    p.add_argument("--messages", type=int, default=20000)
+    p.add_argument("--messages", type=int, default=20000, help="TrackBatches sent in all (default 20000)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -29,10 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=MODELS_DIR / "default.pt", help="TorchScript forecaster")
     parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
                         help="ETH/UCY folder: real observed windows as input (random walks if absent)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--reps", type=int, default=7, help="repetitions of each shipped timing (median shown)")
-    parser.add_argument("--peds", type=int, nargs="+", default=[1, 8, 32, 100])
-    parser.add_argument("--samples", type=int, nargs="+", default=[20, 50, 100])
+    parser.add_argument("--peds", type=int, nargs="+", default=[1, 8, 32, 100],
+                        help="pedestrians per scene, one timing each (default 1 8 32 100)")
+    parser.add_argument("--samples", type=int, nargs="+", default=[20, 50, 100],
+                        help="MC-dropout samples per pedestrian, one timing each (default 20 50 100)")
     parser.add_argument("--naive-max-passes", type=int, default=10000,
                         help="skip the naive timing when P x N exceeds this (it runs P x N forward passes)")
     parser.add_argument("--compare", nargs="*", default=["1000x20", "1000x50", "100x100"], metavar="PxN",

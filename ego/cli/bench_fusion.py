@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracks", type=int, default=20, help="tracks per camera")
     p.add_argument("--ticks", type=int, default=60, help="ticks stepped per site")
     p.add_argument("--warmup", type=int, default=20, help="first ticks not timed (histories filling)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sites (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -59,7 +59,7 @@ def report(r: RunResult, full_tracks: int) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--agents", type=int, default=50)
+    p.add_argument("--agents", type=int, default=50, help="simulated agents of the site (default 50)")
     p.add_argument("--tracks", type=int, default=20, help="pedestrians per agent")
     p.add_argument("--duration", type=float, default=60.0, help="seconds of traffic")
     p.add_argument("--forecaster", choices=["auto", *FORECASTERS], default="auto",
@@ -75,8 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="instead: the --agents split over this many egos behind two routers, against one ego "
                         "with all of them (ego/bench/multi_ego.py)")
     p.add_argument("--sweep", action="store_true", help="then grow the site until the ego stops keeping up")
-    p.add_argument("--sweep-duration", type=float, default=20.0)
-    p.add_argument("--sweep-factor", type=float, default=1.5)
+    p.add_argument("--sweep-duration", type=float, default=20.0, help="with --sweep: seconds of each run (default 20)")
+    p.add_argument("--sweep-factor", type=float, default=1.5,
+                   help="with --sweep: agents grow by this factor from run to run (default 1.5)")
 
 
 def run_egos(args: argparse.Namespace, fc: dict[str, object]) -> int:

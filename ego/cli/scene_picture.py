@@ -21,8 +21,8 @@ from shared.errors import CoopError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("recording", metavar="REC.mcap")
-    p.add_argument("output", metavar="OUT.png")
+    p.add_argument("recording", metavar="REC.mcap", help="a recording with scene channels (recording.scene)")
+    p.add_argument("output", metavar="OUT.png", help="the picture to write")
     p.add_argument("--at", type=float, default=None, help="seconds after the first scene message")
     p.add_argument("--width", type=int, default=900, help="image width in pixels (default 900)")
     p.add_argument("--bounds", type=float, nargs=4, default=None, metavar=("X0", "X1", "Y0", "Y1"),

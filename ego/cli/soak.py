@@ -18,7 +18,7 @@ from ego.bench.soak import report, run_soak, sample_line
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=3600.0, help="wall seconds (default 3600)")
     p.add_argument("--speed", type=float, default=10.0, help="simulated clock speed (default 10)")
-    p.add_argument("--load-agents", type=int, default=20)
+    p.add_argument("--load-agents", type=int, default=20, help="simulated agents beside the demo's (default 20)")
     p.add_argument("--load-tracks", type=int, default=5, help="pedestrians per load agent")
     p.add_argument("--rotate-s", type=float, default=300.0, help="recording.rotate_s of the ego (wall s)")
     p.add_argument("--sample-s", type=float, default=30.0, help="wall seconds between samples")

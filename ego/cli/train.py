@@ -32,13 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fold", choices=FOLDS, action="append", help="train without this scene (repeatable)")
     parser.add_argument("--all-folds", action="store_true", help="train the five leave-one-out folds")
     parser.add_argument("--default", action="store_true", help="train the default model on all sources")
-    parser.add_argument("--epochs", type=int, default=d.epochs)
-    parser.add_argument("--batch", type=int, default=d.batch)
-    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--epochs", type=int, default=d.epochs, help="passes over the training set (default %(default)s)")
+    parser.add_argument("--batch", type=int, default=d.batch, help="windows per batch (default %(default)s)")
+    parser.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (default %(default)s)")
     parser.add_argument("--hidden", type=int, default=d.hidden, help="LSTM hidden size")
     parser.add_argument("--embed", type=int, default=d.embed, help="input embedding size")
     parser.add_argument("--dropout", type=float, default=d.dropout, help="dropout probability p")
-    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--seed", type=int, default=d.seed, help="seed of the initial weights and the batches (default %(default)s)")
     parser.add_argument("--patience", type=int, default=d.patience,
                         help="early stop after this many epochs without better val loss (0: off)")
     parser.add_argument("--beta", type=float, default=d.beta,
@@ -56,8 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration-samples", type=int, default=50,
                         help="MC samples for fitting the covariance scale on val (0: no calibration)")
     parser.add_argument("--max-windows", type=int, default=0, help="use at most this many train/val windows")
-    parser.add_argument("--out-dir", type=Path, default=MODELS_DIR)
-    parser.add_argument("--checkpoint-dir", type=Path, default=PROJECT_ROOT / "runs" / "train")
+    parser.add_argument("--out-dir", type=Path, default=MODELS_DIR, help="where the TorchScript model and its report go")
+    parser.add_argument("--checkpoint-dir", type=Path, default=PROJECT_ROOT / "runs" / "train",
+                        help="where checkpoints go, for --resume")
     parser.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
 
 

@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, command in commands.items():
         text = command.help() if listing or name == wanted else None
         p = sub.add_parser(name, help=text, description=text)
+        p.add_argument("--version", action="version", version=f"coop {name} {package_version()}")
         if name == wanted:  # only the chosen subcommand pays for its imports
             module = importlib.import_module(command.module)
             module.add_arguments(p)

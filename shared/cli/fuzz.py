@@ -16,8 +16,8 @@ from shared.fuzz import fuzz
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cases", type=int, default=100_000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cases", type=int, default=100_000, help="mutated inputs to try in all (default 100000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the mutations: the same seed tries the same cases")
     p.add_argument("--time-limit", type=float, default=2.0, help="seconds a case may take before it is a hang")
     p.add_argument("--findings", default="fuzz-findings", help="where inputs that escaped or hung are written")
     p.add_argument("--top", type=int, default=8, help="rejection reasons shown per target")

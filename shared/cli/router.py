@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="another router to link with, replaces the file's (repeatable)",
     )
     parser.add_argument("--status-period", type=float, default=1.0, help="seconds between status updates")
-    parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--log-level", default="INFO", help="log verbosity (DEBUG, INFO, WARNING, ERROR)")
 
 
 def status_line(zid: str, kinds: Iterable[str]) -> str:

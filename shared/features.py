@@ -6,6 +6,8 @@ and binary format); an agent serves it on its `features` queryable.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -45,6 +47,12 @@ def sample_depth(depth_m: np.ndarray, keypoints: np.ndarray, max_relative_spread
     return out
 
 
+def smallest_image_px(scale_factor: float, n_levels: int) -> int:
+    """The shortest image side (pixels) whose ORB pyramid of `n_levels` levels, each `scale_factor` smaller,
+    keeps at least one pixel on its last level (8 levels of 1.2: 4 px)."""
+    return max(1, math.ceil(scale_factor ** (n_levels - 1) - 1e-9))
+
+
 def extract_features(
     image: np.ndarray,
     intrinsics: Intrinsics,
@@ -69,6 +77,10 @@ def extract_features(
         raise MessageError("bad_image", "image must be a uint8 array of shape (H, W) or (H, W, 3)")
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     h, w = grey.shape
+    least = smallest_image_px(scale_factor, n_levels)
+    if min(h, w) < least:  # else ORB's pyramid shrinks a side to 0 pixels: a cv2.error from resize
+        raise MessageError("bad_image", f"image is {w}x{h} pixels: ORB's {n_levels}-level pyramid (scale "
+                                        f"{scale_factor:g}) needs at least {least} on each side")
     if depth_m is not None and depth_m.shape != (h, w):
         raise MessageError("bad_shape", f"depth image is {depth_m.shape[1::-1]}, colour image is {(w, h)}")
     orb = cv2.ORB.create(

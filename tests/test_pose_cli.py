@@ -231,3 +231,41 @@ def test_bench_pose_prints_stages_beside_the_paper(
     assert [o[:3] for o in outcomes] == [["auto", "rigid3d", "ok"], ["paper", "paper", "ok"]]
     for o in outcomes:
         assert o[3] == "matches" and o[5] == "inliers" and 0 < int(o[6]) <= int(o[4])
+
+
+@pytest.mark.parametrize("size", [(1, 1), (1, 40), (3, 3)])
+def test_pose_on_a_tiny_image_is_bad_input(tmp_path: Path, size: tuple[int, int],
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 15 item 15: a 1x1 image raised a cv2.error from ORB's pyramid (exit 1, the "refused" code)."""
+    import cv2
+
+    h, w = size
+    img = tmp_path / "tiny.png"
+    cv2.imwrite(str(img), np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8))
+    rc, out, err = _run(capsys, "pose", str(img), str(img), "--intrinsics", f"500,500,{w / 2},{h / 2}")
+    assert rc == 2 and out == ""
+    assert err.strip() == (f"error: bad_image: image is {w}x{h} pixels: ORB's 8-level pyramid (scale 1.2) "
+                           "needs at least 4 on each side")
+
+
+def test_feature_extraction_never_raises_opencv_errors_on_small_images() -> None:
+    """Every side from 1 to 39 px with pyramids of 1 to 16 levels: features, or a typed error (bad_image, or
+    intrinsics that do not fit so small an image)."""
+    import cv2
+
+    from shared.errors import MessageError
+    from shared.features import extract_features
+    from shared.wire import Intrinsics
+
+    refused = 0
+    for h in range(1, 40):
+        for w in (1, 2, 3, 4, 5, 64):
+            for levels, scale in ((1, 1.2), (8, 1.2), (16, 1.2), (8, 2.0)):
+                try:
+                    extract_features(np.zeros((h, w), np.uint8), Intrinsics(500, 500, w / 2, h / 2),
+                                     n_levels=levels, scale_factor=scale)
+                except cv2.error as exc:
+                    raise AssertionError(f"{w}x{h}, {levels} levels of {scale}: {exc}") from None
+                except MessageError:
+                    refused += 1
+    assert 0 < refused < 39 * 6 * 4

@@ -16,7 +16,8 @@ from agent.config import AgentConfig, load_agent_config
 from agent.pipeline import AgentPipeline
 from agent.source_factory import build_source
 from shared import keys, sdnotify
-from shared.bus import open_session, reliable_publisher
+from shared.bus import endpoints_text, open_session, reliable_publisher
+from shared.bus_watch import AudienceLog, LinkLog
 from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
 from shared.errors import ConfigError, CoopError
@@ -25,6 +26,7 @@ from shared.timegrid import Clock, tick_of
 from shared.wire import encode, encode_features
 
 log = logging.getLogger("coop-agent")
+NOBODY_SUBSCRIBED_S = 10.0  # wall seconds without a subscriber before the agent says so
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -90,8 +92,10 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
         pub = reliable_publisher(session, keys.tracks(cfg.site, cfg.camera))
         fkey = keys.features(cfg.site, cfg.camera)
         queryable = session.declare_queryable(fkey, lambda q: q.reply(fkey, features_bytes))
-        log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features", cfg.camera, cfg.site,
-                 source.fps, cfg.clock.speed, len(features_bytes))
+        log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features; %s", cfg.camera, cfg.site,
+                 source.fps, cfg.clock.speed, len(features_bytes), endpoints_text(cfg.bus))
+        links = LinkLog(session, log)
+        audience = AudienceLog(pub, log, NOBODY_SUBSCRIBED_S)
         next_frame = math.ceil(t0 / frame_dt) * frame_dt
         first_frame = True
         while not stop.is_set():
@@ -114,6 +118,8 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
                 first_frame = False
             sdnotify.watchdog()
         sdnotify.stopping()
+        audience.close()
+        links.close()
         queryable.undeclare()
         pub.undeclare()
         token.undeclare()

@@ -24,6 +24,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import zenoh
@@ -217,8 +218,7 @@ class EgoDaemon:
             pose_version = -1
             pose_seq = 0
             log.info("ego %s up on camera %s, forecaster %s; %s; recording %s", cfg.name, cfg.camera,
-                     self.pipeline.forecaster.name, endpoints_text(cfg.bus),
-                     self.recorder.path if self.recorder is not None else "off")
+                     self.pipeline.forecaster.name, endpoints_text(cfg.bus), self.recording_files())
             sdnotify.ready(f"ego {cfg.name}: subscribed to {keys.everything(cfg.site)}")
             while not stop.is_set():
                 if duration is not None and time.monotonic() - started >= duration:
@@ -279,6 +279,12 @@ class EgoDaemon:
             log.info("recorded %d messages to %s", self.recorder.messages, self.recorder.path)
         log.info("ego stopped: %s", json.dumps(dict(self.all_counters()), sort_keys=True))
         return 0
+
+    def recording_files(self) -> str:
+        """Where the recording goes, for the start-up line: the folder and the files' name pattern."""
+        if self.recorder is None:
+            return "off"
+        return str(Path(self.cfg.recording.dir).resolve() / f"{self.recorder.prefix}-<UTC time>-<n>.mcap")
 
     def publish(self, pub: object, data: bytes) -> None:
         """Put one of our outputs on the bus and into the record."""

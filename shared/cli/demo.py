@@ -14,7 +14,8 @@ from pathlib import Path
 from shared import keys
 from shared.bus import free_loopback_port, open_session
 from shared.config import CONFIG_DIR, BusConfig
-from shared.errors import MessageError
+from shared.errors import CoopError, MessageError
+from shared.path_args import folder
 from shared.programs import program_argv
 from shared.timegrid import STEP_S
 from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
@@ -23,13 +24,31 @@ from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=30.0, help="wall seconds to run (default 30; 0 = until Ctrl-C)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated time runs this many times faster")
-    p.add_argument("--record-dir", default="recordings", help="where the ego writes its MCAP files")
+    p.add_argument("--record-dir", default="recordings",
+                   help="where the ego writes its MCAP files; each run keeps its pose state in runs/<time>/ there")
     p.add_argument("--port", type=int, default=0, help="ego's TCP port on 127.0.0.1 (default: a free one)")
     p.add_argument("--forecaster", choices=["constant_velocity", "lstm"], default=None,
                    help="override the ego's forecaster (default: the built-in config's)")
     p.add_argument("--images", action="store_true",
                    help="agents render RGB-D frames and run the image pipeline (configs/agent-cam1-images.yaml)")
     p.add_argument("--no-view", action="store_true", help="print one line per second instead of a live table")
+
+
+WAITING = "waiting for forecasts (8 observed steps = 3.2 s of history)"
+
+
+def new_run_dir(record_dir: Path) -> Path:
+    """A folder of its own for this run's pose state, `<record_dir>/runs/<UTC time>[-n]`, created here: a
+    demo never picks up poses an earlier run left behind."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for n in range(1000):
+        run_dir = record_dir / "runs" / (stamp if n == 0 else f"{stamp}-{n}")
+        try:
+            run_dir.mkdir(parents=True)
+            return run_dir
+        except FileExistsError:
+            continue
+    raise CoopError(f"{record_dir / 'runs'}: no free run folder for {stamp}")
 
 
 class View:
@@ -58,6 +77,16 @@ class View:
         except MessageError:
             self.rejected += 1
 
+    def status_line(self, elapsed: float) -> str:
+        """One line of the view without a terminal: what it waits for, or the forecasts' count."""
+        with self.lock:
+            f = self.forecasts
+            cameras = ", ".join(sorted(self.tracks)) or "no camera yet"
+        if f is None or not f.forecasts:
+            return f"{elapsed:5.1f} s: {WAITING}; tracks from {cameras}"
+        hidden = sum(not x.ego_sees for x in f.forecasts)
+        return f"{elapsed:5.1f} s: {len(f.forecasts)} forecasts, {hidden} hidden from the ego"
+
     def render(self, elapsed: float) -> str:
         with self.lock:
             lines = [f"coop demo   site {self.site}   {elapsed:5.1f} s   (Ctrl-C to stop)", ""]
@@ -68,7 +97,7 @@ class View:
                 lines.append(f"  {cam}{role:6s} tick {b.header.tick}: {len(b.tracks)} tracks, {vis} visible")
             f = self.forecasts
             if f is None:
-                lines.append("\n  waiting for forecasts (8 observed steps = 3.2 s of history)...")
+                lines.append(f"\n  {WAITING}...")
                 return "\n".join(lines)
             hidden = sum(not x.ego_sees for x in f.forecasts)
             lines += ["", f"  forecasts at tick {f.header.tick} ({f.model}): {len(f.forecasts)} pedestrians, "
@@ -94,12 +123,18 @@ def wait_until_up(session: object, proc: subprocess.Popen[bytes], health_key: st
     return False
 
 
+def say(text: str) -> None:
+    """A line about what the demo is doing (before the view takes the screen)."""
+    print(text, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port or free_loopback_port()}"
     view_endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     epoch = time.time()
     record_dir = Path(args.record_dir).resolve()
-    record_dir.mkdir(parents=True, exist_ok=True)
+    folder(record_dir, "--record-dir")
+    run_dir = new_run_dir(record_dir)
     clock = ["--clock-speed", str(args.speed), "--clock-epoch", repr(epoch)]
     view = View("demo", "cam2")
     stopping = threading.Event()
@@ -112,14 +147,18 @@ def run(args: argparse.Namespace) -> int:
         sub = session.declare_subscriber(keys.everything("demo"), view.on_sample)
         # configs/ego.yaml: the built-in ego with the Foxglove scene channels recorded
         ego_cmd = [*program_argv("coop-ego"), "--config", str(CONFIG_DIR / "ego.yaml"), "--listen", endpoint,
-                   "--record-dir", str(record_dir), "--state-dir", str(record_dir / "state"), *clock]
+                   "--record-dir", str(record_dir), "--state-dir", str(run_dir / "state"), *clock]
         if args.forecaster:
             ego_cmd += ["--forecaster", args.forecaster]
+        say(f"coop demo: starting the ego (recording into {record_dir}, pose state of this run in "
+            f"{run_dir / 'state'})")
         procs = [subprocess.Popen(ego_cmd)]
         # the agents start once the ego answers its health query, i.e. once it has subscribed: what the
         # view shows is then also in the ego's recording (loading the model takes seconds on a slow node)
         if not wait_until_up(session, procs[0], keys.health("demo", "ego1"), timeout_s=120.0):
             print("the ego did not come up; stopping the demo", file=sys.stderr)
+        else:
+            say("coop demo: the ego is up; starting the agents cam1 and cam2")
         for cam in ("cam1", "cam2"):
             extra = ["--config", str(CONFIG_DIR / "agent-cam1-images.yaml")] if args.images else []
             procs.append(subprocess.Popen([*program_argv("coop-agent"), *extra, "--camera", cam,
@@ -138,10 +177,7 @@ def run(args: argparse.Namespace) -> int:
                 sys.stdout.flush()
                 time.sleep(STEP_S / args.speed)
             else:
-                f = view.forecasts
-                n = len(f.forecasts) if f else 0
-                hidden = sum(not x.ego_sees for x in f.forecasts) if f else 0
-                print(f"{elapsed:5.1f} s: {n} forecasts, {hidden} hidden from the ego", flush=True)
+                print(view.status_line(elapsed), flush=True)
                 time.sleep(1.0)
         sub.undeclare()
         for p in reversed(procs):

@@ -78,11 +78,11 @@ def test_scenario_needs_two_cameras(tmp_path: Path) -> None:
 
 
 def _alias_bomb(levels: int) -> str:
-    """A "billion laughs" in the typed field `agents` (list of names): each level lists the one below 10 times,
-    so it stands for 10**levels strings in a few hundred bytes."""
+    """A "billion laughs" in the typed field `site` (a string): each level lists the one below 10 times, so
+    the list stands for 10**levels strings in a few hundred bytes (the error used to repr() them all)."""
     parts = ['&a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
     parts += [f"&a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, levels)]
-    return f"agents: [{', '.join(parts)}]\n"
+    return f"site: [{', '.join(parts)}]\n"
 
 
 @pytest.mark.parametrize("levels", [6, 9])

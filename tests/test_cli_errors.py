@@ -116,10 +116,12 @@ def footage(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (["--roi", "H.txt"], ["roi", "H.txt", "not a readable image"]),
     (["--scale", "0"], ["--scale: expected an image scale in [0.05, 1], got 0.0"]),
     (["--foot-to-centre", "-1"], ["--foot-to-centre: expected 0 to 2 m"]),
+    (["--threshold", "-5"], ["--threshold: expected a grey level 0 to 255, got -5.0"]),
+    (["--low-threshold", "300"], ["--low-threshold: expected a grey level 0 to 255, got 300.0"]),
     (["--threads", "0"], ["--threads"]),
     (["--start", "-1"], ["--start"]),
 ], ids=["h-missing", "h-folder", "gt-missing", "background-missing", "roi-missing", "roi-silhouette", "roi-not-image",
-        "scale", "foot-to-centre", "threads", "start"])
+        "scale", "foot-to-centre", "threshold", "low-threshold", "threads", "start"])
 def test_track_eval_input_errors(footage: Path, extra: list[str], wanted: list[str]) -> None:
     base = {"--homography": "H.txt", "--gt": "gt.txt"}
     given = dict(zip(extra[::2], extra[1::2], strict=True))

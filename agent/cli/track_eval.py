@@ -83,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--scale: expected an image scale in [0.05, 1], got {args.scale}")
     if args.foot_to_centre is not None and not (0 <= args.foot_to_centre <= 2):
         raise ConfigError(f"--foot-to-centre: expected 0 to 2 m, got {args.foot_to_centre}")
+    for option, level in (("--threshold", args.threshold), ("--low-threshold", args.low_threshold)):
+        if not (0 <= level <= 255):
+            raise ConfigError(f"{option}: expected a grey level 0 to 255, got {level}")
     if not args.video.exists():
         raise ConfigError(f"VIDEO {args.video}: no such file or folder")
     input_file(args.homography, "--homography")

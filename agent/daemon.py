@@ -16,13 +16,17 @@ from agent.config import AgentConfig, load_agent_config
 from agent.pipeline import AgentPipeline
 from agent.source_factory import build_source
 from shared import keys, sdnotify
-from shared.bus import open_session, reliable_publisher
+from shared.bus import endpoints_text, open_session, reliable_publisher
+from shared.bus_watch import AudienceLog, LinkLog
+from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
-from shared.errors import CoopError
+from shared.errors import ConfigError, CoopError
+from shared.keys import check_name
 from shared.timegrid import STEP_S, Clock, tick_of
 from shared.wire import encode, encode_features
 
 log = logging.getLogger("coop-agent")
+NOBODY_SUBSCRIBED_S = 10.0  # wall seconds without a subscriber before the agent says so
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -30,14 +34,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--camera", default=None, help="camera name (default: the config's, else cam1)")
     p.add_argument("--config", default=None, help="agent YAML; without it, the built-in demo scenario")
     p.add_argument("--scenario", default=None, help="scenario YAML for the simulated source")
-    p.add_argument("--site", default=None)
+    p.add_argument("--site", default=None, help="site name, the bus's coop/<site>/ prefix (default: the config's, else demo)")
     p.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--clock-speed", type=float, default=None, help="simulated time runs this many times faster")
     p.add_argument("--clock-epoch", type=float, default=None, help="shared epoch of the simulated clock (s)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, default="INFO", help="log verbosity")
+    p.add_argument("--version", action="version", version=f"coop-agent {package_version()}")
     return p.parse_args(argv)
+
+
+def name_arg(option: str, kind: str, value: str | None) -> str | None:
+    """A name given on the command line (None: not given), checked as the config's names are."""
+    if value is None:
+        return None
+    try:
+        return check_name(kind, value)
+    except ValueError as exc:
+        raise ConfigError(f"{option}: {exc}") from None
 
 
 def build_config(args: argparse.Namespace) -> AgentConfig:
@@ -52,8 +67,10 @@ def build_config(args: argparse.Namespace) -> AgentConfig:
     source = cfg.source
     if args.scenario:
         source = replace(source, scenario=str(Path(args.scenario).resolve()))
+    site = name_arg("--site", "site", args.site) or cfg.site
+    camera = name_arg("--camera", "camera", args.camera) or cfg.camera
     return AgentConfig(
-        args.site or cfg.site, args.camera or cfg.camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
+        site, camera, bus, clock, source, cfg.tracker, cfg.publish_coasting_s
     )
 
 
@@ -75,8 +92,10 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
         pub = reliable_publisher(session, keys.tracks(cfg.site, cfg.camera))
         fkey = keys.features(cfg.site, cfg.camera)
         queryable = session.declare_queryable(fkey, lambda q: q.reply(fkey, features_bytes))
-        log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features", cfg.camera, cfg.site,
-                 source.fps, cfg.clock.speed, len(features_bytes))
+        log.info("agent %s up: site %s, %.0f fps, clock x%.2f, %d-byte features; %s", cfg.camera, cfg.site,
+                 source.fps, cfg.clock.speed, len(features_bytes), endpoints_text(cfg.bus))
+        links = LinkLog(session, log)
+        audience = AudienceLog(pub, log, NOBODY_SUBSCRIBED_S)
         next_frame = math.ceil(t0 / frame_dt) * frame_dt
         first_frame = True
         while not stop.is_set():
@@ -107,6 +126,8 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
                 first_frame = False
             sdnotify.watchdog()
         sdnotify.stopping()
+        audience.close()
+        links.close()
         queryable.undeclare()
         pub.undeclare()
         token.undeclare()

@@ -329,7 +329,8 @@ class EgoDaemon:
         backlog_ms = self.intake.backlog_ms(time.time_ns())
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
-        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms)
+        silent = self.intake.agent_set - self.intake.last_seen.keys()  # configured, never heard from
+        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms, silent)
         try:
             self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
                                                     self.intake.staleness_s(now), timings, status,

@@ -36,13 +36,14 @@ def clock_timings(offsets_s: Mapping[str, float]) -> dict[str, float]:
 
 
 def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[str], behind: int = 0,
-                  backlog_ms: float = 0.0) -> str:
-    """The status line: `stale: a,b`, the budget's degradation, `behind: …` when `behind` received messages
-    wait (the oldest for `backlog_ms`), `suspect: lanes` (lane names without their '~'), joined by '; ', or
-    'ok' when there is none of them."""
-    stale = list(stale)
+                  backlog_ms: float = 0.0, silent: Iterable[str] = ()) -> str:
+    """The status line: `no data from a,b` for configured agents never heard from (`silent`), `stale: a,b`,
+    the budget's degradation, `behind: …` when `behind` received messages wait (the oldest for `backlog_ms`),
+    `suspect: lanes` (lane names without their '~'), joined by '; ', or 'ok' when there is none of them."""
+    stale, silent = list(stale), sorted(silent)
     names = sorted(s.lstrip("~") for s in suspects)
-    parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([budget_status] if budget_status else [])
+    parts = [f"no data from {','.join(silent)}"] if silent else []
+    parts += ([f"stale: {','.join(stale)}"] if stale else []) + ([budget_status] if budget_status else [])
     if behind:
         parts.append(f"behind: {behind} received messages wait, the oldest {backlog_ms / 1e3:.1f} s")
     parts += [f"suspect: {','.join(names)}"] if names else []

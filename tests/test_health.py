@@ -38,6 +38,12 @@ def test_status_names_stale_agents_the_budget_and_suspect_lanes() -> None:
             == "stale: cam1; degraded: 4/50 samples; suspect: cam3")
 
 
+def test_status_names_configured_agents_never_heard_from() -> None:
+    # a secure site whose ACL forwarded nothing once said `ok` for ten minutes: silence is not health
+    assert health_status([], "", set(), silent={"cam2", "cam1"}) == "no data from cam1,cam2"
+    assert health_status(["cam3"], "", set(), silent=["cam1"]) == "no data from cam1; stale: cam3"
+
+
 def test_a_large_sites_health_is_encodable_and_reads_back() -> None:
     agents = {f"cam{i:03d}" for i in range(300)}
     counters = {f"no_pose_{a}": 2 for a in agents} | {"ticks": 7}

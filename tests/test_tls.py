@@ -369,3 +369,78 @@ def test_agent_daemon_with_its_certificate_in_yaml_reaches_an_mtls_router(
     finally:
         agent.terminate()
         assert agent.wait(20) == 0
+
+
+# --- the secure site as deploy/README.md sets it up: coop router with the ACL, the daemons as its clients ---
+def _secure_router_config(pki_dir: Path, out: Path) -> Path:
+    """router-acl.json5 as shipped, with its /etc/coop/tls/ files taken from `pki_dir`."""
+    out.write_text((ZENOH_DIR / "router-acl.json5").read_text().replace("/etc/coop/tls/", f"{pki_dir}/"))
+    return out
+
+
+def _client_yaml(pki_dir: Path, node: str, ep: str) -> str:
+    return (f"bus:\n  mode: client\n  zenoh_config: {ZENOH_DIR / 'client-mtls.json5'}\n  connect: ['{ep}']\n"
+            f"  tls_root_ca: {pki_dir / 'ca.crt'}\n  tls_certificate: {pki_dir / f'{node}.crt'}\n"
+            f"  tls_private_key: {pki_dir / f'{node}.key'}\n")
+
+
+@pytest.mark.slow
+def test_secure_site_carries_forecasts_from_real_daemons_to_the_viewer(
+        pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack, tmp_path: Path) -> None:
+    """`coop router` on router-acl.json5, coop-ego (ego1) and coop-agent (cam1) as its mTLS clients, site lab:
+    the agents' declared publishers need the ego's subscriber declaration forwarded to them, the ego's
+    publisher the viewer's. The viewer hears forecasts of cam1's pedestrians; the ego's health names cam2,
+    configured but never started, as `no data from cam2`; the recording holds cam1's batches."""
+    from shared.recording import read_records
+    from shared.wire import ForecastBatch, Health, decode
+    from tests.daemons import notifications_until, spawn_notified, wait_until
+
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    scenario = PROJECT_ROOT / "configs" / "demo_scenario.yaml"
+    clock = ["--clock-speed", "2.0", "--clock-epoch", repr(time.time())]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs = {name: tmp_path / f"{name}.log" for name in ("router", "ego", "cam1")}
+    (tmp_path / "ego.yaml").write_text(
+        f"site: lab\nname: ego1\ncamera: cam2\nagents: [cam1, cam2]\nposes_from_scenario: {scenario}\n"
+        f"forecaster: {{kind: constant_velocity}}\nrecording: {{dir: {tmp_path / 'rec'}}}\n"
+        f"state_dir: {tmp_path / 'state'}\n" + _client_yaml(site, "ego1", ep))
+    (tmp_path / "cam1.yaml").write_text(f"site: lab\ncamera: cam1\nsource: {{kind: simulated, scenario: {scenario}}}\n"
+                                        + _client_yaml(site, "cam1", ep))
+    router_conf = _secure_router_config(site, tmp_path / "router.json5")
+
+    def start(name: str, args: list[str]) -> None:
+        procs[name], sock = spawn_notified(args, logs[name])
+        try:
+            notifications_until(sock, "READY=1", 60.0)
+        except AssertionError as exc:
+            raise AssertionError(f"{name} not ready:\n{logs[name].read_text()[-3000:]}") from exc
+
+    forecasts: list[ForecastBatch] = []
+    try:
+        start("router", ["-m", "shared.cli", "router", "--config", str(router_conf), "--listen", ep])
+        start("ego", ["-m", "ego.daemon", "--config", str(tmp_path / "ego.yaml"), *clock])
+        start("cam1", ["-m", "agent.daemon", "--config", str(tmp_path / "cam1.yaml"), *clock])
+        viewer = _open(stack, zenoh_config(_bus("client-mtls.json5", "client", site, "viewer", site, connect=[ep])))
+        viewer.declare_subscriber("coop/lab/ego/ego1/forecasts",
+                                  lambda s: forecasts.append(decode(s.payload.to_bytes(), ForecastBatch)))
+        wait_until(lambda: any(f.forecasts for f in forecasts), 60.0, "a forecast of cam1's pedestrians at the viewer")
+
+        def health() -> Health | None:
+            for r in viewer.get("coop/lab/ego/ego1/health", timeout=2.0):
+                if r.ok is not None:
+                    return decode(r.ok.payload.to_bytes(), Health)
+            return None
+
+        h = wait_until(lambda: (x := health()) is not None and x.counters.get("tracks_accepted", 0) >= 5 and x,
+                       30.0, "the ego's health, with cam1's batches taken")
+        assert "no data from cam2" in h.status and "cam1" not in h.status, h.status
+    finally:
+        for name in ("cam1", "ego", "router"):  # clients first, the router last
+            if name in procs:
+                procs[name].terminate()
+                procs[name].wait(20)
+    assert {n: p.returncode for n, p in procs.items()} == {"router": 0, "ego": 0, "cam1": 0}, \
+        {n: logs[n].read_text()[-2000:] for n in procs}
+    topics = [r.topic for path in (tmp_path / "rec").glob("*.mcap") for r in read_records(path, recover=True)]
+    assert topics.count("coop/lab/cam1/tracks") >= 5, sorted(set(topics))

@@ -44,6 +44,27 @@ class PoseEntry:
     via: str = ""  # for a chained pose: the camera it was chained through
 
 
+# Two distinct cameras cannot sit within a centimetre of each other looking the same way: such a pose is
+# another camera's view relabelled (an impostor serving the ego camera's features as its own).
+SAME_PLACE_M = 0.01
+SAME_PLACE_DEG = 0.1
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle of rotation R (3, 3), degrees in [0, 180]."""
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def same_place(R: np.ndarray, t: np.ndarray) -> bool:
+    """Whether pose (R, t) puts the camera where the reference camera is (identity, zero translation)."""
+    return float(np.linalg.norm(t)) < SAME_PLACE_M and rotation_angle_deg(R) < SAME_PLACE_DEG
+
+
+def agrees(a: PoseEntry, b: PoseEntry, rot_deg: float, trans_m: float) -> bool:
+    """Whether poses `a` and `b` of one camera differ by at most `rot_deg` degrees and `trans_m` metres."""
+    return rotation_angle_deg(a.R @ b.R.T) <= rot_deg and float(np.linalg.norm(a.t - b.t)) <= trans_m
+
+
 def compose(outer: PoseEntry, inner: PoseEntry) -> tuple[np.ndarray, np.ndarray]:
     """Chain poses: inner = (R1, t1) maps ego -> B, outer = (R2, t2) maps B -> C; returns ego -> C."""
     return outer.R @ inner.R, outer.R @ inner.t + outer.t
@@ -131,6 +152,10 @@ class PoseRegistry:
                                   str(p.get("via", "")))
             except (KeyError, TypeError, ValueError, OverflowError) as exc:
                 raise ConfigError(f"{where}: poses.{str(cam)[:64]}: {exc}") from None
+            if cam != self.ego_camera and same_place(entry.R, entry.t):
+                log.warning("%s: stored pose of %s is the ego camera's own (identity, zero translation): "
+                            "suspect, not used; it is estimated again", where, cam)
+                continue
             if self.set(cam, entry, persist=False):
                 n += 1
         return n

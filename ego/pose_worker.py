@@ -3,8 +3,9 @@ outcomes; a worker thread fetches the cameras' features and estimates (ego/pose_
 take seconds without holding up a tick.
 
 A camera is asked for when it is live, not the ego's own, has no configured pose, and either has no pose
-yet or was asked to refresh (`?refresh=<cam>` on the ego's poses queryable); a refused estimate is tried
-again after pose_recovery.retry_s.
+yet or was asked to refresh (`?refresh=<cam>` on the ego's poses queryable), or holds a pose stored by an
+earlier run that was not yet checked against what the camera shows now; a refused estimate is tried again
+after pose_recovery.retry_s. A stored pose that the new estimate disagrees with is replaced by it.
 """
 
 from __future__ import annotations
@@ -15,9 +16,11 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 
+import numpy as np
+
 from ego.config import EgoConfig
 from ego.pose_recovery import Outcome, recover_pose
-from ego.pose_registry import PoseRegistry
+from ego.pose_registry import PoseEntry, PoseRegistry, agrees, rotation_angle_deg
 from shared.errors import MessageError
 from shared.wire import Features
 
@@ -43,6 +46,7 @@ class PoseWorker:
         self.in_flight: set[str] = set()
         self.next_try: dict[str, float] = {}  # camera -> wall clock (s since the epoch) of its next try
         self.refresh: set[str] = set()
+        self.checked: set[str] = set()  # cameras whose stored pose was checked against a new estimate
 
     def request_refresh(self, camera: str) -> bool:
         """Ask for `camera`'s pose to be estimated again at the next chance (any thread); False (and
@@ -92,7 +96,7 @@ class PoseWorker:
         for cam in sorted(alive & set(self.cfg.agents)):
             if cam == self.cfg.camera or cam in self.in_flight or self.registry.is_configured(cam):
                 continue
-            if self.registry.get(cam) is not None and cam not in self.refresh:
+            if self.registry.get(cam) is not None and cam not in self.refresh and not self.unchecked(cam):
                 continue
             if now < self.next_try.get(cam, 0.0):
                 continue
@@ -100,6 +104,32 @@ class PoseWorker:
             self.jobs.put(cam)
             queued.append(cam)
         return queued
+
+    def unchecked(self, camera: str) -> bool:
+        """Whether `camera`'s pose came from the state file and was not yet checked against its view."""
+        entry = self.registry.get(camera)
+        return entry is not None and entry.source == "stored" and camera not in self.checked
+
+    def apply_check(self, o: Outcome, stored: PoseEntry, now: float) -> None:
+        """Main thread: a new estimate `o` of a camera whose pose was `stored` by an earlier run. Agreeing
+        (within 3x the quality bounds: `pose_verified_<cam>`), it is kept; disagreeing, the new estimate
+        replaces it (`pose_stored_replaced_<cam>`); refused, it is kept and checked again after retry_s."""
+        rc = self.cfg.pose_recovery
+        if not o.accepted or o.entry is None:
+            self.counters[f"pose_check_refused_{o.reason}"] += 1
+            self.next_try[o.camera] = now + rc.retry_s
+            log.info("stored pose of %s not checked: %s", o.camera, o.reason)
+            return
+        self.checked.add(o.camera)
+        if agrees(stored, o.entry, 3 * rc.max_rotation_sigma_deg, 3 * rc.max_translation_sigma_m):
+            self.counters[f"pose_verified_{o.camera}"] += 1
+            log.info("stored pose of %s agrees with what it shows now", o.camera)
+            return
+        self.registry.set(o.camera, o.entry)
+        self.counters[f"pose_stored_replaced_{o.camera}"] += 1
+        log.warning("stored pose of %s disagrees with what it shows now (%.1f deg, %.2f m apart): replaced by "
+                    "the new estimate", o.camera, rotation_angle_deg(stored.R @ o.entry.R.T),
+                    float(np.linalg.norm(stored.t - o.entry.t)))
 
     def apply_outcomes(self, now: float) -> int:
         """Main thread: put the worker's accepted poses into the registry, count each outcome
@@ -113,8 +143,12 @@ class PoseWorker:
                 return n
             n += 1
             self.in_flight.discard(o.camera)
+            check = self.unchecked(o.camera) and o.camera not in self.refresh
             self.refresh.discard(o.camera)
-            if o.accepted and o.entry is not None and self.registry.set(o.camera, o.entry):
+            stored = self.registry.get(o.camera)
+            if check and stored is not None:
+                self.apply_check(o, stored, now)
+            elif o.accepted and o.entry is not None and self.registry.set(o.camera, o.entry):
                 self.counters[f"pose_accepted_{o.camera}"] += 1
                 log.info("pose of %s %s: %d inliers, rotation sigma %.3f deg", o.camera, o.entry.source,
                          o.entry.inliers, o.entry.rot_std_deg)

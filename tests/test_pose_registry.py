@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from agent.sim.render import render
 from ego.config import PoseRecoveryConfig
 from ego.pose.metrics import rotation_error_deg
 from ego.pose_recovery import recover_pose
-from ego.pose_registry import PoseEntry, PoseRegistry
+from ego.pose_registry import PoseEntry, PoseRegistry, same_place
 from shared.bus import open_session
 from shared.config import DEMO_SCENARIO, BusConfig
 from shared.errors import ConfigError
@@ -23,7 +25,7 @@ from shared.geometry import euler_to_matrix
 from shared.recording import read_records
 from shared.scenario import Scenario, SimCamera, load_scenario, relative_pose
 from shared.wire import Features, Intrinsics, PoseEstimate, decode
-from tests.daemons import Site, health_when
+from tests.daemons import Site, health_when, wait_until
 
 
 def features_of(sc: Scenario, cam: SimCamera) -> Features:
@@ -63,6 +65,47 @@ def test_camera_without_shared_view_is_chained(three_cameras: tuple[Scenario, di
     R, t = relative_pose(sc.camera("cam2"), sc.camera("cam3"))
     assert rotation_error_deg(o3.entry.R, R) < 1.0
     assert np.linalg.norm(o3.entry.t - t) < 0.1
+
+
+def test_the_ego_cameras_own_features_relabelled_are_refused_as_suspect(
+        three_cameras: tuple[Scenario, dict[str, Features]]) -> None:
+    """Pose poisoning: an impostor serves the ego camera's features as cam1's. The estimate would be perfect
+    (1349 inliers, residual ~1e-14 px, identity): refused, directly and as a link of a chain."""
+    _, feats = three_cameras
+    cfg = PoseRecoveryConfig()
+    ego = feats["cam2"]
+    relabelled = replace(ego, sender="cam1")
+    o = recover_pose(PoseRegistry("cam2"), "cam1", {"cam2": ego, "cam1": relabelled}, cfg)
+    assert not o.accepted and o.entry is None and o.reason == "suspect_identical_features"
+    # one descriptor changed: no longer identical, but the estimate matches to 1e-14 px
+    desc = ego.descriptors.copy()
+    desc[0] ^= 0xFF
+    o = recover_pose(PoseRegistry("cam2"), "cam1", {"cam2": ego, "cam1": replace(ego, descriptors=desc)}, cfg)
+    assert not o.accepted and o.reason == "suspect_zero_residual", o.reason
+    # cam3 cannot be chained through a known cam1 with cam1's own view relabelled as cam3's
+    reg = PoseRegistry("cam2")
+    first = recover_pose(reg, "cam1", feats, cfg)
+    assert first.entry is not None and first.accepted  # the real pair still passes
+    reg.set("cam1", first.entry, persist=False)
+    o = recover_pose(reg, "cam3", {"cam2": ego, "cam1": feats["cam1"], "cam3": replace(feats["cam1"], sender="cam3")}, cfg)
+    assert not o.accepted and o.entry is None and o.reason == "suspect_same_place"  # cam1's place, cam1's view
+
+
+def test_a_pose_at_the_ego_cameras_own_place_is_suspect() -> None:
+    assert same_place(np.eye(3), np.zeros(3)) and same_place(euler_to_matrix([0.0, 0.05, 0.0]), np.full(3, 0.004))
+    assert not same_place(np.eye(3), np.array([0.02, 0.0, 0.0]))  # 2 cm apart: two cameras
+    assert not same_place(euler_to_matrix([0.0, 0.0, 0.5]), np.zeros(3))  # same centre, turned: a rig
+
+
+def test_a_stored_pose_at_the_ego_cameras_place_is_not_loaded(tmp_path: Path) -> None:
+    # the state file an impostor's identity pose left behind: the next run estimates cam1 again
+    path = tmp_path / "reg.json"
+    first = PoseRegistry("cam2", path)
+    first.set("cam1", PoseEntry(np.eye(3), np.zeros(3), "estimated", 0.0, 0.0, 1349))
+    first.set("cam3", PoseEntry(np.eye(3), np.array([1.0, 0.0, 0.0]), "estimated"))
+    assert set(json.loads(path.read_text())["poses"]) == {"cam1", "cam3"}
+    again = PoseRegistry("cam2", path)
+    assert again.load() == 1 and again.get("cam1") is None and again.get("cam3") is not None
 
 
 def test_state_file_round_trip_and_configured_wins(tmp_path: Path) -> None:
@@ -158,3 +201,47 @@ def test_malformed_features_reply_is_refused_without_harm(free_port: Callable[[]
         assert refused and not any(k.startswith("pose_accepted") for k in h.counters), h.counters
     finally:
         assert site.stop()["ego"] == 0
+
+
+@pytest.mark.slow
+def test_impostor_with_the_ego_cameras_features_poisons_no_pose(free_port: Callable[[], int], tmp_path: Path) -> None:
+    """The attack of issue 15 on real processes: the ego's state file holds a wrong pose of cam1 (20 deg off);
+    an impostor declares cam1's token and serves the ego camera's (cam2's) features relabelled as cam1's.
+    The ego refuses the impostor's estimate as suspect and keeps using nothing it gave; when the real cam1
+    joins, the stored pose is checked against what cam1 shows, found wrong and replaced."""
+    from shared.wire import decode_features, encode_features
+
+    sc = load_scenario(DEMO_SCENARIO)
+    R_true, t_true = relative_pose(sc.camera("cam2"), sc.camera("cam1"))
+    state = tmp_path / "state"
+    PoseRegistry("cam2", state / "pose_registry-ego1.json").set(
+        "cam1", PoseEntry(euler_to_matrix([0.0, 20.0, 0.0]) @ R_true, t_true, "estimated", 0.1, 0.01, 40))
+    site = Site(free_port(), tmp_path, speed=2.0)
+    site.start_ego("--state-dir", str(state))
+    cam2_ep = f"tcp/127.0.0.1:{free_port()}"  # peers do not forward for each other: the impostor dials cam2 too
+    site.start_agent("cam2", "--listen", cam2_ep)
+    try:
+        with open_session(BusConfig(connect=[site.endpoint, cam2_ep])) as s:
+            ego_view = wait_until(lambda: [r.ok.payload.to_bytes() for r in s.get("coop/demo/cam2/features",
+                                                                                  timeout=2.0) if r.ok], 30.0,
+                                  "cam2's features")
+            forged = encode_features(replace(decode_features(ego_view[0]), sender="cam1"))
+            key = "coop/demo/cam1/features"
+            q = s.declare_queryable(key, lambda query: query.reply(key, forged))
+            tok = s.liveliness().declare_token("coop/demo/cam1/alive")
+            h = health_when(s, lambda h: h.counters.get("pose_check_refused_suspect_identical_features", 0) >= 1, 30.0)
+            assert h is not None and h.counters.get("pose_check_refused_suspect_identical_features", 0) >= 1, h
+            assert not [k for k in h.counters if k.startswith(("pose_accepted", "pose_stored_replaced"))], h.counters
+            tok.undeclare()
+            q.undeclare()
+            site.start_agent("cam1")
+            h = health_when(s, lambda h: h.counters.get("pose_stored_replaced_cam1", 0) >= 1, 60.0)
+            assert h is not None and h.counters.get("pose_stored_replaced_cam1") == 1, (h, site.log("ego")[-2000:])
+            poses = [decode(r.ok.payload.to_bytes(), PoseEstimate) for r in s.get(
+                "coop/demo/ego/ego1/poses", timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE) if r.ok]
+    finally:
+        assert site.stop()["ego"] == 0
+    (cam1,) = [p for p in poses if p.camera == "cam1"]
+    assert cam1.source == "estimated" and rotation_error_deg(cam1.R, R_true) < 0.5, cam1
+    assert np.linalg.norm(cam1.t - t_true) < 0.05
+    assert re.search(r"stored pose of cam1 disagrees with what it shows now \((19|20|21)\.\d deg", site.log("ego"))

@@ -92,3 +92,28 @@ def test_the_thread_turns_a_failed_fetch_into_a_refusal_and_an_estimator_error_i
 
     w.fetch = broken
     assert w.work("cam3") == Outcome("cam3", False, "estimator_error")
+
+
+def test_a_stored_pose_is_checked_against_a_new_estimate_and_replaced_when_they_disagree() -> None:
+    w = worker()
+    w.registry.set("cam1", PoseEntry(np.eye(3), np.array([2.0, 0.0, 0.0]), "stored"), persist=False)
+    w.registry.set("cam3", PoseEntry(np.eye(3), np.array([5.0, 0.0, 0.0]), "stored"), persist=False)
+    assert w.schedule({"cam1", "cam2", "cam3"}, 100.0) == ["cam1", "cam3"]  # both have a pose, unchecked
+    w.outcomes.put(Outcome("cam1", True, "ok", estimated(2.05)))  # 5 cm off: the same pose
+    w.outcomes.put(Outcome("cam3", True, "ok", estimated(1.0)))  # 4 m off: the stored one was wrong
+    assert w.apply_outcomes(100.0) == 2
+    assert w.counters == {"pose_verified_cam1": 1, "pose_stored_replaced_cam3": 1}
+    assert w.registry.get("cam1").source == "stored"  # type: ignore[union-attr]
+    assert w.registry.get("cam3").t[0] == 1.0 and w.registry.get("cam3").source == "estimated"  # type: ignore[union-attr]
+    assert w.schedule({"cam1", "cam2", "cam3"}, 200.0) == []  # checked once per run
+
+
+def test_a_stored_pose_whose_check_is_refused_is_kept_and_checked_again() -> None:
+    w = worker()
+    w.registry.set("cam1", PoseEntry(np.eye(3), np.array([2.0, 0.0, 0.0]), "stored"), persist=False)
+    w.schedule({"cam1", "cam2"}, 100.0)
+    w.outcomes.put(Outcome("cam1", False, "suspect_identical_features"))
+    w.apply_outcomes(100.0)
+    assert w.counters == {"pose_check_refused_suspect_identical_features": 1}
+    assert w.registry.get("cam1").source == "stored"  # type: ignore[union-attr]
+    assert w.schedule({"cam1", "cam2"}, 100.0 + CFG.pose_recovery.retry_s) == ["cam1"]

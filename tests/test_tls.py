@@ -247,22 +247,28 @@ def test_acl_only_the_ego_publishes_ego_keys(acl_site: AclSite) -> None:
     assert "coop/lab/ego/ego1/poses" not in ego_inbox.keys and "coop/lab/ego/ego1/health" not in ego_inbox.keys
 
 
-def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite) -> None:
-    # cam3 holds a certificate of the site CA, but the ACL does not name it.
+@pytest.mark.parametrize("who", ["cam3", "router-a"])
+def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite, who: str) -> None:
+    # cam3 holds a certificate of the site CA, but the ACL does not name it; nor does it name the router,
+    # so a client holding the router's certificate is no skeleton key.
     inbox = Inbox()
     acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
+    viewer_inbox = Inbox()
+    acl_site["viewer"].declare_subscriber("coop/lab/ego/**", viewer_inbox)
     intruder_inbox = Inbox()
-    acl_site["cam3"].declare_subscriber("coop/lab/**", intruder_inbox)
+    acl_site[who].declare_subscriber("coop/lab/**", intruder_inbox)
     assert _heard(acl_site["cam1"], "coop/lab/cam1/warm-up", inbox)
-    acl_site["cam3"].put("coop/lab/cam3/tracks", b"unlisted")
-    acl_site["cam3"].put("coop/lab/cam1/tracks", b"impersonation")
+    forged = {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks", "coop/lab/ego/ego1/forecasts"}
+    for key in sorted(forged):
+        acl_site[who].put(key, b"forged")
     time.sleep(0.5)
     acl_site["cam1"].put("coop/lab/cam1/features-changed", b"sentinel")
     assert inbox.wait_for("coop/lab/cam1/features-changed")
     assert set(inbox.keys) == {"coop/lab/cam1/warm-up", "coop/lab/cam1/features-changed"}
+    assert "coop/lab/ego/ego1/forecasts" not in viewer_inbox.keys
     time.sleep(0.2)
     # Nor may it listen: it hears only its own puts, which a session delivers to itself.
-    assert set(intruder_inbox.keys) <= {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks"}
+    assert set(intruder_inbox.keys) <= forged
 
 
 def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None:
@@ -288,6 +294,34 @@ def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None
     time.sleep(0.3)
     assert alive.keys == ["coop/lab/cam1/alive"]
     own.undeclare()
+    forged.undeclare()
+
+
+@pytest.mark.parametrize("impostor", ["cam2", "viewer", "cam3", "router-a"])
+def test_acl_only_cam1_holds_its_token_and_answers_for_its_features(acl_site: AclSite, impostor: str) -> None:
+    """Pose poisoning needs cam1's liveliness token and its features queryable: under the ACL another agent,
+    the viewer, an unlisted certificate and the router's own certificate used by a client get neither."""
+    ego, cam1, spy = acl_site["ego1"], acl_site["cam1"], acl_site[impostor]
+    alive = Inbox()
+    ego.liveliness().declare_subscriber("coop/lab/**", alive)
+    key = "coop/lab/cam1/features"
+    spy.declare_queryable(key, lambda q: q.reply(key, b"forged by " + impostor.encode()))
+    forged = spy.liveliness().declare_token("coop/lab/cam1/alive")
+    _settle()
+    cam1.declare_queryable(key, lambda q: q.reply(key, b"cam1's own"))
+    sentinel = cam1.liveliness().declare_token("coop/lab/cam1/sentinel")  # sent after the spy's declarations
+    assert alive.wait_for("coop/lab/cam1/sentinel")
+    replies: list[bytes] = []
+    for _ in range(20):  # until cam1's queryable has reached the router
+        replies = [r.ok.payload.to_bytes() for r in ego.get(key, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)
+                   if r.ok]
+        if replies:
+            break
+        time.sleep(0.1)
+    time.sleep(0.3)
+    assert replies == [b"cam1's own"]
+    assert alive.keys == ["coop/lab/cam1/sentinel"]
+    sentinel.undeclare()
     forged.undeclare()
 
 

@@ -478,3 +478,43 @@ def test_secure_site_carries_forecasts_from_real_daemons_to_the_viewer(
         {n: logs[n].read_text()[-2000:] for n in procs}
     topics = [r.topic for path in (tmp_path / "rec").glob("*.mcap") for r in read_records(path, recover=True)]
     assert topics.count("coop/lab/cam1/tracks") >= 5, sorted(set(topics))
+
+
+def test_coop_router_logs_and_counts_denials_and_refused_handshakes(
+        pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack, tmp_path: Path) -> None:
+    """`coop router` on the ACL: a client of another CA is refused at the handshake, cam2 putting on cam1's key
+    is denied; the router's log names both (cam2 by its certificate) and its STATUS line counts them."""
+    from tests.daemons import spawn_notified, wait_until
+
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    proc, sock = spawn_notified(["-m", "shared.cli", "router", "--config",
+                                 str(_secure_router_config(site, tmp_path / "router.json5")), "--listen", ep], log)
+    statuses: list[str] = []
+
+    def status_says(text: str) -> bool:
+        sock.settimeout(0.2)
+        try:
+            statuses.append(sock.recv(4096).decode())
+        except TimeoutError:
+            pass
+        return any(text in s for s in statuses)
+
+    try:
+        wait_until(lambda: status_says("READY=1"), 30.0, "the router's READY")
+        with pytest.raises(zenoh.ZError):
+            _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, pki["rogue"], "cam1"),
+                                         connect=[ep], extra=NO_RETRY))
+        cam2 = _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, site, "cam2"), connect=[ep]))
+        for _ in range(20):
+            cam2.put("coop/lab/cam1/tracks", b"forged")
+        wait_until(lambda: status_says("20 denied, 1 handshake refused"), 30.0,
+                   f"the router's STATUS counting them (log: {log.read_text()[-2000:]})")
+    finally:
+        proc.terminate()
+        assert proc.wait(20) == 0
+    text = log.read_text()
+    assert text.count("denied by the ACL: cam2 may not Put on coop/lab/cam1/tracks") == 1, text[-3000:]
+    assert "TLS handshake refused: invalid peer certificate" in text, text[-3000:]
+    assert "'denied_cam2': 20" in text  # the totals on stop

@@ -4,7 +4,9 @@ It loads a Zenoh JSON5 config (deploy/zenoh/router*.json5), forces router mode w
 scouting off (through `shared.bus`, like every other session of the project), and runs until SIGTERM
 or SIGINT. Under systemd (`Type=notify`) it sends READY once the listeners are open, WATCHDOG every
 loop, a STATUS line with the connected routers/peers/clients, and STOPPING on shutdown. Connections
-and disconnections are logged (journald under systemd). Where `zenohd` is installed it can run the
+and disconnections are logged (journald under systemd), and so are Zenoh's warnings, refused TLS
+handshakes and access-control denials (the node's certificate name, the action, the key: the first of
+each, the rest counted in the STATUS line; shared/zenoh_log.py). Where `zenohd` is installed it can run the
 same JSON5 files instead: `zenohd -c /etc/coop/zenoh/router.json5`.
 """
 
@@ -21,6 +23,7 @@ from shared.bus import open_session
 from shared.config import BusConfig
 from shared.errors import CoopError
 from shared.sdnotify import Notifier
+from shared.zenoh_log import ZenohLogTap, start_router_log
 
 log = logging.getLogger("coop-router")
 
@@ -56,8 +59,15 @@ def _transports(session: object) -> dict[str, str]:
     return {str(t.zid): str(t.whatami).lower() for t in session.info.transports()}  # type: ignore[attr-defined]
 
 
-def serve(bus: BusConfig, stop: threading.Event, notifier: Notifier, status_period: float = 1.0) -> int:
-    """Run the router until `stop` is set; returns the process exit status."""
+def serve(bus: BusConfig, stop: threading.Event, notifier: Notifier, status_period: float = 1.0,
+          tap: ZenohLogTap | None = None) -> int:
+    """Run the router until `stop` is set; returns the process exit status. tap: Zenoh's log, whose
+    refusals the STATUS line counts."""
+
+    def status(kinds: Iterable[str]) -> str:
+        refused = tap.summary() if tap is not None else ""
+        return status_line(zid, kinds) + (f"; {refused}" if refused else "")
+
     period = status_period
     if notifier.watchdog_interval is not None:
         # systemd wants a ping at least every half watchdog interval; a quarter leaves slack for a busy host.
@@ -65,7 +75,7 @@ def serve(bus: BusConfig, stop: threading.Event, notifier: Notifier, status_peri
     with open_session(bus) as session:
         zid = str(session.info.zid())
         seen = _transports(session)
-        notifier.ready(status_line(zid, seen.values()))
+        notifier.ready(status(seen.values()))
         log.info("router %s up: listen %s, connect %s", zid, bus.listen or "(from config)", bus.connect or "(from config)")
         while not stop.wait(period):
             now = _transports(session)
@@ -75,20 +85,21 @@ def serve(bus: BusConfig, stop: threading.Event, notifier: Notifier, status_peri
                 log.info("%s %s disconnected", seen[z], z)
             seen = now
             notifier.watchdog()
-            notifier.status(status_line(zid, now.values()))
+            notifier.status(status(now.values()))
         notifier.stopping(f"router {zid}: stopping")
-    log.info("router %s stopped", zid)
+    log.info("router %s stopped%s", zid, f"; {tap.summary()}: {dict(tap.counts)}" if tap is not None and tap.summary() else "")
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    tap = start_router_log(log)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     bus = BusConfig(mode="router", listen=args.listen or [], connect=args.connect or [], zenoh_config=args.config)
     try:
-        return serve(bus, stop, Notifier.from_env(), args.status_period)
+        return serve(bus, stop, Notifier.from_env(), args.status_period, tap)
     except CoopError as exc:
         log.error("%s", exc)
         return EXIT_CONFIG

@@ -419,15 +419,27 @@ def test_a_frozen_ego_is_restarted_by_the_watchdog(started: Started) -> None:
           f"forecasts on the host {traffic:.1f} s later")
 
 
-def test_the_router_unit_serves_and_reports_its_clients(started: Started) -> None:
+def test_the_router_unit_serves_and_reports_its_clients(started: Started, tmp_path: Path) -> None:
     box, unit = started.box, "coop-router.service"
-    port = free_loopback_port()  # the shipped router.json5 listens on tcp/[::]:7447
-    conf = box.path("/etc/coop/zenoh/router.json5")
-    conf.write_text(conf.read_text().replace('"tcp/[::]:7447"', f'"tcp/127.0.0.1:{port}"'))
+    # The unit runs router-acl.json5 (mutual TLS): the site's certificates made apart, as deploy/README.md
+    # says, and the router's copied in.
+    made = tmp_path / "pki"
+    subprocess.run(["sh", str(PROJECT_ROOT / "deploy" / "tls" / "make-certs.sh"), "-d", str(made),
+                    "router-a=DNS:localhost,IP:127.0.0.1", "ego1"], check=True, capture_output=True, timeout=60)
+    tls = "/etc/coop/tls"
+    for name in ("ca.crt", "router-a.crt", "router-a.key"):
+        shutil.copy(made / name, box.path(f"{tls}/{name}"))
+    box.run("sh", "-c", f"chown root:coop {tls}/* && chmod 0640 {tls}/*")
+    port = free_loopback_port()  # the shipped router-acl.json5 listens on tls/[::]:7447
+    conf = box.path("/etc/coop/zenoh/router-acl.json5")
+    conf.write_text(conf.read_text().replace('"tls/[::]:7447"', f'"tls/127.0.0.1:{port}"'))
     box.run("systemctl", "start", unit)  # returns once systemd has READY (Type=notify)
     s = box.show(unit, "ActiveState", "StatusText")
     assert s["ActiveState"] == "active" and s["StatusText"].endswith(": 0 routers, 0 peers, 0 clients"), s
-    client = zenoh_config(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
+    client = zenoh_config(BusConfig(mode="client", connect=[f"tls/127.0.0.1:{port}"],
+                                    zenoh_config=str(PROJECT_ROOT / "deploy" / "zenoh" / "client-mtls.json5"),
+                                    tls_root_ca=str(made / "ca.crt"), tls_certificate=str(made / "ego1.crt"),
+                                    tls_private_key=str(made / "ego1.key")))
     with zenoh.open(client):
         deadline = time.monotonic() + 15
         while not box.show(unit, "StatusText")["StatusText"].endswith(", 1 clients"):  # STATUS= every second

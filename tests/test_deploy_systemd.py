@@ -8,9 +8,9 @@ prctl/seccomp exactly as systemd applies them), since no systemd runs in the tes
 
 from __future__ import annotations
 
-import json
 import os
 import platform
+import shutil
 import signal
 import socket
 import subprocess
@@ -26,6 +26,7 @@ import zenoh
 from shared.paths import PROJECT_ROOT
 
 UNITS = PROJECT_ROOT / "deploy" / "systemd"
+ZENOH = PROJECT_ROOT / "deploy" / "zenoh"
 
 
 def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
@@ -78,9 +79,9 @@ def test_exec_lines_are_the_documented_commands() -> None:
     router = one(parse_unit(UNITS / "coop-router.service"), "Service", "ExecStart")
     assert agent == "/opt/coop/venv/bin/coop-agent --camera %i --config /etc/coop/agent-%i.yaml"
     assert ego == "/opt/coop/venv/bin/coop-ego --config /etc/coop/ego.yaml"
-    assert router == "/opt/coop/venv/bin/coop router --config /etc/coop/zenoh/router.json5"
-    # The router's config must be one of the shipped ones.
-    assert (PROJECT_ROOT / "deploy" / "zenoh" / "router.json5").is_file()
+    # The unit runs the secure configuration (mutual TLS and the ACL), not the plain-TCP router.json5.
+    assert router == "/opt/coop/venv/bin/coop router --config /etc/coop/zenoh/router-acl.json5"
+    assert (PROJECT_ROOT / "deploy" / "zenoh" / "router-acl.json5").is_file()
 
 
 def test_ego_owns_state_and_recordings_and_the_agent_writes_nothing() -> None:
@@ -152,26 +153,43 @@ def test_sandbox_is_effective() -> None:
     assert done.returncode == 0
 
 
-def test_coop_router_works_inside_the_units_sandbox(free_port: Callable[[], int]) -> None:
-    ep = f"tcp/127.0.0.1:{free_port()}"
+def test_coop_router_works_inside_the_units_sandbox(free_port: Callable[[], int], tmp_path: Path) -> None:
+    """The unit's own config (router-acl.json5, certificates from make-certs.sh) under the unit's filters:
+    an ego's subscriber hears an agent's declared publisher through it."""
+    from shared.bus import zenoh_config
+    from shared.config import BusConfig
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl CLI not installed")
+    pki = tmp_path / "pki"
+    subprocess.run(["sh", str(PROJECT_ROOT / "deploy" / "tls" / "make-certs.sh"), "-d", str(pki),
+                    "router-a=DNS:localhost,IP:127.0.0.1", "cam1", "ego1"], check=True, capture_output=True, timeout=60)
+    config = tmp_path / "router-acl.json5"
+    config.write_text((ZENOH / "router-acl.json5").read_text().replace("/etc/coop/tls/", f"{pki}/"))
+    ep = f"tls/127.0.0.1:{free_port()}"
     name = f"coop-test-sandbox-{uuid.uuid4().hex}"
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind("\0" + name)
     notify.settimeout(30.0)
-    cmd = _sandboxed([sys.executable, "-m", "shared.cli", "router", "--config",
-                      str(PROJECT_ROOT / "deploy" / "zenoh" / "router.json5"), "--listen", ep],
+    cmd = _sandboxed([sys.executable, "-m", "shared.cli", "router", "--config", str(config), "--listen", ep],
                      "coop-router.service")
     proc = subprocess.Popen(cmd, cwd=PROJECT_ROOT, env=dict(os.environ, NOTIFY_SOCKET="@" + name))
+
+    def client(node: str) -> zenoh.Config:
+        return zenoh_config(BusConfig(mode="client", connect=[ep], zenoh_config=str(ZENOH / "client-mtls.json5"),
+                                      tls_root_ca=str(pki / "ca.crt"), tls_certificate=str(pki / f"{node}.crt"),
+                                      tls_private_key=str(pki / f"{node}.key")))
     try:
         assert notify.recv(4096).startswith(b"READY=1")  # sd_notify over AF_UNIX passed the filter
-        conf = zenoh.Config.from_file(str(PROJECT_ROOT / "deploy" / "zenoh" / "client.json5"))
-        conf.insert_json5("connect/endpoints", json.dumps([ep]))
         got = threading.Event()
-        with zenoh.open(conf) as a, zenoh.open(conf) as b:
+        with zenoh.open(client("cam1")) as a, zenoh.open(client("ego1")) as b:
             b.declare_subscriber("coop/lab/**", lambda s: got.set())
-            threading.Event().wait(0.2)
-            a.put("coop/lab/cam1/tracks", b"inside the sandbox")
-            assert got.wait(5.0)
+            pub = a.declare_publisher("coop/lab/cam1/tracks")
+            for _ in range(50):
+                pub.put(b"inside the sandbox")
+                if got.wait(0.1):
+                    break
+            assert got.is_set()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
     finally:

@@ -153,13 +153,17 @@ class EgoDaemon:
         query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
 
     def on_poses_query(self, query: object) -> None:
-        """Replies with every current pose; `?refresh=cam1` asks for cam1's pose to be estimated again."""
-        params = str(query.selector.parameters)  # type: ignore[attr-defined]
-        for part in params.split(";"):
-            if part.startswith("refresh="):
-                self.pose.request_refresh(part.split("=", 1)[1])
+        """Replies with every current pose."""
         for data in list(self.poses_bytes):
             query.reply(keys.poses(self.cfg.site, self.cfg.name), data)  # type: ignore[attr-defined]
+
+    def on_refresh_query(self, query: object) -> None:
+        """`refresh?camera=cam1` asks for cam1's pose to be estimated again; the reply says whether it was
+        queued or why not (text)."""
+        params = str(query.selector.parameters)  # type: ignore[attr-defined]
+        cameras = [p.split("=", 1)[1] for p in params.split(";") if p.startswith("camera=")]
+        answer = self.pose.request_refresh(cameras[0], time.monotonic()) if cameras else "refused: no camera= given"
+        query.reply(keys.refresh(self.cfg.site, self.cfg.name), answer.encode())  # type: ignore[attr-defined]
 
     def fetch_features(self, camera: str) -> Features:
         """Ask an agent for its features (blocking, worker thread); MessageError if none or malformed."""
@@ -202,6 +206,7 @@ class EgoDaemon:
             live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
             health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
             poses_q = session.declare_queryable(keys.poses(cfg.site, cfg.name), self.on_poses_query)
+            refresh_q = session.declare_queryable(keys.refresh(cfg.site, cfg.name), self.on_refresh_query)
             fpub = reliable_publisher(session, keys.forecasts(cfg.site, cfg.name))
             ppub = reliable_publisher(session, keys.poses(cfg.site, cfg.name))
             hpub = reliable_publisher(session, keys.health(cfg.site, cfg.name))
@@ -261,7 +266,7 @@ class EgoDaemon:
             self.drain_backlog(time.time() + cfg.recording.stop_drain_s, tick)
             for sub in subs:
                 sub.undeclare()
-            for ent in (live, health_q, poses_q, fpub, ppub, hpub):
+            for ent in (live, health_q, poses_q, refresh_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()

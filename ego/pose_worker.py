@@ -3,7 +3,7 @@ outcomes; a worker thread fetches the cameras' features and estimates (ego/pose_
 take seconds without holding up a tick.
 
 A camera is asked for when it is live, not the ego's own, has no configured pose, and either has no pose
-yet or was asked to refresh (`?refresh=<cam>` on the ego's poses queryable), or holds a pose stored by an
+yet or was asked to refresh (`refresh?camera=<cam>`, at most once per pose_recovery.retry_s), or holds a pose stored by an
 earlier run that was not yet checked against what the camera shows now; a refused estimate is tried again
 after pose_recovery.retry_s. A stored pose that the new estimate disagrees with is replaced by it.
 """
@@ -11,6 +11,7 @@ after pose_recovery.retry_s. A stored pose that the new estimate disagrees with 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 from collections import Counter
@@ -47,15 +48,24 @@ class PoseWorker:
         self.next_try: dict[str, float] = {}  # camera -> wall clock (s since the epoch) of its next try
         self.refresh: set[str] = set()
         self.checked: set[str] = set()  # cameras whose stored pose was checked against a new estimate
+        self.refreshed_at: dict[str, float] = {}  # camera -> monotonic time of its last accepted refresh request
+        self.refresh_lock = threading.Lock()  # requests come on the bus's threads
 
-    def request_refresh(self, camera: str) -> bool:
-        """Ask for `camera`'s pose to be estimated again at the next chance (any thread); False (and
-        nothing asked) for the ego's own camera or one not configured."""
+    def request_refresh(self, camera: str, now: float) -> str:
+        """Ask for `camera`'s pose to be estimated again at the next chance (any thread; now: a monotonic
+        clock, s). Returns 'queued <camera>', or 'refused: …' (and nothing asked) for the ego's own camera,
+        one not configured, or a camera asked for less than pose_recovery.retry_s ago: a flood of requests
+        must not keep the worker estimating."""
         if camera not in self.cfg.agents or camera == self.cfg.camera:
-            return False
+            return f"refused: {camera[:64]!r} is not a configured agent other than the ego's camera"
+        with self.refresh_lock:
+            since = now - self.refreshed_at.get(camera, -math.inf)
+            if since < self.cfg.pose_recovery.retry_s:
+                return f"refused: {camera} was asked for {since:.1f} s ago (at most once per {self.cfg.pose_recovery.retry_s} s)"
+            self.refreshed_at[camera] = now
         self.next_try[camera] = 0.0
         self.refresh.add(camera)
-        return True
+        return f"queued {camera}"
 
     def start(self, stop: threading.Event) -> threading.Thread:
         """Start the worker thread (a daemon thread); it ends within 0.2 s of `stop` being set."""

@@ -2,7 +2,9 @@
 
 An agent publishes under `coop/<site>/<agent>/<leaf>`, an ego under `coop/<site>/ego/<ego>/<leaf>`; which
 leaf carries which message is the wire registry's (`shared.wire`, each message's `leaf` and `publisher`).
-Besides messages, each agent holds a liveliness token on `coop/<site>/<agent>/alive`.
+Besides messages, each agent holds a liveliness token on `coop/<site>/<agent>/alive`, and each ego answers
+`coop/<site>/ego/<ego>/refresh?camera=<agent>` (a pose estimated again: its own key, so that an ACL can
+keep it to operators).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from shared.wire import FEATURES, FORECAST_BATCH, HEALTH, POSE_ESTIMATE, SIM_TRU
 from shared.wire.codec import NAME_PATTERN
 
 ALIVE = "alive"  # the leaf of an agent's liveliness token
+REFRESH = "refresh"  # the leaf of an ego's queryable that asks for a pose to be estimated again (operators)
 EGO = "ego"  # the third chunk of every ego key
 _NAME = re.compile(NAME_PATTERN)
 
@@ -82,6 +85,10 @@ def poses(site: str, ego: str) -> str:
 
 def health(site: str, ego: str) -> str:
     return ego_key(site, ego, HEALTH.leaf)
+
+
+def refresh(site: str, ego: str) -> str:
+    return ego_key(site, ego, REFRESH)
 
 
 def all_tracks(site: str) -> str:

@@ -35,9 +35,9 @@ pytestmark = pytest.mark.slow
 class DemoRun:
     site: Site
     path: Path  # the ego's recording
-    poses_replies: list[PoseEstimate]  # what the poses queryable answered to ?refresh=cam1
+    poses_replies: list[PoseEstimate]  # what the poses queryable answered, before the refresh of cam1
     refreshed_health: Health  # the ego's health once the refreshed pose of cam1 was accepted
-    ignored_health: Health  # ... and after ?refresh= of its own camera and of one not configured
+    ignored_health: Health  # ... and after a refresh of its own camera and of one not configured
 
 
 BATCHES = 120  # per agent: 48 s of simulated time (16 s at speed 3)
@@ -46,7 +46,7 @@ BATCHES = 120  # per agent: 48 s of simulated time (16 s at speed 3)
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
     """The demo site (speed 3) until the ego has taken BATCHES batches of each agent. On the way, once cam1's
-    pose is recovered from the agents' features, the poses queryable is asked `?refresh=cam1`."""
+    pose is recovered from the agents' features, the ego is asked `refresh?camera=cam1`."""
     site = Site(free_loopback_port(), tmp_path_factory.mktemp("demo"), speed=3.0)
     try:
         site.start_ego()
@@ -60,11 +60,14 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
 
             counted("pose_accepted_cam1", 1, 60.0)
             replies = [decode(r.ok.payload.to_bytes(), PoseEstimate)
-                       for r in s.get(keys.poses("demo", "ego1") + "?refresh=cam1", timeout=5.0,
+                       for r in s.get(keys.poses("demo", "ego1"), timeout=5.0,
                                       consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+            asked = [r.ok.payload.to_bytes() for r in s.get(keys.refresh("demo", "ego1") + "?camera=cam1",
+                                                              timeout=5.0) if r.ok is not None]
+            assert asked == [b"queued cam1"], asked
             refreshed = counted("pose_accepted_cam1", 2, 30.0)
             for cam in ("cam2", "cam9"):  # the ego's own camera, a camera not configured: nothing to do
-                list(s.get(keys.poses("demo", "ego1") + f"?refresh={cam}", timeout=5.0))
+                list(s.get(keys.refresh("demo", "ego1") + f"?camera={cam}", timeout=5.0))
             ignored = counted("tracks_accepted", 2 * BATCHES, 90.0)
     finally:
         codes = site.stop()
@@ -168,14 +171,15 @@ def test_pose_of_cam1_is_recovered_from_features(demo_run: DemoRun) -> None:
 
 
 def test_poses_queryable_answers_and_refresh_estimates_again(demo_run: DemoRun) -> None:
-    """README: a query on coop/<site>/ego/<ego>/poses returns the current poses; `?refresh=cam1` asks for
-    cam1 to be estimated again. Refreshing the ego's own camera or one not configured asks for nothing."""
+    """README: a query on coop/<site>/ego/<ego>/poses returns the current poses; one on
+    coop/<site>/ego/<ego>/refresh?camera=cam1 asks for cam1 to be estimated again. Refreshing the ego's own
+    camera or one not configured asks for nothing."""
     replies = {p.camera: p for p in demo_run.poses_replies}
     assert set(replies) == {"cam1", "cam2"} and replies["cam1"].source == "estimated", replies
     assert all(p.reference == "cam2" for p in replies.values())
     c = demo_run.refreshed_health.counters
     assert c["pose_accepted_cam1"] == 2 and not [k for k in c if k.startswith("pose_refused")], c
-    c = demo_run.ignored_health.counters  # long after the ?refresh=cam2 and ?refresh=cam9
+    c = demo_run.ignored_health.counters  # long after the refresh?camera=cam2 and ?camera=cam9
     assert c["pose_accepted_cam1"] == 2, c
     assert not [k for k in c if k.startswith("pose_") and k != "pose_accepted_cam1"], c
     # the refreshed estimate was published (and so recorded) as a second pose of cam1, a later one

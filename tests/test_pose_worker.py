@@ -63,8 +63,9 @@ def test_an_accepted_pose_goes_into_the_registry_and_is_asked_again_only_on_refr
     assert w.registry.get("cam1") is entry and w.registry.get("cam4").source == "configured"  # type: ignore[union-attr]
     assert w.counters == {"pose_accepted_cam1": 1, "pose_refused_ok": 1}
     assert w.schedule({"cam1", "cam2"}, 200.0) == []  # it has a pose now
-    assert not w.request_refresh("cam2") and not w.request_refresh("cam9")  # own camera, unknown camera
-    assert w.request_refresh("cam1")
+    assert w.request_refresh("cam2", 200.0).startswith("refused")  # the ego's own camera
+    assert w.request_refresh("cam9", 200.0).startswith("refused")  # not configured
+    assert w.request_refresh("cam1", 200.0) == "queued cam1"
     assert w.schedule({"cam1", "cam2"}, 200.0) == ["cam1"]
     w.outcomes.put(Outcome("cam1", True, "ok", estimated(2.5)))
     w.apply_outcomes(200.0)
@@ -117,3 +118,15 @@ def test_a_stored_pose_whose_check_is_refused_is_kept_and_checked_again() -> Non
     assert w.counters == {"pose_check_refused_suspect_identical_features": 1}
     assert w.registry.get("cam1").source == "stored"  # type: ignore[union-attr]
     assert w.schedule({"cam1", "cam2"}, 100.0 + CFG.pose_recovery.retry_s) == ["cam1"]
+
+
+def test_refresh_requests_are_rate_limited_per_camera() -> None:
+    # anyone who may query the ego could otherwise keep its pose worker estimating (issue 15, item 6)
+    w = worker()
+    retry = CFG.pose_recovery.retry_s
+    assert w.request_refresh("cam1", 1000.0) == "queued cam1"
+    for i in range(100):
+        assert w.request_refresh("cam1", 1000.0 + i * retry / 200).startswith("refused: cam1 was asked for")
+    assert w.request_refresh("cam3", 1000.1) == "queued cam3"  # another camera has its own allowance
+    assert w.schedule({"cam1", "cam2", "cam3"}, 0.0) == ["cam1", "cam3"]  # one job each, not 101
+    assert w.request_refresh("cam1", 1000.0 + retry) == "queued cam1"

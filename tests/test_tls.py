@@ -25,6 +25,7 @@ import zenoh
 from shared.bus import zenoh_config
 from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
+from tests.daemons import wait_until
 
 ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
 MAKE_CERTS = PROJECT_ROOT / "deploy" / "tls" / "make-certs.sh"
@@ -38,7 +39,7 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("pki")
     site, rogue = root / "site", root / "rogue"
     nodes = ["router-a=DNS:localhost,IP:127.0.0.1", "wrong-host=DNS:elsewhere.coop.lan",
-             "cam1", "cam2", "cam3", "ego1", "viewer"]
+             "cam1", "cam2", "cam3", "ego1", "viewer", "operator"]
     subprocess.run(["sh", str(MAKE_CERTS), "-d", str(site), *nodes], check=True, capture_output=True, timeout=60)
     subprocess.run(["sh", str(MAKE_CERTS), "-d", str(rogue), "cam1"], check=True, capture_output=True, timeout=60)
     return {"site": site, "rogue": rogue}
@@ -323,6 +324,24 @@ def test_acl_only_cam1_holds_its_token_and_answers_for_its_features(acl_site: Ac
     assert alive.keys == ["coop/lab/cam1/sentinel"]
     sentinel.undeclare()
     forged.undeclare()
+
+
+def test_acl_only_the_operator_may_ask_for_a_pose_estimate(acl_site: AclSite) -> None:
+    """The ego's refresh queryable (coop/lab/ego/ego1/refresh) answers the operator; the viewer, who may query
+    the ego's poses and health, and an agent cannot even reach it."""
+    asked: list[str] = []
+    ego = acl_site["ego1"]
+    refresh, poses = "coop/lab/ego/ego1/refresh", "coop/lab/ego/ego1/poses"
+    ego.declare_queryable(refresh, lambda q: (asked.append(str(q.selector.parameters)), q.reply(refresh, b"queued")))
+    ego.declare_queryable(poses, lambda q: q.reply(poses, b"pose"))
+
+    def answers(node: str, key: str) -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in acl_site[node].get(key, timeout=1.0) if r.ok]
+
+    assert wait_until(lambda: answers("operator", refresh + "?camera=cam1"), 10.0, "the operator's refresh") == [b"queued"]
+    assert wait_until(lambda: answers("viewer", poses), 10.0, "the viewer's poses") == [b"pose"]
+    assert answers("viewer", refresh + "?camera=cam1") == [] and answers("cam2", refresh + "?camera=cam1") == []
+    assert asked == ["camera=cam1"]  # the operator's alone
 
 
 # --- a node's certificate named in its YAML (BusConfig.tls_*), over the shared JSON5 files ---

@@ -537,3 +537,21 @@ def test_coop_router_logs_and_counts_denials_and_refused_handshakes(
     assert text.count("denied by the ACL: cam2 may not Put on coop/lab/cam1/tracks") == 1, text[-3000:]
     assert "TLS handshake refused: invalid peer certificate" in text, text[-3000:]
     assert "'denied_cam2': 20" in text  # the totals on stop
+
+
+def test_make_certs_keeps_the_ca_key_out_of_the_node_directory(tmp_path: Path) -> None:
+    """The CA key signs every certificate of the site: it stays in a directory of its own (0700), so that
+    `chmod 0640 DIR/*.key` or copying DIR to a node never hands it to the daemons; re-runs reuse the CA."""
+    nodes, cadir = tmp_path / "tls", tmp_path / "tls" / "ca"
+    for node in ("cam1", "cam2"):
+        subprocess.run(["sh", str(MAKE_CERTS), "-d", str(nodes), node], check=True, capture_output=True, timeout=60)
+    assert sorted(p.name for p in nodes.glob("*.key")) == ["cam1.key", "cam2.key"]
+    assert (cadir / "ca.key").is_file() and (cadir.stat().st_mode & 0o777) == 0o700
+    assert (nodes / "ca.crt").read_bytes() == (cadir / "ca.crt").read_bytes()
+    done = subprocess.run(["openssl", "verify", "-CAfile", str(nodes / "ca.crt"), str(nodes / "cam1.crt"),
+                           str(nodes / "cam2.crt")], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stdout + done.stderr
+    other = tmp_path / "offline-ca"  # -ca: the CA anywhere else, e.g. an offline machine's folder
+    subprocess.run(["sh", str(MAKE_CERTS), "-d", str(tmp_path / "n2"), "-ca", str(other), "cam3"], check=True,
+                   capture_output=True, timeout=60)
+    assert (other / "ca.key").is_file() and not list((tmp_path / "n2").glob("ca.key"))

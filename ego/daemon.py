@@ -150,7 +150,8 @@ class EgoDaemon:
             session.liveliness().get(keys.all_alive(self.cfg.site), self.on_alive_reply, timeout=1.0)  # type: ignore[attr-defined]
 
     def on_health_query(self, query: object) -> None:
-        query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
+        if self.health_bytes:  # none before the first tick: an empty payload is no Health
+            query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
 
     def on_poses_query(self, query: object) -> None:
         """Replies with every current pose."""

@@ -242,6 +242,9 @@ def test_impostor_with_the_ego_cameras_features_poisons_no_pose(free_port: Calla
     finally:
         assert site.stop()["ego"] == 0
     (cam1,) = [p for p in poses if p.camera == "cam1"]
+    print(f"\nimpostor: {h.counters.get('pose_check_refused_suspect_identical_features')} estimates refused as "
+          f"suspect; the real cam1's pose {rotation_error_deg(cam1.R, R_true):.2f} deg and "
+          f"{np.linalg.norm(cam1.t - t_true) * 1e3:.0f} mm from the truth, {cam1.inliers} inliers")
     assert cam1.source == "estimated" and rotation_error_deg(cam1.R, R_true) < 0.5, cam1
     assert np.linalg.norm(cam1.t - t_true) < 0.05
     assert re.search(r"stored pose of cam1 disagrees with what it shows now \((19|20|21)\.\d deg", site.log("ego"))

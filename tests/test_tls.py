@@ -477,7 +477,9 @@ def test_secure_site_carries_forecasts_from_real_daemons_to_the_viewer(
         viewer = _open(stack, zenoh_config(_bus("client-mtls.json5", "client", site, "viewer", site, connect=[ep])))
         viewer.declare_subscriber("coop/lab/ego/ego1/forecasts",
                                   lambda s: forecasts.append(decode(s.payload.to_bytes(), ForecastBatch)))
+        t0 = time.monotonic()
         wait_until(lambda: any(f.forecasts for f in forecasts), 60.0, "a forecast of cam1's pedestrians at the viewer")
+        first_s = time.monotonic() - t0
 
         def health() -> Health | None:
             for r in viewer.get("coop/lab/ego/ego1/health", timeout=2.0):
@@ -488,6 +490,9 @@ def test_secure_site_carries_forecasts_from_real_daemons_to_the_viewer(
         h = wait_until(lambda: (x := health()) is not None and x.counters.get("tracks_accepted", 0) >= 5 and x,
                        30.0, "the ego's health, with cam1's batches taken")
         assert "no data from cam2" in h.status and "cam1" not in h.status, h.status
+        print(f"\nsecure site: first forecast at the viewer {first_s:.1f} s after it subscribed; "
+              f"{len(forecasts)} forecast batches ({sum(len(f.forecasts) for f in forecasts)} forecasts) heard; "
+              f"ego: {h.counters.get('tracks_accepted', 0)} batches of cam1 taken, status '{h.status}'")
     finally:
         for name in ("cam1", "ego", "router"):  # clients first, the router last
             if name in procs:
@@ -534,6 +539,7 @@ def test_coop_router_logs_and_counts_denials_and_refused_handshakes(
         proc.terminate()
         assert proc.wait(20) == 0
     text = log.read_text()
+    print("\n" + next(s for s in reversed(statuses) if "denied" in s).replace("\n", " "))
     assert text.count("denied by the ACL: cam2 may not Put on coop/lab/cam1/tracks") == 1, text[-3000:]
     assert "TLS handshake refused: invalid peer certificate" in text, text[-3000:]
     assert "'denied_cam2': 20" in text  # the totals on stop

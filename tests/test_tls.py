@@ -25,6 +25,7 @@ import zenoh
 from shared.bus import zenoh_config
 from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
+from tests.daemons import wait_until
 
 ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
 MAKE_CERTS = PROJECT_ROOT / "deploy" / "tls" / "make-certs.sh"
@@ -38,7 +39,7 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("pki")
     site, rogue = root / "site", root / "rogue"
     nodes = ["router-a=DNS:localhost,IP:127.0.0.1", "wrong-host=DNS:elsewhere.coop.lan",
-             "cam1", "cam2", "cam3", "ego1", "viewer"]
+             "cam1", "cam2", "cam3", "ego1", "viewer", "operator"]
     subprocess.run(["sh", str(MAKE_CERTS), "-d", str(site), *nodes], check=True, capture_output=True, timeout=60)
     subprocess.run(["sh", str(MAKE_CERTS), "-d", str(rogue), "cam1"], check=True, capture_output=True, timeout=60)
     return {"site": site, "rogue": rogue}
@@ -247,22 +248,28 @@ def test_acl_only_the_ego_publishes_ego_keys(acl_site: AclSite) -> None:
     assert "coop/lab/ego/ego1/poses" not in ego_inbox.keys and "coop/lab/ego/ego1/health" not in ego_inbox.keys
 
 
-def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite) -> None:
-    # cam3 holds a certificate of the site CA, but the ACL does not name it.
+@pytest.mark.parametrize("who", ["cam3", "router-a"])
+def test_acl_unlisted_certificate_can_do_nothing(acl_site: AclSite, who: str) -> None:
+    # cam3 holds a certificate of the site CA, but the ACL does not name it; nor does it name the router,
+    # so a client holding the router's certificate is no skeleton key.
     inbox = Inbox()
     acl_site["ego1"].declare_subscriber("coop/lab/**", inbox)
+    viewer_inbox = Inbox()
+    acl_site["viewer"].declare_subscriber("coop/lab/ego/**", viewer_inbox)
     intruder_inbox = Inbox()
-    acl_site["cam3"].declare_subscriber("coop/lab/**", intruder_inbox)
+    acl_site[who].declare_subscriber("coop/lab/**", intruder_inbox)
     assert _heard(acl_site["cam1"], "coop/lab/cam1/warm-up", inbox)
-    acl_site["cam3"].put("coop/lab/cam3/tracks", b"unlisted")
-    acl_site["cam3"].put("coop/lab/cam1/tracks", b"impersonation")
+    forged = {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks", "coop/lab/ego/ego1/forecasts"}
+    for key in sorted(forged):
+        acl_site[who].put(key, b"forged")
     time.sleep(0.5)
     acl_site["cam1"].put("coop/lab/cam1/features-changed", b"sentinel")
     assert inbox.wait_for("coop/lab/cam1/features-changed")
     assert set(inbox.keys) == {"coop/lab/cam1/warm-up", "coop/lab/cam1/features-changed"}
+    assert "coop/lab/ego/ego1/forecasts" not in viewer_inbox.keys
     time.sleep(0.2)
     # Nor may it listen: it hears only its own puts, which a session delivers to itself.
-    assert set(intruder_inbox.keys) <= {"coop/lab/cam3/tracks", "coop/lab/cam1/tracks"}
+    assert set(intruder_inbox.keys) <= forged
 
 
 def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None:
@@ -289,6 +296,52 @@ def test_acl_queries_and_liveliness_follow_the_design(acl_site: AclSite) -> None
     assert alive.keys == ["coop/lab/cam1/alive"]
     own.undeclare()
     forged.undeclare()
+
+
+@pytest.mark.parametrize("impostor", ["cam2", "viewer", "cam3", "router-a"])
+def test_acl_only_cam1_holds_its_token_and_answers_for_its_features(acl_site: AclSite, impostor: str) -> None:
+    """Pose poisoning needs cam1's liveliness token and its features queryable: under the ACL another agent,
+    the viewer, an unlisted certificate and the router's own certificate used by a client get neither."""
+    ego, cam1, spy = acl_site["ego1"], acl_site["cam1"], acl_site[impostor]
+    alive = Inbox()
+    ego.liveliness().declare_subscriber("coop/lab/**", alive)
+    key = "coop/lab/cam1/features"
+    spy.declare_queryable(key, lambda q: q.reply(key, b"forged by " + impostor.encode()))
+    forged = spy.liveliness().declare_token("coop/lab/cam1/alive")
+    _settle()
+    cam1.declare_queryable(key, lambda q: q.reply(key, b"cam1's own"))
+    sentinel = cam1.liveliness().declare_token("coop/lab/cam1/sentinel")  # sent after the spy's declarations
+    assert alive.wait_for("coop/lab/cam1/sentinel")
+    replies: list[bytes] = []
+    for _ in range(20):  # until cam1's queryable has reached the router
+        replies = [r.ok.payload.to_bytes() for r in ego.get(key, timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)
+                   if r.ok]
+        if replies:
+            break
+        time.sleep(0.1)
+    time.sleep(0.3)
+    assert replies == [b"cam1's own"]
+    assert alive.keys == ["coop/lab/cam1/sentinel"]
+    sentinel.undeclare()
+    forged.undeclare()
+
+
+def test_acl_only_the_operator_may_ask_for_a_pose_estimate(acl_site: AclSite) -> None:
+    """The ego's refresh queryable (coop/lab/ego/ego1/refresh) answers the operator; the viewer, who may query
+    the ego's poses and health, and an agent cannot even reach it."""
+    asked: list[str] = []
+    ego = acl_site["ego1"]
+    refresh, poses = "coop/lab/ego/ego1/refresh", "coop/lab/ego/ego1/poses"
+    ego.declare_queryable(refresh, lambda q: (asked.append(str(q.selector.parameters)), q.reply(refresh, b"queued")))
+    ego.declare_queryable(poses, lambda q: q.reply(poses, b"pose"))
+
+    def answers(node: str, key: str) -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in acl_site[node].get(key, timeout=1.0) if r.ok]
+
+    assert wait_until(lambda: answers("operator", refresh + "?camera=cam1"), 10.0, "the operator's refresh") == [b"queued"]
+    assert wait_until(lambda: answers("viewer", poses), 10.0, "the viewer's poses") == [b"pose"]
+    assert answers("viewer", refresh + "?camera=cam1") == [] and answers("cam2", refresh + "?camera=cam1") == []
+    assert asked == ["camera=cam1"]  # the operator's alone
 
 
 # --- a node's certificate named in its YAML (BusConfig.tls_*), over the shared JSON5 files ---
@@ -369,3 +422,142 @@ def test_agent_daemon_with_its_certificate_in_yaml_reaches_an_mtls_router(
     finally:
         agent.terminate()
         assert agent.wait(20) == 0
+
+
+# --- the secure site as deploy/README.md sets it up: coop router with the ACL, the daemons as its clients ---
+def _secure_router_config(pki_dir: Path, out: Path) -> Path:
+    """router-acl.json5 as shipped, with its /etc/coop/tls/ files taken from `pki_dir`."""
+    out.write_text((ZENOH_DIR / "router-acl.json5").read_text().replace("/etc/coop/tls/", f"{pki_dir}/"))
+    return out
+
+
+def _client_yaml(pki_dir: Path, node: str, ep: str) -> str:
+    return (f"bus:\n  mode: client\n  zenoh_config: {ZENOH_DIR / 'client-mtls.json5'}\n  connect: ['{ep}']\n"
+            f"  tls_root_ca: {pki_dir / 'ca.crt'}\n  tls_certificate: {pki_dir / f'{node}.crt'}\n"
+            f"  tls_private_key: {pki_dir / f'{node}.key'}\n")
+
+
+@pytest.mark.slow
+def test_secure_site_carries_forecasts_from_real_daemons_to_the_viewer(
+        pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack, tmp_path: Path) -> None:
+    """`coop router` on router-acl.json5, coop-ego (ego1) and coop-agent (cam1) as its mTLS clients, site lab:
+    the agents' declared publishers need the ego's subscriber declaration forwarded to them, the ego's
+    publisher the viewer's. The viewer hears forecasts of cam1's pedestrians; the ego's health names cam2,
+    configured but never started, as `no data from cam2`; the recording holds cam1's batches."""
+    from shared.recording import read_records
+    from shared.wire import ForecastBatch, Health, decode
+    from tests.daemons import notifications_until, spawn_notified, wait_until
+
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    scenario = PROJECT_ROOT / "configs" / "demo_scenario.yaml"
+    clock = ["--clock-speed", "2.0", "--clock-epoch", repr(time.time())]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs = {name: tmp_path / f"{name}.log" for name in ("router", "ego", "cam1")}
+    (tmp_path / "ego.yaml").write_text(
+        f"site: lab\nname: ego1\ncamera: cam2\nagents: [cam1, cam2]\nposes_from_scenario: {scenario}\n"
+        f"forecaster: {{kind: constant_velocity}}\nrecording: {{dir: {tmp_path / 'rec'}}}\n"
+        f"state_dir: {tmp_path / 'state'}\n" + _client_yaml(site, "ego1", ep))
+    (tmp_path / "cam1.yaml").write_text(f"site: lab\ncamera: cam1\nsource: {{kind: simulated, scenario: {scenario}}}\n"
+                                        + _client_yaml(site, "cam1", ep))
+    router_conf = _secure_router_config(site, tmp_path / "router.json5")
+
+    def start(name: str, args: list[str]) -> None:
+        procs[name], sock = spawn_notified(args, logs[name])
+        try:
+            notifications_until(sock, "READY=1", 60.0)
+        except AssertionError as exc:
+            raise AssertionError(f"{name} not ready:\n{logs[name].read_text()[-3000:]}") from exc
+
+    forecasts: list[ForecastBatch] = []
+    try:
+        start("router", ["-m", "shared.cli", "router", "--config", str(router_conf), "--listen", ep])
+        start("ego", ["-m", "ego.daemon", "--config", str(tmp_path / "ego.yaml"), *clock])
+        start("cam1", ["-m", "agent.daemon", "--config", str(tmp_path / "cam1.yaml"), *clock])
+        viewer = _open(stack, zenoh_config(_bus("client-mtls.json5", "client", site, "viewer", site, connect=[ep])))
+        viewer.declare_subscriber("coop/lab/ego/ego1/forecasts",
+                                  lambda s: forecasts.append(decode(s.payload.to_bytes(), ForecastBatch)))
+        t0 = time.monotonic()
+        wait_until(lambda: any(f.forecasts for f in forecasts), 60.0, "a forecast of cam1's pedestrians at the viewer")
+        first_s = time.monotonic() - t0
+
+        def health() -> Health | None:
+            for r in viewer.get("coop/lab/ego/ego1/health", timeout=2.0):
+                if r.ok is not None:
+                    return decode(r.ok.payload.to_bytes(), Health)
+            return None
+
+        h = wait_until(lambda: (x := health()) is not None and x.counters.get("tracks_accepted", 0) >= 5 and x,
+                       30.0, "the ego's health, with cam1's batches taken")
+        assert "no data from cam2" in h.status and "cam1" not in h.status, h.status
+        print(f"\nsecure site: first forecast at the viewer {first_s:.1f} s after it subscribed; "
+              f"{len(forecasts)} forecast batches ({sum(len(f.forecasts) for f in forecasts)} forecasts) heard; "
+              f"ego: {h.counters.get('tracks_accepted', 0)} batches of cam1 taken, status '{h.status}'")
+    finally:
+        for name in ("cam1", "ego", "router"):  # clients first, the router last
+            if name in procs:
+                procs[name].terminate()
+                procs[name].wait(20)
+    assert {n: p.returncode for n, p in procs.items()} == {"router": 0, "ego": 0, "cam1": 0}, \
+        {n: logs[n].read_text()[-2000:] for n in procs}
+    topics = [r.topic for path in (tmp_path / "rec").glob("*.mcap") for r in read_records(path, recover=True)]
+    assert topics.count("coop/lab/cam1/tracks") >= 5, sorted(set(topics))
+
+
+def test_coop_router_logs_and_counts_denials_and_refused_handshakes(
+        pki: dict[str, Path], free_port: Callable[[], int], stack: ExitStack, tmp_path: Path) -> None:
+    """`coop router` on the ACL: a client of another CA is refused at the handshake, cam2 putting on cam1's key
+    is denied; the router's log names both (cam2 by its certificate) and its STATUS line counts them."""
+    from tests.daemons import spawn_notified, wait_until
+
+    site = pki["site"]
+    ep = f"tls/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    proc, sock = spawn_notified(["-m", "shared.cli", "router", "--config",
+                                 str(_secure_router_config(site, tmp_path / "router.json5")), "--listen", ep], log)
+    statuses: list[str] = []
+
+    def status_says(text: str) -> bool:
+        sock.settimeout(0.2)
+        try:
+            statuses.append(sock.recv(4096).decode())
+        except TimeoutError:
+            pass
+        return any(text in s for s in statuses)
+
+    try:
+        wait_until(lambda: status_says("READY=1"), 30.0, "the router's READY")
+        with pytest.raises(zenoh.ZError):
+            _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, pki["rogue"], "cam1"),
+                                         connect=[ep], extra=NO_RETRY))
+        cam2 = _open(stack, _session_config("client-mtls.json5", "client", _node_tls(site, site, "cam2"), connect=[ep]))
+        for _ in range(20):
+            cam2.put("coop/lab/cam1/tracks", b"forged")
+        wait_until(lambda: status_says("20 denied, 1 handshake refused"), 30.0,
+                   f"the router's STATUS counting them (log: {log.read_text()[-2000:]})")
+    finally:
+        proc.terminate()
+        assert proc.wait(20) == 0
+    text = log.read_text()
+    print("\n" + next(s for s in reversed(statuses) if "denied" in s).replace("\n", " "))
+    assert text.count("denied by the ACL: cam2 may not Put on coop/lab/cam1/tracks") == 1, text[-3000:]
+    assert "TLS handshake refused: invalid peer certificate" in text, text[-3000:]
+    assert "'denied_cam2': 20" in text  # the totals on stop
+
+
+def test_make_certs_keeps_the_ca_key_out_of_the_node_directory(tmp_path: Path) -> None:
+    """The CA key signs every certificate of the site: it stays in a directory of its own (0700), so that
+    `chmod 0640 DIR/*.key` or copying DIR to a node never hands it to the daemons; re-runs reuse the CA."""
+    nodes, cadir = tmp_path / "tls", tmp_path / "tls" / "ca"
+    for node in ("cam1", "cam2"):
+        subprocess.run(["sh", str(MAKE_CERTS), "-d", str(nodes), node], check=True, capture_output=True, timeout=60)
+    assert sorted(p.name for p in nodes.glob("*.key")) == ["cam1.key", "cam2.key"]
+    assert (cadir / "ca.key").is_file() and (cadir.stat().st_mode & 0o777) == 0o700
+    assert (nodes / "ca.crt").read_bytes() == (cadir / "ca.crt").read_bytes()
+    done = subprocess.run(["openssl", "verify", "-CAfile", str(nodes / "ca.crt"), str(nodes / "cam1.crt"),
+                           str(nodes / "cam2.crt")], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stdout + done.stderr
+    other = tmp_path / "offline-ca"  # -ca: the CA anywhere else, e.g. an offline machine's folder
+    subprocess.run(["sh", str(MAKE_CERTS), "-d", str(tmp_path / "n2"), "-ca", str(other), "cam3"], check=True,
+                   capture_output=True, timeout=60)
+    assert (other / "ca.key").is_file() and not list((tmp_path / "n2").glob("ca.key"))

@@ -118,7 +118,7 @@ class EgoDaemon:
         self.timings: dict[str, float] = {}
         self.budget_status = ""
         self.health_bytes = b""
-        self.poses_bytes: list[bytes] = []
+        self.poses_bytes: list[tuple[str, bytes]] = []  # (camera, encoded PoseEstimate) of every current pose
         self.session: object = None
         self.recorder: Recorder | None = None
         if cfg.recording.enabled:
@@ -162,9 +162,16 @@ class EgoDaemon:
             query.reply(keys.health(self.cfg.site, self.cfg.name), self.health_bytes)  # type: ignore[attr-defined]
 
     def on_poses_query(self, query: object) -> None:
-        """Replies with every current pose."""
-        for data in list(self.poses_bytes):
+        """Replies with every current pose on `poses` (all on one key: a client sees them all only with
+        ConsolidationMode.NONE, since Zenoh keeps one reply per key by default)."""
+        for _, data in list(self.poses_bytes):
             query.reply(keys.poses(self.cfg.site, self.cfg.name), data)  # type: ignore[attr-defined]
+
+    def on_poses_each_query(self, query: object) -> None:
+        """Replies to `poses/*` with every current pose on its camera's own key, `poses/<camera>`: distinct
+        keys, so a client with Zenoh's default consolidation receives every one."""
+        for camera, data in list(self.poses_bytes):
+            query.reply(keys.pose_of(self.cfg.site, self.cfg.name, camera), data)  # type: ignore[attr-defined]
 
     def on_refresh_query(self, query: object) -> None:
         """`refresh?camera=cam1` asks for cam1's pose to be estimated again; the reply says whether it was
@@ -221,6 +228,7 @@ class EgoDaemon:
             live = session.liveliness().declare_subscriber(keys.all_alive(cfg.site), self.on_alive, history=True)
             health_q = session.declare_queryable(keys.health(cfg.site, cfg.name), self.on_health_query)
             poses_q = session.declare_queryable(keys.poses(cfg.site, cfg.name), self.on_poses_query)
+            each_q = session.declare_queryable(keys.pose_of(cfg.site, cfg.name, "*"), self.on_poses_each_query)
             refresh_q = session.declare_queryable(keys.refresh(cfg.site, cfg.name), self.on_refresh_query)
             fpub = reliable_publisher(session, keys.forecasts(cfg.site, cfg.name))
             ppub = reliable_publisher(session, keys.poses(cfg.site, cfg.name))
@@ -260,8 +268,9 @@ class EgoDaemon:
                 self.pose.apply_outcomes(time.time())
                 self.pose.schedule(self.intake.alive, time.time())
                 if self.registry.version != pose_version:
-                    self.poses_bytes = [encode(m) for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
-                    for data in self.poses_bytes:
+                    self.poses_bytes = [(m.camera, encode(m))
+                                        for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
+                    for _, data in self.poses_bytes:
                         self.publish(ppub, data)
                     pose_seq += len(self.poses_bytes)
                     pose_version = self.registry.version
@@ -282,7 +291,7 @@ class EgoDaemon:
             self.drain_backlog(time.time() + cfg.recording.stop_drain_s, tick)
             for sub in subs:
                 sub.undeclare()
-            for ent in (live, health_q, poses_q, refresh_q, fpub, ppub, hpub):
+            for ent in (live, health_q, poses_q, each_q, refresh_q, fpub, ppub, hpub):
                 ent.undeclare()
         if self.recorder is not None:
             self.recorder.close()

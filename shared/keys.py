@@ -84,6 +84,12 @@ def poses(site: str, ego: str) -> str:
     return ego_key(site, ego, POSE_ESTIMATE.leaf)
 
 
+def pose_of(site: str, ego: str, camera: str) -> str:
+    """The key of one camera's pose in a reply to a `poses/*` query (`*` for the query itself); never
+    published or recorded: the poses themselves go out on `poses`."""
+    return f"{poses(site, ego)}/{camera}"
+
+
 def health(site: str, ego: str) -> str:
     return ego_key(site, ego, HEALTH.leaf)
 

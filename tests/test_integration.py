@@ -36,6 +36,8 @@ class DemoRun:
     site: Site
     path: Path  # the ego's recording
     poses_replies: list[PoseEstimate]  # what the poses queryable answered, before the refresh of cam1
+    poses_raw: list[bytes]  # ... as they came
+    each_replies: dict[str, bytes]  # reply key -> encoded pose, of a poses/* query with default consolidation
     refreshed_health: Health  # the ego's health once the refreshed pose of cam1 was accepted
     ignored_health: Health  # ... and after a refresh of its own camera and of one not configured
 
@@ -59,9 +61,12 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
                 return h
 
             counted("pose_accepted_cam1", 1, 60.0)
-            replies = [decode(r.ok.payload.to_bytes(), PoseEstimate)
-                       for r in s.get(keys.poses("demo", "ego1"), timeout=5.0,
-                                      consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+            raw = [r.ok.payload.to_bytes() for r in s.get(keys.poses("demo", "ego1"), timeout=5.0,
+                                                          consolidation=zenoh.ConsolidationMode.NONE)
+                   if r.ok is not None]
+            replies = [decode(b, PoseEstimate) for b in raw]
+            each = {str(r.ok.key_expr): r.ok.payload.to_bytes()
+                    for r in s.get(keys.pose_of("demo", "ego1", "*"), timeout=5.0) if r.ok is not None}
             asked = [r.ok.payload.to_bytes() for r in s.get(keys.refresh("demo", "ego1") + "?camera=cam1",
                                                               timeout=5.0) if r.ok is not None]
             assert asked == [b"queued cam1"], asked
@@ -73,7 +78,7 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> DemoRun:
         codes = site.stop()
     assert codes == {"ego": 0, "cam1": 0, "cam2": 0}, {k: site.log(k)[-2000:] for k in codes}
     (path,) = site.recordings()
-    return DemoRun(site, path, replies, refreshed, ignored)
+    return DemoRun(site, path, replies, raw, each, refreshed, ignored)
 
 
 def load(path: Path) -> tuple[dict[str, list[TrackBatch]], list[ForecastBatch]]:
@@ -171,11 +176,17 @@ def test_pose_of_cam1_is_recovered_from_features(demo_run: DemoRun) -> None:
 
 
 def test_poses_queryable_answers_and_refresh_estimates_again(demo_run: DemoRun) -> None:
-    """README: a query on coop/<site>/ego/<ego>/poses returns the current poses; one on
+    """README: a query on coop/<site>/ego/<ego>/poses returns the current poses (with ConsolidationMode.NONE;
+    one on poses/* returns each on its own key, for any client); one on
     coop/<site>/ego/<ego>/refresh?camera=cam1 asks for cam1 to be estimated again. Refreshing the ego's own
     camera or one not configured asks for nothing."""
     replies = {p.camera: p for p in demo_run.poses_replies}
     assert set(replies) == {"cam1", "cam2"} and replies["cam1"].source == "estimated", replies
+    # poses/* with Zenoh's default consolidation: every pose, each on its camera's own key
+    each = demo_run.each_replies
+    assert sorted(each.values()) == sorted(demo_run.poses_raw), each
+    assert {k: decode(b, PoseEstimate).camera for k, b in each.items()} == {
+        keys.pose_of("demo", "ego1", c): c for c in replies}
     assert all(p.reference == "cam2" for p in replies.values())
     c = demo_run.refreshed_health.counters
     assert c["pose_accepted_cam1"] == 2 and not [k for k in c if k.startswith("pose_refused")], c

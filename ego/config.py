@@ -101,6 +101,17 @@ class EgoRecordingConfig(RecordingConfig):
     # on stop, what still waits in the inbox is validated and recorded for at most this long (systemd's
     # TimeoutStopSec for coop-ego is 20 s); what is left then is counted `unrecorded_at_stop`
     stop_drain_s: float = bounded(10.0, 0.0, 600.0)
+    # the ego's recordings in `dir` are kept under this total (None: no bound): before a new file opens, the
+    # oldest are removed so that they and one full new file (rotate_mb) fit
+    max_total_mb: float | None = bounded(None, 0.01, 1.0e9)
+    keep_days: float | None = bounded(None, 0.001, 36500.0)  # recordings older than this are removed
+    # a recording or pose state file the disk refused (full, read-only) is tried again this often
+    retry_s: float = bounded(5.0, 0.1, 3600.0)
+
+    def __post_init__(self) -> None:
+        if self.max_total_mb is not None and self.max_total_mb < self.rotate_mb:
+            raise ValueError(f"recording.max_total_mb ({self.max_total_mb}) must be at least recording.rotate_mb "
+                             f"({self.rotate_mb}): one file grows to rotate_mb before the next opens")
 
 
 @dataclass(frozen=True)

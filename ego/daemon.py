@@ -39,7 +39,7 @@ from shared import keys, sdnotify
 from shared.bus import open_session, reliable_publisher
 from shared.config import ClockConfig
 from shared.errors import CoopError, MessageError
-from shared.recording import Recorder
+from shared.recording import Recorder, RetryingRecorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Features, decode_features, encode
 
@@ -62,6 +62,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
+    p.add_argument("--force", action="store_true", help="with --replay: replace an existing --out file")
     p.add_argument("--log-level", default="INFO")
     return p.parse_args(argv)
 
@@ -112,12 +113,20 @@ class EgoDaemon:
         self.health_bytes = b""
         self.poses_bytes: list[bytes] = []
         self.session: object = None
-        self.recorder: Recorder | None = None
+        self.recorder: RetryingRecorder | None = None
+        self.state_failed: str | None = None  # the state file's fault as last logged
+        self.state_retry_at = 0.0
         if cfg.recording.enabled:
             r = cfg.recording
-            self.recorder = Recorder(
-                r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
-            )
+            inf = float("inf")
+            rec = Recorder(r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024,
+                           r.flush_s, max_total_bytes=inf if r.max_total_mb is None else r.max_total_mb * 1e6,
+                           keep_s=inf if r.keep_days is None else r.keep_days * 86400.0, lock=True)
+            try:
+                rec.lock()  # RecordingError (exit 2) if another ego records under this name here
+            except OSError:  # a disk fault, not another ego: the first write reports it and retries
+                pass
+            self.recorder = RetryingRecorder(rec, r.retry_s)
         self.scene: SceneStream | None = None
         if cfg.recording.enabled and cfg.recording.scene:
             from ego.scene.build import SceneSettings, SceneStream
@@ -250,6 +259,7 @@ class EgoDaemon:
                     self.resync_liveliness(session, time.time())
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
+                self.retry_state(time.monotonic())
                 sdnotify.watchdog()
                 tick += 1
                 behind = tick_of(self.clock.now()) - tick
@@ -306,6 +316,33 @@ class EgoDaemon:
             self.counters["scene_failed"] += 1
             log.warning("scene of %s not built: %s", key, exc)
 
+    def retry_state(self, now: float) -> None:
+        """While the disk refuses the pose state file, log it once and save again every recording.retry_s
+        (monotonic `now`, s); log when it is saved again."""
+        reg, retry_s = self.registry, self.cfg.recording.retry_s
+        if reg.save_error is None:
+            if self.state_failed is not None:
+                log.warning("state saved again to %s", reg.state_path)
+                self.state_failed = None
+            return
+        if self.state_failed is None:
+            self.counters["state_not_saved"] += 1
+            log.error("state_not_saved: %s; the poses are kept in memory, saving again every %.0f s",
+                      reg.save_error, retry_s)
+            self.state_failed, self.state_retry_at = reg.save_error, now + retry_s
+        elif now >= self.state_retry_at:
+            self.state_retry_at = now + retry_s
+            reg.save()
+
+    def disk_faults(self) -> list[str]:
+        """The status parts of a recording or a state file the disk refuses."""
+        out = []
+        if self.recorder is not None and self.recorder.failed is not None:
+            out.append(f"recording_failed: {self.recorder.failed}")
+        if self.registry.save_error is not None:
+            out.append(f"state_not_saved: {self.registry.save_error}")
+        return out
+
     def note_budget(self, decision: BudgetDecision | None) -> None:
         """Count a tick the budget degraded; keep its description for the health status."""
         if decision is None or not decision.degraded:
@@ -320,7 +357,8 @@ class EgoDaemon:
     def all_counters(self) -> Counter[str]:
         """Every counter of the ego: the intake's (bus callbacks and inbox drops included), the pose
         worker's and the loop's."""
-        return self.intake.all_counters() + self.pose.counters + self.counters
+        disk = self.recorder.counters if self.recorder is not None else Counter()
+        return self.intake.all_counters() + self.pose.counters + self.counters + disk
 
     def update_health(self, tick: int) -> None:
         """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
@@ -329,7 +367,8 @@ class EgoDaemon:
         backlog_ms = self.intake.backlog_ms(time.time_ns())
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
-        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms)
+        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms,
+                               self.disk_faults())
         try:
             self.health_bytes = encode(build_health(self.cfg.name, tick, now, self.all_counters(),
                                                     self.intake.staleness_s(now), timings, status,
@@ -349,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
 
             if not args.out:
                 raise CoopError("--replay needs --out OUT.mcap")
-            n = replay_file(cfg, Path(args.replay), Path(args.out))
+            n = replay_file(cfg, Path(args.replay), Path(args.out), args.force)
             print(f"replayed {n} ticks from {args.replay} -> {args.out}")
             return 0
         daemon = EgoDaemon(cfg)

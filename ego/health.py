@@ -36,13 +36,13 @@ def clock_timings(offsets_s: Mapping[str, float]) -> dict[str, float]:
 
 
 def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[str], behind: int = 0,
-                  backlog_ms: float = 0.0) -> str:
-    """The status line: `stale: a,b`, the budget's degradation, `behind: …` when `behind` received messages
-    wait (the oldest for `backlog_ms`), `suspect: lanes` (lane names without their '~'), joined by '; ', or
-    'ok' when there is none of them."""
+                  backlog_ms: float = 0.0, faults: Iterable[str] = ()) -> str:
+    """The status line: `faults` first (`recording_failed: …`, `state_not_saved: …`), `stale: a,b`, the
+    budget's degradation, `behind: …` when `behind` received messages wait (the oldest for `backlog_ms`),
+    `suspect: lanes` (lane names without their '~'), joined by '; ', or 'ok' when there is none of them."""
     stale = list(stale)
     names = sorted(s.lstrip("~") for s in suspects)
-    parts = ([f"stale: {','.join(stale)}"] if stale else []) + ([budget_status] if budget_status else [])
+    parts = [*faults] + ([f"stale: {','.join(stale)}"] if stale else []) + ([budget_status] if budget_status else [])
     if behind:
         parts.append(f"behind: {behind} received messages wait, the oldest {backlog_ms / 1e3:.1f} s")
     parts += [f"suspect: {','.join(names)}"] if names else []

@@ -9,6 +9,7 @@ registry persists itself atomically (write, fsync, rename) so a restart needs no
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -55,6 +56,7 @@ class PoseRegistry:
         self.state_path = Path(state_path) if state_path else None
         self.entries: dict[str, PoseEntry] = {ego_camera: PoseEntry(np.eye(3), np.zeros(3), "configured")}
         self.version = 0  # bumped on every change, so the daemon knows when to publish
+        self.save_error: str | None = None  # why the state file could not be written last time (None: saved)
 
     def get(self, camera: str) -> PoseEntry | None:
         return self.entries.get(camera)
@@ -73,10 +75,11 @@ class PoseRegistry:
             self.save()
         return True
 
-    def save(self) -> None:
-        """Write the non-configured poses to the state file atomically (a crash leaves old or new, never half)."""
+    def save(self) -> bool:
+        """Write the non-configured poses to the state file atomically (a crash leaves old or new, never half);
+        False, with the reason in `save_error`, if the disk refuses (read-only, full): the poses stay in memory."""
         if self.state_path is None:
-            return
+            return True
         data = {
             "schema": STATE_SCHEMA,
             "ego_camera": self.ego_camera,
@@ -87,13 +90,21 @@ class PoseRegistry:
                 if e.source != "configured"
             },
         }
-        self.state_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.state_path.with_suffix(self.state_path.suffix + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.state_path)
+        try:
+            self.state_path.parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "w") as f:
+                json.dump(data, f, indent=1)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.state_path)
+        except OSError as exc:
+            self.save_error = f"{self.state_path}: {exc.strerror or exc}"
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            return False
+        self.save_error = None
+        return True
 
     def load(self) -> int:
         """Load stored poses (source 'stored') for cameras without a configured pose; returns how many.

@@ -16,8 +16,8 @@ from ego.forecast.registry import make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, registry_from_config
 from shared import keys
-from shared.errors import MessageError
-from shared.recording import Recorder, read_records
+from shared.errors import CoopError, MessageError
+from shared.recording import Recorder, check_mcap, read_records
 from shared.wire import TRACK_BATCH, ForecastBatch, PoseEstimate, TrackBatch, decode, encode
 
 
@@ -41,9 +41,28 @@ def load_recording(path: Path, cfg: EgoConfig) -> tuple[dict[tuple[str, int], Tr
     return batches, forecasts, poses
 
 
-def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
-    """Run the pipeline over `log_path`, write this ego's forecasts to `out_path`; returns ticks processed."""
+def check_output(log_path: Path, out_path: Path, force: bool = False) -> None:
+    """CoopError if writing `out_path` would destroy a recording: it is `log_path` (the same file, by any name or
+    link), or it exists and `force` is not given, or it is a directory."""
+    if out_path.is_dir():
+        raise CoopError(f"--out {out_path}: is a directory, expected an MCAP file to write")
+    if out_path.exists():
+        if log_path.exists() and out_path.samefile(log_path):
+            raise CoopError(f"--out {out_path}: is the input recording {log_path}; replaying must not overwrite it")
+        if not force:
+            raise CoopError(f"--out {out_path}: exists; give --force to replace it, or another file")
+
+
+def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path, force: bool = False) -> int:
+    """Run the pipeline over `log_path`, write this ego's forecasts to `out_path` (see `check_output`; the file
+    appears once complete); returns ticks processed. CoopError if the input is no MCAP file or holds no track
+    batches of this ego's agents, or the output would destroy a file."""
+    check_mcap(log_path)
+    check_output(log_path, out_path, force)
     batches, live, poses = load_recording(log_path, cfg)
+    if not batches:
+        raise CoopError(f"{log_path}: no valid track batches of agents {', '.join(cfg.agents)} on site {cfg.site}: "
+                        "nothing to replay")
     registry = registry_from_config(cfg)
     # The live ego published a pose after processing the tick in its header: it took effect from the next
     # tick on. Apply each recorded pose at the same point, so replayed ticks see the poses live ticks saw.
@@ -63,7 +82,8 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path) -> int:
             by_tick.setdefault(b.header.tick, {})[agent] = b
         plan = [(tick, b, None) for tick, b in sorted(by_tick.items())]
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    rec = Recorder(out_path.parent, prefix=out_path.stem, fsync=False)
+    inf = float("inf")  # one file, renamed to out_path once complete
+    rec = Recorder(out_path.parent, prefix=f".{out_path.stem}", rotate_bytes=inf, rotate_s=inf, fsync=False)
     topic = keys.forecasts(cfg.site, cfg.name)
     for tick, tick_batches, budget_plan in plan:
         while pending_poses and pending_poses[0].header.tick < tick:

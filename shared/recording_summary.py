@@ -5,39 +5,28 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from mcap.writer import MCAP0_MAGIC
 
 from shared import keys
-from shared.errors import CoopError, MessageError
-from shared.recording import channel_schemas, read_records
+from shared.errors import MessageError
+from shared.recording import Damage, check_mcap, read_records
 from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
 
 
 def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
-    """Per topic: count, schema, first/last log time (s), median interval and gaps; `truncated` if the file
-    had to be recovered (a crash before the summary was written). Raises CoopError if the file cannot be read
-    or is not an MCAP file (a truncated one still starts with as much of the MCAP magic as it kept)."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(len(MCAP0_MAGIC))
-    except OSError as exc:
-        raise CoopError(f"{path}: cannot read ({exc.strerror})") from None
-    if head != MCAP0_MAGIC[:len(head)]:
-        raise CoopError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
+    """Per topic: count, schema, first/last log time (s), median interval and gaps; `truncated` the offset
+    where a torn tail begins (a crash before the summary was written) or None, `damaged_chunks` the offsets
+    of chunks left out, `damage` both in one line. Raises RecordingError (a CoopError) if the file cannot be
+    read or is not an MCAP file."""
+    check_mcap(path)
     times: dict[str, list[int]] = {}
     sizes: dict[str, int] = {}
     schema_of: dict[str, str] = {}
-    for rec in read_records(path, recover=True):
+    damage = Damage()
+    for rec in read_records(path, recover=True, damage=damage):
         times.setdefault(rec.topic, []).append(rec.log_time_ns)
         sizes[rec.topic] = sizes.get(rec.topic, 0) + len(rec.data)
         schema_of[rec.topic] = rec.schema
     latency = forecast_latency(path)
-    truncated = False
-    try:
-        channel_schemas(path)
-        list(read_records(path))
-    except Exception:
-        truncated = True
     topics = {}
     all_t = [t for ts in times.values() for t in ts]
     for topic, ts in sorted(times.items()):
@@ -55,7 +44,7 @@ def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
     span = (max(all_t) - min(all_t)) / 1e9 if all_t else 0.0
     return {
         "file": str(path), "bytes": path.stat().st_size, "messages": len(all_t), "span_s": round(span, 3),
-        "truncated": truncated, "topics": topics, "latency_ms": latency,
+        "truncated": damage.torn_at, "damaged_chunks": damage.chunks, "damage": damage.describe(), "topics": topics, "latency_ms": latency,
         "bytes_per_minute": round(path.stat().st_size / span * 60.0) if span > 0 else None,
     }
 

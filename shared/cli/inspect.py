@@ -19,7 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Exit status: 0 done (a truncated file too: it says so), 2 a file that cannot be read or is no MCAP."""
+    """Exit status: 0 done (a truncated or damaged file too: it says what was left out), 2 a file that cannot
+    be read or is no MCAP file."""
     try:
         s = summarize(Path(args.log), args.gap_factor)
     except CoopError as exc:
@@ -29,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
         return 0
     print(f"{s['file']}: {s['messages']} messages, {s['bytes']} bytes, span {s['span_s']} s"
-          + ("  (TRUNCATED: recovered up to the last intact chunk)" if s["truncated"] else ""))
+          + (f"  ({s['damage']}: every intact chunk read)" if s["damage"] else ""))
     if s["latency_ms"]:
         lt = s["latency_ms"]
         print(f"  agent publish -> forecast: p50 {lt['p50']} ms, p99 {lt['p99']} ms, max {lt['max']} ms "  # type: ignore[index]

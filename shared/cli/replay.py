@@ -9,9 +9,13 @@ their recorded log times divided by `--speed`.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
+
+import zenoh
 
 from shared import keys
 from shared.bus import open_session, reliable_publisher
@@ -29,6 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock-epoch", type=float, default=0.0, help="the target ego's simulated clock epoch")
     p.add_argument("--connect", action="append", default=None, help=f"Zenoh endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--raw", action="store_true", help="send recorded bytes as they are (no retiming)")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="seconds to wait for a subscriber of the tracks before giving up (exit 1)")
+
+
+def matched(pubs: Mapping[str, zenoh.Publisher]) -> bool:
+    """Whether any of the publishers has a matching subscriber on the bus now."""
+    return any(pub.matching_status.matching for pub in pubs.values())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         first = min(decode(r.data, TrackBatch).header.tick for r in records)
         shift = tick_of(clock.now()) + 2 - first
     bus = BusConfig(connect=args.connect or [DEFAULT_ENDPOINT])
-    sent = bad = 0
+    sent = bad = unheard = 0
     with open_session(bus) as session:
         pubs = {}
         tokens = {}
@@ -53,6 +64,15 @@ def run(args: argparse.Namespace) -> int:
             site = topic.split("/")[1]
             if agent:
                 tokens[agent] = session.liveliness().declare_token(keys.alive(site, agent))
+        deadline = time.monotonic() + args.wait
+        while not matched(pubs) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not matched(pubs):
+            print(f"error: nobody subscribes to {', '.join(sorted(pubs))} on {', '.join(bus.connect)} "
+                  f"(waited {args.wait:g} s): nothing replayed", file=sys.stderr)
+            for tok in tokens.values():
+                tok.undeclare()
+            return 1
         time.sleep(0.5)  # let subscribers see the publishers and liveliness tokens
         t0_log = records[0].log_time_ns
         t0 = time.monotonic()
@@ -73,7 +93,9 @@ def run(args: argparse.Namespace) -> int:
                 data = encode(replace(b, header=replace(b.header, tick=tick, sent_at=time.time())))
             pubs[r.topic].put(data)
             sent += 1
+            unheard += not pubs[r.topic].matching_status.matching
         for tok in tokens.values():
             tok.undeclare()
-    print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else ""))
-    return 0
+    print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else "")
+          + (f"; {unheard} of them with no subscriber (it left)" if unheard else ""))
+    return 0 if unheard < sent else 1

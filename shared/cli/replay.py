@@ -37,9 +37,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a subscriber of the tracks before giving up (exit 1)")
 
 
+def has_subscriber(pub: zenoh.Publisher) -> bool:
+    """Whether a subscriber on the bus matches the publisher's key now."""
+    status = pub.matching_status  # a MatchingStatus at run time, a bool in zenoh's stubs
+    return bool(getattr(status, "matching", status))
+
+
 def matched(pubs: Mapping[str, zenoh.Publisher]) -> bool:
-    """Whether any of the publishers has a matching subscriber on the bus now."""
-    return any(pub.matching_status.matching for pub in pubs.values())
+    """Whether any of the publishers has a matching subscriber now."""
+    return any(has_subscriber(pub) for pub in pubs.values())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
                 data = encode(replace(b, header=replace(b.header, tick=tick, sent_at=time.time())))
             pubs[r.topic].put(data)
             sent += 1
-            unheard += not pubs[r.topic].matching_status.matching
+            unheard += not has_subscriber(pubs[r.topic])
         for tok in tokens.values():
             tok.undeclare()
     print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else "")

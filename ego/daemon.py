@@ -327,8 +327,8 @@ class EgoDaemon:
             return
         if self.state_failed is None:
             self.counters["state_not_saved"] += 1
-            log.error("state_not_saved: %s; the poses are kept in memory, saving again every %.0f s",
-                      reg.save_error, retry_s)
+            log.error("state_not_saved: %s: %s; the poses are kept in memory, saving again every %.0f s",
+                      reg.state_path, reg.save_error, retry_s)
             self.state_failed, self.state_retry_at = reg.save_error, now + retry_s
         elif now >= self.state_retry_at:
             self.state_retry_at = now + retry_s

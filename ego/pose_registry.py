@@ -77,7 +77,7 @@ class PoseRegistry:
 
     def save(self) -> bool:
         """Write the non-configured poses to the state file atomically (a crash leaves old or new, never half);
-        False, with the reason in `save_error`, if the disk refuses (read-only, full): the poses stay in memory."""
+        False, with the reason in `save_error` (the OS's words), if the disk refuses (read-only, full): the poses stay in memory."""
         if self.state_path is None:
             return True
         data = {
@@ -99,7 +99,7 @@ class PoseRegistry:
                 os.fsync(f.fileno())
             os.replace(tmp, self.state_path)
         except OSError as exc:
-            self.save_error = f"{self.state_path}: {exc.strerror or exc}"
+            self.save_error = exc.strerror or str(exc)
             with contextlib.suppress(OSError):
                 tmp.unlink(missing_ok=True)
             return False

@@ -42,7 +42,12 @@ log = logging.getLogger("coop.recording")
 
 
 class RecordingError(CoopError):
-    """A recording that cannot be written (disk full, read-only, another process's) or read (not an MCAP file)."""
+    """A recording that cannot be written (disk full, read-only, another process's) or read (not an MCAP file);
+    `reason` in a few words (the OS's, e.g. 'No space left on device'), the message names the file too."""
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason or message
 
 
 @dataclass(frozen=True)
@@ -230,7 +235,7 @@ class Recorder:
             out = step()
         except OSError as exc:
             self._abandon()
-            raise RecordingError(f"{self.path}: {exc.strerror or exc}") from None
+            raise RecordingError(f"{self.path}: {exc.strerror or exc}", exc.strerror or str(exc)) from None
         if self._sink.pos != before:
             self._durable = (self._sink.pos, self.messages)
         return out
@@ -286,7 +291,8 @@ class Recorder:
                 self.close(unlock=False)
                 self._open()
         except OSError as exc:  # the directory, its lock or a new file refused
-            raise RecordingError(f"{self.directory}: cannot open a recording ({exc.strerror or exc})") from None
+            raise RecordingError(f"{self.directory}: cannot open a recording ({exc.strerror or exc})",
+                                 exc.strerror or str(exc)) from None
         writer = self._writer
         assert writer is not None
         now = time.time_ns() if log_time_ns is None else log_time_ns
@@ -334,7 +340,7 @@ class Recorder:
 
 class RetryingRecorder:
     """A daemon's recording, which a failing disk cannot stop: when the disk refuses a write (full, read-only,
-    gone), the file is closed cleanly, the reason is kept in `failed` and logged, the messages that could not
+    gone), the file is closed cleanly, the reason is kept in `failed` (a few words; the log names the file), the messages that could not
     be recorded are counted `unrecorded`, and a new file is tried every `retry_s` (after the oldest files are
     removed, if the recorder keeps a total). `counters`: recording_failed (faults), unrecorded (messages)."""
 
@@ -361,7 +367,7 @@ class RetryingRecorder:
         if self.failed is None:
             log.error("recording_failed: %s; %d messages lost with the open chunk, the file is closed; trying "
                       "a new file every %.0f s", exc, lost, self.retry_s)
-        self.failed = str(exc)
+        self.failed = exc.reason
         self._retry_at = time.monotonic() + self.retry_s
 
     def write(self, topic: str, data: bytes, log_time_ns: int | None = None,

@@ -413,10 +413,16 @@ def fuzz(cases: int, seed: int = 0, time_limit: float = 2.0, findings: Path | No
     `make_targets(workdir)` builds the targets (in the worker, and again to write out a finding).
 
     A case still running after `time_limit` s is a hang: the worker is killed and a new one runs the cases
-    since its last report again, without the hung one."""
+    since its last report again, without the hung one. The targets' scratch folder is removed afterwards."""
+    with tempfile.TemporaryDirectory(prefix="coop-fuzz-", ignore_cleanup_errors=True) as workdir:
+        return _fuzz_in(workdir, cases, seed, time_limit, findings, make_targets)
+
+
+def _fuzz_in(workdir: str, cases: int, seed: int, time_limit: float, findings: Path | None,
+             make_targets: Callable[[Path], Sequence[FuzzTarget]]) -> Totals:
+    """fuzz with the scratch folder `workdir`."""
     ctx = mp.get_context("fork")
     totals = Totals()
-    workdir = tempfile.mkdtemp(prefix="coop-fuzz-")
     start = 0  # every case before this one is accounted for
     skip: set[int] = set()
     while start < cases:

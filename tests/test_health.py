@@ -32,6 +32,8 @@ def test_clock_offsets_become_timings_with_the_sign_in_the_name() -> None:
 
 def test_status_names_stale_agents_the_budget_and_suspect_lanes() -> None:
     assert health_status([], "", set()) == "ok"
+    assert (health_status(["cam1"], "", set(), faults=["recording_failed: No space left on device"])
+            == "recording_failed: No space left on device; stale: cam1")
     assert health_status(["cam1", "cam3"], "", set()) == "stale: cam1,cam3"
     assert health_status([], "", {"~other", "cam2"}) == "suspect: cam2,other"
     assert (health_status(["cam1"], "degraded: 4/50 samples", {"cam3"})

@@ -221,7 +221,7 @@ def _messages_per_chunk(path: Path) -> tuple[list[int], list[int]]:
 
 def test_inspect_on_a_truncated_file_reads_every_intact_chunk(demo_run: DemoRun, tmp_path: Path) -> None:
     """README: a file cut short (a SIGKILL, a full disk) is read up to its last intact chunk, and `coop inspect`
-    says it was truncated. Cut at the end of a chunk, one byte before it, and inside the next chunk."""
+    says where it was truncated. Cut at the end of a chunk, one byte before it, and inside the next chunk."""
     data = demo_run.path.read_bytes()
     full = [(r.topic, r.data) for r in read_records(demo_run.path)]
     ends, counts = _messages_per_chunk(demo_run.path)
@@ -243,7 +243,7 @@ def test_inspect_on_a_truncated_file_reads_every_intact_chunk(demo_run: DemoRun,
     assert sum(t["count"] for t in s["topics"].values()) == sum(counts[:k])
     r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(cut_file)], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and "(TRUNCATED: recovered up to the last intact chunk)" in r.stdout.splitlines()[0]
+    assert r.returncode == 0 and f"(truncated at offset {s['truncated']}: every intact chunk read)" in r.stdout.splitlines()[0]
     # a file that is not an MCAP recording at all is refused, not reported as truncated
     (tmp_path / "notes.mcap").write_text("not a recording\n")
     r = subprocess.run([sys.executable, "-m", "shared.cli", "inspect", str(tmp_path / "notes.mcap")], cwd=ROOT,

@@ -153,9 +153,7 @@ def test_recovery_of_the_recorded_fixture_with_a_flipped_bit(tmp_path: Path) -> 
     data[start + length // 2] ^= 0x01
     bad = tmp_path / "flipped.mcap"
     bad.write_bytes(bytes(data))
-    damage = Damage()
-    got = list(read_records(bad, recover=True, damage=damage))
-    assert damage.chunks == [start] and damage.torn_at is None
+    got = list(read_records(bad, recover=True))
     with open(FIXTURE, "rb") as f:
         from mcap.records import Chunk, Message
         from mcap.stream_reader import StreamReader, breakup_chunk
@@ -163,6 +161,9 @@ def test_recovery_of_the_recorded_fixture_with_a_flipped_bit(tmp_path: Path) -> 
         per_chunk = [sum(isinstance(m, Message) for m in breakup_chunk(c)) for c in
                      StreamReader(f, emit_chunks=True).records if isinstance(c, Chunk)]
     assert len(got) == len(full) - per_chunk[len(chunks) // 2]
+    damage = Damage()
+    assert len(list(read_records(bad, recover=True, damage=damage))) == len(got)
+    assert damage.chunks == [start] and damage.torn_at is None and damage.indexed
     print(f"\npre-wire.mcap with one flipped bit: {len(got)} of {len(full)} messages recovered "
           f"({len(chunks)} chunks, 1 damaged)")
 
@@ -199,8 +200,7 @@ def test_coop_replay_with_nobody_listening_says_nothing_was_matched() -> None:
 
     endpoint = f"tcp/127.0.0.1:{port}"
     with open_session(BusConfig(listen=[endpoint])):  # a bus to talk to, with no subscriber on it
-        r = run("-m", "shared.cli", "replay", str(FIXTURE), "--raw", "--speed", "100", "--wait", "1",
-                "--connect", endpoint)
+        r = run("-m", "shared.cli", "replay", str(FIXTURE), "--raw", "--speed", "100", "--connect", endpoint)
     assert r.returncode == 1, r
     assert "nobody subscribes to coop/demo/cam1/tracks" in r.stderr and "nothing replayed" in r.stderr, r
     assert "replayed" not in r.stdout

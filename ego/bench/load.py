@@ -23,7 +23,6 @@ import os
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import uuid
@@ -39,6 +38,7 @@ from shared.bus import free_loopback_port, open_session, reliable_publisher
 from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
+from shared.run_folder import run_folder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Header, Track, TrackBatch, encode
 
@@ -196,6 +196,7 @@ class RunResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     mcap_mb_per_min: float = 0.0  # the ego's recording: bytes on disk per minute of the run (warm-up included)
     unrecorded_at_stop: int = 0  # what the ego received but could not record before it stopped (its last log line)
+    kept: Path | None = None  # where the run's files were kept (None: removed with their temporary folder)
 
     @property
     def serves_everyone(self) -> bool:
@@ -285,10 +286,18 @@ def _health(session: object, site: str = SITE, ego: str = "ego1") -> dict[str, o
     return {}
 
 
-def run_once(load: SiteLoad, agents: int, duration: float) -> RunResult:
-    """One run of `agents` simulated agents for `duration` s (after WARMUP_S) into a fresh coop-ego."""
+def run_once(load: SiteLoad, agents: int, duration: float, keep: Path | None = None) -> RunResult:
+    """One run of `agents` simulated agents for `duration` s (after WARMUP_S) into a fresh coop-ego; its files
+    (ego config and log, recording) go to `keep` if given, else to a temporary folder removed afterwards."""
+    with run_folder("coop-bench-load-", keep) as tmp:
+        result = _run_in(tmp, load, agents, duration)
+    result.kept = keep
+    return result
+
+
+def _run_in(tmp: Path, load: SiteLoad, agents: int, duration: float) -> RunResult:
+    """run_once in the folder `tmp`."""
     names = agent_names(agents)
-    tmp = Path(tempfile.mkdtemp(prefix="coop-bench-load-"))
     endpoint = _free_endpoint()
     ego_config(tmp / "ego.yaml", names, endpoint, tmp, load.forecaster, load.budget_ms)
     ego, notify = spawn_notified([sys.executable, "-m", "ego.daemon", "--config", str(tmp / "ego.yaml")],

@@ -19,7 +19,6 @@ import math
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from contextlib import ExitStack
@@ -45,6 +44,7 @@ from shared.bus import free_loopback_port, open_session
 from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
 from shared.recording import read_records
+from shared.run_folder import run_folder
 from shared.timegrid import time_of
 
 
@@ -74,6 +74,7 @@ class SiteRun:
     tracks: int
     duration_s: float
     router_cpu_pct: list[float] = field(default_factory=list)
+    kept: Path | None = None  # where the run's files were kept (None: removed with their temporary folder)
 
 
 def _spawn_router(tmp: Path, name: str, listen: str, peer: str) -> tuple[subprocess.Popen[bytes], socket.socket]:
@@ -102,11 +103,20 @@ def _counters(session: object, ego: str) -> dict[str, int]:
 
 
 def run_site(egos: int, agents_per_ego: int, tracks: int, duration: float, subscribe: str = "agents",
-             forecaster: dict[str, object] | None = None, publishers: int = 2) -> SiteRun:
+             forecaster: dict[str, object] | None = None, publishers: int = 2, keep: Path | None = None) -> SiteRun:
     """One run: two routers, `egos` egos of `agents_per_ego` agents each, `tracks` pedestrians per agent,
-    `duration` s measured after WARMUP_S; the egos' `subscribe` setting and `forecaster` section."""
-    forecaster = forecaster or {"kind": "constant_velocity"}
-    tmp = Path(tempfile.mkdtemp(prefix="coop-bench-egos-"))
+    `duration` s measured after WARMUP_S; the egos' `subscribe` setting and `forecaster` section. The run's
+    files (configs, logs, recordings) go to `keep` if given, else to a temporary folder removed afterwards."""
+    with run_folder("coop-bench-egos-", keep) as tmp:
+        run = _run_in(tmp, egos, agents_per_ego, tracks, duration, subscribe, forecaster or {"kind": "constant_velocity"},
+                      publishers)
+    run.kept = keep
+    return run
+
+
+def _run_in(tmp: Path, egos: int, agents_per_ego: int, tracks: int, duration: float, subscribe: str,
+            forecaster: dict[str, object], publishers: int) -> SiteRun:
+    """run_site in the folder `tmp`."""
     routers = [f"tcp/127.0.0.1:{free_loopback_port()}", f"tcp/127.0.0.1:{free_loopback_port()}"]
     all_names = agent_names(egos * agents_per_ego)
     groups = [all_names[k * agents_per_ego:(k + 1) * agents_per_ego] for k in range(egos)]

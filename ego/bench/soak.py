@@ -16,7 +16,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ from shared.config import BusConfig
 from shared.paths import PROJECT_ROOT
 from shared.programs import program_argv
 from shared.recording import read_records
+from shared.run_folder import run_folder
 
 SITE = "demo"
 PROCESSES = ("ego", "cam1", "cam2", "load")
@@ -102,9 +102,15 @@ def soak_ego_config(path: Path, names: list[str], record_dir: Path, rotate_s: fl
 def run_soak(duration_s: float, speed: float, load_agents: int, load_tracks: int, rotate_s: float,
              sample_s: float, out_dir: Path | None = None, on_sample: object = None,
              forecaster: str | None = None) -> SoakResult:
-    """One soak of `duration_s` wall seconds (module docstring); `on_sample(sample)` is called as each comes."""
-    tmp = out_dir or Path(tempfile.mkdtemp(prefix="coop-soak-"))
-    tmp.mkdir(parents=True, exist_ok=True)
+    """One soak of `duration_s` wall seconds (module docstring); `on_sample(sample)` is called as each comes.
+    Its files (configs, logs, recordings) go to `out_dir` if given, else to a temporary folder removed after."""
+    with run_folder("coop-soak-", out_dir) as tmp:
+        return _soak_in(tmp, duration_s, speed, load_agents, load_tracks, rotate_s, sample_s, on_sample, forecaster)
+
+
+def _soak_in(tmp: Path, duration_s: float, speed: float, load_agents: int, load_tracks: int, rotate_s: float,
+             sample_s: float, on_sample: object, forecaster: str | None) -> SoakResult:
+    """run_soak in the folder `tmp`."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     epoch = time.time()
     names = [f"load{n}" for n in agent_names(load_agents)]  # as publish_agents names them with prefix "load"

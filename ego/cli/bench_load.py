@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from pathlib import Path
 
 from ego.bench import multi_ego
 from ego.bench.load import RunResult, SiteLoad, forecaster_settings, run_once
@@ -56,6 +57,8 @@ def report(r: RunResult, full_tracks: int) -> None:
               f"on its key, as designed: the router's ACL keeps impersonators off)")
     print(f"  keeps up in real time: {'yes' if r.keeps_up else 'NO'}; every pedestrian forecast with every sample "
           f"on every tick: {'yes' if r.serves_everyone else 'no'}")
+    if r.kept is not None:
+        print(f"  kept the run's files (ego config and log, recording) in {r.kept}")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -77,6 +80,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweep", action="store_true", help="then grow the site until the ego stops keeping up")
     p.add_argument("--sweep-duration", type=float, default=20.0)
     p.add_argument("--sweep-factor", type=float, default=1.5)
+    p.add_argument("--keep", default=None, metavar="DIR",
+                   help="keep each run's files (ego config and log, recording) in a folder of DIR; by default "
+                        "they go to a temporary folder that is removed after the run")
 
 
 def run_egos(args: argparse.Namespace, fc: dict[str, object]) -> int:
@@ -86,8 +92,12 @@ def run_egos(args: argparse.Namespace, fc: dict[str, object]) -> int:
     if rest or per < 1:
         raise SystemExit(f"--agents {args.agents} must split evenly over --egos {args.egos}")
     for egos, subscribe in ((1, "agents"), (args.egos, "agents"), (args.egos, "site")):
-        multi_ego.report(multi_ego.run_site(egos, args.agents // egos, args.tracks, args.duration, subscribe, fc,
-                                            max(2, args.publishers)))
+        keep = Path(args.keep) / f"{egos}-egos-{subscribe}" if args.keep else None
+        run = multi_ego.run_site(egos, args.agents // egos, args.tracks, args.duration, subscribe, fc,
+                                 max(2, args.publishers), keep)
+        multi_ego.report(run)
+        if run.kept is not None:
+            print(f"  kept the run's files in {run.kept}")
     return 0
 
 
@@ -99,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"coop bench-load: forecaster {fc['kind']}" + (f" ({fc['n_samples']} samples, {fc['threads']} threads)"
                                                         if fc["kind"] == "lstm" else "")
           + f", {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    first = run_once(load, args.agents, args.duration)
+    def keep(agents: int) -> Path | None:
+        return Path(args.keep) / f"{agents}-agents" if args.keep else None
+
+    first = run_once(load, args.agents, args.duration, keep(args.agents))
     report(first, args.tracks)
     if not args.sweep:
         return 0 if first.keeps_up else 1
@@ -107,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     agents = args.agents
     while results[-1].keeps_up:
         agents = int(math.ceil(agents * args.sweep_factor))
-        r = run_once(load, agents, args.sweep_duration)
+        r = run_once(load, agents, args.sweep_duration, keep(agents))
         report(r, args.tracks)
         results.append(r)
     good = [r.agents for r in results if r.keeps_up]

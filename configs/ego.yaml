@@ -37,6 +37,9 @@ recording:
   rotate_s: 3600
   chunk_kb: 256
   flush_s: 1.0
+  # max_total_mb: 10000   # keep this ego's recordings under a total: the oldest are removed first (default: none)
+  # keep_days: 30         # remove recordings older than this (default: none)
+  # retry_s: 5.0          # a full or read-only disk: a new file (and the pose state) is tried this often
   # Foxglove scene channels beside the coop channels (cameras, tracks, forecasts in 3-D; README "Viewing a
   # recording"). Off by default; `coop export-scene` adds them to any recording afterwards.
   scene: true

@@ -44,7 +44,7 @@ from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
 from shared.errors import CoopError, MessageError
 from shared.path_args import folder, input_file, output_file
-from shared.recording import Recorder
+from shared.recording import Recorder, RetryingRecorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Features, decode_features, encode
 
@@ -69,6 +69,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
+    p.add_argument("--force", action="store_true", help="with --replay: replace an existing --out file")
     p.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, default="INFO", help="log verbosity")
     p.add_argument("--version", action="version", version=f"coop-ego {package_version()}")
     return p.parse_args(argv)
@@ -120,12 +121,20 @@ class EgoDaemon:
         self.health_bytes = b""
         self.poses_bytes: list[tuple[str, bytes]] = []  # (camera, encoded PoseEstimate) of every current pose
         self.session: object = None
-        self.recorder: Recorder | None = None
+        self.recorder: RetryingRecorder | None = None
+        self.state_failed: str | None = None  # the state file's fault as last logged
+        self.state_retry_at = 0.0
         if cfg.recording.enabled:
             r = cfg.recording
-            self.recorder = Recorder(
-                r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024, r.flush_s
-            )
+            inf = float("inf")
+            rec = Recorder(r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024,
+                           r.flush_s, max_total_bytes=inf if r.max_total_mb is None else r.max_total_mb * 1e6,
+                           keep_s=inf if r.keep_days is None else r.keep_days * 86400.0, lock=True)
+            try:
+                rec.lock()  # RecordingError (exit 2) if another ego records under this name here
+            except OSError:  # a disk fault, not another ego: the first write reports it and retries
+                pass
+            self.recorder = RetryingRecorder(rec, r.retry_s)
         self.scene: SceneStream | None = None
         if cfg.recording.enabled and cfg.recording.scene:
             from ego.scene.build import SceneSettings, SceneStream
@@ -280,6 +289,7 @@ class EgoDaemon:
                     self.resync_liveliness(session, time.time())
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
+                self.retry_state(time.monotonic())
                 sdnotify.watchdog()
                 tick += 1
                 behind = tick_of(self.clock.now()) - tick
@@ -304,7 +314,7 @@ class EgoDaemon:
         """Where the recording goes, for the start-up line: the folder and the files' name pattern."""
         if self.recorder is None:
             return "off"
-        return str(Path(self.cfg.recording.dir).resolve() / f"{self.recorder.prefix}-<UTC time>-<n>.mcap")
+        return str(Path(self.cfg.recording.dir).resolve() / f"{self.recorder.recorder.prefix}-<UTC time>-<n>.mcap")
 
     def publish(self, pub: object, data: bytes) -> None:
         """Put one of our outputs on the bus and into the record."""
@@ -342,6 +352,33 @@ class EgoDaemon:
             self.counters["scene_failed"] += 1
             log.warning("scene of %s not built: %s", key, exc)
 
+    def retry_state(self, now: float) -> None:
+        """While the disk refuses the pose state file, log it once and save again every recording.retry_s
+        (monotonic `now`, s); log when it is saved again."""
+        reg, retry_s = self.registry, self.cfg.recording.retry_s
+        if reg.save_error is None:
+            if self.state_failed is not None:
+                log.warning("state saved again to %s", reg.state_path)
+                self.state_failed = None
+            return
+        if self.state_failed is None:
+            self.counters["state_not_saved"] += 1
+            log.error("state_not_saved: %s: %s; the poses are kept in memory, saving again every %.0f s",
+                      reg.state_path, reg.save_error, retry_s)
+            self.state_failed, self.state_retry_at = reg.save_error, now + retry_s
+        elif now >= self.state_retry_at:
+            self.state_retry_at = now + retry_s
+            reg.save()
+
+    def disk_faults(self) -> list[str]:
+        """The status parts of a recording or a state file the disk refuses."""
+        out = []
+        if self.recorder is not None and self.recorder.failed is not None:
+            out.append(f"recording_failed: {self.recorder.failed}")
+        if self.registry.save_error is not None:
+            out.append(f"state_not_saved: {self.registry.save_error}")
+        return out
+
     def note_budget(self, decision: BudgetDecision | None) -> None:
         """Count a tick the budget degraded; keep its description for the health status."""
         if decision is None or not decision.degraded:
@@ -356,7 +393,8 @@ class EgoDaemon:
     def all_counters(self) -> Counter[str]:
         """Every counter of the ego: the intake's (bus callbacks and inbox drops included), the pose
         worker's and the loop's."""
-        return self.intake.all_counters() + self.pose.counters + self.counters
+        disk = self.recorder.counters if self.recorder is not None else Counter()
+        return self.intake.all_counters() + self.pose.counters + self.counters + disk
 
     def update_health(self, tick: int) -> None:
         """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
@@ -366,7 +404,8 @@ class EgoDaemon:
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
         silent = self.intake.agent_set - self.intake.last_seen.keys()  # configured, never heard from
-        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms, silent)
+        status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms, silent,
+                               self.disk_faults())
         health = build_health(self.cfg.name, tick, now, self.all_counters(), self.intake.staleness_s(now), timings,
                               status, self.intake.agent_set)
         # what cannot be encoded is served as such, never an older snapshot instead
@@ -387,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = build_config(args)
         if args.replay:
-            return replay(cfg, args.replay, args.out)
+            return replay(cfg, args.replay, args.out, args.force)
         if cfg.recording.enabled:
             folder(cfg.recording.dir, "recording.dir")
         folder(cfg.state_dir, "state_dir")
@@ -403,13 +442,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def replay(cfg: EgoConfig, log_path: str, out: str | None) -> int:
+def replay(cfg: EgoConfig, log_path: str, out: str | None, force: bool = False) -> int:
     """`--replay LOG --out OUT`: the pipeline on a recording, offline; prints what it did."""
     from ego.replay import replay_file
 
     if not out:
         raise CoopError("--replay needs --out OUT.mcap")
-    n = replay_file(cfg, input_file(log_path, "--replay"), output_file(out, "--out"))
+    n = replay_file(cfg, input_file(log_path, "--replay"), output_file(out, "--out"), force)
     print(f"replayed {n} ticks from {log_path} -> {out}")
     return 0
 

@@ -12,7 +12,10 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import replace
+
+import zenoh
 
 from shared import keys
 from shared.bus import open_session, reliable_publisher
@@ -51,6 +54,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock-epoch", type=float, default=0.0, help="the target ego's simulated clock epoch")
     p.add_argument("--connect", action="append", default=None, help=f"Zenoh endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--raw", action="store_true", help="send recorded bytes as they are (no retiming)")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="seconds to wait for a subscriber of the tracks before giving up (exit 1)")
+
+
+def has_subscriber(pub: zenoh.Publisher) -> bool:
+    """Whether a subscriber on the bus matches the publisher's key now."""
+    status = pub.matching_status  # a MatchingStatus at run time, a bool in zenoh's stubs
+    return bool(getattr(status, "matching", status))
+
+
+def matched(pubs: Mapping[str, zenoh.Publisher]) -> bool:
+    """Whether any of the publishers has a matching subscriber now."""
+    return any(has_subscriber(pub) for pub in pubs.values())
 
 
 def check_speed(speed: float | None, raw: bool) -> float:
@@ -78,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         first = min(decode(r.data, TrackBatch).header.tick for r in records)
         shift = tick_of(clock.now()) + 2 - first
     bus = BusConfig(connect=args.connect or [DEFAULT_ENDPOINT])
-    sent = bad = 0
+    sent = bad = unheard = 0
     with open_session(bus) as session:
         pubs = {}
         tokens = {}
@@ -89,6 +105,15 @@ def run(args: argparse.Namespace) -> int:
             site = key.split("/")[1]
             if agent and agent not in tokens:
                 tokens[agent] = session.liveliness().declare_token(keys.alive(site, agent))
+        deadline = time.monotonic() + args.wait
+        while not matched(pubs) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not matched(pubs):
+            print(f"error: nobody subscribes to {', '.join(sorted(pubs))} on {', '.join(bus.connect)} "
+                  f"(waited {args.wait:g} s): nothing replayed", file=sys.stderr)
+            for tok in tokens.values():
+                tok.undeclare()
+            return 1
         time.sleep(0.5)  # let subscribers see the publishers and liveliness tokens
         progress = Progress(len(records))
         t0_log = records[0].log_time_ns
@@ -112,7 +137,9 @@ def run(args: argparse.Namespace) -> int:
             sent += 1
             if progress.due(sent):
                 print(f"replay: {sent} of {len(records)} track batches sent", file=sys.stderr, flush=True)
+            unheard += not has_subscriber(pubs[keys.key_of_topic(r.topic)])
         for tok in tokens.values():
             tok.undeclare()
-    print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else ""))
-    return 0
+    print(f"replayed {sent} track batches from {args.log}" + (f" ({bad} invalid skipped)" if bad else "")
+          + (f"; {unheard} of them with no subscriber (it left)" if unheard else ""))
+    return 0 if unheard < sent else 1

@@ -117,7 +117,8 @@ def test_health_stays_live_after_huge_seqs_and_a_forged_sent_at(free_port: Calla
             assert first is not None and first.counters.get("seq_gap", 0) == 2**53, first  # saturated
             later = health_when(s, lambda h: h.header.tick >= first.header.tick + 10, 20.0)
             assert later is not None and later.header.tick >= first.header.tick + 10, "health froze"
-            assert later.status == "ok" and later.counters.get("rejected_sent_at", 0) == 1, later
+            # live and truthful: cam2 is configured but was never started; nothing else is wrong
+            assert later.status == "no data from cam2" and later.counters.get("rejected_sent_at", 0) == 1, later
             skewed = later.counters.get("clock_skewed_cam1", 0) - before.counters.get("clock_skewed_cam1", 0)
             assert skewed == 0, later.counters
             assert later.counters.get("health_failed", 0) == 0

@@ -46,6 +46,7 @@ def test_ego_start_up_line_names_its_endpoints_and_recording(tmp_path: Path) -> 
                           60, "the ego's start-up line")
     finally:
         _stop(proc)
+    assert line is not None
     assert f"listens on tcp/127.0.0.1:{port}, connects to nothing" in line, line
     assert f"recording {tmp_path / 'rec'}/demo-ego1-<UTC time>-<n>.mcap" in line, line
 
@@ -76,9 +77,14 @@ def test_agent_says_when_nobody_subscribes_and_when_a_node_does(tmp_path: Path) 
 
 
 def test_replay_shows_its_progress(tmp_path: Path) -> None:
-    done = subprocess.run([*program_argv("coop"), "replay", str(RECORDING), "--raw", "--speed", "10",
-                           "--connect", f"tcp/127.0.0.1:{free_loopback_port()}"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    heard: list[str] = []
+    with open_session(BusConfig(listen=[endpoint])) as s:  # a subscriber: with nobody, replay sends nothing
+        sub = s.declare_subscriber(keys.all_tracks("demo"), lambda sample: heard.append(str(sample.key_expr)))
+        done = subprocess.run([*program_argv("coop"), "replay", str(RECORDING), "--raw", "--speed", "10",
+                               "--connect", endpoint], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        wait_until(lambda: len(heard) >= 147, 10, "every replayed batch heard")
+        sub.undeclare()
     assert done.returncode == 0, done.stderr
     sent = [int(m.group(1)) for m in re.finditer(r"^replay: (\d+) of 147 track batches sent$", done.stderr, re.M)]
     assert len(sent) >= 10 and sent == sorted(sent) and sent[-1] == 147, done.stderr

@@ -23,6 +23,10 @@ from shared.config_loader import bounded, load_dataclass, one_of, read_yaml
 from shared.errors import ConfigError
 from shared.keys import check_name
 
+# An agent's name goes into health counters (the longest: pose_stored_replaced_<agent>, 21 + name), whose keys
+# the Health schema bounds at 64 characters; a longer name would make every Health unencodable.
+AGENT_NAME_MAX = 40
+
 
 @dataclass(frozen=True)
 class PoseConfig:
@@ -145,6 +149,10 @@ class EgoConfig:
         check_name("ego", self.name)
         for a in self.agents:
             check_name("agent", a)
+            if len(a) > AGENT_NAME_MAX:
+                raise ValueError(f"field 'agents': agent name {a!r} is {len(a)} characters, at most {AGENT_NAME_MAX}: "
+                                 "the health counters named after an agent (e.g. pose_stored_replaced_<agent>) must "
+                                 "fit the Health schema's 64-character keys")
         for e in self.peer_egos:
             check_name("ego", e)
             if e == self.name:

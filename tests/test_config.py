@@ -41,6 +41,7 @@ def test_shipped_configs_load() -> None:
         ("site: 'bad site'", "site name 'bad site' must be"),
         ("poses: {cam1: {rpy_deg: [1, 2]}}", "poses.cam1.rpy_deg: expected a list of 3 items, got 2"),
         ("[1, 2]", "expected a mapping at the top level"),
+        ("agents: [cam2, " + "c" * 41 + "]", "field 'agents': agent name '" + "c" * 41 + "' is 41 characters, at most 40"),
         ("a: [", "not valid YAML"),
     ],
 )

@@ -27,7 +27,7 @@ from tests.daemons import query_health, wait_until
 pytestmark = pytest.mark.slow
 AGENTS = [f"a{i:02d}" for i in range(20)]
 MESSAGES = 5000
-TRACKS = 32  # per batch: a batch takes the ego longer to validate than the publisher to put it
+TRACKS = 128  # per batch: a batch takes the ego longer to validate than the publisher to put it
 
 
 def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int], int]:
@@ -44,8 +44,10 @@ def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int],
         ego = subprocess.Popen([*program_argv("coop-ego"), "--config", str(cfg)], stdout=out, stderr=out)
     statuses = []
     try:
-        with open_session(BusConfig(connect=[endpoint])) as s:
-            wait_until(lambda: query_health(s, "ov") is not None, 60.0, "the ego's health queryable")
+        # the health queries go on a link of their own: on the flooding session they would queue behind
+        # megabytes of batches and reach the ego only once it has caught up
+        with open_session(BusConfig(connect=[endpoint])) as s, open_session(BusConfig(connect=[endpoint])) as q:
+            wait_until(lambda: query_health(q, "ov") is not None, 60.0, "the ego's health queryable")
             pubs = [reliable_publisher(s, keys.tracks("ov", a)) for a in AGENTS]
             tracks = [Track(i, np.array([0.1 * i, 0.0, 5.0]), np.zeros(3), None, True) for i in range(TRACKS)]
             base = tick_of(time.time())
@@ -55,11 +57,12 @@ def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int],
                 pubs[i % len(AGENTS)].put(data)
 
             def behind() -> bool:
-                h = query_health(s, "ov")
+                h = query_health(q, "ov")
                 statuses.append(h.status if h else "")
-                return "behind: " in statuses[-1]
+                # every batch has arrived (queued) and the ego is still working through them
+                return h is not None and h.counters.get("queued", 0) == MESSAGES and "behind: " in h.status
 
-            wait_until(behind, 10.0, "a health status saying the ego is behind")
+            wait_until(behind, 10.0, "a health status saying the ego is behind, with every batch received")
             for p in pubs:
                 p.undeclare()
         ego.send_signal(signal.SIGTERM)

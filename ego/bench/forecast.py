@@ -123,20 +123,7 @@ class HoistedDecoderInput(LstmEncoderDecoder):
 
     def block(self, e: torch.Tensor, cv: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor,
               n_samples: int, drop: bool) -> torch.Tensor:
-        t, w, f = e.shape
-        rows = w * n_samples
-        if drop:
-            xin = (e.unsqueeze(2) * e_mask.view(1, w, n_samples, f)).view(t, rows, f)
-        else:
-            xin = e.unsqueeze(2).expand(t, w, n_samples, f).reshape(t, rows, f)
-        o1, (h1, c1) = self.enc1(xin)
-        o1 = F.relu(o1)
-        if drop:
-            o1 = o1 * h_mask[0]
-        _, (h2, c2) = self.enc2(o1)
-        z = F.relu(h2[0])
-        if drop:
-            z = z * h_mask[1]
+        z, h1, c1, h2, c2 = self.encode(e, e_mask, h_mask, n_samples, drop)
         # nn.Module.__getattr__ types the LSTM's parameters Tensor | Module
         gx = torch.addmm(self.dec1.bias_ih_l0 + self.dec1.bias_hh_l0,  # type: ignore[operator]
                          z, self.dec1.weight_ih_l0.t())  # type: ignore[operator]
@@ -149,20 +136,7 @@ class HoistedDecoderInput(LstmEncoderDecoder):
             c = torch.sigmoid(fg) * c + torch.sigmoid(i) * torch.tanh(g)
             h = torch.sigmoid(o) * torch.tanh(c)
             steps.append(h)
-        d1 = F.relu(torch.stack(steps, 0))
-        if drop:
-            d1 = d1 * h_mask[2]
-        d2, _ = self.dec2(d1, (h2, c2))
-        d2 = F.relu(d2)
-        if drop:
-            d2 = d2 * h_mask[3]
-        out = self.head(d2)
-        mean = (out[..., 0:2].view(12, w, n_samples, 2) + cv.unsqueeze(2)).view(12, rows, 2)
-        la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
-        lc = torch.exp(out[..., 4].clamp(-7.0, 4.0))
-        lb = out[..., 3]
-        cov = torch.stack([la * la + 1e-4, la * lb, lb * lb + lc * lc + 1e-4], dim=-1)
-        return torch.cat([mean, cov], dim=-1).transpose(0, 1)
+        return self.decode_rest(F.relu(torch.stack(steps, 0)), h2, c2, cv, h_mask, n_samples, drop)
 
 
 def script(model: torch.nn.Module) -> torch.jit.ScriptModule:

@@ -131,6 +131,13 @@ class LstmEncoderDecoder(nn.Module):
         """One block of W windows: embeddings `e` (8, W, E), constant-velocity means `cv` (12, W, 2), masks
         `e_mask` (W * N, E) and `h_mask` (4, W * N, H) already scaled by 1 / (1 - p) (unused unless
         `drop`). Returns (W * N, 12, 5) canonical (a transposed view)."""
+        z, h1, c1, h2, c2 = self.encode(e, e_mask, h_mask, n_samples, drop)
+        d1, _ = self.dec1(z.expand(12, z.shape[0], self.hidden), (h1, c1))
+        return self.decode_rest(F.relu(d1), h2, c2, cv, h_mask, n_samples, drop)
+
+    def encode(self, e: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor, n_samples: int,
+               drop: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The encoders of `block`: the encoded vector z (W * N, H) and both encoders' final (h, c)."""
         t, w, f = e.shape
         rows = w * n_samples
         if drop:  # the product broadcasts the window's embedding over its samples: no expanded copy
@@ -145,8 +152,14 @@ class LstmEncoderDecoder(nn.Module):
         z = F.relu(h2[0])
         if drop:
             z = z * h_mask[1]
-        d1, _ = self.dec1(z.expand(12, rows, self.hidden), (h1, c1))
-        d1 = F.relu(d1)
+        return z, h1, c1, h2, c2
+
+    def decode_rest(self, d1: torch.Tensor, h2: torch.Tensor, c2: torch.Tensor, cv: torch.Tensor,
+                    h_mask: torch.Tensor, n_samples: int, drop: bool) -> torch.Tensor:
+        """`block` after decoder 1: its activated output `d1` (12, W * N, H) through decoder 2 (started from
+        encoder 2's state) and the head, to (W * N, 12, 5) canonical (a transposed view)."""
+        rows = d1.shape[1]
+        w = cv.shape[1]
         if drop:
             d1 = d1 * h_mask[2]
         d2, _ = self.dec2(d1, (h2, c2))

@@ -133,6 +133,7 @@ class FaultRun:
     sent_before_ego_kill: list[tuple[float, TrackBatch]] = field(default_factory=list)
     forecasts_before_ego_kill: list[tuple[float, ForecastBatch]] = field(default_factory=list)
     ego_kill_at: float = 0.0
+    cam1_down: tuple[float, float] = (0.0, 0.0)  # from cam1's SIGKILL to the start of its new process
     first_recording: Path | None = None
     restarted_health: Health | None = None
     restarted_poses: list[PoseEstimate] = field(default_factory=list)
@@ -174,6 +175,7 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
         t_start = time.monotonic()
         site.start_agent("cam1", *agent_args)  # returns once it is READY (its first frame went through)
         fig["agent_start_s"] = time.monotonic() - t_start
+        run.cam1_down = (t_kill, t_start)
         fig["kill_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1") and accepted(h) > base, 30.0, 0.02)
         run.health_after_return = obs.health_when(lambda h: fresh(h, "cam1") and h.counters.get(
             "agent_restarted_cam1", 0) >= 1 and h.counters.get("agent_lost_cam1", 0) >= 1, 10.0)
@@ -259,7 +261,14 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
                  (decode(r.data, TrackBatch) for r in recs if r.topic.endswith("/tracks"))}
     sent = fault_run.sent_before_ego_kill
     sent_ids = {(b.header.sender, b.header.tick, b.header.seq): t for t, b in sent}
-    assert recovered <= set(sent_ids)
+    # The restarted cam1 dials the ego and the observer at once: its first batches can reach the ego before
+    # its link to the observer is up. Recovered batches of cam1 in ticks the observer never heard between the
+    # kill and its first batch of the new process are such batches, not invented ones.
+    kill, start = fault_run.cam1_down
+    before = max(b.header.tick for t, b in sent if b.header.sender == "cam1" and t < kill)
+    first = min(b.header.tick for t, b in sent if b.header.sender == "cam1" and t >= start)
+    unheard = {k for k in recovered - set(sent_ids) if k[0] == "cam1" and before < k[1] < first}
+    assert recovered - unheard <= set(sent_ids), sorted(recovered - unheard - set(sent_ids))
     flush_s = 1.0  # recording.flush_s
     margin = 0.5  # the subscriber and the ego hear a batch at slightly different times
     lost = {k: t for k, t in sent_ids.items() if k not in recovered}
@@ -268,7 +277,8 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
     n_fc = sum(1 for r in recs if r.topic.endswith("/forecasts"))
     gap = time.time() - (time.monotonic() - fault_run.ego_kill_at) - max(r.log_time_ns for r in recs) * 1e-9
     print(f"\nego SIGKILL: {len(recovered)} of {len(sent_ids)} track batches sent before the kill recovered "
-          f"({len(lost)} lost, all within {flush_s + margin:.1f} s of the kill); {n_fc} of "
+          f"({len(lost)} lost, all within {flush_s + margin:.1f} s of the kill; {len(unheard)} more of the "
+          f"restarted cam1 before the observer heard it); {n_fc} of "
           f"{len(fault_run.forecasts_before_ego_kill)} forecast batches; {len(recs)} messages in all; the last "
           f"recovered one was logged {gap:.2f} s before the kill (recording.flush_s {flush_s} s)")
     assert len(recovered) >= len(sent_ids) - 2 * SPEED * flush_s / STEP_S * 2  # at most 2 agents x 2 flushes

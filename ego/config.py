@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 from ego.forecast.registry import FORECASTERS
+from ego.pose.from_tracks import TrackPoseConfig
 from shared.config import (
     DEFAULT_ENDPOINT,
     BusConfig,
@@ -69,6 +70,33 @@ class PoseRecoveryConfig:
     require_metric: bool = True  # a pose without metric scale cannot place a pedestrian
     retry_s: float = bounded(5.0, 0.1, 3600.0)
     query_timeout_s: float = bounded(3.0, 0.1, 60.0)
+
+
+@dataclass(frozen=True)
+class PoseFromTracksConfig:
+    """Poses from co-observed pedestrians (ego/track_pose.py, over ego/pose/from_tracks.py): each tick, the
+    ego camera's tracks and each other camera's are fed to a monitor of that pair. A camera without a pose
+    is placed by it (registry source `tracks`); a camera with one is checked (a disagreement is counted and
+    named in the health status); a camera whose pose stops fitting (bumped) has its tracks withheld from
+    fusion until a pose fits again.
+
+    On by default: it adds a pose only where there is none (or where a stored one disagrees, or after a
+    bump), never over a configured one, and otherwise only reports; its work per tick is bounded
+    (`max_chain_pairs`, `max_estimates_per_tick`, the estimator's own bounds)."""
+
+    enabled: bool = True
+    # the position sigma of a track whose batch gives no covariance (the wire's `cov: null`), m: the same
+    # default as fusion's (ego/fusion.py observations_from_batch)
+    default_std_m: float = bounded(0.3, 0.001, 10.0)
+    # at most this many extra pairs (a placed camera, a camera without a pose) are watched to chain a camera
+    # that shares no pedestrians with the ego camera; 0: no chaining
+    max_chain_pairs: int = bounded(8, 0, 1024)
+    # the full estimates (the costly part: ~10 ms for a pair of 5 co-observed pedestrians, ~80 ms at 20) run
+    # on average at most this many times per tick: each pair's estimate comes every
+    # max(estimator.estimate_every_ticks, ceil(pairs / max_estimates_per_tick)) ticks, the pairs' phases spread
+    max_estimates_per_tick: int = bounded(1, 1, 64)
+    # the estimator and monitor of one pair (ego/pose/from_tracks.py: windows, gates, acceptance bounds)
+    estimator: TrackPoseConfig = field(default_factory=TrackPoseConfig)
 
 
 @dataclass(frozen=True)
@@ -133,6 +161,7 @@ class EgoConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     recording: EgoRecordingConfig = field(default_factory=EgoRecordingConfig)
     pose_recovery: PoseRecoveryConfig = field(default_factory=PoseRecoveryConfig)
+    pose_from_tracks: PoseFromTracksConfig = field(default_factory=PoseFromTracksConfig)
     max_wait_s: float = bounded(0.25, 0.0, 10.0)  # forecast a tick at most this long after it, late agents or not
     # what the ego subscribes to: "site", everything under coop/<site>/** (unknown senders and other egos'
     # outputs are counted, and those of its `peer_egos` recorded); "agents", only its configured agents' tracks, so that

@@ -273,9 +273,12 @@ class EgoDaemon:
                         self.counters[f"no_pose_{a}"] += 1
                     for a in result.restarted:
                         self.counters[f"agent_restarted_{a}"] += 1
+                    if result.withheld:
+                        self.counters["ticks_tracks_withheld"] += 1
                     self.note_budget(result.budget)
                 self.pose.apply_outcomes(time.time())
-                self.pose.schedule(self.intake.alive, time.time())
+                tp = self.pipeline.track_poses
+                self.pose.schedule(self.intake.alive, time.time(), tp.replaced_after_change if tp is not None else set())
                 if self.registry.version != pose_version:
                     self.poses_bytes = [(m.camera, encode(m))
                                         for m in self.registry.to_messages(cfg.name, pose_seq, tick)]
@@ -392,9 +395,10 @@ class EgoDaemon:
 
     def all_counters(self) -> Counter[str]:
         """Every counter of the ego: the intake's (bus callbacks and inbox drops included), the pose
-        worker's and the loop's."""
+        worker's, the loop's, the recording's and the from-tracks poses'."""
         disk = self.recorder.counters if self.recorder is not None else Counter()
-        return self.intake.all_counters() + self.pose.counters + self.counters + disk
+        tracks = self.pipeline.track_poses.counters if self.pipeline.track_poses is not None else Counter()
+        return self.intake.all_counters() + self.pose.counters + self.counters + disk + tracks
 
     def update_health(self, tick: int) -> None:
         """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
@@ -404,8 +408,9 @@ class EgoDaemon:
         timings = {**self.timings, "backlog_ms": backlog_ms, **clock_timings(self.intake.clock_offset_s())}
         behind = len(self.intake.inbox) if backlog_ms > STEP_S * 1e3 else 0
         silent = self.intake.agent_set - self.intake.last_seen.keys()  # configured, never heard from
+        tp = self.pipeline.track_poses
         status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms, silent,
-                               self.disk_faults())
+                               self.disk_faults(), tp.status_parts() if tp is not None else ())
         health = build_health(self.cfg.name, tick, now, self.all_counters(), self.intake.staleness_s(now), timings,
                               status, self.intake.agent_set)
         # what cannot be encoded is served as such, never an older snapshot instead

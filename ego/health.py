@@ -40,11 +40,13 @@ def clock_timings(offsets_s: Mapping[str, float]) -> dict[str, float]:
 
 
 def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[str], behind: int = 0,
-                  backlog_ms: float = 0.0, silent: Iterable[str] = (), faults: Iterable[str] = ()) -> str:
+                  backlog_ms: float = 0.0, silent: Iterable[str] = (), faults: Iterable[str] = (),
+                  poses: Iterable[str] = ()) -> str:
     """The status line: `faults` first (`recording_failed: …`, `state_not_saved: …`), then `no data from a,b`
     for configured agents never heard from (`silent`), `stale: a,b`, the budget's degradation, `behind: …`
     when `behind` received messages wait (the oldest for `backlog_ms`), `suspect: lanes` (lane names without
-    their '~'), joined by '; ', or 'ok' when there is none of them."""
+    their '~'), then the pose checks' parts (`poses`: `pose changed, tracks withheld: a`, `pose disagrees
+    with co-observed pedestrians: b`), joined by '; ', or 'ok' when there is none of them."""
     stale, silent = list(stale), sorted(silent)
     names = sorted(s.lstrip("~") for s in suspects)
     parts = [*faults] + ([f"no data from {','.join(silent)}"] if silent else [])
@@ -52,6 +54,7 @@ def health_status(stale: Iterable[str], budget_status: str, suspects: Iterable[s
     if behind:
         parts.append(f"behind: {behind} received messages wait, the oldest {backlog_ms / 1e3:.1f} s")
     parts += [f"suspect: {','.join(names)}"] if names else []
+    parts += list(poses)
     return "; ".join(parts) or "ok"
 
 

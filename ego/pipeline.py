@@ -1,4 +1,5 @@
-"""One ego tick, the same live and in replay: batches -> ego-frame observations -> fusion -> forecasts."""
+"""One ego tick, the same live and in replay: batches -> poses from co-observed pedestrians (ego/track_pose.py)
+-> ego-frame observations -> fusion -> forecasts."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
+from ego.track_pose import TrackPoses
 from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 
@@ -29,9 +31,12 @@ class TickResult:
     unknown_pose: list[str] = field(default_factory=list)
     budget: BudgetDecision | None = None  # how the due tracks were served (None: nothing was due)
     restarted: list[str] = field(default_factory=list)  # agents whose seq went back: their old ids were dropped
+    withheld: list[str] = field(default_factory=list)  # agents whose pose changed (ego/track_pose.py): not fused
 
 
 class EgoPipeline:
+    """cfg: the ego's config; registry: the poses, which the from-tracks poses (ego/track_pose.py) add to."""
+
     def __init__(self, cfg: EgoConfig, forecaster: Forecaster, registry: PoseRegistry) -> None:
         self.cfg = cfg
         self.forecaster = forecaster
@@ -41,6 +46,8 @@ class EgoPipeline:
         self.seq = 0
         self.budget = ForecastBudget(cfg.budget, forecaster, cfg.clock.speed)
         self.last_seq: dict[str, int] = {}
+        tp = cfg.pose_from_tracks
+        self.track_poses = TrackPoses(tp, cfg.camera, cfg.agents) if tp.enabled else None
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
                      deadline: float | None = None) -> TickResult:
@@ -49,6 +56,10 @@ class EgoPipeline:
         Every due track is forecast with the forecaster's samples unless the tick budget (cfg.budget,
         ego/budget.py) says otherwise: `deadline` (a time.perf_counter() value) is when the tick's output
         must be out at the latest; `plan` imposes a recorded tick's decision instead (replay)."""
+        tp0 = time.perf_counter()
+        withheld: list[str] = []
+        if self.track_poses is not None:
+            withheld = self.track_poses.step(tick, batches, self.registry).withheld
         t0 = time.perf_counter()
         observations: list[Observation] = []
         unknown = []
@@ -60,6 +71,8 @@ class EgoPipeline:
                 restarted.append(agent)
                 self.fusion.links = {k: v for k, v in self.fusion.links.items() if k[0] != agent}
             self.last_seq[agent] = seq
+            if agent in withheld:
+                continue  # its pose no longer fits: its tracks would be misplaced
             pose = self.registry.get(agent)
             if pose is None:
                 unknown.append(agent)  # no pose yet: cannot place its tracks
@@ -119,5 +132,7 @@ class EgoPipeline:
         inputs = sorted((a, b.header.seq) for a, b in batches.items())
         batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs)
         self.seq += 1
-        return TickResult(batch, observations, {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}, unknown,
-                          decision, restarted)
+        timings = {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}
+        if self.track_poses is not None:
+            timings["pose_tracks_ms"] = (t0 - tp0) * 1e3
+        return TickResult(batch, observations, timings, unknown, decision, restarted, withheld)

@@ -3,7 +3,9 @@
 A pose (R, t) of camera C maps ego-camera points to C's: X_C = R X_ego + t, so C's observations come into
 the ego frame as X_ego = R^T (X_C - t). The ego's own camera has the identity. Sources, strongest first:
 configured (surveyed) poses, never overwritten; poses estimated from shared features (directly with the
-ego, or chained through a camera that sees both); poses stored in the state file by an earlier run. The
+ego, or chained through a camera that sees both); poses from pedestrians both cameras track (`tracks`,
+ego/track_pose.py: where features give none, replaced by a features estimate when one comes); poses stored
+in the state file by an earlier run. The
 registry persists itself atomically (write, fsync, rename) so a restart needs no other camera.
 """
 
@@ -36,7 +38,7 @@ STATE_SCHEMA = "coop.pose_registry/1"
 class PoseEntry:
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,) m
-    source: str  # configured | estimated | chained | stored
+    source: str  # configured | estimated | chained | tracks | stored
     rot_std_deg: float = 0.0
     trans_std_m: float = 0.0
     inliers: int = 0
@@ -183,8 +185,9 @@ class PoseRegistry:
 
 def registry_from_config(cfg: EgoConfig, load_state: bool = False) -> PoseRegistry:
     """Scenario-derived and configured (surveyed) poses, which override everything; then, with
-    `load_state`, the poses an earlier run stored."""
-    state = Path(cfg.state_dir) / f"pose_registry-{cfg.name}.json"
+    `load_state`, the poses an earlier run stored, and poses set later are saved there. Without it (replay,
+    tools) the registry neither reads nor writes the state file: a replay must not change the live ego's."""
+    state = Path(cfg.state_dir) / f"pose_registry-{cfg.name}.json" if load_state else None
     reg = PoseRegistry(cfg.camera, state)
     if cfg.poses_from_scenario:
         scenario = load_scenario(cfg.poses_from_scenario)

@@ -3,9 +3,10 @@ outcomes; a worker thread fetches the cameras' features and estimates (ego/pose_
 take seconds without holding up a tick.
 
 A camera is asked for when it is live, not the ego's own, has no configured pose, and either has no pose
-yet or was asked to refresh (`refresh?camera=<cam>`, at most once per pose_recovery.retry_s), or holds a pose stored by an
-earlier run that was not yet checked against what the camera shows now; a refused estimate is tried again
-after pose_recovery.retry_s. A stored pose that the new estimate disagrees with is replaced by it.
+yet or only one from co-observed pedestrians (source `tracks`, ego/track_pose.py: a features estimate replaces
+it), or was asked to refresh (`refresh?camera=<cam>`, at most once per pose_recovery.retry_s), or holds a pose
+stored by an earlier run that was not yet checked against what the camera shows now; a refused estimate is
+tried again after pose_recovery.retry_s. A stored pose that the new estimate disagrees with is replaced by it.
 """
 
 from __future__ import annotations
@@ -95,9 +96,11 @@ class PoseWorker:
             log.warning("pose recovery of %s failed: %s", camera, exc)
             return Outcome(camera, False, "estimator_error")
 
-    def schedule(self, alive: set[str], now: float) -> list[str]:
+    def schedule(self, alive: set[str], now: float, keep: frozenset[str] | set[str] = frozenset()) -> list[str]:
         """Main thread: queue jobs for the poses of live cameras (`alive`) the registry lacks (or that were
-        asked to refresh) and whose retry time has come (now: wall clock, s); returns the cameras queued."""
+        asked to refresh) and whose retry time has come (now: wall clock, s); returns the cameras queued.
+        `keep`: cameras whose `tracks` pose no features estimate may replace unless asked to refresh
+        (placed again after a change, ego/track_pose.py)."""
         if not self.cfg.pose_recovery.enabled:
             return []
         if self.cfg.camera not in alive and self.cfg.camera not in self.features:
@@ -106,7 +109,10 @@ class PoseWorker:
         for cam in sorted(alive & set(self.cfg.agents)):
             if cam == self.cfg.camera or cam in self.in_flight or self.registry.is_configured(cam):
                 continue
-            if self.registry.get(cam) is not None and cam not in self.refresh and not self.unchecked(cam):
+            entry = self.registry.get(cam)
+            # a pose from co-observed pedestrians is a stand-in: a features estimate, when one comes, replaces it
+            replaceable = entry is not None and entry.source == "tracks" and cam not in keep
+            if entry is not None and not replaceable and cam not in self.refresh and not self.unchecked(cam):
                 continue
             if now < self.next_try.get(cam, 0.0):
                 continue

@@ -31,6 +31,17 @@ class Intrinsics:
 
 
 @dataclass(frozen=True)
+class Turn:
+    """The camera is turned (bumped) at scenario time `at_s`: its yaw grows by `yaw_deg` (counter-clockwise
+    seen from above, as `yaw_deg`) and its downward pitch by `pitch_down_deg`, and stays so. Its detections
+    follow the new pose; its served features (computed once, at the agent's start) do not."""
+
+    at_s: float = bounded(30.0, 0.0, 1.0e9)
+    yaw_deg: float = bounded(0.0, -180.0, 180.0)
+    pitch_down_deg: float = bounded(0.0, -89.0, 89.0)
+
+
+@dataclass(frozen=True)
 class SimCamera:
     name: str
     position: tuple[float, float, float]
@@ -44,9 +55,20 @@ class SimCamera:
     pixel_noise: float = bounded(1.0, 0.0, 100.0)  # px, lateral detection noise
     miss_prob: float = bounded(0.05, 0.0, 1.0)
     false_positive_rate: float = bounded(0.02, 0.0, 100.0)  # expected false detections per frame
+    turn: Turn | None = None  # a simulated bump: the camera's pose changes once, mid-run
 
     def __post_init__(self) -> None:
         check_name("camera", self.name)
+        if self.turn is not None and not -89.0 <= self.pitch_down_deg + self.turn.pitch_down_deg <= 89.0:
+            raise ValueError(f"field 'turn': pitch_down_deg {self.pitch_down_deg} + turn.pitch_down_deg "
+                             f"{self.turn.pitch_down_deg} must stay in [-89, 89]")
+
+    def at(self, t: float) -> SimCamera:
+        """The camera as it is at scenario time t (s): turned by `turn` from `turn.at_s` on, else itself."""
+        if self.turn is None or t < self.turn.at_s:
+            return self
+        return replace(self, yaw_deg=self.yaw_deg + self.turn.yaw_deg,
+                       pitch_down_deg=self.pitch_down_deg + self.turn.pitch_down_deg, turn=None)
 
 
 @dataclass(frozen=True)

@@ -136,8 +136,9 @@ def truth_message(
 
     `pedestrians`: id, p (3,) in the camera's OpenCV frame (m, the tracked point at target height),
     since_appear_s, in_view, visible. `poses`: other camera -> (R (3, 3), t (3,) m) with
-    X_other = R X_this + t.
+    X_other = R X_this + t. Cameras with a `turn` are taken as they are at t.
     """
+    cam = cam.at(t)
     rows = []
     for pid, xy in sorted(pedestrian_positions(scenario, t, eth).items()):
         world = np.array([xy[0], xy[1], scenario.target_height_m])
@@ -148,7 +149,7 @@ def truth_message(
             o.camera == cam.name and o.hides(since) for o in occlusions
         )
         rows.append(TruthPedestrian(int(pid), X, since, bool(seen), bool(visible)))
-    poses = {other.name: relative_pose(cam, other) for other in scenario.cameras if other.name != cam.name}
+    poses = {other.name: relative_pose(cam, other.at(t)) for other in scenario.cameras if other.name != cam.name}
     return SimTruth(cam.name, tick, t, rows, poses)
 
 
@@ -176,13 +177,14 @@ def simulate_camera(
     n_frames = int(math.floor(duration_s * cam.fps + 1e-9)) + 1
     for i in range(n_frames):
         t = i / cam.fps
-        dets = detect(scenario, cam, t, source.rng, eth)
+        cam_t = cam.at(t)  # turned from its `turn` on
+        dets = detect(scenario, cam_t, t, source.rng, eth)
         keep = [
             j for j, pid in enumerate(dets.truth_ids)
             if pid < 0 or not any(o.hides(t - appear.get(int(pid), 0.0)) for o in mine)
         ]
         positions = dets.positions[keep]
-        covs = np.array([detection_covariance(cam, p) for p in positions]).reshape(-1, 3, 3)
+        covs = np.array([detection_covariance(cam_t, p) for p in positions]).reshape(-1, 3, 3)
         for batch in pipeline.add_frame(t, positions, covs):
             tick = batch.header.tick
             t_tick = time_of(tick)

@@ -34,6 +34,7 @@ from agent.sim.simulator import (
 )
 from agent.source_factory import build_image_detector
 from agent.sources import Frame
+from shared.errors import ConfigError
 from shared.features import extract_features
 from shared.scenario import Scenario, SimCamera, load_scenario
 from shared.wire import Features, Intrinsics
@@ -58,9 +59,11 @@ class SimulatedSource:
         self.rng = np.random.default_rng([seed, sum(map(ord, camera))])
 
     def detections(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (M, 3) m and covariances (M, 3, 3) m^2 in the camera frame, for the frame at time t."""
-        dets = detect(self.scenario, self.cam, t - self.epoch, self.rng, self.eth)
-        covs = np.array([detection_covariance(self.cam, p) for p in dets.positions]).reshape(-1, 3, 3)
+        """Positions (M, 3) m and covariances (M, 3, 3) m^2 in the camera frame, for the frame at time t
+        (from the camera's `turn`, if it has one, as turned)."""
+        cam = self.cam.at(t - self.epoch)
+        dets = detect(self.scenario, cam, t - self.epoch, self.rng, self.eth)
+        covs = np.array([detection_covariance(cam, p) for p in dets.positions]).reshape(-1, 3, 3)
         return dets.positions, covs
 
     def appearance(self) -> np.ndarray | None:
@@ -129,6 +132,9 @@ def build_simulated_images(src: SourceConfig, camera: str, epoch: float) -> Simu
     ground, and its empty scene (the rendered background image and depth)."""
     scenario = load_scenario(src.scenario)
     cam = scenario.camera(camera)
+    if cam.turn is not None:  # its renderer and detector know the camera's one pose (background, homography)
+        raise ConfigError(f"{src.scenario}: cameras.{camera}.turn: a turned camera is simulated by source kind "
+                          "'simulated' only, not 'simulated_images'")
     renderer = SceneRenderer(scenario, cam, seed=src.seed)
     k = cam.intrinsics.matrix()
     plane = ground_plane_from_tilt(cam.position[2], cam.pitch_down_deg)

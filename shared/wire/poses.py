@@ -1,8 +1,8 @@
 """coop.PoseEstimate: where one camera sits relative to another, on `coop/<site>/ego/<ego>/poses`.
 
 X_camera = R X_reference + t (R a rotation, row-major; t metres), with its `source` (configured, estimated,
-chained or stored) and quality: rotation and translation sigmas, inliers, residual. R, t and the sigmas go on
-the wire at full precision (a replay must transform with exactly the pose the live ego used); residual and
+chained, tracks: from co-observed pedestrians, or stored) and quality: rotation and translation sigmas,
+inliers, residual. R, t and the sigmas go on the wire at full precision (a replay must transform with exactly the pose the live ego used); residual and
 estimated_at are rounded to 1e-6.
 """
 
@@ -63,7 +63,7 @@ class PoseEstimateWire(WireHeader, forbid_unknown_fields=True, gc=False):
     reference: Name
     R: Annotated[list[RotationEntry], msgspec.Meta(min_length=9, max_length=9)]
     t: Vec3Position
-    source: Literal["configured", "estimated", "chained", "stored"]
+    source: Literal["configured", "estimated", "chained", "tracks", "stored"]
     scale_known: bool
     rot_std_deg: Annotated[float, msgspec.Meta(ge=0.0, le=MAXIMA["rot_std_deg"])]
     trans_std_m: Annotated[float, msgspec.Meta(ge=0.0, le=MAXIMA["trans_std_m"])]

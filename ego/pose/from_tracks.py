@@ -1,0 +1,831 @@
+"""Relative pose of two cameras from the pedestrians both see: pure functions of arrays, two small state machines.
+
+Cameras on opposite sides of a street share almost no background, but they see the same people. Every agent
+publishes 3-D tracks with covariances on the common 0.4 s grid; from the time-aligned tracks of cameras A and B
+this module estimates the pose (R, t) of B relative to A, X_B = R X_A + t (metres, the convention of
+`ego.pose`: what the pose registry stores for an agent relative to the ego).
+
+How (`TrackPoseEstimator.estimate`):
+
+* candidates: a track i of A and a track j of B co-visible on at least `min_common_ticks` ticks of the
+  association window; a rigid motion keeps distances, so a candidate whose trajectory shape (the distance
+  walked over a lag) differs beyond its noise is dropped;
+* compatibility: two candidates (i1, j1), (i2, j2) can be the same two pedestrians only if the distance
+  between i1 and i2 in A equals the one between j1 and j2 in B at every common tick (chi-square gate with the
+  track covariances along the line between them);
+* RANSAC over compatible pairs of candidates: their co-observed positions give a minimal weighted Kabsch fit,
+  scored by how many other candidates it explains (one-to-one, chi-square gate);
+* refinement: Gauss-Newton on the Mahalanobis cost of every co-observed position of the associated tracks over
+  `fit_ticks` (so the pose sharpens as evidence accumulates), with S = R Sigma_A R^T + Sigma_B per point;
+* covariance: the inverse information matrix, inflated by the fit's chi-square per degree of freedom when above
+  one and by (1 + rho) / (1 - rho) for the lag-1 correlation rho of the whitened residuals along a track
+  (tracker outputs are smoothed: consecutive ticks are not independent evidence).
+
+Refusals carry a stable `reason` key. "pending" (not enough evidence yet): NO_DATA, TOO_FEW_ASSOCIATIONS,
+TOO_FEW_POINTS. "refused" (the evidence speaks against a pose): AMBIGUOUS (a conflicting association explains
+nearly as much), DEGENERATE_MOTION (the co-observed motion leaves a direction undetermined: the sigma bounds).
+Acceptance rests on the computed uncertainty (`max_rotation_sigma_deg`, `max_translation_sigma_m`) and on the
+chance level: two associations always fit each other, so at least one more must confirm the pose
+(`min_associations` >= 3), and no conflicting explanation may come close (`ambiguity_ratio`).
+
+Planar mode (agents publishing in the "ground" frame: a homography's plane, positions X, Y, 0): only X, Y are
+used; the pose is a rotation about the plane's normal (Z) and a translation in the plane; the covariance's
+other rows are zero.
+
+`PoseMonitor` is the state machine over time: searching -> ok (a pose accepted) -> changed (the accepted pose no
+longer fits the recent co-observations: a windowed chi-square of the associated pairs' normalised residuals
+over `monitor_ticks`, tested at `false_alarm_rate` per tick) -> the old evidence is forgotten and the pose
+re-estimated -> ok again. Covariance perturbation convention: R <- exp([w]x) R, t <- t + d, covariance of
+(w rad, d m), a (6, 6) array.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from shared.config_loader import bounded
+from shared.errors import ConfigError
+
+NO_DATA = "no_data"
+TOO_FEW_ASSOCIATIONS = "too_few_associations"
+TOO_FEW_POINTS = "too_few_points"
+AMBIGUOUS = "ambiguous"
+DEGENERATE_MOTION = "degenerate_motion"
+PENDING_REASONS = (NO_DATA, TOO_FEW_ASSOCIATIONS, TOO_FEW_POINTS)
+REFUSED_REASONS = (AMBIGUOUS, DEGENERATE_MOTION)
+
+_MIN_VAR = 1e-8  # m^2: floor on a variance (a track covariance of exactly zero would make a gate infinitely tight)
+
+
+@dataclass(frozen=True)
+class TrackPoseConfig:
+    """Bounds of the pose-from-tracks estimator and monitor. Ticks are 0.4 s grid steps.
+
+    window_ticks: the association window (10 s): long enough for a walker to cover several metres.
+    fit_ticks: the history the refinement uses for the associated tracks (30 s): evidence accumulates.
+    min_common_ticks: ticks a track pair must be co-visible in the window to be a candidate (2 s).
+    min_associations: associated pairs needed to accept: the minimal fit's two plus one that confirms it.
+    min_points: co-observed positions in the fit needed to accept.
+    estimate_every_ticks: how often the monitor runs a full estimate (bounded work per tick).
+    gate_probability: the chi-square gates (shape, distance, residual) pass a true pair with this probability.
+    ambiguity_ratio: refuse when a conflicting association explains at least this share of the best's pairs.
+    max_rotation_sigma_deg, max_translation_sigma_m: 1-sigma bounds (largest direction) to accept; 1 degree
+      moves a pedestrian 10 m away by 0.17 m, about what the tracks' own noise is there.
+    max_candidates, max_hypotheses, score_ticks: work bounds (candidate pairs kept, RANSAC hypotheses scored,
+      ticks sampled from the window when scoring).
+    refine_iterations: Gauss-Newton / re-association rounds at most.
+    false_alarm_rate: the monitor's probability per tick of declaring "changed" on a steady pose.
+    monitor_ticks: the window of the monitor's chi-square test (2 s).
+    seed: of the hypothesis sample when there are more than max_hypotheses (determinism).
+    """
+
+    window_ticks: int = bounded(25, 4, 500)
+    fit_ticks: int = bounded(75, 4, 2000)
+    min_common_ticks: int = bounded(5, 2, 500)
+    min_associations: int = bounded(3, 2, 100)
+    min_points: int = bounded(15, 3, 100000)
+    estimate_every_ticks: int = bounded(5, 1, 1000)
+    gate_probability: float = bounded(0.999, 0.5, 0.999999)
+    ambiguity_ratio: float = bounded(0.75, 0.1, 1.0)
+    max_rotation_sigma_deg: float = bounded(1.0, 0.001, 90.0)
+    max_translation_sigma_m: float = bounded(0.15, 0.001, 100.0)
+    max_candidates: int = bounded(256, 2, 10000)
+    max_hypotheses: int = bounded(128, 1, 100000)
+    score_ticks: int = bounded(8, 2, 500)
+    refine_iterations: int = bounded(4, 1, 50)
+    false_alarm_rate: float = bounded(1e-4, 1e-12, 0.5)
+    monitor_ticks: int = bounded(5, 1, 500)
+    seed: int = bounded(0, 0, 2**31 - 1)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+                raise ConfigError(f"TrackPoseConfig.{f.name}: expected a finite number, got {v!r}")
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                raise ConfigError(f"TrackPoseConfig.{f.name}: expected a value in [{lo}, {hi}], got {v}")
+        if self.fit_ticks < self.window_ticks:
+            raise ConfigError(f"TrackPoseConfig.fit_ticks: expected >= window_ticks ({self.window_ticks}), got {self.fit_ticks}")
+        if self.min_common_ticks > self.window_ticks:
+            raise ConfigError(f"TrackPoseConfig.min_common_ticks: expected <= window_ticks ({self.window_ticks}), "
+                              f"got {self.min_common_ticks}")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackSnapshot:
+    """One agent's tracks at one 0.4 s grid tick, in its own frame (the TrackBatch's frame).
+
+    ids: (n,) int64 track ids, unique; positions: (n, 3) m; covariances: (n, 3, 3) m^2 (callers substitute a
+    default isotropic one where the wire has None). `sanitized` makes any arrays into a valid snapshot."""
+
+    ids: np.ndarray
+    positions: np.ndarray
+    covariances: np.ndarray
+
+    @staticmethod
+    def empty() -> TrackSnapshot:
+        return TrackSnapshot(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+
+    @staticmethod
+    def sanitized(ids: object, positions: object, covariances: object) -> TrackSnapshot:
+        """A valid snapshot from arbitrary input, never raising: rows whose id, position or covariance is
+        missing, non-finite or of the wrong shape are dropped, as are repeated ids (the first is kept);
+        covariances are symmetrised and their eigenvalues floored at 1e-8 m^2."""
+        try:
+            i = np.asarray(ids).reshape(-1)
+            p = np.asarray(positions, dtype=float)
+            c = np.asarray(covariances, dtype=float)
+            n = len(i)
+            if n == 0 or p.shape != (n, 3) or c.shape != (n, 3, 3) or not np.issubdtype(i.dtype, np.number):
+                return TrackSnapshot.empty()
+            fi = np.asarray(i, dtype=float)
+            ok = np.isfinite(fi) & (np.abs(fi) < 2.0**62) & (fi == np.round(fi))
+            ok &= np.isfinite(p).all(axis=1) & np.isfinite(c).all(axis=(1, 2))
+            i, p, c = fi[ok].astype(np.int64), p[ok], c[ok]
+            _, first = np.unique(i, return_index=True)
+            keep = np.sort(first)
+            i, p, c = i[keep], p[keep], c[keep]
+            c = 0.5 * (c + np.swapaxes(c, 1, 2))
+            if len(c):
+                lam, vec = np.linalg.eigh(c)
+                c = np.einsum("nij,nj,nkj->nik", vec, np.maximum(lam, _MIN_VAR), vec)
+            return TrackSnapshot(i, p, c)
+        except (TypeError, ValueError, OverflowError, np.linalg.LinAlgError):
+            return TrackSnapshot.empty()
+
+
+@dataclass(frozen=True, eq=False)
+class TrackPose:
+    """A relative pose from tracks, or why there is none.
+
+    status: "ok" | "pending" (not enough evidence yet) | "refused"; reason: "" when ok, else a stable key
+    (module docstring); detail: one human sentence. R (3, 3), t (3,) m with X_B = R X_A + t, None unless ok.
+    covariance: (6, 6) of (rotation vector rad, t m), perturbation R <- exp(w) R, t <- t + d (None unless ok;
+    planar: only rows/columns w_z, t_x, t_y nonzero). rotation_sigma_deg, translation_sigma_m: 1-sigma of the
+    worst-determined direction (sqrt of the largest eigenvalue of the block). associations: (id_a, id_b) pairs
+    judged to be the same pedestrian; points: co-observed positions in the fit; residual_m: RMS fit residual.
+    pairs: the associations themselves; correlation: the lag-1 correlation of the whitened residuals used in
+    the covariance; scale: the chi-square per degree of freedom of the fit (>= 1 applied).
+    """
+
+    status: str
+    reason: str
+    detail: str
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    rotation_sigma_deg: float = math.nan
+    translation_sigma_m: float = math.nan
+    associations: int = 0
+    points: int = 0
+    residual_m: float = math.nan
+    planar: bool = False
+    pairs: tuple[tuple[int, int], ...] = ()
+    correlation: float = 0.0
+    scale: float = 1.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def _not_ok(reason: str, detail: str, planar: bool, **kw: object) -> TrackPose:
+    status = "pending" if reason in PENDING_REASONS else "refused"
+    return TrackPose(status, reason, detail, planar=planar, **kw)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices, skew(a) b = a x b."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector w (3,) rad (Rodrigues)."""
+    th = float(np.linalg.norm(w))
+    K = skew(np.asarray(w, dtype=float))
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * (K @ K)
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) rad of the rotation matrix R."""
+    c = float(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))
+    th = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-9:
+        return v / 2
+    if math.pi - th < 1e-6:  # near 180 degrees: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0.0))
+        k = int(np.argmax(axis))
+        axis[np.arange(3) != k] = np.sign(R[k, np.arange(3) != k] + R[np.arange(3) != k, k]) * axis[np.arange(3) != k]
+        return th * axis / np.linalg.norm(axis)
+    return th / (2 * math.sin(th)) * v
+
+
+def weighted_kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising sum w |Q - R P - t|^2 for H point sets: P, Q (H, n, d), w (H, n) >= 0, d = 2
+    (rotation in the plane) or 3; returns R (H, d, d) proper rotations and t (H, d)."""
+    ws = np.maximum(w.sum(1, keepdims=True), 1e-300)
+    cp = (w[..., None] * P).sum(1) / ws
+    cq = (w[..., None] * Q).sum(1) / ws
+    Pc, Qc = P - cp[:, None], Q - cq[:, None]
+    d = P.shape[-1]
+    if d == 2:
+        s = (w * (Pc[..., 0] * Qc[..., 1] - Pc[..., 1] * Qc[..., 0])).sum(1)
+        c = (w * (Pc[..., 0] * Qc[..., 0] + Pc[..., 1] * Qc[..., 1])).sum(1)
+        a = np.arctan2(s, c)
+        R = np.stack([np.stack([np.cos(a), -np.sin(a)], -1), np.stack([np.sin(a), np.cos(a)], -1)], -2)
+    else:
+        M = np.einsum("hn,hni,hnj->hij", w, Pc, Qc)
+        U, _, Vt = np.linalg.svd(M)
+        V = np.swapaxes(Vt, -1, -2)
+        D = np.tile(np.eye(3), (len(P), 1, 1))
+        D[:, 2, 2] = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))  # no reflections
+        R = V @ D @ np.swapaxes(U, -1, -2)
+    t = cq - np.einsum("hij,hj->hi", R, cp)
+    return R, t
+
+
+def _embed(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A planar (2, 2), (2,) pose as the 3-D pose about Z."""
+    if R.shape == (3, 3):
+        return R, t
+    R3, t3 = np.eye(3), np.zeros(3)
+    R3[:2, :2], t3[:2] = R, t
+    return R3, t3
+
+
+# ---------------------------------------------------------------------------------------------- the window
+
+
+@dataclass
+class _Dense:
+    """One agent's tracks over the window as dense arrays: ids (N,), P (T, N, d) m (NaN where absent),
+    C (T, N, d, d) m^2 (identity where absent), valid (T, N)."""
+
+    ids: np.ndarray
+    P: np.ndarray
+    C: np.ndarray
+    valid: np.ndarray
+
+
+def _dense(snaps: list[TrackSnapshot], d: int) -> _Dense:
+    ids = np.unique(np.concatenate([s.ids for s in snaps])) if snaps else np.zeros(0, np.int64)
+    T, N = len(snaps), len(ids)
+    P = np.full((T, N, d), np.nan)
+    C = np.tile(np.eye(d), (T, N, 1, 1))
+    valid = np.zeros((T, N), bool)
+    for k, s in enumerate(snaps):
+        if len(s.ids):
+            col = np.searchsorted(ids, s.ids)
+            P[k, col] = s.positions[:, :d]
+            C[k, col] = s.covariances[:, :d, :d]
+            valid[k, col] = True
+    return _Dense(ids, P, C, valid)
+
+
+@dataclass
+class _Points:
+    """Co-observed positions of associated pairs: p (n, d) in A, q (n, d) in B, ca, cb (n, d, d), pair (n,)
+    index into the associations, tick (n,) window row."""
+
+    p: np.ndarray
+    q: np.ndarray
+    ca: np.ndarray
+    cb: np.ndarray
+    pair: np.ndarray
+    tick: np.ndarray
+
+
+def _points(A: _Dense, B: _Dense, pairs: list[tuple[int, int]]) -> _Points:
+    ps, qs, cas, cbs, pi, ti = [], [], [], [], [], []
+    for n, (i, j) in enumerate(pairs):
+        m = np.nonzero(A.valid[:, i] & B.valid[:, j])[0]
+        ps.append(A.P[m, i])
+        qs.append(B.P[m, j])
+        cas.append(A.C[m, i])
+        cbs.append(B.C[m, j])
+        pi.append(np.full(len(m), n))
+        ti.append(m)
+    d = A.P.shape[-1]
+    if not ps:
+        return _Points(np.zeros((0, d)), np.zeros((0, d)), np.zeros((0, d, d)), np.zeros((0, d, d)),
+                       np.zeros(0, int), np.zeros(0, int))
+    return _Points(np.concatenate(ps), np.concatenate(qs), np.concatenate(cas), np.concatenate(cbs),
+                   np.concatenate(pi), np.concatenate(ti))
+
+
+def _rotated_cov(R: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,njk,lk->nil", R, ca, R) + cb
+
+
+def _gauss_newton(pts: _Points, R: np.ndarray, t: np.ndarray, iterations: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Refine (R, t) (d = 2 or 3) on the Mahalanobis cost sum r^T S^-1 r, r = q - R p - t,
+    S = R Ca R^T + Cb. Returns R, t, the information matrix (k, k) of (w, d) (k = 3 planar: w_z, d_x, d_y; else
+    6), the residuals (n, d) and the whitened residuals (n, d)."""
+    d = pts.p.shape[1]
+    k = 3 if d == 2 else 6
+    for it in range(iterations + 1):
+        Rp = pts.p @ R.T
+        r = pts.q - Rp - t
+        S = _rotated_cov(R, pts.ca, pts.cb)
+        W = np.linalg.inv(S)
+        if d == 2:
+            jac = np.concatenate([np.stack([Rp[:, 1], -Rp[:, 0]], -1)[:, :, None], -np.broadcast_to(np.eye(2), (len(r), 2, 2))], 2)
+        else:
+            jac = np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(r), 3, 3))], 2)
+        H = np.einsum("nai,nab,nbj->ij", jac, W, jac)
+        if it == iterations:
+            break
+        g = np.einsum("nai,nab,nb->i", jac, W, r)
+        try:
+            delta = -np.linalg.solve(H + 1e-12 * np.eye(k), g)
+        except np.linalg.LinAlgError:
+            break
+        if d == 2:
+            a = delta[0]
+            R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) @ R
+            t = t + delta[1:]
+        else:
+            R = exp_so3(delta[:3]) @ R
+            t = t + delta[3:]
+        if float(np.abs(delta).max()) < 1e-10:
+            Rp = pts.p @ R.T
+            r = pts.q - Rp - t
+            S = _rotated_cov(R, pts.ca, pts.cb)
+            W = np.linalg.inv(S)
+            jac = (np.concatenate([np.stack([Rp[:, 1], -Rp[:, 0]], -1)[:, :, None], -np.broadcast_to(np.eye(2), (len(r), 2, 2))], 2)
+                 if d == 2 else np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(r), 3, 3))], 2))
+            H = np.einsum("nai,nab,nbj->ij", jac, W, jac)
+            break
+    L = np.linalg.cholesky(S)
+    e = np.linalg.solve(L, r[..., None])[..., 0]
+    return R, t, H, r, e
+
+
+def _lag1_correlation(pts: _Points, e: np.ndarray) -> float:
+    """Pooled lag-1 correlation of whitened residuals of the same pair on consecutive ticks, in [0, 0.95]."""
+    if len(e) < 3:
+        return 0.0
+    order = np.lexsort((pts.tick, pts.pair))
+    pair, tick, ee = pts.pair[order], pts.tick[order], e[order]
+    nxt = (pair[1:] == pair[:-1]) & (tick[1:] == tick[:-1] + 1)
+    if nxt.sum() < 3:
+        return 0.0
+    num = float(np.sum(ee[:-1][nxt] * ee[1:][nxt]))
+    den = float(np.sum(ee[:-1][nxt] ** 2 + ee[1:][nxt] ** 2)) / 2
+    return float(np.clip(num / max(den, 1e-300), 0.0, 0.95))
+
+
+def _one_to_one(cands: np.ndarray, ci: np.ndarray, cj: np.ndarray, cost: np.ndarray, seen: np.ndarray) -> list[int]:
+    """Greedy one-to-one choice among candidate indices `cands` by increasing cost: no track is paired with two
+    others at the same tick (`seen` (T, C): the ticks each candidate is co-visible on; a track whose id the
+    other camera re-assigned may pair with both ids, one after the other)."""
+    used_i: dict[int, np.ndarray] = {}
+    used_j: dict[int, np.ndarray] = {}
+    out = []
+    for c in cands[np.argsort(cost[cands], kind="stable")]:
+        i, j, m = int(ci[c]), int(cj[c]), seen[:, c]
+        if (i in used_i and (used_i[i] & m).any()) or (j in used_j and (used_j[j] & m).any()):
+            continue
+        used_i[i] = used_i.get(i, np.zeros_like(m)) | m
+        used_j[j] = used_j.get(j, np.zeros_like(m)) | m
+        out.append(int(c))
+    return out
+
+
+def _sample_rows(n: int, k: int) -> np.ndarray:
+    """k indices spread evenly over range(n) (all if n <= k)."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, k)).astype(int))
+
+
+def _quad(u: np.ndarray, C: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...ij,...j->...", u, C, u)
+
+
+# ---------------------------------------------------------------------------------------------- estimator
+
+
+class TrackPoseEstimator:
+    """Windowed co-observations of cameras A and B; robust association (RANSAC over pairs of co-visible tracks)
+    + weighted Kabsch/Umeyama on co-observed positions, with a covariance (module docstring).
+
+    Deterministic for the same inputs; work bounded by the config (candidates, hypotheses, ticks)."""
+
+    def __init__(self, config: TrackPoseConfig | None = None, planar: bool = False) -> None:
+        self.config = config or TrackPoseConfig()
+        self.planar = bool(planar)
+        self._ticks: dict[int, tuple[TrackSnapshot, TrackSnapshot]] = {}
+        self.last_candidates = 0
+        self.last_hypotheses = 0
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.planar else 3
+
+    def add(self, tick: int, a: TrackSnapshot, b: TrackSnapshot) -> None:
+        """Both cameras' tracks at the same grid tick (a tick already held is replaced). Snapshots are
+        sanitized (`TrackSnapshot.sanitized`); ticks older than `fit_ticks` before the newest are dropped."""
+        try:
+            tick = int(tick)
+        except (TypeError, ValueError, OverflowError):
+            return
+        sa = TrackSnapshot.sanitized(getattr(a, "ids", ()), getattr(a, "positions", ()), getattr(a, "covariances", ()))
+        sb = TrackSnapshot.sanitized(getattr(b, "ids", ()), getattr(b, "positions", ()), getattr(b, "covariances", ()))
+        self._ticks[tick] = (sa, sb)
+        newest = max(self._ticks)
+        if len(self._ticks) > self.config.fit_ticks or min(self._ticks) <= newest - self.config.fit_ticks:
+            self.forget_before(newest - self.config.fit_ticks + 1)
+
+    def forget_before(self, tick: int) -> None:
+        """Drop every co-observation before `tick`."""
+        for k in [k for k in self._ticks if k < tick]:
+            del self._ticks[k]
+
+    def ticks(self) -> list[int]:
+        return sorted(self._ticks)
+
+    def snapshot(self, tick: int) -> tuple[TrackSnapshot, TrackSnapshot] | None:
+        return self._ticks.get(tick)
+
+    def estimate(self) -> TrackPose:
+        """The pose from the held co-observations (module docstring), or why there is none."""
+        cfg, planar, d = self.config, self.planar, self.dim
+        ticks = self.ticks()
+        if not ticks:
+            return _not_ok(NO_DATA, "no co-observations held", planar)
+        newest = ticks[-1]
+        # Dense arrays on the grid (missing ticks are rows with nothing valid).
+        grid = list(range(max(ticks[0], newest - cfg.fit_ticks + 1), newest + 1))
+        empty = TrackSnapshot.empty()
+        snaps = [self._ticks.get(k, (empty, empty)) for k in grid]
+        A, B = _dense([s[0] for s in snaps], d), _dense([s[1] for s in snaps], d)
+        w0 = max(0, len(grid) - cfg.window_ticks)
+        win = slice(w0, len(grid))
+        va, vb = A.valid[win], B.valid[win]
+        common = np.einsum("ta,tb->ab", va.astype(np.int32), vb.astype(np.int32))
+        ci, cj = np.nonzero(common >= cfg.min_common_ticks)
+        if len(ci) < 2:
+            return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(ci)} track pairs co-visible on {cfg.min_common_ticks}+ ticks of "
+                           f"the last {cfg.window_ticks}, need 2 for a fit", planar)
+        if len(ci) > cfg.max_candidates:
+            keep = np.sort(np.argsort(-common[ci, cj], kind="stable")[: cfg.max_candidates])
+            ci, cj = ci[keep], cj[keep]
+        gate = cfg.gate_probability
+        # Shape test: the distance walked over a lag is the same in both frames.
+        PA, PB, CA, CB = A.P[win][:, ci], B.P[win][:, cj], A.C[win][:, ci], B.C[win][:, cj]  # (T, C, d[, d])
+        both = va[:, ci] & vb[:, cj]
+        lag = max(1, (cfg.min_common_ticks + 1) // 2)
+        ok_shape = np.ones(len(ci), bool)
+        if both.shape[0] > lag:
+            m = both[:-lag] & both[lag:]
+            da, db = PA[lag:] - PA[:-lag], PB[lag:] - PB[:-lag]
+            na, nb = np.linalg.norm(da, axis=-1), np.linalg.norm(db, axis=-1)
+            ua = np.nan_to_num(da / np.maximum(na, 1e-9)[..., None])
+            ub = np.nan_to_num(db / np.maximum(nb, 1e-9)[..., None])
+            var = _quad(ua, CA[lag:] + CA[:-lag]) + _quad(ub, CB[lag:] + CB[:-lag]) + _MIN_VAR
+            z2 = np.where(m, (np.nan_to_num(na) - np.nan_to_num(nb)) ** 2 / var, 0.0).sum(0)
+            dof = m.sum(0)
+            ok_shape = (dof == 0) | (z2 <= chi2.ppf(gate, np.maximum(dof, 1)))
+        ci, cj = ci[ok_shape], cj[ok_shape]
+        PA, PB, CA, CB, both = PA[:, ok_shape], PB[:, ok_shape], CA[:, ok_shape], CB[:, ok_shape], both[:, ok_shape]
+        self.last_candidates = len(ci)
+        if len(ci) < 2:
+            return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(ci)} co-visible track pairs keep their shape in both views, "
+                           "need 2 for a fit", planar)
+        # Sampled ticks for the pair-of-pairs distance test and the hypothesis scores.
+        rows = _sample_rows(len(grid) - w0, cfg.score_ticks) + w0
+        sPa, sPb = np.nan_to_num(A.P[rows]), np.nan_to_num(B.P[rows])  # (S, N, d)
+        sCa, sCb = A.C[rows], B.C[rows]
+        sva, svb = A.valid[rows], B.valid[rows]
+        DA = sPa[:, :, None] - sPa[:, None, :]
+        DB = sPb[:, :, None] - sPb[:, None, :]
+        nA, nB = np.linalg.norm(DA, axis=-1), np.linalg.norm(DB, axis=-1)
+        uA, uB = DA / np.maximum(nA, 1e-9)[..., None], DB / np.maximum(nB, 1e-9)[..., None]
+        varA = np.einsum("tabi,taij,tabj->tab", uA, sCa, uA) + np.einsum("tabi,tbij,tabj->tab", uA, sCa, uA)
+        varB = np.einsum("tabi,taij,tabj->tab", uB, sCb, uB) + np.einsum("tabi,tbij,tabj->tab", uB, sCb, uB)
+        mA = sva[:, :, None] & sva[:, None, :]
+        mB = svb[:, :, None] & svb[:, None, :]
+        ix, jx = np.ix_(ci, ci), np.ix_(cj, cj)
+        mm = mA[:, ix[0], ix[1]] & mB[:, jx[0], jx[1]]  # (S, C, C)
+        z2 = np.where(mm, (nA[:, ix[0], ix[1]] - nB[:, jx[0], jx[1]]) ** 2
+                      / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
+        dof = mm.sum(0)
+        distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
+        compatible = distinct & (dof >= 2) & (z2 <= chi2.ppf(gate, np.maximum(dof, 1)))
+        c1, c2 = np.nonzero(np.triu(compatible, 1))
+        if len(c1) == 0:
+            return _not_ok(TOO_FEW_ASSOCIATIONS, f"no two of {len(ci)} candidate track pairs keep their distance in "
+                           "both views", planar)
+        if len(c1) > cfg.max_hypotheses:
+            pick = np.sort(np.random.default_rng(cfg.seed).choice(len(c1), cfg.max_hypotheses, replace=False))
+            c1, c2 = c1[pick], c2[pick]
+        self.last_hypotheses = len(c1)
+        # Minimal fits: both pairs' positions over the window, weighted by their (isotropic) precision.
+        isoA = np.trace(CA, axis1=-2, axis2=-1) / d
+        isoB = np.trace(CB, axis1=-2, axis2=-1) / d
+        wts = np.where(both, 1.0 / (isoA + isoB + _MIN_VAR), 0.0)  # (T, C)
+        Ph = np.concatenate([np.nan_to_num(PA[:, c1]), np.nan_to_num(PA[:, c2])], 0).transpose(1, 0, 2)
+        Qh = np.concatenate([np.nan_to_num(PB[:, c1]), np.nan_to_num(PB[:, c2])], 0).transpose(1, 0, 2)
+        Wh = np.concatenate([wts[:, c1], wts[:, c2]], 0).T
+        Rh, th = weighted_kabsch(Ph, Qh, Wh)  # (H, d, d), (H, d)
+        # Scores: candidates whose sampled positions fit the hypothesis (isotropic bound of the covariances).
+        srow = rows - w0
+        sP, sQ, sm = np.nan_to_num(PA[srow]), np.nan_to_num(PB[srow]), both[srow]  # (S, C, d)
+        lmax = np.linalg.eigvalsh(CA[srow])[..., -1] + np.linalg.eigvalsh(CB[srow])[..., -1] + _MIN_VAR  # (S, C)
+        res = sQ[None] - np.einsum("hij,scj->hsci", Rh, sP) - th[:, None, None, :]
+        e2 = np.where(sm[None], np.sum(res**2, -1) / lmax[None], 0.0).sum(1)  # (H, C)
+        mdof = d * sm.sum(0)  # (C,)
+        fits = (mdof[None] >= d) & (e2 <= chi2.ppf(gate, np.maximum(mdof, 1))[None])
+        raw = fits.sum(1)
+        top = np.argsort(-raw, kind="stable")[: min(8, len(raw))]
+        scored = []
+        for h in top:
+            chosen = _one_to_one(np.nonzero(fits[h])[0], ci, cj, e2[h] / np.maximum(mdof, 1), both)
+            scored.append((len(chosen), int(h), chosen))
+        scored.sort(key=lambda s: (-s[0], s[1]))
+        best_n, best_h, chosen = scored[0]
+        R, t = Rh[best_h], th[best_h]
+        # Refinement on every co-observation of the associated tracks, re-associating with the full covariances.
+        pairs = [(int(ci[c]), int(cj[c])) for c in chosen]
+        rho, H, r, e, pts = 0.0, np.eye(3 if planar else 6), np.zeros((0, d)), np.zeros((0, d)), _points(A, B, [])
+        for _ in range(cfg.refine_iterations):
+            pts = _points(A, B, pairs)
+            if len(pts.p) < d + 1:
+                break
+            R, t, H, r, e = _gauss_newton(pts, R, t, 3)
+            rho = _lag1_correlation(pts, e)
+            shrink = (1 - rho) / (1 + rho)
+            S = _rotated_cov(R, CA.reshape(-1, d, d), CB.reshape(-1, d, d)).reshape(CA.shape)
+            rr = np.nan_to_num(PB - np.einsum("ij,tcj->tci", R, PA) - t)
+            m2 = np.where(both, np.einsum("tci,tcij,tcj->tc", rr, np.linalg.inv(S), rr), 0.0).sum(0) * shrink
+            n_dof = np.maximum(d * both.sum(0) * shrink, 1.0)
+            good = np.nonzero(m2 <= chi2.ppf(gate, n_dof))[0]
+            new = [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, ci, cj, m2 / n_dof, both)]
+            if sorted(new) == sorted(pairs):
+                break
+            pairs = new
+        id_pairs = tuple((int(A.ids[i]), int(B.ids[j])) for i, j in sorted(pairs))
+        n_pts = len(pts.p)
+        k = 3 if planar else 6
+        dof_fit = max(d * n_pts - k, 1)
+        scale = max(1.0, float(np.sum(e**2)) / dof_fit) if n_pts else 1.0
+        common_kw = dict(associations=len(pairs), points=n_pts, pairs=id_pairs, correlation=rho, scale=scale,
+                         residual_m=float(np.sqrt(np.mean(np.sum(r**2, 1)))) if n_pts else math.nan)
+        if len(pairs) < cfg.min_associations:
+            return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(pairs)} track pairs associated, need {cfg.min_associations} "
+                           "(the minimal fit's two and one that confirms it)", planar, **common_kw)
+        if n_pts < cfg.min_points:
+            return _not_ok(TOO_FEW_POINTS, f"{n_pts} co-observed positions, need {cfg.min_points}", planar, **common_kw)
+        # A conflicting explanation that explains nearly as much: refuse rather than pick.
+        best_set = set(pairs)
+        for n_alt, h, alt in scored[1:]:
+            alt_set = {(int(ci[c]), int(cj[c])) for c in alt}
+            # the same explanation seen through other ids shares most of its pairs with the final set
+            if n_alt >= max(cfg.ambiguity_ratio * best_n, 2) and len(alt_set & best_set) < len(alt_set) / 2:
+                dw = float(np.degrees(np.linalg.norm(log_so3(_embed(Rh[h], th[h])[0].T @ _embed(R, t)[0]))))
+                return _not_ok(AMBIGUOUS, f"a conflicting association explains {n_alt} pairs against {best_n} "
+                               f"(rotation {dw:.1f} deg apart)", planar, **common_kw)
+        try:
+            cov_k = np.linalg.inv(H) * scale * (1 + rho) / (1 - rho)
+        except np.linalg.LinAlgError:
+            cov_k = np.full((k, k), np.inf)
+        cov = np.zeros((6, 6))
+        idx = [2, 3, 4] if planar else list(range(6))
+        cov[np.ix_(idx, idx)] = cov_k
+        rot_sig = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0)))
+        tr_sig = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        common_kw.update(rotation_sigma_deg=rot_sig, translation_sigma_m=tr_sig)
+        if not (np.all(np.isfinite(cov)) and rot_sig <= cfg.max_rotation_sigma_deg and tr_sig <= cfg.max_translation_sigma_m):
+            return _not_ok(DEGENERATE_MOTION, f"the co-observed motion leaves the pose undetermined: rotation sigma "
+                           f"{rot_sig:.2f} deg (max {cfg.max_rotation_sigma_deg}), translation sigma {tr_sig:.3f} m "
+                           f"(max {cfg.max_translation_sigma_m})", planar, **common_kw)
+        R3, t3 = _embed(R, t)
+        return TrackPose("ok", "", f"{len(pairs)} pedestrians seen by both cameras, {n_pts} co-observed positions, "
+                         f"rotation sigma {rot_sig:.2f} deg, translation sigma {tr_sig:.3f} m", R3, t3, cov,
+                         planar=planar, **common_kw)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------- monitor
+
+
+def pair_chi2(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSnapshot,
+              pairs: tuple[tuple[int, int], ...], planar: bool, pose_cov: np.ndarray | None = None
+              ) -> dict[tuple[int, int], float]:
+    """(id_a, id_b) -> r^T S^-1 r of each associated pair present in both snapshots under pose (R, t),
+    r = q - R p - t, S = R Ca R^T + Cb (+ the pose's own covariance mapped through the fit when given);
+    d = 2 (planar, X and Y) or 3 degrees of freedom each."""
+    R, t = pose
+    d = 2 if planar else 3
+    ia = {int(k): n for n, k in enumerate(a.ids)}
+    ib = {int(k): n for n, k in enumerate(b.ids)}
+    present = [(x, y) for x, y in pairs if x in ia and y in ib]
+    if not present:
+        return {}
+    na = np.array([ia[x] for x, _ in present])
+    nb = np.array([ib[y] for _, y in present])
+    p, q = a.positions[na], b.positions[nb]
+    Rp = p @ R.T
+    S = np.einsum("ij,njk,lk->nil", R, a.covariances[na], R) + b.covariances[nb]
+    if pose_cov is not None:
+        jac = np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)
+        S = S + np.einsum("nai,ij,nbj->nab", jac, pose_cov, jac)
+    r = q - Rp - t
+    S, r = S[:, :d, :d], r[:, :d]
+    m = np.einsum("ni,nij,nj->n", r, np.linalg.inv(S), r)
+    return {pr: float(v) for pr, v in zip(present, m)}
+
+
+@dataclass(frozen=True, eq=False)
+class MonitorStatus:
+    """The monitor after one step.
+
+    state: "searching" (no pose yet) | "ok" (`pose` fits the recent co-observations) | "changed" (the accepted
+    pose no longer fits: camera bumped? withhold B's data until "ok" again). pose: the accepted from-tracks pose
+    (None while searching and after "changed"). accepted_now: a new pose was accepted at this step (from
+    searching or changed). reference_agrees: does the `reference` pose given to step() fit the recent
+    co-observations? None: no reference or too little evidence. detail: one sentence. refined_now: the accepted
+    pose was replaced by a sharper estimate consistent with it. statistic, threshold: the change test's
+    (correlation-corrected) chi-square over the window and its alarm level (NaN when not tested).
+    """
+
+    state: str
+    pose: TrackPose | None
+    accepted_now: bool
+    reference_agrees: bool | None
+    detail: str
+    refined_now: bool = False
+    statistic: float = math.nan
+    threshold: float = math.nan
+
+
+class PoseMonitor:
+    """One camera pair over time: accumulate, accept, watch, notice a change, re-estimate (a state machine over
+    TrackPoseEstimator). Deterministic for the same inputs; bounded work per step (the full estimate only every
+    `estimate_every_ticks`).
+
+    The change test: over the last `monitor_ticks` ticks, X = sum of the associated pairs' r^T S^-1 r under the
+    accepted pose (S includes the pose's covariance), divided by the fit's chi-square scale and multiplied by
+    (1 - rho) / (1 + rho) for the residuals' lag-1 correlation, against the chi-square quantile of
+    1 - false_alarm_rate at as many (equally corrected) degrees of freedom. With three pairs or more the pair
+    with the largest share is left out (one track that switched pedestrian is not a bumped camera; this only
+    lowers the false-alarm rate) and dropped from the associations if it fails on its own.
+    After a change the estimator forgets everything before the most likely change tick (a CUSUM-style split of
+    the window) and searches again."""
+
+    def __init__(self, config: TrackPoseConfig | None = None, planar: bool = False) -> None:
+        self.config = config or TrackPoseConfig()
+        self.planar = bool(planar)
+        self.estimator = TrackPoseEstimator(self.config, self.planar)
+        self.state = "searching"
+        self.pose: TrackPose | None = None
+        self.last_estimate: TrackPose | None = None
+        self._pairs: tuple[tuple[int, int], ...] = ()
+        self._window: deque[tuple[int, dict[tuple[int, int], float]]] = deque()
+        self._last_estimate_tick: int | None = None
+
+    def _due(self, tick: int) -> bool:
+        return self._last_estimate_tick is None or tick - self._last_estimate_tick >= self.config.estimate_every_ticks \
+            or tick < self._last_estimate_tick
+
+    def _estimate(self, tick: int) -> TrackPose:
+        self._last_estimate_tick = tick
+        self.last_estimate = self.estimator.estimate()
+        return self.last_estimate
+
+    def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
+              ) -> tuple[float, float, tuple[int, int] | None, bool]:
+        """(statistic, threshold, the left-out pair, whether it fails alone) of the change test over `window`."""
+        d = 2 if self.planar else 3
+        per: dict[tuple[int, int], list[float]] = {}
+        for tick_stats in window:
+            for pr, v in tick_stats.items():
+                per.setdefault(pr, []).append(v)
+        if not per:
+            return math.nan, math.nan, None, False
+        shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
+        dof_shrink = (1 - rho) / (1 + rho)
+        worst = None
+        worst_fails = False
+        if len(per) >= 3:
+            worst = max(per, key=lambda pr: sum(per[pr]) / len(per[pr]))
+            wv = per.pop(worst)
+            wd = max(d * len(wv) * dof_shrink, 1.0)
+            worst_fails = sum(wv) * shrink > chi2.isf(self.config.false_alarm_rate, wd)
+        x = sum(sum(v) for v in per.values()) * shrink
+        dof = max(d * sum(len(v) for v in per.values()) * dof_shrink, 1.0)
+        return float(x), float(chi2.isf(self.config.false_alarm_rate, dof)), worst, bool(worst_fails)
+
+    def _reference(self, reference: tuple[np.ndarray, np.ndarray] | None) -> bool | None:
+        if reference is None or not self._pairs:
+            return None
+        try:
+            R, t = np.asarray(reference[0], dtype=float), np.asarray(reference[1], dtype=float).reshape(3)
+            if R.shape != (3, 3) or not (np.isfinite(R).all() and np.isfinite(t).all()):
+                return None
+        except (TypeError, ValueError, IndexError):
+            return None
+        est = self.estimator
+        window = []
+        for k in est.ticks()[-self.config.monitor_ticks:]:
+            snap = est.snapshot(k)
+            if snap is not None:
+                window.append(pair_chi2((R, t), snap[0], snap[1], self._pairs, self.planar))
+        scale = self.pose.scale if self.pose else (self.last_estimate.scale if self.last_estimate else 1.0)
+        rho = self.pose.correlation if self.pose else (self.last_estimate.correlation if self.last_estimate else 0.0)
+        x, thr, _, _ = self._test(window, scale, rho)
+        if not math.isfinite(x):
+            return None
+        return bool(x <= thr)
+
+    def step(self, tick: int, a: TrackSnapshot, b: TrackSnapshot,
+             reference: tuple[np.ndarray, np.ndarray] | None = None) -> MonitorStatus:
+        """Add the tick's co-observations and advance the state machine (class docstring)."""
+        est = self.estimator
+        est.add(tick, a, b)
+        try:
+            tick = int(tick)
+        except (TypeError, ValueError, OverflowError):
+            return MonitorStatus(self.state, self.pose, False, None, f"tick {tick!r} is not an integer: ignored")
+        snap = est.snapshot(tick)
+        accepted = refined = False
+        stat = thr = math.nan
+        detail = ""
+        if self.state == "ok" and self.pose is not None and snap is not None:
+            assert self.pose.R is not None and self.pose.t is not None
+            stats = pair_chi2((self.pose.R, self.pose.t), snap[0], snap[1], self._pairs, self.planar, self.pose.covariance)
+            self._window.append((tick, stats))
+            while self._window and self._window[0][0] <= tick - self.config.monitor_ticks:
+                self._window.popleft()
+            stat, thr, worst, worst_fails = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
+            if math.isfinite(stat) and stat > thr:
+                change = self._change_tick()
+                self.state, self.pose = "changed", None
+                est.forget_before(change)
+                self._window.clear()
+                self._last_estimate_tick = None
+                detail = (f"the accepted pose no longer fits: chi-square {stat:.1f} over the last "
+                          f"{self.config.monitor_ticks} ticks against {thr:.1f}; evidence before tick {change} forgotten")
+            elif worst is not None and worst_fails:
+                self._pairs = tuple(p for p in self._pairs if p != worst)
+                detail = f"association {worst} no longer fits alone: dropped"
+        if self.state in ("searching", "changed"):
+            if self._due(tick):
+                p = self._estimate(tick)
+                if p.ok:
+                    self.state, self.pose, self._pairs, accepted = "ok", p, p.pairs, True
+                    self._window.clear()
+                    detail = f"accepted: {p.detail}"
+                elif not detail:
+                    detail = f"{p.status} ({p.reason}): {p.detail}"
+            elif not detail:
+                detail = "searching" if self.state == "searching" else "changed: re-estimating"
+        elif self.state == "ok" and self._due(tick):
+            p = self._estimate(tick)
+            if p.ok and self.pose is not None and self._consistent(p, self.pose):
+                self.pose, self._pairs, refined = p, p.pairs, True
+                detail = detail or f"refined: {p.detail}"
+        if not detail:
+            detail = "the accepted pose fits the recent co-observations" if self.state == "ok" else self.state
+        return MonitorStatus(self.state, self.pose, accepted, self._reference(reference), detail, refined, stat, thr)
+
+    def _change_tick(self) -> int:
+        """The most likely first tick after the change in the current window: the split maximising the sum of
+        (statistic - degrees of freedom) after it."""
+        d = 2 if self.planar else 3
+        entries = list(self._window)
+        if not entries:
+            return 0
+        excess = np.array([sum(s.values()) - d * len(s) for _, s in entries])
+        tail = np.cumsum(excess[::-1])[::-1]
+        return int(entries[int(np.argmax(tail))][0])
+
+    def _consistent(self, new: TrackPose, old: TrackPose) -> bool:
+        """Whether `new` is within the chi-square gate (gate_probability, 6 or 3 dof) of `old` under their summed
+        covariances: a refinement, not a different pose."""
+        assert new.R is not None and old.R is not None and new.t is not None and old.t is not None
+        assert new.covariance is not None and old.covariance is not None
+        dv = np.concatenate([log_so3(new.R @ old.R.T), new.t - old.t])
+        idx = [2, 3, 4] if self.planar else list(range(6))
+        C = (new.covariance + old.covariance)[np.ix_(idx, idx)]
+        try:
+            m = float(dv[idx] @ np.linalg.solve(C, dv[idx]))
+        except np.linalg.LinAlgError:
+            return False
+        return m <= chi2.ppf(self.config.gate_probability, len(idx))

@@ -1,0 +1,288 @@
+"""ego.pose.from_tracks on synthetic crowds: pure arrays, a known pose, covariance-scaled noise.
+
+Camera A's frame is OpenCV's (x right, y down, z forward); the pedestrians' tracked points walk on a level plane
+0.6 m below the cameras' height, 4-10 m in front of A; camera B at the known pose X_B = R X_A + t sees the same
+people. Position noise follows the depth model (sigma = 0.01 + 0.0015 z^2 m along the ray, 2 px across it at
+460 px focal length), drawn from exactly the covariance each track reports.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from ego.pose.from_tracks import (
+    AMBIGUOUS,
+    DEGENERATE_MOTION,
+    PENDING_REASONS,
+    REFUSED_REASONS,
+    PoseMonitor,
+    TrackPoseConfig,
+    TrackPoseEstimator,
+    TrackSnapshot,
+    log_so3,
+)
+from shared.errors import ConfigError
+
+
+def depth_cov(X: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) m^2: the depth model's covariance of camera-frame points X (n, 3)."""
+    r = np.linalg.norm(X, axis=1)
+    u = X / r[:, None]
+    lateral = 2.0 / 460.0 * r
+    along = 0.01 + 0.0015 * X[:, 2] ** 2
+    return lateral[:, None, None] ** 2 * np.eye(3) + (along**2 - lateral**2)[:, None, None] * np.einsum("ni,nj->nij", u, u)
+
+
+def pan(deg: float) -> np.ndarray:
+    """Rotation about the camera's y axis (a level camera turning left/right)."""
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def crowd(rng: np.random.Generator, n: int, T: int, centre: tuple[float, float, float] = (0.0, 0.6, 7.0)) -> np.ndarray:
+    """(T, n, 3) camera-A positions of n random walkers at about 0.8-1.5 m/s, kept within 3.5 m of `centre`."""
+    c = np.array(centre)
+    p = c + rng.uniform(-3, 3, (n, 3)) * np.array([1.0, 0.0, 1.0])
+    p[:, 1] += rng.normal(0, 0.05, n)
+    heading, speed = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.8, 1.5, n)
+    out = np.zeros((T, n, 3))
+    for k in range(T):
+        heading += rng.normal(0, 0.15, n)
+        far = np.linalg.norm((p - c)[:, [0, 2]], axis=1) > 3.5
+        heading[far] = np.arctan2(c[2] - p[far, 2], c[0] - p[far, 0])
+        p = p + 0.4 * speed[:, None] * np.stack([np.cos(heading), np.zeros(n), np.sin(heading)], 1)
+        out[k] = p
+    return out
+
+
+def observe(rng: np.random.Generator, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    C = depth_cov(X)
+    return X + np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.normal(size=X.shape)), C
+
+
+def snapshots(rng: np.random.Generator, world_a: np.ndarray, world_b: np.ndarray, R: np.ndarray, t: np.ndarray,
+              ids_a: np.ndarray, ids_b: np.ndarray) -> list[tuple[TrackSnapshot, TrackSnapshot]]:
+    """Per tick, A's view of `world_a` (T, na, 3) and B's of `world_b` (T, nb, 3) (both in A's frame)."""
+    out = []
+    for k in range(len(world_a)):
+        pa, ca = observe(rng, world_a[k])
+        pb, cb = observe(rng, world_b[k] @ R.T + t)
+        out.append((TrackSnapshot(ids_a.astype(np.int64), pa, ca), TrackSnapshot(ids_b.astype(np.int64), pb, cb)))
+    return out
+
+
+def scene(seed: int, shared: int = 8, only: int = 3, T: int = 40, yaw: float = 90.0,
+          t: tuple[float, float, float] = (6.0, 0.0, 6.0)):
+    """`shared` pedestrians both see, `only` more that only A sees and `only` that only B sees; ids unrelated."""
+    rng = np.random.default_rng(seed)
+    R, tt = pan(yaw), np.array(t)
+    W = crowd(rng, shared + 2 * only, T)
+    a_cols = list(range(shared + only))
+    b_cols = list(range(shared)) + list(range(shared + only, shared + 2 * only))
+    ids_a = rng.permutation(1000)[: len(a_cols)]
+    ids_b = rng.permutation(1000)[: len(b_cols)] + 5000
+    truth_pairs = {(int(ids_a[k]), int(ids_b[k])) for k in range(shared)}
+    return snapshots(rng, W[:, a_cols], W[:, b_cols], R, tt, ids_a, ids_b), R, tt, truth_pairs
+
+
+def error_vector(pose, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(6,) (rotation vector rad, translation m) of the estimate against truth, in the covariance's convention."""
+    return np.concatenate([log_so3(pose.R @ R.T), pose.t - t])
+
+
+def feed(est: TrackPoseEstimator, snaps, start: int = 0) -> None:
+    for k, (a, b) in enumerate(snaps):
+        est.add(start + k, a, b)
+
+
+def test_recovers_the_pose_within_its_sigma_over_many_seeds() -> None:
+    nees, seeds, missed = [], range(12), 0
+    for seed in seeds:
+        snaps, R, t, truth_pairs = scene(seed)
+        est = TrackPoseEstimator()
+        feed(est, snaps)
+        pose = est.estimate()
+        assert pose.ok, (seed, pose.reason, pose.detail)
+        assert set(pose.pairs) <= truth_pairs, seed  # no distractor, no wrong pairing
+        missed += len(truth_pairs - set(pose.pairs))
+        assert pose.covariance is not None and pose.covariance.shape == (6, 6)
+        e = error_vector(pose, R, t)
+        nees.append(float(e @ np.linalg.solve(pose.covariance, e)))
+    # each gate passes a true pair with probability 0.999: of 96 shared pedestrians nearly all are found
+    assert missed <= 3, missed
+    # calibrated: the summed normalised errors are chi-square with 6 dof per seed
+    assert sum(nees) <= chi2.ppf(0.999, 6 * len(seeds)), nees
+    assert sum(nees) >= chi2.ppf(0.001, 6 * len(seeds)), nees  # and not grossly pessimistic
+
+
+def test_ids_that_change_mid_window_are_still_associated() -> None:
+    snaps, R, t, _ = scene(3, T=40)
+    est = TrackPoseEstimator()
+    for k, (a, b) in enumerate(snaps):
+        if k >= 20:  # A's tracker restarts every track with new ids halfway through
+            a = TrackSnapshot(a.ids + 100000, a.positions, a.covariances)
+        est.add(k, a, b)
+    pose = est.estimate()
+    assert pose.ok, pose.detail
+    assert pose.covariance is not None
+    e = error_vector(pose, R, t)
+    assert float(e @ np.linalg.solve(pose.covariance, e)) <= chi2.ppf(0.999, 6)
+
+
+def test_a_single_straight_walker_is_not_accepted() -> None:
+    rng = np.random.default_rng(0)
+    T = 30
+    walk = np.array([-2.0, 0.6, 6.0]) + np.outer(0.4 * 1.2 * np.arange(T), [1.0, 0.0, 0.2])
+    snaps = snapshots(rng, walk[:, None], walk[:, None], pan(90), np.array([6.0, 0.0, 6.0]), np.array([1]), np.array([2]))
+    est = TrackPoseEstimator()
+    feed(est, snaps)
+    pose = est.estimate()
+    assert pose.status == "pending" and pose.reason in PENDING_REASONS and pose.R is None
+
+
+def test_walkers_on_one_straight_line_are_degenerate() -> None:
+    # four people walking single file along one line: rotation about that line is undetermined
+    rng = np.random.default_rng(1)
+    T = 30
+    base = np.array([-3.0, 0.6, 6.0]) + np.outer(0.4 * 1.2 * np.arange(T), [1.0, 0.0, 0.3])
+    world = np.stack([base + g * np.array([1.0, 0.0, 0.3]) for g in (0.0, 1.5, 3.0, 4.5)], 1)
+    snaps = snapshots(rng, world, world, pan(90), np.array([6.0, 0.0, 6.0]), np.arange(4), np.arange(4) + 10)
+    est = TrackPoseEstimator()
+    feed(est, snaps)
+    pose = est.estimate()
+    assert not pose.ok
+    assert pose.reason in (DEGENERATE_MOTION, AMBIGUOUS), pose.detail
+
+
+def test_unrelated_track_sets_are_never_accepted() -> None:
+    accepted = []
+    for seed in range(15):
+        rng = np.random.default_rng(100 + seed)
+        T = 40
+        wa, wb = crowd(rng, 8, T), crowd(rng, 8, T)  # two different crowds
+        snaps = snapshots(rng, wa, wb, pan(120), np.array([5.0, 0.0, 8.0]), np.arange(8), np.arange(8) + 50)
+        est = TrackPoseEstimator()
+        feed(est, snaps)
+        pose = est.estimate()
+        assert pose.status in ("pending", "refused") and pose.reason in PENDING_REASONS + REFUSED_REASONS
+        accepted.append(pose.ok)
+    assert not any(accepted)
+
+
+def test_planar_mode_on_ground_frame_tracks() -> None:
+    nees = []
+    for seed in range(6):
+        rng = np.random.default_rng(200 + seed)
+        T, n = 40, 7
+        W = crowd(rng, n, T)[..., [0, 2, 1]] * np.array([1.0, 1.0, 0.0])  # ground frame: X, Y on the plane, Z = 0
+        yaw = math.radians(140.0)
+        R = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+        t = np.array([3.0, -9.0, 0.0])
+        est = TrackPoseEstimator(planar=True)
+        for k in range(T):
+            cov = np.tile(np.diag([0.15**2, 0.15**2, 1e-6]), (n, 1, 1))
+            pa = W[k] + rng.normal(0, 0.15, (n, 3)) * np.array([1, 1, 0])
+            pb = W[k] @ R.T + t + rng.normal(0, 0.15, (n, 3)) * np.array([1, 1, 0])
+            est.add(k, TrackSnapshot(np.arange(n), pa, cov), TrackSnapshot(np.arange(n) + 7, pb, cov))
+        pose = est.estimate()
+        assert pose.ok and pose.planar, pose.detail
+        assert pose.R is not None and pose.t is not None and pose.covariance is not None
+        assert np.allclose(pose.R[2], [0, 0, 1]) and pose.t[2] == 0.0
+        assert np.all(pose.covariance[[0, 1, 5]] == 0)
+        e = error_vector(pose, R, t)[[2, 3, 4]]
+        nees.append(float(e @ np.linalg.solve(pose.covariance[2:5, 2:5], e)))
+    assert sum(nees) <= chi2.ppf(0.999, 3 * len(nees)), nees
+
+
+def monitor_run(seed: int, T: int, turn_tick: int | None, turn_deg: float):
+    """PoseMonitor over a long crowd run; B turns (pans) by turn_deg about its own centre at turn_tick.
+    Returns the statuses and the true pose before and after."""
+    rng = np.random.default_rng(seed)
+    R, t = pan(90), np.array([6.0, 0.0, 6.0])
+    W = crowd(rng, 9, T)
+    mon = PoseMonitor()
+    statuses = []
+    R2, t2 = pan(turn_deg) @ R, pan(turn_deg) @ t  # X_B' = Rturn X_B
+    for k in range(T):
+        Rk, tk = (R2, t2) if turn_tick is not None and k >= turn_tick else (R, t)
+        pa, ca = observe(rng, W[k])
+        pb, cb = observe(rng, W[k] @ Rk.T + tk)
+        statuses.append(mon.step(k, TrackSnapshot(np.arange(9), pa, ca), TrackSnapshot(np.arange(9) + 20, pb, cb),
+                                 reference=(R, t)))
+    return statuses, (R, t), (R2, t2)
+
+
+def test_monitor_notices_a_5_degree_turn_and_re_accepts() -> None:
+    turn = 60
+    st, (R, t), (R2, t2) = monitor_run(7, 130, turn, 5.0)
+    first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+    assert first_ok < turn
+    assert all(s.state == "ok" for s in st[first_ok:turn])  # no false alarm before the turn
+    assert st[turn - 1].reference_agrees is True  # the true pose fits before the turn
+    changed = next(k for k in range(turn, len(st)) if st[k].state == "changed")
+    assert changed - turn <= 10  # noticed within 4 s
+    back = next(k for k in range(changed, len(st)) if st[k].accepted_now)
+    pose = st[back].pose
+    assert pose is not None and pose.ok
+    e = error_vector(pose, R2, t2)
+    assert float(e @ np.linalg.solve(pose.covariance, e)) <= chi2.ppf(0.999, 6)  # the new pose, not the old
+    assert st[-1].reference_agrees is False  # the old (reference) pose no longer fits
+
+
+def test_monitor_raises_no_alarm_on_a_steady_run() -> None:
+    st, _, _ = monitor_run(11, 400, None, 0.0)
+    first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+    alarms = sum(1 for s in st[first_ok:] if s.state == "changed")
+    # false_alarm_rate 1e-4 per tick: P(any alarm in 400 ticks) ~ 0.04
+    assert alarms == 0
+    assert sum(s.refined_now for s in st) >= 1  # the pose is refined as evidence accumulates
+    assert all(s.reference_agrees is not False for s in st[first_ok + 5:])
+
+
+def test_estimate_is_deterministic() -> None:
+    snaps, _, _, _ = scene(5)
+    poses = []
+    for _ in range(2):
+        est = TrackPoseEstimator()
+        feed(est, snaps)
+        poses.append(est.estimate())
+    assert poses[0].ok and poses[0].R is not None and poses[0].covariance is not None
+    assert np.array_equal(poses[0].R, poses[1].R)  # type: ignore[arg-type]
+    assert np.array_equal(poses[0].covariance, poses[1].covariance)  # type: ignore[arg-type]
+
+
+def test_hostile_inputs_do_not_raise() -> None:
+    est, mon = TrackPoseEstimator(), PoseMonitor()
+    odd = [
+        TrackSnapshot.empty(),
+        TrackSnapshot(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3))),
+        TrackSnapshot(np.array([1, 2]), np.zeros((3, 3)), np.zeros((2, 3, 3))),  # mismatched lengths
+        TrackSnapshot(np.array([1]), np.zeros((1, 2)), np.zeros((1, 3, 3))),  # 2-D positions
+        TrackSnapshot(np.array([1, 1, 2]), np.ones((3, 3)), np.tile(np.eye(3), (3, 1, 1))),  # repeated ids
+        TrackSnapshot(np.array([5]), np.array([[np.nan, 0, 1]]), np.eye(3)[None]),  # non-finite
+        TrackSnapshot(np.array([7]), np.ones((1, 3)), np.zeros((1, 3, 3))),  # zero covariance
+        TrackSnapshot(np.array([8]), np.ones((1, 3)), -np.eye(3)[None]),  # not positive definite
+        TrackSnapshot(np.array(["x"]), np.ones((1, 3)), np.eye(3)[None]),  # not integer ids
+    ]
+    for k in range(30):
+        a, b = odd[k % len(odd)], odd[(k * 7 + 3) % len(odd)]
+        est.add(k, a, b)
+        p = est.estimate()
+        assert p.status in ("ok", "pending", "refused")
+        s = mon.step(k, a, b, reference=(np.eye(3), np.zeros(3)) if k % 2 else (np.zeros((2, 2)), np.zeros(1)))
+        assert s.state in ("searching", "ok", "changed")
+    est.forget_before(10**9)
+    assert est.estimate().reason == "no_data"
+    clean = TrackSnapshot.sanitized([1, 1, 2], np.ones((3, 3)), np.tile(np.eye(3), (3, 1, 1)))
+    assert clean.ids.tolist() == [1, 2]
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ConfigError, match="window_ticks"):
+        TrackPoseConfig(window_ticks=1)
+    with pytest.raises(ConfigError, match="fit_ticks"):
+        TrackPoseConfig(window_ticks=30, fit_ticks=20)

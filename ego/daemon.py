@@ -245,6 +245,7 @@ class EgoDaemon:
             tick = tick_of(self.clock.now())
             pose_version = -1
             pose_seq = 0
+            last_pose_checks: list[str] = []  # the health status parts of the pose checks, as last published
             log.info("ego %s up on camera %s, forecaster %s; %s; recording %s", cfg.name, cfg.camera,
                      self.pipeline.forecaster.name, endpoints_text(cfg.bus), self.recording_files())
             sdnotify.ready(f"ego {cfg.name}: subscribed to {keys.everything(cfg.site)}")
@@ -287,9 +288,13 @@ class EgoDaemon:
                     pose_seq += len(self.poses_bytes)
                     pose_version = self.registry.version
                 self.update_health(tick)
+                pose_checks = tp.status_parts() if tp is not None else []
                 if tick % 5 == 0:
                     self.publish(hpub, self.health_bytes)
                     self.resync_liveliness(session, time.time())
+                elif pose_checks != last_pose_checks:  # a camera withheld, used again, found disagreeing: at once
+                    self.publish(hpub, self.health_bytes)
+                last_pose_checks = pose_checks
                 if self.recorder is not None:
                     self.recorder.maybe_flush()
                 self.retry_state(time.monotonic())

@@ -45,7 +45,7 @@ import numpy as np
 
 from ego.config import PoseFromTracksConfig
 from ego.pose.from_tracks import MonitorStatus, PoseMonitor, TrackPose, TrackSnapshot
-from ego.pose_registry import PoseEntry, PoseRegistry, agrees, compose
+from ego.pose_registry import PoseEntry, PoseRegistry, agrees, compose, rotation_angle_deg
 from shared.timegrid import time_of
 from shared.wire import TrackBatch
 
@@ -175,8 +175,8 @@ class TrackPoses:
         if status.state == "changed" and cam not in self.changed:
             self.changed.add(cam)
             self.counters[f"pose_tracks_changed_{cam}"] += 1
-            log.warning("pose of %s no longer fits the pedestrians both cameras see (bumped?): its tracks are "
-                        "withheld until a pose fits again (%s)", cam, status.detail)
+            log.warning("tick %d: pose of %s no longer fits the pedestrians both cameras see (bumped?): its tracks "
+                        "are withheld until a pose fits again (%s)", tick, cam, status.detail)
         placed = False
         if status.accepted_now and status.pose is not None and status.pose.status == "ok":
             placed = self.accept(tick, cam, entry_of(status.pose, tick), registry, out)
@@ -206,6 +206,11 @@ class TrackPoses:
         elif current.source == "stored" and (bumped or disagree(current, entry)):
             why = "replaced the stored pose"
             self.counters[f"pose_tracks_replaced_{cam}"] += 1
+            if not bumped:  # found disagreeing with the pedestrians, as a reference check would have
+                self.counters[f"pose_tracks_disagree_{cam}"] += 1
+                log.warning("the stored pose of %s disagrees with the pedestrians both cameras see (%.1f deg, "
+                            "%.2f m from their pose): replaced", cam, rotation_angle_deg(current.R @ entry.R.T),
+                            float(np.linalg.norm(current.t - entry.t)))
         elif current.source in FEATURES_SOURCES and bumped:
             why = f"replaced the {current.source} pose"
             self.counters[f"pose_tracks_replaced_{cam}"] += 1
@@ -220,8 +225,8 @@ class TrackPoses:
         self.disagreeing.discard(cam)
         self.counters[f"pose_tracks_accepted_{cam}"] += 1
         out.placed.append(cam)
-        log.info("pose of %s from co-observed pedestrians (%s%s): %d associations, rotation sigma %.2f deg, "
-                 "translation sigma %.3f m", cam, why, f", via {entry.via}" if entry.via else "", entry.inliers,
+        log.info("tick %d: pose of %s from co-observed pedestrians (%s%s): %d associations, rotation sigma %.2f "
+                 "deg, translation sigma %.3f m", tick, cam, why, f", via {entry.via}" if entry.via else "", entry.inliers,
                  entry.rot_std_deg, entry.trans_std_m)
         return True
 

@@ -14,9 +14,7 @@ import pytest
 
 from agent.sim.sources import SimulatedSource
 from ego.config import EgoConfig, load_ego_config
-from ego.forecast.registry import make_forecaster
 from ego.health import health_status
-from ego.pipeline import EgoPipeline
 from ego.pose.from_tracks import TrackPose
 from ego.pose_registry import PoseEntry, PoseRegistry, registry_from_config, rotation_angle_deg
 from ego.track_pose import TrackPoses, TrackPoseTick, chained_entry, disagree, entry_of, snapshot_of
@@ -81,6 +79,7 @@ def test_accepted_pose_goes_where_the_precedence_says() -> None:
     tp.accept(104, "cam1", new, reg, TrackPoseTick())
     assert reg.get("cam1") is conf and "cam1" in tp.changed  # withheld until the configured pose fits again
     assert tp.counters["pose_tracks_replaced_cam1"] == 2 and tp.counters["pose_tracks_verified_cam1"] == 1
+    assert tp.counters["pose_tracks_disagree_cam1"] == 1  # the stored pose, found disagreeing
     assert tp.status_parts() == ["pose changed, tracks withheld: cam1"]
 
 

@@ -45,6 +45,7 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import chi2
@@ -96,7 +97,7 @@ class TrackPoseConfig:
     max_rotation_sigma_deg: float = bounded(1.0, 0.001, 90.0)
     max_translation_sigma_m: float = bounded(0.15, 0.001, 100.0)
     max_candidates: int = bounded(256, 2, 10000)
-    max_hypotheses: int = bounded(128, 1, 100000)
+    max_hypotheses: int = bounded(64, 1, 100000)
     score_ticks: int = bounded(8, 2, 500)
     refine_iterations: int = bounded(4, 1, 50)
     false_alarm_rate: float = bounded(1e-4, 1e-12, 0.5)
@@ -155,7 +156,7 @@ class TrackSnapshot:
             c = 0.5 * (c + np.swapaxes(c, 1, 2))
             if len(c):
                 lam, vec = np.linalg.eigh(c)
-                c = np.einsum("nij,nj,nkj->nik", vec, np.maximum(lam, _MIN_VAR), vec)
+                c = (vec * np.maximum(lam, _MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
             return TrackSnapshot(i, p, c)
         except (TypeError, ValueError, OverflowError, np.linalg.LinAlgError):
             return TrackSnapshot.empty()
@@ -201,14 +202,41 @@ def _not_ok(reason: str, detail: str, planar: bool, **kw: object) -> TrackPose:
     return TrackPose(status, reason, detail, planar=planar, **kw)  # type: ignore[arg-type]
 
 
+@lru_cache(maxsize=4096)
+def _chi2_isf_cached(p: float, dof: float) -> float:
+    return float(chi2.isf(p, dof))
+
+
+def _chi2_isf(p: float, dof: float) -> float:
+    """chi2.isf at dof rounded to 0.01 (cached: the monitor asks every tick)."""
+    return _chi2_isf_cached(p, round(dof, 2))
+
+
+def _chi2_ppf(p: float, dof: float) -> float:
+    return _chi2_isf(1.0 - p, dof)
+
+
+@lru_cache(maxsize=64)
+def _chi2_table(p: float, n: int) -> np.ndarray:
+    return np.concatenate([[0.0], chi2.ppf(p, np.arange(1, n + 1))])
+
+
+def _chi2_ppf_int(p: float, dof: np.ndarray) -> np.ndarray:
+    """chi2.ppf(p, dof) for integer dof arrays (0 -> 0), from a cached table."""
+    dof = np.asarray(dof, dtype=int)
+    n = int(dof.max(initial=0))
+    return _chi2_table(p, max(64, 1 << max(n, 1).bit_length()))[dof]
+
+
 # ---------------------------------------------------------------------------------------------- geometry
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) cross-product matrices, skew(a) b = a x b."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    K = np.zeros((*v.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
@@ -249,14 +277,55 @@ def weighted_kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray) -> tuple[np.nda
         a = np.arctan2(s, c)
         R = np.stack([np.stack([np.cos(a), -np.sin(a)], -1), np.stack([np.sin(a), np.cos(a)], -1)], -2)
     else:
-        M = np.einsum("hn,hni,hnj->hij", w, Pc, Qc)
+        M = np.swapaxes(w[..., None] * Pc, 1, 2) @ Qc
         U, _, Vt = np.linalg.svd(M)
         V = np.swapaxes(Vt, -1, -2)
         D = np.tile(np.eye(3), (len(P), 1, 1))
         D[:, 2, 2] = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))  # no reflections
         R = V @ D @ np.swapaxes(U, -1, -2)
-    t = cq - np.einsum("hij,hj->hi", R, cp)
+    t = cq - (R @ cp[..., None])[..., 0]
     return R, t
+
+
+def inv_spd(S: np.ndarray) -> np.ndarray:
+    """Inverses of (..., d, d) symmetric positive definite matrices, d = 2 or 3, in closed form (adjugate; the
+    batched LAPACK call costs ~25x more for 3 x 3 blocks)."""
+    if S.shape[-1] == 2:
+        a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+        det = a * d - b * b
+        return np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    e, f, i = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    m00, m01, m02 = e * i - f * f, c * f - b * i, b * f - c * e
+    m11, m12, m22 = a * i - c * c, b * c - a * f, a * e - b * b
+    det = a * m00 + b * m01 + c * m02
+    return np.stack([np.stack([m00, m01, m02], -1), np.stack([m01, m11, m12], -1), np.stack([m02, m12, m22], -1)],
+                    -2) / det[..., None, None]
+
+
+def cholesky_factors(S: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The lower-triangular Cholesky factor of S (n, d, d) positive definite, d = 2 or 3, in closed form, as
+    its entries (l00, l10, l11[, l20, l21, l22]), each (n,)."""
+    l00 = np.sqrt(S[:, 0, 0])
+    l10 = S[:, 1, 0] / l00
+    l11 = np.sqrt(np.maximum(S[:, 1, 1] - l10**2, 1e-300))
+    if S.shape[-1] == 2:
+        return l00, l10, l11
+    l20 = S[:, 2, 0] / l00
+    l21 = (S[:, 2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(np.maximum(S[:, 2, 2] - l20**2 - l21**2, 1e-300))
+    return l00, l10, l11, l20, l21, l22
+
+
+def whiten(S: np.ndarray | tuple[np.ndarray, ...], r: np.ndarray) -> np.ndarray:
+    """L^-1 r for S = L L^T: S (n, d, d) positive definite or its `cholesky_factors`; r (n, d) or (n, d, k)."""
+    f = cholesky_factors(S) if isinstance(S, np.ndarray) else S
+    ex = (slice(None),) + (None,) * (r.ndim - 2)
+    e0 = r[:, 0] / f[0][ex]
+    e1 = (r[:, 1] - f[1][ex] * e0) / f[2][ex]
+    if len(f) == 3:
+        return np.stack([e0, e1], 1)
+    return np.stack([e0, e1, (r[:, 2] - f[3][ex] * e0 - f[4][ex] * e1) / f[5][ex]], 1)
 
 
 def _embed(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -283,17 +352,19 @@ class _Dense:
 
 
 def _dense(snaps: list[TrackSnapshot], d: int) -> _Dense:
-    ids = np.unique(np.concatenate([s.ids for s in snaps])) if snaps else np.zeros(0, np.int64)
-    T, N = len(snaps), len(ids)
-    P = np.full((T, N, d), np.nan)
-    C = np.tile(np.eye(d), (T, N, 1, 1))
-    valid = np.zeros((T, N), bool)
-    for k, s in enumerate(snaps):
-        if len(s.ids):
-            col = np.searchsorted(ids, s.ids)
-            P[k, col] = s.positions[:, :d]
-            C[k, col] = s.covariances[:, :d, :d]
-            valid[k, col] = True
+    T = len(snaps)
+    counts = [len(s.ids) for s in snaps]
+    if not T or not sum(counts):
+        return _Dense(np.zeros(0, np.int64), np.full((T, 0, d), np.nan), np.zeros((T, 0, d, d)), np.zeros((T, 0), bool))
+    all_ids = np.concatenate([s.ids for s in snaps])
+    ids, col = np.unique(all_ids, return_inverse=True)
+    row = np.repeat(np.arange(T), counts)
+    P = np.full((T, len(ids), d), np.nan)
+    C = np.tile(np.eye(d), (T, len(ids), 1, 1))
+    valid = np.zeros((T, len(ids)), bool)
+    P[row, col] = np.concatenate([s.positions for s in snaps])[:, :d]
+    C[row, col] = np.concatenate([s.covariances for s in snaps])[:, :d, :d]
+    valid[row, col] = True
     return _Dense(ids, P, C, valid)
 
 
@@ -329,31 +400,34 @@ def _points(A: _Dense, B: _Dense, pairs: list[tuple[int, int]]) -> _Points:
 
 
 def _rotated_cov(R: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,njk,lk->nil", R, ca, R) + cb
+    return rotate_cov(R, ca) + cb
 
 
-def _gauss_newton(pts: _Points, R: np.ndarray, t: np.ndarray, iterations: int
+def _gauss_newton(pts: _Points, R: np.ndarray, t: np.ndarray, iterations: int, final: bool = True
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Refine (R, t) (d = 2 or 3) on the Mahalanobis cost sum r^T S^-1 r, r = q - R p - t,
-    S = R Ca R^T + Cb. Returns R, t, the information matrix (k, k) of (w, d) (k = 3 planar: w_z, d_x, d_y; else
-    6), the residuals (n, d) and the whitened residuals (n, d)."""
+    S = R Ca R^T + Cb, by `iterations` Gauss-Newton steps on the whitened residuals L^-1 r (S = L L^T).
+    Returns R, t, the information matrix (k, k) of (w, d) at the result (k = 3 planar: w_z, d_x, d_y; else 6),
+    the residuals (n, d) and the whitened residuals (n, d); with `final` False the last three are those before
+    the last step (one evaluation less, for intermediate rounds)."""
     d = pts.p.shape[1]
     k = 3 if d == 2 else 6
+    n = len(pts.p)
+    eye = np.broadcast_to(np.eye(d), (n, d, d))
     for it in range(iterations + 1):
         Rp = pts.p @ R.T
         r = pts.q - Rp - t
-        S = _rotated_cov(R, pts.ca, pts.cb)
-        W = np.linalg.inv(S)
+        f = cholesky_factors(_rotated_cov(R, pts.ca, pts.cb))
         if d == 2:
-            jac = np.concatenate([np.stack([Rp[:, 1], -Rp[:, 0]], -1)[:, :, None], -np.broadcast_to(np.eye(2), (len(r), 2, 2))], 2)
+            jac = np.concatenate([np.stack([Rp[:, 1], -Rp[:, 0]], -1)[:, :, None], -eye], 2)
         else:
-            jac = np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(r), 3, 3))], 2)
-        H = np.einsum("nai,nab,nbj->ij", jac, W, jac)
+            jac = np.concatenate([skew(Rp), -eye], 2)
+        e, jw = whiten(f, r), whiten(f, jac).reshape(-1, k)
+        H = jw.T @ jw
         if it == iterations:
             break
-        g = np.einsum("nai,nab,nb->i", jac, W, r)
         try:
-            delta = -np.linalg.solve(H + 1e-12 * np.eye(k), g)
+            delta = -np.linalg.solve(H + 1e-12 * np.eye(k), jw.T @ e.reshape(-1))
         except np.linalg.LinAlgError:
             break
         if d == 2:
@@ -363,17 +437,8 @@ def _gauss_newton(pts: _Points, R: np.ndarray, t: np.ndarray, iterations: int
         else:
             R = exp_so3(delta[:3]) @ R
             t = t + delta[3:]
-        if float(np.abs(delta).max()) < 1e-10:
-            Rp = pts.p @ R.T
-            r = pts.q - Rp - t
-            S = _rotated_cov(R, pts.ca, pts.cb)
-            W = np.linalg.inv(S)
-            jac = (np.concatenate([np.stack([Rp[:, 1], -Rp[:, 0]], -1)[:, :, None], -np.broadcast_to(np.eye(2), (len(r), 2, 2))], 2)
-                 if d == 2 else np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(r), 3, 3))], 2))
-            H = np.einsum("nai,nab,nbj->ij", jac, W, jac)
-            break
-    L = np.linalg.cholesky(S)
-    e = np.linalg.solve(L, r[..., None])[..., 0]
+        if not final and it == iterations - 1:
+            break  # the step taken, the evaluation after it skipped
     return R, t, H, r, e
 
 
@@ -391,20 +456,25 @@ def _lag1_correlation(pts: _Points, e: np.ndarray) -> float:
     return float(np.clip(num / max(den, 1e-300), 0.0, 0.95))
 
 
-def _one_to_one(cands: np.ndarray, ci: np.ndarray, cj: np.ndarray, cost: np.ndarray, seen: np.ndarray) -> list[int]:
-    """Greedy one-to-one choice among candidate indices `cands` by increasing cost: no track is paired with two
-    others at the same tick (`seen` (T, C): the ticks each candidate is co-visible on; a track whose id the
-    other camera re-assigned may pair with both ids, one after the other)."""
-    used_i: dict[int, np.ndarray] = {}
-    used_j: dict[int, np.ndarray] = {}
-    out = []
-    for c in cands[np.argsort(cost[cands], kind="stable")]:
-        i, j, m = int(ci[c]), int(cj[c]), seen[:, c]
-        if (i in used_i and (used_i[i] & m).any()) or (j in used_j and (used_j[j] & m).any()):
-            continue
-        used_i[i] = used_i.get(i, np.zeros_like(m)) | m
-        used_j[j] = used_j.get(j, np.zeros_like(m)) | m
-        out.append(int(c))
+def _conflicts(ci: np.ndarray, cj: np.ndarray, seen: np.ndarray) -> list[set[int]]:
+    """Per candidate, the candidates it cannot be chosen with: same track of A or of B on a common tick
+    (`seen` (T, C): the ticks each candidate is co-visible on; a track whose id the other camera re-assigned
+    may pair with both ids, one after the other)."""
+    s = seen.astype(np.int32)
+    overlap = (s.T @ s) > 0
+    clash = overlap & ((ci[:, None] == ci[None, :]) | (cj[:, None] == cj[None, :]))
+    np.fill_diagonal(clash, False)
+    return [set(np.nonzero(row)[0].tolist()) for row in clash]
+
+
+def _one_to_one(cands: np.ndarray, cost: np.ndarray, conflicts: list[set[int]]) -> list[int]:
+    """Greedy one-to-one choice among candidate indices `cands` by increasing cost (`_conflicts`)."""
+    out: list[int] = []
+    chosen: set[int] = set()
+    for c in cands[np.argsort(cost[cands], kind="stable")].tolist():
+        if not (conflicts[c] & chosen):
+            chosen.add(c)
+            out.append(c)
     return out
 
 
@@ -416,7 +486,23 @@ def _sample_rows(n: int, k: int) -> np.ndarray:
 
 
 def _quad(u: np.ndarray, C: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...ij,...j->...", u, C, u)
+    """u^T C u over the leading axes (broadcast) for symmetric C, from its components: numpy's stacked 3 x 3
+    products and broadcast einsums are many times slower on these small blocks."""
+    d = u.shape[-1]
+    out = C[..., 0, 0] * u[..., 0] ** 2
+    for i in range(d):
+        if i:
+            out = out + C[..., i, i] * u[..., i] ** 2
+        for j in range(i + 1, d):
+            out = out + 2 * C[..., i, j] * (u[..., i] * u[..., j])
+    return out
+
+
+def rotate_cov(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """R C R^T for a stack of symmetric C (..., d, d) and one R (d, d), as two plain matrix products."""
+    d = R.shape[0]
+    X = (C.reshape(-1, d) @ R.T).reshape(C.shape)  # C R^T
+    return (np.swapaxes(X, -1, -2).reshape(-1, d) @ R.T).reshape(C.shape)  # (C R^T)^T R^T = R C R^T
 
 
 # ---------------------------------------------------------------------------------------------- estimator
@@ -488,47 +574,47 @@ class TrackPoseEstimator:
             keep = np.sort(np.argsort(-common[ci, cj], kind="stable")[: cfg.max_candidates])
             ci, cj = ci[keep], cj[keep]
         gate = cfg.gate_probability
-        # Shape test: the distance walked over a lag is the same in both frames.
+        # Shape test: the distance walked between sampled ticks (~window / score_ticks apart) is the same in both
+        # frames.
+        rows = _sample_rows(len(grid) - w0, cfg.score_ticks) + w0
         PA, PB, CA, CB = A.P[win][:, ci], B.P[win][:, cj], A.C[win][:, ci], B.C[win][:, cj]  # (T, C, d[, d])
         both = va[:, ci] & vb[:, cj]
-        lag = max(1, (cfg.min_common_ticks + 1) // 2)
-        ok_shape = np.ones(len(ci), bool)
-        if both.shape[0] > lag:
-            m = both[:-lag] & both[lag:]
-            da, db = PA[lag:] - PA[:-lag], PB[lag:] - PB[:-lag]
-            na, nb = np.linalg.norm(da, axis=-1), np.linalg.norm(db, axis=-1)
-            ua = np.nan_to_num(da / np.maximum(na, 1e-9)[..., None])
-            ub = np.nan_to_num(db / np.maximum(nb, 1e-9)[..., None])
-            var = _quad(ua, CA[lag:] + CA[:-lag]) + _quad(ub, CB[lag:] + CB[:-lag]) + _MIN_VAR
-            z2 = np.where(m, (np.nan_to_num(na) - np.nan_to_num(nb)) ** 2 / var, 0.0).sum(0)
-            dof = m.sum(0)
-            ok_shape = (dof == 0) | (z2 <= chi2.ppf(gate, np.maximum(dof, 1)))
+        srow = rows - w0
+        sPA, sPB, sCA, sCB, sb = PA[srow], PB[srow], CA[srow], CB[srow], both[srow]
+        m = sb[:-1] & sb[1:]
+        da, db = np.nan_to_num(sPA[1:] - sPA[:-1]), np.nan_to_num(sPB[1:] - sPB[:-1])
+        na, nb = np.linalg.norm(da, axis=-1), np.linalg.norm(db, axis=-1)
+        ua, ub = da / np.maximum(na, 1e-9)[..., None], db / np.maximum(nb, 1e-9)[..., None]
+        var = _quad(ua, sCA[1:] + sCA[:-1]) + _quad(ub, sCB[1:] + sCB[:-1]) + _MIN_VAR
+        z2 = np.where(m, (na - nb) ** 2 / var, 0.0).sum(0)
+        ok_shape = z2 <= _chi2_ppf_int(gate, m.sum(0))
         ci, cj = ci[ok_shape], cj[ok_shape]
         PA, PB, CA, CB, both = PA[:, ok_shape], PB[:, ok_shape], CA[:, ok_shape], CB[:, ok_shape], both[:, ok_shape]
         self.last_candidates = len(ci)
         if len(ci) < 2:
             return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(ci)} co-visible track pairs keep their shape in both views, "
                            "need 2 for a fit", planar)
-        # Sampled ticks for the pair-of-pairs distance test and the hypothesis scores.
-        rows = _sample_rows(len(grid) - w0, cfg.score_ticks) + w0
-        sPa, sPb = np.nan_to_num(A.P[rows]), np.nan_to_num(B.P[rows])  # (S, N, d)
-        sCa, sCb = A.C[rows], B.C[rows]
-        sva, svb = A.valid[rows], B.valid[rows]
+        # Pair-of-pairs distance test and hypothesis scores on the sampled ticks.
+        ua, ia = np.unique(ci, return_inverse=True)
+        ub, ib = np.unique(cj, return_inverse=True)
+        sPa, sPb = np.nan_to_num(A.P[rows][:, ua]), np.nan_to_num(B.P[rows][:, ub])  # (S, N, d), candidates' tracks
+        sCa, sCb = A.C[rows][:, ua], B.C[rows][:, ub]
+        sva, svb = A.valid[rows][:, ua], B.valid[rows][:, ub]
         DA = sPa[:, :, None] - sPa[:, None, :]
         DB = sPb[:, :, None] - sPb[:, None, :]
         nA, nB = np.linalg.norm(DA, axis=-1), np.linalg.norm(DB, axis=-1)
         uA, uB = DA / np.maximum(nA, 1e-9)[..., None], DB / np.maximum(nB, 1e-9)[..., None]
-        varA = np.einsum("tabi,taij,tabj->tab", uA, sCa, uA) + np.einsum("tabi,tbij,tabj->tab", uA, sCa, uA)
-        varB = np.einsum("tabi,taij,tabj->tab", uB, sCb, uB) + np.einsum("tabi,tbij,tabj->tab", uB, sCb, uB)
+        varA = _quad(uA, sCa[:, :, None]) + _quad(uA, sCa[:, None, :])
+        varB = _quad(uB, sCb[:, :, None]) + _quad(uB, sCb[:, None, :])
         mA = sva[:, :, None] & sva[:, None, :]
         mB = svb[:, :, None] & svb[:, None, :]
-        ix, jx = np.ix_(ci, ci), np.ix_(cj, cj)
+        ix, jx = np.ix_(ia, ia), np.ix_(ib, ib)
         mm = mA[:, ix[0], ix[1]] & mB[:, jx[0], jx[1]]  # (S, C, C)
         z2 = np.where(mm, (nA[:, ix[0], ix[1]] - nB[:, jx[0], jx[1]]) ** 2
                       / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
         dof = mm.sum(0)
         distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
-        compatible = distinct & (dof >= 2) & (z2 <= chi2.ppf(gate, np.maximum(dof, 1)))
+        compatible = distinct & (dof >= 2) & (z2 <= _chi2_ppf_int(gate, dof))
         c1, c2 = np.nonzero(np.triu(compatible, 1))
         if len(c1) == 0:
             return _not_ok(TOO_FEW_ASSOCIATIONS, f"no two of {len(ci)} candidate track pairs keep their distance in "
@@ -546,18 +632,23 @@ class TrackPoseEstimator:
         Wh = np.concatenate([wts[:, c1], wts[:, c2]], 0).T
         Rh, th = weighted_kabsch(Ph, Qh, Wh)  # (H, d, d), (H, d)
         # Scores: candidates whose sampled positions fit the hypothesis (isotropic bound of the covariances).
-        srow = rows - w0
         sP, sQ, sm = np.nan_to_num(PA[srow]), np.nan_to_num(PB[srow]), both[srow]  # (S, C, d)
-        lmax = np.linalg.eigvalsh(CA[srow])[..., -1] + np.linalg.eigvalsh(CB[srow])[..., -1] + _MIN_VAR  # (S, C)
-        res = sQ[None] - np.einsum("hij,scj->hsci", Rh, sP) - th[:, None, None, :]
-        e2 = np.where(sm[None], np.sum(res**2, -1) / lmax[None], 0.0).sum(1)  # (H, C)
+        lmax = np.trace(CA[srow] + CB[srow], axis1=-2, axis2=-1) + _MIN_VAR  # (S, C): bounds the largest eigenvalue
+        e2 = np.zeros((len(Rh), *sm.shape))  # (H, S, C): squared residual of each hypothesis, candidate, tick
+        for i in range(d):
+            ri = sQ[None, ..., i] - th[:, None, None, i]
+            for j in range(d):
+                ri = ri - Rh[:, None, None, i, j] * sP[None, ..., j]
+            e2 += ri**2
+        e2 = np.where(sm[None], e2 / lmax[None], 0.0).sum(1)  # (H, C)
         mdof = d * sm.sum(0)  # (C,)
-        fits = (mdof[None] >= d) & (e2 <= chi2.ppf(gate, np.maximum(mdof, 1))[None])
+        fits = (mdof[None] >= d) & (e2 <= _chi2_ppf_int(gate, mdof)[None])
         raw = fits.sum(1)
         top = np.argsort(-raw, kind="stable")[: min(8, len(raw))]
+        conflicts = _conflicts(ci, cj, both)
         scored = []
         for h in top:
-            chosen = _one_to_one(np.nonzero(fits[h])[0], ci, cj, e2[h] / np.maximum(mdof, 1), both)
+            chosen = _one_to_one(np.nonzero(fits[h])[0], e2[h] / np.maximum(mdof, 1), conflicts)
             scored.append((len(chosen), int(h), chosen))
         scored.sort(key=lambda s: (-s[0], s[1]))
         best_n, best_h, chosen = scored[0]
@@ -569,18 +660,22 @@ class TrackPoseEstimator:
             pts = _points(A, B, pairs)
             if len(pts.p) < d + 1:
                 break
-            R, t, H, r, e = _gauss_newton(pts, R, t, 3)
+            R, t, H, r, e = _gauss_newton(pts, R, t, 1, final=False)
             rho = _lag1_correlation(pts, e)
             shrink = (1 - rho) / (1 + rho)
             S = _rotated_cov(R, CA.reshape(-1, d, d), CB.reshape(-1, d, d)).reshape(CA.shape)
-            rr = np.nan_to_num(PB - np.einsum("ij,tcj->tci", R, PA) - t)
-            m2 = np.where(both, np.einsum("tci,tcij,tcj->tc", rr, np.linalg.inv(S), rr), 0.0).sum(0) * shrink
+            rr = np.nan_to_num(PB - PA @ R.T - t)
+            m2 = np.where(both, _quad(rr, inv_spd(S)), 0.0).sum(0) * shrink
             n_dof = np.maximum(d * both.sum(0) * shrink, 1.0)
-            good = np.nonzero(m2 <= chi2.ppf(gate, n_dof))[0]
-            new = [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, ci, cj, m2 / n_dof, both)]
+            good = np.nonzero(m2 <= np.array([_chi2_ppf(gate, float(v)) for v in n_dof]))[0]
+            new = [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, m2 / n_dof, conflicts)]
             if sorted(new) == sorted(pairs):
                 break
             pairs = new
+        pts = _points(A, B, pairs)
+        if len(pts.p) >= d + 1:  # converge on the final associations
+            R, t, H, r, e = _gauss_newton(pts, R, t, 1)
+            rho = _lag1_correlation(pts, e)
         id_pairs = tuple((int(A.ids[i]), int(B.ids[j])) for i, j in sorted(pairs))
         n_pts = len(pts.p)
         k = 3 if planar else 6
@@ -642,13 +737,13 @@ def pair_chi2(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSna
     nb = np.array([ib[y] for _, y in present])
     p, q = a.positions[na], b.positions[nb]
     Rp = p @ R.T
-    S = np.einsum("ij,njk,lk->nil", R, a.covariances[na], R) + b.covariances[nb]
+    S = rotate_cov(R, a.covariances[na]) + b.covariances[nb]
     if pose_cov is not None:
         jac = np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)
-        S = S + np.einsum("nai,ij,nbj->nab", jac, pose_cov, jac)
+        S = S + jac @ pose_cov @ np.swapaxes(jac, 1, 2)
     r = q - Rp - t
     S, r = S[:, :d, :d], r[:, :d]
-    m = np.einsum("ni,nij,nj->n", r, np.linalg.inv(S), r)
+    m = _quad(r, inv_spd(S))
     return {pr: float(v) for pr, v in zip(present, m)}
 
 
@@ -699,6 +794,7 @@ class PoseMonitor:
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._window: deque[tuple[int, dict[tuple[int, int], float]]] = deque()
         self._last_estimate_tick: int | None = None
+        self.estimates = 0  # full estimates run so far
 
     def _due(self, tick: int) -> bool:
         return self._last_estimate_tick is None or tick - self._last_estimate_tick >= self.config.estimate_every_ticks \
@@ -706,31 +802,31 @@ class PoseMonitor:
 
     def _estimate(self, tick: int) -> TrackPose:
         self._last_estimate_tick = tick
+        self.estimates += 1
         self.last_estimate = self.estimator.estimate()
         return self.last_estimate
 
     def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
-              ) -> tuple[float, float, tuple[int, int] | None, bool]:
-        """(statistic, threshold, the left-out pair, whether it fails alone) of the change test over `window`."""
+              ) -> tuple[float, float, list[tuple[int, int]]]:
+        """(statistic, threshold, the left-out pairs that fail on their own) of the change test over `window`:
+        the pairs with the largest mean statistic, a third of them (one from three pairs on), are left out."""
         d = 2 if self.planar else 3
         per: dict[tuple[int, int], list[float]] = {}
         for tick_stats in window:
             for pr, v in tick_stats.items():
                 per.setdefault(pr, []).append(v)
-        if not per:
-            return math.nan, math.nan, None, False
         shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
-        worst = None
-        worst_fails = False
-        if len(per) >= 3:
-            worst = max(per, key=lambda pr: sum(per[pr]) / len(per[pr]))
-            wv = per.pop(worst)
-            wd = max(d * len(wv) * dof_shrink, 1.0)
-            worst_fails = sum(wv) * shrink > chi2.isf(self.config.false_alarm_rate, wd)
-        x = sum(sum(v) for v in per.values()) * shrink
-        dof = max(d * sum(len(v) for v in per.values()) * dof_shrink, 1.0)
-        return float(x), float(chi2.isf(self.config.false_alarm_rate, dof)), worst, bool(worst_fails)
+        order = sorted(per, key=lambda pr: (-sum(per[pr]) / len(per[pr]), pr))
+        out_n = len(per) // 3
+        failing = [pr for pr in order[:out_n]
+                   if sum(per[pr]) * shrink > _chi2_isf(self.config.false_alarm_rate, max(d * len(per[pr]) * dof_shrink, 1.0))]
+        kept = order[out_n:]
+        if len(kept) < 2:
+            return math.nan, math.nan, failing
+        x = sum(sum(per[pr]) for pr in kept) * shrink
+        dof = max(d * sum(len(per[pr]) for pr in kept) * dof_shrink, 1.0)
+        return float(x), _chi2_isf(self.config.false_alarm_rate, dof), failing
 
     def _reference(self, reference: tuple[np.ndarray, np.ndarray] | None) -> bool | None:
         if reference is None or not self._pairs:
@@ -749,7 +845,7 @@ class PoseMonitor:
                 window.append(pair_chi2((R, t), snap[0], snap[1], self._pairs, self.planar))
         scale = self.pose.scale if self.pose else (self.last_estimate.scale if self.last_estimate else 1.0)
         rho = self.pose.correlation if self.pose else (self.last_estimate.correlation if self.last_estimate else 0.0)
-        x, thr, _, _ = self._test(window, scale, rho)
+        x, thr, _ = self._test(window, scale, rho)
         if not math.isfinite(x):
             return None
         return bool(x <= thr)
@@ -773,7 +869,7 @@ class PoseMonitor:
             self._window.append((tick, stats))
             while self._window and self._window[0][0] <= tick - self.config.monitor_ticks:
                 self._window.popleft()
-            stat, thr, worst, worst_fails = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
+            stat, thr, failing = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
             if math.isfinite(stat) and stat > thr:
                 change = self._change_tick()
                 self.state, self.pose = "changed", None
@@ -782,9 +878,12 @@ class PoseMonitor:
                 self._last_estimate_tick = None
                 detail = (f"the accepted pose no longer fits: chi-square {stat:.1f} over the last "
                           f"{self.config.monitor_ticks} ticks against {thr:.1f}; evidence before tick {change} forgotten")
-            elif worst is not None and worst_fails:
-                self._pairs = tuple(p for p in self._pairs if p != worst)
-                detail = f"association {worst} no longer fits alone: dropped"
+            elif failing:  # a track that switched pedestrian (or coasts off its person), not a moved camera
+                self._pairs = tuple(p for p in self._pairs if p not in failing)
+                for _, entry in self._window:
+                    for pr in failing:
+                        entry.pop(pr, None)
+                detail = f"associations {failing} no longer fit on their own: dropped"
         if self.state in ("searching", "changed"):
             if self._due(tick):
                 p = self._estimate(tick)
@@ -806,15 +905,17 @@ class PoseMonitor:
         return MonitorStatus(self.state, self.pose, accepted, self._reference(reference), detail, refined, stat, thr)
 
     def _change_tick(self) -> int:
-        """The most likely first tick after the change in the current window: the split maximising the sum of
-        (statistic - degrees of freedom) after it."""
+        """The first tick after the change: the start of the trailing run of ticks whose own statistic fails
+        the gate (gate_probability), else the current tick (evidence before it is forgotten)."""
         d = 2 if self.planar else 3
         entries = list(self._window)
-        if not entries:
-            return 0
-        excess = np.array([sum(s.values()) - d * len(s) for _, s in entries])
-        tail = np.cumsum(excess[::-1])[::-1]
-        return int(entries[int(np.argmax(tail))][0])
+        change = entries[-1][0] if entries else 0
+        for tick, stats in reversed(entries):
+            if stats and sum(stats.values()) > _chi2_ppf(self.config.gate_probability, d * len(stats)):
+                change = tick
+            else:
+                break
+        return int(change)
 
     def _consistent(self, new: TrackPose, old: TrackPose) -> bool:
         """Whether `new` is within the chi-square gate (gate_probability, 6 or 3 dof) of `old` under their summed

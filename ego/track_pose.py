@@ -29,8 +29,10 @@ What the verdicts do (C a camera, monitor of the pair (ego, C) unless said other
 * a configured pose is never replaced.
 * `reference_agrees` False: C's registry pose does not fit the co-observations:
   `pose_tracks_disagree_<C>` counts each time it turns so, the health status names C while it lasts.
-* "changed": C's accepted pose stopped fitting (the camera was bumped?): `pose_tracks_changed_<C>`, and C's
-  tracks are withheld from fusion (`tracks_withheld_<C>` per batch) until a new pose is accepted and in
+* "changed": C's accepted pose stopped fitting (the camera was bumped?), or it can no longer be tested (none
+  of its associated pedestrians is tracked any more: a bumped camera's tracker loses them all at once) and a
+  new estimate disagrees with it (`untestable_and_contradicted`: the monitor is then started afresh):
+  `pose_tracks_changed_<C>`, and C's tracks are withheld from fusion (`tracks_withheld_<C>` per batch) until a new pose is accepted and in
   the registry (for a configured camera: until its configured pose fits again).
 """
 
@@ -160,9 +162,26 @@ class TrackPoses:
             reference = (current.R, current.t) if checked and current is not None else None
             monitor = self.monitor(tick, self.ego_camera, cam, planar)
             if monitor is not None:
-                self.direct(tick, cam, monitor.step(tick, snaps[self.ego_camera], snaps[cam], reference), registry, out)
+                status = monitor.step(tick, snaps[self.ego_camera], snaps[cam], reference)
+                if self.untestable_and_contradicted(monitor, status):
+                    del self.monitors[(self.ego_camera, cam)]  # a new one searches afresh from its next phase
+                    status = MonitorStatus("changed", None, False, None, "none of the accepted pose's pedestrians is "
+                                           "tracked any more and a new estimate disagrees with it")
+                self.direct(tick, cam, status, registry, out)
         self.chains(tick, batches, snaps, registry, out)
         return self.withhold(out, batches)
+
+    @staticmethod
+    def untestable_and_contradicted(monitor: PoseMonitor, status: MonitorStatus) -> bool:
+        """Whether an "ok" monitor can no longer test its accepted pose (no statistic: none of its associated
+        pedestrians is tracked any more) while its latest estimate, accepted by the estimator's own bounds,
+        disagrees with that pose (beyond 3 sigma of the two). A bumped camera's tracker typically loses every
+        track at once (its detections jump), so the monitor's change test, which follows the associated
+        tracks, has nothing left to test; the new pedestrians' pose is then the evidence of the change."""
+        last = monitor.last_estimate
+        if status.state != "ok" or status.pose is None or math.isfinite(status.statistic) or last is None or not last.ok:
+            return False
+        return disagree(entry_of(last, 0), entry_of(status.pose, 0))
 
     def withhold(self, out: TrackPoseTick, batches: dict[str, TrackBatch]) -> TrackPoseTick:
         out.withheld = sorted(c for c in self.changed if c in batches)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from agent.sim.sources import SimulatedSource
+from ego.bench.track_pose import synthetic_batches
 from ego.config import EgoConfig, load_ego_config
 from ego.health import health_status
 from ego.pose.from_tracks import TrackPose
@@ -179,3 +180,21 @@ def test_turn_errors_name_file_and_field(tmp_path: Path, turn: str, expect: str)
     with pytest.raises(ConfigError) as e:
         load_scenario(p)
     assert str(p) in str(e.value) and expect in str(e.value), str(e.value)
+
+
+def test_a_camera_that_shares_no_pedestrian_with_the_ego_is_chained_through_one_that_does() -> None:
+    """cam002 sees none of the ego's (cam000) pedestrians, cam001 sees them all: cam001 is placed directly,
+    cam002 through cam001, both near the truth; the chain pair is dropped once cam002 has its pose."""
+    names, ticks, truth = synthetic_batches(3, 12, 120, seed=3, seen={0: range(6), 2: range(6, 12)})
+    cfg = replace(EgoConfig(), camera=names[0], agents=names)
+    tp = TrackPoses(cfg.pose_from_tracks, names[0], names)
+    reg = PoseRegistry(names[0])
+    for batches in ticks:
+        tp.step(batches[names[0]].header.tick, batches, reg)
+    direct, chained = reg.get("cam001"), reg.get("cam002")
+    assert direct is not None and chained is not None, dict(tp.counters)
+    assert (direct.source, direct.via, chained.source, chained.via) == ("tracks", "", "tracks", "cam001")
+    for e, (R, t) in ((direct, truth[1]), (chained, truth[2])):
+        assert rotation_angle_deg(e.R @ R.T) <= 3 * e.rot_std_deg and np.linalg.norm(e.t - t) <= 3 * e.trans_std_m
+    assert chained.rot_std_deg > direct.rot_std_deg  # the chain adds cam001's uncertainty
+    assert set(tp.monitors) == {("cam000", "cam001"), ("cam000", "cam002")}

@@ -32,10 +32,13 @@ from shared.wire import Header, Track, TrackBatch
 DEMO_RECORDING = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "pre-wire.mcap"
 
 
-def synthetic_batches(agents: int, tracks: int, ticks: int, seed: int = 0) -> tuple[list[str], list[dict[str, TrackBatch]]]:
-    """Camera names (the first is the ego's) and, per tick, camera -> its batch. Pedestrians walk (random
-    accelerations, reflected at the edges) on a 12 m x 12 m square 6-18 m in front of the ego camera, 1 m
-    below it; camera c sees all of them from its own pose (yaw about the ego's vertical, offset up to 5 m)."""
+def synthetic_batches(agents: int, tracks: int, ticks: int, seed: int = 0, seen: dict[int, range] | None = None
+                      ) -> tuple[list[str], list[dict[str, TrackBatch]], list[tuple[np.ndarray, np.ndarray]]]:
+    """Camera names (the first is the ego's), per tick camera -> its batch, and each camera's true pose
+    (R, t), X_c = R X_ego + t. Pedestrians walk (random accelerations, reflected at the edges) on a 12 m x
+    12 m square 6-18 m in front of the ego camera, 1 m below it; camera c sees all of them (or those of
+    `seen[c]`, pedestrian indices) from its own pose (yaw about the ego's vertical, offset up to 5 m)."""
+    seen = seen or {}
     rng = np.random.default_rng(seed)
     names = [f"cam{i:03d}" for i in range(agents)]
     poses = [(np.eye(3), np.zeros(3))] + [
@@ -58,9 +61,9 @@ def synthetic_batches(agents: int, tracks: int, ticks: int, seed: int = 0) -> tu
         for c, (R, t) in enumerate(poses):
             p = pos @ R.T + t + rng.normal(0, 0.05, pos.shape)
             batches[names[c]] = TrackBatch(Header(names[c], k, tick, 0.0), [
-                Track(int(ids[c][j]), p[j], vel[j] @ R.T, cov, True) for j in range(tracks)])
+                Track(int(ids[c][j]), p[j], vel[j] @ R.T, cov, True) for j in seen.get(c, range(tracks))])
         out.append(batches)
-    return names, out
+    return names, out, poses
 
 
 def recording_batches(path: Path, cfg: EgoConfig) -> list[tuple[int, dict[str, TrackBatch]]]:
@@ -105,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cfg = EgoConfig()
     report(f"demo site, {args.recording.name}", cfg, recording_batches(args.recording, cfg))
-    names, batches = synthetic_batches(args.agents, args.tracks, args.ticks)
+    names, batches, _ = synthetic_batches(args.agents, args.tracks, args.ticks)
     site = replace(cfg, camera=names[0], agents=names)
     report(f"synthetic site, {args.agents} cameras x {args.tracks} tracks", site,
            [(b[names[0]].header.tick, b) for b in batches])

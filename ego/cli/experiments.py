@@ -2,10 +2,11 @@
 
 `coop experiments`: the paper's experiments as one command that writes a report (`ego.experiments`).
 
-    coop experiments --out DIR [--scenario S.yaml ...] [--eth-ucy PATH] [--seed N] [--quick]
+    coop experiments --out DIR [--scenario S.yaml ...] [--eth-ucy PATH] [--seed N] [--quick] [--only tracks-pose]
 
 Writes DIR/report.md (tables, PNG figures in DIR/figures), DIR/results.json and DIR/*.csv; the worlds it
 simulated (scenario YAML, placed ETH/UCY pedestrians) in DIR/worlds and their recordings in DIR/recordings.
+`--only tracks-pose` runs the pose-from-pedestrians section alone (its two worlds, a few minutes).
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from ego.experiments.report import write_outputs
-from ego.experiments.suite import SuiteConfig, run_suite
+from ego.experiments.report import write_outputs, write_tracks_pose_outputs
+from ego.experiments.suite import SuiteConfig, run_suite, run_tracks_pose
 from ego.forecast.registry import FORECASTERS, default_model_path, make_forecaster
 from shared.errors import CoopError
 from shared.paths import default_data_dir
@@ -45,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="torch threads (lstm; default 1: the calls are small, and a second thread on a busy machine "
                         "made them 70x slower in a measurement here)")
     p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
+    p.add_argument("--only", choices=["tracks-pose"], default=None,
+                   help="run one section alone: tracks-pose (pose from pedestrians, no forecaster needed)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,12 +55,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.eth_ucy is None or not Path(args.eth_ucy).is_dir():
             raise CoopError(f"--eth-ucy: ETH/UCY folder not found ({args.eth_ucy}); give the path to shared/data/eth_ucy")
-        kind = args.forecaster or default_forecaster()
-        forecaster = make_forecaster(kind, args.model, args.samples, args.threads)
         common = dict(out=Path(args.out), eth_ucy=Path(args.eth_ucy), seed=args.seed, scenarios=tuple(args.scenario),
                       ego=args.ego, jobs=args.jobs)
         cfg = SuiteConfig.quick_preset(**common) if args.quick else SuiteConfig(**common)  # type: ignore[arg-type]
         cfg.out.mkdir(parents=True, exist_ok=True)
+        if args.only == "tracks-pose":
+            results = run_tracks_pose(cfg, log=lambda m: print(m, flush=True))
+            results["config"] = {"quick": cfg.quick, "seed": cfg.seed, "eth_ucy": str(cfg.eth_ucy), "command": " ".join(sys.argv)}
+            summary = write_tracks_pose_outputs(cfg.out, results)
+            print(summary)
+            print(f"\nwrote {cfg.out / 'report.md'} and results.json ({time.perf_counter() - started:.0f} s)")
+            return 0
+        kind = args.forecaster or default_forecaster()
+        forecaster = make_forecaster(kind, args.model, args.samples, args.threads)
         results = run_suite(cfg, forecaster, kind, log=lambda m: print(m, flush=True))
         results["config"] = {
             "quick": cfg.quick, "seed": cfg.seed, "forecaster": kind, "model": str(args.model or default_model_path(kind)),

@@ -183,3 +183,49 @@ def cooperation_figure(path: Path, layouts: list[str], alone: list[float], coop:
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def tracks_pose_figure(path: Path, worlds: list[dict[str, object]]) -> Path:
+    """Pose from pedestrians: per world (row) and turn of camera B (column), the accepted pose's rotation error
+    and its 1-sigma (degrees, log scale) and translation error (m, right axis) over time; the turn, the tick the
+    monitor noticed it and the re-acceptance marked."""
+    runs_of = [list(w["runs"]) for w in worlds]  # type: ignore[call-overload]
+    cols = max(len(r) for r in runs_of)
+    fig, axes = plt.subplots(len(worlds), cols, figsize=(4.4 * cols, 3.0 * len(worlds)), squeeze=False)
+    for row, (w, runs) in enumerate(zip(worlds, runs_of)):
+        for col, r in enumerate(runs):
+            ax = axes[row][col]
+            tr = r["trace"]
+            t = np.asarray(tr["t_s"], dtype=float)
+            err = np.asarray(tr["rot_err_deg"], dtype=float)
+            sig = np.asarray(tr["rot_sigma_deg"], dtype=float)
+            ax.semilogy(t, err, "-", color="tab:blue", lw=1.2, label="rotation error")
+            ax.semilogy(t, sig, "--", color="tab:blue", lw=1, alpha=0.7, label="rotation 1-sigma")
+            ax2 = ax.twinx()
+            ax2.plot(t, np.asarray(tr["trans_err_m"], dtype=float), "-", color="tab:green", lw=0.9, alpha=0.7,
+                     label="translation error")
+            ax2.set_ylim(bottom=0)
+            ax2.tick_params(labelsize=7)
+            if col == cols - 1:
+                ax2.set_ylabel("translation error [m]", fontsize=8)
+            changed = np.array([s == "changed" for s in tr["state"]])
+            if changed.any():
+                ax.fill_between(t, 1e-3, 1e2, where=changed, color="tab:red", alpha=0.15, step="post", label="changed")
+            for key, colour, label in (("turn_at_s", "k", "turn"), ("noticed_s", "tab:red", "noticed"),
+                                       ("reaccepted_s", "tab:green", "re-accepted")):
+                if r.get(key) is not None:
+                    ax.axvline(float(r[key]), color=colour, ls=":", lw=1.2, label=label)
+            ax.set_ylim(1e-2, 20)
+            ax.set_xlabel("time [s]", fontsize=8)
+            if col == 0:
+                ax.set_ylabel(f"{w['name']}: rotation [deg]", fontsize=8)
+            turn = float(r["turn_deg"])
+            ax.set_title(f"{w['name']} ({w['true_rotation_deg']:.0f} deg apart), camera B "
+                         + (f"turned {turn:g} deg" if turn else "steady"), fontsize=9)
+            ax.grid(alpha=0.3, which="both")
+            ax.tick_params(labelsize=7)
+            if row == 0 and col == cols - 1:
+                h1, l1 = ax.get_legend_handles_labels()
+                h2, l2 = ax2.get_legend_handles_labels()
+                ax.legend(h1 + h2, l1 + l2, fontsize=6, loc="upper left")
+    return _save(fig, path)

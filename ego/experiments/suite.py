@@ -1,4 +1,5 @@
-"""The whole experiment suite: build the worlds, record them with `coop simulate`, run the five parts.
+"""The whole experiment suite: build the worlds, record them with `coop simulate`, run the five parts and the
+pose from pedestrians (`tracks_pose`; also alone, `run_tracks_pose`).
 
 The ego side never imports the agent side: each world is written as a scenario YAML, recorded by
 `coop simulate` in a subprocess, and read back from its MCAP file (tracks, features, truth), which is the
@@ -19,7 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from ego.experiments import cooperation, divergence, layouts, noise_sweep, occlusion, transform_accuracy
+from ego.experiments import (
+    cooperation,
+    divergence,
+    layouts,
+    noise_sweep,
+    occlusion,
+    tracks_pose,
+    transform_accuracy,
+)
 from ego.experiments.ego_runs import run_ego
 from ego.experiments.pose_noise import pose_params
 from ego.experiments.sim_recording import SimRun, load_sim_run
@@ -60,12 +69,16 @@ class SuiteConfig:
     crowd_s: float = 60.0
     layouts: tuple[str, ...] = ("wall", "pillars", "screen")
     jobs: int = 2
+    tracks_pose_s: float = 60.0  # pose from pedestrians: simulated seconds per world
+    tracks_pose_turn_s: float = 30.0  # ... when camera B turns
+    tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
 
     @classmethod
     def quick_preset(cls, **kw: Any) -> SuiteConfig:
         """The reduced run the tests use: two placements, five pedestrians, three noise levels, one layout."""
         return cls(quick=True, relative_yaws_deg=(10.0, 30.0), trajectories=5, noise_levels=(0.02, 0.1, 0.4),
-                   coverage_levels=(0.0, 0.1, 0.4), draws=8, coverage_draws=8, crowd_s=24.0, layouts=("wall",), **kw)
+                   coverage_levels=(0.0, 0.1, 0.4), draws=8, coverage_draws=8, crowd_s=24.0, layouts=("wall",),
+                   tracks_pose_s=40.0, tracks_pose_turn_s=20.0, **kw)
 
 
 @dataclass
@@ -395,6 +408,44 @@ def part_q5(cfg: SuiteConfig, crowds: list[tuple[str, Path, int]], runs: dict[st
     return out
 
 
+def tracks_pose_jobs(cfg: SuiteConfig) -> tuple[list[Job], dict[str, int]]:
+    """The pose-from-pedestrians worlds (`tracks_pose.WORLDS`) as scenario files and simulate jobs, and the
+    number of pedestrians in each world's crowd window."""
+    jobs, peds = [], {}
+    for i, (name, angle) in enumerate(tracks_pose.WORLDS.items()):
+        sc, n = tracks_pose.world(_site(f"tracks-{name}"), angle, cfg.eth_ucy, cfg.tracks_pose_s)
+        path = layouts.write_scenario(sc, cfg.out / "worlds" / f"tracks-{name}.yaml")
+        jobs.append(Job(f"tracks-{name}", path, cfg.tracks_pose_s, 100 * cfg.seed + 80 + i,
+                        cfg.out / "recordings" / f"tracks-{name}.mcap"))
+        peds[name] = n
+    return jobs, peds
+
+
+def part_tracks_pose(cfg: SuiteConfig, jobs: list[Job], peds: dict[str, int], figures: Path,
+                     log: Callable[[str], None]) -> dict[str, Any]:
+    """Pose from pedestrians on the recorded worlds of `tracks_pose_jobs`."""
+    runs = {j.name.removeprefix("tracks-"): load_sim_run(j.recording) for j in jobs}
+    return tracks_pose.evaluate(runs, peds, cfg.tracks_pose_turns_deg, cfg.tracks_pose_turn_s,
+                                figures / "tracks_pose.png", log)
+
+
+def run_tracks_pose(cfg: SuiteConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The pose-from-pedestrians section alone (`coop experiments --only tracks-pose`): its worlds, their
+    recordings and the results (JSON-ready); the figure in `cfg.out / "figures"`."""
+    t_start = time.perf_counter()
+    figures = cfg.out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    jobs, peds = tracks_pose_jobs(cfg)
+    sim_s = simulate_all(jobs, cfg.jobs)
+    log(f"simulated {len(jobs)} worlds in {sim_s:.1f} s")
+    t = time.perf_counter()
+    results: dict[str, Any] = {"tracks_pose": part_tracks_pose(cfg, jobs, peds, figures, log)}
+    results["runtime"] = {"simulate_s": sim_s, "tracks_pose_s": time.perf_counter() - t,
+                          "total_s": time.perf_counter() - t_start}
+    results["recordings"] = {j.name: str(j.recording) for j in jobs}
+    return results
+
+
 def run_suite(cfg: SuiteConfig, forecaster: Forecaster, kind: str, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Everything: worlds, recordings, the five parts. Returns the results (JSON-ready); figures are
     written to `cfg.out / "figures"`."""
@@ -402,6 +453,8 @@ def run_suite(cfg: SuiteConfig, forecaster: Forecaster, kind: str, log: Callable
     figures = cfg.out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     placements, q4, crowds, jobs, info = build_worlds(cfg, log)
+    tp_jobs, tp_peds = tracks_pose_jobs(cfg)
+    jobs = jobs + tp_jobs
     sim_s = simulate_all(jobs, cfg.jobs)
     log(f"simulated {len(jobs)} worlds in {sim_s:.1f} s")
     by_name = {j.name: j for j in jobs}
@@ -420,6 +473,9 @@ def run_suite(cfg: SuiteConfig, forecaster: Forecaster, kind: str, log: Callable
     q5_runs = {name: load_sim_run(by_name[f"layout-{name}"].recording) for name, _, _ in crowds}
     results["q5"] = part_q5(cfg, crowds, q5_runs, forecaster, kind, figures, log)
     timings["q5_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    results["tracks_pose"] = part_tracks_pose(cfg, tp_jobs, tp_peds, figures, log)
+    timings["tracks_pose_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
     results["runtime"] = timings
     results["recordings"] = {j.name: str(j.recording) for j in jobs}

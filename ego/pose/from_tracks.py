@@ -778,9 +778,10 @@ class PoseMonitor:
     The change test: over the last `monitor_ticks` ticks, X = sum of the associated pairs' r^T S^-1 r under the
     accepted pose (S includes the pose's covariance), divided by the fit's chi-square scale and multiplied by
     (1 - rho) / (1 + rho) for the residuals' lag-1 correlation, against the chi-square quantile of
-    1 - false_alarm_rate at as many (equally corrected) degrees of freedom. With three pairs or more the pair
-    with the largest share is left out (one track that switched pedestrian is not a bumped camera; this only
-    lowers the false-alarm rate) and dropped from the associations if it fails on its own.
+    1 - false_alarm_rate at as many (equally corrected) degrees of freedom. A bumped camera moves every pair,
+    a track that coasts off its person or switches pedestrian moves one or two: so fewer than half of the pairs,
+    those that fit worst, are left out, each kept tick's value is capped at the gate quantile, and a left-out
+    pair that fails on its own is dropped from the associations (both only lower the false-alarm rate).
     After a change the estimator forgets everything before the most likely change tick (a CUSUM-style split of
     the window) and searches again."""
 
@@ -809,7 +810,8 @@ class PoseMonitor:
     def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
               ) -> tuple[float, float, list[tuple[int, int]]]:
         """(statistic, threshold, the left-out pairs that fail on their own) of the change test over `window`:
-        the pairs with the largest mean statistic, a third of them (one from three pairs on), are left out."""
+        the pairs with the largest mean statistic, fewer than half of them, are left out, and each kept value is
+        capped at the gate_probability quantile of its d degrees of freedom (both only lower the statistic)."""
         d = 2 if self.planar else 3
         per: dict[tuple[int, int], list[float]] = {}
         for tick_stats in window:
@@ -818,13 +820,14 @@ class PoseMonitor:
         shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
         order = sorted(per, key=lambda pr: (-sum(per[pr]) / len(per[pr]), pr))
-        out_n = len(per) // 3
+        out_n = (len(per) - 1) // 2
         failing = [pr for pr in order[:out_n]
                    if sum(per[pr]) * shrink > _chi2_isf(self.config.false_alarm_rate, max(d * len(per[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]
         if len(kept) < 2:
             return math.nan, math.nan, failing
-        x = sum(sum(per[pr]) for pr in kept) * shrink
+        cap = _chi2_ppf(self.config.gate_probability, d) * max(scale, 1.0)
+        x = sum(min(v, cap) for pr in kept for v in per[pr]) * shrink
         dof = max(d * sum(len(per[pr]) for pr in kept) * dof_shrink, 1.0)
         return float(x), _chi2_isf(self.config.false_alarm_rate, dof), failing
 

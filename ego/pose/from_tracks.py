@@ -550,8 +550,10 @@ class TrackPoseEstimator:
     def snapshot(self, tick: int) -> tuple[TrackSnapshot, TrackSnapshot] | None:
         return self._ticks.get(tick)
 
-    def estimate(self) -> TrackPose:
-        """The pose from the held co-observations (module docstring), or why there is none."""
+    def estimate(self, prior: tuple[np.ndarray, np.ndarray] | None = None) -> TrackPose:
+        """The pose from the held co-observations (module docstring), or why there is none. With a `prior`
+        (R, t) (an accepted pose), the associations are those the prior's gate admits and the RANSAC search and
+        the ambiguity test are skipped: the cheap refinement of a pose already accepted."""
         cfg, planar, d = self.config, self.planar, self.dim
         ticks = self.ticks()
         if not ticks:
@@ -570,17 +572,13 @@ class TrackPoseEstimator:
         if len(ci) < 2:
             return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(ci)} track pairs co-visible on {cfg.min_common_ticks}+ ticks of "
                            f"the last {cfg.window_ticks}, need 2 for a fit", planar)
-        if len(ci) > cfg.max_candidates:
-            keep = np.sort(np.argsort(-common[ci, cj], kind="stable")[: cfg.max_candidates])
-            ci, cj = ci[keep], cj[keep]
         gate = cfg.gate_probability
         # Shape test: the distance walked between sampled ticks (~window / score_ticks apart) is the same in both
         # frames.
         rows = _sample_rows(len(grid) - w0, cfg.score_ticks) + w0
-        PA, PB, CA, CB = A.P[win][:, ci], B.P[win][:, cj], A.C[win][:, ci], B.C[win][:, cj]  # (T, C, d[, d])
-        both = va[:, ci] & vb[:, cj]
         srow = rows - w0
-        sPA, sPB, sCA, sCB, sb = PA[srow], PB[srow], CA[srow], CB[srow], both[srow]
+        sPA, sPB, sCA, sCB = A.P[rows][:, ci], B.P[rows][:, cj], A.C[rows][:, ci], B.C[rows][:, cj]
+        sb = A.valid[rows][:, ci] & B.valid[rows][:, cj]
         m = sb[:-1] & sb[1:]
         da, db = np.nan_to_num(sPA[1:] - sPA[:-1]), np.nan_to_num(sPB[1:] - sPB[:-1])
         na, nb = np.linalg.norm(da, axis=-1), np.linalg.norm(db, axis=-1)
@@ -588,93 +586,108 @@ class TrackPoseEstimator:
         var = _quad(ua, sCA[1:] + sCA[:-1]) + _quad(ub, sCB[1:] + sCB[:-1]) + _MIN_VAR
         z2 = np.where(m, (na - nb) ** 2 / var, 0.0).sum(0)
         ok_shape = z2 <= _chi2_ppf_int(gate, m.sum(0))
+        if ok_shape.sum() > cfg.max_candidates:  # keep those co-visible longest
+            order = np.argsort(-np.where(ok_shape, common[ci, cj], -1), kind="stable")
+            ok_shape = np.zeros(len(ci), bool)
+            ok_shape[order[: cfg.max_candidates]] = True
         ci, cj = ci[ok_shape], cj[ok_shape]
-        PA, PB, CA, CB, both = PA[:, ok_shape], PB[:, ok_shape], CA[:, ok_shape], CB[:, ok_shape], both[:, ok_shape]
+        PA, PB, CA, CB = A.P[win][:, ci], B.P[win][:, cj], A.C[win][:, ci], B.C[win][:, cj]  # (T, C, d[, d])
+        both = va[:, ci] & vb[:, cj]
         self.last_candidates = len(ci)
         if len(ci) < 2:
             return _not_ok(TOO_FEW_ASSOCIATIONS, f"{len(ci)} co-visible track pairs keep their shape in both views, "
                            "need 2 for a fit", planar)
-        # Pair-of-pairs distance test and hypothesis scores on the sampled ticks.
-        ua, ia = np.unique(ci, return_inverse=True)
-        ub, ib = np.unique(cj, return_inverse=True)
-        sPa, sPb = np.nan_to_num(A.P[rows][:, ua]), np.nan_to_num(B.P[rows][:, ub])  # (S, N, d), candidates' tracks
-        sCa, sCb = A.C[rows][:, ua], B.C[rows][:, ub]
-        sva, svb = A.valid[rows][:, ua], B.valid[rows][:, ub]
-        DA = sPa[:, :, None] - sPa[:, None, :]
-        DB = sPb[:, :, None] - sPb[:, None, :]
-        nA, nB = np.linalg.norm(DA, axis=-1), np.linalg.norm(DB, axis=-1)
-        uA, uB = DA / np.maximum(nA, 1e-9)[..., None], DB / np.maximum(nB, 1e-9)[..., None]
-        varA = _quad(uA, sCa[:, :, None]) + _quad(uA, sCa[:, None, :])
-        varB = _quad(uB, sCb[:, :, None]) + _quad(uB, sCb[:, None, :])
-        mA = sva[:, :, None] & sva[:, None, :]
-        mB = svb[:, :, None] & svb[:, None, :]
-        ix, jx = np.ix_(ia, ia), np.ix_(ib, ib)
-        mm = mA[:, ix[0], ix[1]] & mB[:, jx[0], jx[1]]  # (S, C, C)
-        z2 = np.where(mm, (nA[:, ix[0], ix[1]] - nB[:, jx[0], jx[1]]) ** 2
-                      / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
-        dof = mm.sum(0)
-        distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
-        compatible = distinct & (dof >= 2) & (z2 <= _chi2_ppf_int(gate, dof))
-        c1, c2 = np.nonzero(np.triu(compatible, 1))
-        if len(c1) == 0:
-            return _not_ok(TOO_FEW_ASSOCIATIONS, f"no two of {len(ci)} candidate track pairs keep their distance in "
-                           "both views", planar)
-        if len(c1) > cfg.max_hypotheses:
-            pick = np.sort(np.random.default_rng(cfg.seed).choice(len(c1), cfg.max_hypotheses, replace=False))
-            c1, c2 = c1[pick], c2[pick]
-        self.last_hypotheses = len(c1)
-        # Minimal fits: both pairs' positions over the window, weighted by their (isotropic) precision.
-        isoA = np.trace(CA, axis1=-2, axis2=-1) / d
-        isoB = np.trace(CB, axis1=-2, axis2=-1) / d
-        wts = np.where(both, 1.0 / (isoA + isoB + _MIN_VAR), 0.0)  # (T, C)
-        Ph = np.concatenate([np.nan_to_num(PA[:, c1]), np.nan_to_num(PA[:, c2])], 0).transpose(1, 0, 2)
-        Qh = np.concatenate([np.nan_to_num(PB[:, c1]), np.nan_to_num(PB[:, c2])], 0).transpose(1, 0, 2)
-        Wh = np.concatenate([wts[:, c1], wts[:, c2]], 0).T
-        Rh, th = weighted_kabsch(Ph, Qh, Wh)  # (H, d, d), (H, d)
-        # Scores: candidates whose sampled positions fit the hypothesis (isotropic bound of the covariances).
-        sP, sQ, sm = np.nan_to_num(PA[srow]), np.nan_to_num(PB[srow]), both[srow]  # (S, C, d)
-        lmax = np.trace(CA[srow] + CB[srow], axis1=-2, axis2=-1) + _MIN_VAR  # (S, C): bounds the largest eigenvalue
-        e2 = np.zeros((len(Rh), *sm.shape))  # (H, S, C): squared residual of each hypothesis, candidate, tick
-        for i in range(d):
-            ri = sQ[None, ..., i] - th[:, None, None, i]
-            for j in range(d):
-                ri = ri - Rh[:, None, None, i, j] * sP[None, ..., j]
-            e2 += ri**2
-        e2 = np.where(sm[None], e2 / lmax[None], 0.0).sum(1)  # (H, C)
-        mdof = d * sm.sum(0)  # (C,)
-        fits = (mdof[None] >= d) & (e2 <= _chi2_ppf_int(gate, mdof)[None])
-        raw = fits.sum(1)
-        top = np.argsort(-raw, kind="stable")[: min(8, len(raw))]
         conflicts = _conflicts(ci, cj, both)
-        scored = []
-        for h in top:
-            chosen = _one_to_one(np.nonzero(fits[h])[0], e2[h] / np.maximum(mdof, 1), conflicts)
-            scored.append((len(chosen), int(h), chosen))
-        scored.sort(key=lambda s: (-s[0], s[1]))
-        best_n, best_h, chosen = scored[0]
-        R, t = Rh[best_h], th[best_h]
+        scored: list[tuple[int, int, list[int]]] = []
+        Rh = th = np.zeros(0)
+        best_n = 0
+        if prior is None:
+            # Pair-of-pairs distance test and hypothesis scores on the sampled ticks.
+            ua, ia = np.unique(ci, return_inverse=True)
+            ub, ib = np.unique(cj, return_inverse=True)
+            sPa, sPb = np.nan_to_num(A.P[rows][:, ua]), np.nan_to_num(B.P[rows][:, ub])  # (S, N, d), candidates' tracks
+            sCa, sCb = A.C[rows][:, ua], B.C[rows][:, ub]
+            sva, svb = A.valid[rows][:, ua], B.valid[rows][:, ub]
+            DA = sPa[:, :, None] - sPa[:, None, :]
+            DB = sPb[:, :, None] - sPb[:, None, :]
+            nA, nB = np.linalg.norm(DA, axis=-1), np.linalg.norm(DB, axis=-1)
+            uA, uB = DA / np.maximum(nA, 1e-9)[..., None], DB / np.maximum(nB, 1e-9)[..., None]
+            varA = _quad(uA, sCa[:, :, None]) + _quad(uA, sCa[:, None, :])
+            varB = _quad(uB, sCb[:, :, None]) + _quad(uB, sCb[:, None, :])
+            mA = sva[:, :, None] & sva[:, None, :]
+            mB = svb[:, :, None] & svb[:, None, :]
+            ix, jx = np.ix_(ia, ia), np.ix_(ib, ib)
+            mm = mA[:, ix[0], ix[1]] & mB[:, jx[0], jx[1]]  # (S, C, C)
+            z2 = np.where(mm, (nA[:, ix[0], ix[1]] - nB[:, jx[0], jx[1]]) ** 2
+                          / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
+            dof = mm.sum(0)
+            distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
+            compatible = distinct & (dof >= 2) & (z2 <= _chi2_ppf_int(gate, dof))
+            c1, c2 = np.nonzero(np.triu(compatible, 1))
+            if len(c1) == 0:
+                return _not_ok(TOO_FEW_ASSOCIATIONS, f"no two of {len(ci)} candidate track pairs keep their distance in "
+                               "both views", planar)
+            if len(c1) > cfg.max_hypotheses:
+                pick = np.sort(np.random.default_rng(cfg.seed).choice(len(c1), cfg.max_hypotheses, replace=False))
+                c1, c2 = c1[pick], c2[pick]
+            self.last_hypotheses = len(c1)
+            # Minimal fits: both pairs' positions over the window, weighted by their (isotropic) precision.
+            isoA = np.trace(CA, axis1=-2, axis2=-1) / d
+            isoB = np.trace(CB, axis1=-2, axis2=-1) / d
+            wts = np.where(both, 1.0 / (isoA + isoB + _MIN_VAR), 0.0)  # (T, C)
+            Ph = np.concatenate([np.nan_to_num(PA[:, c1]), np.nan_to_num(PA[:, c2])], 0).transpose(1, 0, 2)
+            Qh = np.concatenate([np.nan_to_num(PB[:, c1]), np.nan_to_num(PB[:, c2])], 0).transpose(1, 0, 2)
+            Wh = np.concatenate([wts[:, c1], wts[:, c2]], 0).T
+            Rh, th = weighted_kabsch(Ph, Qh, Wh)  # (H, d, d), (H, d)
+            # Scores: candidates whose sampled positions fit the hypothesis (isotropic bound of the covariances).
+            sP, sQ, sm = np.nan_to_num(PA[srow]), np.nan_to_num(PB[srow]), both[srow]  # (S, C, d)
+            lmax = np.trace(CA[srow] + CB[srow], axis1=-2, axis2=-1) + _MIN_VAR  # (S, C): bounds the largest eigenvalue
+            e2 = np.zeros((len(Rh), *sm.shape))  # (H, S, C): squared residual of each hypothesis, candidate, tick
+            for i in range(d):
+                ri = sQ[None, ..., i] - th[:, None, None, i]
+                for j in range(d):
+                    ri = ri - Rh[:, None, None, i, j] * sP[None, ..., j]
+                e2 += ri**2
+            e2 = np.where(sm[None], e2 / lmax[None], 0.0).sum(1)  # (H, C)
+            mdof = d * sm.sum(0)  # (C,)
+            fits = (mdof[None] >= d) & (e2 <= _chi2_ppf_int(gate, mdof)[None])
+            raw = fits.sum(1)
+            top = np.argsort(-raw, kind="stable")[: min(8, len(raw))]
+            scored = []
+            for h in top:
+                chosen = _one_to_one(np.nonzero(fits[h])[0], e2[h] / np.maximum(mdof, 1), conflicts)
+                scored.append((len(chosen), int(h), chosen))
+            scored.sort(key=lambda s: (-s[0], s[1]))
+            best_n, best_h, chosen = scored[0]
+            R, t = Rh[best_h], th[best_h]
+        else:
+            R, t = np.asarray(prior[0], dtype=float)[:d, :d], np.asarray(prior[1], dtype=float)[:d]
         # Refinement on every co-observation of the associated tracks, re-associating with the full covariances.
-        pairs = [(int(ci[c]), int(cj[c])) for c in chosen]
-        rho, H, r, e, pts = 0.0, np.eye(3 if planar else 6), np.zeros((0, d)), np.zeros((0, d)), _points(A, B, [])
-        for _ in range(cfg.refine_iterations):
-            pts = _points(A, B, pairs)
-            if len(pts.p) < d + 1:
-                break
-            R, t, H, r, e = _gauss_newton(pts, R, t, 1, final=False)
-            rho = _lag1_correlation(pts, e)
+        def regate(R: np.ndarray, t: np.ndarray, rho: float) -> list[tuple[int, int]]:
             shrink = (1 - rho) / (1 + rho)
             S = _rotated_cov(R, CA.reshape(-1, d, d), CB.reshape(-1, d, d)).reshape(CA.shape)
             rr = np.nan_to_num(PB - PA @ R.T - t)
             m2 = np.where(both, _quad(rr, inv_spd(S)), 0.0).sum(0) * shrink
             n_dof = np.maximum(d * both.sum(0) * shrink, 1.0)
             good = np.nonzero(m2 <= np.array([_chi2_ppf(gate, float(v)) for v in n_dof]))[0]
-            new = [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, m2 / n_dof, conflicts)]
+            return [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, m2 / n_dof, conflicts)]
+
+        rho, H, r, e = 0.0, np.eye(3 if planar else 6), np.zeros((0, d)), np.zeros((0, d))
+        pairs = [(int(ci[c]), int(cj[c])) for c in chosen] if prior is None else regate(R, t, 0.0)
+        pts, steps, fresh = _points(A, B, pairs), 0, True
+        for _ in range(cfg.refine_iterations):
+            if len(pts.p) < d + 1:
+                break
+            R, t, H, r, e = _gauss_newton(pts, R, t, 1, final=False)
+            steps, fresh = steps + 1, False
+            rho = _lag1_correlation(pts, e)
+            new = regate(R, t, rho)
             if sorted(new) == sorted(pairs):
                 break
-            pairs = new
-        pts = _points(A, B, pairs)
-        if len(pts.p) >= d + 1:  # converge on the final associations
-            R, t, H, r, e = _gauss_newton(pts, R, t, 1)
+            pairs, fresh = new, True
+            pts = _points(A, B, pairs)
+        if len(pts.p) >= d + 1:  # converge on the final associations (two steps at least), the information there
+            R, t, H, r, e = _gauss_newton(pts, R, t, 1 if fresh else max(0, 2 - steps))
             rho = _lag1_correlation(pts, e)
         id_pairs = tuple((int(A.ids[i]), int(B.ids[j])) for i, j in sorted(pairs))
         n_pts = len(pts.p)
@@ -801,10 +814,10 @@ class PoseMonitor:
         return self._last_estimate_tick is None or tick - self._last_estimate_tick >= self.config.estimate_every_ticks \
             or tick < self._last_estimate_tick
 
-    def _estimate(self, tick: int) -> TrackPose:
+    def _estimate(self, tick: int, prior: tuple[np.ndarray, np.ndarray] | None = None) -> TrackPose:
         self._last_estimate_tick = tick
         self.estimates += 1
-        self.last_estimate = self.estimator.estimate()
+        self.last_estimate = self.estimator.estimate(prior)
         return self.last_estimate
 
     def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
@@ -898,8 +911,9 @@ class PoseMonitor:
                     detail = f"{p.status} ({p.reason}): {p.detail}"
             elif not detail:
                 detail = "searching" if self.state == "searching" else "changed: re-estimating"
-        elif self.state == "ok" and self._due(tick):
-            p = self._estimate(tick)
+        elif self.state == "ok" and self._due(tick) and self.pose is not None:
+            assert self.pose.R is not None and self.pose.t is not None
+            p = self._estimate(tick, (self.pose.R, self.pose.t))  # refinement from the accepted pose
             if p.ok and self.pose is not None and self._consistent(p, self.pose):
                 self.pose, self._pairs, refined = p, p.pairs, True
                 detail = detail or f"refined: {p.detail}"

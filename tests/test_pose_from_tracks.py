@@ -286,3 +286,64 @@ def test_config_is_validated() -> None:
         TrackPoseConfig(window_ticks=1)
     with pytest.raises(ConfigError, match="fit_ticks"):
         TrackPoseConfig(window_ticks=30, fit_ticks=20)
+
+
+def test_refinement_from_a_prior_agrees_with_the_search() -> None:
+    snaps, R, t, truth_pairs = scene(4)
+    est = TrackPoseEstimator()
+    feed(est, snaps)
+    found = est.estimate()
+    assert found.ok and found.R is not None and found.t is not None and found.covariance is not None
+    refined = est.estimate(prior=(found.R, found.t))
+    assert refined.ok and set(refined.pairs) == set(found.pairs)
+    assert refined.R is not None and refined.t is not None
+    d = np.concatenate([log_so3(refined.R @ found.R.T), refined.t - found.t])
+    assert float(d @ np.linalg.solve(found.covariance, d)) < 0.1  # the same optimum, well inside its sigma
+
+
+def test_two_tracks_swapping_ids_are_not_a_moved_camera() -> None:
+    rng = np.random.default_rng(21)
+    T, n = 160, 9
+    R, t = pan(90), np.array([6.0, 0.0, 6.0])
+    W = crowd(rng, n, T)
+    mon = PoseMonitor()
+    states = []
+    for k in range(T):
+        ids_b = np.arange(n) + 20
+        if k >= 90:  # B's tracker swaps the ids of two people (they crossed)
+            ids_b[[0, 1]] = ids_b[[1, 0]]
+        pa, ca = observe(rng, W[k])
+        pb, cb = observe(rng, W[k] @ R.T + t)
+        states.append(mon.step(k, TrackSnapshot(np.arange(n), pa, ca), TrackSnapshot(ids_b, pb, cb)).state)
+    first_ok = states.index("ok")
+    assert first_ok < 90 and all(s == "ok" for s in states[first_ok:])
+    assert mon.pose is not None and (0, 20) not in mon.pose.pairs and (0, 21) in mon.pose.pairs  # re-associated
+
+
+def test_planar_monitor_notices_a_turn_about_the_ground_normal() -> None:
+    rng = np.random.default_rng(31)
+    T, n, turn = 120, 8, 60
+    W = crowd(rng, n, T)[..., [0, 2, 1]] * np.array([1.0, 1.0, 0.0])
+
+    def rz(deg: float) -> np.ndarray:
+        a = math.radians(deg)
+        return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+
+    R, t = rz(150.0), np.array([2.0, 8.0, 0.0])
+    R2, t2 = rz(5.0) @ R, rz(5.0) @ t
+    cov = np.tile(np.diag([0.1**2, 0.1**2, 0.0]), (n, 1, 1))
+    mon = PoseMonitor(planar=True)
+    st = []
+    for k in range(T):
+        Rk, tk = (R2, t2) if k >= turn else (R, t)
+        pa = W[k] + rng.normal(0, 0.1, (n, 3)) * np.array([1, 1, 0])
+        pb = W[k] @ Rk.T + tk + rng.normal(0, 0.1, (n, 3)) * np.array([1, 1, 0])
+        st.append(mon.step(k, TrackSnapshot(np.arange(n), pa, cov), TrackSnapshot(np.arange(n) + 9, pb, cov)))
+    first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+    assert first_ok < turn and all(s.state == "ok" for s in st[first_ok:turn])
+    changed = next(k for k in range(turn, T) if st[k].state == "changed")
+    back = next(k for k in range(changed, T) if st[k].accepted_now)
+    pose = st[back].pose
+    assert pose is not None and pose.planar and pose.R is not None and pose.covariance is not None
+    e = error_vector(pose, R2, t2)[[2, 3, 4]]
+    assert float(e @ np.linalg.solve(pose.covariance[2:5, 2:5], e)) <= chi2.ppf(0.999, 3)

@@ -16,7 +16,10 @@ How (`TrackPoseEstimator.estimate`):
 * RANSAC over compatible pairs of candidates: their co-observed positions give a minimal weighted Kabsch fit,
   scored by how many other candidates it explains (one-to-one, chi-square gate);
 * refinement: Gauss-Newton on the Mahalanobis cost of every co-observed position of the associated tracks over
-  `fit_ticks` (so the pose sharpens as evidence accumulates), with S = R Sigma_A R^T + Sigma_B per point;
+  `fit_ticks` (so the pose sharpens as evidence accumulates), with S = R Sigma_A R^T + Sigma_B per point,
+  re-associating every candidate by its chi-square under the refined pose; positions of an associated pair
+  that do not fit (an id given to someone else earlier in the fit window) are left out;
+  `estimate(prior=(R, t))` starts here from an accepted pose, without the search (the monitor's refinement);
 * covariance: the inverse information matrix, inflated by the fit's chi-square per degree of freedom when above
   one and by (1 + rho) / (1 - rho) for the lag-1 correlation rho of the whitened residuals along a track
   (tracker outputs are smoothed: consecutive ticks are not independent evidence).
@@ -688,6 +691,15 @@ class TrackPoseEstimator:
             pts = _points(A, B, pairs)
         if len(pts.p) >= d + 1:  # converge on the final associations (two steps at least), the information there
             R, t, H, r, e = _gauss_newton(pts, R, t, 1 if fresh else max(0, 2 - steps))
+            # Positions of an associated pair that do not fit (the fit window reaches further back than the
+            # association window: an id the tracker later gave to someone else) leave the fit; the gate scales
+            # with the median residual so that uniformly underestimated covariances do not empty it.
+            e2p = np.sum(e**2, 1)
+            level = max(1.0, float(np.median(e2p)) / _chi2_ppf(0.5, d))
+            keep = e2p <= _chi2_ppf(gate, d) * level
+            if not keep.all() and keep.sum() >= d + 1:
+                pts = _Points(pts.p[keep], pts.q[keep], pts.ca[keep], pts.cb[keep], pts.pair[keep], pts.tick[keep])
+                R, t, H, r, e = _gauss_newton(pts, R, t, 1)
             rho = _lag1_correlation(pts, e)
         id_pairs = tuple((int(A.ids[i]), int(B.ids[j])) for i, j in sorted(pairs))
         n_pts = len(pts.p)

@@ -158,13 +158,14 @@ def test_a_turned_camera_is_noticed_withheld_and_placed_again_and_replay_matches
     assert after is not None
     epoch_tick = site.epoch / STEP_S
     tracks = [p for p in poses_of(recs) if p.source == "tracks"]
+    changed_at = int(re.search(r"tick (\d+): pose of east no longer fits", site.log("ego")).group(1))  # type: ignore[union-attr]
+    assert changed_at - epoch_tick >= TURN_AT_S / STEP_S  # noticed after the turn, not before
     before = [p for p in tracks if p.header.tick - epoch_tick < TURN_AT_S / STEP_S]
-    again = [p for p in tracks if p.header.tick - epoch_tick >= TURN_AT_S / STEP_S]
+    again = [p for p in tracks if p.header.tick > changed_at]
     assert before and within_3_sigma(before[-1], R_old, t_old), before[-1:]
     assert again and within_3_sigma(again[-1], R_new, t_new), again[-1:]
     assert errors(again[-1], R_old, t_old)[0] > 5.0  # not the old pose back
     noticed = min(h.header.tick for h in healths if "pose changed, tracks withheld: east" in h.status)
-    changed_at = int(re.search(r"tick (\d+): pose of east no longer fits", site.log("ego")).group(1))  # type: ignore[union-attr]
     print(f"\n(b) turn at {TURN_AT_S} s: noticed at {(changed_at - epoch_tick) * STEP_S:.1f} s (in the published health "
           f"at {(noticed - epoch_tick) * STEP_S:.1f} s), new pose at {(again[0].header.tick - epoch_tick) * STEP_S:.1f} s; "
           f"error vs new truth {errors(again[0], R_new, t_new)[0]:.3f} deg / {errors(again[0], R_new, t_new)[1]:.3f} m "

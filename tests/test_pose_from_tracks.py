@@ -329,7 +329,7 @@ def test_planar_monitor_notices_a_turn_about_the_ground_normal() -> None:
         a = math.radians(deg)
         return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
 
-    R, t = rz(150.0), np.array([2.0, 8.0, 0.0])
+    R, t = rz(150.0), np.array([3.5, 13.0, 0.0])  # the crowd ~7 m in front of B too
     R2, t2 = rz(5.0) @ R, rz(5.0) @ t
     cov = np.tile(np.diag([0.1**2, 0.1**2, 0.0]), (n, 1, 1))
     mon = PoseMonitor(planar=True)

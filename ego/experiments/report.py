@@ -179,29 +179,31 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
 
 
 TRACKS_POSE_HEADER = [
-    "world", "angle_deg", "turn_deg", "first_pose_s", "first_rot_err_deg", "first_rot_sigma_deg", "first_trans_err_m",
+    "world", "angle_deg", "turn_deg", "turn_at_s", "first_pose_s", "first_rot_err_deg", "first_rot_sigma_deg", "first_trans_err_m",
     "first_trans_sigma_m", "first_associations", "pre_turn_rot_err_deg", "pre_turn_rot_sigma_deg", "pre_turn_trans_err_m",
     "pre_turn_trans_sigma_m", "mean_nees_6dof", "nees_within_99", "false_alarms_before_turn", "noticed_after_s",
     "reaccepted_after_s", "reaccepted_rot_err_deg", "reaccepted_rot_sigma_deg", "reaccepted_trans_err_m",
     "reference_flagged_s", "tracks_a", "tracks_b", "estimate_ms_median", "estimate_ms_max", "step_ms_median"]
 
 
-def _tracks_pose_rows(tp: dict[str, Any]) -> list[list[Any]]:
+def _tracks_pose_rows(tp: dict[str, Any]) -> list[dict[str, Any]]:
+    """One dict per monitor run, keyed by TRACKS_POSE_HEADER."""
     rows = []
     for w in tp.get("worlds", []):
         for r in w["runs"]:
-            flagged = r.get("reference_flagged_s")
-            rows.append([
-                w["name"], w["true_rotation_deg"], r["turn_deg"], r.get("first_accept_s"), r.get("first_rotation_error_deg"),
-                r.get("first_rotation_sigma_deg"), r.get("first_translation_error_m"), r.get("first_translation_sigma_m"),
-                r.get("first_associations"), r.get("pre_turn_rotation_error_deg"), r.get("pre_turn_rotation_sigma_deg"),
-                r.get("pre_turn_translation_error_m"), r.get("pre_turn_translation_sigma_m"), r.get("mean_nees_ok_ticks"),
-                r.get("nees_within_99"), r["false_alarms_before_turn"], r.get("time_to_notice_s"),
-                r.get("time_to_reaccept_s"), r.get("reaccepted_rotation_error_deg"), r.get("reaccepted_rotation_sigma_deg"),
-                r.get("reaccepted_translation_error_m"),
-                flagged - r["turn_at_s"] if flagged is not None and r.get("turn_at_s") is not None else None,
+            flagged, at = r.get("reference_flagged_s"), r.get("turn_at_s")
+            vals = [
+                w["name"], w["true_rotation_deg"], r["turn_deg"], at, r.get("first_accept_s"),
+                r.get("first_rotation_error_deg"), r.get("first_rotation_sigma_deg"), r.get("first_translation_error_m"),
+                r.get("first_translation_sigma_m"), r.get("first_associations"), r.get("pre_turn_rotation_error_deg"),
+                r.get("pre_turn_rotation_sigma_deg"), r.get("pre_turn_translation_error_m"),
+                r.get("pre_turn_translation_sigma_m"), r.get("mean_nees_ok_ticks"), r.get("nees_within_99"),
+                r["false_alarms_before_turn"], r.get("time_to_notice_s"), r.get("time_to_reaccept_s"),
+                r.get("reaccepted_rotation_error_deg"), r.get("reaccepted_rotation_sigma_deg"),
+                r.get("reaccepted_translation_error_m"), flagged - at if flagged is not None and at is not None else None,
                 r["tracks_per_tick_a"], r["tracks_per_tick_b"], r.get("estimate_ms_median"), r.get("estimate_ms_max"),
-                r.get("step_ms_median")])
+                r.get("step_ms_median")]
+            rows.append(dict(zip(TRACKS_POSE_HEADER, vals)))
     return rows
 
 
@@ -210,20 +212,21 @@ def tracks_pose_summary(tp: dict[str, Any]) -> str | None:
     rows = _tracks_pose_rows(tp)
     if not rows:
         return None
-    steady = [x for x in rows if not x[2]]
-    turned = [x for x in rows if x[2]]
-    first = [x[3] for x in steady if x[3] is not None]
-    pre = [x[9] for x in steady if x[9] is not None]
-    noticed = [x[16] for x in turned if x[16] is not None]
-    back = [x[17] for x in turned if x[17] is not None]
+    steady = [x for x in rows if not x["turn_deg"]]
+    turned = [x for x in rows if x["turn_deg"]]
+    first = [x["first_pose_s"] for x in steady if x["first_pose_s"] is not None]
+    pre = [x["pre_turn_rot_err_deg"] for x in steady if x["pre_turn_rot_err_deg"] is not None]
+    noticed = [x["noticed_after_s"] for x in turned if x["noticed_after_s"] is not None]
+    back = [x["reaccepted_after_s"] for x in turned if x["reaccepted_after_s"] is not None]
+    angles = ", ".join(f"{x['angle_deg']:.0f}" for x in steady)
     return (
-        f"**Pose from pedestrians** (two depth cameras {', '.join(f'{x[1]:.0f}' for x in steady)} deg apart, ETH/UCY crowd): "
-        f"first accepted pose after {_span(first, 1, 's') if first else '-'}; rotation error before the turn "
-        f"{_span(pre, 2, 'deg') if pre else '-'}; camera B turned by "
-        f"{', '.join(f'{t:g}' for t in sorted({x[2] for x in turned}))} deg: noticed after "
-        f"{_span(noticed, 1, 's') if noticed else 'never'} ({len(noticed)}/{len(turned)}), new pose accepted after "
+        f"**Pose from pedestrians** (two depth cameras {angles} deg apart, "
+        f"ETH/UCY crowd): first accepted pose after {_span(first, 1, 's') if first else '-'}; rotation error at the "
+        f"end of the steady runs {_span(pre, 2, 'deg') if pre else '-'}; camera B turned by "
+        f"{', '.join(f'{t:g}' for t in sorted({x['turn_deg'] for x in turned}))} deg: noticed after "
+        f"{_span(noticed, 1, 's') if noticed else 'never'} ({len(noticed)}/{len(turned)} turns), new pose accepted after "
         f"{_span(back, 1, 's') if back else 'never'} ({len(back)}/{len(turned)}); "
-        f"{sum(x[15] for x in rows)} false alarms in {len(rows)} runs.")
+        f"{sum(x['false_alarms_before_turn'] for x in rows)} false alarms in {len(rows)} runs.")
 
 
 def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
@@ -239,7 +242,8 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
         "through. Both worlds are recorded by `coop simulate` (simulated RGB-D detector with sigma_z = a + b z^2, Kalman "
         "tracker, 0.4 s grid) and `ego.pose.from_tracks.PoseMonitor` runs over the two cameras' recorded TrackBatches "
         "tick by tick, as the live ego does (all tracks, coasting ones included, with the tracker's covariances). "
-        f"Camera B (cam1) is turned (yaw, in place) by each angle at t = {tp.get('turn_at_s')} s: the turn is applied to "
+        f"Camera B (cam1) is turned (yaw, in place) by each angle at t = {', '.join(f'{a:g}' for a in tp.get('turns_at_s', []))} "
+        "s (one run each): the turn is applied to "
         "its recorded tracks after that tick (positions and covariances rotated about B's centre), which is what a "
         "camera turning in place sees apart from field-of-view changes (people entering or leaving its view are not "
         "modelled). The true pose is the recording's (`shared.scenario.relative_pose`); the true pose before the turn is "
@@ -247,7 +251,8 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
         "angle of R_est R_true^T (deg) and |t_est - t_true| (m); sigma: 1-sigma of the worst-determined direction of the "
         "pose covariance; NEES: the 6-dof normalised error of the accepted pose at every tick it is accepted, mean "
         "(6 if calibrated) and share within the 99 % chi-square bound. 'first': the first accepted pose; 'pre-turn': the "
-        "pose accepted at the last tick before the turn (or the end). Times from the first tick; 'noticed', "
+        "pose accepted at the last tick before the turn (or the end). The figure shows the steady run and each turn at "
+        "the first time. Times from the first tick; 'noticed', "
         "'re-accepted', 'reference flagged': after the turn. Monitor: estimate every "
         f"{cfg.get('estimate_every_ticks')} ticks over {cfg.get('window_ticks')} ticks (associations) / "
         f"{cfg.get('fit_ticks')} ticks (fit), change test at a false-alarm rate of {cfg.get('false_alarm_rate')} per tick "
@@ -259,14 +264,21 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
             "tracks A / B", "estimate ms median (max)", "step ms"]
     table = []
     for x in rows:
+        turned = bool(x["turn_deg"])
         table.append([
-            f"{x[0]} ({x[1]:.0f} deg)", f"{x[2]:g} deg" if x[2] else "steady", _f(x[3], 1), f"{_f(x[4])} / {_f(x[5])}",
-            f"{_f(x[6], 3)} / {_f(x[7], 3)}", str(x[8] or "-"), f"{_f(x[9])} / {_f(x[10])}", f"{_f(x[11], 3)} / {_f(x[12], 3)}",
-            f"{_f(x[13], 1)} ({_f(x[14], 2, True)})", str(x[15]), _f(x[16], 1) if x[2] else "-",
-            _f(x[17], 1) if x[2] else "-", f"{_f(x[18])} / {_f(x[19])}" if x[2] else "-", _f(x[21], 1) if x[2] else "-",
-            f"{_f(x[22], 1)} / {_f(x[23], 1)}", f"{_f(x[24], 1)} ({_f(x[25], 1)})", _f(x[26], 1)])
+            f"{x['world']} ({x['angle_deg']:.0f} deg)",
+            f"{x['turn_deg']:g} deg at {x['turn_at_s']:g} s" if turned else "steady", _f(x["first_pose_s"], 1),
+            f"{_f(x['first_rot_err_deg'])} / {_f(x['first_rot_sigma_deg'])}",
+            f"{_f(x['first_trans_err_m'], 3)} / {_f(x['first_trans_sigma_m'], 3)}", str(x["first_associations"] or "-"),
+            f"{_f(x['pre_turn_rot_err_deg'])} / {_f(x['pre_turn_rot_sigma_deg'])}",
+            f"{_f(x['pre_turn_trans_err_m'], 3)} / {_f(x['pre_turn_trans_sigma_m'], 3)}",
+            f"{_f(x['mean_nees_6dof'], 1)} ({_f(x['nees_within_99'], 2, True)})", str(x["false_alarms_before_turn"]),
+            _f(x["noticed_after_s"], 1) if turned else "-", _f(x["reaccepted_after_s"], 1) if turned else "-",
+            f"{_f(x['reaccepted_rot_err_deg'])} / {_f(x['reaccepted_rot_sigma_deg'])}" if turned else "-",
+            _f(x["reference_flagged_s"], 1) if turned else "-", f"{_f(x['tracks_a'], 1)} / {_f(x['tracks_b'], 1)}",
+            f"{_f(x['estimate_ms_median'], 1)} ({_f(x['estimate_ms_max'], 1)})", _f(x["step_ms_median"], 1)])
     md += [_table(head, table), "", "![pose from pedestrians](figures/tracks_pose.png)", ""]
-    _csv(out / "tracks_pose.csv", TRACKS_POSE_HEADER, rows)
+    _csv(out / "tracks_pose.csv", TRACKS_POSE_HEADER, [[x[h] for h in TRACKS_POSE_HEADER] for x in rows])
     return md
 
 

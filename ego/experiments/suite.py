@@ -70,7 +70,7 @@ class SuiteConfig:
     layouts: tuple[str, ...] = ("wall", "pillars", "screen")
     jobs: int = 2
     tracks_pose_s: float = 60.0  # pose from pedestrians: simulated seconds per world
-    tracks_pose_turn_s: float = 30.0  # ... when camera B turns
+    tracks_pose_turns_at_s: tuple[float, ...] = (20.0, 30.0, 40.0)  # ... when camera B turns (one run each)
     tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
 
     @classmethod
@@ -78,7 +78,7 @@ class SuiteConfig:
         """The reduced run the tests use: two placements, five pedestrians, three noise levels, one layout."""
         return cls(quick=True, relative_yaws_deg=(10.0, 30.0), trajectories=5, noise_levels=(0.02, 0.1, 0.4),
                    coverage_levels=(0.0, 0.1, 0.4), draws=8, coverage_draws=8, crowd_s=24.0, layouts=("wall",),
-                   tracks_pose_s=40.0, tracks_pose_turn_s=20.0, **kw)
+                   tracks_pose_s=40.0, tracks_pose_turns_at_s=(20.0,), **kw)
 
 
 @dataclass
@@ -425,7 +425,7 @@ def part_tracks_pose(cfg: SuiteConfig, jobs: list[Job], peds: dict[str, int], fi
                      log: Callable[[str], None]) -> dict[str, Any]:
     """Pose from pedestrians on the recorded worlds of `tracks_pose_jobs`."""
     runs = {j.name.removeprefix("tracks-"): load_sim_run(j.recording) for j in jobs}
-    return tracks_pose.evaluate(runs, peds, cfg.tracks_pose_turns_deg, cfg.tracks_pose_turn_s,
+    return tracks_pose.evaluate(runs, peds, cfg.tracks_pose_turns_deg, cfg.tracks_pose_turns_at_s,
                                 figures / "tracks_pose.png", log)
 
 

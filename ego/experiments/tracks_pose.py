@@ -15,6 +15,7 @@ cam2) is at the origin looking along +X at the shared area centred `DISTANCE_M` 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -190,26 +191,37 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
     return out
 
 
-def evaluate(runs: dict[str, SimRun], pedestrians: dict[str, int], turns_deg: tuple[float, ...], turn_at_s: float,
-             figure: Path | None, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Every world with B steady and turned by each of `turns_deg` at `turn_at_s`; the figure if a path is given."""
-    out: dict[str, Any] = {"worlds": [], "turn_at_s": turn_at_s, "config": TrackPoseConfig().__dict__}
+def evaluate(runs: dict[str, SimRun], pedestrians: dict[str, int], turns_deg: tuple[float, ...],
+             turns_at_s: tuple[float, ...], figure: Path | None, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Every world with B steady and turned by each of `turns_deg` at each of `turns_at_s`; the figure (the steady
+    run and each turn at the first time) if a path is given."""
+    out: dict[str, Any] = {"worlds": [], "turns_at_s": list(turns_at_s), "config": dataclasses.asdict(TrackPoseConfig())}
     for name, run in runs.items():
         R0, t0 = run.camera("cam2").poses["cam1"]
         rows = []
-        for turn in (0.0, *turns_deg):
-            res = run_monitor(run, "cam2", "cam1", turn, turn_at_s)
+        for turn, at in [(0.0, 0.0)] + [(d, a) for d in turns_deg for a in turns_at_s]:
+            res = run_monitor(run, "cam2", "cam1", turn, at)
             rows.append(res)
-            log(f"tracks-pose {name} turn {turn:g} deg: first pose at {res['first_accept_s']} s "
+            log(f"tracks-pose {name} turn {turn:g} deg at {at:g} s: first pose at {_s(res['first_accept_s'])} s "
                 f"(rot err {res.get('first_rotation_error_deg', math.nan):.2f} deg, sigma "
-                f"{res.get('first_rotation_sigma_deg', math.nan):.2f}), noticed {res.get('time_to_notice_s')} s, "
-                f"re-accepted {res.get('time_to_reaccept_s')} s after the turn, false alarms {res['false_alarms_before_turn']}, "
-                f"estimate {res['estimate_ms_median']:.1f} ms median")
+                f"{res.get('first_rotation_sigma_deg', math.nan):.2f}), noticed {_s(res.get('time_to_notice_s'))} s, "
+                f"re-accepted {_s(res.get('time_to_reaccept_s'))} s after the turn, false alarms "
+                f"{res['false_alarms_before_turn']}, estimate {res['estimate_ms_median']:.1f} ms median")
         out["worlds"].append({"name": name, "angle_deg": WORLDS.get(name), "pedestrians_in_window": pedestrians.get(name),
                               "true_rotation_deg": rotation_angle_deg(np.eye(3), R0),
                               "true_baseline_m": float(np.linalg.norm(t0)), "runs": rows})
     if figure is not None:
         from ego.experiments import figures as fig
 
-        fig.tracks_pose_figure(figure, out["worlds"])
+        shown = [{**w, "runs": [r for r in w["runs"] if not r["turn_deg"] or r["turn_at_s"] == turns_at_s[0]]}
+                 for w in out["worlds"]]
+        fig.tracks_pose_figure(figure, shown)
+    for w in out["worlds"]:  # the per-tick traces only where the figure shows them
+        for r in w["runs"]:
+            if r["turn_deg"] and r["turn_at_s"] != turns_at_s[0]:
+                r.pop("trace", None)
     return out
+
+
+def _s(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"

@@ -833,8 +833,9 @@ class PoseMonitor:
         return self.last_estimate
 
     def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
-              ) -> tuple[float, float, list[tuple[int, int]]]:
-        """(statistic, threshold, the left-out pairs that fail on their own) of the change test over `window`:
+              ) -> tuple[float, float, float, list[tuple[int, int]]]:
+        """(statistic, threshold, degrees of freedom, the left-out pairs that fail on their own) of the change test
+        over `window`:
         the pairs with the largest mean statistic, fewer than half of them, are left out, and each kept value is
         capped at the gate_probability quantile of its d degrees of freedom (both only lower the statistic)."""
         d = 2 if self.planar else 3
@@ -850,11 +851,11 @@ class PoseMonitor:
                    if sum(per[pr]) * shrink > _chi2_isf(self.config.false_alarm_rate, max(d * len(per[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]
         if len(kept) < 2:
-            return math.nan, math.nan, failing
+            return math.nan, math.nan, math.nan, failing
         cap = _chi2_ppf(self.config.gate_probability, d) * max(scale, 1.0)
         x = sum(min(v, cap) for pr in kept for v in per[pr]) * shrink
         dof = max(d * sum(len(per[pr]) for pr in kept) * dof_shrink, 1.0)
-        return float(x), _chi2_isf(self.config.false_alarm_rate, dof), failing
+        return float(x), _chi2_isf(self.config.false_alarm_rate, dof), float(dof), failing
 
     def _reference(self, reference: tuple[np.ndarray, np.ndarray] | None) -> bool | None:
         if reference is None or not self._pairs:
@@ -873,7 +874,7 @@ class PoseMonitor:
                 window.append(pair_chi2((R, t), snap[0], snap[1], self._pairs, self.planar))
         scale = self.pose.scale if self.pose else (self.last_estimate.scale if self.last_estimate else 1.0)
         rho = self.pose.correlation if self.pose else (self.last_estimate.correlation if self.last_estimate else 0.0)
-        x, thr, _ = self._test(window, scale, rho)
+        x, thr, _, _ = self._test(window, scale, rho)
         if not math.isfinite(x):
             return None
         return bool(x <= thr)
@@ -890,6 +891,7 @@ class PoseMonitor:
         snap = est.snapshot(tick)
         accepted = refined = False
         stat = thr = math.nan
+        quiet = True
         detail = ""
         if self.state == "ok" and self.pose is not None and snap is not None:
             assert self.pose.R is not None and self.pose.t is not None
@@ -897,7 +899,8 @@ class PoseMonitor:
             self._window.append((tick, stats))
             while self._window and self._window[0][0] <= tick - self.config.monitor_ticks:
                 self._window.popleft()
-            stat, thr, failing = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
+            stat, thr, dof, failing = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
+            quiet = not math.isfinite(stat) or stat <= dof  # the kept pairs fit at least as well as on average
             if math.isfinite(stat) and stat > thr:
                 change = self._change_tick()
                 self.state, self.pose = "changed", None
@@ -906,7 +909,7 @@ class PoseMonitor:
                 self._last_estimate_tick = None
                 detail = (f"the accepted pose no longer fits: chi-square {stat:.1f} over the last "
                           f"{self.config.monitor_ticks} ticks against {thr:.1f}; evidence before tick {change} forgotten")
-            elif failing:  # a track that switched pedestrian (or coasts off its person), not a moved camera
+            elif failing and quiet:  # a track that switched pedestrian (or coasts off its person), not a moved camera
                 self._pairs = tuple(p for p in self._pairs if p not in failing)
                 for _, entry in self._window:
                     for pr in failing:
@@ -923,7 +926,7 @@ class PoseMonitor:
                     detail = f"{p.status} ({p.reason}): {p.detail}"
             elif not detail:
                 detail = "searching" if self.state == "searching" else "changed: re-estimating"
-        elif self.state == "ok" and self._due(tick) and self.pose is not None:
+        elif self.state == "ok" and self._due(tick) and self.pose is not None and quiet:
             assert self.pose.R is not None and self.pose.t is not None
             p = self._estimate(tick, (self.pose.R, self.pose.t))  # refinement from the accepted pose
             if p.ok and self.pose is not None and self._consistent(p, self.pose):

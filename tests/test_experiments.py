@@ -105,6 +105,27 @@ def test_q5_cooperation_forecasts_what_others_track(quick: tuple[Path, dict[str,
     assert c["share_with_forecast"] > a["share_with_forecast"]
 
 
+def test_pose_from_pedestrians_section(quick: tuple[Path, dict[str, Any]]) -> None:
+    out, r = quick
+    worlds = r["tracks_pose"]["worlds"]
+    assert [w["name"] for w in worlds] == ["opposite", "corner"]
+    assert [round(w["true_rotation_deg"]) for w in worlds] == [180, 90]
+    for w in worlds:
+        steady = [x for x in w["runs"] if not x["turn_deg"]]
+        turned = [x for x in w["runs"] if x["turn_deg"]]
+        assert len(steady) == 1 and {x["turn_deg"] for x in turned} == {5.0, 10.0}
+        for x in w["runs"]:
+            assert x["first_accept_s"] is not None, (w["name"], x["turn_deg"])
+            assert x["false_alarms_before_turn"] == 0  # false_alarm_rate 1e-4 per tick over ~100 ticks
+        for x in turned:
+            assert x["time_to_notice_s"] is not None and x["time_to_reaccept_s"] is not None, (w["name"], x["turn_deg"])
+            assert x["reference_flagged_s"] is not None  # the pre-turn pose, given as the reference, is flagged
+            assert x["reaccepted_nees"] <= 22.46  # the new pose within chi-square(6) at 99.9 % of the new truth
+    report = (out / "report.md").read_text()
+    assert "**Pose from pedestrians**" in report.split("## Setup")[0] and "(figures/tracks_pose.png)" in report
+    assert len((out / "tracks_pose.csv").read_text().splitlines()) == 1 + sum(len(w["runs"]) for w in worlds)
+
+
 def test_simulate_is_repeatable_and_writes_every_channel(tmp_path: Path) -> None:
     runs = []
     for i in range(2):

@@ -69,8 +69,8 @@ class SuiteConfig:
     crowd_s: float = 60.0
     layouts: tuple[str, ...] = ("wall", "pillars", "screen")
     jobs: int = 2
-    tracks_pose_s: float = 60.0  # pose from pedestrians: simulated seconds per world
-    tracks_pose_turns_at_s: tuple[float, ...] = (20.0, 30.0, 40.0)  # ... when camera B turns (one run each)
+    tracks_pose_s: float = 90.0  # pose from pedestrians: simulated seconds per world
+    tracks_pose_turns_at_s: tuple[float, ...] = (30.0, 45.0, 60.0)  # ... when camera B turns (one run each)
     tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
 
     @classmethod

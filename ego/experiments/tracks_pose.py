@@ -108,6 +108,8 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
     ticks = sorted(set(A.batches) | set(B.batches))
     first = ticks[0]
     turn_tick = first + round(turn_at_s / TICK_S) if turn_deg else None
+    if turn_tick is not None:
+        turn_at_s = (turn_tick - first) * TICK_S  # on the grid
     Rt = yaw_camera(turn_deg)
     R1, t1 = Rt @ R0, Rt @ t0
     mon = PoseMonitor(config)

@@ -697,7 +697,8 @@ class TrackPoseEstimator:
             e2p = np.sum(e**2, 1)
             level = max(1.0, float(np.median(e2p)) / _chi2_ppf(0.5, d))
             keep = e2p <= _chi2_ppf(gate, d) * level
-            if not keep.all() and keep.sum() >= d + 1:
+            # (a handful beyond the gate is what a true fit leaves: refit only for more, the work is bounded)
+            if (~keep).sum() > max(3, 0.005 * len(keep)) and keep.sum() >= d + 1:
                 pts = _Points(pts.p[keep], pts.q[keep], pts.ca[keep], pts.cb[keep], pts.pair[keep], pts.tick[keep])
                 R, t, H, r, e = _gauss_newton(pts, R, t, 1)
             rho = _lag1_correlation(pts, e)

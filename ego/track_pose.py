@@ -172,7 +172,8 @@ class TrackPoses:
             if monitor is not None:
                 status = monitor.step(tick, snaps[self.ego_camera], snaps[cam], reference)
                 why = self.lost_at_once(cam, status, ego, batches[cam])
-                if not why and self.untestable_and_contradicted(monitor, status):
+                if not why and tick % self.period == self.slots.get(cam, 0) % self.period \
+                        and self.untestable_and_contradicted(monitor, status):
                     why = "none of the accepted pose's pedestrians is tracked any more and a new estimate disagrees with it"
                 if why:
                     del self.monitors[(self.ego_camera, cam)]  # a new one searches afresh from its next phase
@@ -211,14 +212,14 @@ class TrackPoses:
     @staticmethod
     def untestable_and_contradicted(monitor: PoseMonitor, status: MonitorStatus) -> bool:
         """Whether an "ok" monitor can no longer test its accepted pose (no statistic: none of its associated
-        pedestrians is tracked any more) while its latest estimate, accepted by the estimator's own bounds,
-        disagrees with that pose (beyond 3 sigma of the two). A bumped camera's tracker typically loses every
-        track at once (its detections jump), so the monitor's change test, which follows the associated
-        tracks, has nothing left to test; the new pedestrians' pose is then the evidence of the change."""
-        last = monitor.last_estimate
-        if status.state != "ok" or status.pose is None or math.isfinite(status.statistic) or last is None or not last.ok:
+        pedestrians is tracked any more) while a full estimate on its window (the estimator's search, not a
+        refinement of the accepted pose), accepted by the estimator's own bounds, disagrees with that pose
+        (beyond 3 sigma of the two): the new pedestrians' pose is then the evidence of a change. Called once
+        a period (a full estimate's cost) and only while the monitor is blind."""
+        if status.state != "ok" or status.pose is None or math.isfinite(status.statistic):
             return False
-        return disagree(entry_of(last, 0), entry_of(status.pose, 0))
+        fresh = monitor.estimator.estimate()
+        return fresh.ok and disagree(entry_of(fresh, 0), entry_of(status.pose, 0))
 
     def withhold(self, out: TrackPoseTick, batches: dict[str, TrackBatch]) -> TrackPoseTick:
         out.withheld = sorted(c for c in self.changed if c in batches)

@@ -18,6 +18,15 @@ pose_recovery:
   max_rotation_sigma_deg: 1.0
   max_translation_sigma_m: 0.10
   retry_s: 5.0
+# Poses from the pedestrians both cameras track (ego/track_pose.py): places a camera that shares no background
+# with any other (registry source `tracks`), checks every other pose (health: pose_tracks_disagree_<cam>), and
+# withholds a camera's tracks while its pose no longer fits (bumped). Never replaces a configured pose.
+pose_from_tracks:
+  enabled: true
+  default_std_m: 0.3          # sigma of a track sent without a covariance
+  max_chain_pairs: 8          # extra pairs watched to chain a camera through one already placed
+  max_estimates_per_tick: 1   # full estimates per tick on average, over all pairs
+  # estimator: {window_ticks: 25, min_associations: 3, ...}   # ego/pose/from_tracks.py TrackPoseConfig
 state_dir: ../state
 bus:
   mode: peer

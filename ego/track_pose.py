@@ -28,7 +28,8 @@ What the verdicts do (C a camera, monitor of the pair (ego, C) unless said other
   registry when its rotation sigma has shrunk to REFINE_RATIO of it.
 * a configured pose is never replaced.
 * `reference_agrees` False: C's registry pose does not fit the co-observations:
-  `pose_tracks_disagree_<C>` counts each time it turns so, the health status names C while it lasts.
+  `pose_tracks_disagree_<C>` counts each time it turns so, the health status names C while it lasts;
+  True: `pose_tracks_agree_<C>` counts each time it turns so (the check ran and confirmed the pose).
 * "changed": C's accepted pose stopped fitting (the camera was bumped?); or C's tracker lost every pedestrian
   of the accepted pose at once (most of them) while the ego still tracks them (`lost_at_once`: a turned camera's
   detections jump beyond its tracker's gate, so it starts all its tracks anew and the monitor, which tests
@@ -128,6 +129,7 @@ class TrackPoses:
         self.monitors: dict[tuple[str, str], tuple[bool, PoseMonitor]] = {}  # (a, b) -> (planar, monitor)
         self.changed: set[str] = set()  # cameras whose change was noticed and whose pose is not back yet
         self.disagreeing: set[str] = set()  # cameras whose registry pose the co-observations contradict
+        self.agreeing: set[str] = set()  # cameras whose registry pose they confirmed at the last check
         # cameras placed again after a change: their agents' features date from before it (an agent extracts
         # them once, at its start), so a features estimate must not put the old pose back (ego/pose_worker.py)
         self.replaced_after_change: set[str] = set()
@@ -244,10 +246,14 @@ class TrackPoses:
         # changed (that is reported as such), is no disagreement
         if status.reference_agrees is False and not placed and cam not in self.changed and cam not in self.disagreeing:
             self.disagreeing.add(cam)
+            self.agreeing.discard(cam)
             self.counters[f"pose_tracks_disagree_{cam}"] += 1
             log.warning("the %s pose of %s disagrees with the pedestrians both cameras see (%s)",
                         current.source if current else "missing", cam, status.detail)
         elif status.reference_agrees:
+            if cam not in self.agreeing:
+                self.agreeing.add(cam)
+                self.counters[f"pose_tracks_agree_{cam}"] += 1
             self.disagreeing.discard(cam)
             if cam in self.changed and current is not None and current.source == "configured":
                 self.changed.discard(cam)  # the configured pose fits again: the camera is back

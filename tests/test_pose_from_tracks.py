@@ -156,6 +156,14 @@ def test_walkers_on_one_straight_line_are_degenerate() -> None:
     pose = est.estimate()
     assert not pose.ok
     assert pose.reason in (DEGENERATE_MOTION, AMBIGUOUS), pose.detail
+    # noise-free and tiny covariances: the rotation about the line is still not determined at all
+    est = TrackPoseEstimator()
+    tiny = np.tile(1e-12 * np.eye(3), (4, 1, 1))
+    for k in range(T):
+        a = TrackSnapshot(np.arange(4), world[k], tiny)
+        est.add(k, a, TrackSnapshot(np.arange(4) + 10, world[k] @ pan(90).T + np.array([6.0, 0.0, 6.0]), tiny))
+    pose = est.estimate()
+    assert pose.reason == DEGENERATE_MOTION and pose.rotation_sigma_deg == math.inf, pose.detail
 
 
 def test_unrelated_track_sets_are_never_accepted() -> None:

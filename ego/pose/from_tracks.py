@@ -723,15 +723,21 @@ class TrackPoseEstimator:
                 dw = float(np.degrees(np.linalg.norm(log_so3(_embed(Rh[h], th[h])[0].T @ _embed(R, t)[0]))))
                 return _not_ok(AMBIGUOUS, f"a conflicting association explains {n_alt} pairs against {best_n} "
                                f"(rotation {dw:.1f} deg apart)", planar, **common_kw)
-        try:
-            cov_k = np.linalg.inv(H) * scale * (1 + rho) / (1 - rho)
-        except np.linalg.LinAlgError:
+        # Inverse of the information by its eigen-decomposition: a direction it does not constrain (relative
+        # eigenvalue at rounding level) has no finite variance, whatever LAPACK's inverse returns for it.
+        lam, vec = np.linalg.eigh(0.5 * (H + H.T)) if np.all(np.isfinite(H)) else (np.zeros(k), np.eye(k))
+        if lam[0] > 1e-9 * max(float(lam[-1]), 1e-300):
+            cov_k = (vec / lam) @ vec.T * scale * (1 + rho) / (1 - rho)
+        else:
             cov_k = np.full((k, k), np.inf)
         cov = np.zeros((6, 6))
         idx = [2, 3, 4] if planar else list(range(6))
         cov[np.ix_(idx, idx)] = cov_k
-        rot_sig = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0)))
-        tr_sig = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        if np.all(np.isfinite(cov)):
+            rot_sig = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0)))
+            tr_sig = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        else:  # a singular information matrix: some direction is not determined at all
+            rot_sig = tr_sig = math.inf
         common_kw.update(rotation_sigma_deg=rot_sig, translation_sigma_m=tr_sig)
         if not (np.all(np.isfinite(cov)) and rot_sig <= cfg.max_rotation_sigma_deg and tr_sig <= cfg.max_translation_sigma_m):
             return _not_ok(DEGENERATE_MOTION, f"the co-observed motion leaves the pose undetermined: rotation sigma "

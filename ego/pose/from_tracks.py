@@ -20,7 +20,8 @@ How (`TrackPoseEstimator.estimate`):
   re-associating every candidate by its chi-square under the refined pose; positions of an associated pair
   that do not fit (an id given to someone else earlier in the fit window) are left out;
   `estimate(prior=(R, t))` starts here from an accepted pose, without the search (the monitor's refinement);
-* covariance: the inverse information matrix, inflated by the fit's chi-square per degree of freedom when above
+* covariance: the inverse information matrix (infinite in a direction it does not constrain), inflated by the
+  fit's chi-square per degree of freedom when above
   one and by (1 + rho) / (1 - rho) for the lag-1 correlation rho of the whitened residuals along a track
   (tracker outputs are smoothed: consecutive ticks are not independent evidence).
 
@@ -813,9 +814,12 @@ class PoseMonitor:
     1 - false_alarm_rate at as many (equally corrected) degrees of freedom. A bumped camera moves every pair,
     a track that coasts off its person or switches pedestrian moves one or two: so fewer than half of the pairs,
     those that fit worst, are left out, each kept tick's value is capped at the gate quantile, and a left-out
-    pair that fails on its own is dropped from the associations (both only lower the false-alarm rate).
-    After a change the estimator forgets everything before the most likely change tick (a CUSUM-style split of
-    the window) and searches again."""
+    pair that fails on its own is dropped from the associations (both only lower the false-alarm rate) while
+    the kept pairs fit at least as well as on average. While ok, every `estimate_every_ticks` the pose is
+    refined from itself (`estimate(prior=...)`) and replaced if the refinement is within the gate of it.
+    After a change the estimator forgets everything before the change tick (the start of the trailing run of
+    ticks that fail on their own, else the current tick) and searches again. `reference` (an ORB pose, say)
+    is tested the same way on the associations' last `monitor_ticks` ticks (they are kept after a change)."""
 
     def __init__(self, config: TrackPoseConfig | None = None, planar: bool = False) -> None:
         self.config = config or TrackPoseConfig()

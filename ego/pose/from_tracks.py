@@ -20,7 +20,8 @@ How (`TrackPoseEstimator.estimate`):
   re-associating every candidate by its chi-square under the refined pose; positions of an associated pair
   that do not fit (an id given to someone else earlier in the fit window) are left out;
   `estimate(prior=(R, t))` starts here from an accepted pose, without the search (the monitor's refinement);
-* covariance: the inverse information matrix, inflated by the fit's chi-square per degree of freedom when above
+* covariance: the inverse information matrix (infinite in a direction it does not constrain), inflated by the
+  fit's chi-square per degree of freedom when above
   one and by (1 + rho) / (1 - rho) for the lag-1 correlation rho of the whitened residuals along a track
   (tracker outputs are smoothed: consecutive ticks are not independent evidence).
 
@@ -723,15 +724,21 @@ class TrackPoseEstimator:
                 dw = float(np.degrees(np.linalg.norm(log_so3(_embed(Rh[h], th[h])[0].T @ _embed(R, t)[0]))))
                 return _not_ok(AMBIGUOUS, f"a conflicting association explains {n_alt} pairs against {best_n} "
                                f"(rotation {dw:.1f} deg apart)", planar, **common_kw)
-        try:
-            cov_k = np.linalg.inv(H) * scale * (1 + rho) / (1 - rho)
-        except np.linalg.LinAlgError:
+        # Inverse of the information by its eigen-decomposition: a direction it does not constrain (relative
+        # eigenvalue at rounding level) has no finite variance, whatever LAPACK's inverse returns for it.
+        lam, vec = np.linalg.eigh(0.5 * (H + H.T)) if np.all(np.isfinite(H)) else (np.zeros(k), np.eye(k))
+        if lam[0] > 1e-9 * max(float(lam[-1]), 1e-300):
+            cov_k = (vec / lam) @ vec.T * scale * (1 + rho) / (1 - rho)
+        else:
             cov_k = np.full((k, k), np.inf)
         cov = np.zeros((6, 6))
         idx = [2, 3, 4] if planar else list(range(6))
         cov[np.ix_(idx, idx)] = cov_k
-        rot_sig = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0)))
-        tr_sig = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        if np.all(np.isfinite(cov)):
+            rot_sig = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0)))
+            tr_sig = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+        else:  # a singular information matrix: some direction is not determined at all
+            rot_sig = tr_sig = math.inf
         common_kw.update(rotation_sigma_deg=rot_sig, translation_sigma_m=tr_sig)
         if not (np.all(np.isfinite(cov)) and rot_sig <= cfg.max_rotation_sigma_deg and tr_sig <= cfg.max_translation_sigma_m):
             return _not_ok(DEGENERATE_MOTION, f"the co-observed motion leaves the pose undetermined: rotation sigma "
@@ -807,9 +814,12 @@ class PoseMonitor:
     1 - false_alarm_rate at as many (equally corrected) degrees of freedom. A bumped camera moves every pair,
     a track that coasts off its person or switches pedestrian moves one or two: so fewer than half of the pairs,
     those that fit worst, are left out, each kept tick's value is capped at the gate quantile, and a left-out
-    pair that fails on its own is dropped from the associations (both only lower the false-alarm rate).
-    After a change the estimator forgets everything before the most likely change tick (a CUSUM-style split of
-    the window) and searches again."""
+    pair that fails on its own is dropped from the associations (both only lower the false-alarm rate) while
+    the kept pairs fit at least as well as on average. While ok, every `estimate_every_ticks` the pose is
+    refined from itself (`estimate(prior=...)`) and replaced if the refinement is within the gate of it.
+    After a change the estimator forgets everything before the change tick (the start of the trailing run of
+    ticks that fail on their own, else the current tick) and searches again. `reference` (an ORB pose, say)
+    is tested the same way on the associations' last `monitor_ticks` ticks (they are kept after a change)."""
 
     def __init__(self, config: TrackPoseConfig | None = None, planar: bool = False) -> None:
         self.config = config or TrackPoseConfig()

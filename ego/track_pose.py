@@ -8,7 +8,11 @@ Pairs: (ego camera, C) for every other camera C whose batch and the ego's are bo
 camera C without any pose whose direct monitor has none yet, (B, C) for cameras B with a pose (at most
 `max_chain_pairs` of them, in name order), so that C is placed through B (chained) when it shares pedestrians
 with B but not with the ego. Snapshots hold a batch's visible tracks only: a coasting track's position is
-the tracker's extrapolation, not a sighting. A pair is planar (rotation about the ground normal, translation
+the tracker's extrapolation, not a sighting. Work per tick: every pair's monitor steps each tick (its
+change test), its full estimate comes once a `period` (max(estimator.estimate_every_ticks, ceil(pairs /
+max_estimates_per_tick)) ticks), and a pair starts at a tick of its own phase so that the estimates of
+different pairs fall on different ticks; a registry pose is checked against a pair's co-observations once a
+period too. A pair is planar (rotation about the ground normal, translation
 in the plane) when both batches are in the "ground" frame; mixed frames ("ground" and "camera") get the
 general 3-D fit: the registry's pose of such a camera is a rigid 3-D transform between the frames all the
 same, and the ground frame's points (Z = 0) and the camera's are both sightings of the same people.

@@ -1,7 +1,9 @@
-"""every method on every pair of a pairs.txt folder against ground truth
+"""every method on every pair of a pairs.txt folder against ground truth, and the calibration of the sigmas
 
-`coop pose-eval [DIR]`: `ego.pose.evaluation.evaluate_pairs` over the pairs of DIR (default
-../shared/data/multiview), printed per pair and summarised per method (or as one JSON object).
+`coop pose-eval [DIR] [--simulated N]`: `ego.pose.evaluation.evaluate_pairs` over the pairs of DIR (default
+../shared/data/multiview), printed per pair and summarised per method with AUC@5/10 deg (refusals count as
+failures, beside the paper's pipeline), then the calibration table of the reported sigmas on those pairs
+and, with --simulated N, on N simulated pairs of each kind (or all as one JSON object).
 """
 
 from __future__ import annotations
@@ -9,12 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from ego.cli.pose import add_estimator_arguments, exit_2_on_bad_input, fmt
 from ego.pose.base import PoseConfig
+from ego.pose.calibration import calibration_table, format_calibration
 from ego.pose.datasets import load_pairs
 from ego.pose.estimate import METHODS
-from ego.pose.evaluation import evaluate_pairs, row_dict, summarize
+from ego.pose.evaluation import calibration_errors, evaluate_pairs, row_dict, simulated_calibration, summarize
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
 
@@ -36,6 +40,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="an accepted pose beyond this (deg) is counted as wrong",
     )
     p.add_argument(
+        "--max-direction-error",
+        type=float,
+        default=30.0,
+        help="an accepted pose without metric scale beyond this direction error of t (deg) is counted as wrong",
+    )
+    p.add_argument(
+        "--simulated", type=int, default=0, metavar="N",
+        help="also check the calibration on N simulated pairs of each kind (RGB-D, one depth, none; default 0)",
+    )  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="first seed of the simulated pairs (default 0)")
+    p.add_argument(
         "--json", action="store_true", help="print one JSON object (per-pair rows and the summary)"
     )
 
@@ -45,7 +60,6 @@ def run(args: argparse.Namespace) -> int:
     return exit_2_on_bad_input(_run, args)
 
 
-
 def _run(args: argparse.Namespace) -> int:
     if args.directory is None:
         raise ConfigError("no DIR given and ../shared/data/multiview not found")
@@ -53,11 +67,22 @@ def _run(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise ConfigError(f"--methods: unknown {bad}, choose from {METHODS}")
+    if args.simulated < 0:
+        raise ConfigError(f"--simulated must be >= 0, got {args.simulated}")
     pairs = load_pairs(args.directory)
-    rows = evaluate_pairs(pairs, methods, PoseConfig(matcher=args.matcher), args.n_features)
-    summary = summarize(rows, args.max_rotation_error)
+    cfg = PoseConfig(matcher=args.matcher)
+    rows = evaluate_pairs(pairs, methods, cfg, args.n_features)
+    summary = summarize(rows, args.max_rotation_error, args.max_direction_error)
+    errors = calibration_errors(rows, pairs)
+    real = {m: calibration_table([e for e in errors if e.method == m]) for m in dict.fromkeys(e.method for e in errors)}
+    sim: dict[str, dict[str, Any]] = {}
+    sim_counts: dict[str, int] = {}
+    if args.simulated:
+        by, sim_counts = simulated_calibration(args.simulated, cfg, args.seed)
+        sim = {m: calibration_table(v) for m, v in by.items()}
     if args.json:
-        print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary}))
+        print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary,
+                          "calibration": {"pairs": real, "simulated": sim, "simulated_counts": sim_counts}}))  # fmt: skip
         return 0
     w = max(len(r.pair) for r in rows)
     head = f"{'pair':{w}s} {'gt rot':>7s} {'gt |t|':>7s}  {'method':15s} {'status':8s} {'match':>5s} {'inl':>4s} {'R err':>6s} {'t dir':>6s} {'t err':>7s} {'ms':>6s}  reason"
@@ -76,18 +101,28 @@ def _run(args: argparse.Namespace) -> int:
         )
     print()
     print(
-        f"summary over {len(pairs)} pairs (errors of accepted poses; 'wrong' = accepted with rotation error > {args.max_rotation_error} deg)"
+        f"summary over {len(pairs)} pairs (errors of accepted poses; 'wrong' = accepted with rotation error > {args.max_rotation_error} deg "
+        f"or, without metric scale, direction error > {args.max_direction_error} deg; AUC of max(R err, t dir) up to 5/10 deg, refusals = failures)"
     )
     print(
-        f"{'method':10s} {'ok':>3s} {'refused':>7s} {'med R':>6s} {'max R':>6s} {'med dir':>7s} {'med t':>6s} {'max t':>6s} {'wrong':>5s} {'med ms':>7s}"
+        f"{'method':10s} {'ok':>3s} {'refused':>7s} {'med R':>6s} {'max R':>6s} {'med dir':>7s} {'med t':>6s} {'max t':>6s} {'wrong':>5s} {'AUC@5':>6s} {'AUC@10':>6s} {'med ms':>7s}"
     )
     print(
-        f"{'':10s} {'':>3s} {'':>7s} {'deg':>6s} {'deg':>6s} {'deg':>7s} {'cm':>6s} {'cm':>6s} {'':>5s} {'':>7s}"
+        f"{'':10s} {'':>3s} {'':>7s} {'deg':>6s} {'deg':>6s} {'deg':>7s} {'cm':>6s} {'cm':>6s} {'':>5s} {'':>6s} {'':>6s} {'':>7s}"
     )
     for m, s in summary.items():
         print(
             f"{m:10s} {s['accepted']:3d} {s['refused']:7d} {fmt(s['median_rot_err_deg']):>6s} {fmt(s['max_rot_err_deg']):>6s} "
             f"{fmt(s['median_dir_err_deg'], digits=1):>7s} {fmt(s['median_t_err_m'], 100):>6s} {fmt(s['max_t_err_m'], 100):>6s} "
-            f"{s['wrong_accepted']:5d} {s['median_time_ms']:7.1f}"
+            f"{s['wrong_accepted']:5d} {s['auc5']:6.3f} {s['auc10']:6.3f} {s['median_time_ms']:7.1f}"
         )
+    for m, table in real.items():
+        print()
+        print("\n".join(format_calibration(f"{m} on the {len(pairs)} pairs (every estimate with a covariance)", table)))
+    if args.simulated:
+        print()
+        print(f"simulated: {sim_counts['pairs']} pairs (seeds {args.seed}..{args.seed + args.simulated - 1}, each kind), "
+              f"{sim_counts['accepted']} accepted, {sim_counts['wrong']} of them wrong")  # fmt: skip
+        for m, table in sim.items():
+            print("\n".join(format_calibration(f"{m} on simulated pairs", table)))
     return 0

@@ -1,6 +1,5 @@
 """What the pose estimators share: their configuration and result type, descriptor matching and keypoint
-geometry, the residual models with their Levenberg-Marquardt refinement, the bootstrap of the uncertainty,
-and the per-method outcome that `ego.pose.estimate` turns into a `PoseResult`.
+geometry, the residual models with their Levenberg-Marquardt refinement, and the per-method outcome that `ego.pose.estimate` turns into a `PoseResult`.
 
 Conventions (frames, the pose's direction, Euler angles) are the package's: see `ego/pose/__init__.py`.
 """
@@ -42,28 +41,33 @@ _CAM_TO_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """Parameters of the estimators. Thresholds derive from the keypoint noise model, see each field."""
+    """Parameters of the estimators. Thresholds derive from the keypoint and depth noise models and from what
+    counts as a wrong pose, see each field; none is tuned to a data set."""
 
     ratio: float = 0.7  # nearest-neighbour distance ratio (the paper's)
     matcher: str = "bf"  # "bf" (brute-force Hamming) or "flann" (FLANN-LSH)
     one_to_one: bool = True  # drop all but the best of several A keypoints matched to one B keypoint
     essential_estimator: str = "magsac"  # "ransac", "magsac" (USAC_MAGSAC) or "accurate" (USAC_ACCURATE)
     pixel_sigma: float = 1.0  # keypoint localisation noise at pyramid level 0, pixels
+    depth_noise_a: float = 0.01  # depth noise sigma_z = a + b z^2 (m), the model of the simulated cameras
+    depth_noise_b: float = 0.0015  # (shared.scenario's defaults: Kinect-like growth with distance)
     gate_sigmas: float = 2.5  # inlier gate, in units of the keypoint noise (about 2.5 sigma of a 2-D error)
     essential_gate_sigmas: float = 1.5  # the same for the (1-D) Sampson distance of the essential matrix
+    essential_refine_gate_sigmas: float = 2.5  # the final fit's 1-D gate (a 1.5 sigma gate wastes half the data)
     max_noise_scale: float = 4.0  # gates widen with the measured keypoint noise, up to this times the model
     confidence: float = 0.999  # RANSAC success probability
     max_iterations: int = 2000  # RANSAC hypotheses at most
     min_features: int = 20  # keypoints per image below which nothing is attempted
     min_inliers: int = 15  # floor on the inlier count; the chance level below may raise it
     chance_factor: float = 3.0  # inliers must exceed this times what a wrong model collects by chance
-    max_rotation_sigma_deg: float = 1.0  # bootstrap 1-sigma; 5 sigma = the 5 degree bound of the issue
-    max_translation_sigma_m: float = 0.05  # bootstrap 1-sigma of metric t
-    max_translation_dir_sigma_deg: float = 2.0  # bootstrap 1-sigma of the direction of t (scale unknown)
+    # A pose is wrong beyond these errors; it is accepted only if, under its calibrated covariance, the
+    # probability of such an error is below 1 - accept_confidence.
+    max_rotation_error_deg: float = 5.0
+    max_direction_error_deg: float = 30.0  # direction of t, when the scale is unknown
+    accept_confidence: float = 0.999
+    max_translation_sigma_m: float = 0.05  # 1-sigma (RMS) of metric t
     min_parallax_sigmas: float = 20.0  # essential: median parallax >= 20 noise units (1/20 rad ~ 3 deg)
     max_homography_fraction: float = 0.9  # essential: a homography explaining this share means degenerate
-    bootstrap_samples: int = 64  # linearized bootstrap replicates (pnp, rigid3d, scale)
-    essential_replicas: int = 16  # full re-estimations of the essential matrix on resampled inliers
     seed: int = 0
     refine_iterations: int = 10  # final Levenberg-Marquardt iterations at most
 
@@ -79,7 +83,12 @@ class PoseResult:
     None when refused. `body_rpy_deg(R)` gives the vehicle-style reading.
     residual_px: RMS over inliers of the reprojection error (pnp, rigid3d: both images) or the Sampson
     distance (essential, paper), pixels. rotation_sigma_deg, translation_sigma_m (NaN when the scale is
-    unknown), translation_dir_sigma_deg: bootstrap (resampling the inliers) 1-sigma uncertainties.
+    unknown), translation_dir_sigma_deg: calibrated 1-sigma uncertainties, the RMS of the rotation angle
+    error (deg), of the metric t error (m) and of the direction error of t (deg) under `covariance`.
+    covariance: (6, 6) of (w, t) with R_true = exp(w) R, t_true = t + dt, radians and metres, when the
+    scale is known; (5, 5) of (w, tangent step of the unit t, radians) when not (`ego.pose.covariance`);
+    None when refused before it was computed (and for "paper", which has none). noise_sigma: the residual
+    scale the covariance used, in units of the noise model (>= 1).
     parallax_deg: median angle between the rotation-compensated rays of the inliers.
     stage_ms: time of each stage; time_ms: their total, from features to pose.
     """
@@ -101,6 +110,8 @@ class PoseResult:
     translation_sigma_m: float = math.nan
     translation_dir_sigma_deg: float = math.nan
     parallax_deg: float = math.nan
+    covariance: np.ndarray | None = None
+    noise_sigma: float = math.nan
     candidate_R: np.ndarray | None = None
     candidate_t: np.ndarray | None = None
     stage_ms: dict[str, float] = field(default_factory=dict)
@@ -144,6 +155,8 @@ class PoseResult:
             "translation_sigma_m": num(self.translation_sigma_m),
             "translation_dir_sigma_deg": num(self.translation_dir_sigma_deg),
             "parallax_deg": num(self.parallax_deg),
+            "covariance": arr(self.covariance),
+            "noise_sigma": num(self.noise_sigma),
             "stage_ms": {k: round(v, 3) for k, v in self.stage_ms.items()},
             "time_ms": round(self.time_ms, 3),
         }
@@ -165,6 +178,11 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     if theta < 1e-12:
         return np.eye(3) + k
     return np.eye(3) + math.sin(theta) / theta * k + (1 - math.cos(theta)) / theta**2 * (k @ k)
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """Rotation vector w (3,), radians, with so3_exp(w) = R (3, 3)."""
+    return np.asarray(cv2.Rodrigues(np.asarray(R, np.float64))[0], np.float64).reshape(3)
 
 
 def body_rpy_deg(R: np.ndarray) -> np.ndarray:
@@ -251,7 +269,7 @@ def project(P: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------
-# Shared machinery: matched data, refinement, bootstrap
+# Shared machinery: matched data, residual models, refinement
 
 
 @dataclass
@@ -290,7 +308,7 @@ def prepare_matches(a: Features, b: Features, matches: np.ndarray, cfg: PoseConf
     )
 
 
-def _tangent_basis(t: np.ndarray) -> np.ndarray:
+def tangent_basis(t: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to unit vector t."""
     x, y, z = float(t[0]), float(t[1]), float(t[2])
     # e1 = t x helper with helper the x or y axis, whichever is further from t (np.cross is slow for 3-vectors)
@@ -304,12 +322,12 @@ def _apply(R: np.ndarray, t: np.ndarray, d: np.ndarray, unit_t: bool) -> tuple[n
     """Local update: R <- exp(d[:3]) R; t <- t + d[3:6], or for a unit t a step in its tangent plane."""
     R2 = so3_exp(d[:3]) @ R
     if unit_t:
-        t2 = t + _tangent_basis(t) @ d[3:5]
+        t2 = t + tangent_basis(t) @ d[3:5]
         return R2, t2 / np.linalg.norm(t2)
     return R2, t + d[3:6]
 
 
-def _neg_skew_rows(q: np.ndarray) -> np.ndarray:
+def neg_skew_rows(q: np.ndarray) -> np.ndarray:
     """-[q]x for each row of q (n, 3), as (n, 3, 3): d(exp(w) q)/dw at w = 0."""
     z = np.zeros(len(q))
     return np.stack(
@@ -322,7 +340,7 @@ def _neg_skew_rows(q: np.ndarray) -> np.ndarray:
     )
 
 
-def _projection_jacobian(P: np.ndarray) -> np.ndarray:
+def projection_jacobian(P: np.ndarray) -> np.ndarray:
     """d(x/z, y/z)/dP, (n, 2, 3), for points P (n, 3) in front of the camera."""
     z = np.maximum(P[:, 2], 1e-9)
     iz = 1.0 / z
@@ -365,8 +383,8 @@ class PnPModel(ResidualModel):
 
     def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
         RX = self.X @ R.T
-        dP = np.concatenate((_neg_skew_rows(RX), np.broadcast_to(np.eye(3), (len(RX), 3, 3))), axis=2)
-        return _projection_jacobian(RX + t) @ dP * self.w[:, :, None]
+        dP = np.concatenate((neg_skew_rows(RX), np.broadcast_to(np.eye(3), (len(RX), 3, 3))), axis=2)
+        return projection_jacobian(RX + t) @ dP * self.w[:, :, None]
 
 
 class SymmetricModel(ResidualModel):
@@ -386,27 +404,36 @@ class SymmetricModel(ResidualModel):
         D = self.XB - t
         Q = D @ R  # R^T (X_B - t), per row
         # dQ/dw = R^T [X_B - t]x, dQ/dt = -R^T
-        dQw = R.T[None] @ -_neg_skew_rows(D)
+        dQw = R.T[None] @ -neg_skew_rows(D)
         dQ = np.concatenate((dQw, np.broadcast_to(-R.T, (len(Q), 3, 3))), axis=2)
-        ja = _projection_jacobian(Q) @ dQ * self.wa[:, :, None]
+        ja = projection_jacobian(Q) @ dQ * self.wa[:, :, None]
         return np.concatenate((self.to_b.jacobian(R, t, r0), ja), axis=1)
 
 
 class SampsonModel(ResidualModel):
-    """Sampson distance (n, 1) of the epipolar constraint x_B^T [t]x R x_A = 0 for a unit t, noise units."""
+    """Sampson distance (n, 1) of the epipolar constraint x_B^T [t]x R x_A = 0 for a unit t, noise units.
+
+    w (n,): 1 / keypoint noise (normalized units) of both images; or of image A when w_b (B's) is given,
+    and the distance is then the first-order error of the constraint over its standard deviation,
+    x_B^T E x_A / sqrt(|(E x_A)_12|^2 / w_b^2 + |(E^T x_B)_12|^2 / w^2)."""
 
     unit_t = True
 
-    def __init__(self, ua: np.ndarray, ub: np.ndarray, w: np.ndarray) -> None:
+    def __init__(self, ua: np.ndarray, ub: np.ndarray, w: np.ndarray, w_b: np.ndarray | None = None) -> None:
         self.xa = np.column_stack((ua, np.ones(len(ua))))
         self.xb = np.column_stack((ub, np.ones(len(ub))))
         self.w = w
+        self.ia2 = None if w_b is None else 1.0 / w**2
+        self.ib2 = None if w_b is None else 1.0 / w_b**2
 
     def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         E = skew(t) @ R
         Ex = self.xa @ E.T
         Etx = self.xb @ E
         num = np.sum(self.xb * Ex, 1)
+        if self.ia2 is not None and self.ib2 is not None:
+            var = (Ex[:, 0] ** 2 + Ex[:, 1] ** 2) * self.ib2 + (Etx[:, 0] ** 2 + Etx[:, 1] ** 2) * self.ia2
+            return (num / (np.sqrt(var) + 1e-300))[:, None]
         den = np.sqrt(Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2) + 1e-15
         return (num / den * self.w)[:, None]
 
@@ -458,75 +485,6 @@ def refine(
             if lam > 1e6:
                 break
     return R, t, r, J
-
-
-def bootstrap(J: np.ndarray, r: np.ndarray, samples: int, seed: int) -> np.ndarray | None:
-    """Parameter deviations (samples, p) of the one-step (linearized) Poisson bootstrap over the points.
-
-    Each replicate reweights the points by Poisson(1) counts and takes the Gauss-Newton step from the
-    refined solution; the spread of those steps is the spread of the refined estimate under resampling
-    of the inliers, to first order. Returns None when the normal equations are singular (degenerate).
-    """
-    n, _, p = J.shape
-    Jt = J.transpose(0, 2, 1)
-    Ai = (Jt @ J).reshape(n, p * p)
-    gi = (Jt @ r[:, :, None])[:, :, 0]
-    full = Ai.sum(0).reshape(p, p)
-    if not np.all(np.isfinite(full)) or np.linalg.cond(full) > 1e12:
-        return None
-    W = np.random.default_rng(seed).poisson(1.0, (samples, n)).astype(np.float64)
-    # einsum, not W @ Ai: a BLAS call of this size goes multi-threaded and stalls on a busy machine.
-    A = np.einsum("bn,nq->bq", W, Ai).reshape(samples, p, p)
-    g = np.einsum("bn,nq->bq", W, gi)
-    try:
-        return -np.linalg.solve(A, g[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        return None
-
-
-def _so3_exp_batch(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n, 3, 3) of rotation vectors w (n, 3), radians."""
-    theta = np.linalg.norm(w, axis=1)
-    k = -_neg_skew_rows(w)
-    small = theta < 1e-12
-    th = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(th) / th)[:, None, None]
-    b = np.where(small, 0.5, (1 - np.cos(th)) / th**2)[:, None, None]
-    return np.eye(3)[None] + a * k + b * (k @ k)
-
-
-def spread(
-    Rs: np.ndarray, ts: np.ndarray, R0: np.ndarray, t0: np.ndarray, unit_t: bool
-) -> tuple[float, float, float]:
-    """RMS deviation of replicate poses Rs (n, 3, 3), ts (n, 3) from (R0, t0): rotation (deg), metric
-    translation (m, NaN if unit_t) and direction of t (deg). NaNs when there are no replicates."""
-    if len(Rs) == 0:
-        return math.nan, math.nan, math.nan
-    c = (np.trace(np.swapaxes(Rs, 1, 2) @ R0, axis1=1, axis2=2) - 1.0) / 2.0
-    rot = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-    trans = np.linalg.norm(ts - t0, axis=1)
-    n0 = float(np.linalg.norm(t0))
-    nt = np.linalg.norm(ts, axis=1)
-    cosd = (ts @ t0) / np.maximum(nt * n0, 1e-300)
-    dirs = np.degrees(np.arccos(np.clip(cosd, -1.0, 1.0)))
-
-    def rms(v: np.ndarray) -> float:
-        return math.sqrt(float(np.mean(np.square(v))))
-
-    return rms(rot), (math.nan if unit_t else rms(trans)), rms(dirs)
-
-
-def _linear_replicas(
-    deltas: np.ndarray, R: np.ndarray, t: np.ndarray, invert: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """Bootstrap replicate poses (R, t) + delta (metric t), as (n, 3, 3), (n, 3); inverted to A -> B
-    when (R, t) maps B to A."""
-    Rb = _so3_exp_batch(deltas[:, :3]) @ R
-    tb = t + deltas[:, 3:6]
-    if invert:
-        RbT = np.swapaxes(Rb, 1, 2)
-        return RbT, -(RbT @ tb[:, :, None])[:, :, 0]
-    return Rb, tb
 
 
 def parallax_deg(R: np.ndarray, ua: np.ndarray, ub: np.ndarray) -> float:
@@ -595,35 +553,10 @@ class Outcome:
     rot_sigma: float = math.nan
     trans_sigma: float = math.nan
     dir_sigma: float = math.nan
+    cov: np.ndarray | None = None  # as PoseResult.covariance
+    noise_sigma: float = math.nan
     parallax: float = math.nan
     reason: str = ""
     detail: str = ""
 
 
-def metric_quality(
-    out: Outcome,
-    model: ResidualModel,
-    sigma_px: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    cfg: PoseConfig,
-    invert: bool = False,
-) -> Outcome:
-    """Final refinement and linearized bootstrap of a metric pose; `invert` when (R, t) maps B to A.
-
-    sigma_px (n, images): the keypoint noise in pixels of each 2-D residual block of the model, to report
-    the residual in pixels."""
-    R, t, r, J = refine(model, R, t, cfg.refine_iterations)
-    out.R, out.t = (R.T, -R.T @ t) if invert else (R, t)
-    out.scale_known = True
-    px = r.reshape(len(r), -1, 2) * sigma_px[:, :, None]
-    out.residual_px = math.sqrt(float(np.mean(np.sum(px**2, -1))))
-    deltas = bootstrap(J, r, cfg.bootstrap_samples, cfg.seed)
-    if deltas is None:
-        out.reason = DEGENERATE
-        out.detail = "the refinement is singular: the inliers do not constrain all 6 degrees of freedom"
-        return out
-    out.rot_sigma, out.trans_sigma, out.dir_sigma = spread(
-        *_linear_replicas(deltas, R, t, invert), out.R, out.t, False
-    )
-    return out

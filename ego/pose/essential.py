@@ -8,6 +8,7 @@ along the recovered direction, which is not biased the way depth / triangulated 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -17,6 +18,7 @@ from ego.pose.base import (
     ESSENTIAL_ESTIMATORS,
     LOW_PARALLAX,
     MEDIAN_CHI2_1D,
+    ROUND_ITERATIONS,
     SOLVER_FAILED,
     TOO_FEW_INLIERS,
     Matched,
@@ -30,8 +32,10 @@ from ego.pose.base import (
     refine,
     refine_on_inliers,
     required_inliers,
-    spread,
+    rotation_vector,
+    tangent_basis,
 )
+from ego.pose.covariance import angle_sigma_deg, chi2_quantile, pose_covariance, unit_t_covariance
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -43,7 +47,7 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
 def _depth_scale(
     m: Matched, R: np.ndarray, t: np.ndarray, idx: np.ndarray, cfg: PoseConfig
 ) -> tuple[float, float] | None:
-    """Metric length of the unit translation t from the depth of the inliers `idx`, and its bootstrap sigma.
+    """Metric length of the unit translation t from the depth of the inliers `idx`, and its sigma (m).
 
     For a point with depth in A, R X_A + s t must lie on B's ray x_b: x_b x (R X_A) + s (x_b x t) = 0,
     solved for s in least squares per point; likewise for depth in B with X_A = R^T (X_B - s t). The
@@ -75,9 +79,10 @@ def _depth_scale(
     if len(v) < cfg.min_inliers:
         return None
     s = _weighted_median(v, w)
-    counts = np.random.default_rng(cfg.seed + 1).poisson(1.0, (cfg.bootstrap_samples, len(v)))
-    boots = [_weighted_median(v, w * c) for c in counts if c.any()]
-    return s, float(np.sqrt(np.mean((np.array(boots) - s) ** 2)))
+    # sigma of a weighted median: sqrt(pi / 2) times that of the weighted mean, from a robust spread (MAD)
+    mad = 1.4826 * _weighted_median(np.abs(v - s), w)
+    n_eff = float(np.sum(w)) ** 2 / float(np.sum(w * w))
+    return s, math.sqrt(math.pi / 2.0) * mad / math.sqrt(n_eff)
 
 
 def _two_ray_depths(
@@ -91,41 +96,6 @@ def _two_ray_depths(
     det = aa * bb - ab * ab
     det = np.where(np.abs(det) < 1e-18, np.inf, det)
     return (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
-
-
-def _essential_replicas(
-    m: Matched, inl: np.ndarray, f: float, s: np.ndarray, cfg: PoseConfig
-) -> list[tuple[np.ndarray, np.ndarray] | None]:
-    """Re-run the whole estimate (five-point RANSAC, recoverPose, refinement) on resamplings of the inliers.
-
-    The essential matrix has ambiguities (near-planar scenes, the rotation-translation trade-off of a
-    narrow view) with several nearly equally good minima; a linearized bootstrap around one of them cannot
-    see the others, a re-estimation from fresh minimal samples can. None marks a failed replicate.
-    """
-    rng = np.random.default_rng(cfg.seed)
-    thr = cfg.essential_gate_sigmas * cfg.pixel_sigma / f
-    out: list[tuple[np.ndarray, np.ndarray] | None] = []
-    for _ in range(cfg.essential_replicas):
-        idx = rng.choice(inl, len(inl), replace=True)
-        try:
-            E, mask = cv2.findEssentialMat(
-                m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.99, threshold=thr, maxIters=200
-            )
-            if E is None or E.shape != (3, 3):
-                out.append(None)
-                continue
-            _, R, t, _, _ = cv2.recoverPose(E, m.ua[idx], m.ub[idx], np.eye(3), distanceThresh=1e6, mask=mask)
-        except cv2.error:
-            out.append(None)
-            continue
-        R, t, _, _ = refine(
-            SampsonModel(m.ua[idx], m.ub[idx], f / s[idx]),
-            np.asarray(R, np.float64),
-            np.asarray(t, np.float64).reshape(3),
-            5,
-        )
-        out.append((R, t))
-    return out
 
 
 def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
@@ -150,16 +120,20 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
     xa = np.column_stack((m.ua, np.ones(n)))
     xb = np.column_stack((m.ub, np.ones(n)))
-    everything = SampsonModel(m.ua, m.ub, f / s)
+    everything = SampsonModel(m.ua, m.ub, m.fa / m.sa, m.fb / m.sb)
+
+    def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """|Sampson distance| of every match in noise units, inf where cheirality fails."""
+        la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
+        return np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
 
     def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
-        la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
-        e = np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
+        e = errors(R, t)
         scale = noise_scale(e, cfg.essential_gate_sigmas, MEDIAN_CHI2_1D, cfg)
         return np.nonzero(e < cfg.essential_gate_sigmas * scale)[0], scale
 
     def model_of(inl: np.ndarray) -> SampsonModel:
-        return SampsonModel(m.ua[inl], m.ub[inl], f / s[inl])
+        return SampsonModel(m.ua[inl], m.ub[inl], m.fa / m.sa[inl], m.fb / m.sb[inl])
 
     R, t, inl, scale = refine_on_inliers(gated, model_of, R, t, 6)
     out.R, out.t, out.inliers = R, t, len(inl)
@@ -171,9 +145,18 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} matches are inliers, need {need}"
         return out
-    model = model_of(inl)
-    R, t, r, _ = refine(model, R, t, cfg.refine_iterations)
-    out.R, out.t = R, t
+    # The final fit on the wider gate (noise scale measured with the RANSAC gate), to convergence.
+    final_gate = cfg.essential_refine_gate_sigmas * scale
+
+    def wide(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.nonzero(errors(R, t) < final_gate)[0]
+
+    inl = wide(R, t)
+    R, t, _, _ = refine(model_of(inl), R, t, ROUND_ITERATIONS)
+    inl = wide(R, t)
+    R, t, r, J = refine(model_of(inl), R, t, cfg.refine_iterations)
+    out.R, out.t, out.inliers = R, t, len(inl)
+    out.parallax = parallax_deg(R, m.ua[inl], m.ub[inl])
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))
     # Degenerate: a homography explaining nearly all inliers (planar scene, or too little baseline) leaves E ambiguous.
     try:
@@ -197,19 +180,78 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         out.detail = f"median parallax {parallax_px:.1f} px < {need_px:.0f} px: too little baseline for the essential matrix"
         return out
     timer.lap("checks")
-    replicas = _essential_replicas(m, inl, f, s, cfg)
-    good = [x for x in replicas if x is not None]
-    Rs = np.array([x[0] for x in good]).reshape(-1, 3, 3)
-    ts = np.array([x[1] for x in good]).reshape(-1, 3)
-    out.rot_sigma, _, out.dir_sigma = spread(Rs, ts, R, t, True)
-    if len(good) < len(replicas):  # a replicate that finds no model counts as an arbitrarily wrong one
-        out.rot_sigma = out.dir_sigma = math.inf
-    timer.lap("bootstrap")
+    fit = pose_covariance(J, r, np.full(len(inl), final_gate))
+    if fit is None:
+        out.reason = DEGENERATE
+        out.detail = "the refinement is singular: the inliers do not fix rotation and direction of t"
+        return out
+    cov, s2 = fit
+    out.cov, out.noise_sigma = cov, math.sqrt(s2)
+    out.rot_sigma = angle_sigma_deg(cov[:3, :3])
+    out.dir_sigma = angle_sigma_deg(cov[3:5, 3:5])
+    # Another minimum the inliers cannot tell from this one (near-planar scenes, the rotation-translation
+    # trade-off of a narrow view) makes the local covariance meaningless: refuse.
+    alt = _rival_minimum(m, R, t, H, cov, s2, errors, model_of, final_gate, cfg)
+    if alt:
+        out.reason, out.detail = DEGENERATE, alt
+        return out
+    timer.lap("covariance")
     metric = _depth_scale(m, R, t, inl, cfg)
     if metric is not None and metric[0] > 0:
         sv, ss = metric
         out.t = t * sv
         out.scale_known = True
-        out.trans_sigma = math.hypot(ss, sv * math.radians(out.dir_sigma))
+        out.cov = unit_t_covariance(cov, t, sv, ss**2)
+        out.trans_sigma = math.sqrt(max(float(np.trace(out.cov[3:, 3:])), 0.0))
     timer.lap("scale")
     return out
+
+
+def _rival_minimum(
+    m: Matched, R: np.ndarray, t: np.ndarray, H: np.ndarray | None, cov: np.ndarray, s2: float,
+    errors: Callable[[np.ndarray, np.ndarray], np.ndarray], model_of: Callable[[np.ndarray], SampsonModel],
+    gate: float, cfg: PoseConfig,
+) -> str:  # fmt: skip
+    """'' or why another pose explains the matches as well as (R, t).
+
+    Candidates: the decompositions of the inliers' homography (where the other minimum of a near-planar
+    scene lies), each refined on the inliers of its own gate. The score of a pose is the truncated
+    quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2; a rival at more than the confidence
+    bound of (R, t)'s covariance away whose score is within chi2_5(accept_confidence) of (R, t)'s cannot
+    be told apart from it by the data."""
+    if H is None:
+        return ""
+
+    def score(R: np.ndarray, t: np.ndarray) -> float:
+        e = errors(R, t)
+        return float(np.sum(np.minimum(e, gate) ** 2)) / s2
+
+    best = score(R, t)
+    bound = chi2_quantile(cfg.accept_confidence, 5)
+    try:
+        _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+    except cv2.error:
+        return ""
+    info = np.linalg.inv(cov)
+    for Rc, tc in zip(Rs, ts, strict=True):
+        tc = np.asarray(tc, np.float64).reshape(3)
+        if not np.linalg.norm(tc) > 1e-9:
+            continue
+        for sign in (1.0, -1.0):
+            R2, t2 = np.asarray(Rc, np.float64), sign * tc / np.linalg.norm(tc)
+            inl = np.nonzero(errors(R2, t2) < gate)[0]
+            if len(inl) < 6:
+                continue
+            R2, t2, _, _ = refine(model_of(inl), R2, t2, cfg.refine_iterations)
+            w = rotation_vector(R2 @ R.T)
+            B = tangent_basis(t)
+            d = np.concatenate((w, B.T @ (t2 - t)))
+            far = float(d @ info @ d) > bound
+            if far and score(R2, t2) - best < bound:
+                rot = math.degrees(float(np.linalg.norm(w)))
+                ang = math.degrees(math.acos(max(-1.0, min(1.0, float(t2 @ t)))))
+                return (
+                    f"another pose ({rot:.1f} deg of rotation, {ang:.0f} deg of direction away) fits the matches "
+                    f"as well (score within {bound:.0f}): ambiguous geometry"
+                )
+    return ""

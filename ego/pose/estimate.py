@@ -1,11 +1,13 @@
 """`estimate_pose`: features of two cameras -> their relative pose with its quality, or a refusal.
 
 Matches the descriptors, picks the method ("auto": by how many matches have depth, see `choose_method`), runs
-it, and applies the quality bounds of `PoseConfig` (the "paper" method skips them, as published).
+it, and accepts the pose only if its calibrated covariance keeps it within the wrong-pose bounds of
+`PoseConfig` (`acceptance`; the "paper" method skips them, as published).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -26,6 +28,7 @@ from ego.pose.base import (
     match_descriptors,
     prepare_matches,
 )
+from ego.pose.covariance import chi2_quantile
 from shared.geometry import matrix_to_euler
 from shared.wire import Features
 
@@ -99,20 +102,50 @@ def estimate_pose(
     return result(_METHODS[chosen](m, cfg, timer), len(matches))
 
 
+def error_bound(cov: np.ndarray, confidence: float) -> float:
+    """A bound (in the units of cov, e.g. radians) that a Gaussian error of covariance cov (k, k) exceeds
+    with probability at most 1 - confidence: sqrt(largest eigenvalue * chi2_k quantile). NaN when cov is
+    not finite."""
+    if not np.all(np.isfinite(cov)):
+        return math.nan
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (cov + cov.T))))
+    return math.sqrt(max(lam, 0.0) * chi2_quantile(confidence, len(cov)))
+
+
+def acceptance(out: Outcome, cfg: PoseConfig) -> tuple[str, str]:
+    """('', '') if the calibrated covariance keeps the pose within the wrong-pose bounds at the configured
+    confidence (rotation; direction of t when the scale is unknown; the metric t's sigma when known),
+    else (reason, detail)."""
+    p = cfg.accept_confidence
+    if out.cov is None:
+        return UNCERTAIN_ROTATION, "no covariance was computed"
+    rot = math.degrees(error_bound(out.cov[:3, :3], p))
+    if not rot <= cfg.max_rotation_error_deg:
+        return UNCERTAIN_ROTATION, (
+            f"rotation error up to {rot:.2f} deg at {100 * p:g} % (sigma {out.rot_sigma:.2f} deg) "
+            f"> {cfg.max_rotation_error_deg} deg"
+        )
+    if out.scale_known:
+        if not out.trans_sigma <= cfg.max_translation_sigma_m:
+            return UNCERTAIN_TRANSLATION, (
+                f"translation uncertainty {out.trans_sigma:.3f} m > {cfg.max_translation_sigma_m} m"
+            )
+        return "", ""
+    d = math.degrees(error_bound(out.cov[3:5, 3:5], p))
+    if not d <= cfg.max_direction_error_deg:
+        return UNCERTAIN_TRANSLATION, (
+            f"translation direction error up to {d:.1f} deg at {100 * p:g} % (sigma {out.dir_sigma:.1f} deg) "
+            f"> {cfg.max_direction_error_deg} deg"
+        )
+    return "", ""
+
+
 def _finish(
     out: Outcome, cfg: PoseConfig, nfa: int, nfb: int, n_matches: int, timer: Timer, paper: bool
 ) -> PoseResult:
     reason, detail = out.reason, out.detail
     if not reason and not paper:
-        if not out.rot_sigma <= cfg.max_rotation_sigma_deg:
-            reason = UNCERTAIN_ROTATION
-            detail = f"rotation uncertainty {out.rot_sigma:.2f} deg > {cfg.max_rotation_sigma_deg} deg"
-        elif out.scale_known and not out.trans_sigma <= cfg.max_translation_sigma_m:
-            reason = UNCERTAIN_TRANSLATION
-            detail = f"translation uncertainty {out.trans_sigma:.3f} m > {cfg.max_translation_sigma_m} m"
-        elif not out.scale_known and not out.dir_sigma <= cfg.max_translation_dir_sigma_deg:
-            reason = UNCERTAIN_TRANSLATION
-            detail = f"translation direction uncertainty {out.dir_sigma:.1f} deg > {cfg.max_translation_dir_sigma_deg} deg"
+        reason, detail = acceptance(out, cfg)
     ok = not reason and out.R is not None and out.t is not None
     if not ok and not reason:
         reason, detail = SOLVER_FAILED, "no pose was computed"
@@ -135,6 +168,8 @@ def _finish(
         translation_sigma_m=out.trans_sigma,
         translation_dir_sigma_deg=out.dir_sigma,
         parallax_deg=out.parallax,
+        covariance=out.cov,
+        noise_sigma=out.noise_sigma,
         candidate_R=out.R,
         candidate_t=out.t,
         stage_ms=stages,

@@ -1,4 +1,5 @@
-"""Every method on every pair of a data set, scored against the ground truth (`coop pose-eval`'s numbers)."""
+"""Every method on every pair of a data set, scored against the ground truth, and the calibration of the
+reported uncertainty on those pairs and on simulated ones (`coop pose-eval`'s numbers)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ from typing import Any
 import numpy as np
 
 from ego.pose.base import PoseConfig, PoseResult
+from ego.pose.calibration import NormalizedError, normalized_error
 from ego.pose.datasets import DEFAULT_N_FEATURES, PairSpec, pair_features
 from ego.pose.estimate import estimate_pose
 from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
+from ego.pose.simulated import simulated_pairs
 
 
 @dataclass
@@ -63,9 +66,47 @@ def evaluate_pairs(
     return rows
 
 
-def summarize(rows: list[EvalRow], max_rotation_error: float = 5.0) -> dict[str, dict[str, Any]]:
+def pose_auc(errors: list[float], thresholds: tuple[float, ...] = (5.0, 10.0)) -> list[float]:
+    """Area under the cumulative error curve up to each threshold, over the threshold (SuperGlue's
+    definition): errors (deg) of every pair, inf (or NaN) for a refusal, which so counts as a failure."""
+    e = np.sort(np.where(np.isfinite(errors), errors, np.inf))
+    n = len(e)
+    if n == 0:
+        return [math.nan for _ in thresholds]
+    recall = np.r_[0.0, (np.arange(n) + 1) / n]
+    e = np.r_[0.0, e]
+    out = []
+    for t in thresholds:
+        last = int(np.searchsorted(e, t))
+        r = np.r_[recall[:last], recall[last - 1]]
+        x = np.r_[e[:last], t]
+        out.append(float(np.trapezoid(r, x=x) / t))
+    return out
+
+
+def pose_error_deg(r: EvalRow) -> float:
+    """The pose error of AUC@k: max(rotation error, direction error of t), deg; inf when refused."""
+    if not r.result.ok or not math.isfinite(r.rot_err_deg):
+        return math.inf
+    return max(r.rot_err_deg, r.dir_err_deg if math.isfinite(r.dir_err_deg) else math.inf)
+
+
+def is_wrong(r: EvalRow, max_rotation_error: float = 5.0, max_direction_error: float = 30.0) -> bool:
+    """An accepted pose beyond `max_rotation_error` (deg), or, without metric scale, beyond
+    `max_direction_error` (deg) in the direction of t (a metric pose is judged by its t error, shown)."""
+    if not r.result.ok:
+        return False
+    if r.rot_err_deg > max_rotation_error:
+        return True
+    return not r.result.scale_known and r.dir_err_deg > max_direction_error
+
+
+def summarize(
+    rows: list[EvalRow], max_rotation_error: float = 5.0, max_direction_error: float = 30.0
+) -> dict[str, dict[str, Any]]:
     """Per method: pairs, accepted, refused, median/max rotation error, median/max metric translation error
-    of the accepted poses, accepted poses beyond `max_rotation_error`, median time."""
+    of the accepted poses, accepted poses that are wrong (`is_wrong`), AUC@5 and @10 deg (`pose_auc` of
+    `pose_error_deg`, refusals as failures), median time."""
     out: dict[str, dict[str, Any]] = {}
     for method in dict.fromkeys(r.method for r in rows):
         mine = [r for r in rows if r.method == method]
@@ -73,6 +114,7 @@ def summarize(rows: list[EvalRow], max_rotation_error: float = 5.0) -> dict[str,
         rot = [r.rot_err_deg for r in ok]
         terr = [r.t_err_m for r in ok if math.isfinite(r.t_err_m)]
         dire = [r.dir_err_deg for r in ok if math.isfinite(r.dir_err_deg)]
+        auc5, auc10 = pose_auc([pose_error_deg(r) for r in mine])
         out[method] = {
             "pairs": len(mine),
             "accepted": len(ok),
@@ -82,10 +124,46 @@ def summarize(rows: list[EvalRow], max_rotation_error: float = 5.0) -> dict[str,
             "median_dir_err_deg": statistics.median(dire) if dire else None,
             "median_t_err_m": statistics.median(terr) if terr else None,
             "max_t_err_m": max(terr) if terr else None,
-            "wrong_accepted": sum(1 for x in rot if x > max_rotation_error),
+            "wrong_accepted": sum(1 for r in ok if is_wrong(r, max_rotation_error, max_direction_error)),
+            "auc5": auc5,
+            "auc10": auc10,
             "median_time_ms": statistics.median(r.time_ms for r in mine),
         }
     return out
+
+
+def calibration_errors(rows: list[EvalRow], pairs: list[PairSpec]) -> list[NormalizedError]:
+    """`normalized_error` of every row whose result has a covariance (accepted or not)."""
+    truth = {p.name: p.T_ba for p in pairs}
+    out = []
+    for r in rows:
+        T = truth[r.pair]
+        e = normalized_error(r.pair, r.result, T[:3, :3], T[:3, 3])
+        if e is not None:
+            out.append(e)
+    return out
+
+
+def simulated_calibration(
+    count: int, config: PoseConfig, seed: int = 0
+) -> tuple[dict[str, list[NormalizedError]], dict[str, int]]:
+    """The default method on `count` simulated pairs of each kind (RGB-D, depth on one side, no depth;
+    `ego.pose.simulated`): normalized errors per method used, and how many were accepted / refused /
+    accepted but wrong (rotation > 5 deg, or direction > 30 deg without metric scale)."""
+    by: dict[str, list[NormalizedError]] = {}
+    counts = {"pairs": 0, "accepted": 0, "wrong": 0}
+    for p in simulated_pairs(count, seed, config):
+        r = estimate_pose(p.a, p.b, "auto", config)
+        counts["pairs"] += 1
+        e = normalized_error(p.name, r, p.R, p.t)
+        if r.ok:
+            counts["accepted"] += 1
+            rot = rotation_error_deg(r.R, p.R) if r.R is not None else math.inf
+            dire = translation_direction_error_deg(r.t, p.t) if r.t is not None else math.inf
+            counts["wrong"] += int(rot > config.max_rotation_error_deg or (not r.scale_known and dire > config.max_direction_error_deg))
+        if e is not None:
+            by.setdefault(r.method, []).append(e)
+    return by, counts
 
 
 def row_dict(r: EvalRow) -> dict[str, Any]:
@@ -109,5 +187,7 @@ def row_dict(r: EvalRow) -> dict[str, Any]:
         "t_err_m": num(r.t_err_m),
         "rotation_sigma_deg": num(r.result.rotation_sigma_deg),
         "translation_sigma_m": num(r.result.translation_sigma_m),
+        "translation_dir_sigma_deg": num(r.result.translation_dir_sigma_deg),
+        "pose_err_deg": num(pose_error_deg(r)),
         "time_ms": round(r.time_ms, 3),
     }

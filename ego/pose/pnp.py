@@ -22,13 +22,13 @@ from ego.pose.base import (
     PoseConfig,
     Timer,
     backproject,
-    metric_quality,
     noise_scale,
     parallax_deg,
     project,
     refine_on_inliers,
     required_inliers,
 )
+from ego.pose.covariance import depth_sigma, mahalanobis, metric_quality, pnp_noise
 
 
 def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
@@ -44,10 +44,13 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         return out
     # Solve X_dst = Rs X_src + ts, src being the camera whose depth is used; invert at the end if src is B.
     if from_a:
-        X, u, f, s, area = backproject(m.ua[valid], m.za[valid]), m.ub[valid], m.fb, m.sb[valid], m.area_b
+        xs, z, ss, fs = m.ua[valid], m.za[valid], m.sa[valid], m.fa
+        u, f, s, area = m.ub[valid], m.fb, m.sb[valid], m.area_b
     else:
-        X, u, f, s, area = backproject(m.ub[valid], m.zb[valid]), m.ua[valid], m.fa, m.sa[valid], m.area_a
-    noise = s / f  # keypoint noise, normalized units
+        xs, z, ss, fs = m.ub[valid], m.zb[valid], m.sb[valid], m.fb
+        u, f, s, area = m.ua[valid], m.fa, m.sa[valid], m.area_a
+    X = backproject(xs, z)
+    sz = depth_sigma(z, cfg.depth_noise_a, cfg.depth_noise_b)
     detail = "no model found"
     try:
         ok, rvec, tvec, idx = cv2.solvePnPRansac(
@@ -63,9 +66,15 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         return out
     Rs, ts = cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).reshape(3)
 
+    def noise(R: np.ndarray, t: np.ndarray, i: np.ndarray) -> np.ndarray:
+        """Covariance of the reprojection errors of points i (normalized units): keypoints and depth."""
+        return pnp_noise(xs[i], z[i], R, t, ss[i] / fs, s[i] / f, sz[i])
+
+    everyone = np.arange(len(valid))
+
     def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         P = X @ R.T + t
-        e = np.where(P[:, 2] > 0, np.linalg.norm(project(P) - u, axis=1) / noise, np.inf)
+        e = np.where(P[:, 2] > 0, mahalanobis(project(P) - u, noise(R, t, everyone)), np.inf)
         scale = noise_scale(e, cfg.gate_sigmas, MEDIAN_CHI2_2D, cfg)
         return np.nonzero(e < cfg.gate_sigmas * scale)[0], scale
 
@@ -76,7 +85,9 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out.R, out.t = (Rs, ts) if from_a else (Rs.T, -Rs.T @ ts)
     out.inliers = len(inl)
     timer.lap("refine")
-    g = cfg.gate_sigmas * scale * cfg.pixel_sigma
+    # The gate's radius in pixels: the keypoint noise, widened by what the depth noise adds to it.
+    spread_px = np.sqrt(0.5 * np.trace(noise(Rs, ts, inl), axis1=1, axis2=2)) * f if len(inl) else s
+    g = cfg.gate_sigmas * scale * float(np.median(spread_px))
     need = required_inliers(cfg, len(valid), 4, math.pi * g**2 / area)
     if len(inl) < need:
         out.reason, out.detail = (
@@ -84,9 +95,16 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
             f"{len(inl)} of {len(valid)} depth matches are inliers, need {need}",
         )
         return out
-    model = model_of(inl)
-    out = metric_quality(out, model, s[inl, None], Rs, ts, cfg, invert=not from_a)
+    model = PnPModel(X[inl], u[inl], np.ones(len(inl)))
+
+    def residual_px(R: np.ndarray, t: np.ndarray) -> float:
+        return math.sqrt(float(np.mean(np.sum(model.residual(R, t) ** 2, 1)))) * f
+
+    out = metric_quality(
+        out, model, lambda R, t: noise(R, t, inl), residual_px, cfg.gate_sigmas * scale, Rs, ts, cfg,
+        invert=not from_a,
+    )  # fmt: skip
     assert out.R is not None
     out.parallax = parallax_deg(out.R, m.ua[valid[inl]], m.ub[valid[inl]])
-    timer.lap("bootstrap")
+    timer.lap("covariance")
     return out

@@ -1,8 +1,8 @@
 """Method "rigid3d": depth on both sides.
 
-RANSAC over 3-point rigid alignments (Kabsch), inliers by the reprojection error in both images, refinement of
-the symmetric reprojection error on the inliers (which weighs each depth by how well it is observed, unlike a
-plain 3-D least-squares fit).
+RANSAC over 3-point rigid alignments (Kabsch) scored by the reprojection error in both images, then inliers by
+and refinement of the 3-D residual R X_A + t - X_B whitened by its covariance under the keypoint and depth noise
+(which weighs each depth by how well it is observed, unlike a plain 3-D least-squares fit).
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import math
 import numpy as np
 
 from ego.pose.base import (
-    MEDIAN_CHI2_2D,
     NO_DEPTH,
     TOO_FEW_INLIERS,
     Matched,
@@ -21,12 +20,22 @@ from ego.pose.base import (
     SymmetricModel,
     Timer,
     backproject,
-    metric_quality,
     noise_scale,
     parallax_deg,
     project,
     refine_on_inliers,
     required_inliers,
+)
+from ego.pose.covariance import (
+    RigidModel,
+    WhitenedModel,
+    chi2_quantile,
+    depth_sigma,
+    gate_for,
+    mahalanobis,
+    metric_quality,
+    rigid_noise,
+    whitening,
 )
 
 
@@ -107,25 +116,52 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     timer.lap("ransac")
     R, t = best
 
-    def gate(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
-        ea, eb = noise_errors(R, t)
-        scale = noise_scale(np.concatenate((ea, eb)), cfg.gate_sigmas, MEDIAN_CHI2_2D, cfg)
-        return np.nonzero(np.maximum(ea, eb) < cfg.gate_sigmas * scale)[0], scale
+    za, zb = m.za[valid], m.zb[valid]
+    sza = depth_sigma(za, cfg.depth_noise_a, cfg.depth_noise_b)
+    szb = depth_sigma(zb, cfg.depth_noise_a, cfg.depth_noise_b)
 
-    def model_of(inl: np.ndarray) -> SymmetricModel:
-        return SymmetricModel(XA[inl], ua[inl], m.fa / m.sa[valid[inl]], XB[inl], ub[inl], m.fb / m.sb[valid[inl]])
+    def noise(R: np.ndarray, t: np.ndarray, i: np.ndarray) -> np.ndarray:
+        """Covariance (n, 3, 3) of R X_A + t - X_B of points i: keypoints and depths of both."""
+        return rigid_noise(ua[i], ub[i], za[i], zb[i], R, na[i], nb[i], sza[i], szb[i])
+
+    everyone = np.arange(n)
+    gate3 = gate_for(3, cfg.gate_sigmas)  # the 3-D residual's gate, keeping what 2.5 sigma keeps in 2-D
+    median3 = chi2_quantile(0.5, 3)
+
+    def gate(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
+        e = mahalanobis(XA @ R.T + t - XB, noise(R, t, everyone))
+        scale = noise_scale(e, gate3, median3, cfg)
+        return np.nonzero(e < gate3 * scale)[0], scale
+
+    def model_of(inl: np.ndarray) -> WhitenedModel:
+        return WhitenedModel(RigidModel(XA[inl], XB[inl]), whitening(noise(R, t, inl)))
 
     R, t, inl, scale = refine_on_inliers(gate, model_of, R, t, 3)
     out.R, out.t, out.inliers = R, t, len(inl)
     timer.lap("refine")
-    # A wrong model keeps its 3 sample points plus the points that fall inside both gates by chance.
-    g = cfg.gate_sigmas * scale * cfg.pixel_sigma
-    need = required_inliers(cfg, n, 3, (math.pi * g**2) ** 2 / (m.area_a * m.area_b))
+    # A wrong model keeps its 3 sample points plus the points that fall inside both gates by chance; the
+    # gate's radius in each image is the keypoint noise widened by what the depth noise adds to it.
+    ga = gb = cfg.pixel_sigma
+    if len(inl):
+        c = noise(R, t, inl)
+        lateral = np.sqrt(0.5 * (c[:, 0, 0] + c[:, 1, 1]))  # m, across the ray in B
+        ga = float(np.median(lateral / XA[inl, 2])) * m.fa
+        gb = float(np.median(lateral / XB[inl, 2])) * m.fb
+    gk = cfg.gate_sigmas * scale
+    need = required_inliers(cfg, n, 3, (math.pi * (gk * ga) ** 2) * (math.pi * (gk * gb) ** 2) / (m.area_a * m.area_b))
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} depth matches are inliers, need {need}"
         return out
-    model = model_of(inl)
-    out = metric_quality(out, model, np.column_stack((m.sb[valid[inl]], m.sa[valid[inl]])), R, t, cfg)
+    ones = np.ones(len(inl))
+    reprojection = SymmetricModel(XA[inl], ua[inl], m.fb * ones, XB[inl], ub[inl], m.fa * ones)
+
+    def residual_px(R: np.ndarray, t: np.ndarray) -> float:
+        r = reprojection.residual(R, t).reshape(-1, 2, 2)
+        return math.sqrt(float(np.mean(np.sum(r**2, -1))))
+
+    out = metric_quality(
+        out, RigidModel(XA[inl], XB[inl]), lambda R, t: noise(R, t, inl), residual_px, gate3 * scale, R, t, cfg
+    )
     out.parallax = parallax_deg(out.R if out.R is not None else R, ua[inl], ub[inl])
-    timer.lap("bootstrap")
+    timer.lap("covariance")
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from ego.pose.datasets import load_pairs, parse_intrinsics
+from ego.pose.evaluation import pose_auc
 from ego.pose.metrics import rotation_error_deg
 from shared.cli import main
 from shared.errors import ConfigError
@@ -188,8 +190,9 @@ def test_pose_eval_text_on_one_folder(multiview_dir: Path, capsys: pytest.Captur
         accepted = r["status"] == "ok"
         assert (r["rerr"] != "-") == accepted and (r["terr"] != "-") == accepted, r
         assert bool(r["reason"]) != accepted and int(r["inl"]) <= int(r["match"]), r
-    i = lines.index("summary over 10 pairs (errors of accepted poses; 'wrong' = accepted with rotation error > 5.0 deg)")
-    summary = {ln.split()[0]: ln.split()[1:] for ln in lines[i + 3:] if ln.strip()}
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("summary over 10 pairs (errors of accepted poses"))
+    end = next(k for k in range(i + 3, len(lines) + 1) if k == len(lines) or not lines[k].strip())
+    summary = {ln.split()[0]: ln.split()[1:] for ln in lines[i + 3:end]}
     assert set(summary) == {"auto", "pnp"}
     for method, cells in summary.items():
         mine = [r for r in rows if r["method"].split(":")[0] == method]
@@ -198,7 +201,11 @@ def test_pose_eval_text_on_one_folder(multiview_dir: Path, capsys: pytest.Captur
         errs = [float(r["rerr"]) for r in ok]
         assert float(cells[2]) == pytest.approx(float(np.median(errs)), abs=0.006)
         assert float(cells[3]) == pytest.approx(max(errs), abs=0.006)
-        assert int(cells[7]) == sum(e > 5.0 for e in errs)
+        assert int(cells[7]) == sum(e > 5.0 for e in errs)  # every accepted pose here is metric
+        # AUC@5 / @10 of max(R err, t dir) of these rows, refusals as failures
+        dirs = [float(r["dir"]) for r in ok]
+        pose_errors = [max(e, d) for e, d in zip(errs, dirs, strict=True)] + [math.inf] * (len(mine) - len(ok))
+        assert [float(cells[8]), float(cells[9])] == pytest.approx(pose_auc(pose_errors), abs=0.002)
     # the pair the README names: ICL 1->3, accepted at 0.58 deg / 1.4 cm
     r13 = next(r for r in rows if r["pair"] == "icl_nuim_living_room 1->3")
     assert r13["method"] == "auto:rigid3d" and r13["status"] == "ok"
@@ -214,10 +221,10 @@ def test_bench_pose_prints_stages_beside_the_paper(
     assert rc == 0
     cells = {ln[:16].strip(): ln[16:].split() for ln in out.splitlines()[2:] if ln[:16].strip()}
     assert out.splitlines()[1].split() == ["stage", "auto:rigid3d", "paper"]
-    own = {"auto": ["match", "undistort", "ransac", "refine", "bootstrap"],
+    own = {"auto": ["match", "undistort", "ransac", "refine", "covariance"],
            "paper": ["match", "undistort", "essential", "recover_pose", "scale"]}
     for col, method in enumerate(("auto", "paper")):
-        for stage in ("match", "undistort", "ransac", "refine", "bootstrap", "essential", "recover_pose", "scale"):
+        for stage in ("match", "undistort", "ransac", "refine", "covariance", "essential", "recover_pose", "scale"):
             value = cells[stage][col]
             assert (value != "-") == (stage in own[method]), (method, stage, value)
             assert value == "-" or float(value) > 0

@@ -179,7 +179,7 @@ def test_metric_methods_recover_a_known_pose(method: str) -> None:
     assert rotation_error_deg(r.R, R_TRUE) < 0.1
     assert np.linalg.norm(r.t - T_TRUE) < 0.01
     assert 300 <= r.inliers <= 330  # ~320 true correspondences of 400, a few shuffled ones land close by
-    # The bootstrap sigma is of the right size: the actual error is within a few sigma.
+    # The calibrated sigma is of the right size: the actual error is within a few sigma.
     assert rotation_error_deg(r.R, R_TRUE) < 5 * r.rotation_sigma_deg
     assert 0.1 < r.residual_px < 1.5  # 0.5 px noise per coordinate
 
@@ -273,8 +273,8 @@ def test_metric_methods_need_depth() -> None:
 
 @pytest.mark.parametrize("method", ["pnp", "rigid3d"])
 def test_uncertainty_stays_honest_when_keypoints_are_noisier_than_modelled(method: str) -> None:
-    # 3 px noise where the model says 1 px: the gate widens with the measured noise, so the bootstrap
-    # sigma grows with it and the actual error stays within a few sigma (not 5-10 sigma, as it would if
+    # 3 px noise where the model says 1 px: the gate widens with the measured noise, and the residual
+    # scale the covariance uses grows with it and the actual error stays within a few sigma (not 5-10 sigma, as it would if
     # the gate kept only the luckiest points).
     for seed in range(4):
         a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=3.0, depth_b=method == "rigid3d", seed=seed)
@@ -305,26 +305,31 @@ def test_too_few_agreeing_matches_are_refused_as_too_few_inliers(method: str) ->
 
 def test_noisy_keypoints_without_depth_are_refused_as_uncertain_rotation() -> None:
     # essential only (no depth), keypoints 4 px noisy where the model says 1 px: enough inliers and parallax,
-    # but the bootstrap spreads the rotation over 2.3-2.5 deg, beyond the 1 deg limit
-    limit = PoseConfig().max_rotation_sigma_deg
+    # but the measured noise (3.6 times the model's) spreads the rotation over sigma 1.5 deg, so that its
+    # 99.9 % bound passes the 5 deg of a wrong pose; with 1 px noise the same scene gives sigma ~0.4 deg
+    cfg = PoseConfig()
     for seed in range(2):
         a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=4.0, depth_a=False, depth_b=False, seed=seed)
         r = estimate_pose(a, b, "essential")
         assert r.status == "refused" and r.reason == UNCERTAIN_ROTATION, (seed, r.reason, r.detail)
-        assert r.rotation_sigma_deg > 2 * limit and r.R is None and r.candidate_R is not None
+        assert r.noise_sigma > 3.0 and r.rotation_sigma_deg > cfg.max_rotation_error_deg / 5
+        assert r.R is None and r.candidate_R is not None and r.covariance is not None
+        a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=1.0, depth_a=False, depth_b=False, seed=seed)
+        calm = estimate_pose(a, b, "essential")
+        assert calm.ok and calm.rotation_sigma_deg < r.rotation_sigma_deg / 2, (calm.reason, calm.detail)
 
 
 @pytest.mark.parametrize("method", ["rigid3d", "pnp"])
 def test_a_distant_scene_is_refused_as_uncertain_translation(method: str) -> None:
-    # every point 25-40 m away, 1 px noise: the rotation is well determined (sigma 0.25-0.33 deg), the metric
-    # translation is not (sigma 0.13-0.19 m against the 0.05 m limit)
+    # every point 25-40 m away, 1 px noise: the rotation is well determined (sigma 0.35 deg), the metric
+    # translation is not (sigma 0.17-0.20 m against the 0.05 m limit)
     cfg = PoseConfig()
     for seed in range(2):
         a, b = synthetic_pair(R_TRUE, T_TRUE, n=100, noise_px=1.0, depth_range=(25.0, 40.0),
                               depth_b=method == "rigid3d", seed=seed)
         r = estimate_pose(a, b, method)
         assert r.status == "refused" and r.reason == UNCERTAIN_TRANSLATION, (seed, r.reason, r.detail)
-        assert r.rotation_sigma_deg < cfg.max_rotation_sigma_deg / 2
+        assert r.rotation_sigma_deg < cfg.max_rotation_error_deg / 10
         assert r.translation_sigma_m > 2 * cfg.max_translation_sigma_m and r.t is None
 
 

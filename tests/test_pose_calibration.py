@@ -1,0 +1,100 @@
+"""The pose covariance is calibrated: its parts checked against Monte Carlo, and the errors of every method
+on simulated pairs of known keypoint and depth noise (many seeds) against the sigmas it reports."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ego.pose.base import PoseConfig
+from ego.pose.calibration import calibration_table
+from ego.pose.covariance import chi2_quantile, pose_covariance, rigid_noise, truncation_factor
+from ego.pose.estimate import error_bound
+from ego.pose.evaluation import pose_auc, simulated_calibration
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3])
+def test_truncation_factor_matches_monte_carlo(dof: int) -> None:
+    z = np.random.default_rng(0).normal(size=(400_000, dof))
+    r2 = np.sum(z * z, 1)
+    for g in (1.5, 2.5, 3.5):
+        inside = r2 < g * g
+        assert float(truncation_factor(g, dof)) == pytest.approx(float(np.mean(r2[inside])) / dof, rel=0.01)
+
+
+def test_covariance_of_a_gated_fit_matches_monte_carlo() -> None:
+    # Location model: estimate mu from 200 unit-variance samples by least squares on the points within a
+    # 1.5-sigma gate of the estimate, iterated. The naive s^2 (J^T J)^-1 of the gated points is 1.8 times
+    # too small in sigma; the corrected covariance must match the spread of the estimates.
+    rng = np.random.default_rng(1)
+    n, gate = 200, 1.5
+    est, predicted, naive = [], [], []
+    for _ in range(300):
+        x = rng.normal(0.0, 2.0, n)  # noise twice the model's: s must be estimated, not floored
+        mu = float(np.median(x))
+        for _ in range(12):
+            inl = np.abs(x - mu) < gate * 2.0
+            mu = float(np.mean(x[inl]))
+        inl = np.abs(x - mu) < gate * 2.0
+        r = (x[inl] - mu)[:, None]
+        fit = pose_covariance(np.ones((int(inl.sum()), 1, 1)), r, np.full(int(inl.sum()), gate * 2.0))
+        assert fit is not None
+        est.append(mu)
+        predicted.append(fit[0][0, 0])
+        naive.append(float(np.mean(r**2)) / len(r))
+    assert float(np.mean(predicted)) == pytest.approx(float(np.var(est)), rel=0.15)
+    assert float(np.var(est)) > 2.5 * float(np.mean(naive))
+
+
+def test_rigid_noise_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(2)
+    R = np.array([[0.98, 0.0, 0.2], [0.0, 1.0, 0.0], [-0.2, 0.0, 0.98]])
+    R, _ = np.linalg.qr(R)
+    ua, ub, za, zb = np.array([[0.1, -0.05]]), np.array([[-0.2, 0.1]]), np.array([3.0]), np.array([2.5])
+    na, nb, sa, sb = np.array([0.002]), np.array([0.003]), np.array([0.02]), np.array([0.015])
+    cov = rigid_noise(ua, ub, za, zb, R, na, nb, sa, sb)[0]
+    k = 200_000
+
+    def points(u: np.ndarray, z: np.ndarray, nk: np.ndarray, sz: np.ndarray) -> np.ndarray:
+        uu = u + rng.normal(0, nk[0], (k, 2))
+        zz = z[0] + rng.normal(0, sz[0], k)
+        return np.column_stack((uu * zz[:, None], zz))
+
+    r = points(ua, za, na, sa) @ R.T - points(ub, zb, nb, sb)
+    assert np.allclose(np.cov(r.T), cov, rtol=0.03, atol=1e-3 * float(np.max(cov)))
+
+
+def test_error_bound_is_the_confidence_quantile() -> None:
+    # 1-D: the bound is the two-sided quantile; k-D isotropic: sqrt of the chi2_k quantile
+    assert error_bound(np.array([[4.0]]), 0.95) == pytest.approx(2.0 * 1.959964, rel=1e-4)
+    assert error_bound(np.eye(3), 0.999) == pytest.approx(math.sqrt(chi2_quantile(0.999, 3)))
+    assert error_bound(np.diag([1.0, 0.01]), 0.9) == pytest.approx(math.sqrt(chi2_quantile(0.9, 2)))
+
+
+def test_pose_auc_standard_definition() -> None:
+    # errors 1 and 3 deg, two refusals: the cumulative curve (0,0) (1,.25) (3,.5) then flat at .5 to 5
+    assert pose_auc([1.0, 3.0, math.inf, math.nan], (5.0,)) == pytest.approx([(0.125 + 0.75 + 1.0) / 5])
+    assert pose_auc([0.0] * 3, (5.0, 10.0)) == pytest.approx([1.0, 1.0])
+    assert pose_auc([math.inf] * 2, (5.0,)) == [0.0]
+
+
+def test_sigmas_on_simulated_pairs_cover_the_errors_as_the_model_says() -> None:
+    # 40 pairs of each kind (RGB-D -> rigid3d, depth in A -> pnp, none -> essential) with exactly the modelled
+    # noise; every reported sigma, pooled over the methods: 68 +- 10 % of the errors within 1 sigma, at least
+    # 93 % within 2 (the RMS sigma of a 2- or 3-D error covers 61-68 % and 95-99 %), the NEES near 1, and no
+    # accepted pose wrong.
+    cfg = PoseConfig()
+    by, counts = simulated_calibration(40, cfg, seed=500)
+    assert set(by) == {"rigid3d", "pnp", "essential"}
+    assert counts["pairs"] == 120 and counts["accepted"] >= 100 and counts["wrong"] == 0
+    pooled = calibration_table([e for errs in by.values() for e in errs])
+    for key in ("rot", "dir", "t"):
+        within = pooled[key]["within"]
+        assert 0.58 <= within[0] <= 0.78, (key, within)
+        assert within[1] >= 0.93, (key, within)
+    assert 0.7 <= pooled["nees"]["mean"] <= 1.4, pooled["nees"]
+    for method, errs in by.items():  # and no method far off on its own
+        table = calibration_table(errs)
+        assert table["rot"]["within"][1] >= 0.85, (method, table["rot"])

@@ -10,7 +10,7 @@ import pytest
 
 from ego.pose.base import PoseConfig
 from ego.pose.calibration import calibration_table
-from ego.pose.covariance import chi2_quantile, pose_covariance, rigid_noise, truncation_factor
+from ego.pose.covariance import chi2_quantile, point_noise, pose_covariance, rigid_noise, truncation_factor
 from ego.pose.estimate import error_bound
 from ego.pose.evaluation import pose_auc, simulated_calibration
 
@@ -54,7 +54,7 @@ def test_rigid_noise_matches_monte_carlo() -> None:
     R, _ = np.linalg.qr(R)
     ua, ub, za, zb = np.array([[0.1, -0.05]]), np.array([[-0.2, 0.1]]), np.array([3.0]), np.array([2.5])
     na, nb, sa, sb = np.array([0.002]), np.array([0.003]), np.array([0.02]), np.array([0.015])
-    cov = rigid_noise(ua, ub, za, zb, R, na, nb, sa, sb)[0]
+    cov = rigid_noise(point_noise(ua, za, na, sa), point_noise(ub, zb, nb, sb), R)[0]
     k = 200_000
 
     def points(u: np.ndarray, z: np.ndarray, nk: np.ndarray, sz: np.ndarray) -> np.ndarray:

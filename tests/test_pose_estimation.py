@@ -131,7 +131,11 @@ def test_analytic_jacobians_match_finite_differences() -> None:
     u = pe.project(X @ R.T + t) + rng.normal(0, 0.01, (40, 2))
     w = rng.uniform(100, 500, 40)
     XB = X @ R.T + t + rng.normal(0, 0.02, X.shape)
-    for model in (pe.PnPModel(X, u, w), pe.SymmetricModel(X, pe.project(X) + 0.01, w, XB, u, w * 0.7)):
+    ua = pe.project(X) + 0.01
+    models = (pe.PnPModel(X, u, w), pe.SymmetricModel(X, ua, w, XB, u, w * 0.7), pe.SampsonModel(ua, u, w, w * 0.6))
+    for model in models:
+        if model.unit_t:
+            t = t / np.linalg.norm(t)
         r = model.residual(R, t)
         analytic = model.jacobian(R, t, r)
         numeric = pe.ResidualModel.jacobian(model, R, t, r)
@@ -253,16 +257,17 @@ def test_unrelated_views_are_refused() -> None:
 def test_mostly_wrong_matches_are_refused() -> None:
     # 90 % of 200 correspondences shuffled: the 20 true ones do not reach the required evidence.
     a, b = synthetic_pair(R_TRUE, T_TRUE, n=200, outliers=0.9)
+    exact = PoseConfig(matcher="bf")  # every true match found (FLANN's approximate search loses some)
     accepted = []
     for method in ("rigid3d", "pnp", "essential"):
-        r = estimate_pose(a, b, method)
+        r = estimate_pose(a, b, method, exact)
         if r.ok:  # if accepted, it must be right
             assert r.R is not None and rotation_error_deg(r.R, R_TRUE) < 1.0, method
             accepted.append(method)
     assert accepted == ["pnp"]  # (so the check above runs: pnp finds 22 inliers, the others refuse)
     a, b = synthetic_pair(R_TRUE, T_TRUE, n=200, outliers=0.97)
     for method in ("rigid3d", "pnp", "essential"):
-        assert estimate_pose(a, b, method).status == "refused", method
+        assert estimate_pose(a, b, method, exact).status == "refused", method
 
 
 def test_metric_methods_need_depth() -> None:

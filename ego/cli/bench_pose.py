@@ -1,7 +1,8 @@
 """per-stage times of the default pose method beside the paper's pipeline
 
-`coop bench-pose [--pair CAMERA RGB_A RGB_B DEPTH_A DEPTH_B]`: `ego.bench.pose.bench_pose` on one pair
-(default: a TUM fr1/xyz RGB-D pair of ../shared/data/multiview), medians printed per stage.
+`coop bench-pose [--pair CAMERA RGB_A RGB_B DEPTH_A DEPTH_B] [--threads N]`: `ego.bench.pose.bench_pose` on one
+pair (default: a TUM fr1/xyz RGB-D pair of ../shared/data/multiview), medians printed per stage, on one
+OpenCV thread unless --threads says otherwise.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from ego.bench.pose import bench_pose, default_bench_pair
 from ego.cli.pose import add_estimator_arguments, exit_2_on_bad_input, fmt
 from ego.pose.base import PoseConfig
 from ego.pose.estimate import DEFAULT_METHOD, METHODS
+from shared.errors import ConfigError
 
 # ORB on 2000 features takes about this long (ms) on an idle machine of the class this was developed on;
 # absolute times move several-fold with the load of a shared machine, so it is printed for orientation only.
@@ -33,6 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--repeat", type=int, default=30, help="timed runs per method (median reported, default %(default)s)"
     )
     p.add_argument(
+        "--threads", type=int, default=1,
+        help="OpenCV threads (default %(default)s: the one-core figure; 0 = OpenCV's default)",
+    )  # fmt: skip
+    p.add_argument(
         "--method",
         choices=[m for m in METHODS if m != "paper"],
         default=DEFAULT_METHOD,
@@ -48,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     pair = args.pair or default_bench_pair()
+    if args.threads < 0:
+        raise ConfigError(f"--threads must be >= 0, got {args.threads}")
+    cv2.setNumThreads(args.threads if args.threads > 0 else -1)
     methods = [args.method, "paper"]
     b = bench_pose(pair, methods, PoseConfig(matcher=args.matcher), args.n_features, args.repeat)
     stage_ms, totals, last = b.stage_ms, b.totals, b.last

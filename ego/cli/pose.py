@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def add_estimator_arguments(p: argparse.ArgumentParser) -> None:
     """--matcher and --n-features, shared by `coop pose`, `coop pose-eval` and `coop bench-pose`."""
     p.add_argument(
-        "--matcher", choices=MATCHERS, default="bf", help="bf (brute-force Hamming) or flann (LSH)"
+        "--matcher", choices=MATCHERS, default=PoseConfig().matcher,
+        help="flann (LSH) or bf (brute-force Hamming); default %(default)s (the paper method always uses bf)",
     )
     p.add_argument(
         "--n-features",

@@ -129,17 +129,14 @@ def point_noise(x: np.ndarray, z: np.ndarray, nk: np.ndarray, sz: np.ndarray) ->
     return cov
 
 
-def rigid_noise(
-    ua: np.ndarray, ub: np.ndarray, za: np.ndarray, zb: np.ndarray, R: np.ndarray,
-    na: np.ndarray, nb: np.ndarray, sza: np.ndarray, szb: np.ndarray,
-) -> np.ndarray:  # fmt: skip
-    """Covariance (n, 3, 3) of R X_A + t - X_B: R cov(X_A) R^T + cov(X_B) (`point_noise` of each).
+def rigid_noise(cov_a: np.ndarray, cov_b: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Covariance (n, 3, 3) of R X_A + t - X_B: R cov(X_A) R^T + cov(X_B), from the `point_noise` of each.
 
     This residual is linear in every measurement but the back-projection, so its covariance is right to
     first order also where the two views nearly coincide (unlike the pair of reprojection errors, whose
     keypoint terms cancel to first order and leave a direction in which only the neglected second order
     is left)."""
-    return R[None] @ point_noise(ua, za, na, sza) @ R.T[None] + point_noise(ub, zb, nb, szb)
+    return R[None] @ cov_a @ R.T[None] + cov_b
 
 
 def pose_covariance(

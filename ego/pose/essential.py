@@ -111,15 +111,25 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         )  # fmt: skip
         if E is None or E.shape != (3, 3) or mask is None:
             raise cv2.error("no essential matrix found")
-        _, R, t, _, _ = cv2.recoverPose(E, m.ua, m.ub, np.eye(3), distanceThresh=1e6, mask=mask.copy())
+        R1, R2, t0 = cv2.decomposeEssentialMat(E)
     except cv2.error as e:
         timer.lap("ransac")
         out.reason, out.detail = SOLVER_FAILED, f"essential matrix: {str(e).strip().splitlines()[-1]}"
         return out
-    timer.lap("ransac")
-    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
     xa = np.column_stack((m.ua, np.ones(n)))
     xb = np.column_stack((m.ub, np.ones(n)))
+    # Of the four decompositions, the one that puts most RANSAC inliers in front of both cameras
+    # (recoverPose's choice, without its triangulation of every point four times).
+    sel = np.nonzero(mask.ravel() > 0)[0]
+    t0 = np.asarray(t0, np.float64).reshape(3)
+    candidates = [(np.asarray(Rc, np.float64), sign * t0) for Rc in (R1, R2) for sign in (1.0, -1.0)]
+
+    def in_front(Rc: np.ndarray, tc: np.ndarray) -> int:
+        la, lb = _two_ray_depths(xa[sel], xb[sel], Rc, tc)
+        return int(np.sum((la > 0) & (lb > 0)))
+
+    R, t = max(candidates, key=lambda c: in_front(*c))
+    timer.lap("ransac")
     everything = SampsonModel(m.ua, m.ub, m.fa / m.sa, m.fb / m.sb)
 
     def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -216,9 +226,10 @@ def _rival_minimum(
 
     Candidates: the decompositions of the inliers' homography (where the other minimum of a near-planar
     scene lies), each refined on the inliers of its own gate. The score of a pose is the truncated
-    quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2; a rival at more than the confidence
-    bound of (R, t)'s covariance away whose score is within chi2_5(accept_confidence) of (R, t)'s cannot
-    be told apart from it by the data."""
+    quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A rival beyond the confidence bound
+    chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of (R, t)'s, and
+    rises less than half of what the covariance's quadratic model predicts at that distance (a point of
+    the same basin rises about as predicted), is another minimum the data cannot tell from this one."""
     if H is None:
         return ""
 
@@ -242,12 +253,13 @@ def _rival_minimum(
             inl = np.nonzero(errors(R2, t2) < gate)[0]
             if len(inl) < 6:
                 continue
-            R2, t2, _, _ = refine(model_of(inl), R2, t2, cfg.refine_iterations)
+            R2, t2, _, _ = refine(model_of(inl), R2, t2, 2 * cfg.refine_iterations)
             w = rotation_vector(R2 @ R.T)
             B = tangent_basis(t)
             d = np.concatenate((w, B.T @ (t2 - t)))
-            far = float(d @ info @ d) > bound
-            if far and score(R2, t2) - best < bound:
+            predicted = float(d @ info @ d)  # what the quadratic model of (R, t)'s minimum says
+            rise = score(R2, t2) - best
+            if predicted > bound and rise < bound and rise < 0.5 * predicted:
                 rot = math.degrees(float(np.linalg.norm(w)))
                 ang = math.degrees(math.acos(max(-1.0, min(1.0, float(t2 @ t)))))
                 return (

@@ -34,6 +34,7 @@ from ego.pose.covariance import (
     gate_for,
     mahalanobis,
     metric_quality,
+    point_noise,
     rigid_noise,
     whitening,
 )
@@ -120,9 +121,11 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     sza = depth_sigma(za, cfg.depth_noise_a, cfg.depth_noise_b)
     szb = depth_sigma(zb, cfg.depth_noise_a, cfg.depth_noise_b)
 
+    cov_a, cov_b = point_noise(ua, za, na, sza), point_noise(ub, zb, nb, szb)
+
     def noise(R: np.ndarray, t: np.ndarray, i: np.ndarray) -> np.ndarray:
         """Covariance (n, 3, 3) of R X_A + t - X_B of points i: keypoints and depths of both."""
-        return rigid_noise(ua[i], ub[i], za[i], zb[i], R, na[i], nb[i], sza[i], szb[i])
+        return rigid_noise(cov_a[i], cov_b[i], R)
 
     everyone = np.arange(n)
     gate3 = gate_for(3, cfg.gate_sigmas)  # the 3-D residual's gate, keeping what 2.5 sigma keeps in 2-D

@@ -204,12 +204,13 @@ def rotation_from_body_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float])
 
 
 def match_descriptors(
-    desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True
+    desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True,
+    seed: int = 0,
 ) -> np.ndarray:
     """Ratio-test kNN (k=2) matches of binary descriptors (N, 32) uint8; returns (M, 2) int64 indices (a, b).
 
-    matcher "bf" is brute-force Hamming, "flann" FLANN with LSH (approximate). one_to_one keeps only the
-    closest of several A descriptors matched to the same B descriptor.
+    matcher "bf" is brute-force Hamming, "flann" FLANN with LSH (approximate, its hash functions drawn with
+    `seed`). one_to_one keeps only the closest of several A descriptors matched to the same B descriptor.
     """
     if matcher not in MATCHERS:
         raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
@@ -218,7 +219,10 @@ def match_descriptors(
     if matcher == "bf":
         m: Any = cv2.BFMatcher(cv2.NORM_HAMMING)
     else:
-        # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1 is the usual ORB setting.
+        # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1 is the usual ORB setting. Its
+        # hash functions are drawn from OpenCV's (per-thread) random generator: seeded, so that the same
+        # features always give the same matches (and the same pose).
+        cv2.setRNGSeed(seed)
         m = cv2.FlannBasedMatcher(
             {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}, {"checks": 50}
         )

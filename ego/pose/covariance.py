@@ -136,7 +136,11 @@ def rigid_noise(cov_a: np.ndarray, cov_b: np.ndarray, R: np.ndarray) -> np.ndarr
     first order also where the two views nearly coincide (unlike the pair of reprojection errors, whose
     keypoint terms cancel to first order and leave a direction in which only the neglected second order
     is left)."""
-    return R[None] @ cov_a @ R.T[None] + cov_b
+    n = len(cov_a)
+    # R cov R^T for every point as two (3n, 3) x (3, 3) products (batched 3x3 products are slow in numpy)
+    half = (cov_a.reshape(3 * n, 3) @ R.T).reshape(n, 3, 3)  # cov R^T
+    rotated = (half.transpose(0, 2, 1).reshape(3 * n, 3) @ R.T).reshape(n, 3, 3)  # (R cov R^T)^T
+    return rotated + cov_b
 
 
 def pose_covariance(

@@ -86,7 +86,7 @@ def estimate_pose(
         return result(out, 0)
     matches = match_descriptors(
         a.descriptors, b.descriptors, 0.7 if paper else cfg.ratio, "bf" if paper else cfg.matcher,
-        one_to_one=False if paper else cfg.one_to_one,
+        one_to_one=False if paper else cfg.one_to_one, seed=cfg.seed,
     )  # fmt: skip
     timer.lap("match")
     if not paper and len(matches) < cfg.min_inliers:

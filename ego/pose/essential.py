@@ -1,8 +1,11 @@
 """Method "essential": the paper's idea made robust.
 
 One-to-one matches, MAGSAC++ (USAC) essential matrix, Levenberg-Marquardt refinement of the Sampson error of
-the inliers, and metric scale (when depth is known on either side) from the reprojection of the depth points
-along the recovered direction, which is not biased the way depth / triangulated depth is at short baselines.
+the inliers (each match weighed by its two keypoints' noise; the final fit on a 2.5-sigma gate), the checks of
+wrong geometry (chance-level inliers, a homography explaining nearly everything, too little parallax, a rival
+minimum), the covariance of rotation and direction of t (`ego.pose.covariance`), and metric scale (when depth
+is known on either side) from the reprojection of the depth points along the recovered direction, which is
+not biased the way depth / triangulated depth is at short baselines.
 """
 
 from __future__ import annotations

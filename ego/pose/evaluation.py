@@ -133,10 +133,15 @@ def summarize(
 
 
 def calibration_errors(rows: list[EvalRow], pairs: list[PairSpec]) -> list[NormalizedError]:
-    """`normalized_error` of every row whose result has a covariance (accepted or not)."""
+    """`normalized_error` of every row whose result has a covariance (accepted or not), each pair and method
+    used once ("auto" and the method it chose give the same estimate)."""
     truth = {p.name: p.T_ba for p in pairs}
     out = []
+    seen: set[tuple[str, str]] = set()
     for r in rows:
+        if (r.pair, r.result.method) in seen:
+            continue
+        seen.add((r.pair, r.result.method))
         T = truth[r.pair]
         e = normalized_error(r.pair, r.result, T[:3, :3], T[:3, 3])
         if e is not None:

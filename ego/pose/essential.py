@@ -204,7 +204,7 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out.dir_sigma = angle_sigma_deg(cov[3:5, 3:5])
     # Another minimum the inliers cannot tell from this one (near-planar scenes, the rotation-translation
     # trade-off of a narrow view) makes the local covariance meaningless: refuse.
-    alt = _rival_minimum(m, R, t, H, cov, s2, errors, model_of, final_gate, cfg)
+    alt = _rival_minimum(m, inl, R, t, H, cov, s2, errors, model_of, final_gate, cfg)
     if alt:
         out.reason, out.detail = DEGENERATE, alt
         return out
@@ -220,21 +220,55 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     return out
 
 
-def _rival_minimum(
-    m: Matched, R: np.ndarray, t: np.ndarray, H: np.ndarray | None, cov: np.ndarray, s2: float,
-    errors: Callable[[np.ndarray, np.ndarray], np.ndarray], model_of: Callable[[np.ndarray], SampsonModel],
-    gate: float, cfg: PoseConfig,
-) -> str:  # fmt: skip
-    """'' or why another pose explains the matches as well as (R, t).
+def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Starting poses of other minima: the decompositions of the inliers' homography (where the other
+    minimum of a near-planar scene lies), with both signs of t, and the essential matrices of
+    `RIVAL_SAMPLES` random subsets of the inliers (seeded), each with both rotations and signs of t."""
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    if H is not None:
+        try:
+            _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+            for Rc, tc in zip(Rs, ts, strict=True):
+                tc = np.asarray(tc, np.float64).reshape(3)
+                if np.linalg.norm(tc) > 1e-9:
+                    out += [(np.asarray(Rc, np.float64), sg * tc / np.linalg.norm(tc)) for sg in (1.0, -1.0)]
+        except cv2.error:
+            pass
+    rng = np.random.default_rng(cfg.seed)
+    k = min(len(inl), RIVAL_SUBSET)
+    for _ in range(RIVAL_SAMPLES):
+        idx = rng.choice(inl, k, replace=False)
+        try:
+            E, _ = cv2.findEssentialMat(m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.99,
+                                        threshold=cfg.essential_gate_sigmas * cfg.pixel_sigma / m.fa, maxIters=50)  # fmt: skip
+            if E is None or E.shape != (3, 3):
+                continue
+            R1, R2, t0 = cv2.decomposeEssentialMat(E)
+        except cv2.error:
+            continue
+        t0 = np.asarray(t0, np.float64).reshape(3)
+        out += [(np.asarray(Rc, np.float64), sg * t0) for Rc in (R1, R2) for sg in (1.0, -1.0)]
+    return out
 
-    Candidates: the decompositions of the inliers' homography (where the other minimum of a near-planar
-    scene lies), each refined on the inliers of its own gate. The score of a pose is the truncated
-    quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A rival beyond the confidence bound
-    chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of (R, t)'s, and
-    rises less than half of what the covariance's quadratic model predicts at that distance (a point of
-    the same basin rises about as predicted), is another minimum the data cannot tell from this one."""
-    if H is None:
-        return ""
+
+# Random subsets of the inliers whose essential matrices start the search for another minimum.
+RIVAL_SAMPLES = 6
+RIVAL_SUBSET = 12
+
+
+def _rival_minimum(
+    m: Matched, inliers: np.ndarray, R: np.ndarray, t: np.ndarray, H: np.ndarray | None, cov: np.ndarray,
+    s2: float, errors: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    model_of: Callable[[np.ndarray], SampsonModel], gate: float, cfg: PoseConfig,
+) -> str:  # fmt: skip
+    """'' or why another pose explains the matches as well as (R, t), or better.
+
+    Candidates (`_starts`) are refined on the inliers of their own gate. The score of a pose is the
+    truncated quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A candidate beyond the
+    confidence bound chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of
+    (R, t)'s (or below it), and rises less than half of what the covariance's quadratic model predicts at
+    that distance (a point of the same basin rises about as predicted), is another minimum the data
+    cannot tell from this one (or a better one the robust search missed): the pose is not determined."""
 
     def score(R: np.ndarray, t: np.ndarray) -> float:
         e = errors(R, t)
@@ -242,31 +276,23 @@ def _rival_minimum(
 
     best = score(R, t)
     bound = chi2_quantile(cfg.accept_confidence, 5)
-    try:
-        _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
-    except cv2.error:
-        return ""
     info = np.linalg.inv(cov)
-    for Rc, tc in zip(Rs, ts, strict=True):
-        tc = np.asarray(tc, np.float64).reshape(3)
-        if not np.linalg.norm(tc) > 1e-9:
+    B = tangent_basis(t)
+    for R2, t2 in _starts(m, inliers, H, cfg):
+        own = np.nonzero(errors(R2, t2) < gate)[0]
+        if len(own) < 6:
             continue
-        for sign in (1.0, -1.0):
-            R2, t2 = np.asarray(Rc, np.float64), sign * tc / np.linalg.norm(tc)
-            inl = np.nonzero(errors(R2, t2) < gate)[0]
-            if len(inl) < 6:
-                continue
-            R2, t2, _, _ = refine(model_of(inl), R2, t2, 2 * cfg.refine_iterations)
-            w = rotation_vector(R2 @ R.T)
-            B = tangent_basis(t)
-            d = np.concatenate((w, B.T @ (t2 - t)))
-            predicted = float(d @ info @ d)  # what the quadratic model of (R, t)'s minimum says
-            rise = score(R2, t2) - best
-            if predicted > bound and rise < bound and rise < 0.5 * predicted:
-                rot = math.degrees(float(np.linalg.norm(w)))
-                ang = math.degrees(math.acos(max(-1.0, min(1.0, float(t2 @ t)))))
-                return (
-                    f"another pose ({rot:.1f} deg of rotation, {ang:.0f} deg of direction away) fits the matches "
-                    f"as well (score within {bound:.0f}): ambiguous geometry"
-                )
+        R2, t2, _, _ = refine(model_of(own), R2, t2, 2 * cfg.refine_iterations)
+        w = rotation_vector(R2 @ R.T)
+        d = np.concatenate((w, B.T @ (t2 - t)))
+        predicted = float(d @ info @ d)  # what the quadratic model of (R, t)'s minimum says
+        rise = score(R2, t2) - best
+        if predicted > bound and rise < bound and rise < 0.5 * predicted:
+            rot = math.degrees(float(np.linalg.norm(w)))
+            ang = math.degrees(math.acos(max(-1.0, min(1.0, float(t2 @ t)))))
+            how = "better" if rise < 0 else "as well"
+            return (
+                f"another pose ({rot:.1f} deg of rotation, {ang:.0f} deg of direction away) fits the matches "
+                f"{how} (score {rise:+.0f}, bound {bound:.0f}): ambiguous geometry"
+            )
     return ""

@@ -118,7 +118,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     for m, table in real.items():
         print()
-        print("\n".join(format_calibration(f"{m} on the {len(pairs)} pairs (every estimate with a covariance)", table)))
+        print("\n".join(format_calibration(f"{m} on the {len(pairs)} pairs (estimates accepted or refused as uncertain)", table)))
     if args.simulated:
         print()
         print(f"simulated: {sim_counts['pairs']} pairs (seeds {args.seed}..{args.seed + args.simulated - 1}, each kind), "

@@ -220,13 +220,15 @@ def match_descriptors(
     if matcher == "bf":
         knn = list(bf.knnMatch(desc_a, desc_b, k=2))
     else:
-        # FLANN_INDEX_LSH = 6; 4 tables of 16-bit keys with multi-probe 1: 3 times faster than the usual 6 x 12
-        # bits at 1500 ORB features, finding as many matches that pass the ratio test (measured). Its
-        # hash functions are drawn from OpenCV's (per-thread) random generator: seeded, so that the same
-        # features always give the same matches (and the same pose).
+        # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1, the usual ORB setting: 2.5 times
+        # faster than brute force at 1500 features with nearly the same matches. (4 x 16 bits is twice as fast
+        # again but finds the second neighbour less often, so the ratio test lets 3-10 times more false
+        # matches through on the wide pairs of ../shared/data/multiview: measured, not used.) Its hash
+        # functions are drawn from OpenCV's (per-thread) random generator: seeded, so that the same features
+        # always give the same matches (and the same pose).
         cv2.setRNGSeed(seed)
         m = cv2.FlannBasedMatcher(
-            {"algorithm": 6, "table_number": 4, "key_size": 16, "multi_probe_level": 1}, {"checks": 50}
+            {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}, {"checks": 50}
         )
         knn = list(m.knnMatch(desc_a, desc_b, k=2))
         # A query whose buckets held fewer than two candidates has no ratio test: brute force for those

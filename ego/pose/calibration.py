@@ -16,7 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from ego.pose.base import PoseResult, rotation_vector, tangent_basis
+from ego.pose.base import (
+    UNCERTAIN_ROTATION,
+    UNCERTAIN_TRANSLATION,
+    PoseResult,
+    rotation_vector,
+    tangent_basis,
+)
 from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
 
 WITHIN = (1.0, 2.0, 3.0)
@@ -52,11 +58,14 @@ def _expected_within(cov: np.ndarray, draws: int = 4000, seed: int = 0) -> tuple
 
 
 def normalized_error(name: str, result: PoseResult, R_gt: np.ndarray, t_gt: np.ndarray) -> NormalizedError | None:
-    """The errors of `result`'s estimate (accepted or not: its candidate) in units of its sigmas; None when
-    it has no covariance (refused before one was computed, or the paper's method)."""
+    """The errors of `result`'s estimate (accepted, or refused for its uncertainty only: its candidate) in
+    units of its sigmas; None when it has no covariance (refused before one was computed, the paper's
+    method) or was refused for wrong geometry (a rival minimum: its local covariance does not hold)."""
     cov = result.covariance
     R, t = result.candidate_R, result.candidate_t
     if cov is None or R is None or t is None:
+        return None
+    if not result.ok and result.reason not in (UNCERTAIN_ROTATION, UNCERTAIN_TRANSLATION):
         return None
     w = rotation_vector(R_gt @ R.T)  # R_gt = exp(w) R: the covariance's rotation parameters
     rot = rotation_error_deg(R, R_gt)

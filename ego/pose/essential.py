@@ -173,7 +173,11 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))
     # Degenerate: a homography explaining nearly all inliers (planar scene, or too little baseline) leaves E ambiguous.
     try:
-        H, _ = cv2.findHomography(m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f)
+        # A near-planar scene gives a high inlier ratio, with which RANSAC stops after few hypotheses; the
+        # cap only shortens the search in scenes with depth, where no homography explains most inliers.
+        H, _ = cv2.findHomography(
+            m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f, maxIters=200, confidence=0.99
+        )
     except cv2.error as e:
         out.reason, out.detail = DEGENERATE, f"homography check failed: {str(e).strip().splitlines()[-1]}"
         return out
@@ -223,7 +227,8 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
 def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """Starting poses of other minima: the decompositions of the inliers' homography (where the other
     minimum of a near-planar scene lies), with both signs of t, and the essential matrices of
-    `RIVAL_SAMPLES` random subsets of the inliers (seeded), each with both rotations and signs of t."""
+    `RIVAL_SAMPLES` random 5-point samples of the inliers (seeded), each decomposed as cheirality says (the
+    decomposition that puts most of the sample in front of both cameras)."""
     out: list[tuple[np.ndarray, np.ndarray]] = []
     if H is not None:
         try:
@@ -235,25 +240,41 @@ def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) 
         except cv2.error:
             pass
     rng = np.random.default_rng(cfg.seed)
-    k = min(len(inl), RIVAL_SUBSET)
     for _ in range(RIVAL_SAMPLES):
-        idx = rng.choice(inl, k, replace=False)
+        idx = rng.choice(inl, 5, replace=False)  # a minimal sample: the five-point solver's up to 10 solutions
         try:
-            E, _ = cv2.findEssentialMat(m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.99,
-                                        threshold=cfg.essential_gate_sigmas * cfg.pixel_sigma / m.fa, maxIters=50)  # fmt: skip
-            if E is None or E.shape != (3, 3):
-                continue
-            R1, R2, t0 = cv2.decomposeEssentialMat(E)
+            Es, _ = cv2.findEssentialMat(m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.5,
+                                         threshold=1.0, maxIters=1)  # fmt: skip
         except cv2.error:
             continue
-        t0 = np.asarray(t0, np.float64).reshape(3)
-        out += [(np.asarray(Rc, np.float64), sg * t0) for Rc in (R1, R2) for sg in (1.0, -1.0)]
+        if Es is None or Es.shape[1:] != (3,) or Es.shape[0] % 3:
+            continue
+        xa = np.column_stack((m.ua[idx], np.ones(5)))
+        xb = np.column_stack((m.ub[idx], np.ones(5)))
+
+        def in_front(c: tuple[np.ndarray, np.ndarray], xa: np.ndarray = xa, xb: np.ndarray = xb) -> int:
+            la, lb = _two_ray_depths(xa, xb, *c)
+            return int(np.sum((la > 0) & (lb > 0)))
+
+        sols = []
+        for E in Es.reshape(-1, 3, 3):
+            try:
+                R1, R2, t0 = cv2.decomposeEssentialMat(E)
+            except cv2.error:
+                continue
+            t0 = np.asarray(t0, np.float64).reshape(3)
+            four = [(np.asarray(Rc, np.float64), sg * t0) for Rc in (R1, R2) for sg in (1.0, -1.0)]
+            sols.append(max(four, key=in_front))  # cheirality's choice, on the sample
+        if sols:  # of the solver's solutions, the one that most other inliers agree with
+            check = rng.choice(inl, min(len(inl), 40), replace=False)
+            probe = SampsonModel(m.ua[check], m.ub[check], m.fa / m.sa[check], m.fb / m.sb[check])
+            gate = cfg.essential_refine_gate_sigmas
+            out.append(max(sols, key=lambda c: int(np.sum(np.abs(probe.residual(*c)) < gate))))
     return out
 
 
-# Random subsets of the inliers whose essential matrices start the search for another minimum.
+# Random minimal samples of the inliers whose essential matrices start the search for another minimum.
 RIVAL_SAMPLES = 6
-RIVAL_SUBSET = 12
 
 
 def _rival_minimum(
@@ -263,7 +284,8 @@ def _rival_minimum(
 ) -> str:  # fmt: skip
     """'' or why another pose explains the matches as well as (R, t), or better.
 
-    Candidates (`_starts`) are refined on the inliers of their own gate. The score of a pose is the
+    Candidates (`_starts`) outside (R, t)'s basin that explain at least half as many matches are refined on
+    the inliers of their own gate. The score of a pose is the
     truncated quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A candidate beyond the
     confidence bound chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of
     (R, t)'s (or below it), and rises less than half of what the covariance's quadratic model predicts at
@@ -278,14 +300,20 @@ def _rival_minimum(
     bound = chi2_quantile(cfg.accept_confidence, 5)
     info = np.linalg.inv(cov)
     B = tangent_basis(t)
-    for R2, t2 in _starts(m, inliers, H, cfg):
-        own = np.nonzero(errors(R2, t2) < gate)[0]
-        if len(own) < 6:
-            continue
-        R2, t2, _, _ = refine(model_of(own), R2, t2, 2 * cfg.refine_iterations)
+    def distance(R2: np.ndarray, t2: np.ndarray) -> tuple[np.ndarray, float]:
+        """Rotation vector from (R, t) and the squared Mahalanobis distance under its covariance."""
         w = rotation_vector(R2 @ R.T)
         d = np.concatenate((w, B.T @ (t2 - t)))
-        predicted = float(d @ info @ d)  # what the quadratic model of (R, t)'s minimum says
+        return w, float(d @ info @ d)
+
+    for R2, t2 in _starts(m, inliers, H, cfg):
+        if distance(R2, t2)[1] <= bound:
+            continue  # starts in (R, t)'s own basin: it would refine back to it
+        own = np.nonzero(errors(R2, t2) < gate)[0]
+        if len(own) < max(6, len(inliers) // 2):
+            continue  # explains too little to be a rival (most of the five-point solver's solutions)
+        R2, t2, _, _ = refine(model_of(own), R2, t2, 2 * cfg.refine_iterations)
+        w, predicted = distance(R2, t2)  # predicted: the rise the quadratic model of (R, t)'s minimum says
         rise = score(R2, t2) - best
         if predicted > bound and rise < bound and rise < 0.5 * predicted:
             rot = math.degrees(float(np.linalg.norm(w)))

@@ -1,13 +1,17 @@
 """Method "essential": the paper's idea made robust.
 
 One-to-one matches, MAGSAC++ (USAC) essential matrix, Levenberg-Marquardt refinement of the Sampson error of
-the inliers, and metric scale (when depth is known on either side) from the reprojection of the depth points
-along the recovered direction, which is not biased the way depth / triangulated depth is at short baselines.
+the inliers (each match weighed by its two keypoints' noise; the final fit on a 2.5-sigma gate), the checks of
+wrong geometry (chance-level inliers, a homography explaining nearly everything, too little parallax, a rival
+minimum), the covariance of rotation and direction of t (`ego.pose.covariance`), and metric scale (when depth
+is known on either side) from the reprojection of the depth points along the recovered direction, which is
+not biased the way depth / triangulated depth is at short baselines.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -17,6 +21,7 @@ from ego.pose.base import (
     ESSENTIAL_ESTIMATORS,
     LOW_PARALLAX,
     MEDIAN_CHI2_1D,
+    ROUND_ITERATIONS,
     SOLVER_FAILED,
     TOO_FEW_INLIERS,
     Matched,
@@ -30,8 +35,10 @@ from ego.pose.base import (
     refine,
     refine_on_inliers,
     required_inliers,
-    spread,
+    rotation_vector,
+    tangent_basis,
 )
+from ego.pose.covariance import angle_sigma_deg, chi2_quantile, pose_covariance, unit_t_covariance
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -43,7 +50,7 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
 def _depth_scale(
     m: Matched, R: np.ndarray, t: np.ndarray, idx: np.ndarray, cfg: PoseConfig
 ) -> tuple[float, float] | None:
-    """Metric length of the unit translation t from the depth of the inliers `idx`, and its bootstrap sigma.
+    """Metric length of the unit translation t from the depth of the inliers `idx`, and its sigma (m).
 
     For a point with depth in A, R X_A + s t must lie on B's ray x_b: x_b x (R X_A) + s (x_b x t) = 0,
     solved for s in least squares per point; likewise for depth in B with X_A = R^T (X_B - s t). The
@@ -75,9 +82,10 @@ def _depth_scale(
     if len(v) < cfg.min_inliers:
         return None
     s = _weighted_median(v, w)
-    counts = np.random.default_rng(cfg.seed + 1).poisson(1.0, (cfg.bootstrap_samples, len(v)))
-    boots = [_weighted_median(v, w * c) for c in counts if c.any()]
-    return s, float(np.sqrt(np.mean((np.array(boots) - s) ** 2)))
+    # sigma of a weighted median: sqrt(pi / 2) times that of the weighted mean, from a robust spread (MAD)
+    mad = 1.4826 * _weighted_median(np.abs(v - s), w)
+    n_eff = float(np.sum(w)) ** 2 / float(np.sum(w * w))
+    return s, math.sqrt(math.pi / 2.0) * mad / math.sqrt(n_eff)
 
 
 def _two_ray_depths(
@@ -93,41 +101,6 @@ def _two_ray_depths(
     return (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
 
 
-def _essential_replicas(
-    m: Matched, inl: np.ndarray, f: float, s: np.ndarray, cfg: PoseConfig
-) -> list[tuple[np.ndarray, np.ndarray] | None]:
-    """Re-run the whole estimate (five-point RANSAC, recoverPose, refinement) on resamplings of the inliers.
-
-    The essential matrix has ambiguities (near-planar scenes, the rotation-translation trade-off of a
-    narrow view) with several nearly equally good minima; a linearized bootstrap around one of them cannot
-    see the others, a re-estimation from fresh minimal samples can. None marks a failed replicate.
-    """
-    rng = np.random.default_rng(cfg.seed)
-    thr = cfg.essential_gate_sigmas * cfg.pixel_sigma / f
-    out: list[tuple[np.ndarray, np.ndarray] | None] = []
-    for _ in range(cfg.essential_replicas):
-        idx = rng.choice(inl, len(inl), replace=True)
-        try:
-            E, mask = cv2.findEssentialMat(
-                m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.99, threshold=thr, maxIters=200
-            )
-            if E is None or E.shape != (3, 3):
-                out.append(None)
-                continue
-            _, R, t, _, _ = cv2.recoverPose(E, m.ua[idx], m.ub[idx], np.eye(3), distanceThresh=1e6, mask=mask)
-        except cv2.error:
-            out.append(None)
-            continue
-        R, t, _, _ = refine(
-            SampsonModel(m.ua[idx], m.ub[idx], f / s[idx]),
-            np.asarray(R, np.float64),
-            np.asarray(t, np.float64).reshape(3),
-            5,
-        )
-        out.append((R, t))
-    return out
-
-
 def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out = Outcome("essential")
     n = len(m.ua)
@@ -141,25 +114,39 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         )  # fmt: skip
         if E is None or E.shape != (3, 3) or mask is None:
             raise cv2.error("no essential matrix found")
-        _, R, t, _, _ = cv2.recoverPose(E, m.ua, m.ub, np.eye(3), distanceThresh=1e6, mask=mask.copy())
+        R1, R2, t0 = cv2.decomposeEssentialMat(E)
     except cv2.error as e:
         timer.lap("ransac")
         out.reason, out.detail = SOLVER_FAILED, f"essential matrix: {str(e).strip().splitlines()[-1]}"
         return out
-    timer.lap("ransac")
-    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3)
     xa = np.column_stack((m.ua, np.ones(n)))
     xb = np.column_stack((m.ub, np.ones(n)))
-    everything = SampsonModel(m.ua, m.ub, f / s)
+    # Of the four decompositions, the one that puts most RANSAC inliers in front of both cameras
+    # (recoverPose's choice, without its triangulation of every point four times).
+    sel = np.nonzero(mask.ravel() > 0)[0]
+    t0 = np.asarray(t0, np.float64).reshape(3)
+    candidates = [(np.asarray(Rc, np.float64), sign * t0) for Rc in (R1, R2) for sign in (1.0, -1.0)]
+
+    def in_front(Rc: np.ndarray, tc: np.ndarray) -> int:
+        la, lb = _two_ray_depths(xa[sel], xb[sel], Rc, tc)
+        return int(np.sum((la > 0) & (lb > 0)))
+
+    R, t = max(candidates, key=lambda c: in_front(*c))
+    timer.lap("ransac")
+    everything = SampsonModel(m.ua, m.ub, m.fa / m.sa, m.fb / m.sb)
+
+    def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """|Sampson distance| of every match in noise units, inf where cheirality fails."""
+        la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
+        return np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
 
     def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
-        la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
-        e = np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
+        e = errors(R, t)
         scale = noise_scale(e, cfg.essential_gate_sigmas, MEDIAN_CHI2_1D, cfg)
         return np.nonzero(e < cfg.essential_gate_sigmas * scale)[0], scale
 
     def model_of(inl: np.ndarray) -> SampsonModel:
-        return SampsonModel(m.ua[inl], m.ub[inl], f / s[inl])
+        return SampsonModel(m.ua[inl], m.ub[inl], m.fa / m.sa[inl], m.fb / m.sb[inl])
 
     R, t, inl, scale = refine_on_inliers(gated, model_of, R, t, 6)
     out.R, out.t, out.inliers = R, t, len(inl)
@@ -171,13 +158,26 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     if len(inl) < need:
         out.reason, out.detail = TOO_FEW_INLIERS, f"{len(inl)} of {n} matches are inliers, need {need}"
         return out
-    model = model_of(inl)
-    R, t, r, _ = refine(model, R, t, cfg.refine_iterations)
-    out.R, out.t = R, t
+    # The final fit on the wider gate (noise scale measured with the RANSAC gate), to convergence.
+    final_gate = cfg.essential_refine_gate_sigmas * scale
+
+    def wide(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.nonzero(errors(R, t) < final_gate)[0]
+
+    inl = wide(R, t)
+    R, t, _, _ = refine(model_of(inl), R, t, ROUND_ITERATIONS)
+    inl = wide(R, t)
+    R, t, r, J = refine(model_of(inl), R, t, cfg.refine_iterations)
+    out.R, out.t, out.inliers = R, t, len(inl)
+    out.parallax = parallax_deg(R, m.ua[inl], m.ub[inl])
     out.residual_px = math.sqrt(float(np.mean((r[:, 0] * s[inl]) ** 2)))
     # Degenerate: a homography explaining nearly all inliers (planar scene, or too little baseline) leaves E ambiguous.
     try:
-        H, _ = cv2.findHomography(m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f)
+        # A near-planar scene gives a high inlier ratio, with which RANSAC stops after few hypotheses; the
+        # cap only shortens the search in scenes with depth, where no homography explains most inliers.
+        H, _ = cv2.findHomography(
+            m.ua[inl], m.ub[inl], cv2.RANSAC, 2 * cfg.gate_sigmas * cfg.pixel_sigma / f, maxIters=200, confidence=0.99
+        )
     except cv2.error as e:
         out.reason, out.detail = DEGENERATE, f"homography check failed: {str(e).strip().splitlines()[-1]}"
         return out
@@ -197,19 +197,130 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         out.detail = f"median parallax {parallax_px:.1f} px < {need_px:.0f} px: too little baseline for the essential matrix"
         return out
     timer.lap("checks")
-    replicas = _essential_replicas(m, inl, f, s, cfg)
-    good = [x for x in replicas if x is not None]
-    Rs = np.array([x[0] for x in good]).reshape(-1, 3, 3)
-    ts = np.array([x[1] for x in good]).reshape(-1, 3)
-    out.rot_sigma, _, out.dir_sigma = spread(Rs, ts, R, t, True)
-    if len(good) < len(replicas):  # a replicate that finds no model counts as an arbitrarily wrong one
-        out.rot_sigma = out.dir_sigma = math.inf
-    timer.lap("bootstrap")
+    fit = pose_covariance(J, r, np.full(len(inl), final_gate))
+    if fit is None:
+        out.reason = DEGENERATE
+        out.detail = "the refinement is singular: the inliers do not fix rotation and direction of t"
+        return out
+    cov, s2 = fit
+    out.cov, out.noise_sigma = cov, math.sqrt(s2)
+    out.rot_sigma = angle_sigma_deg(cov[:3, :3])
+    out.dir_sigma = angle_sigma_deg(cov[3:5, 3:5])
+    # Another minimum the inliers cannot tell from this one (near-planar scenes, the rotation-translation
+    # trade-off of a narrow view) makes the local covariance meaningless: refuse.
+    alt = _rival_minimum(m, inl, R, t, H, cov, s2, errors, model_of, final_gate, cfg)
+    if alt:
+        out.reason, out.detail = DEGENERATE, alt
+        return out
+    timer.lap("covariance")
     metric = _depth_scale(m, R, t, inl, cfg)
     if metric is not None and metric[0] > 0:
         sv, ss = metric
         out.t = t * sv
         out.scale_known = True
-        out.trans_sigma = math.hypot(ss, sv * math.radians(out.dir_sigma))
+        out.cov = unit_t_covariance(cov, t, sv, ss**2)
+        out.trans_sigma = math.sqrt(max(float(np.trace(out.cov[3:, 3:])), 0.0))
     timer.lap("scale")
     return out
+
+
+def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Starting poses of other minima: the decompositions of the inliers' homography (where the other
+    minimum of a near-planar scene lies), with both signs of t, and the essential matrices of
+    `RIVAL_SAMPLES` random 5-point samples of the inliers (seeded), each decomposed as cheirality says (the
+    decomposition that puts most of the sample in front of both cameras)."""
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    if H is not None:
+        try:
+            _, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+            for Rc, tc in zip(Rs, ts, strict=True):
+                tc = np.asarray(tc, np.float64).reshape(3)
+                if np.linalg.norm(tc) > 1e-9:
+                    out += [(np.asarray(Rc, np.float64), sg * tc / np.linalg.norm(tc)) for sg in (1.0, -1.0)]
+        except cv2.error:
+            pass
+    rng = np.random.default_rng(cfg.seed)
+    for _ in range(RIVAL_SAMPLES):
+        idx = rng.choice(inl, 5, replace=False)  # a minimal sample: the five-point solver's up to 10 solutions
+        try:
+            Es, _ = cv2.findEssentialMat(m.ua[idx], m.ub[idx], np.eye(3), method=cv2.RANSAC, prob=0.5,
+                                         threshold=1.0, maxIters=1)  # fmt: skip
+        except cv2.error:
+            continue
+        if Es is None or Es.shape[1:] != (3,) or Es.shape[0] % 3:
+            continue
+        xa = np.column_stack((m.ua[idx], np.ones(5)))
+        xb = np.column_stack((m.ub[idx], np.ones(5)))
+
+        def in_front(c: tuple[np.ndarray, np.ndarray], xa: np.ndarray = xa, xb: np.ndarray = xb) -> int:
+            la, lb = _two_ray_depths(xa, xb, *c)
+            return int(np.sum((la > 0) & (lb > 0)))
+
+        sols = []
+        for E in Es.reshape(-1, 3, 3):
+            try:
+                R1, R2, t0 = cv2.decomposeEssentialMat(E)
+            except cv2.error:
+                continue
+            t0 = np.asarray(t0, np.float64).reshape(3)
+            four = [(np.asarray(Rc, np.float64), sg * t0) for Rc in (R1, R2) for sg in (1.0, -1.0)]
+            sols.append(max(four, key=in_front))  # cheirality's choice, on the sample
+        if sols:  # of the solver's solutions, the one that most other inliers agree with
+            check = rng.choice(inl, min(len(inl), 40), replace=False)
+            probe = SampsonModel(m.ua[check], m.ub[check], m.fa / m.sa[check], m.fb / m.sb[check])
+            gate = cfg.essential_refine_gate_sigmas
+            out.append(max(sols, key=lambda c: int(np.sum(np.abs(probe.residual(*c)) < gate))))
+    return out
+
+
+# Random minimal samples of the inliers whose essential matrices start the search for another minimum.
+RIVAL_SAMPLES = 6
+
+
+def _rival_minimum(
+    m: Matched, inliers: np.ndarray, R: np.ndarray, t: np.ndarray, H: np.ndarray | None, cov: np.ndarray,
+    s2: float, errors: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    model_of: Callable[[np.ndarray], SampsonModel], gate: float, cfg: PoseConfig,
+) -> str:  # fmt: skip
+    """'' or why another pose explains the matches as well as (R, t), or better.
+
+    Candidates (`_starts`) outside (R, t)'s basin that explain at least half as many matches are refined on
+    the inliers of their own gate. The score of a pose is the
+    truncated quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A candidate beyond the
+    confidence bound chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of
+    (R, t)'s (or below it), and rises less than half of what the covariance's quadratic model predicts at
+    that distance (a point of the same basin rises about as predicted), is another minimum the data
+    cannot tell from this one (or a better one the robust search missed): the pose is not determined."""
+
+    def score(R: np.ndarray, t: np.ndarray) -> float:
+        e = errors(R, t)
+        return float(np.sum(np.minimum(e, gate) ** 2)) / s2
+
+    best = score(R, t)
+    bound = chi2_quantile(cfg.accept_confidence, 5)
+    info = np.linalg.inv(cov)
+    B = tangent_basis(t)
+    def distance(R2: np.ndarray, t2: np.ndarray) -> tuple[np.ndarray, float]:
+        """Rotation vector from (R, t) and the squared Mahalanobis distance under its covariance."""
+        w = rotation_vector(R2 @ R.T)
+        d = np.concatenate((w, B.T @ (t2 - t)))
+        return w, float(d @ info @ d)
+
+    for R2, t2 in _starts(m, inliers, H, cfg):
+        if distance(R2, t2)[1] <= bound:
+            continue  # starts in (R, t)'s own basin: it would refine back to it
+        own = np.nonzero(errors(R2, t2) < gate)[0]
+        if len(own) < max(6, len(inliers) // 2):
+            continue  # explains too little to be a rival (most of the five-point solver's solutions)
+        R2, t2, _, _ = refine(model_of(own), R2, t2, 2 * cfg.refine_iterations)
+        w, predicted = distance(R2, t2)  # predicted: the rise the quadratic model of (R, t)'s minimum says
+        rise = score(R2, t2) - best
+        if predicted > bound and rise < bound and rise < 0.5 * predicted:
+            rot = math.degrees(float(np.linalg.norm(w)))
+            ang = math.degrees(math.acos(max(-1.0, min(1.0, float(t2 @ t)))))
+            how = "better" if rise < 0 else "as well"
+            return (
+                f"another pose ({rot:.1f} deg of rotation, {ang:.0f} deg of direction away) fits the matches "
+                f"{how} (score {rise:+.0f}, bound {bound:.0f}): ambiguous geometry"
+            )
+    return ""

@@ -13,7 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ego.config import BudgetConfig, EgoConfig, EgoRecordingConfig, ForecasterConfig, FusionConfig
+from ego.config import (
+    BudgetConfig,
+    EgoConfig,
+    EgoRecordingConfig,
+    ForecasterConfig,
+    FusionConfig,
+    PoseFromTracksConfig,
+)
 from ego.experiments.sim_recording import SimRun
 from ego.forecast.base import Forecaster
 from ego.pipeline import EgoPipeline
@@ -44,13 +51,14 @@ class ForecastRecord:
 def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_down_deg: float = 0.0,
                max_age_s: float = 2.0, seed: int = 7) -> EgoConfig:
     """An EgoConfig for offline runs: no bus, no recording, no tick budget (which would trade samples and
-    tracks for wall time, and make the results depend on the machine's load); `forecaster` is the kind (the
-    instance is passed)."""
+    tracks for wall time, and make the results depend on the machine's load), and no poses from co-observed
+    pedestrians (the runs are given their poses, and the report's own section measures those from tracks);
+    `forecaster` is the kind (the instance is passed)."""
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),
         fusion=FusionConfig(max_age_s=max_age_s), recording=EgoRecordingConfig(enabled=False),
-        budget=BudgetConfig(enabled=False),
+        budget=BudgetConfig(enabled=False), pose_from_tracks=PoseFromTracksConfig(enabled=False),
     )
 
 

@@ -355,3 +355,101 @@ def test_planar_monitor_notices_a_turn_about_the_ground_normal() -> None:
     assert pose is not None and pose.planar and pose.R is not None and pose.covariance is not None
     e = error_vector(pose, R2, t2)[[2, 3, 4]]
     assert float(e @ np.linalg.solve(pose.covariance[2:5, 2:5], e)) <= chi2.ppf(0.999, 3)
+
+
+def realistic_run(seed: int, T: int, turn_tick: int | None, turn_deg: float, *, n: int = 9, churn_every: int = 0,
+                  iso_std: float | None = None, centre_in_b: float | None = None):
+    """PoseMonitor over a crowd run as a tracker reports it. At `turn_tick` B turns by `turn_deg` and, as a real
+    tracker whose detections jump past its gate, drops every track: B sees nobody for 3 ticks (new tracks are
+    confirmed after a few hits), then everyone under new ids. With `churn_every`, every that many ticks one
+    walker (in turn) leaves both views for 10 ticks and comes back under new ids in both (people leaving and
+    re-entering, id changes). `iso_std` (m): isotropic noise instead of the depth model; `centre_in_b` (m): B
+    placed this far from the crowd's centre (else the 90-degree pose at (6, 0, 6)). Returns the statuses and the
+    true pose before and after the turn."""
+    rng = np.random.default_rng(seed)
+    R = pan(90)
+    t = np.array([6.0, 0.0, 6.0]) if centre_in_b is None else np.array([0.0, 0.6, centre_in_b]) - R @ np.array([0.0, 0.6, 7.0])
+    W = crowd(rng, n, T)
+    R2, t2 = pan(turn_deg) @ R, pan(turn_deg) @ t
+    ids_a, ids_b = np.arange(n), np.arange(n) + 100
+    away: dict[int, int] = {}  # walker -> tick it comes back
+    mon, statuses, fresh = PoseMonitor(), [], 1000
+    for k in range(T):
+        after = turn_tick is not None and k >= turn_tick
+        Rk, tk = (R2, t2) if after else (R, t)
+        if turn_tick is not None and k == turn_tick:
+            ids_b = ids_b + 10000
+        if churn_every and k % churn_every == 0 and k:
+            away[(k // churn_every) % n] = k + 10
+        for w, back in list(away.items()):
+            if k == back:
+                ids_a[w], ids_b[w], fresh = fresh, fresh + 50000, fresh + 1
+                del away[w]
+        seen = np.array([w not in away for w in range(n)])
+        if iso_std is None:
+            pa, ca = observe(rng, W[k])
+            pb, cb = observe(rng, W[k] @ Rk.T + tk)
+        else:
+            ca = cb = np.tile(iso_std**2 * np.eye(3), (n, 1, 1))
+            pa = W[k] + rng.normal(0, iso_std, (n, 3))
+            pb = W[k] @ Rk.T + tk + rng.normal(0, iso_std, (n, 3))
+        if after and k < turn_tick + 3:  # type: ignore[operator]
+            seen_b = np.zeros(n, bool)
+        else:
+            seen_b = seen
+        statuses.append(mon.step(k, TrackSnapshot(ids_a[seen].copy(), pa[seen], ca[seen]),
+                                 TrackSnapshot(ids_b[seen_b].copy(), pb[seen_b], cb[seen_b]), reference=(R, t)))
+    return statuses, (R, t), (R2, t2)
+
+
+@pytest.mark.parametrize("turn_deg", [5.0, 10.0])
+def test_a_turn_whose_tracks_all_get_new_ids_is_noticed_and_the_new_pose_found(turn_deg: float) -> None:
+    turn = 60
+    st, _, (R2, t2) = realistic_run(7, 130, turn, turn_deg)
+    first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+    assert first_ok < turn and all(s.state == "ok" for s in st[first_ok:turn])
+    changed = next((k for k in range(turn, len(st)) if st[k].state == "changed"), None)
+    assert changed is not None and st[changed].changed_now, [s.detail for s in st[turn:turn + 30:5]]
+    assert changed - turn <= 25  # within 10 s: the new tracks' own pose must first be confident
+    back = next(k for k in range(changed, len(st)) if st[k].accepted_now)
+    pose = st[back].pose
+    assert pose is not None and pose.covariance is not None
+    e = error_vector(pose, R2, t2)
+    assert float(e @ np.linalg.solve(pose.covariance, e)) <= chi2.ppf(0.999, 6)  # the new pose, not the old
+    assert st[-1].state == "ok" and st[-1].reference_agrees is False
+
+
+def test_no_false_alarm_with_frequent_id_changes_and_people_leaving() -> None:
+    alarms, tested = 0, 0
+    for seed in (3, 4):
+        st, _, _ = realistic_run(seed, 300, None, 0.0, churn_every=6)
+        first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+        alarms += sum(s.changed_now for s in st)
+        tested += sum(s.state == "ok" for s in st[first_ok:])
+        assert all(s.state == "ok" for s in st[first_ok:]), next(s.detail for s in st[first_ok:] if s.state != "ok")
+        # every walker has changed ids several times: the test stays populated with the new ids
+        assert st[-1].pose is not None and len(st[-1].pose.pairs) >= 3
+        assert sum(math.isfinite(s.statistic) for s in st[first_ok:]) >= 0.8 * (len(st) - first_ok)
+    assert alarms == 0 and tested > 400  # false_alarm_rate 1e-4 per tick: P(any in ~500 ticks) ~ 0.05
+
+
+def test_the_accumulating_test_notices_a_small_turn_of_a_near_crowd() -> None:
+    # B 2.5 m from the crowd's centre, 0.14 m noise per axis: a 5-degree turn shifts the walkers by ~0.2 m,
+    # within one tick's noise; B keeps its track ids (its tracker's gate holds them across the small jump)
+    rng = np.random.default_rng(41)
+    T, n, turn = 160, 9, 70
+    R = pan(90)
+    t = np.array([0.0, 0.6, 2.5]) - R @ np.array([0.0, 0.6, 7.0])
+    R2, t2 = pan(5.0) @ R, pan(5.0) @ t
+    W = crowd(rng, n, T)
+    cov = np.tile(0.14**2 * np.eye(3), (n, 1, 1))
+    mon, st = PoseMonitor(), []
+    for k in range(T):
+        Rk, tk = (R2, t2) if k >= turn else (R, t)
+        pa = W[k] + rng.normal(0, 0.14, (n, 3))
+        pb = W[k] @ Rk.T + tk + rng.normal(0, 0.14, (n, 3))
+        st.append(mon.step(k, TrackSnapshot(np.arange(n), pa, cov), TrackSnapshot(np.arange(n) + 20, pb, cov)))
+    first_ok = next(k for k, s in enumerate(st) if s.state == "ok")
+    assert first_ok < turn and all(s.state == "ok" for s in st[first_ok:turn])
+    changed = next((k for k in range(turn, T) if st[k].changed_now), None)
+    assert changed is not None and changed - turn <= 25, [s.detail for s in st[turn::10]]

@@ -34,12 +34,10 @@ What the verdicts do (C a camera, monitor of the pair (ego, C) unless said other
 * `reference_agrees` False: C's registry pose does not fit the co-observations:
   `pose_tracks_disagree_<C>` counts each time it turns so, the health status names C while it lasts;
   True: `pose_tracks_agree_<C>` counts each time it turns so (the check ran and confirmed the pose).
-* "changed": C's accepted pose stopped fitting (the camera was bumped?); or C's tracker lost every pedestrian
-  of the accepted pose at once (most of them) while the ego still tracks them (`lost_at_once`: a turned camera's
-  detections jump beyond its tracker's gate, so it starts all its tracks anew and the monitor, which tests
-  the associated tracks, has nothing left to test); or the pose can no longer be tested and a new estimate
-  disagrees with it (`untestable_and_contradicted`). In the last two the monitor is started afresh.
-  `pose_tracks_changed_<C>`, and C's tracks are withheld from fusion (`tracks_withheld_<C>` per batch) until a new pose is accepted and in
+* "changed": C's accepted pose stopped fitting (the camera was bumped?): the monitor's own tests (ego/pose/
+  track_monitor.py: the associated pairs' residuals over a short and a long window, and, once a turned camera's
+  tracker has dropped all its tracks, a new estimate from the pedestrians seen since). `pose_tracks_changed_<C>`,
+  and C's tracks are withheld from fusion (`tracks_withheld_<C>` per batch) until a new pose is accepted and in
   the registry (for a configured camera: until its configured pose fits again).
 """
 
@@ -47,7 +45,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -61,21 +59,19 @@ from shared.wire import TrackBatch
 log = logging.getLogger("coop-ego.track_pose")
 
 FEATURES_SOURCES = ("estimated", "chained")
-# a bumped camera's lost tracks leave its batches within this many ticks of each other (they coast up to the
-# agent's publish_coasting_s, 0.8 s by default): "at once" for `TrackPoses.lost_at_once`
-LOST_WINDOW_TICKS = 5
 REFINE_RATIO = 0.7  # a refined pose replaces the registry's when its rotation sigma is at most this share of it
 
 
 def snapshot_of(batch: TrackBatch, default_std_m: float) -> TrackSnapshot:
     """The visible tracks of `batch` as a TrackSnapshot in the batch's own frame: ids (n,), positions (n, 3) m,
-    covariances (n, 3, 3) m^2, `default_std_m`^2 I where the batch gives none."""
+    covariances (n, 3, 3) m^2, `default_std_m`^2 I where the batch gives none; sanitized (once per camera and
+    tick, however many pairs it is in)."""
     tracks = [t for t in batch.tracks if t.visible]
     if not tracks:
         return TrackSnapshot.empty()
     n = len(tracks)
     default = default_std_m**2 * np.eye(3)
-    return TrackSnapshot(
+    return TrackSnapshot.sanitized(
         np.array([t.id for t in tracks], dtype=np.int64),
         np.array([t.p for t in tracks], dtype=float).reshape(n, 3),
         np.array([default if t.cov is None else t.cov for t in tracks], dtype=float).reshape(n, 3, 3),
@@ -137,9 +133,6 @@ class TrackPoses:
         # cameras placed again after a change: their agents' features date from before it (an agent extracts
         # them once, at its start), so a features estimate must not put the old pose back (ego/pose_worker.py)
         self.replaced_after_change: set[str] = set()
-        # camera -> (tick, the accepted pose's pairs (id_ego, id_camera) whose pedestrian it held) of its last
-        # LOST_WINDOW_TICKS ticks
-        self.associated_b: dict[str, deque[tuple[int, set[tuple[int, int]]]]] = {}
         self.counters: Counter[str] = Counter()
 
     def monitor(self, tick: int, a: str, b: str, planar: bool) -> PoseMonitor | None:
@@ -177,55 +170,9 @@ class TrackPoses:
             monitor = self.monitor(tick, self.ego_camera, cam, planar)
             if monitor is not None:
                 status = monitor.step(tick, snaps[self.ego_camera], snaps[cam], reference)
-                why = self.lost_at_once(cam, status, ego, batches[cam])
-                if not why and tick % self.period == self.slots.get(cam, 0) % self.period \
-                        and self.untestable_and_contradicted(monitor, status):
-                    why = "none of the accepted pose's pedestrians is tracked any more and a new estimate disagrees with it"
-                if why:
-                    del self.monitors[(self.ego_camera, cam)]  # a new one searches afresh from its next phase
-                    status = MonitorStatus("changed", None, False, None, why)
                 self.direct(tick, cam, status, registry, out)
         self.chains(tick, batches, snaps, registry, out)
         return self.withhold(out, batches)
-
-    def lost_at_once(self, cam: str, status: MonitorStatus, a: TrackBatch, b: TrackBatch) -> str:
-        """Why camera `cam` (its batch `b`; the ego camera's `a`) looks bumped although its monitor still says
-        "ok", or "": a track counts as tracked while the batch holds it, coasting or not (a missed frame
-        loses no track). Within LOST_WINDOW_TICKS (a lost track coasts a while before it leaves the batch), its
-        tracker lost at least two, and at least two thirds, of the accepted pose's pedestrians it held, while
-        the ego camera still tracks at least two of those. A turned camera's detections jump beyond its
-        tracker's gate, so it starts its tracks anew, and the monitor, which tests the associated tracks, would
-        have (almost) nothing left to test; walkers leaving a view seldom all leave it within two seconds."""
-        pose = status.pose
-        if status.state != "ok" or pose is None or not pose.pairs:
-            self.associated_b.pop(cam, None)
-            return ""
-        if not b.tracks:
-            return ""  # a tick without tracks says nothing (a tracker confirms new tracks after a few hits)
-        a_ids, b_ids = {t.id for t in a.tracks}, {t.id for t in b.tracks}
-        held = self.associated_b.setdefault(cam, deque())
-        while held and held[0][0] < b.header.tick - LOST_WINDOW_TICKS:
-            held.popleft()
-        before = held[0][1] if held else set()
-        held.append((b.header.tick, {(i, j) for i, j in pose.pairs if j in b_ids}))
-        gone = [(i, j) for i, j in before if j not in b_ids]
-        still_a = sum(i in a_ids for i, _ in gone)
-        if len(gone) >= 2 and 3 * len(gone) >= 2 * len(before) and still_a >= 2:
-            return (f"its tracker lost {len(gone)} of the {len(before)} pedestrians of the accepted pose it tracked "
-                    f"at once, while the ego camera still tracks {still_a} of them")
-        return ""
-
-    @staticmethod
-    def untestable_and_contradicted(monitor: PoseMonitor, status: MonitorStatus) -> bool:
-        """Whether an "ok" monitor can no longer test its accepted pose (no statistic: none of its associated
-        pedestrians is tracked any more) while a full estimate on its window (the estimator's search, not a
-        refinement of the accepted pose), accepted by the estimator's own bounds, disagrees with that pose
-        (beyond 3 sigma of the two): the new pedestrians' pose is then the evidence of a change. Called once
-        a period (a full estimate's cost) and only while the monitor is blind."""
-        if status.state != "ok" or status.pose is None or math.isfinite(status.statistic):
-            return False
-        fresh = monitor.estimator.estimate()
-        return fresh.ok and disagree(entry_of(fresh, 0), entry_of(status.pose, 0))
 
     def withhold(self, out: TrackPoseTick, batches: dict[str, TrackBatch]) -> TrackPoseTick:
         out.withheld = sorted(c for c in self.changed if c in batches)

@@ -183,6 +183,7 @@ TRACKS_POSE_HEADER = [
     "first_trans_sigma_m", "first_associations", "pre_turn_rot_err_deg", "pre_turn_rot_sigma_deg", "pre_turn_trans_err_m",
     "pre_turn_trans_sigma_m", "mean_nees_6dof", "nees_within_99", "false_alarms_before_turn", "noticed_after_s",
     "reaccepted_after_s", "reaccepted_rot_err_deg", "reaccepted_rot_sigma_deg", "reaccepted_trans_err_m",
+    "reaccepted_trans_sigma_m", "reaccepted_nees",
     "reference_flagged_s", "tracks_a", "tracks_b", "estimate_ms_median", "estimate_ms_max", "step_ms_median"]
 
 
@@ -200,7 +201,8 @@ def _tracks_pose_rows(tp: dict[str, Any]) -> list[dict[str, Any]]:
                 r.get("pre_turn_translation_sigma_m"), r.get("mean_nees_ok_ticks"), r.get("nees_within_99"),
                 r["false_alarms_before_turn"], r.get("time_to_notice_s"), r.get("time_to_reaccept_s"),
                 r.get("reaccepted_rotation_error_deg"), r.get("reaccepted_rotation_sigma_deg"),
-                r.get("reaccepted_translation_error_m"), flagged - at if flagged is not None and at is not None else None,
+                r.get("reaccepted_translation_error_m"), r.get("reaccepted_translation_sigma_m"), r.get("reaccepted_nees"),
+                flagged - at if flagged is not None and at is not None else None,
                 r["tracks_per_tick_a"], r["tracks_per_tick_b"], r.get("estimate_ms_median"), r.get("estimate_ms_max"),
                 r.get("step_ms_median")]
             rows.append(dict(zip(TRACKS_POSE_HEADER, vals)))
@@ -243,10 +245,12 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
         "tracker, 0.4 s grid) and `ego.pose.from_tracks.PoseMonitor` runs over the two cameras' recorded TrackBatches "
         "tick by tick, as the live ego does (all tracks, coasting ones included, with the tracker's covariances). "
         f"Camera B (cam1) is turned (yaw, in place) by each angle at t = {', '.join(f'{a:g}' for a in tp.get('turns_at_s', []))} "
-        "s (one run each): the turn is applied to "
-        "its recorded tracks after that tick (positions and covariances rotated about B's centre), which is what a "
-        "camera turning in place sees apart from field-of-view changes (people entering or leaving its view are not "
-        "modelled). The true pose is the recording's (`shared.scenario.relative_pose`); the true pose before the turn is "
+        "s by the simulator (one recording each, same seed as the steady one): its detections follow the new pose, so its "
+        "field of view changes and its tracker drops the tracks whose detections jump past its gate and starts new ones, "
+        "as a bumped camera's would. "
+        "Times are scenario times (tick k at k * 0.4 s). "
+        "The true pose is `shared.scenario.relative_pose` of the scenario's cameras (B turned from the first tick at or after "
+        "the turn); the true pose before the turn is "
         "also given as the `reference` (an ORB pose from before the bump), whose disagreement is timed. Errors: rotation "
         "angle of R_est R_true^T (deg) and |t_est - t_true| (m); sigma: 1-sigma of the worst-determined direction of the "
         "pose covariance; NEES: the 6-dof normalised error of the accepted pose at every tick it is accepted, mean "
@@ -255,12 +259,14 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
         "the first time. Times from the first tick; 'noticed', "
         "'re-accepted', 'reference flagged': after the turn. Monitor: estimate every "
         f"{cfg.get('estimate_every_ticks')} ticks over {cfg.get('window_ticks')} ticks (associations) / "
-        f"{cfg.get('fit_ticks')} ticks (fit), change test at a false-alarm rate of {cfg.get('false_alarm_rate')} per tick "
-        f"over {cfg.get('monitor_ticks')} ticks. Timing: wall clock of `step` on this machine, with and without a full "
+        f"{cfg.get('fit_ticks')} ticks (fit); change tests at a false-alarm rate of {cfg.get('false_alarm_rate')} per tick "
+        f"in all (a third each: the associated pairs over {cfg.get('monitor_ticks')} and over {cfg.get('accumulate_ticks')} "
+        "ticks, and a new estimate from the pedestrians seen since the associated ones left the view). Timing: wall clock of `step` on this machine, with and without a full "
         "estimate in it.", ""]
     head = ["world", "turn", "first pose s", "first: rot err / sigma deg", "trans err / sigma m", "pairs",
             "pre-turn: rot err / sigma deg", "trans err / sigma m", "NEES mean (in 99 %)", "false alarms",
-            "noticed after s", "re-accepted after s", "new pose: rot err / sigma deg", "reference flagged after s",
+            "noticed after s", "re-accepted after s", "new pose: rot err / sigma deg", "trans err / sigma m",
+            "reference flagged after s",
             "tracks A / B", "estimate ms median (max)", "step ms"]
     table = []
     for x in rows:
@@ -275,6 +281,7 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
             f"{_f(x['mean_nees_6dof'], 1)} ({_f(x['nees_within_99'], 2, True)})", str(x["false_alarms_before_turn"]),
             _f(x["noticed_after_s"], 1) if turned else "-", _f(x["reaccepted_after_s"], 1) if turned else "-",
             f"{_f(x['reaccepted_rot_err_deg'])} / {_f(x['reaccepted_rot_sigma_deg'])}" if turned else "-",
+            f"{_f(x['reaccepted_trans_err_m'], 3)} / {_f(x['reaccepted_trans_sigma_m'], 3)}" if turned else "-",
             _f(x["reference_flagged_s"], 1) if turned else "-", f"{_f(x['tracks_a'], 1)} / {_f(x['tracks_b'], 1)}",
             f"{_f(x['estimate_ms_median'], 1)} ({_f(x['estimate_ms_max'], 1)})", _f(x["step_ms_median"], 1)])
     md += [_table(head, table), "", "![pose from pedestrians](figures/tracks_pose.png)", ""]

@@ -40,7 +40,7 @@ from ego.pose.metrics import rotation_error_deg
 from ego.pose_registry import PoseEntry
 from shared.errors import CoopError
 from shared.geometry import rotation_angle_deg
-from shared.scenario import Scenario, load_scenario
+from shared.scenario import Scenario, Turn, load_scenario
 from shared.timegrid import OBS_STEPS
 
 SEGMENT_STEPS = 28  # 11.2 s per pedestrian: tracker start-up, 8 observed, 12 future, and some slack
@@ -70,7 +70,7 @@ class SuiteConfig:
     layouts: tuple[str, ...] = ("wall", "pillars", "screen")
     jobs: int = 2
     tracks_pose_s: float = 90.0  # pose from pedestrians: simulated seconds per world
-    tracks_pose_turns_at_s: tuple[float, ...] = (30.0, 45.0, 60.0)  # ... when camera B turns (one run each)
+    tracks_pose_turns_at_s: tuple[float, ...] = (45.0,)  # ... when camera B turns (one recording each)
     tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
 
     @classmethod
@@ -408,25 +408,32 @@ def part_q5(cfg: SuiteConfig, crowds: list[tuple[str, Path, int]], runs: dict[st
     return out
 
 
-def tracks_pose_jobs(cfg: SuiteConfig) -> tuple[list[Job], dict[str, int]]:
-    """The pose-from-pedestrians worlds (`tracks_pose.WORLDS`) as scenario files and simulate jobs, and the
-    number of pedestrians in each world's crowd window."""
+def tracks_pose_jobs(cfg: SuiteConfig) -> tuple[list[tuple[str, Job, Scenario]], dict[str, int]]:
+    """The pose-from-pedestrians worlds (`tracks_pose.WORLDS`), each steady and with camera B turned by each of
+    `tracks_pose_turns_deg` at each of `tracks_pose_turns_at_s` (the simulator turns it: one recording each), as
+    (world, simulate job, its scenario), and the number of pedestrians in each world's crowd window."""
     jobs, peds = [], {}
+    turns = [None] + [Turn(at_s=at, yaw_deg=deg) for deg in cfg.tracks_pose_turns_deg for at in cfg.tracks_pose_turns_at_s]
     for i, (name, angle) in enumerate(tracks_pose.WORLDS.items()):
-        sc, n = tracks_pose.world(_site(f"tracks-{name}"), angle, cfg.eth_ucy, cfg.tracks_pose_s)
-        path = layouts.write_scenario(sc, cfg.out / "worlds" / f"tracks-{name}.yaml")
-        jobs.append(Job(f"tracks-{name}", path, cfg.tracks_pose_s, 100 * cfg.seed + 80 + i,
-                        cfg.out / "recordings" / f"tracks-{name}.mcap"))
+        for turn in turns:
+            tag = f"tracks-{name}" + (f"-turn{turn.yaw_deg:g}at{turn.at_s:g}" if turn is not None else "")
+            sc, n = tracks_pose.world(_site(tag), angle, cfg.eth_ucy, cfg.tracks_pose_s, turn)
+            path = layouts.write_scenario(sc, cfg.out / "worlds" / f"{tag}.yaml")
+            # one seed per world: the steady and the turned runs see the same crowd, detections and tracker up to
+            # the turn
+            jobs.append((name, Job(tag, path, cfg.tracks_pose_s, 100 * cfg.seed + 80 + i,
+                                   cfg.out / "recordings" / f"{tag}.mcap"), sc))
         peds[name] = n
     return jobs, peds
 
 
-def part_tracks_pose(cfg: SuiteConfig, jobs: list[Job], peds: dict[str, int], figures: Path,
+def part_tracks_pose(cfg: SuiteConfig, jobs: list[tuple[str, Job, Scenario]], peds: dict[str, int], figures: Path,
                      log: Callable[[str], None]) -> dict[str, Any]:
     """Pose from pedestrians on the recorded worlds of `tracks_pose_jobs`."""
-    runs = {j.name.removeprefix("tracks-"): load_sim_run(j.recording) for j in jobs}
-    return tracks_pose.evaluate(runs, peds, cfg.tracks_pose_turns_deg, cfg.tracks_pose_turns_at_s,
-                                figures / "tracks_pose.png", log)
+    runs: dict[str, list[tuple[SimRun, Scenario]]] = {}
+    for name, job, sc in jobs:
+        runs.setdefault(name, []).append((load_sim_run(job.recording), sc))
+    return tracks_pose.evaluate(runs, peds, cfg.tracks_pose_turns_at_s, figures / "tracks_pose.png", log)
 
 
 def run_tracks_pose(cfg: SuiteConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -436,13 +443,13 @@ def run_tracks_pose(cfg: SuiteConfig, log: Callable[[str], None] = print) -> dic
     figures = cfg.out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     jobs, peds = tracks_pose_jobs(cfg)
-    sim_s = simulate_all(jobs, cfg.jobs)
-    log(f"simulated {len(jobs)} worlds in {sim_s:.1f} s")
+    sim_s = simulate_all([j for _, j, _ in jobs], cfg.jobs)
+    log(f"simulated {len(jobs)} recordings in {sim_s:.1f} s")
     t = time.perf_counter()
     results: dict[str, Any] = {"tracks_pose": part_tracks_pose(cfg, jobs, peds, figures, log)}
     results["runtime"] = {"simulate_s": sim_s, "tracks_pose_s": time.perf_counter() - t,
                           "total_s": time.perf_counter() - t_start}
-    results["recordings"] = {j.name: str(j.recording) for j in jobs}
+    results["recordings"] = {j.name: str(j.recording) for _, j, _ in jobs}
     return results
 
 
@@ -454,7 +461,7 @@ def run_suite(cfg: SuiteConfig, forecaster: Forecaster, kind: str, log: Callable
     figures.mkdir(parents=True, exist_ok=True)
     placements, q4, crowds, jobs, info = build_worlds(cfg, log)
     tp_jobs, tp_peds = tracks_pose_jobs(cfg)
-    jobs = jobs + tp_jobs
+    jobs = jobs + [j for _, j, _ in tp_jobs]
     sim_s = simulate_all(jobs, cfg.jobs)
     log(f"simulated {len(jobs)} worlds in {sim_s:.1f} s")
     by_name = {j.name: j for j in jobs}

@@ -2,11 +2,12 @@
 
 Each world is recorded by `coop simulate` (the agent pipeline: simulated RGB-D detector with the depth noise
 model, Kalman tracker, 0.4 s grid) and read back; `ego.pose.from_tracks.PoseMonitor` then runs over the two
-cameras' recorded TrackBatches tick by tick, as the live ego does. Camera B (cam1) may be turned (yaw, about
-its own centre) mid-run: the turn is applied to its recorded tracks after the turn tick (positions and
-covariances rotated about B's centre), which is what a camera turning in place sees apart from field-of-view
-changes (people entering or leaving its view are not modelled). The true relative pose comes from the
-recording's truth channel (`shared.scenario.relative_pose`).
+cameras' recorded TrackBatches tick by tick, as the live ego does. Camera B (cam1) may be turned (yaw, in
+place) mid-run by the simulator (the scenario's `cameras[].turn`): its detections follow the new pose, so its
+field of view changes and its tracker loses the tracks whose detections jump past its gate, as a real bumped
+camera's would; each turn is its own recording. The true relative pose is `shared.scenario.relative_pose` of
+the scenario's cameras (of B as turned from the first tick at or after the turn time on; tick k is at k * 0.4 s
+of scenario time).
 
 World frame as in `shared.scenario` (X, Y ground, Z up, yaw counter-clockwise from +X). The ego (camera A,
 cam2) is at the origin looking along +X at the shared area centred `DISTANCE_M` ahead; camera B is
@@ -30,7 +31,7 @@ from ego.experiments import layouts
 from ego.experiments.sim_recording import SimRun
 from ego.pose.from_tracks import PoseMonitor, TrackPose, TrackPoseConfig, TrackSnapshot, log_so3
 from shared.geometry import rotation_angle_deg
-from shared.scenario import Scenario
+from shared.scenario import Scenario, Turn, relative_pose
 from shared.wire import TrackBatch
 
 DISTANCE_M = 6.5  # camera to the centre of the shared area
@@ -40,13 +41,16 @@ DEFAULT_COV = 0.3**2 * np.eye(3)  # m^2, where a track has no covariance (as ego
 TICK_S = 0.4
 
 
-def world(name: str, angle_deg: float, eth_ucy: Path, duration_s: float) -> tuple[Scenario, int]:
-    """The scenario of one world (no walls) and how many pedestrians its crowd window has."""
+def world(name: str, angle_deg: float, eth_ucy: Path, duration_s: float, turn: Turn | None = None
+          ) -> tuple[Scenario, int]:
+    """The scenario of one world (no walls), camera B turned by `turn` if given, and how many pedestrians its
+    crowd window has."""
     centre = (DISTANCE_M, 0.0)
     a = math.radians(180.0 - angle_deg)  # B's position seen from the centre
     bx, by = centre[0] + DISTANCE_M * math.cos(a), centre[1] + DISTANCE_M * math.sin(a)
     cams = [layouts.camera("cam2", 0.0, 0.0, 0.0),
-            layouts.camera("cam1", bx, by, math.degrees(math.atan2(centre[1] - by, centre[0] - bx)))]
+            dataclasses.replace(layouts.camera("cam1", bx, by, math.degrees(math.atan2(centre[1] - by, centre[0] - bx))),
+                                turn=turn)]
     src, n = layouts.crowd_source(eth_ucy, CROWD_SCENE, duration_s, centre, 0.0)
     return Scenario(site=name, cameras=cams, walls=[], boxes=[], eth_ucy=src), n
 
@@ -60,22 +64,9 @@ def snapshot(batch: TrackBatch | None) -> TrackSnapshot:
                          np.array([tr.cov if tr.cov is not None else DEFAULT_COV for tr in batch.tracks], dtype=float))
 
 
-def yaw_camera(deg: float) -> np.ndarray:
-    """Rotation of a level camera's frame turned by `deg` about its vertical (the OpenCV y axis)."""
-    a = math.radians(deg)
-    return np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
-
-
-def turned(s: TrackSnapshot, Rt: np.ndarray) -> TrackSnapshot:
-    """B's snapshot after B turned in place: X_B' = Rt X_B, covariances Rt C Rt^T."""
-    if not len(s.ids):
-        return s
-    return TrackSnapshot(s.ids, s.positions @ Rt.T, np.einsum("ij,njk,lk->nil", Rt, s.covariances, Rt))
-
-
 @dataclass
 class Trace:
-    """Per tick of one monitor run: time (s from the first tick), state, accepted pose errors and sigmas."""
+    """Per tick of one monitor run: scenario time (s), state, accepted pose errors and sigmas."""
 
     t_s: list[float]
     state: list[str]
@@ -99,19 +90,20 @@ def _errors(pose: TrackPose | None, R: np.ndarray, t: np.ndarray) -> tuple[float
     return rotation_angle_deg(pose.R, R), float(np.linalg.norm(pose.t - t)), nees
 
 
-def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: float,
-                config: TrackPoseConfig | None = None) -> dict[str, Any]:
-    """PoseMonitor over the recording, camera `other` turned by `turn_deg` at `turn_at_s` (0: never). The true
-    pose before the turn is given as the `reference` (an ORB pose computed before the camera was bumped)."""
+def run_monitor(run: SimRun, scenario: Scenario, ego: str, other: str, config: TrackPoseConfig | None = None
+                ) -> dict[str, Any]:
+    """PoseMonitor over the recording of `scenario`, whose camera `other` may turn (its `turn`). The true pose
+    before the turn is given as the `reference` (an ORB pose computed before the camera was bumped)."""
     A, B = run.camera(ego), run.camera(other)
-    R0, t0 = A.poses[other]
+    cam_a, cam_b = scenario.camera(ego), scenario.camera(other)
+    turn = cam_b.turn
+    turn_deg, turn_at_s = (turn.yaw_deg, turn.at_s) if turn is not None else (0.0, 0.0)
+    R0, t0 = relative_pose(cam_a, cam_b)
+    R1, t1 = relative_pose(cam_a, cam_b.at(turn_at_s)) if turn is not None else (R0, t0)
     ticks = sorted(set(A.batches) | set(B.batches))
     first = ticks[0]
-    turn_tick = first + round(turn_at_s / TICK_S) if turn_deg else None
-    if turn_tick is not None:
-        turn_at_s = (turn_tick - first) * TICK_S  # on the grid
-    Rt = yaw_camera(turn_deg)
-    R1, t1 = Rt @ R0, Rt @ t0
+    # scenario time of tick k: k * TICK_S (the simulator's grid starts at 0)
+    turn_tick = math.ceil(turn_at_s / TICK_S - 1e-9) if turn is not None else None
     mon = PoseMonitor(config)
     tr = Trace([], [], [], [], [], [], [], [])
     est_ms: list[float] = []
@@ -125,8 +117,6 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
     for k in ticks:
         a, b = snapshot(A.batches.get(k)), snapshot(B.batches.get(k))
         after = turn_tick is not None and k >= turn_tick
-        if after:
-            b = turned(b, Rt)
         R, t = (R1, t1) if after else (R0, t0)
         tracks_a.append(len(a.ids))
         tracks_b.append(len(b.ids))
@@ -135,7 +125,7 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
         st = mon.step(k, a, b, reference=(R0, t0))
         dt = 1000 * (time.perf_counter() - c0)
         (est_ms if mon.estimates != n_est else step_ms).append(dt)
-        ts = (k - first) * TICK_S
+        ts = k * TICK_S  # scenario time
         re, te, nees = _errors(st.pose, R, t)
         tr.t_s.append(ts)
         tr.state.append(st.state)
@@ -163,6 +153,7 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
     last_pre = pre[-1] if pre else None
     out: dict[str, Any] = {
         "turn_deg": turn_deg, "turn_at_s": turn_at_s if turn_deg else None, "duration_s": tr.t_s[-1],
+        "first_tick_s": first * TICK_S,
         "tracks_per_tick_a": float(np.mean(tracks_a)), "tracks_per_tick_b": float(np.mean(tracks_b)),
         "max_tracks_a": int(max(tracks_a)), "max_tracks_b": int(max(tracks_b)),
         **events, "false_alarms_before_turn": false_alarms,
@@ -193,22 +184,24 @@ def run_monitor(run: SimRun, ego: str, other: str, turn_deg: float, turn_at_s: f
     return out
 
 
-def evaluate(runs: dict[str, SimRun], pedestrians: dict[str, int], turns_deg: tuple[float, ...],
+def evaluate(runs: dict[str, list[tuple[SimRun, Scenario]]], pedestrians: dict[str, int],
              turns_at_s: tuple[float, ...], figure: Path | None, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Every world with B steady and turned by each of `turns_deg` at each of `turns_at_s`; the figure (the steady
-    run and each turn at the first time) if a path is given."""
+    """Every world's recordings (world -> (recording, its scenario), B steady or turned); the figure (the steady
+    run and each turn at the first of `turns_at_s`) if a path is given."""
     out: dict[str, Any] = {"worlds": [], "turns_at_s": list(turns_at_s), "config": dataclasses.asdict(TrackPoseConfig())}
-    for name, run in runs.items():
-        R0, t0 = run.camera("cam2").poses["cam1"]
+    for name, recorded in runs.items():
+        R0, t0 = relative_pose(recorded[0][1].camera("cam2"), recorded[0][1].camera("cam1"))
         rows = []
-        for turn, at in [(0.0, 0.0)] + [(d, a) for d in turns_deg for a in turns_at_s]:
-            res = run_monitor(run, "cam2", "cam1", turn, at)
+        for run, sc in recorded:
+            res = run_monitor(run, sc, "cam2", "cam1")
             rows.append(res)
-            log(f"tracks-pose {name} turn {turn:g} deg at {at:g} s: first pose at {_s(res['first_accept_s'])} s "
-                f"(rot err {res.get('first_rotation_error_deg', math.nan):.2f} deg, sigma "
+            log(f"tracks-pose {name} turn {res['turn_deg']:g} deg at {res['turn_at_s'] or 0:g} s: first pose at "
+                f"{_s(res['first_accept_s'])} s (rot err {res.get('first_rotation_error_deg', math.nan):.2f} deg, sigma "
                 f"{res.get('first_rotation_sigma_deg', math.nan):.2f}), noticed {_s(res.get('time_to_notice_s'))} s, "
-                f"re-accepted {_s(res.get('time_to_reaccept_s'))} s after the turn, false alarms "
-                f"{res['false_alarms_before_turn']}, estimate {res['estimate_ms_median']:.1f} ms median")
+                f"re-accepted {_s(res.get('time_to_reaccept_s'))} s after the turn (rot err "
+                f"{res.get('reaccepted_rotation_error_deg', math.nan):.2f} deg, sigma "
+                f"{res.get('reaccepted_rotation_sigma_deg', math.nan):.2f}), false alarms {res['false_alarms_before_turn']}, "
+                f"mean NEES {res['mean_nees_ok_ticks'] or math.nan:.1f}, estimate {res['estimate_ms_median'] or math.nan:.1f} ms median")
         out["worlds"].append({"name": name, "angle_deg": WORLDS.get(name), "pedestrians_in_window": pedestrians.get(name),
                               "true_rotation_deg": rotation_angle_deg(np.eye(3), R0),
                               "true_baseline_m": float(np.linalg.norm(t0)), "runs": rows})

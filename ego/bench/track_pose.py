@@ -1,7 +1,7 @@
 """Time per tick the ego spends on poses from co-observed pedestrians (ego/track_pose.py), beside the rest of
 its tick (fusion and constant-velocity forecasts) as the baseline, on the same batches.
 
-`python -m ego.bench.track_pose [--recording LOG.mcap] [--agents N --tracks M --ticks T]`:
+`coop bench-track-pose` or `python -m ego.bench.track_pose` [--recording LOG.mcap] [--agents N --tracks M --ticks T]`:
 
 * a recording (default: tests/fixtures/pre-wire.mcap, a 45 s run of the demo site): the batches each of
   its live ticks used, through EgoPipeline with `pose_from_tracks` on and off;
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,6 +27,7 @@ from ego.forecast.registry import make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
 from ego.replay import load_recording, used_batches
+from shared.errors import CoopError
 from shared.geometry import euler_to_matrix
 from shared.wire import Header, Track, TrackBatch
 
@@ -99,6 +101,27 @@ def report(what: str, cfg: EgoConfig, ticks: list[tuple[int, dict[str, TrackBatc
     print(f"  tick without monitors: {figures(off)}  (baseline)")
 
 
+def run_bench(recording: Path, agents: int, tracks: int, ticks: int) -> int:
+    """Both reports (the recording's, the synthetic site's); exit status 0, or 2 on bad input (message on
+    stderr)."""
+    if agents < 2 or tracks < 1 or ticks < 2:
+        print(f"bench-track-pose: need --agents >= 2, --tracks >= 1, --ticks >= 2 (got {agents}, {tracks}, {ticks})",
+              file=sys.stderr)
+        return 2
+    cfg = EgoConfig()
+    try:
+        ticks_of_recording = recording_batches(recording, cfg)
+    except CoopError as exc:
+        print(f"bench-track-pose: {exc}", file=sys.stderr)
+        return 2
+    report(f"demo site, {recording.name}", cfg, ticks_of_recording)
+    names, batches, _ = synthetic_batches(agents, tracks, ticks)
+    site = replace(cfg, camera=names[0], agents=names)
+    report(f"synthetic site, {agents} cameras x {tracks} tracks", site,
+           [(b[names[0]].header.tick, b) for b in batches])
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m ego.bench.track_pose", description=__doc__.splitlines()[0])
     p.add_argument("--recording", type=Path, default=DEMO_RECORDING, help="a recording of the demo site's ego1")
@@ -106,13 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracks", type=int, default=20, help="pedestrians every camera sees (default 20)")
     p.add_argument("--ticks", type=int, default=150, help="ticks of the synthetic site (default 150, 60 s)")
     args = p.parse_args(argv)
-    cfg = EgoConfig()
-    report(f"demo site, {args.recording.name}", cfg, recording_batches(args.recording, cfg))
-    names, batches, _ = synthetic_batches(args.agents, args.tracks, args.ticks)
-    site = replace(cfg, camera=names[0], agents=names)
-    report(f"synthetic site, {args.agents} cameras x {args.tracks} tracks", site,
-           [(b[names[0]].header.tick, b) for b in batches])
-    return 0
+    return run_bench(args.recording, args.agents, args.tracks, args.ticks)
 
 
 if __name__ == "__main__":

@@ -49,13 +49,21 @@ def pair_chi2(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSna
     """(id_a, id_b) -> r^T S^-1 r of each associated pair present in both snapshots under pose (R, t),
     r = q - R p - t, S = R Ca R^T + Cb (+ the pose's own covariance mapped through the fit when given);
     d = 2 (planar, X and Y) or 3 degrees of freedom each."""
+    present, m = _pair_values(pose, a, b, pairs, planar, pose_cov)
+    return {pr: float(v) for pr, v in zip(present, m)}
+
+
+def _pair_values(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSnapshot,
+                 pairs: tuple[tuple[int, int], ...], planar: bool, pose_cov: np.ndarray | None = None
+                 ) -> tuple[list[tuple[int, int]], np.ndarray]:
+    """`pair_chi2` as (the pairs present, their values (n,))."""
     R, t = pose
     d = 2 if planar else 3
     ia = {int(k): n for n, k in enumerate(a.ids)}
     ib = {int(k): n for n, k in enumerate(b.ids)}
     present = [(x, y) for x, y in pairs if x in ia and y in ib]
     if not present:
-        return {}
+        return [], np.zeros(0)
     na = np.array([ia[x] for x, _ in present])
     nb = np.array([ib[y] for _, y in present])
     p, q = a.positions[na], b.positions[nb]
@@ -66,8 +74,17 @@ def pair_chi2(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSna
         S = S + jac @ pose_cov @ np.swapaxes(jac, 1, 2)
     r = q - Rp - t
     S, r = S[:, :d, :d], r[:, :d]
-    m = _quad(r, inv_spd(S))
-    return {pr: float(v) for pr, v in zip(present, m)}
+    return present, _quad(r, inv_spd(S))
+
+
+@dataclass
+class _TickStats:
+    """One tick of a change test's window: which pairs (indices into the monitor's pair numbering) and their
+    r^T S^-1 r."""
+
+    tick: int
+    pairs: np.ndarray
+    values: np.ndarray
 
 
 def pose_distance(new: TrackPose, old: TrackPose, planar: bool) -> tuple[float, int]:
@@ -139,7 +156,8 @@ class PoseMonitor:
         self.pose: TrackPose | None = None
         self.last_estimate: TrackPose | None = None
         self._pairs: tuple[tuple[int, int], ...] = ()
-        self._window: deque[tuple[int, dict[tuple[int, int], float]]] = deque()
+        self._window: deque[_TickStats] = deque()
+        self._numbers: dict[tuple[int, int], int] = {}  # pair -> its index in the window's entries
         self._last_estimate_tick: int | None = None
         self._thin_since: int | None = None  # first tick of the current run with too few associated pairs in view
         self.estimates = 0  # full estimates run so far
@@ -160,30 +178,48 @@ class PoseMonitor:
         self.last_estimate = self.estimator.estimate(prior, since)
         return self.last_estimate
 
-    def _test(self, window: list[dict[tuple[int, int], float]], scale: float, rho: float
-              ) -> tuple[float, float, float, list[tuple[int, int]]]:
-        """(statistic, threshold, degrees of freedom, the left-out pairs that fail on their own) of a change test
-        over `window`: the pairs with the largest mean statistic, fewer than half of them, are left out, and
-        each kept value is capped at the gate_probability quantile of its d degrees of freedom (both only lower
-        the statistic)."""
+    def _entry(self, tick: int, present: list[tuple[int, int]], values: np.ndarray) -> _TickStats:
+        if len(self._numbers) > 4 * len(self._pairs) + 64:  # ids come and go: number only the pairs in the window
+            live = np.unique(np.concatenate([e.pairs for e in self._window])) if self._window else np.zeros(0, np.int64)
+            remap = np.full(len(self._numbers), -1, dtype=np.int64)
+            remap[live] = np.arange(len(live))
+            for e in self._window:
+                e.pairs = remap[e.pairs]
+            self._numbers = {pr: int(remap[k]) for pr, k in self._numbers.items() if remap[k] >= 0}
+        idx = np.array([self._numbers.setdefault(pr, len(self._numbers)) for pr in present], dtype=np.int64)
+        return _TickStats(tick, idx, values)
+
+    def _test(self, window: list[_TickStats], scale: float, rho: float) -> tuple[float, float, float, list[int]]:
+        """(statistic, threshold, degrees of freedom, the left-out pairs (numbers) that fail on their own) of a
+        change test over `window`: the pairs with the largest mean statistic, fewer than half of them, are left
+        out, and each kept value is capped at the gate_probability quantile of its d degrees of freedom (both
+        only lower the statistic)."""
         d = 2 if self.planar else 3
-        per: dict[tuple[int, int], list[float]] = {}
-        for tick_stats in window:
-            for pr, v in tick_stats.items():
-                per.setdefault(pr, []).append(v)
+        if not window:
+            return math.nan, math.nan, math.nan, []
+        idx = np.concatenate([e.pairs for e in window])
+        vals = np.concatenate([e.values for e in window])
+        if not len(idx):
+            return math.nan, math.nan, math.nan, []
+        n = int(idx.max()) + 1
+        count = np.bincount(idx, minlength=n)
+        total = np.bincount(idx, vals, minlength=n)
+        seen = np.nonzero(count)[0]
+        mean = total[seen] / count[seen]
+        order = seen[np.lexsort((seen, -mean))]  # worst first, ties by number (deterministic)
         shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
-        order = sorted(per, key=lambda pr: (-sum(per[pr]) / len(per[pr]), pr))
-        out_n = (len(per) - 1) // 2
-        failing = [pr for pr in order[:out_n]
-                   if sum(per[pr]) * shrink > _chi2_isf(self.alpha, max(d * len(per[pr]) * dof_shrink, 1.0))]
+        out_n = (len(order) - 1) // 2
+        failing = [int(pr) for pr in order[:out_n]
+                   if total[pr] * shrink > _chi2_isf(self.alpha, max(d * int(count[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]
         if len(kept) < 2:
             return math.nan, math.nan, math.nan, failing
         cap = _chi2_ppf(self.config.gate_probability, d) * max(scale, 1.0)
-        x = sum(min(v, cap) for pr in kept for v in per[pr]) * shrink
-        dof = max(d * sum(len(per[pr]) for pr in kept) * dof_shrink, 1.0)
-        return float(x), _chi2_isf(self.alpha, dof), float(dof), failing
+        capped = np.bincount(idx, np.minimum(vals, cap), minlength=n)
+        x = float(capped[kept].sum()) * shrink
+        dof = max(d * float(count[kept].sum()) * dof_shrink, 1.0)
+        return x, _chi2_isf(self.alpha, dof), dof, failing
 
     def _reference(self, reference: tuple[np.ndarray, np.ndarray] | None) -> bool | None:
         if reference is None or not self._pairs:
@@ -199,7 +235,7 @@ class PoseMonitor:
         for k in est.ticks()[-self.config.monitor_ticks:]:
             snap = est.snapshot(k)
             if snap is not None:
-                window.append(pair_chi2((R, t), snap[0], snap[1], self._pairs, self.planar))
+                window.append(self._entry(k, *_pair_values((R, t), snap[0], snap[1], self._pairs, self.planar)))
         scale = self.pose.scale if self.pose else (self.last_estimate.scale if self.last_estimate else 1.0)
         rho = self.pose.correlation if self.pose else (self.last_estimate.correlation if self.last_estimate else 0.0)
         x, thr, _, _ = self._test(window, scale, rho)
@@ -212,6 +248,7 @@ class PoseMonitor:
         self.state, self.pose = "changed", None
         self.estimator.forget_before(at)
         self._window.clear()
+        self._numbers.clear()
         self._thin_since = None
         self._last_estimate_tick = None
         return f"{detail}; evidence before tick {at} forgotten"
@@ -233,17 +270,18 @@ class PoseMonitor:
         cfg = self.config
         if self.state == "ok" and self.pose is not None and snap is not None:
             assert self.pose.R is not None and self.pose.t is not None
-            stats = pair_chi2((self.pose.R, self.pose.t), snap[0], snap[1], self._pairs, self.planar, self.pose.covariance)
-            self._window.append((tick, stats))
-            while self._window and self._window[0][0] <= tick - cfg.accumulate_ticks:
+            present, values = _pair_values((self.pose.R, self.pose.t), snap[0], snap[1], self._pairs, self.planar,
+                                           self.pose.covariance)
+            self._window.append(self._entry(tick, present, values))
+            while self._window and self._window[0].tick <= tick - cfg.accumulate_ticks:
                 self._window.popleft()
-            if len(stats) >= cfg.min_associations:
+            if len(present) >= cfg.min_associations:
                 self._thin_since = None
             elif self._thin_since is None:
                 self._thin_since = tick
-            short = [s for k, s in self._window if k > tick - cfg.monitor_ticks]
+            short = [e for e in self._window if e.tick > tick - cfg.monitor_ticks]
             stat, thr, dof, failing = self._test(short, self.pose.scale, self.pose.correlation)
-            lstat, lthr, ldof, _ = self._test([s for _, s in self._window], self.pose.scale, self.pose.correlation)
+            lstat, lthr, ldof, _ = self._test(list(self._window), self.pose.scale, self.pose.correlation)
             quiet = (not math.isfinite(stat) or stat <= dof) and (not math.isfinite(lstat) or lstat <= ldof)
             if math.isfinite(stat) and stat > thr:
                 detail = self._change(self._change_tick(cfg.monitor_ticks), f"the accepted pose no longer fits: "
@@ -254,17 +292,19 @@ class PoseMonitor:
                                       f"chi-square {lstat:.1f} over the last {cfg.accumulate_ticks} ticks against {lthr:.1f}")
                 changed = True
             elif failing and quiet:  # a track that switched pedestrian (or coasts off its person), not a moved camera
-                self._pairs = tuple(p for p in self._pairs if p not in failing)
-                for _, entry in self._window:
-                    for pr in failing:
-                        entry.pop(pr, None)
-                detail = f"associations {failing} no longer fit on their own: dropped"
+                gone = {pr for pr, k in self._numbers.items() if k in set(failing)}
+                self._pairs = tuple(p for p in self._pairs if p not in gone)
+                for e in self._window:
+                    keep = ~np.isin(e.pairs, failing)
+                    e.pairs, e.values = e.pairs[keep], e.values[keep]
+                detail = f"associations {sorted(gone)} no longer fit on their own: dropped"
         if self.state in ("searching", "changed"):
             if self._due(tick) and not changed:
                 p = self._estimate(tick)
                 if p.ok:
                     self.state, self.pose, self._pairs, accepted = "ok", p, p.pairs, True
                     self._window.clear()
+                    self._numbers.clear()
                     self._thin_since = None
                     detail = f"accepted: {p.detail}"
                 elif not detail:
@@ -308,10 +348,10 @@ class PoseMonitor:
         forgotten)."""
         d = 2 if self.planar else 3
         entries = list(self._window)[-window_ticks:]
-        change = entries[-1][0] if entries else 0
-        for tick, stats in reversed(entries):
-            if stats and sum(stats.values()) > _chi2_ppf(self.config.gate_probability, d * len(stats)):
-                change = tick
+        change = entries[-1].tick if entries else 0
+        for e in reversed(entries):
+            if len(e.values) and float(e.values.sum()) > _chi2_ppf(self.config.gate_probability, d * len(e.values)):
+                change = e.tick
             else:
                 break
         return int(change)

@@ -454,16 +454,33 @@ def _gauss_newton(pts: _Points, R: np.ndarray, t: np.ndarray, iterations: int, f
 
 def _lag1_correlation(pts: _Points, e: np.ndarray) -> float:
     """Pooled lag-1 correlation of whitened residuals of the same pair on consecutive ticks, in [0, 0.95]."""
+    return float(np.clip(autocorrelation(pts, e, 1)[0], 0.0, 0.95))
+
+
+def autocorrelation(pts: _Points, e: np.ndarray, max_lag: int) -> np.ndarray:
+    """(max_lag,) pooled correlations of the whitened residuals e (n, d) of the same pair `lag` ticks apart,
+    lag = 1 .. max_lag (0 where fewer than 3 such products)."""
+    out = np.zeros(max_lag)
     if len(e) < 3:
-        return 0.0
+        return out
     order = np.lexsort((pts.tick, pts.pair))
     pair, tick, ee = pts.pair[order], pts.tick[order], e[order]
-    nxt = (pair[1:] == pair[:-1]) & (tick[1:] == tick[:-1] + 1)
-    if nxt.sum() < 3:
-        return 0.0
-    num = float(np.sum(ee[:-1][nxt] * ee[1:][nxt]))
-    den = float(np.sum(ee[:-1][nxt] ** 2 + ee[1:][nxt] ** 2)) / 2
-    return float(np.clip(num / max(den, 1e-300), 0.0, 0.95))
+    T = int(tick.max()) + 1
+    # dense (pairs, ticks, d) residuals, NaN where the pair is not co-observed
+    up, pi = np.unique(pair, return_inverse=True)
+    X = np.full((len(up), T, e.shape[1]), np.nan)
+    X[pi, tick] = ee
+    for lag in range(1, max_lag + 1):
+        if lag >= T:
+            break
+        a, b = X[:, :-lag], X[:, lag:]
+        ok = np.isfinite(a[..., 0]) & np.isfinite(b[..., 0])
+        if ok.sum() < 3:
+            continue
+        num = float(np.sum(a[ok] * b[ok]))
+        den = float(np.sum(a[ok] ** 2 + b[ok] ** 2)) / 2
+        out[lag - 1] = num / max(den, 1e-300)
+    return out
 
 
 def _conflicts(ci: np.ndarray, cj: np.ndarray, seen: np.ndarray) -> list[set[int]]:

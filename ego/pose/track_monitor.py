@@ -137,7 +137,7 @@ class PoseMonitor:
     includes the pose's covariance), divided by the fit's chi-square scale and multiplied by (1 - rho) / (1 + rho)
     for the residuals' lag-1 correlation, against the chi-square quantile of 1 - false_alarm_rate / 3 at as many
     (equally corrected) degrees of freedom. A bumped camera moves every pair, a track that coasts off its person
-    or switches pedestrian moves one or two: so fewer than half of the pairs, those that fit worst, are left
+    or switches pedestrian moves one or two: so at most half of the pairs, those that fit worst, are left
     out, each kept tick's value is capped at the gate quantile, and a left-out pair that fails on its own is
     dropped from the associations (both only lower the false-alarm rate) while the kept pairs fit at least as
     well as on average. While ok, every `estimate_every_ticks` the pose is refined from itself
@@ -191,7 +191,7 @@ class PoseMonitor:
 
     def _test(self, window: list[_TickStats], scale: float, rho: float) -> tuple[float, float, float, list[int]]:
         """(statistic, threshold, degrees of freedom, the left-out pairs (numbers) that fail on their own) of a
-        change test over `window`: the pairs with the largest mean statistic, fewer than half of them, are left
+        change test over `window`: the pairs with the largest mean statistic, at most half of them, are left
         out, and each kept value is capped at the gate_probability quantile of its d degrees of freedom (both
         only lower the statistic)."""
         d = 2 if self.planar else 3
@@ -209,7 +209,7 @@ class PoseMonitor:
         order = seen[np.lexsort((seen, -mean))]  # worst first, ties by number (deterministic)
         shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
-        out_n = (len(order) - 1) // 2
+        out_n = len(order) // 2  # two pairs, one failing: a switched track as likely as a move (the fresh test decides)
         failing = [int(pr) for pr in order[:out_n]
                    if total[pr] * shrink > _chi2_isf(self.alpha, max(d * int(count[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]

@@ -164,12 +164,22 @@ class TrackSnapshot:
             keep = np.sort(first)
             i, p, c = i[keep], p[keep], c[keep]
             c = 0.5 * (c + np.swapaxes(c, 1, 2))
-            if len(c):
+            if len(c) and not _all_above_floor(c):
                 lam, vec = np.linalg.eigh(c)
                 c = (vec * np.maximum(lam, _MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
             return TrackSnapshot(i, p, c, True)
         except (TypeError, ValueError, OverflowError, np.linalg.LinAlgError):
             return TrackSnapshot.empty()
+
+
+def _all_above_floor(c: np.ndarray) -> bool:
+    """Whether every symmetric c (n, 3, 3) has all eigenvalues above _MIN_VAR (then flooring changes nothing):
+    c - _MIN_VAR I positive definite by its leading principal minors (Sylvester), in closed form."""
+    m = c - _MIN_VAR * np.eye(3)
+    a, b, cc, e, f, i = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    m2 = a * e - b * b
+    det = a * (e * i - f * f) - b * (b * i - f * cc) + cc * (b * f - e * cc)
+    return bool(np.all(a > 0) and np.all(m2 > 0) and np.all(det > 0))
 
 
 @dataclass(frozen=True, eq=False)

@@ -59,22 +59,36 @@ def _pair_values(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: Track
     """`pair_chi2` as (the pairs present, their values (n,))."""
     R, t = pose
     d = 2 if planar else 3
-    ia = {int(k): n for n, k in enumerate(a.ids)}
-    ib = {int(k): n for n, k in enumerate(b.ids)}
-    present = [(x, y) for x, y in pairs if x in ia and y in ib]
-    if not present:
+    if not pairs or not len(a.ids) or not len(b.ids):
         return [], np.zeros(0)
-    na = np.array([ia[x] for x, _ in present])
-    nb = np.array([ib[y] for _, y in present])
+    pr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    na, ok_a = _rows(a.ids, pr[:, 0])
+    nb, ok_b = _rows(b.ids, pr[:, 1])
+    ok = np.nonzero(ok_a & ok_b)[0]
+    if not len(ok):
+        return [], np.zeros(0)
+    present = [pairs[i] for i in ok.tolist()]
+    na, nb = na[ok], nb[ok]
     p, q = a.positions[na], b.positions[nb]
     Rp = p @ R.T
     S = rotate_cov(R, a.covariances[na]) + b.covariances[nb]
     if pose_cov is not None:
-        jac = np.concatenate([skew(Rp), -np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)
-        S = S + jac @ pose_cov @ np.swapaxes(jac, 1, 2)
+        # J P J^T for J = [skew(Rp), -I]: the rotation block through the cross products, in closed form
+        W, X, D = pose_cov[:3, :3], pose_cov[:3, 3:], pose_cov[3:, 3:]
+        K = skew(Rp)
+        KX = K @ X
+        S = S + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
     r = q - Rp - t
     S, r = S[:, :d, :d], r[:, :d]
     return present, _quad(r, inv_spd(S))
+
+
+def _rows(ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row of each `wanted` id in `ids` (unique), whether it is there)."""
+    order = np.argsort(ids, kind="stable")
+    pos = np.clip(np.searchsorted(ids, wanted, sorter=order), 0, len(ids) - 1)
+    rows = order[pos]
+    return rows, ids[rows] == wanted
 
 
 @dataclass
@@ -210,7 +224,10 @@ class PoseMonitor:
         shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
         out_n = len(order) // 2  # two pairs, one failing: a switched track as likely as a move (the fresh test decides)
-        failing = [int(pr) for pr in order[:out_n]
+        # (a quantile exceeds its degrees of freedom: only pairs above theirs can fail)
+        worst = order[:out_n]
+        worst = worst[total[worst] * shrink > np.maximum(d * count[worst] * dof_shrink, 1.0)]
+        failing = [int(pr) for pr in worst
                    if total[pr] * shrink > _chi2_isf(self.alpha, max(d * int(count[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]
         if len(kept) < 2:

@@ -183,7 +183,7 @@ TRACKS_POSE_HEADER = [
     "first_trans_sigma_m", "first_associations", "pre_turn_rot_err_deg", "pre_turn_rot_sigma_deg", "pre_turn_trans_err_m",
     "pre_turn_trans_sigma_m", "mean_nees_6dof", "nees_within_99", "false_alarms_before_turn", "noticed_after_s",
     "reaccepted_after_s", "reaccepted_rot_err_deg", "reaccepted_rot_sigma_deg", "reaccepted_trans_err_m",
-    "reaccepted_trans_sigma_m", "reaccepted_nees",
+    "reaccepted_trans_sigma_m", "reaccepted_nees", "b_tracks_at_turn", "b_tracks_kept_2s_after_turn",
     "reference_flagged_s", "tracks_a", "tracks_b", "estimate_ms_median", "estimate_ms_max", "step_ms_median"]
 
 
@@ -202,6 +202,7 @@ def _tracks_pose_rows(tp: dict[str, Any]) -> list[dict[str, Any]]:
                 r["false_alarms_before_turn"], r.get("time_to_notice_s"), r.get("time_to_reaccept_s"),
                 r.get("reaccepted_rotation_error_deg"), r.get("reaccepted_rotation_sigma_deg"),
                 r.get("reaccepted_translation_error_m"), r.get("reaccepted_translation_sigma_m"), r.get("reaccepted_nees"),
+                r.get("b_tracks_at_turn"), r.get("b_tracks_kept_2s_after_turn"),
                 flagged - at if flagged is not None and at is not None else None,
                 r["tracks_per_tick_a"], r["tracks_per_tick_b"], r.get("estimate_ms_median"), r.get("estimate_ms_max"),
                 r.get("step_ms_median")]
@@ -266,7 +267,7 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
     head = ["world", "turn", "first pose s", "first: rot err / sigma deg", "trans err / sigma m", "pairs",
             "pre-turn: rot err / sigma deg", "trans err / sigma m", "NEES mean (in 99 %)", "false alarms",
             "noticed after s", "re-accepted after s", "new pose: rot err / sigma deg", "trans err / sigma m",
-            "reference flagged after s",
+            "reference flagged after s", "B tracks at turn / kept 2 s on",
             "tracks A / B", "estimate ms median (max)", "step ms"]
     table = []
     for x in rows:
@@ -282,7 +283,8 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
             _f(x["noticed_after_s"], 1) if turned else "-", _f(x["reaccepted_after_s"], 1) if turned else "-",
             f"{_f(x['reaccepted_rot_err_deg'])} / {_f(x['reaccepted_rot_sigma_deg'])}" if turned else "-",
             f"{_f(x['reaccepted_trans_err_m'], 3)} / {_f(x['reaccepted_trans_sigma_m'], 3)}" if turned else "-",
-            _f(x["reference_flagged_s"], 1) if turned else "-", f"{_f(x['tracks_a'], 1)} / {_f(x['tracks_b'], 1)}",
+            _f(x["reference_flagged_s"], 1) if turned else "-",
+            f"{x['b_tracks_at_turn']} / {x['b_tracks_kept_2s_after_turn']}" if turned else "-", f"{_f(x['tracks_a'], 1)} / {_f(x['tracks_b'], 1)}",
             f"{_f(x['estimate_ms_median'], 1)} ({_f(x['estimate_ms_max'], 1)})", _f(x["step_ms_median"], 1)])
     md += [_table(head, table), "", "![pose from pedestrians](figures/tracks_pose.png)", ""]
     _csv(out / "tracks_pose.csv", TRACKS_POSE_HEADER, [[x[h] for h in TRACKS_POSE_HEADER] for x in rows])

@@ -147,6 +147,12 @@ def run_monitor(run: SimRun, scenario: Scenario, ego: str, other: str, config: T
             events["reaccepted_s"], reaccept_pose = ts, (re, te, nees, st.pose)
         if after and st.reference_agrees is False and events["reference_flagged_s"] is None:
             events["reference_flagged_s"] = ts
+    if turn_tick is not None:  # B's track ids in view just before the turn that are still in view 2 s after it
+        def b_ids(k: int) -> set[int]:
+            batch = B.batches.get(k)
+            return {tr.id for tr in batch.tracks if tr.visible} if batch is not None else set()
+        held = b_ids(turn_tick - 1)
+        kept_b = len(held & b_ids(turn_tick + round(2.0 / TICK_S)))
     pre = [i for i in range(len(tr.t_s)) if tr.state[i] == "ok" and (turn_tick is None or ticks[i] < turn_tick)]
     ok_nees = [tr.nees[i] for i in pre if math.isfinite(tr.nees[i])]
     ref_pre = [bool(tr.reference_agrees[i]) for i in pre if tr.reference_agrees[i] is not None]
@@ -157,6 +163,8 @@ def run_monitor(run: SimRun, scenario: Scenario, ego: str, other: str, config: T
         "tracks_per_tick_a": float(np.mean(tracks_a)), "tracks_per_tick_b": float(np.mean(tracks_b)),
         "max_tracks_a": int(max(tracks_a)), "max_tracks_b": int(max(tracks_b)),
         **events, "false_alarms_before_turn": false_alarms,
+        "b_tracks_at_turn": len(held) if turn_tick is not None else None,
+        "b_tracks_kept_2s_after_turn": kept_b if turn_tick is not None else None,
         "ok_ticks_before_turn": len(pre),
         "mean_nees_ok_ticks": float(np.mean(ok_nees)) if ok_nees else None,
         "nees_within_99": float(np.mean(np.array(ok_nees) <= chi2.ppf(0.99, 6))) if ok_nees else None,

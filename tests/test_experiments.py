@@ -121,6 +121,9 @@ def test_pose_from_pedestrians_section(quick: tuple[Path, dict[str, Any]]) -> No
             assert x["time_to_notice_s"] is not None and x["time_to_reaccept_s"] is not None, (w["name"], x["turn_deg"])
             assert x["reference_flagged_s"] is not None  # the pre-turn pose, given as the reference, is flagged
             assert x["reaccepted_nees"] <= 22.46  # the new pose within chi-square(6) at 99.9 % of the new truth
+            assert x["b_tracks_at_turn"] is not None  # B really turned in the recording (its own), not offline
+        # each turn is its own recording: B's tracks follow the turn, so 5 and 10 degrees see different tracks
+        assert len({(x["tracks_per_tick_b"], x["max_tracks_b"], x["time_to_notice_s"]) for x in turned}) == len(turned)
     report = (out / "report.md").read_text()
     assert "**Pose from pedestrians**" in report.split("## Setup")[0] and "(figures/tracks_pose.png)" in report
     assert len((out / "tracks_pose.csv").read_text().splitlines()) == 1 + sum(len(w["runs"]) for w in worlds)

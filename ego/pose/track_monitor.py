@@ -33,11 +33,10 @@ from ego.pose.track_estimator import (
     TrackSnapshot,
     _chi2_isf,
     _chi2_ppf,
-    _quad,
-    inv_spd,
     log_so3,
     rotate_cov,
     skew,
+    whiten,
 )
 
 TESTS = 3  # short, accumulating, fresh: each at false_alarm_rate / TESTS
@@ -80,7 +79,7 @@ def _pair_values(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: Track
         S = S + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
     r = q - Rp - t
     S, r = S[:, :d, :d], r[:, :d]
-    return present, _quad(r, inv_spd(S))
+    return present, np.sum(whiten(S, r) ** 2, 1)  # r^T S^-1 r = |L^-1 r|^2
 
 
 def _rows(ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,17 +10,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 from ego.cli.pose import add_estimator_arguments, exit_2_on_bad_input, fmt
 from ego.pose.base import PoseConfig
-from ego.pose.calibration import calibration_table, format_calibration
+from ego.pose.calibration import calibration_table, format_calibration, format_calibration_by_dataset
 from ego.pose.datasets import load_pairs
 from ego.pose.estimate import METHODS
-from ego.pose.evaluation import calibration_errors, evaluate_pairs, row_dict, simulated_calibration, summarize
+from ego.pose.evaluation import (
+    calibration_by_dataset,
+    calibration_errors,
+    evaluate_pairs,
+    ground_truth_timing,
+    row_dict,
+    simulated_calibration,
+    summarize,
+    time_shift_scan,
+)
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
+
+# The diagnostic's assumed timestamp error (ms): a uniform spread over one 30 Hz frame interval, 33.3 / sqrt(12).
+GT_TIME_SIGMA_MS = 9.6
+# Shifts (ms) of the ground truth's clock at which the diagnostic scores the estimates again.
+GT_SHIFTS_MS = tuple(range(-50, 51, 10))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,6 +66,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="first seed of the simulated pairs (default 0)")
     p.add_argument(
+        "--gt-time-sigma-ms", type=float, default=GT_TIME_SIGMA_MS, metavar="MS",
+        help="assumed error (1 sigma, ms) of each frame's timestamp against a timed ground truth (TUM's motion "
+        "capture), for the diagnostic of the ground truth's own uncertainty (default %(default)s: a 30 Hz "
+        "frame's 33 ms interval, over which the rolling shutter exposes it, as a uniform spread: 33/sqrt(12))",
+    )  # fmt: skip
+    p.add_argument(
         "--json", action="store_true", help="print one JSON object (per-pair rows and the summary)"
     )
 
@@ -69,12 +90,17 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--methods: unknown {bad}, choose from {METHODS}")
     if args.simulated < 0:
         raise ConfigError(f"--simulated must be >= 0, got {args.simulated}")
+    if not args.gt_time_sigma_ms >= 0:
+        raise ConfigError(f"--gt-time-sigma-ms must be >= 0, got {args.gt_time_sigma_ms}")
     pairs = load_pairs(args.directory)
     cfg = PoseConfig(matcher=args.matcher)
     rows = evaluate_pairs(pairs, methods, cfg, args.n_features)
     summary = summarize(rows, args.max_rotation_error, args.max_direction_error)
     errors = calibration_errors(rows, pairs)
     real = {m: calibration_table([e for e in errors if e.method == m]) for m in dict.fromkeys(e.method for e in errors)}
+    per_dataset = calibration_by_dataset(errors, pairs)
+    timing = ground_truth_timing(errors, pairs, 1e-3 * args.gt_time_sigma_ms)
+    scan = time_shift_scan(rows, pairs, [1e-3 * s for s in GT_SHIFTS_MS])
     sim: dict[str, dict[str, Any]] = {}
     sim_counts: dict[str, int] = {}
     if args.simulated:
@@ -82,7 +108,10 @@ def _run(args: argparse.Namespace) -> int:
         sim = {m: calibration_table(v) for m, v in by.items()}
     if args.json:
         print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary,
-                          "calibration": {"pairs": real, "simulated": sim, "simulated_counts": sim_counts}}))  # fmt: skip
+                          "calibration": {"pairs": real, "by_dataset": per_dataset, "simulated": sim,
+                                          "simulated_counts": sim_counts},
+                          "ground_truth": {"time_sigma_ms": args.gt_time_sigma_ms, "timing": _finite(timing),
+                                           "shift_scan": _finite(scan)}}))  # fmt: skip
         return 0
     w = max(len(r.pair) for r in rows)
     head = f"{'pair':{w}s} {'gt rot':>7s} {'gt |t|':>7s}  {'method':15s} {'status':8s} {'match':>5s} {'inl':>4s} {'R err':>6s} {'t dir':>6s} {'t err':>7s} {'ms':>6s}  reason"
@@ -119,6 +148,26 @@ def _run(args: argparse.Namespace) -> int:
     for m, table in real.items():
         print()
         print("\n".join(format_calibration(f"{m} on the {len(pairs)} pairs (estimates accepted or refused as uncertain)", table)))
+    if per_dataset:
+        print()
+        print("\n".join(format_calibration_by_dataset(per_dataset)))
+    if timing:
+        print()
+        print(f"ground truth's own uncertainty (diagnostic, not in the sigmas): motion capture read at each frame's stamp, "
+              f"stamps assumed off by {args.gt_time_sigma_ms:g} ms (1 sigma, independent per frame) -> GT sigma = |d pose/d t| x that")  # fmt: skip
+        print(f"{'pair':{w}s} {'method':9s} {'R err':>6s} {'R sig':>6s} {'GT R sig':>8s}  {'t err':>6s} {'t sig':>6s} {'GT t sig':>8s}  {'speed deg/s':>11s} {'m/s':>9s}")
+        print(f"{'':{w}s} {'':9s} {'deg':>6s} {'deg':>6s} {'deg':>8s}  {'cm':>6s} {'cm':>6s} {'cm':>8s}")
+        for d in timing:
+            wa, wb = d["angular_speed_deg_s"]
+            va, vb = d["linear_speed_m_s"]
+            print(f"{d['pair']:{w}s} {d['method']:9s} {d['rot_err_deg']:6.2f} {d['rot_sigma_deg']:6.2f} {d['gt_rot_sigma_deg']:8.2f}  "
+                  f"{fmt(d['t_err_m'], 100):>6s} {fmt(d['t_sigma_m'], 100):>6s} {100 * d['gt_t_sigma_m']:8.2f}  {wa:5.1f} {wb:5.1f} {va:4.2f} {vb:4.2f}")  # fmt: skip
+    if scan:
+        print()
+        print("the same estimates against the ground truth read at stamp + shift (diagnostic of a clock offset; nothing uses it)")
+        print(f"{'shift ms':>8s} {'n':>3s} {'med R err deg':>13s} {'med R err/sigma':>15s} {'med t err cm':>12s}")
+        for d in scan:
+            print(f"{1e3 * d['shift_s']:8.0f} {d['n']:3d} {d['median_rot_err_deg']:13.3f} {d['median_rot_z']:15.2f} {fmt(d['median_t_err_m'], 100):>12s}")
     if args.simulated:
         print()
         print(f"simulated: {sim_counts['pairs']} pairs (seeds {args.seed}..{args.seed + args.simulated - 1}, each kind), "
@@ -126,3 +175,13 @@ def _run(args: argparse.Namespace) -> int:
         for m, table in sim.items():
             print("\n".join(format_calibration(f"{m} on simulated pairs", table)))
     return 0
+
+
+
+def _finite(x: Any) -> Any:
+    """x with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x

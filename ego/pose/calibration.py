@@ -136,3 +136,32 @@ def format_calibration(title: str, table: dict[str, dict[str, Any]]) -> list[str
         nees = table["nees"]
         lines.append(f"NEES per dimension (1 if calibrated): mean {nees['mean']:.2f}, median {nees['median']:.2f} (chi2/dof median ~0.8-0.9) over {nees['n']}")
     return lines
+
+
+def format_calibration_by_dataset(tables: dict[str, dict[str, dict[str, dict[str, Any]]]]) -> list[str]:
+    """`calibration_table`s by data set and method ({dataset: {method: table}}) as text lines, one per data set
+    and method: the shares of rotation and metric t errors within 1/2/3 sigma, their median error / sigma, the
+    same median for the direction of t, and the median NEES per dimension."""
+
+    def part(r: dict[str, Any] | None) -> str:
+        if r is None:
+            return f"{'-':>4s} {'-':>4s} {'-':>4s} {'-':>5s}"
+        w = r["within"]
+        return f"{100 * w[0]:3.0f}% {100 * w[1]:3.0f}% {100 * w[2]:3.0f}% {r['median_z']:5.2f}"
+
+    lines = [
+        "calibration per data set (estimates accepted or refused as uncertain; share of errors within 1/2/3 "
+        "reported sigma, median error / sigma; calibrated: about 63/98/100 %, median z ~0.8-1, NEES ~0.8-1)",
+        f"{'data set':22s} {'method':9s} {'n':>3s}  {'rotation <=1s  2s   3s  med z':30s} {'dir z':>5s}  "
+        f"{'metric t <=1s  2s   3s  med z':30s} {'NEES':>6s}",
+    ]
+    for ds, by_method in tables.items():
+        for m, t in by_method.items():
+            n = t.get("rot", {}).get("n", 0)
+            d = t.get("dir")
+            nees = t.get("nees")
+            lines.append(
+                f"{ds:22s} {m:9s} {n:3d}  {'':9s}{part(t.get('rot')):21s} {d['median_z'] if d else math.nan:5.2f}  "
+                f"{'':9s}{part(t.get('t')):21s} {nees['median'] if nees else math.nan:6.2f}"
+            )
+    return lines

@@ -139,7 +139,11 @@ def read_depth(path: Path, depth_scale: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PairSpec:
-    """One image pair with ground truth: T_ba (4, 4) maps camera-A points to camera B (X_B = T_ba X_A)."""
+    """One image pair with ground truth: T_ba (4, 4) maps camera-A points to camera B (X_B = T_ba X_A).
+
+    dataset: the folder the pair came from; trajectory, stamps: the timed ground-truth trajectory the
+    pair's T_ba was read from (`ego.pose.ground_truth`) and the two frames' timestamps (s), when the
+    folder has one (TUM's groundtruth.txt, frames named by their timestamps), else None."""
 
     name: str
     rgb_a: Path
@@ -149,6 +153,9 @@ class PairSpec:
     camera_a: Camera
     camera_b: Camera
     T_ba: np.ndarray
+    dataset: str = ""
+    trajectory: Path | None = None
+    stamps: tuple[float, float] | None = None
 
 
 def load_pairs(directory: Path) -> list[PairSpec]:
@@ -197,6 +204,7 @@ def _load_multiview(directory: Path) -> list[PairSpec]:
         raise ConfigError(f"{camera_file}: missing (intrinsics of the images listed in pairs.txt)")
     cam = parse_intrinsics(str(camera_file))
     path = directory / "pairs.txt"
+    trajectory = directory / "groundtruth.txt"
     out = []
     for lineno, w in _rows(path):
         if len(w) != 22:
@@ -213,9 +221,21 @@ def _load_multiview(directory: Path) -> list[PairSpec]:
                 camera_a=cam,
                 camera_b=cam,
                 T_ba=_transform(path, lineno, w[6:22]),
+                dataset=directory.name,
+                trajectory=trajectory if trajectory.is_file() else None,
+                stamps=_stamps(w[0], w[1]) if trajectory.is_file() else None,
             )
         )
     return out
+
+
+def _stamps(rgb_a: str, rgb_b: str) -> tuple[float, float] | None:
+    """The timestamps (s) of two frames named by them (TUM: rgb/1305031102.175304.png), else None."""
+    try:
+        ta, tb = float(Path(rgb_a).stem), float(Path(rgb_b).stem)
+    except ValueError:
+        return None
+    return (ta, tb) if math.isfinite(ta) and math.isfinite(tb) else None
 
 
 def _load_superglue(directory: Path) -> list[PairSpec]:
@@ -241,6 +261,7 @@ def _load_superglue(directory: Path) -> list[PairSpec]:
                 camera_a=cams[0],
                 camera_b=cams[1],
                 T_ba=_transform(path, lineno, w[22:38]),
+                dataset=directory.name,
             )
         )
     return out

@@ -6,14 +6,16 @@ from __future__ import annotations
 import math
 import statistics
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ego.pose.base import PoseConfig, PoseResult
-from ego.pose.calibration import NormalizedError, normalized_error
+from ego.pose.calibration import NormalizedError, calibration_table, normalized_error
 from ego.pose.datasets import DEFAULT_N_FEATURES, PairSpec, pair_features
 from ego.pose.estimate import estimate_pose
+from ego.pose.ground_truth import Trajectory, read_trajectory, relative_pose, timing_sigma
 from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
 from ego.pose.simulated import simulated_pairs
 
@@ -146,6 +148,88 @@ def calibration_errors(rows: list[EvalRow], pairs: list[PairSpec]) -> list[Norma
         e = normalized_error(r.pair, r.result, T[:3, :3], T[:3, 3])
         if e is not None:
             out.append(e)
+    return out
+
+
+def calibration_by_dataset(
+    errors: list[NormalizedError], pairs: list[PairSpec]
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """`calibration_table` per data set (the folder of each pair) and per method: {dataset: {method: table}}."""
+    where = {p.name: p.dataset for p in pairs}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for ds in dict.fromkeys(where[e.name] for e in errors):
+        mine = [e for e in errors if where[e.name] == ds]
+        out[ds] = {m: calibration_table([e for e in mine if e.method == m]) for m in dict.fromkeys(e.method for e in mine)}
+    return out
+
+
+def _trajectories(pairs: list[PairSpec]) -> dict[str, tuple[PairSpec, Trajectory]]:
+    """The pairs with a timed ground-truth trajectory, by name, each with its trajectory (read once per file)."""
+    read: dict[Path, Trajectory] = {}
+    out = {}
+    for p in pairs:
+        if p.trajectory is None or p.stamps is None:
+            continue
+        if p.trajectory not in read:
+            read[p.trajectory] = read_trajectory(p.trajectory)
+        out[p.name] = (p, read[p.trajectory])
+    return out
+
+
+def ground_truth_timing(
+    errors: list[NormalizedError], pairs: list[PairSpec], sigma_s: float
+) -> list[dict[str, Any]]:
+    """For each estimate in `errors` on a pair with a timed trajectory: its rotation error and sigma (deg),
+    metric t error (m) and sigma, beside the uncertainty of the ground truth itself when each frame's stamp
+    is off by an independent error of sigma_s (s) (`ego.pose.ground_truth.timing_sigma`), and the camera's
+    speeds at the two frames. A diagnostic: it is not part of the reported sigma."""
+    timed = _trajectories(pairs)
+    out = []
+    for e in errors:
+        if e.name not in timed:
+            continue
+        spec, traj = timed[e.name]
+        assert spec.stamps is not None
+        ts = timing_sigma(traj, spec.stamps[0], spec.stamps[1], sigma_s)
+        out.append({
+            "pair": e.name, "dataset": spec.dataset, "method": e.method,
+            "rot_err_deg": e.rot_err_deg, "rot_sigma_deg": e.rot_err_deg / e.rot_z if e.rot_z > 0 else math.nan,
+            "t_err_m": e.t_err_m, "t_sigma_m": e.t_err_m / e.t_z if e.t_z > 0 else math.nan,
+            "gt_rot_sigma_deg": ts.rot_deg, "gt_t_sigma_m": ts.trans_m,
+            "angular_speed_deg_s": list(ts.angular_speed_deg_s), "linear_speed_m_s": list(ts.linear_speed_m_s),
+        })  # fmt: skip
+    return out
+
+
+def time_shift_scan(
+    rows: list[EvalRow], pairs: list[PairSpec], shifts_s: list[float]
+) -> list[dict[str, Any]]:
+    """The errors of the estimates with a covariance (as `calibration_errors`) on pairs with a timed
+    trajectory, against the ground truth read at each frame's stamp + shift (s), for each shift: count,
+    median rotation error (deg), median rotation error / sigma, median metric t error (m). A diagnostic of
+    a clock offset between the camera and the ground truth; nothing uses its minimum."""
+    timed = _trajectories(pairs)
+    if not timed:
+        return []
+    mine = [r for r in rows if r.pair in timed]
+    out = []
+    for shift in shifts_s:
+        moved = [
+            PairSpec(p.name, p.rgb_a, p.rgb_b, p.depth_a, p.depth_b, p.camera_a, p.camera_b,
+                     relative_pose(traj, p.stamps[0], p.stamps[1], shift), p.dataset)  # fmt: skip
+            for p, traj in timed.values()
+            if p.stamps is not None
+        ]
+        errs = calibration_errors(mine, moved)
+        rot = [e.rot_err_deg for e in errs]
+        z = [e.rot_z for e in errs]
+        terr = [e.t_err_m for e in errs if math.isfinite(e.t_err_m)]
+        out.append({
+            "shift_s": shift, "n": len(errs),
+            "median_rot_err_deg": statistics.median(rot) if rot else math.nan,
+            "median_rot_z": statistics.median(z) if z else math.nan,
+            "median_t_err_m": statistics.median(terr) if terr else math.nan,
+        })  # fmt: skip
     return out
 
 

@@ -440,6 +440,17 @@ class SampsonModel(ResidualModel):
         self.xb = np.column_stack((ub, np.ones(len(ub))))
         self.ia2 = 1.0 / np.asarray(w, np.float64) ** 2  # keypoint variance of A, normalized units
         self.ib2 = self.ia2 if w_b is None else 1.0 / np.asarray(w_b, np.float64) ** 2
+        # the parts of the last pose evaluated: Levenberg-Marquardt asks for the Jacobian where it has just
+        # evaluated the residual, so those products are not computed twice
+        self._last: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]] | None = None
+
+    def _parts_at(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        last = self._last
+        if last is not None and last[0] is R and last[1] is t:
+            return last[2]
+        parts = self._parts(skew(t) @ R)
+        self._last = (R, t, parts)
+        return parts
 
     def _parts(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Ex = self.xa @ E.T
@@ -449,25 +460,39 @@ class SampsonModel(ResidualModel):
         return Ex, Etx, num, np.maximum(var, 1e-300)
 
     def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        _, _, num, var = self._parts(skew(t) @ R)
+        _, _, num, var = self._parts_at(R, t)
         return (num / np.sqrt(var))[:, None]
+
+    def residuals_of(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """The residuals (k, n) of k poses at once (Rs (k, 3, 3), unit ts (k, 3))."""
+        Es = np.stack([skew(t) for t in ts]) @ Rs
+        Ex = np.einsum("kij,nj->kni", Es, self.xa)
+        Etx = np.einsum("kji,nj->kni", Es, self.xb)
+        num = np.sum(self.xb[None] * Ex, 2)
+        var = (Ex[..., 0] ** 2 + Ex[..., 1] ** 2) * self.ib2 + (Etx[..., 0] ** 2 + Etx[..., 1] ** 2) * self.ia2
+        return num / np.sqrt(np.maximum(var, 1e-300))
 
     def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
         # E = [t]x R; d/dw_k: [t]x [e_k]x R; d/d(tangent_j): [b_j]x R (the unit t moves along b_j)
-        Ex, Etx, num, var = self._parts(skew(t) @ R)
+        Ex, Etx, num, var = self._parts_at(R, t)
         St = skew(t)
         B = tangent_basis(t)
-        dE = np.stack([St @ skew(e) @ R for e in np.eye(3)] + [skew(B[:, j]) @ R for j in range(2)])
-        dEx = self.xa[None] @ dE.transpose(0, 2, 1)  # (5, n, 3): dE x_a
-        dEtx = self.xb[None] @ dE  # dE^T x_b
-        dnum = np.sum(self.xb[None] * dEx, -1)
+        dE = np.stack([St @ k @ R for k in _SKEW_AXES] + [skew(B[:, j]) @ R for j in range(2)])
+        n = len(self.xa)
+        # all five dE x_a and dE^T x_b as two (n, 3) x (3, 15) products (batched 3x3 products are slow in numpy)
+        dEx = (self.xa @ dE.reshape(15, 3).T).reshape(n, 5, 3)
+        dEtx = (self.xb @ dE.transpose(0, 2, 1).reshape(15, 3).T).reshape(n, 5, 3)
+        dnum = np.einsum("nki,ni->nk", dEx, self.xb)
         dvar = 2.0 * (
-            (Ex[None, :, 0] * dEx[:, :, 0] + Ex[None, :, 1] * dEx[:, :, 1]) * self.ib2
-            + (Etx[None, :, 0] * dEtx[:, :, 0] + Etx[None, :, 1] * dEtx[:, :, 1]) * self.ia2
+            (Ex[:, None, 0] * dEx[:, :, 0] + Ex[:, None, 1] * dEx[:, :, 1]) * self.ib2[:, None]
+            + (Etx[:, None, 0] * dEtx[:, :, 0] + Etx[:, None, 1] * dEtx[:, :, 1]) * self.ia2[:, None]
         )
-        sd = np.sqrt(var)
-        J = dnum / sd - 0.5 * num * dvar / (var * sd)
-        return J.T[:, None, :]
+        sd = np.sqrt(var)[:, None]
+        J = dnum / sd - 0.5 * num[:, None] * dvar / (var[:, None] * sd)
+        return J[:, None, :]
+
+
+_SKEW_AXES = [skew(e) for e in np.eye(3)]
 
 
 def refine_on_inliers(

@@ -101,6 +101,18 @@ def _two_ray_depths(
     return (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
 
 
+def _in_front_counts(xa: np.ndarray, xb: np.ndarray, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """For each pose (Rs (k, 3, 3), ts (k, 3)), how many of the rays xa, xb (n, 3) `_two_ray_depths` puts in
+    front of both cameras, (k,): the same test for k poses at once."""
+    ra = np.einsum("kij,nj->kni", Rs, xa)
+    aa, ab, bb = np.sum(ra * ra, 2), -np.sum(ra * xb[None], 2), np.sum(xb * xb, 1)[None]
+    ga, gb = -np.einsum("kni,ki->kn", ra, ts), ts @ xb.T
+    det = aa * bb - ab * ab
+    det = np.where(np.abs(det) < 1e-18, np.inf, det)
+    la, lb = (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
+    return np.sum((la > 0) & (lb > 0), axis=1)
+
+
 def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out = Outcome("essential")
     n = len(m.ua)
@@ -251,25 +263,28 @@ def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) 
             continue
         xa = np.column_stack((m.ua[idx], np.ones(5)))
         xb = np.column_stack((m.ub[idx], np.ones(5)))
-
-        def in_front(c: tuple[np.ndarray, np.ndarray], xa: np.ndarray = xa, xb: np.ndarray = xb) -> int:
-            la, lb = _two_ray_depths(xa, xb, *c)
-            return int(np.sum((la > 0) & (lb > 0)))
-
-        sols = []
+        Rs, ts = [], []
         for E in Es.reshape(-1, 3, 3):
             try:
                 R1, R2, t0 = cv2.decomposeEssentialMat(E)
             except cv2.error:
                 continue
             t0 = np.asarray(t0, np.float64).reshape(3)
-            four = [(np.asarray(Rc, np.float64), sg * t0) for Rc in (R1, R2) for sg in (1.0, -1.0)]
-            sols.append(max(four, key=in_front))  # cheirality's choice, on the sample
-        if sols:  # of the solver's solutions, the one that most other inliers agree with
+            Rs += [R1, R1, R2, R2]
+            ts += [t0, -t0, t0, -t0]
+        if Rs:
+            # cheirality's choice of each solution's four decompositions, on the sample (the first of equals)
+            R4 = np.asarray(Rs, np.float64).reshape(-1, 4, 3, 3)
+            t4 = np.asarray(ts, np.float64).reshape(-1, 4, 3)
+            front = _in_front_counts(xa, xb, R4.reshape(-1, 3, 3), t4.reshape(-1, 3)).reshape(-1, 4)
+            pick = np.argmax(front, axis=1)
+            sol_R, sol_t = R4[np.arange(len(pick)), pick], t4[np.arange(len(pick)), pick]
+            # of the solver's solutions, the one that most other inliers agree with
             check = rng.choice(inl, min(len(inl), 40), replace=False)
             probe = SampsonModel(m.ua[check], m.ub[check], m.fa / m.sa[check], m.fb / m.sb[check])
-            gate = cfg.essential_refine_gate_sigmas
-            out.append(max(sols, key=lambda c: int(np.sum(np.abs(probe.residual(*c)) < gate))))
+            agree = np.sum(np.abs(probe.residuals_of(sol_R, sol_t)) < cfg.essential_refine_gate_sigmas, axis=1)
+            best = int(np.argmax(agree))
+            out.append((sol_R[best], sol_t[best]))
     return out
 
 

@@ -20,6 +20,7 @@ from ego.pose.calibration import calibration_table, format_calibration, format_c
 from ego.pose.datasets import load_pairs
 from ego.pose.estimate import METHODS
 from ego.pose.evaluation import (
+    FALSE_MATCH_PX,
     calibration_by_dataset,
     calibration_errors,
     evaluate_pairs,
@@ -29,6 +30,7 @@ from ego.pose.evaluation import (
     summarize,
     time_shift_scan,
 )
+from ego.pose.feature_kinds import FEATURE_KINDS
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
 
@@ -66,6 +68,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="first seed of the simulated pairs (default 0)")
     p.add_argument(
+        "--features", default="orb", metavar="KINDS",
+        help=f"comma-separated feature kinds to evaluate, of {', '.join(FEATURE_KINDS)} (default orb, the agents'); "
+        "the per-pair rows and calibration are of the first, and with several a table compares them",
+    )  # fmt: skip
+    p.add_argument(
         "--gt-time-sigma-ms", type=float, default=GT_TIME_SIGMA_MS, metavar="MS",
         help="assumed error (1 sigma, ms) of each frame's timestamp against a timed ground truth (TUM's motion "
         "capture), for the diagnostic of the ground truth's own uncertainty (default %(default)s: a 30 Hz "
@@ -92,10 +99,16 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--simulated must be >= 0, got {args.simulated}")
     if not args.gt_time_sigma_ms >= 0:
         raise ConfigError(f"--gt-time-sigma-ms must be >= 0, got {args.gt_time_sigma_ms}")
+    kinds = [k.strip() for k in args.features.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in FEATURE_KINDS]
+    if bad or not kinds:
+        raise ConfigError(f"--features: unknown {bad}, choose from {FEATURE_KINDS}")
     pairs = load_pairs(args.directory)
     cfg = PoseConfig(matcher=args.matcher)
-    rows = evaluate_pairs(pairs, methods, cfg, args.n_features)
-    summary = summarize(rows, args.max_rotation_error, args.max_direction_error)
+    by_kind = {k: evaluate_pairs(pairs, methods, cfg, args.n_features, k) for k in dict.fromkeys(kinds)}
+    rows = by_kind[kinds[0]]
+    summaries = {k: summarize(r, args.max_rotation_error, args.max_direction_error) for k, r in by_kind.items()}
+    summary = summaries[kinds[0]]
     errors = calibration_errors(rows, pairs)
     real = {m: calibration_table([e for e in errors if e.method == m]) for m in dict.fromkeys(e.method for e in errors)}
     per_dataset = calibration_by_dataset(errors, pairs)
@@ -108,6 +121,8 @@ def _run(args: argparse.Namespace) -> int:
         sim = {m: calibration_table(v) for m, v in by.items()}
     if args.json:
         print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary,
+                          "features": {k: {"pairs": [row_dict(r) for r in by_kind[k]], "summary": summaries[k]}
+                                       for k in by_kind},
                           "calibration": {"pairs": real, "by_dataset": per_dataset, "simulated": sim,
                                           "simulated_counts": sim_counts},
                           "ground_truth": {"time_sigma_ms": args.gt_time_sigma_ms, "timing": _finite(timing),
@@ -145,6 +160,18 @@ def _run(args: argparse.Namespace) -> int:
             f"{fmt(s['median_dir_err_deg'], digits=1):>7s} {fmt(s['median_t_err_m'], 100):>6s} {fmt(s['max_t_err_m'], 100):>6s} "
             f"{s['wrong_accepted']:5d} {s['auc5']:6.3f} {s['auc10']:6.3f} {s['median_time_ms']:7.1f}"
         )
+    if len(by_kind) > 1:
+        print()
+        print(f"features compared on the {len(pairs)} pairs (ms: median per pair of extracting both images, and of the estimate; "
+              f"false: matches of the method's matcher off the true epipolar geometry by > {FALSE_MATCH_PX:g} px, all pairs)")  # fmt: skip
+        print(f"{'features':9s} {'method':10s} {'ok':>3s} {'wrong':>5s} {'AUC@5':>6s} {'AUC@10':>6s} {'med R':>6s} "
+              f"{'extract':>8s} {'estimate':>8s} {'matches':>7s} {'false':>6s}")  # fmt: skip
+        for k, summ in summaries.items():
+            for m, s in summ.items():
+                share = s["false_matches"] / s["matches"] if s["matches"] else float("nan")
+                print(f"{k:9s} {m:10s} {s['accepted']:3d} {s['wrong_accepted']:5d} {s['auc5']:6.3f} {s['auc10']:6.3f} "
+                      f"{fmt(s['median_rot_err_deg']):>6s} {s['median_extract_ms']:8.1f} {s['median_estimate_ms']:8.1f} "
+                      f"{s['matches']:7d} {fmt(share, 100, 1):>5s}%")  # fmt: skip
     for m, table in real.items():
         print()
         print("\n".join(format_calibration(f"{m} on the {len(pairs)} pairs (estimates accepted or refused as uncertain)", table)))

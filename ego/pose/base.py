@@ -15,8 +15,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ego.pose.feature_kinds import FloatFeatures
 from shared.geometry import euler_to_matrix, matrix_to_euler
 from shared.wire import Features, Intrinsics
+
+# What the estimators take: the wire's ORB features, or float-descriptor ones for the evaluation (SIFT).
+AnyFeatures = Features | FloatFeatures
 
 MATCHERS = ("bf", "flann")
 ESSENTIAL_ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE}
@@ -207,18 +211,29 @@ def match_descriptors(
     desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True,
     seed: int = 0,
 ) -> np.ndarray:
-    """Ratio-test kNN (k=2) matches of binary descriptors (N, 32) uint8; returns (M, 2) int64 indices (a, b).
+    """Ratio-test kNN (k=2) matches of descriptors; returns (M, 2) int64 indices (a, b).
 
-    matcher "bf" is brute-force Hamming, "flann" FLANN with LSH (approximate, its hash functions drawn with
-    `seed`). one_to_one keeps only the closest of several A descriptors matched to the same B descriptor.
+    Binary descriptors ((N, 32) uint8, ORB) are compared by Hamming distance, float ones ((N, D) float32,
+    SIFT: `ego.pose.feature_kinds`) by L2 distance, with the same ratio test. matcher "bf" is brute force,
+    "flann" FLANN (LSH for binary, randomized k-d trees for float descriptors: approximate, its random
+    choices drawn with `seed`). one_to_one keeps only the closest of several A descriptors matched to the
+    same B descriptor. ValueError when the two sets are not of the same type and width.
     """
     if matcher not in MATCHERS:
         raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
+    if desc_a.dtype != desc_b.dtype or desc_a.shape[1:] != desc_b.shape[1:]:
+        raise ValueError(f"descriptors differ: {desc_a.dtype} {desc_a.shape[1:]} and {desc_b.dtype} {desc_b.shape[1:]}")
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    binary = desc_a.dtype == np.uint8
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
     if matcher == "bf":
         knn = list(bf.knnMatch(desc_a, desc_b, k=2))
+    elif not binary:
+        # FLANN_INDEX_KDTREE = 1: 4 randomized trees, 64 leaves checked (Lowe's and OpenCV's usual SIFT setting)
+        cv2.setRNGSeed(seed)
+        m = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+        knn = list(m.knnMatch(desc_a, desc_b, k=2))
     else:
         # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1, the usual ORB setting: 2.5 times
         # faster than brute force at 1500 features with nearly the same matches. (4 x 16 bits is twice as fast
@@ -303,7 +318,7 @@ class Matched:
     diag: float  # mean image diagonal, pixels
 
 
-def prepare_matches(a: Features, b: Features, matches: np.ndarray, cfg: PoseConfig) -> Matched:
+def prepare_matches(a: AnyFeatures, b: AnyFeatures, matches: np.ndarray, cfg: PoseConfig) -> Matched:
     ia, ib = matches[:, 0], matches[:, 1]
     za = a.depth[ia].astype(np.float64) if a.depth is not None else np.zeros(len(ia))
     zb = b.depth[ib].astype(np.float64) if b.depth is not None else np.zeros(len(ib))

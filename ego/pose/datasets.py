@@ -17,11 +17,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ego.pose.feature_kinds import DEFAULT_N_FEATURES, FloatFeatures, extract_kind
 from shared.errors import ConfigError, MessageError
-from shared.features import extract_features
 from shared.wire import Features, Intrinsics
 
-DEFAULT_N_FEATURES = 1500
+__all__ = ["DEFAULT_N_FEATURES"]  # re-exported: the count the tools extract by default
 
 
 @dataclass(frozen=True)
@@ -268,9 +268,10 @@ def _load_superglue(directory: Path) -> list[PairSpec]:
 
 
 def pair_features(
-    spec: PairSpec, n_features: int = DEFAULT_N_FEATURES, depth_scale: float | None = None
-) -> tuple[Features, Features, float, float]:
-    """Features of both images of a pair and the time (ms) each extraction took."""
+    spec: PairSpec, n_features: int = DEFAULT_N_FEATURES, depth_scale: float | None = None, kind: str = "orb"
+) -> tuple[Features | FloatFeatures, Features | FloatFeatures, float, float]:
+    """Features of `kind` (`ego.pose.feature_kinds.FEATURE_KINDS`, default the agents' ORB) of both images of
+    a pair and the time (ms) each extraction took."""
     feats, times = [], []
     for rgb, depth, cam in (
         (spec.rgb_a, spec.depth_a, spec.camera_a),
@@ -282,6 +283,6 @@ def pair_features(
             raise ConfigError(f"{depth}: no depth_scale in the camera file and none given")
         d = read_depth(depth, scale) if depth is not None and scale is not None else None
         t0 = time.perf_counter()
-        feats.append(extract_features(img, cam.intrinsics, d, n_features=n_features))
+        feats.append(extract_kind(kind, img, cam.intrinsics, d, n_features))
         times.append(1e3 * (time.perf_counter() - t0))
     return feats[0], feats[1], times[0], times[1]

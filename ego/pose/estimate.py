@@ -20,6 +20,7 @@ from ego.pose.base import (
     TOO_FEW_FEATURES,
     UNCERTAIN_ROTATION,
     UNCERTAIN_TRANSLATION,
+    AnyFeatures,
     Matched,
     Outcome,
     PoseConfig,
@@ -30,13 +31,12 @@ from ego.pose.base import (
 )
 from ego.pose.covariance import chi2_quantile
 from shared.geometry import matrix_to_euler
-from shared.wire import Features
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
 DEFAULT_METHOD = "auto"
 
 
-def choose_method(a: Features, b: Features, matches: np.ndarray, cfg: PoseConfig | None = None) -> str:
+def choose_method(a: AnyFeatures, b: AnyFeatures, matches: np.ndarray, cfg: PoseConfig | None = None) -> str:
     """What "auto" runs for these matches: rigid3d, pnp or essential, by how many matches have depth."""
     cfg = cfg or PoseConfig()
     za = a.depth[matches[:, 0]] > 0 if a.depth is not None else np.zeros(len(matches), bool)
@@ -58,12 +58,14 @@ _METHODS: dict[str, Callable[[Matched, PoseConfig, Timer], Outcome]] = {
 
 
 def estimate_pose(
-    a: Features, b: Features, method: str = DEFAULT_METHOD, config: PoseConfig | None = None
+    a: AnyFeatures, b: AnyFeatures, method: str = DEFAULT_METHOD, config: PoseConfig | None = None
 ) -> PoseResult:
     """Relative pose X_B = R X_A + t of camera B with respect to camera A from their features.
 
+    a, b: the wire's ORB `Features`, or `ego.pose.feature_kinds.FloatFeatures` (SIFT), both of one kind.
     method: one of METHODS (module docstring). Returns a PoseResult; refused (R, t None) with a reason when
-    the pair cannot give a reliable pose. Raises ValueError for an unknown method or configuration value.
+    the pair cannot give a reliable pose. Raises ValueError for an unknown method or configuration value, or
+    features of two kinds.
     """
     cfg = config or PoseConfig()
     if method not in METHODS:

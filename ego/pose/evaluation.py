@@ -11,7 +11,14 @@ from typing import Any
 
 import numpy as np
 
-from ego.pose.base import PoseConfig, PoseResult
+from ego.pose.base import (
+    AnyFeatures,
+    PoseConfig,
+    PoseResult,
+    SampsonModel,
+    match_descriptors,
+    prepare_matches,
+)
 from ego.pose.calibration import NormalizedError, calibration_table, normalized_error
 from ego.pose.datasets import DEFAULT_N_FEATURES, PairSpec, pair_features
 from ego.pose.estimate import estimate_pose
@@ -34,16 +41,49 @@ class EvalRow:
     dir_err_deg: float
     t_err_m: float
     time_ms: float  # extraction of both images + estimation
+    kind: str = "orb"  # the features (`ego.pose.feature_kinds`)
+    extract_ms: float = math.nan  # extraction of both images
+    gt_matches: tuple[int, int] = (0, 0)  # (matches, of them false against the truth): `false_matches`
+
+
+# A match whose Sampson distance from the true epipolar geometry exceeds this (pixels) is false: far beyond the
+# keypoint noise of any pyramid level the estimators trust, and far beyond the ground truth's own error.
+FALSE_MATCH_PX = 10.0
+
+
+def false_matches(
+    a: AnyFeatures, b: AnyFeatures, T_ba: np.ndarray, config: PoseConfig, paper: bool = False
+) -> tuple[int, int]:
+    """(matches, false ones) of the matcher the estimators use (`config`'s, or the paper's: brute force, all
+    matches), a match being false when its Sampson distance (pixels, the two images' mean focal length) from
+    the true epipolar geometry T_ba (4, 4) exceeds FALSE_MATCH_PX. A lower bound: a false match that lies
+    along its epipolar line passes."""
+    mt = match_descriptors(
+        a.descriptors, b.descriptors, config.ratio, "bf" if paper else config.matcher,
+        one_to_one=not paper and config.one_to_one, seed=config.seed,
+    )  # fmt: skip
+    if len(mt) == 0:
+        return 0, 0
+    t = T_ba[:3, 3]
+    nt = float(np.linalg.norm(t))
+    if nt < 1e-9:
+        return len(mt), 0
+    m = prepare_matches(a, b, mt, config)
+    d = SampsonModel(m.ua, m.ub, np.ones(len(mt))).residual(T_ba[:3, :3], t / nt)[:, 0]
+    return len(mt), int(np.sum(np.abs(d) * 0.5 * (m.fa + m.fb) > FALSE_MATCH_PX))
 
 
 def evaluate_pairs(
-    pairs: list[PairSpec], methods: list[str], config: PoseConfig, n_features: int = DEFAULT_N_FEATURES
-) -> list[EvalRow]:
-    """Run every method on every pair (features extracted once per pair) and score against the truth."""
+    pairs: list[PairSpec], methods: list[str], config: PoseConfig, n_features: int = DEFAULT_N_FEATURES,
+    kind: str = "orb",
+) -> list[EvalRow]:  # fmt: skip
+    """Run every method on every pair (features of `kind` extracted once per pair) and score against the
+    truth; each row also counts the false matches of its method's matcher (`false_matches`)."""
     rows = []
     for spec in pairs:
-        fa, fb, ta, tb = pair_features(spec, n_features)
+        fa, fb, ta, tb = pair_features(spec, n_features, kind=kind)
         R_gt, t_gt = spec.T_ba[:3, :3], spec.T_ba[:3, 3]
+        counts = {p: false_matches(fa, fb, spec.T_ba, config, p) for p in (False, True)}
         gt_rot = rotation_error_deg(np.eye(3), R_gt)
         for method in methods:
             r = estimate_pose(fa, fb, method, config)
@@ -63,6 +103,9 @@ def evaluate_pairs(
                     dire,
                     terr,
                     ta + tb + r.time_ms,
+                    kind,
+                    ta + tb,
+                    counts[method == "paper"],
                 )
             )
     return rows
@@ -108,7 +151,8 @@ def summarize(
 ) -> dict[str, dict[str, Any]]:
     """Per method: pairs, accepted, refused, median/max rotation error, median/max metric translation error
     of the accepted poses, accepted poses that are wrong (`is_wrong`), AUC@5 and @10 deg (`pose_auc` of
-    `pose_error_deg`, refusals as failures), median time."""
+    `pose_error_deg`, refusals as failures), median time (in all, of extracting the two images, of the
+    estimate), and the matches of its matcher over all pairs with how many are false (`false_matches`)."""
     out: dict[str, dict[str, Any]] = {}
     for method in dict.fromkeys(r.method for r in rows):
         mine = [r for r in rows if r.method == method]
@@ -130,6 +174,10 @@ def summarize(
             "auc5": auc5,
             "auc10": auc10,
             "median_time_ms": statistics.median(r.time_ms for r in mine),
+            "median_extract_ms": statistics.median(r.extract_ms for r in mine),
+            "median_estimate_ms": statistics.median(r.time_ms - r.extract_ms for r in mine),
+            "matches": sum(r.gt_matches[0] for r in mine),
+            "false_matches": sum(r.gt_matches[1] for r in mine),
         }
     return out
 
@@ -279,4 +327,8 @@ def row_dict(r: EvalRow) -> dict[str, Any]:
         "translation_dir_sigma_deg": num(r.result.translation_dir_sigma_deg),
         "pose_err_deg": num(pose_error_deg(r)),
         "time_ms": round(r.time_ms, 3),
+        "features": r.kind,
+        "extract_ms": num(r.extract_ms),
+        "gt_matches": r.gt_matches[0],
+        "gt_false_matches": r.gt_matches[1],
     }

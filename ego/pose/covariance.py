@@ -75,10 +75,33 @@ class WhitenedModel(ResidualModel):
 
 
 def whitening(cov: np.ndarray) -> np.ndarray:
-    """Inverse Cholesky factors (n, k, k) of covariances (n, k, k): W with W cov W^T = I."""
+    """Inverse Cholesky factors (n, k, k) of covariances (n, k, k): W with W cov W^T = I (lower triangular).
+
+    For k = 2 and 3 (the estimators' residuals) in closed form, elementwise over the n points (numpy's batched
+    Cholesky and inverse of 3 x 3 matrices cost more than the arithmetic); LinAlgError, as numpy's, when a
+    covariance is not positive definite."""
     k = cov.shape[-1]
-    L = np.linalg.cholesky(cov + 1e-18 * np.eye(k))
-    return np.linalg.inv(L)
+    c = cov + 1e-18 * np.eye(k)
+    if k not in (2, 3) or len(c) == 0:
+        return np.linalg.inv(np.linalg.cholesky(c))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l11 = np.sqrt(c[:, 0, 0])
+        l21 = c[:, 1, 0] / l11
+        l22 = np.sqrt(c[:, 1, 1] - l21 * l21)
+        W = np.zeros_like(c)
+        W[:, 0, 0] = 1.0 / l11
+        W[:, 1, 1] = 1.0 / l22
+        W[:, 1, 0] = -l21 / (l11 * l22)
+        if k == 3:
+            l31 = c[:, 2, 0] / l11
+            l32 = (c[:, 2, 1] - l31 * l21) / l22
+            l33 = np.sqrt(c[:, 2, 2] - l31 * l31 - l32 * l32)
+            W[:, 2, 2] = 1.0 / l33
+            W[:, 2, 1] = -l32 / (l22 * l33)
+            W[:, 2, 0] = (l32 * l21 - l31 * l22) / (l11 * l22 * l33)
+    if not np.all(np.isfinite(W)):
+        return np.linalg.inv(np.linalg.cholesky(c))  # raises for what is not positive definite
+    return W
 
 
 def depth_sigma(z: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -216,12 +239,14 @@ def gate_for(dof: int, gate_2d: float) -> float:
 
 
 def mahalanobis(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """sqrt(r_i^T cov_i^-1 r_i) of residuals r (n, k) with covariances cov (n, k, k); inf where singular."""
+    """sqrt(r_i^T cov_i^-1 r_i) of residuals r (n, k) with covariances cov (n, k, k); inf for all when one is
+    not positive definite."""
     try:
-        sol = np.linalg.solve(cov, r[:, :, None])[:, :, 0]
+        W = whitening(cov)  # |W r|^2 = r^T cov^-1 r
     except np.linalg.LinAlgError:
         return np.full(len(r), np.inf)
-    return np.sqrt(np.maximum(np.sum(r * sol, 1), 0.0))
+    wr = np.einsum("nij,nj->ni", W, r)
+    return np.sqrt(np.sum(wr * wr, 1))
 
 
 def metric_quality(

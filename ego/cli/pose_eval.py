@@ -3,7 +3,10 @@
 `coop pose-eval [DIR] [--simulated N]`: `ego.pose.evaluation.evaluate_pairs` over the pairs of DIR (default
 ../shared/data/multiview), printed per pair and summarised per method with AUC@5/10 deg (refusals count as
 failures, beside the paper's pipeline), then the calibration table of the reported sigmas on those pairs
-and, with --simulated N, on N simulated pairs of each kind (or all as one JSON object).
+(per method, and per data set and method), the diagnostics of a timed ground truth (TUM's motion capture:
+its own uncertainty for an assumed timestamp error, --gt-time-sigma-ms, and the errors against its clock
+shifted by -50..50 ms), and with --simulated N the calibration on N simulated pairs of each kind (or all as
+one JSON object). --features orb,orb3000,sift runs everything per feature kind and compares them.
 """
 
 from __future__ import annotations

@@ -4,8 +4,10 @@ Modules: `estimate` (`estimate_pose`, "auto", the quality bounds), one module pe
 `essential`, `paper`) over the shared machinery of `base` (configuration, result type, matching, residual
 models, refinement), `covariance` (the calibrated pose covariance and the noise models behind it), `metrics`
 (errors against ground truth), and for the tools `datasets`
-(image pairs with ground truth from files), `simulated` (pairs of known noise), `calibration` (errors over
-the reported sigmas) and `evaluation` (every method on every pair, scored).
+(image pairs with ground truth from files), `feature_kinds` (other features than the wire's ORB, e.g. SIFT,
+for the evaluation), `ground_truth` (a timed ground-truth trajectory and the uncertainty its timestamps
+leave), `simulated` (pairs of known noise), `calibration` (errors over the reported sigmas) and
+`evaluation` (every method on every pair, scored).
 
 Convention: the pose (R, t) maps points of camera A to camera B, X_B = R X_A + t, which is what
 `cv2.recoverPose(E, pts_A, pts_B)` estimates. Camera frames are OpenCV's (x right, y down, z forward),

@@ -12,6 +12,7 @@ import numpy as np
 from ego.pose.base import PoseConfig, PoseResult
 from ego.pose.datasets import parse_intrinsics, read_depth, read_image
 from ego.pose.estimate import estimate_pose
+from ego.pose.simulated import simulated_pair
 from shared.errors import ConfigError
 from shared.features import extract_features
 from shared.paths import default_data_dir
@@ -80,6 +81,30 @@ def bench_pose(pair: list[str], methods: list[str], config: PoseConfig, n_featur
             for k, v in r.stage_ms.items():
                 stage_ms[m].setdefault(k, []).append(v)
     return PoseBench((w, h), extract_ms, stage_ms, totals, last, time_orb_reference(imgs[0], repeat))
+
+
+def bench_simulated(
+    seed: int, methods: list[str], config: PoseConfig, repeat: int, orb_image: np.ndarray | None = None
+) -> PoseBench:
+    """Times `methods` on the depth-less simulated pair of `seed` (`ego.pose.simulated`, as `coop pose-eval
+    --simulated` draws it: 300 correspondences, 20 % wrong), the one kind whose estimate reaches the search
+    for a rival minimum; `repeat` interleaved runs. No extraction (extract_ms empty); the ORB reference on
+    `orb_image` when given (else empty)."""
+    if repeat < 1:
+        raise ConfigError(f"--repeat must be >= 1, got {repeat}")
+    p = simulated_pair(np.random.default_rng([seed, len("no_depth")]), "no_depth", config, name=f"sim no_depth {seed}")
+    stage_ms: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
+    totals: dict[str, list[float]] = {m: [] for m in methods}
+    last: dict[str, PoseResult] = {}
+    for _ in range(repeat):
+        for m in methods:
+            r = estimate_pose(p.a, p.b, m, config)
+            last[m] = r
+            totals[m].append(r.time_ms)
+            for k, v in r.stage_ms.items():
+                stage_ms[m].setdefault(k, []).append(v)
+    orb = time_orb_reference(orb_image, repeat) if orb_image is not None else []
+    return PoseBench(p.a.image_size, [], stage_ms, totals, last, orb)
 
 
 def time_orb_reference(image: np.ndarray, repeat: int) -> list[float]:

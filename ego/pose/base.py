@@ -15,8 +15,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ego.pose.feature_kinds import FloatFeatures
 from shared.geometry import euler_to_matrix, matrix_to_euler
 from shared.wire import Features, Intrinsics
+
+# What the estimators take: the wire's ORB features, or float-descriptor ones for the evaluation (SIFT).
+AnyFeatures = Features | FloatFeatures
 
 MATCHERS = ("bf", "flann")
 ESSENTIAL_ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE}
@@ -207,18 +211,29 @@ def match_descriptors(
     desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True,
     seed: int = 0,
 ) -> np.ndarray:
-    """Ratio-test kNN (k=2) matches of binary descriptors (N, 32) uint8; returns (M, 2) int64 indices (a, b).
+    """Ratio-test kNN (k=2) matches of descriptors; returns (M, 2) int64 indices (a, b).
 
-    matcher "bf" is brute-force Hamming, "flann" FLANN with LSH (approximate, its hash functions drawn with
-    `seed`). one_to_one keeps only the closest of several A descriptors matched to the same B descriptor.
+    Binary descriptors ((N, 32) uint8, ORB) are compared by Hamming distance, float ones ((N, D) float32,
+    SIFT: `ego.pose.feature_kinds`) by L2 distance, with the same ratio test. matcher "bf" is brute force,
+    "flann" FLANN (LSH for binary, randomized k-d trees for float descriptors: approximate, its random
+    choices drawn with `seed`). one_to_one keeps only the closest of several A descriptors matched to the
+    same B descriptor. ValueError when the two sets are not of the same type and width.
     """
     if matcher not in MATCHERS:
         raise ValueError(f"matcher must be one of {MATCHERS}, got {matcher!r}")
+    if desc_a.dtype != desc_b.dtype or desc_a.shape[1:] != desc_b.shape[1:]:
+        raise ValueError(f"descriptors differ: {desc_a.dtype} {desc_a.shape[1:]} and {desc_b.dtype} {desc_b.shape[1:]}")
     if len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    binary = desc_a.dtype == np.uint8
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING if binary else cv2.NORM_L2)
     if matcher == "bf":
         knn = list(bf.knnMatch(desc_a, desc_b, k=2))
+    elif not binary:
+        # FLANN_INDEX_KDTREE = 1: 4 randomized trees, 64 leaves checked (Lowe's and OpenCV's usual SIFT setting)
+        cv2.setRNGSeed(seed)
+        m = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+        knn = list(m.knnMatch(desc_a, desc_b, k=2))
     else:
         # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1, the usual ORB setting: 2.5 times
         # faster than brute force at 1500 features with nearly the same matches. (4 x 16 bits is twice as fast
@@ -303,7 +318,7 @@ class Matched:
     diag: float  # mean image diagonal, pixels
 
 
-def prepare_matches(a: Features, b: Features, matches: np.ndarray, cfg: PoseConfig) -> Matched:
+def prepare_matches(a: AnyFeatures, b: AnyFeatures, matches: np.ndarray, cfg: PoseConfig) -> Matched:
     ia, ib = matches[:, 0], matches[:, 1]
     za = a.depth[ia].astype(np.float64) if a.depth is not None else np.zeros(len(ia))
     zb = b.depth[ib].astype(np.float64) if b.depth is not None else np.zeros(len(ib))
@@ -440,6 +455,17 @@ class SampsonModel(ResidualModel):
         self.xb = np.column_stack((ub, np.ones(len(ub))))
         self.ia2 = 1.0 / np.asarray(w, np.float64) ** 2  # keypoint variance of A, normalized units
         self.ib2 = self.ia2 if w_b is None else 1.0 / np.asarray(w_b, np.float64) ** 2
+        # the parts of the last pose evaluated: Levenberg-Marquardt asks for the Jacobian where it has just
+        # evaluated the residual, so those products are not computed twice
+        self._last: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]] | None = None
+
+    def _parts_at(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        last = self._last
+        if last is not None and last[0] is R and last[1] is t:
+            return last[2]
+        parts = self._parts(skew(t) @ R)
+        self._last = (R, t, parts)
+        return parts
 
     def _parts(self, E: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Ex = self.xa @ E.T
@@ -449,25 +475,39 @@ class SampsonModel(ResidualModel):
         return Ex, Etx, num, np.maximum(var, 1e-300)
 
     def residual(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        _, _, num, var = self._parts(skew(t) @ R)
+        _, _, num, var = self._parts_at(R, t)
         return (num / np.sqrt(var))[:, None]
+
+    def residuals_of(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """The residuals (k, n) of k poses at once (Rs (k, 3, 3), unit ts (k, 3))."""
+        Es = np.stack([skew(t) for t in ts]) @ Rs
+        Ex = np.einsum("kij,nj->kni", Es, self.xa)
+        Etx = np.einsum("kji,nj->kni", Es, self.xb)
+        num = np.sum(self.xb[None] * Ex, 2)
+        var = (Ex[..., 0] ** 2 + Ex[..., 1] ** 2) * self.ib2 + (Etx[..., 0] ** 2 + Etx[..., 1] ** 2) * self.ia2
+        return num / np.sqrt(np.maximum(var, 1e-300))
 
     def jacobian(self, R: np.ndarray, t: np.ndarray, r0: np.ndarray) -> np.ndarray:
         # E = [t]x R; d/dw_k: [t]x [e_k]x R; d/d(tangent_j): [b_j]x R (the unit t moves along b_j)
-        Ex, Etx, num, var = self._parts(skew(t) @ R)
+        Ex, Etx, num, var = self._parts_at(R, t)
         St = skew(t)
         B = tangent_basis(t)
-        dE = np.stack([St @ skew(e) @ R for e in np.eye(3)] + [skew(B[:, j]) @ R for j in range(2)])
-        dEx = self.xa[None] @ dE.transpose(0, 2, 1)  # (5, n, 3): dE x_a
-        dEtx = self.xb[None] @ dE  # dE^T x_b
-        dnum = np.sum(self.xb[None] * dEx, -1)
+        dE = np.stack([St @ k @ R for k in _SKEW_AXES] + [skew(B[:, j]) @ R for j in range(2)])
+        n = len(self.xa)
+        # all five dE x_a and dE^T x_b as two (n, 3) x (3, 15) products (batched 3x3 products are slow in numpy)
+        dEx = (self.xa @ dE.reshape(15, 3).T).reshape(n, 5, 3)
+        dEtx = (self.xb @ dE.transpose(0, 2, 1).reshape(15, 3).T).reshape(n, 5, 3)
+        dnum = np.einsum("nki,ni->nk", dEx, self.xb)
         dvar = 2.0 * (
-            (Ex[None, :, 0] * dEx[:, :, 0] + Ex[None, :, 1] * dEx[:, :, 1]) * self.ib2
-            + (Etx[None, :, 0] * dEtx[:, :, 0] + Etx[None, :, 1] * dEtx[:, :, 1]) * self.ia2
+            (Ex[:, None, 0] * dEx[:, :, 0] + Ex[:, None, 1] * dEx[:, :, 1]) * self.ib2[:, None]
+            + (Etx[:, None, 0] * dEtx[:, :, 0] + Etx[:, None, 1] * dEtx[:, :, 1]) * self.ia2[:, None]
         )
-        sd = np.sqrt(var)
-        J = dnum / sd - 0.5 * num * dvar / (var * sd)
-        return J.T[:, None, :]
+        sd = np.sqrt(var)[:, None]
+        J = dnum / sd - 0.5 * num[:, None] * dvar / (var[:, None] * sd)
+        return J[:, None, :]
+
+
+_SKEW_AXES = [skew(e) for e in np.eye(3)]
 
 
 def refine_on_inliers(

@@ -6,14 +6,23 @@ from __future__ import annotations
 import math
 import statistics
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ego.pose.base import PoseConfig, PoseResult
-from ego.pose.calibration import NormalizedError, normalized_error
+from ego.pose.base import (
+    AnyFeatures,
+    PoseConfig,
+    PoseResult,
+    SampsonModel,
+    match_descriptors,
+    prepare_matches,
+)
+from ego.pose.calibration import NormalizedError, calibration_table, normalized_error
 from ego.pose.datasets import DEFAULT_N_FEATURES, PairSpec, pair_features
 from ego.pose.estimate import estimate_pose
+from ego.pose.ground_truth import Trajectory, read_trajectory, relative_pose, timing_sigma
 from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
 from ego.pose.simulated import simulated_pairs
 
@@ -32,16 +41,49 @@ class EvalRow:
     dir_err_deg: float
     t_err_m: float
     time_ms: float  # extraction of both images + estimation
+    kind: str = "orb"  # the features (`ego.pose.feature_kinds`)
+    extract_ms: float = math.nan  # extraction of both images
+    gt_matches: tuple[int, int] = (0, 0)  # (matches, of them false against the truth): `false_matches`
+
+
+# A match whose Sampson distance from the true epipolar geometry exceeds this (pixels) is false: far beyond the
+# keypoint noise of any pyramid level the estimators trust, and far beyond the ground truth's own error.
+FALSE_MATCH_PX = 10.0
+
+
+def false_matches(
+    a: AnyFeatures, b: AnyFeatures, T_ba: np.ndarray, config: PoseConfig, paper: bool = False
+) -> tuple[int, int]:
+    """(matches, false ones) of the matcher the estimators use (`config`'s, or the paper's: brute force, all
+    matches), a match being false when its Sampson distance (pixels, the two images' mean focal length) from
+    the true epipolar geometry T_ba (4, 4) exceeds FALSE_MATCH_PX. A lower bound: a false match that lies
+    along its epipolar line passes."""
+    mt = match_descriptors(
+        a.descriptors, b.descriptors, config.ratio, "bf" if paper else config.matcher,
+        one_to_one=not paper and config.one_to_one, seed=config.seed,
+    )  # fmt: skip
+    if len(mt) == 0:
+        return 0, 0
+    t = T_ba[:3, 3]
+    nt = float(np.linalg.norm(t))
+    if nt < 1e-9:
+        return len(mt), 0
+    m = prepare_matches(a, b, mt, config)
+    d = SampsonModel(m.ua, m.ub, np.ones(len(mt))).residual(T_ba[:3, :3], t / nt)[:, 0]
+    return len(mt), int(np.sum(np.abs(d) * 0.5 * (m.fa + m.fb) > FALSE_MATCH_PX))
 
 
 def evaluate_pairs(
-    pairs: list[PairSpec], methods: list[str], config: PoseConfig, n_features: int = DEFAULT_N_FEATURES
-) -> list[EvalRow]:
-    """Run every method on every pair (features extracted once per pair) and score against the truth."""
+    pairs: list[PairSpec], methods: list[str], config: PoseConfig, n_features: int = DEFAULT_N_FEATURES,
+    kind: str = "orb",
+) -> list[EvalRow]:  # fmt: skip
+    """Run every method on every pair (features of `kind` extracted once per pair) and score against the
+    truth; each row also counts the false matches of its method's matcher (`false_matches`)."""
     rows = []
     for spec in pairs:
-        fa, fb, ta, tb = pair_features(spec, n_features)
+        fa, fb, ta, tb = pair_features(spec, n_features, kind=kind)
         R_gt, t_gt = spec.T_ba[:3, :3], spec.T_ba[:3, 3]
+        counts = {p: false_matches(fa, fb, spec.T_ba, config, p) for p in (False, True)}
         gt_rot = rotation_error_deg(np.eye(3), R_gt)
         for method in methods:
             r = estimate_pose(fa, fb, method, config)
@@ -61,6 +103,9 @@ def evaluate_pairs(
                     dire,
                     terr,
                     ta + tb + r.time_ms,
+                    kind,
+                    ta + tb,
+                    counts[method == "paper"],
                 )
             )
     return rows
@@ -106,7 +151,8 @@ def summarize(
 ) -> dict[str, dict[str, Any]]:
     """Per method: pairs, accepted, refused, median/max rotation error, median/max metric translation error
     of the accepted poses, accepted poses that are wrong (`is_wrong`), AUC@5 and @10 deg (`pose_auc` of
-    `pose_error_deg`, refusals as failures), median time."""
+    `pose_error_deg`, refusals as failures), median time (in all, of extracting the two images, of the
+    estimate), and the matches of its matcher over all pairs with how many are false (`false_matches`)."""
     out: dict[str, dict[str, Any]] = {}
     for method in dict.fromkeys(r.method for r in rows):
         mine = [r for r in rows if r.method == method]
@@ -128,6 +174,10 @@ def summarize(
             "auc5": auc5,
             "auc10": auc10,
             "median_time_ms": statistics.median(r.time_ms for r in mine),
+            "median_extract_ms": statistics.median(r.extract_ms for r in mine),
+            "median_estimate_ms": statistics.median(r.time_ms - r.extract_ms for r in mine),
+            "matches": sum(r.gt_matches[0] for r in mine),
+            "false_matches": sum(r.gt_matches[1] for r in mine),
         }
     return out
 
@@ -146,6 +196,88 @@ def calibration_errors(rows: list[EvalRow], pairs: list[PairSpec]) -> list[Norma
         e = normalized_error(r.pair, r.result, T[:3, :3], T[:3, 3])
         if e is not None:
             out.append(e)
+    return out
+
+
+def calibration_by_dataset(
+    errors: list[NormalizedError], pairs: list[PairSpec]
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """`calibration_table` per data set (the folder of each pair) and per method: {dataset: {method: table}}."""
+    where = {p.name: p.dataset for p in pairs}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for ds in dict.fromkeys(where[e.name] for e in errors):
+        mine = [e for e in errors if where[e.name] == ds]
+        out[ds] = {m: calibration_table([e for e in mine if e.method == m]) for m in dict.fromkeys(e.method for e in mine)}
+    return out
+
+
+def _trajectories(pairs: list[PairSpec]) -> dict[str, tuple[PairSpec, Trajectory]]:
+    """The pairs with a timed ground-truth trajectory, by name, each with its trajectory (read once per file)."""
+    read: dict[Path, Trajectory] = {}
+    out = {}
+    for p in pairs:
+        if p.trajectory is None or p.stamps is None:
+            continue
+        if p.trajectory not in read:
+            read[p.trajectory] = read_trajectory(p.trajectory)
+        out[p.name] = (p, read[p.trajectory])
+    return out
+
+
+def ground_truth_timing(
+    errors: list[NormalizedError], pairs: list[PairSpec], sigma_s: float
+) -> list[dict[str, Any]]:
+    """For each estimate in `errors` on a pair with a timed trajectory: its rotation error and sigma (deg),
+    metric t error (m) and sigma, beside the uncertainty of the ground truth itself when each frame's stamp
+    is off by an independent error of sigma_s (s) (`ego.pose.ground_truth.timing_sigma`), and the camera's
+    speeds at the two frames. A diagnostic: it is not part of the reported sigma."""
+    timed = _trajectories(pairs)
+    out = []
+    for e in errors:
+        if e.name not in timed:
+            continue
+        spec, traj = timed[e.name]
+        assert spec.stamps is not None
+        ts = timing_sigma(traj, spec.stamps[0], spec.stamps[1], sigma_s)
+        out.append({
+            "pair": e.name, "dataset": spec.dataset, "method": e.method,
+            "rot_err_deg": e.rot_err_deg, "rot_sigma_deg": e.rot_err_deg / e.rot_z if e.rot_z > 0 else math.nan,
+            "t_err_m": e.t_err_m, "t_sigma_m": e.t_err_m / e.t_z if e.t_z > 0 else math.nan,
+            "gt_rot_sigma_deg": ts.rot_deg, "gt_t_sigma_m": ts.trans_m,
+            "angular_speed_deg_s": list(ts.angular_speed_deg_s), "linear_speed_m_s": list(ts.linear_speed_m_s),
+        })  # fmt: skip
+    return out
+
+
+def time_shift_scan(
+    rows: list[EvalRow], pairs: list[PairSpec], shifts_s: list[float]
+) -> list[dict[str, Any]]:
+    """The errors of the estimates with a covariance (as `calibration_errors`) on pairs with a timed
+    trajectory, against the ground truth read at each frame's stamp + shift (s), for each shift: count,
+    median rotation error (deg), median rotation error / sigma, median metric t error (m). A diagnostic of
+    a clock offset between the camera and the ground truth; nothing uses its minimum."""
+    timed = _trajectories(pairs)
+    if not timed:
+        return []
+    mine = [r for r in rows if r.pair in timed]
+    out = []
+    for shift in shifts_s:
+        moved = [
+            PairSpec(p.name, p.rgb_a, p.rgb_b, p.depth_a, p.depth_b, p.camera_a, p.camera_b,
+                     relative_pose(traj, p.stamps[0], p.stamps[1], shift), p.dataset)  # fmt: skip
+            for p, traj in timed.values()
+            if p.stamps is not None
+        ]
+        errs = calibration_errors(mine, moved)
+        rot = [e.rot_err_deg for e in errs]
+        z = [e.rot_z for e in errs]
+        terr = [e.t_err_m for e in errs if math.isfinite(e.t_err_m)]
+        out.append({
+            "shift_s": shift, "n": len(errs),
+            "median_rot_err_deg": statistics.median(rot) if rot else math.nan,
+            "median_rot_z": statistics.median(z) if z else math.nan,
+            "median_t_err_m": statistics.median(terr) if terr else math.nan,
+        })  # fmt: skip
     return out
 
 
@@ -195,4 +327,8 @@ def row_dict(r: EvalRow) -> dict[str, Any]:
         "translation_dir_sigma_deg": num(r.result.translation_dir_sigma_deg),
         "pose_err_deg": num(pose_error_deg(r)),
         "time_ms": round(r.time_ms, 3),
+        "features": r.kind,
+        "extract_ms": num(r.extract_ms),
+        "gt_matches": r.gt_matches[0],
+        "gt_false_matches": r.gt_matches[1],
     }

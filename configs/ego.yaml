@@ -26,7 +26,7 @@ pose_from_tracks:
   default_std_m: 0.3          # sigma of a track sent without a covariance
   max_chain_pairs: 8          # extra pairs watched to chain a camera through one already placed
   max_estimates_per_tick: 1   # full estimates per tick on average, over all pairs
-  # estimator: {window_ticks: 25, min_associations: 3, ...}   # ego/pose/from_tracks.py TrackPoseConfig
+  # estimator: {window_ticks: 25, accumulate_ticks: 25, min_associations: 3, ...}   # TrackPoseConfig, ego/pose/track_estimator.py
 state_dir: ../state
 bus:
   mode: peer

@@ -95,7 +95,7 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         out.append(
             f"**Pose registry.** {len(ok)} of {len(poses)} camera pairs got a pose ({first} from their first features "
             f"message, at most {max(p.get('attempts') or 1 for p in poses)} attempts, features every 10 s). Actual error "
-            f"over the bootstrap sigma the estimator reports: rotation median {zr[len(zr) // 2]:.1f} (max {zr[-1]:.1f}), "
+            f"over the sigma the estimator reports (from its covariance): rotation median {zr[len(zr) // 2]:.1f} (max {zr[-1]:.1f}), "
             f"translation median {zt[len(zt) // 2]:.1f} (max {zt[-1]:.1f}); the sigmas are RMS of the error's norm, so "
             f"honest ones would give medians near 0.9.")
     refused = [p for p in q["placements"] if p["pose"]["status"] != "ok"]
@@ -420,7 +420,7 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
     covs = q.get("q3_coverage", [])
     if covs:
         md += ["**Propagating the pose uncertainty.** The registry's uncertainty of a noisy pose is taken to be the injected "
-               "noise (plus the recovered pose's own bootstrap sigma). First order: J = d(ego ground position)/d(rpy, t) by "
+               "noise (plus the recovered pose's own sigma). First order: J = d(ego ground position)/d(rpy, t) by "
                "central differences; a transformed state's covariance gets J S J^T; a forecast's step-k covariance gets "
                "J_k S J_k^T with J_k at that step's mean lifted back into camera 1's frame (a pose error moves the whole "
                "track rigidly and the forecaster, working in a canonical frame, moves its forecast with it). One forecast "

@@ -296,10 +296,14 @@ class Intake:
         return {lane for lane, (start, total) in self.work.items() if total > LANE_WORK_S and now - start <= 1.0}
 
     def too_costly(self, left_s: float) -> set[str]:
-        """The lanes whose last item took longer than LANE_WORK_S and than half of `left_s`, the time left of
-        the tick's wait: not started now (their items wait for a longer wait, or the stop). Half, as the next
-        may take longer on a loaded machine and the agents' batches arrive meanwhile."""
-        return {lane for lane, spent in self.item_s.items() if spent > max(left_s / 2, LANE_WORK_S)}
+        """The lanes other than the configured agents' own whose last item took longer than LANE_WORK_S and
+        than half of `left_s`, the time left of the tick's wait: not started now (their items wait for a
+        longer wait, or the stop). Half, as the next may take longer on a loaded machine and the agents'
+        batches arrive meanwhile. An agent's own lane is never held back this way: its batches are what the
+        tick waits for, and one slow item (a garbage collection, a hostile message on its key) would
+        otherwise hold back all its later batches whenever the waits are short, as at a sped-up clock."""
+        return {lane for lane, spent in self.item_s.items()
+                if lane not in self.agent_set and spent > max(left_s / 2, LANE_WORK_S)}
 
     def current_suspects(self) -> set[str]:
         """The lanes suspect now (those whose SUSPECT_S have passed are let in again)."""

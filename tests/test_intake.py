@@ -444,6 +444,19 @@ def test_a_lane_over_its_work_budget_goes_last_and_a_costly_one_waits_for_time()
     assert intake.over_budget() == set() and intake.too_costly(0.0) == {OTHER}
 
 
+def test_an_agents_own_lane_is_never_held_back_by_one_slow_item() -> None:
+    # one 146 ms item on cam1's lane (a deep-nesting payload during a garbage collection, in the hostile-stream
+    # test) held back every later batch of the real cam1 while the waits of a 2x clock were under 0.29 s
+    clock = ManualClock()
+    intake = make_intake(clock)
+    intake.note_work("cam1", 0.146)
+    intake.note_work(OTHER, 0.146)
+    assert intake.too_costly(0.1) == {OTHER}
+    intake.receive(keys.tracks(SITE, "cam1"), batch_bytes("cam1", 0, 100), ns(T0))
+    got = intake.inbox.get(0.0, demoted=intake.over_budget(), skip=intake.too_costly(0.1))
+    assert got is not None and got[0] == "cam1"
+
+
 def test_handle_names_the_topic_a_sample_is_recorded_under() -> None:
     """A batch buffered for its tick is recorded under its key, a valid one the ego will not use (late,
     duplicate, from the future) under keys.unused(key), a refused one not at all; a sent_at more than

@@ -244,7 +244,7 @@ def tracks_pose_section(out: Path, tp: dict[str, Any]) -> list[str]:
         "'opposite') and 90 deg ('corner') apart, no background in common; an ETH/UCY crowd (held-out zara2 slice) walks "
         "through. Both worlds are recorded by `coop simulate` (simulated RGB-D detector with sigma_z = a + b z^2, Kalman "
         "tracker, 0.4 s grid) and `ego.pose.from_tracks.PoseMonitor` runs over the two cameras' recorded TrackBatches "
-        "tick by tick, as the live ego does (all tracks, coasting ones included, with the tracker's covariances). "
+        "tick by tick, as the live ego does (the visible tracks, with the tracker's covariances: `ego.track_pose.snapshot_of`). "
         f"Camera B (cam1) is turned (yaw, in place) by each angle at t = {', '.join(f'{a:g}' for a in tp.get('turns_at_s', []))} "
         "s by the simulator (one recording each, same seed as the steady one): its detections follow the new pose, so its "
         "field of view changes and its tracker drops the tracks whose detections jump past its gate and starts new ones, "

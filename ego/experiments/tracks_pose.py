@@ -27,9 +27,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
+from ego.config import PoseFromTracksConfig
 from ego.experiments import layouts
 from ego.experiments.sim_recording import SimRun
 from ego.pose.from_tracks import PoseMonitor, TrackPose, TrackPoseConfig, TrackSnapshot, log_so3
+from ego.track_pose import snapshot_of
 from shared.geometry import rotation_angle_deg
 from shared.scenario import Scenario, Turn, relative_pose
 from shared.wire import TrackBatch
@@ -37,7 +39,6 @@ from shared.wire import TrackBatch
 DISTANCE_M = 6.5  # camera to the centre of the shared area
 WORLDS = {"opposite": 180.0, "corner": 90.0}  # name -> angle between the optical axes, degrees
 CROWD_SCENE = "zara2"  # ETH/UCY held-out slice: a few to ~20 people at once
-DEFAULT_COV = 0.3**2 * np.eye(3)  # m^2, where a track has no covariance (as ego.experiments.tracks does)
 TICK_S = 0.4
 
 
@@ -56,12 +57,11 @@ def world(name: str, angle_deg: float, eth_ucy: Path, duration_s: float, turn: T
 
 
 def snapshot(batch: TrackBatch | None) -> TrackSnapshot:
-    """A recorded TrackBatch as the estimator's snapshot (DEFAULT_COV where a track has no covariance)."""
-    if batch is None or not batch.tracks:
+    """A recorded TrackBatch as the live ego gives it to its monitors (`ego.track_pose.snapshot_of`: the visible
+    tracks, the config's default covariance where a track has none)."""
+    if batch is None:
         return TrackSnapshot.empty()
-    return TrackSnapshot(np.array([tr.id for tr in batch.tracks], dtype=np.int64),
-                         np.array([tr.p for tr in batch.tracks], dtype=float),
-                         np.array([tr.cov if tr.cov is not None else DEFAULT_COV for tr in batch.tracks], dtype=float))
+    return snapshot_of(batch, PoseFromTracksConfig().default_std_m)
 
 
 @dataclass

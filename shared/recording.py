@@ -17,6 +17,7 @@ Before each new file, the oldest files of the prefix are removed to keep `max_to
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import logging
 import os
@@ -158,7 +159,7 @@ class Recorder:
         self._opened_at = 0.0
         self._last_flush = 0.0
         self._n = 0
-        self._durable = (0, 0)  # (file offset, messages) as of the last complete chunk on disk
+        self._durable: list[tuple[int, int]] = [(0, 0)]  # (file offset, messages) at each record boundary on disk
 
     @property
     def path(self) -> Path | None:
@@ -223,7 +224,7 @@ class Recorder:
         self._channels.clear()
         self._schemas.clear()
         self._opened_at = self._last_flush = time.monotonic()
-        self._durable = (0, self.messages)
+        self._durable = [(0, self.messages)]
         self._guarded(lambda: self._writer.start(profile="", library="coop"))  # type: ignore[union-attr]
 
     def _guarded(self, step: Any) -> Any:
@@ -237,28 +238,48 @@ class Recorder:
             self._abandon()
             raise RecordingError(f"{self.path}: {exc.strerror or exc}", exc.strerror or str(exc)) from None
         if self._sink.pos != before:
-            self._durable = (self._sink.pos, self.messages)
+            self._durable.append((self._sink.pos, self.messages))
         return out
 
     def _abandon(self) -> None:
-        """After a disk fault: cut the file back to its last complete record, end it properly if the disk
-        still takes 46 bytes (else a reader recovers it), close it; the messages not on disk are `lost`."""
+        """After a disk fault: cut the file back to its last record boundary where the disk still takes the
+        46 bytes of a proper ending, end it there and close it; the messages not on disk are `lost`. A full
+        disk can take a short write of the ending (the block it needs is not free), so an earlier boundary,
+        which frees that block, is tried next. When no cut can be ended (a read-only file), the file is left
+        at its last boundary, readable with recovery."""
         assert self._sink is not None
-        offset, messages = self._durable
-        self.lost += self.messages - messages
         fd = self._sink.fd
-        try:
-            os.ftruncate(fd, offset)
-            if offset > 0:
-                os.pwrite(fd, proper_ending(), offset)
-        except OSError as exc:
-            log.warning("%s: could not end the file (%s): readable with recovery", self.path, exc.strerror)
+        offset, messages = self._end_file(fd)
+        self.lost += self.messages - messages
         os.close(fd)
         if offset == 0 and self.path is not None:  # nothing reached the disk: leave no empty file behind
             self.path.unlink(missing_ok=True)
             self.files.pop()
         self._sink = None
         self._writer = None
+
+    def _end_file(self, fd: int) -> tuple[int, int]:
+        """(offset, messages) of the boundary the file was cut back to; see `_abandon`."""
+        ending = proper_ending()
+        kept = self._durable[-1]
+        for offset, messages in reversed(self._durable):
+            try:
+                os.ftruncate(fd, offset)
+            except OSError as exc:
+                log.warning("%s: could not cut the file (%s): readable with recovery", self.path, exc.strerror)
+                return kept
+            kept = (offset, messages)
+            try:
+                if offset == 0 or os.pwrite(fd, ending, offset) == len(ending):
+                    return kept
+            except OSError as exc:
+                if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+                    log.warning("%s: could not end the file (%s): readable with recovery", self.path,
+                                exc.strerror)
+                    os.ftruncate(fd, offset)
+                    return kept
+            os.ftruncate(fd, offset)  # no half ending left behind; an earlier cut frees the block it needs
+        return kept
 
     def _channel(self, topic: str, extra: ChannelSchema | None = None) -> int:
         assert self._writer is not None

@@ -226,3 +226,48 @@ def test_replay_refuses_to_overwrite_its_input_or_an_existing_file(tmp_path: Pat
     assert r.returncode == 0, r.stderr
     assert len(list(read_records(other))) > 0 and src.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.mcap", "other.mcap", "same.mcap"]
+
+
+LIMITED_WRITER = """
+import resource, sys
+from shared.recording import Recorder, RecordingError
+limit = int(sys.argv[2])
+if limit:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))  # Python ignores SIGXFSZ: writes fail with EFBIG
+rec = Recorder(sys.argv[1], prefix="t", chunk_bytes=1 << 20, flush_s=1e9, fsync=False)
+try:
+    for i in range(40):
+        rec.write("coop/demo/cam1/notes", bytes([i % 251]) * (300 + 37 * i), log_time_ns=i)
+        rec.flush()  # one chunk per message: a record boundary after each
+    rec.close()
+    print("closed", rec.messages, rec.lost)
+except RecordingError as exc:
+    print("failed", rec.messages, rec.lost, exc.reason)
+"""
+
+
+def test_a_disk_that_refuses_part_of_the_ending_leaves_a_strictly_readable_file(tmp_path: Path) -> None:
+    """The file size limit falls 20 bytes past a chunk: the next chunk's write fails and so would half of the
+    46-byte ending at that chunk, as on a full disk whose last block is taken. The file is then ended one
+    chunk earlier, and the messages it loses are counted."""
+    def write_limited(out: Path, limit: int) -> list[str]:
+        done = subprocess.run([sys.executable, "-c", LIMITED_WRITER, str(out), str(limit)], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.split()
+    free = tmp_path / "free"
+    assert write_limited(free, 0)[:2] == ["closed", "40"]
+    (whole,) = free.glob("t-*.mcap")
+    with whole.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    starts = [i.chunk_start_offset for i in summary.chunk_indexes]  # each after its predecessor's index
+    assert len(starts) == 40
+    k = 20
+    limited = tmp_path / "limited"
+    status, messages, lost, *reason = write_limited(limited, starts[k] + 20)
+    assert status == "failed" and "too large" in " ".join(reason), (status, reason)
+    (cut,) = limited.glob("t-*.mcap")
+    got = list(read_records(cut))  # strict: a proper ending, no recovery
+    assert [r.log_time_ns for r in got] == list(range(k - 1))
+    assert (int(messages), int(lost)) == (k + 1, 2)

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 from ego.forecast.registry import FORECASTERS
-from ego.pose.from_tracks import TrackPoseConfig
+from ego.pose.track_config import TrackPoseConfig
 from shared.config import (
     DEFAULT_ENDPOINT,
     BusConfig,

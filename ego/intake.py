@@ -105,6 +105,8 @@ class Intake:
         self.last_seq: dict[str, SeqState] = {}
         self.clock_offsets: dict[str, deque[float]] = {}
         self.alive: set[str] = set()
+        self.lost_at: dict[str, float] = {}  # agent -> wall time its liveliness token last went away
+        self.back: set[str] = set()  # agents whose batches arrive again after their token went away
         self.stale: set[str] = set()
         self.rejects: dict[str, tuple[float, int]] = {}  # lane -> (start of its one-second window, refusals)
         self.suspect_until: dict[str, float] = {}
@@ -156,10 +158,14 @@ class Intake:
         agent = keys.agent_of(key)
         if agent is None or agent not in self.agent_set:
             return
-        if present:
-            self.alive.add(agent)
-        else:
-            self.alive.discard(agent)
+        with self.bus_lock:  # `back` is read and replaced on the main thread
+            self.back.discard(agent)
+            if present:
+                self.alive.add(agent)
+            else:
+                self.alive.discard(agent)
+                self.lost_at[agent] = self.wall()
+        if not present:
             self.count_bus(f"agent_lost_{agent}")
 
     def count_bus(self, reason: str) -> None:
@@ -208,6 +214,9 @@ class Intake:
         buffered (the tick's forecast will use it)."""
         h = batch.header
         self.last_seen[agent] = self.wall()  # heard from, whether in time or not
+        with self.bus_lock:
+            if agent not in self.alive and recv_ns * 1e-9 > self.lost_at.get(agent, float("inf")):
+                self.back.add(agent)  # sent after its token went away (a frozen agent continued): it lives
         self.observe_clock(agent, h.sent_at, recv_ns)
         # Alignment is by grid tick, not by sequence number: a sender's bogus huge seq cannot lock out
         # the real agent, and reordered batches within the wait window are still used.
@@ -315,8 +324,10 @@ class Intake:
 
     def complete(self, tick: int) -> bool:
         """True once every live agent, but those of suspect lanes, has delivered its batch for `tick`
-        (False while no agent is live: the loop then waits out its max_wait_s)."""
-        expected = (self.alive & self.agent_set) - self.current_suspects()
+        (False while no agent is live: the loop then waits out its max_wait_s). Live: its liveliness token
+        is known, or a batch it sent arrived after the token went away (`back`: a frozen agent that
+        continued is waited for at once, not only when its token returns, which takes a few ticks)."""
+        expected = ((self.alive | self.back) & self.agent_set) - self.current_suspects()
         have = self.pending.get(tick, {})
         return bool(expected) and all(a in have for a in expected)
 
@@ -345,6 +356,9 @@ class Intake:
     def update_stale(self, now: float) -> list[str]:
         """The stale agents at wall clock `now` (sorted); one that just became stale counts `agent_stale`."""
         stale = self.stale_agents(now)
+        # an agent back without its token that falls silent again is no longer waited for
+        with self.bus_lock:
+            self.back = {a for a in self.back if now - self.last_seen.get(a, 0.0) <= self.stale_after_s}
         for a in set(stale) - self.stale:
             self.counters["agent_stale"] += 1
             log.warning("agent %s is stale (%s)", a, "liveliness lost" if a not in self.alive else "silent")

@@ -189,6 +189,43 @@ def test_complete_waits_for_every_live_agent_but_no_one_else() -> None:
     assert not intake.complete(101)
 
 
+
+def test_an_agent_whose_batches_arrive_after_its_token_went_away_is_waited_for_until_it_falls_silent() -> None:
+    """A frozen agent's token lapses; when it continues, its batches come back before its token does (a
+    few ticks): the ego waits for it again at once. A batch that arrived before the loss (the last one of
+    an agent that crashed) does not make it waited for."""
+    clock = ManualClock()
+    intake = make_intake(clock)
+    for cam in ("cam1", "cam2"):
+        intake.liveliness(keys.alive(SITE, cam), True)
+    send(intake, "cam1", 0, 100, sent_at=clock.wall(), recv_at=clock.wall())
+    clock.advance(0.4)
+    intake.liveliness(keys.alive(SITE, "cam1"), False)  # lapsed while frozen
+    send(intake, "cam2", 0, 101, current_tick=101, sent_at=clock.wall(), recv_at=clock.wall())
+    assert intake.complete(101)  # cam1 is lost: not waited for
+    clock.advance(4.0)
+    send(intake, "cam1", 1, 111, current_tick=111, sent_at=clock.wall(), recv_at=clock.wall())  # continued
+    send(intake, "cam2", 1, 112, current_tick=111, sent_at=clock.wall(), recv_at=clock.wall())
+    assert intake.back == {"cam1"} and "cam1" not in intake.alive
+    assert not intake.complete(112)  # waited for, its token not back yet
+    send(intake, "cam1", 2, 112, current_tick=111, sent_at=clock.wall(), recv_at=clock.wall())
+    assert intake.complete(112)
+    intake.liveliness(keys.alive(SITE, "cam1"), True)  # the token returns: alive as before
+    assert intake.back == set() and "cam1" in intake.alive
+    # lost again, and one batch that arrived before the loss is handled after it: not waited for
+    intake.liveliness(keys.alive(SITE, "cam1"), False)
+    send(intake, "cam1", 3, 113, current_tick=112, sent_at=clock.wall() - 0.1, recv_at=clock.wall() - 0.1)
+    assert intake.back == set()
+    clock.advance(0.1)
+    send(intake, "cam1", 4, 114, current_tick=112, sent_at=clock.wall(), recv_at=clock.wall())
+    assert intake.back == {"cam1"}
+    clock.advance(intake.stale_after_s + 0.1)  # silent again
+    intake.update_stale(clock.wall())
+    assert intake.back == set()
+    send(intake, "cam2", 2, 120, current_tick=120, sent_at=clock.wall(), recv_at=clock.wall())
+    assert intake.complete(120)
+
+
 # --- clocks ---
 
 

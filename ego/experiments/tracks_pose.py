@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from ego.config import PoseFromTracksConfig
 from ego.experiments import layouts
 from ego.experiments.sim_recording import SimRun
+from ego.pose.chi2 import chi2_quantile
 from ego.pose.from_tracks import PoseMonitor, TrackPose, TrackPoseConfig, TrackSnapshot, log_so3
 from ego.track_pose import snapshot_of
 from shared.geometry import rotation_angle_deg
@@ -167,7 +167,7 @@ def run_monitor(run: SimRun, scenario: Scenario, ego: str, other: str, config: T
         "b_tracks_kept_2s_after_turn": kept_b if turn_tick is not None else None,
         "ok_ticks_before_turn": len(pre),
         "mean_nees_ok_ticks": float(np.mean(ok_nees)) if ok_nees else None,
-        "nees_within_99": float(np.mean(np.array(ok_nees) <= chi2.ppf(0.99, 6))) if ok_nees else None,
+        "nees_within_99": float(np.mean(np.array(ok_nees) <= chi2_quantile(0.99, 6))) if ok_nees else None,
         "reference_agrees_share_before_turn": float(np.mean(ref_pre)) if ref_pre else None,
         "estimate_ms_median": float(np.median(est_ms)) if est_ms else None,
         "estimate_ms_max": float(np.max(est_ms)) if est_ms else None, "estimates": len(est_ms),

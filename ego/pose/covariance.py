@@ -26,7 +26,6 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from scipy.special import gammainc, gammaincinv
 
 from ego.pose.base import (
     DEGENERATE,
@@ -39,16 +38,7 @@ from ego.pose.base import (
     skew,
     tangent_basis,
 )
-
-
-def chi2_cdf(x: np.ndarray | float, dof: int) -> np.ndarray:
-    """P(chi2_dof < x), elementwise."""
-    return np.asarray(gammainc(0.5 * dof, 0.5 * np.maximum(np.asarray(x, float), 0.0)))
-
-
-def chi2_quantile(p: float, dof: int) -> float:
-    """x with P(chi2_dof < x) = p."""
-    return float(2.0 * gammaincinv(0.5 * dof, p))
+from ego.pose.chi2 import chi2_cdf, chi2_quantile
 
 
 def truncation_factor(gate: np.ndarray | float, dof: int) -> np.ndarray:

@@ -38,7 +38,8 @@ from ego.pose.base import (
     rotation_vector,
     tangent_basis,
 )
-from ego.pose.covariance import angle_sigma_deg, chi2_quantile, pose_covariance, unit_t_covariance
+from ego.pose.chi2 import chi2_quantile
+from ego.pose.covariance import angle_sigma_deg, pose_covariance, unit_t_covariance
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:

@@ -29,7 +29,7 @@ from ego.pose.base import (
     match_descriptors,
     prepare_matches,
 )
-from ego.pose.covariance import chi2_quantile
+from ego.pose.chi2 import chi2_quantile
 from shared.geometry import matrix_to_euler
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")

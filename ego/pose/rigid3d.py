@@ -26,10 +26,10 @@ from ego.pose.base import (
     refine_on_inliers,
     required_inliers,
 )
+from ego.pose.chi2 import chi2_quantile
 from ego.pose.covariance import (
     RigidModel,
     WhitenedModel,
-    chi2_quantile,
     depth_sigma,
     gate_for,
     mahalanobis,

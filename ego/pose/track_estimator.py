@@ -43,16 +43,13 @@ Covariance perturbation convention: R <- exp([w]x) R, t <- t + d, covariance of
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2
 
-from shared.config_loader import bounded
-from shared.errors import ConfigError
+from ego.pose.chi2 import chi2_quantile_cached, chi2_quantile_int
+from ego.pose.track_config import TrackPoseConfig
 
 NO_DATA = "no_data"
 TOO_FEW_ASSOCIATIONS = "too_few_associations"
@@ -63,67 +60,6 @@ PENDING_REASONS = (NO_DATA, TOO_FEW_ASSOCIATIONS, TOO_FEW_POINTS)
 REFUSED_REASONS = (AMBIGUOUS, DEGENERATE_MOTION)
 
 _MIN_VAR = 1e-8  # m^2: floor on a variance (a track covariance of exactly zero would make a gate infinitely tight)
-
-
-@dataclass(frozen=True)
-class TrackPoseConfig:
-    """Bounds of the pose-from-tracks estimator and monitor. Ticks are 0.4 s grid steps.
-
-    window_ticks: the association window (10 s): long enough for a walker to cover several metres.
-    fit_ticks: the history the refinement uses for the associated tracks (30 s): evidence accumulates.
-    min_common_ticks: ticks a track pair must be co-visible in the window to be a candidate (2 s).
-    min_associations: associated pairs needed to accept: the minimal fit's two plus one that confirms it.
-    min_points: co-observed positions in the fit needed to accept.
-    estimate_every_ticks: how often the monitor runs a full estimate (bounded work per tick).
-    gate_probability: the chi-square gates (shape, distance, residual) pass a true pair with this probability.
-    ambiguity_ratio: refuse when a conflicting association explains at least this share of the best's pairs.
-    max_rotation_sigma_deg, max_translation_sigma_m: 1-sigma bounds (largest direction) to accept; 1 degree
-      moves a pedestrian 10 m away by 0.17 m, about what the tracks' own noise is there.
-    max_candidates, max_hypotheses, score_ticks: work bounds (candidate pairs kept, RANSAC hypotheses scored,
-      ticks sampled from the window when scoring).
-    refine_iterations: Gauss-Newton / re-association rounds at most.
-    false_alarm_rate: the monitor's probability per tick of declaring "changed" on a steady pose.
-    monitor_ticks: the window of the monitor's chi-square test (2 s).
-    accumulate_ticks: the longer window of its second, accumulating test (10 s): a small shift of every pair,
-      within the noise of one tick, adds up over it.
-    seed: of the hypothesis sample when there are more than max_hypotheses (determinism).
-    """
-
-    window_ticks: int = bounded(25, 4, 500)
-    fit_ticks: int = bounded(75, 4, 2000)
-    min_common_ticks: int = bounded(5, 2, 500)
-    min_associations: int = bounded(3, 2, 100)
-    min_points: int = bounded(15, 3, 100000)
-    estimate_every_ticks: int = bounded(5, 1, 1000)
-    gate_probability: float = bounded(0.999, 0.5, 0.999999)
-    ambiguity_ratio: float = bounded(0.75, 0.1, 1.0)
-    max_rotation_sigma_deg: float = bounded(1.0, 0.001, 90.0)
-    max_translation_sigma_m: float = bounded(0.15, 0.001, 100.0)
-    max_candidates: int = bounded(256, 2, 10000)
-    max_hypotheses: int = bounded(64, 1, 100000)
-    score_ticks: int = bounded(8, 2, 500)
-    refine_iterations: int = bounded(4, 1, 50)
-    false_alarm_rate: float = bounded(1e-4, 1e-12, 0.5)
-    monitor_ticks: int = bounded(5, 1, 500)
-    accumulate_ticks: int = bounded(25, 1, 2000)
-    seed: int = bounded(0, 0, 2**31 - 1)
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
-            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-                raise ConfigError(f"TrackPoseConfig.{f.name}: expected a finite number, got {v!r}")
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                raise ConfigError(f"TrackPoseConfig.{f.name}: expected a value in [{lo}, {hi}], got {v}")
-        if self.fit_ticks < self.window_ticks:
-            raise ConfigError(f"TrackPoseConfig.fit_ticks: expected >= window_ticks ({self.window_ticks}), got {self.fit_ticks}")
-        if self.accumulate_ticks < self.monitor_ticks:
-            raise ConfigError(f"TrackPoseConfig.accumulate_ticks: expected >= monitor_ticks ({self.monitor_ticks}), "
-                              f"got {self.accumulate_ticks}")
-        if self.min_common_ticks > self.window_ticks:
-            raise ConfigError(f"TrackPoseConfig.min_common_ticks: expected <= window_ticks ({self.window_ticks}), "
-                              f"got {self.min_common_ticks}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,32 +156,6 @@ class TrackPose:
 def _not_ok(reason: str, detail: str, planar: bool, **kw: object) -> TrackPose:
     status = "pending" if reason in PENDING_REASONS else "refused"
     return TrackPose(status, reason, detail, planar=planar, **kw)  # type: ignore[arg-type]
-
-
-@lru_cache(maxsize=4096)
-def _chi2_isf_cached(p: float, dof: float) -> float:
-    return float(chi2.isf(p, dof))
-
-
-def _chi2_isf(p: float, dof: float) -> float:
-    """chi2.isf at dof rounded to 0.01 (cached: the monitor asks every tick)."""
-    return _chi2_isf_cached(p, round(dof, 2))
-
-
-def _chi2_ppf(p: float, dof: float) -> float:
-    return _chi2_isf(1.0 - p, dof)
-
-
-@lru_cache(maxsize=64)
-def _chi2_table(p: float, n: int) -> np.ndarray:
-    return np.concatenate([[0.0], chi2.ppf(p, np.arange(1, n + 1))])
-
-
-def _chi2_ppf_int(p: float, dof: np.ndarray) -> np.ndarray:
-    """chi2.ppf(p, dof) for integer dof arrays (0 -> 0), from a cached table."""
-    dof = np.asarray(dof, dtype=int)
-    n = int(dof.max(initial=0))
-    return _chi2_table(p, max(64, 1 << max(n, 1).bit_length()))[dof]
 
 
 # ---------------------------------------------------------------------------------------------- geometry
@@ -629,7 +539,7 @@ class TrackPoseEstimator:
         ua, ub = da / np.maximum(na, 1e-9)[..., None], db / np.maximum(nb, 1e-9)[..., None]
         var = _quad(ua, sCA[1:] + sCA[:-1]) + _quad(ub, sCB[1:] + sCB[:-1]) + _MIN_VAR
         z2 = np.where(m, (na - nb) ** 2 / var, 0.0).sum(0)
-        ok_shape = z2 <= _chi2_ppf_int(gate, m.sum(0))
+        ok_shape = z2 <= chi2_quantile_int(gate, m.sum(0))
         if ok_shape.sum() > cfg.max_candidates:  # keep those co-visible longest
             order = np.argsort(-np.where(ok_shape, common[ci, cj], -1), kind="stable")
             ok_shape = np.zeros(len(ci), bool)
@@ -666,7 +576,7 @@ class TrackPoseEstimator:
                           / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
             dof = mm.sum(0)
             distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
-            compatible = distinct & (dof >= 2) & (z2 <= _chi2_ppf_int(gate, dof))
+            compatible = distinct & (dof >= 2) & (z2 <= chi2_quantile_int(gate, dof))
             c1, c2 = np.nonzero(np.triu(compatible, 1))
             if len(c1) == 0:
                 return _not_ok(TOO_FEW_ASSOCIATIONS, f"no two of {len(ci)} candidate track pairs keep their distance in "
@@ -694,7 +604,7 @@ class TrackPoseEstimator:
                 e2 += ri**2
             e2 = np.where(sm[None], e2 / lmax[None], 0.0).sum(1)  # (H, C)
             mdof = d * sm.sum(0)  # (C,)
-            fits = (mdof[None] >= d) & (e2 <= _chi2_ppf_int(gate, mdof)[None])
+            fits = (mdof[None] >= d) & (e2 <= chi2_quantile_int(gate, mdof)[None])
             raw = fits.sum(1)
             top = np.argsort(-raw, kind="stable")[: min(8, len(raw))]
             scored = []
@@ -713,7 +623,7 @@ class TrackPoseEstimator:
             rr = np.nan_to_num(PB - PA @ R.T - t)
             m2 = np.where(both, _quad(rr, inv_spd(S)), 0.0).sum(0) * shrink
             n_dof = np.maximum(d * both.sum(0) * shrink, 1.0)
-            good = np.nonzero(m2 <= np.array([_chi2_ppf(gate, float(v)) for v in n_dof]))[0]
+            good = np.nonzero(m2 <= np.array([chi2_quantile_cached(gate, float(v)) for v in n_dof]))[0]
             return [(int(ci[c]), int(cj[c])) for c in _one_to_one(good, m2 / n_dof, conflicts)]
 
         rho, H, r, e = 0.0, np.eye(3 if planar else 6), np.zeros((0, d)), np.zeros((0, d))
@@ -736,8 +646,8 @@ class TrackPoseEstimator:
             # association window: an id the tracker later gave to someone else) leave the fit; the gate scales
             # with the median residual so that uniformly underestimated covariances do not empty it.
             e2p = np.sum(e**2, 1)
-            level = max(1.0, float(np.median(e2p)) / _chi2_ppf(0.5, d))
-            keep = e2p <= _chi2_ppf(gate, d) * level
+            level = max(1.0, float(np.median(e2p)) / chi2_quantile_cached(0.5, d))
+            keep = e2p <= chi2_quantile_cached(gate, d) * level
             # (a handful beyond the gate is what a true fit leaves: refit only for more, the work is bounded)
             if (~keep).sum() > max(3, 0.005 * len(keep)) and keep.sum() >= d + 1:
                 pts = _Points(pts.p[keep], pts.q[keep], pts.ca[keep], pts.cb[keep], pts.pair[keep], pts.tick[keep])

@@ -26,13 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ego.pose.chi2 import chi2_isf_cached, chi2_quantile_cached
 from ego.pose.track_estimator import (
     TrackPose,
     TrackPoseConfig,
     TrackPoseEstimator,
     TrackSnapshot,
-    _chi2_isf,
-    _chi2_ppf,
     log_so3,
     rotate_cov,
     skew,
@@ -227,15 +226,15 @@ class PoseMonitor:
         worst = order[:out_n]
         worst = worst[total[worst] * shrink > np.maximum(d * count[worst] * dof_shrink, 1.0)]
         failing = [int(pr) for pr in worst
-                   if total[pr] * shrink > _chi2_isf(self.alpha, max(d * int(count[pr]) * dof_shrink, 1.0))]
+                   if total[pr] * shrink > chi2_isf_cached(self.alpha, max(d * int(count[pr]) * dof_shrink, 1.0))]
         kept = order[out_n:]
         if len(kept) < 2:
             return math.nan, math.nan, math.nan, failing
-        cap = _chi2_ppf(self.config.gate_probability, d) * max(scale, 1.0)
+        cap = chi2_quantile_cached(self.config.gate_probability, d) * max(scale, 1.0)
         capped = np.bincount(idx, np.minimum(vals, cap), minlength=n)
         x = float(capped[kept].sum()) * shrink
         dof = max(d * float(count[kept].sum()) * dof_shrink, 1.0)
-        return x, _chi2_isf(self.alpha, dof), dof, failing
+        return x, chi2_isf_cached(self.alpha, dof), dof, failing
 
     def _reference(self, reference: tuple[np.ndarray, np.ndarray] | None) -> bool | None:
         if reference is None or not self._pairs:
@@ -351,7 +350,7 @@ class PoseMonitor:
         if not fresh.ok:
             return ""
         m, dof = pose_distance(fresh, self.pose, self.planar)
-        level = _chi2_isf(self.alpha, dof)
+        level = chi2_isf_cached(self.alpha, dof)
         if m <= level:
             return ""
         return self._change(since, f"the accepted pose no longer fits: a new estimate from the co-observations since "
@@ -366,7 +365,7 @@ class PoseMonitor:
         entries = list(self._window)[-window_ticks:]
         change = entries[-1].tick if entries else 0
         for e in reversed(entries):
-            if len(e.values) and float(e.values.sum()) > _chi2_ppf(self.config.gate_probability, d * len(e.values)):
+            if len(e.values) and float(e.values.sum()) > chi2_quantile_cached(self.config.gate_probability, d * len(e.values)):
                 change = e.tick
             else:
                 break
@@ -376,4 +375,4 @@ class PoseMonitor:
         """Whether `new` is within the chi-square gate (gate_probability, 6 or 3 dof) of `old` under their summed
         covariances: a refinement, not a different pose."""
         m, dof = pose_distance(new, old, self.planar)
-        return m <= _chi2_ppf(self.config.gate_probability, dof)
+        return m <= chi2_quantile_cached(self.config.gate_probability, dof)

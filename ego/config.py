@@ -113,6 +113,30 @@ class BudgetConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """The forecast regions the ego publishes (ForecastBatch v2: per forecast and step, the Mahalanobis
+    radius holding each of `targets`, ego/region_calibration.py) and their online self-calibration.
+
+    The offline radii come from the model's fit (`<model>.regions.json` beside the model file, `coop
+    fit-regions`), or, without one, from the Gaussian itself (chi-square radii). With `enabled`, every
+    published forecast is checked by where its pedestrian was seen 1..12 ticks later and the radii are scaled
+    by adaptive conformal inference (step `gamma` per check, |log scale| at most `max_log_scale`) so that
+    the long-run coverage holds under a change of scene. `regions: false` publishes none (ForecastBatch v1)."""
+
+    regions: bool = True
+    enabled: bool = True
+    gamma: float = bounded(0.005, 1e-5, 0.5)
+    targets: tuple[float, ...] = bounded((0.90, 0.95), 0.5, 0.999)
+    max_log_scale: float = bounded(2.3, 0.01, 10.0)
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.targets) <= 4:
+            raise ValueError(f"field 'targets': expected 1 to 4 coverages, got {len(self.targets)}")
+        if len(set(self.targets)) != len(self.targets):
+            raise ValueError(f"field 'targets': expected distinct coverages, got {list(self.targets)}")
+
+
+@dataclass(frozen=True)
 class FrustumConfig:
     """The view drawn for every camera in the scene channels: horizontal and vertical field of view and the
     range it reaches (the defaults are the demo's cameras: 640 x 480 pixels, f = 525 px, 14 m)."""
@@ -172,6 +196,7 @@ class EgoConfig:
     peer_egos: list[str] = field(default_factory=list)
     state_dir: str = "state"
     budget: BudgetConfig = field(default_factory=BudgetConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     def __post_init__(self) -> None:
         check_name("site", self.site)

@@ -403,7 +403,9 @@ class EgoDaemon:
         worker's, the loop's, the recording's and the from-tracks poses'."""
         disk = self.recorder.counters if self.recorder is not None else Counter()
         tracks = self.pipeline.track_poses.counters if self.pipeline.track_poses is not None else Counter()
-        return self.intake.all_counters() + self.pose.counters + self.counters + disk + tracks
+        cal = self.pipeline.calibration
+        checks = Counter(cal.counters()) if cal is not None else Counter()
+        return self.intake.all_counters() + self.pose.counters + self.counters + disk + tracks + checks
 
     def update_health(self, tick: int) -> None:
         """Build this tick's Health into `health_bytes` (served on query, published every 5th tick)."""
@@ -416,8 +418,9 @@ class EgoDaemon:
         tp = self.pipeline.track_poses
         status = health_status(stale, self.budget_status, self.intake.current_suspects(), behind, backlog_ms, silent,
                                self.disk_faults(), tp.status_parts() if tp is not None else ())
+        cal = self.pipeline.calibration
         health = build_health(self.cfg.name, tick, now, self.all_counters(), self.intake.staleness_s(now), timings,
-                              status, self.intake.agent_set)
+                              status, self.intake.agent_set, cal.coverage_map() if cal is not None else {})
         # what cannot be encoded is served as such, never an older snapshot instead
         self.health_bytes, failure = encode_health_or_failure(health, self.counters["health_failed"] + 1)
         if failure:

@@ -65,13 +65,17 @@ def saturated(values: Mapping[str, N], top: N) -> dict[str, N]:
 
 
 def build_health(name: str, tick: int, now: float, counters: Mapping[str, int], staleness_s: Mapping[str, float],
-                 timings_ms: Mapping[str, float], status: str, agents: frozenset[str] | set[str]) -> Health:
+                 timings_ms: Mapping[str, float], status: str, agents: frozenset[str] | set[str],
+                 coverage: Mapping[str, float] | None = None) -> Health:
     """The Health of ego `name` at `tick` (now: wall clock, s since the epoch, its sent_at), each map cut to
     the schema's limit by `health_map` (agents: the configured agents, whose entries go last) and its values
-    saturated at the schema's limits (COUNT_MAX, STALENESS_MAX_S, TIMING_MAX_MS)."""
+    saturated at the schema's limits (COUNT_MAX, STALENESS_MAX_S, TIMING_MAX_MS). `coverage`: running shares
+    in [0, 1] (the forecast regions' coverage per step, ego/region_calibration.py); a Health with any is
+    version 2."""
     return Health(Header(name, tick, tick, now), health_map(saturated(counters, COUNT_MAX), agents),
                   health_map(saturated(staleness_s, STALENESS_MAX_S)),
-                  health_map(saturated(timings_ms, TIMING_MAX_MS), agents), status)
+                  health_map(saturated(timings_ms, TIMING_MAX_MS), agents), status,
+                  health_map({k: min(max(v, 0.0), 1.0) for k, v in (coverage or {}).items()}))
 
 
 def encode_health_or_failure(health: Health, failures: int) -> tuple[bytes, str]:

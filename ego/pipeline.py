@@ -13,6 +13,7 @@ from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
 from ego.fusion import Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
+from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
 from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
@@ -48,6 +49,7 @@ class EgoPipeline:
         self.last_seq: dict[str, int] = {}
         tp = cfg.pose_from_tracks
         self.track_poses = TrackPoses(tp, cfg.camera, cfg.agents) if tp.enabled else None
+        self.calibration = RegionCalibration.for_ego(cfg)  # None: no regions published
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
                      deadline: float | None = None) -> TickResult:
@@ -128,9 +130,11 @@ class EgoPipeline:
                         np.asarray(c, float),
                     )
                 )
+        # every tick, forecasts or not: this tick's truths check the forecasts published before it
+        regions = None if self.calibration is None else self.calibration.step(tick, self.fusion, forecasts)
         t2 = time.perf_counter()
         inputs = sorted((a, b.header.seq) for a, b in batches.items())
-        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs)
+        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs, regions)
         self.seq += 1
         timings = {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}
         if self.track_poses is not None:

@@ -10,6 +10,7 @@ Otherwise every tick found in the agents' tracks is processed in order with all 
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 from ego.budget import BudgetPlan
@@ -79,6 +80,12 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path, force: bool = Fa
     # The live ego published a pose after processing the tick in its header: it took effect from the next
     # tick on. Apply each recorded pose at the same point, so replayed ticks see the poses live ticks saw.
     pending_poses = sorted((p for p in poses if p.camera != cfg.camera), key=lambda p: (p.header.tick, p.header.seq))
+    if live and live[0].regions is None:
+        # the live ego published no regions (calibration.regions off, or a recording older than them): nor
+        # does the replay, which reproduces it
+        cfg = replace(cfg, calibration=replace(cfg.calibration, regions=False))
+    elif live and live[0].regions is not None and live[0].regions.online != cfg.calibration.enabled:
+        cfg = replace(cfg, calibration=replace(cfg.calibration, enabled=live[0].regions.online))
     fc = cfg.forecaster
     pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), registry)
     if live:

@@ -84,8 +84,11 @@ def _rejection(payload: bytes, exc: msgspec.MsgspecError, struct: Any, name: str
         return MessageError("malformed", "payload is not a JSON object")
     if doc.get("schema") != name:
         return MessageError("wrong_schema", f"expected {name}, got {str(doc.get('schema'))[:64]!r}")
-    if doc.get("version") != 1:
-        return MessageError("version", f"{name} version {str(doc.get('version'))[:16]} is not supported (want 1)")
+    versions = _versions(struct)
+    v = doc.get("version")
+    if v not in versions:  # Python's equality, as always: true and 1.0 pass here and fail as `invalid`
+        want = " or ".join(str(x) for x in versions)
+        return MessageError("version", f"{name} version {str(v)[:16]} is not supported (want {want})")
     text = str(exc)
     if not isinstance(exc, msgspec.ValidationError):  # JSON the standard library reads but msgspec does not
         return MessageError("malformed", text[:120])  # (a lone surrogate in a string): no text a sender means
@@ -149,12 +152,20 @@ def _type_info(struct: Any) -> Any:
     return mi.type_info(struct)
 
 
+@functools.cache
+def _versions(struct: Any) -> tuple[int, ...]:
+    """The versions a message struct's `version` field admits (its Literal), (1,) if it says none."""
+    info = _type_info(struct)
+    kind = next((f.type for f in getattr(info, "fields", ()) if f.encode_name == "version"), None)
+    return tuple(sorted(int(v) for v in kind.values)) if isinstance(kind, mi.LiteralType) else (1,)
+
+
 def _container_fault(value: Any, kind: Any, where: str) -> MessageError | None:
     """A missing or unknown field of an object, or the wrong size of an array or map (too few items:
     invalid; too many: too_large), if `value` is of the container type `kind` and has one."""
     if isinstance(kind, mi.StructType) and isinstance(value, dict):
         names = [f.encode_name for f in kind.fields]
-        missing = [n for n in names if n not in value]
+        missing = [f.encode_name for f in kind.fields if f.required and f.encode_name not in value]
         if missing:
             return MessageError("invalid", f"{where}: missing field '{missing[0]}'")
         extra = [k for k in value if k not in names]

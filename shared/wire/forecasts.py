@@ -5,6 +5,13 @@ ego's own camera sees it, the tick of its last observation `obs_tick`, its `age_
 `state` {x, y, u, v} at obs_tick (m, m/s), and for ticks obs_tick + 1 ... obs_tick + PRED_STEPS the `means`
 (m) and covariances `covs` [sxx, sxy, syy] (m^2, positive semi-definite). `inputs` names the (agent, seq) of
 every TrackBatch the tick used, so a replay can use exactly those. Floats are rounded to 1e-6 on the wire.
+
+Version 2 adds calibrated regions: the batch's `regions` says for which coverages (fractions, e.g. 0.90 and
+0.95) each forecast carries `radii` (12 x C Mahalanobis radii, dimensionless: the region of coverage c at step
+k is {x : (x - mean)^T cov^-1 (x - mean) <= radii[k][c]^2}), and which calibration state made them (`online`:
+whether they are scaled online, `updates`: the checks applied so far, `scales` 12 x C: the factors applied
+to the offline radii). A batch without regions is written as version 1, byte for byte as before; both
+versions are read.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ NAME: Final = "coop.ForecastBatch"
 MAX_FORECASTS = 1024
 MAX_INPUTS = 1024
 MAX_BYTES = 2 * 1024 * 1024
+MAX_REGIONS = 4  # coverages per batch
 DESCRIPTION = ("The ego's forecasts at one tick: 12 future means (m) and covariances [sxx, sxy, syy] (m^2), "
                "ego ground frame")
 
@@ -57,6 +65,19 @@ class Forecast:
     state: np.ndarray
     means: np.ndarray
     covs: np.ndarray
+    radii: np.ndarray | None = None  # (12, C) Mahalanobis radii for the batch's `regions.coverages`
+
+
+@dataclass
+class RegionState:
+    """Which regions a batch's forecasts carry: `coverages` (C,) fractions; the calibration state that made
+    them: `online` (scaled online or the offline fit as is), `updates` (checks applied so far), `scales`
+    (12, C) factors applied to the offline radii."""
+
+    coverages: tuple[float, ...]
+    online: bool
+    updates: int
+    scales: np.ndarray
 
 
 @dataclass
@@ -65,6 +86,7 @@ class ForecastBatch:
     forecasts: list[Forecast]
     model: str
     inputs: list[tuple[str, int]] = field(default_factory=list)
+    regions: RegionState | None = None  # version 2: every forecast then has `radii`
 
 
 class InputWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
@@ -72,7 +94,10 @@ class InputWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
     seq: Count
 
 
-class ForecastWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+Radius = Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)]
+
+
+class ForecastWire(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True, gc=False):
     gid: TrackId
     sources: Annotated[list[Name], msgspec.Meta(max_length=64)]
     ego_sees: bool
@@ -83,15 +108,28 @@ class ForecastWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
                      msgspec.Meta(min_length=PRED_STEPS, max_length=PRED_STEPS)]
     covs: Annotated[list[Annotated[list[Covariance], msgspec.Meta(min_length=3, max_length=3)]],
                     msgspec.Meta(min_length=PRED_STEPS, max_length=PRED_STEPS)]
+    # version 2: 12 x C Mahalanobis radii, C = len(regions.coverages)
+    radii: Annotated[list[Annotated[list[Radius], msgspec.Meta(min_length=1, max_length=MAX_REGIONS)]],
+                     msgspec.Meta(min_length=PRED_STEPS, max_length=PRED_STEPS)] | None = None
 
 
-class ForecastBatchWire(WireHeader, forbid_unknown_fields=True, gc=False):
+class RegionsWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    coverages: Annotated[list[Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)]],
+                         msgspec.Meta(min_length=1, max_length=MAX_REGIONS)]
+    online: bool
+    updates: Count
+    scales: Annotated[list[Annotated[list[Radius], msgspec.Meta(min_length=1, max_length=MAX_REGIONS)]],
+                      msgspec.Meta(min_length=PRED_STEPS, max_length=PRED_STEPS)]
+
+
+class ForecastBatchWire(WireHeader, forbid_unknown_fields=True, omit_defaults=True, gc=False):
     schema: Literal["coop.ForecastBatch"]
-    version: Literal[1]
+    version: Literal[1, 2]
     frame: Literal["ego_ground"]
     model: Annotated[str, msgspec.Meta(max_length=64)]
     inputs: Annotated[list[InputWire], msgspec.Meta(max_length=MAX_INPUTS)]
     forecasts: Annotated[list[ForecastWire], msgspec.Meta(max_length=MAX_FORECASTS)]
+    regions: RegionsWire | None = None  # version 2 only, and then required
 
 
 SCHEMA = json_schema(ForecastBatchWire, NAME, DESCRIPTION)
@@ -132,9 +170,30 @@ def decode_forecast_batch(payload: bytes, known_senders: AbstractSet[str] | None
         i, k = divmod(int(bad[0]), PRED_STEPS)
         raise MessageError("out_of_range",
                            f"$.forecasts[{i}].covs[{k}]: covariance is not symmetric positive semi-definite")
-    out = [Forecast(f.gid, f.sources, f.ego_sees, f.obs_tick, f.age_s, state[i], means[i], covs[i])
-           for i, f in enumerate(fw)]
-    return ForecastBatch(w.header(), out, w.model, [(x.agent, x.seq) for x in w.inputs])
+    regions = _regions(w)
+    out = [Forecast(f.gid, f.sources, f.ego_sees, f.obs_tick, f.age_s, state[i], means[i], covs[i],
+                    None if f.radii is None else np.array(f.radii, dtype=float)) for i, f in enumerate(fw)]
+    return ForecastBatch(w.header(), out, w.model, [(x.agent, x.seq) for x in w.inputs], regions)
+
+
+def _regions(w: ForecastBatchWire) -> RegionState | None:
+    """The batch's RegionState (version 2), after checking that the version and the radii agree with it."""
+    r = w.regions
+    if w.version == 1:
+        if r is not None or any(f.radii is not None for f in w.forecasts):
+            raise MessageError("invalid", "$: version 1 carries no 'regions' or 'radii' (they came in version 2)")
+        return None
+    if r is None:
+        raise MessageError("invalid", "$: missing field 'regions' (required in version 2)")
+    c = len(r.coverages)
+    if any(len(row) != c for row in r.scales):
+        raise MessageError("invalid", f"$.regions.scales: expected {c} values per step (one per coverage)")
+    for i, f in enumerate(w.forecasts):
+        if f.radii is None:
+            raise MessageError("invalid", f"$.forecasts[{i}]: missing field 'radii' (required in version 2)")
+        if any(len(row) != c for row in f.radii):
+            raise MessageError("invalid", f"$.forecasts[{i}].radii: expected {c} values per step (one per coverage)")
+    return RegionState(tuple(r.coverages), r.online, r.updates, np.array(r.scales, dtype=float))
 
 
 def encode_forecast_batch(batch: ForecastBatch) -> bytes:
@@ -148,11 +207,21 @@ def encode_forecast_batch(batch: ForecastBatch) -> bytes:
         c = np.array([f.covs for f in fs], dtype=float)
         covs = round6(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1)).tolist()
         ages = round6(np.array([f.age_s for f in fs], dtype=float)).tolist()
+        radii: list[object] = [None] * n
+        if batch.regions is not None:
+            if any(f.radii is None for f in fs):
+                raise ValueError(f"refusing to encode an invalid {NAME}: a batch with regions needs every "
+                                 "forecast's radii")
+            radii = round6(np.array([f.radii for f in fs], dtype=float)).tolist()
         forecasts = [ForecastWire(int(f.gid), list(f.sources), bool(f.ego_sees), int(f.obs_tick), ages[i], state[i],
-                                  means[i], covs[i]) for i, f in enumerate(fs)]
+                                  means[i], covs[i], radii[i]) for i, f in enumerate(fs)]  # type: ignore[arg-type]
     h = batch.header
-    w = ForecastBatchWire(NAME, 1, h.sender, plain(h.seq), plain(h.tick), plain(h.sent_at), "ego_ground", batch.model,
-                          [InputWire(a, int(s)) for a, s in batch.inputs], forecasts)
+    g = batch.regions
+    regions = None if g is None else RegionsWire([float(p) for p in g.coverages], bool(g.online), int(g.updates),
+                                                 round6(np.asarray(g.scales, dtype=float)).tolist())
+    w = ForecastBatchWire(NAME, 1 if g is None else 2, h.sender, plain(h.seq), plain(h.tick), plain(h.sent_at),
+                          "ego_ground", batch.model, [InputWire(a, int(s)) for a, s in batch.inputs], forecasts,
+                          regions)
     return encode_json(w, (batch.model,), _DECODER, NAME)
 
 

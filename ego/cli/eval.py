@@ -15,9 +15,13 @@ from pathlib import Path
 
 import torch
 
+from ego.config import CalibrationConfig
+from ego.forecast.lstm_runtime import LstmForecaster
+from ego.forecast.regions import regions_for_model
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import FOLDS
-from ego.training.fold_eval import evaluate_fold, markdown_table
+from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table
+from ego.training.online_eval import online_fold, online_table
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
 
@@ -34,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-windows", type=int, default=0, help="evaluate at most this many windows per scene")
     parser.add_argument("--out-dir", type=Path, default=MODELS_DIR, help="where EVAL.md/.json and figures go")
     parser.add_argument("--name", default="EVAL", help="file stem of the Markdown/JSON outputs")
+    parser.add_argument("--online", action="store_true",
+                        help="instead: stream each test scene in time order through the ego's online calibration "
+                             "and print the coverage of its 90/95 %% regions after the first 60 s, static vs online")
+    parser.add_argument("--gamma", type=float, default=CalibrationConfig().gamma,
+                        help="--online: the ACI step per check (default: the ego's calibration.gamma)")
+    parser.add_argument("--warmup-s", type=float, default=60.0, help="--online: seconds of each scene not counted")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,15 +51,40 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--data: ETH/UCY folder not given and ../shared/data/eth_ucy not found")
     torch.set_num_threads(args.threads)
     folds = args.fold or list(FOLDS)
+    if args.online:
+        return run_online(args, folds)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, object]] = {}
     for fold in folds:
         results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,
                                       args.max_windows, args.out_dir / "figures" / f"{fold}.png")
         print(f"{fold}: {results[fold]['windows']} windows in {results[fold]['seconds']} s", flush=True)
-    table = markdown_table(results, args.samples)
+    table = markdown_table(results, args.samples) + regions_table(results)
     print(table)
     (args.out_dir / f"{args.name}.md").write_text(table)
     (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")
     print(f"wrote {args.out_dir / (args.name + '.md')}, .json and figures/")
+    return 0
+
+
+def run_online(args: argparse.Namespace, folds: list[str]) -> int:
+    """`--online`: each fold's model over its test scenes, tick by tick (ego.training.online_eval)."""
+    cal = CalibrationConfig()
+    if not 1e-5 <= args.gamma <= 0.5:
+        raise ConfigError(f"--gamma {args.gamma}: expected a value in [1e-05, 0.5]")
+    results = {}
+    for fold in folds:
+        model = args.models_dir / f"{fold}.pt"
+        if not model.is_file():
+            raise ConfigError(f"{model}: missing (run `coop train --fold {fold}`)")
+        regions = regions_for_model(model)
+        forecaster = LstmForecaster(model, n_samples=args.samples, threads=args.threads)
+        results[fold] = online_fold(forecaster, args.data, fold, regions, cal.targets, args.gamma, cal.max_log_scale,
+                                    args.warmup_s, args.seed)
+        print(f"{fold}: {'fitted' if regions else 'Gaussian'} radii, "
+              + ", ".join(f"{k} {s.checks} checks" for k, s in results[fold].items()), flush=True)
+    table = online_table(results, cal.targets, args.warmup_s)
+    print(table)
+    (args.out_dir / f"{args.name}_online.md").write_text(table)
+    print(f"wrote {args.out_dir / (args.name + '_online.md')}")
     return 0

@@ -29,6 +29,8 @@ REGIONS_SCHEMA = "coop.forecast_regions/1"
 SIGMA_COVERAGES = (1.0 - math.exp(-0.5), 1.0 - math.exp(-2.0), 1.0 - math.exp(-4.5))
 PUBLISHED_COVERAGES = (0.90, 0.95)
 FIT_COVERAGES = (*SIGMA_COVERAGES, *PUBLISHED_COVERAGES)
+# what a fit stores: those, and a grid fine enough for the density the radii imply (`region_nll`)
+STORED_COVERAGES = tuple(sorted({*FIT_COVERAGES, *(round(0.05 * i, 2) for i in range(1, 20)), 0.975, 0.99, 0.995}))
 
 
 def mahalanobis_sq(means: np.ndarray, covs: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -147,3 +149,35 @@ def regions_for_model(model_path: Path) -> Regions | None:
     if not side.is_file():
         return None
     return load_regions(side, model_path)
+
+
+def region_nll(d2: np.ndarray, covs: np.ndarray, coverages: tuple[float, ...] | np.ndarray,
+               radii: np.ndarray) -> float:
+    """Mean negative log-likelihood (nats per step) of the elliptical density the regions imply.
+
+    The density keeps each step's Gaussian ellipses as its contours and puts, between consecutive fitted
+    radii, the share of mass the fit says lies there, spread evenly over that ring's area (a 2-D ellipse of
+    squared radius t has area pi t sqrt(det cov)); beyond the largest radius, the remaining mass falls off as
+    exp(-(t - t_max) / beta) in t = d², with beta = 2 t_max / chi²(p_max) (as heavy as the fit's outer
+    radius says: 2 for a Gaussian). `d2` (W, K) squared distances, `covs` (W, K, 2, 2) m², `coverages` (C,),
+    `radii` (K, C)."""
+    d2 = np.asarray(d2, np.float64)
+    p = np.asarray(coverages, np.float64)
+    order = np.argsort(p)
+    p = p[order]
+    t = np.asarray(radii, np.float64)[:, order] ** 2  # (K, C)
+    t = np.maximum.accumulate(t, axis=1)
+    knots_t = np.concatenate([np.zeros((t.shape[0], 1)), t], axis=1)  # (K, C + 1)
+    knots_p = np.concatenate([[0.0], p])
+    width = np.maximum(np.diff(knots_t, axis=1), 1e-9)
+    ring = np.diff(knots_p)[None] / width  # (K, C) density in t on each ring
+    beta = 2.0 * t[:, -1] / (-2.0 * np.log1p(-p[-1]))  # (K,)
+    g = np.empty_like(d2)
+    for k in range(d2.shape[1]):
+        idx = np.searchsorted(knots_t[k, 1:], d2[:, k], side="left")
+        inside = idx < t.shape[1]
+        g[:, k] = np.where(inside, ring[k, np.minimum(idx, t.shape[1] - 1)],
+                           (1 - p[-1]) / beta[k] * np.exp(-(d2[:, k] - t[k, -1]) / beta[k]))
+    c = np.asarray(covs, np.float64)
+    det = np.maximum(c[..., 0, 0] * c[..., 1, 1] - c[..., 0, 1] ** 2, 1e-12)
+    return float(np.mean(-np.log(np.maximum(g, 1e-300)) + math.log(math.pi) + 0.5 * np.log(det)))

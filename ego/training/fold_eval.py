@@ -10,12 +10,22 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from ego.forecast.constant_velocity import ConstantVelocityForecaster
 from ego.forecast.lstm_runtime import load_torchscript
+from ego.forecast.regions import (
+    FIT_COVERAGES,
+    Regions,
+    gaussian_radii,
+    mahalanobis_sq,
+    region_coverage,
+    region_nll,
+    regions_for_model,
+)
 from ego.training.eth_ucy import load_split
 from ego.training.evaluate import gaussian_scores, predictive_from_samples, score_samples
 from ego.training.figures import plot_examples
@@ -51,17 +61,60 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
     truth = test.future.astype(np.float64)
     drawn = sample_windows(module, test.obs, samples, seed)
     scale = module.cov_scale.numpy().astype(np.float64)
-    scores = score_samples(drawn, truth, scale, best_of)
+    scores: dict[str, Any] = dict(score_samples(drawn, truth, scale, best_of))
     cv_means, cv_covs = ConstantVelocityForecaster.load(cv_path).forecast(test.obs.astype(np.float64))
     scores["constant_velocity"] = gaussian_scores(cv_means, cv_covs, truth)
+    means, covs = predictive_from_samples(drawn, False, scale)
+    regions = regions_for_model(model_path)
+    if regions is not None:
+        scores["regions"] = region_scores(means, covs, truth, regions)
+        cv_d2 = mahalanobis_sq(cv_means, cv_covs, truth)
+        scores["regions"]["cv_gaussian"] = {f"{p:.4f}": float(np.mean(cv_d2 <= r * r))
+                                            for p, r in zip(FIT_COVERAGES, gaussian_radii(FIT_COVERAGES)[0])}
     result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores,
                                  "seconds": round(time.perf_counter() - t0, 1)}
-    means, covs = predictive_from_samples(drawn, False, scale)
     pick = np.random.default_rng(seed).choice(len(test), size=min(4, len(test)), replace=False)
     figure.parent.mkdir(parents=True, exist_ok=True)
     plot_examples(figure, f"{fold}: {samples} MC-dropout samples, calibrated", test.obs[pick],
                   truth[pick], means[pick], covs[pick], cv_means[pick])
     return result
+
+
+def region_scores(means: np.ndarray, covs: np.ndarray, truth: np.ndarray, regions: Regions) -> dict[str, Any]:
+    """Coverage at FIT_COVERAGES of the fitted regions and of the Gaussian's own ellipses, and the NLL of the
+    density the regions imply (nats per step), for `means` (W, 12, 2), `covs` (W, 12, 2, 2), `truth` (W, 12, 2)."""
+    d2 = mahalanobis_sq(means, covs, truth)
+    fitted = region_coverage(d2, regions.radii_for(FIT_COVERAGES)).mean(0)
+    gauss = region_coverage(d2, gaussian_radii(FIT_COVERAGES)).mean(0)
+    return {"calibrated": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, fitted)},
+            "gaussian": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, gauss)},
+            "nll": region_nll(d2, covs, regions.coverages, regions.radii)}
+
+
+def regions_table(results: dict[str, dict[str, object]]) -> str:
+    """Coverage of the calibrated regions beside the Gaussian ellipses', and their NLL beside the
+    constant-velocity Gaussian's, per scene (folds without a regions fit are left out)."""
+    names = " / ".join(f"{100 * p:.1f}" for p in FIT_COVERAGES)
+    rows = [f"| scene | regions cov {names} % | Gaussian cov {names} % | CV cov {names} % | within ±3 % "
+            "| regions NLL | LSTM Gaussian NLL | CV NLL |", "|---|---|---|---|---|---|---|---|"]
+    for fold, r in results.items():
+        s = r["scores"]
+        assert isinstance(s, dict)
+        g = s.get("regions")
+        if g is None:
+            continue
+        cal = [g["calibrated"][f"{p:.4f}"] for p in FIT_COVERAGES]
+        gau = [g["gaussian"][f"{p:.4f}"] for p in FIT_COVERAGES]
+        cv = [g["cv_gaussian"][f"{p:.4f}"] for p in FIT_COVERAGES]
+        ok = sum(abs(c - p) <= 0.03 for c, p in zip(cal, FIT_COVERAGES))
+        rows.append(f"| {fold} | {' / '.join(f'{100 * c:.1f}' for c in cal)} | "
+                    f"{' / '.join(f'{100 * c:.1f}' for c in gau)} | {' / '.join(f'{100 * c:.1f}' for c in cv)} | "
+                    f"{ok} of 5 | {g['nll']:.3f} | {s['calibrated']['nll']:.3f} | "
+                    f"{s['constant_velocity']['nll']:.3f} |")
+    head = ("\nCalibrated regions (Mahalanobis radii per step fitted on each fold's validation split, "
+            "`coop fit-regions`) on the test windows; NLL of the density the regions imply (ego/forecast/regions.py "
+            "`region_nll`), nats per step.\n\n")
+    return head + "\n".join(rows) + "\n" if len(rows) > 2 else ""
 
 
 def markdown_table(results: dict[str, dict[str, object]], samples: int) -> str:

@@ -157,7 +157,7 @@ def _versions(struct: Any) -> tuple[int, ...]:
     """The versions a message struct's `version` field admits (its Literal), (1,) if it says none."""
     info = _type_info(struct)
     kind = next((f.type for f in getattr(info, "fields", ()) if f.encode_name == "version"), None)
-    return tuple(sorted(int(v) for v in kind.values)) if isinstance(kind, mi.LiteralType) else (1,)
+    return tuple(sorted(v for v in kind.values if isinstance(v, int))) if isinstance(kind, mi.LiteralType) else (1,)
 
 
 def _container_fault(value: Any, kind: Any, where: str) -> MessageError | None:

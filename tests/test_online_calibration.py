@@ -1,0 +1,81 @@
+"""Online self-calibration (ego/forecast/online_calibration.py): ACI on the radius under a shift of scene."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ego.forecast.online_calibration import OnlineCalibration, PendingForecasts, aci_update
+from ego.forecast.regions import gaussian_radii
+
+TARGETS = (0.90, 0.95)
+
+
+def test_aci_update_moves_the_log_scale_by_gamma_times_miss_minus_alpha_and_clips() -> None:
+    s = aci_update(np.zeros((12, 2)), np.array([0, 0, 3]), np.array([[True, False], [True, True], [False, False]]),
+                   np.array([0.1, 0.05]), 0.01, 2.0)
+    np.testing.assert_allclose(s[0], [0.01 * (0.9 + 0.9), 0.01 * (-0.05 + 0.95)])
+    np.testing.assert_allclose(s[3], [-0.001, -0.0005])
+    assert np.all(s[[1, 2, *range(4, 12)]] == 0)
+    assert aci_update(np.full((12, 2), 1.99), np.array([5]), np.array([[True, True]]), np.array([0.1, 0.05]), 1.0,
+                      2.0)[5].tolist() == [2.0, 2.0]
+
+
+def stream(cal: OnlineCalibration, sigma: np.ndarray, peds: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Feeds `cal` len(sigma) ticks: each tick every pedestrian is forecast (mean off the truth by a
+    Gaussian error of sd sigma[t] m, published covariance I) and its truth checks the forecasts before.
+    Returns the hits and checks (per step and target) counted over the second half."""
+    rng = np.random.default_rng(seed)
+    T = len(sigma)
+    truth = rng.normal(size=(peds, T + 13, 2)).cumsum(1) * 0.3
+    half = None
+    for t in range(T):
+        if t == T // 2:
+            half = (cal.hits.copy(), cal.checks.copy())
+        cal.observe(t, {g: truth[g, t] for g in range(peds)}, set(range(peds)))
+        for g in range(peds):
+            means = truth[g, t + 1: t + 13] + rng.normal(size=(12, 2)) * sigma[t]
+            cal.publish(g, t, means, np.tile(np.eye(2), (12, 1, 1)))
+    assert half is not None
+    return cal.hits - half[0], cal.checks - half[1]
+
+
+def test_aci_holds_the_target_coverage_after_a_shift_the_static_radii_miss() -> None:
+    # the offline radii are right for errors of sd 1 m; after the first 100 ticks the scene shifts to sd 1.8 m
+    sigma = np.concatenate([np.full(100, 1.0), np.full(700, 1.8)])
+    base = gaussian_radii(TARGETS)
+    static_hits, checks = stream(OnlineCalibration(base, TARGETS, adapt=False), sigma, 20, 4)
+    online = OnlineCalibration(base, TARGETS, gamma=0.005)
+    online_hits, checks2 = stream(online, sigma, 20, 4)
+    assert (checks == checks2).all() and checks.min() > 5000
+    static_cov = static_hits.sum(0) / checks.sum()
+    online_cov = online_hits.sum(0) / checks.sum()
+    want = 1 - np.exp(-0.5 * base[0] ** 2 / 1.8**2)  # what the unscaled radii hold of sd 1.8 m errors
+    np.testing.assert_allclose(static_cov, want, atol=0.01)
+    assert np.all(static_cov < np.array(TARGETS) - 0.15)
+    assert np.all(np.abs(online_cov - np.array(TARGETS)) < 0.01), online_cov
+    np.testing.assert_allclose(online.scales(), 1.8, rtol=0.2)  # the radii grew as the errors did
+
+
+def test_same_stream_same_state() -> None:
+    sigma = np.full(60, 1.3)
+    a, b = OnlineCalibration(gaussian_radii(TARGETS), TARGETS), OnlineCalibration(gaussian_radii(TARGETS), TARGETS)
+    stream(a, sigma, 5, 9)
+    stream(b, sigma, 5, 9)
+    assert a.updates == b.updates > 0 and np.array_equal(a.log_scale, b.log_scale)
+
+
+def test_pending_forecasts_are_bounded_and_forget_ended_tracks() -> None:
+    p = PendingForecasts(limit=30)
+    z, c, r = np.zeros((12, 2)), np.tile(np.eye(2), (12, 1, 1)), np.ones((12, 2))
+    for t in range(10):
+        for g in range(5):
+            p.add(g, t, z, c, r)
+    assert len(p.items) == 30 and min(k[1] for k in p.items) == 4  # the oldest went first
+    p.forget({0, 1})
+    assert {k[0] for k in p.items} == {0, 1}
+    steps, misses = p.check(10, {0: np.array([0.5, 0.0]), 1: np.array([3.0, 0.0])})
+    # tick 10 checks the forecasts of ticks 4..9 at steps 6..1 (index 5..0); gid 1's truth is outside radius 1
+    assert sorted(steps.tolist()) == sorted([5, 4, 3, 2, 1, 0] * 2)
+    assert misses[:6].sum() == 0 and misses[6:].all()
+    p.check(4 + 12, {})
+    assert min(k[1] for k in p.items) == 5  # a forecast whose last step has passed is dropped

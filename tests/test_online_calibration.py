@@ -70,12 +70,20 @@ def test_pending_forecasts_are_bounded_and_forget_ended_tracks() -> None:
     for t in range(10):
         for g in range(5):
             p.add(g, t, z, c, r)
-    assert len(p.items) == 30 and min(k[1] for k in p.items) == 4  # the oldest went first
+    # a limit of 30 forecasts keeps 2 tracks' rings of 12 (limit // 12 tracks): a new track pushes out the one
+    # whose newest forecast is oldest, so of 5 tracks forecast every tick the last two forecast are left
+    assert len(p.rows) == 2 and p.keys() == [(3, 9), (4, 9)]
+    p = PendingForecasts(limit=120)
+    for t in range(4, 10):
+        for g in range(5):
+            p.add(g, t, z, c, r)
     p.forget({0, 1})
-    assert {k[0] for k in p.items} == {0, 1}
+    assert {k[0] for k in p.keys()} == {0, 1} and len(p.keys()) == 12
     steps, misses = p.check(10, {0: np.array([0.5, 0.0]), 1: np.array([3.0, 0.0])})
     # tick 10 checks the forecasts of ticks 4..9 at steps 6..1 (index 5..0); gid 1's truth is outside radius 1
     assert sorted(steps.tolist()) == sorted([5, 4, 3, 2, 1, 0] * 2)
     assert misses[:6].sum() == 0 and misses[6:].all()
     p.check(4 + 12, {})
-    assert min(k[1] for k in p.items) == 5  # a forecast whose last step has passed is dropped
+    assert min(k[1] for k in p.keys()) == 5  # a forecast whose last step has passed is dropped
+    p.check(9 + 12, {})
+    assert p.keys() == [] and p.rows == {}  # and a track left without any

@@ -18,8 +18,6 @@ they come: no clock and no randomness, so a replay that feeds the same ticks get
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from ego.forecast.regions import mahalanobis_sq
@@ -40,53 +38,90 @@ def aci_update(log_scale: np.ndarray, steps: np.ndarray, misses: np.ndarray, alp
     return np.clip(out, -bound, bound)
 
 
-@dataclass
-class _Pending:
-    means: np.ndarray  # (12, 2) m
-    covs: np.ndarray  # (12, 2, 2) m^2
-    radii: np.ndarray  # (12, C) the radii published with it
-
-
-@dataclass
 class PendingForecasts:
-    """Published forecasts by (gid, obs_tick) until the truth of their last step has come; at most `limit`
-    (the oldest obs_tick goes first beyond it)."""
+    """Published forecasts by (gid, obs_tick) until the truth of their last step has come: per track a ring
+    of 12 slots (obs_tick mod 12), in arrays, so a tick's checks are a few vectorised operations; at most
+    `limit` forecasts (limit // 12 tracks; beyond it, the track whose newest forecast is oldest goes)."""
 
-    limit: int = MAX_PENDING
-    items: dict[tuple[int, int], _Pending] = field(default_factory=dict)
+    def __init__(self, limit: int = MAX_PENDING, coverages: int = 2) -> None:
+        self.max_rows = max(1, limit // PRED_STEPS)
+        self.rows: dict[int, int] = {}  # gid -> row
+        self.free: list[int] = []
+        self._alloc(0, coverages)
+
+    def _alloc(self, n: int, c: int) -> None:
+        self.obs = np.full((n, PRED_STEPS), -1, np.int64)  # obs_tick per slot, -1: empty
+        self.means = np.zeros((n, PRED_STEPS, PRED_STEPS, 2))
+        self.covs = np.zeros((n, PRED_STEPS, PRED_STEPS, 2, 2))
+        self.radii = np.zeros((n, PRED_STEPS, PRED_STEPS, c))
+
+    def _grow(self) -> None:
+        old = (self.obs, self.means, self.covs, self.radii)
+        n = len(self.obs)
+        size = min(max(8, 2 * n), self.max_rows)
+        self._alloc(size, self.radii.shape[-1])
+        for new, a in zip((self.obs, self.means, self.covs, self.radii), old):
+            new[:n] = a
+        self.free = list(range(size - 1, n - 1, -1)) + self.free
+
+    def keys(self) -> list[tuple[int, int]]:
+        """(gid, obs_tick) of every forecast kept, sorted."""
+        return sorted((g, int(t)) for g, r in self.rows.items() for t in self.obs[r] if t >= 0)
 
     def add(self, gid: int, obs_tick: int, means: np.ndarray, covs: np.ndarray, radii: np.ndarray) -> None:
-        """Keeps one forecast (a later one of the same (gid, obs_tick) replaces it)."""
-        self.items[(gid, obs_tick)] = _Pending(np.asarray(means, np.float64), np.asarray(covs, np.float64),
-                                               np.asarray(radii, np.float64))
-        if len(self.items) > self.limit:
-            for key in sorted(self.items, key=lambda k: (k[1], k[0]))[: len(self.items) - self.limit]:
-                del self.items[key]
+        """Keeps one forecast: means (12, 2) m, covs (12, 2, 2) m^2, the radii (12, C) published with it (a
+        later one of the same (gid, obs_tick) replaces it)."""
+        if obs_tick < 0:
+            raise ValueError(f"obs_tick {obs_tick}: expected a tick >= 0")
+        row = self.rows.get(gid)
+        if row is None:
+            if not self.free and len(self.obs) < self.max_rows:
+                self._grow()
+            if not self.free:  # full: the track whose newest forecast is the oldest goes
+                gone = min(self.rows, key=lambda g: (int(self.obs[self.rows[g]].max()), g))
+                self._drop(gone)
+            row = self.free.pop()
+            self.rows[gid] = row
+        slot = obs_tick % PRED_STEPS
+        self.obs[row, slot] = obs_tick
+        self.means[row, slot] = means
+        self.covs[row, slot] = covs
+        self.radii[row, slot] = radii
+
+    def _drop(self, gid: int) -> None:
+        row = self.rows.pop(gid)
+        self.obs[row] = -1
+        self.free.append(row)
 
     def check(self, tick: int, truths: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """The checks the truths of `tick` (gid -> position (2,) m, same frame as the forecasts) make: horizon
-        indices (M,) and misses (M, C), in (gid, obs_tick) order. Drops forecasts whose last step is at or
-        before `tick`."""
-        keys, steps = [], []
-        for key in sorted(self.items):
-            k = tick - key[1] - 1
-            if 0 <= k < PRED_STEPS and key[0] in truths:
-                keys.append(key)
-                steps.append(k)
-        misses = np.zeros((0, 0), bool)
-        if keys:
-            at = [(self.items[key], k) for key, k in zip(keys, steps)]
-            d2 = mahalanobis_sq(np.array([p.means[k] for p, k in at]), np.array([p.covs[k] for p, k in at]),
-                                np.array([truths[key[0]] for key in keys], np.float64))
-            misses = d2[:, None] > np.array([p.radii[k] for p, k in at]) ** 2
-        for key in [k for k in self.items if k[1] + PRED_STEPS <= tick]:
-            del self.items[key]
-        return np.array(steps, np.intp), misses
+        indices (M,) and misses (M, C), in (gid, slot) order. Drops forecasts whose last step is at or before
+        `tick`, and tracks left without any."""
+        gids = sorted(g for g in truths if g in self.rows)
+        steps = np.zeros(0, np.intp)
+        misses = np.zeros((0, self.radii.shape[-1]), bool)
+        if gids:
+            rows = np.array([self.rows[g] for g in gids], np.intp)
+            obs = self.obs[rows]
+            k = tick - obs - 1
+            ok = (obs >= 0) & (k >= 0) & (k < PRED_STEPS)
+            i, slot = np.nonzero(ok)
+            if len(i):
+                r, kk = rows[i], k[i, slot]
+                truth = np.array([truths[g] for g in gids], np.float64)[i]
+                d2 = mahalanobis_sq(self.means[r, slot, kk], self.covs[r, slot, kk], truth)
+                steps = kk.astype(np.intp)
+                misses = d2[:, None] > self.radii[r, slot, kk] ** 2
+        used = self.obs >= 0
+        self.obs[used & (self.obs + PRED_STEPS <= tick)] = -1
+        for g in [g for g, r in self.rows.items() if not (self.obs[r] >= 0).any()]:
+            self._drop(g)
+        return steps, misses
 
     def forget(self, alive: set[int]) -> None:
         """Drops the forecasts of tracks not in `alive` (ended: their truth will never come)."""
-        for key in [k for k in self.items if k[0] not in alive]:
-            del self.items[key]
+        for g in [g for g in self.rows if g not in alive]:
+            self._drop(g)
 
 
 class OnlineCalibration:
@@ -109,7 +144,8 @@ class OnlineCalibration:
         self.checks = np.zeros(PRED_STEPS, np.int64)  # per step
         self.hits = np.zeros_like(base, dtype=np.int64)  # per step and target: truths inside
         self.updates = 0  # checks applied so far: names the state a forecast was published with
-        self.pending = PendingForecasts(limit)
+        self.pending = PendingForecasts(limit, len(self.targets))
+        self._radii = self.base.copy()
 
     def scales(self) -> np.ndarray:
         """(12, C) factors applied to the base radii now."""
@@ -128,6 +164,7 @@ class OnlineCalibration:
             np.add.at(self.hits, steps, (~misses).astype(np.int64))
             if self.adapt:
                 self.log_scale = aci_update(self.log_scale, steps, misses, self.alpha, self.gamma, self.bound)
+                self._radii = self.base * np.exp(self.log_scale)
             self.updates += len(steps)
         if alive is not None:
             self.pending.forget(alive)
@@ -135,9 +172,8 @@ class OnlineCalibration:
 
     def publish(self, gid: int, obs_tick: int, means: np.ndarray, covs: np.ndarray) -> np.ndarray:
         """Keeps a forecast for checking and returns the radii (12, C) published with it."""
-        r = self.radii()
-        self.pending.add(gid, obs_tick, means, covs, r)
-        return r
+        self.pending.add(gid, obs_tick, means, covs, self._radii)
+        return self._radii.copy()
 
     def coverage(self) -> np.ndarray:
         """(12, C) running share of checked truths inside the published regions (NaN where none was checked)."""

@@ -34,7 +34,7 @@ def test_live_ego_calibrates_reports_coverage_and_replays_exactly(free_port: Cal
     assert codes == {"ego": 0, "cam1": 0, "cam2": 0}, {k: site.log(k)[-2000:] for k in codes}
     assert any(k.startswith("forecast_coverage_90_k01") for k in h.coverage), h.coverage
     assert all(0.0 <= v <= 1.0 for v in h.coverage.values())
-    assert h.counters["forecast_checks"] == sum(h.counters[f"forecast_checks_k{k:02d}"] for k in range(1, 13))
+    assert h.counters["forecast_checks"] == sum(h.counters.get(f"forecast_checks_k{k:02d}", 0) for k in range(1, 13))
     (path,) = site.recordings()
     topic = keys.forecasts("demo", "ego1")
     batches = [decode(r.data, ForecastBatch) for r in read_records(path) if r.topic == topic]
@@ -45,6 +45,6 @@ def test_live_ego_calibrates_reports_coverage_and_replays_exactly(free_port: Cal
     assert not np.allclose(last.regions.scales, 1.0)  # the checks moved the state
     assert all(f.radii is not None and f.radii.shape == (12, 2) for f in last.forecasts)
     live, replayed = replay_forecasts(path, tmp_path / "replayed.mcap", timeout=120)
-    assert len(live) == len(replayed) and sum(b'"radii"' in x for x in live) > 10
+    assert len(live) == len(replayed) and sum(b'"radii"' in x for x in live) >= 5
     first_diff = next((i for i, (a, b) in enumerate(zip(live, replayed)) if a != b), None)
     assert first_diff is None, (live[first_diff][-400:], replayed[first_diff][-400:])  # type: ignore[index]

@@ -87,3 +87,26 @@ def test_pending_forecasts_are_bounded_and_forget_ended_tracks() -> None:
     assert min(k[1] for k in p.keys()) == 5  # a forecast whose last step has passed is dropped
     p.check(9 + 12, {})
     assert p.keys() == [] and p.rows == {}  # and a track left without any
+
+
+def test_streamed_scene_adapts_where_the_static_radii_are_off() -> None:
+    """`coop eval --online`'s streaming (ego/training/online_eval.py) on a synthetic scene: walkers whose
+    velocity wanders by 0.3 m/s a tick, forecast by constant velocity with a covariance far too small."""
+    from ego.forecast.constant_velocity import ConstantVelocityForecaster
+    from ego.training.online_eval import stream_scene
+
+    rng = np.random.default_rng(11)
+    rows = []
+    for ped in range(12):
+        start = int(rng.integers(0, 40))
+        v = rng.normal(size=2)
+        p = rng.normal(size=2) * 5
+        for t in range(start, start + 150):
+            v = v + rng.normal(size=2) * 0.3
+            p = p + v * 0.4
+            rows.append((10.0 * t, ped, *p))
+    cv = ConstantVelocityForecaster(np.tile(0.01 * np.eye(2), (12, 1, 1)) * np.arange(1, 13)[:, None, None])
+    s = stream_scene(cv, np.array(rows), gaussian_radii(TARGETS), TARGETS, 0.02, 2.3, warmup_s=20.0)
+    assert s.checks > 5000 and s.windows > 500 and s.ade > 0.3
+    assert np.all(s.coverage["static"] < 0.5)  # the covariance is much too small
+    assert np.all(np.abs(s.coverage["online"] - np.array(TARGETS)) < 0.03), s.coverage

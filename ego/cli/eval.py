@@ -51,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--data: ETH/UCY folder not given and ../shared/data/eth_ucy not found")
     torch.set_num_threads(args.threads)
     folds = args.fold or list(FOLDS)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
     if args.online:
         return run_online(args, folds)
-    args.out_dir.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, object]] = {}
     for fold in folds:
         results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,

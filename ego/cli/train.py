@@ -1,10 +1,11 @@
-"""train the MC-dropout LSTM forecaster on ETH/UCY, export TorchScript
+"""train the MC-dropout LSTM (or social) forecaster on ETH/UCY, export TorchScript
 
 `coop train` trains the LSTM forecaster on ETH/UCY and exports TorchScript files to ego/models/
 (`ego.training.runs.train_model` per model). `--fold eth` trains without the eth scene (train/val of that fold); `--all-folds` does the five folds one
 after another; `--default` trains the shipped default on every source's train split (validated on every
 source's val split). Each run writes `<name>.pt` (TorchScript) and `<name>.card.json` (what it was
-trained on, with which settings, and its loss history).
+trained on, with which settings, and its loss history). `--kind social` trains the social forecaster
+(ego.training.social_model) on scene windows instead, per fold, writing `social_<fold>.pt` and its card.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import torch
 
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import FOLDS
-from ego.training.runs import train_model
+from ego.training.runs import train_model, train_social_model
+from ego.training.social_train import SocialConfig
 from ego.training.train import TrainConfig
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT, default_data_dir
@@ -27,6 +29,19 @@ from shared.paths import PROJECT_ROOT, default_data_dir
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = TrainConfig()
+    sd = SocialConfig()
+    parser.add_argument("--kind", choices=("lstm", "social"), default="lstm",
+                        help="which forecaster to train (default %(default)s)")
+    parser.add_argument("--social-size", type=int, default=sd.social,
+                        help="social: attention key/value size (default %(default)s)")
+    parser.add_argument("--radius", type=float, default=sd.radius,
+                        help="social: neighbours within this many metres count (default %(default)s)")
+    parser.add_argument("--neighbours", type=int, default=sd.max_neighbours,
+                        help="social: the K nearest neighbours per window (default %(default)s)")
+    parser.add_argument("--neighbour-dropout", type=float, default=sd.neighbour_dropout,
+                        help="social: probability to hide a neighbour in a training batch (default %(default)s)")
+    parser.add_argument("--gate-init", type=float, default=sd.gate_init,
+                        help="social: initial logit of the context gate (default %(default)s)")
     parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
                         help="ETH/UCY folder (default ../shared/data/eth_ucy)")
     parser.add_argument("--fold", choices=FOLDS, action="append", help="train without this scene (repeatable)")
@@ -77,6 +92,16 @@ def run(args: argparse.Namespace) -> int:
                       mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if args.kind == "social":
+        if args.neighbours < 0 or args.radius <= 0 or not 0.0 <= args.neighbour_dropout < 1.0:
+            raise ConfigError("coop train --kind social: expected --neighbours >= 0, --radius > 0 and "
+                              "0 <= --neighbour-dropout < 1")
+        scfg = SocialConfig(args.social_size, args.radius, args.neighbours, args.neighbour_dropout, args.gate_init)
+        for name in names:
+            train_social_model(name, args.data, cfg, scfg, args.out_dir, args.checkpoint_dir, resume=args.resume,
+                               max_windows=args.max_windows, calibration_samples=args.calibration_samples,
+                               threads=args.threads, command=command, log=_prefixed(f"social_{name}"))
+        return 0
     for name in names:
         train_model(name, args.data, cfg, args.out_dir, args.checkpoint_dir, resume=args.resume,
                     max_windows=args.max_windows, calibration_samples=args.calibration_samples,

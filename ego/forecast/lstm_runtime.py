@@ -1,4 +1,5 @@
-"""The MC-dropout LSTM forecaster coop-ego runs: a TorchScript file, P pedestrians x N samples per call."""
+"""The MC-dropout LSTM forecaster coop-ego runs: a TorchScript file, P pedestrians x N samples per call; and its
+social sibling, whose P rows of a call are one scene at one time (each row sees the others as neighbours)."""
 
 from __future__ import annotations
 
@@ -86,3 +87,13 @@ class LstmForecaster:
                 out = self.module.deterministic(x)[:, 0]
         params = out.numpy().astype(np.float64)
         return params[..., 0:2], params_to_covs(params)
+
+
+class SocialForecaster(LstmForecaster):
+    """The social forecaster (ego.training.social_model, `coop train --kind social`) over its TorchScript file:
+    the same methods and shapes as the LSTM's, but the P rows of one `forecast` call must be ONE SCENE AT ONE
+    TIME (every pedestrian of the tick, including those not due, whose outputs the caller discards): a row's
+    forecast depends on the other rows within the model's radius."""
+
+    name = "social"
+    scene_batch = True  # the caller puts every neighbour of the scene in the batch

@@ -45,14 +45,26 @@ def _lstm(path: Path, samples: int, threads: int) -> Forecaster:
     return LstmForecaster(path, n_samples=samples, threads=threads)
 
 
+def _social(path: Path, samples: int, threads: int) -> Forecaster:
+    if samples < 1:
+        raise ConfigError(f"forecaster.n_samples {samples}: expected an integer >= 1")
+    if threads < 1:
+        raise ConfigError(f"forecaster.threads {threads}: expected an integer >= 1")
+    from ego.forecast.lstm_runtime import SocialForecaster
+
+    return SocialForecaster(path, n_samples=samples, threads=threads)
+
+
 FORECASTERS: dict[str, ForecasterKind] = {
     "constant_velocity": ForecasterKind("cv_default.json", _constant_velocity),
     "lstm": ForecasterKind("default.pt", _lstm),
+    "social": ForecasterKind("social_default.pt", _social),
 }
 
 
 def default_model_path(kind: str) -> Path:
-    """The shipped file for `kind` (e.g. ego/models/cv_default.json, ego/models/default.pt)."""
+    """The shipped file for `kind` (e.g. ego/models/cv_default.json, ego/models/default.pt; the social kind's
+    social_default.pt is not shipped yet: its config names a fold file, e.g. ego/models/social_zara1.pt)."""
     return MODELS_DIR / FORECASTERS[kind].default_model
 
 
@@ -60,7 +72,8 @@ def make_forecaster(kind: str, model_path: str | None, n_samples: int, threads: 
     """A forecaster of `kind` (a name in FORECASTERS).
 
     `model_path`: its model file (the CV fit JSON, the TorchScript file); None takes the shipped default.
-    `n_samples`: MC-dropout samples per pedestrian (lstm only); `threads`: torch intra-op threads (lstm).
+    `n_samples`: MC-dropout samples per pedestrian (lstm, social); `threads`: torch intra-op threads (lstm,
+    social).
     """
     if kind not in FORECASTERS:
         raise ConfigError(f"forecaster.kind '{kind}': expected one of {', '.join(FORECASTERS)}")

@@ -2,8 +2,10 @@
 
 For a fold, `ego/models/<fold>.pt` forecasts the test windows with N MC-dropout samples; the scores are ADE/FDE
 of the predictive mean, Gaussian NLL per step and 1/2-sigma ellipse coverage, beside the constant-velocity
-baseline (`cv_<fold>.json`) on the same windows, and best-of-K as an oracle. `markdown_table` lays the folds
-out as the per-scene table.
+baseline (`cv_<fold>.json`) on the same windows, and best-of-K as an oracle. When `social_<fold>.pt` exists,
+the social forecaster is scored on the same windows too, each window with its neighbours from the scene
+(`scene_windows`: the other pedestrians over the same 8 observed frames). `markdown_table` lays the folds
+out as the per-scene table (with the social columns when every fold has them).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from ego.training.eth_ucy import load_split
 from ego.training.evaluate import gaussian_scores, predictive_from_samples, score_samples
 from ego.training.figures import plot_examples
 from ego.training.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
+from ego.training.scene_windows import load_scene_split
 from shared.errors import ConfigError
 
 
@@ -30,6 +33,20 @@ def sample_windows(module: torch.jit.ScriptModule, obs: np.ndarray, n: int, seed
     with torch.inference_mode():
         for i in range(0, len(obs), batch):
             out.append(module(torch.as_tensor(obs[i : i + batch]), n).numpy().astype(np.float64))
+    return np.concatenate(out, 0)
+
+
+def sample_scene_windows(module: torch.jit.ScriptModule, obs: np.ndarray, neighbours: np.ndarray, mask: np.ndarray,
+                         n: int, seed: int, batch: int = 64) -> np.ndarray:
+    """MC-dropout samples (W, N, 12, 5) of a social module for scene windows (`obs` (W, 8, 4), `neighbours`
+    (W, K, 8, 4), `mask` (W, K, 8)), `batch` windows x N samples per call."""
+    torch.manual_seed(seed)
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(obs), batch):
+            s = slice(i, i + batch)
+            out.append(module.scene_samples(torch.as_tensor(obs[s]), torch.as_tensor(neighbours[s]),
+                                            torch.as_tensor(mask[s]), n, True).numpy().astype(np.float64))
     return np.concatenate(out, 0)
 
 
@@ -45,17 +62,27 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
         if not p.is_file():
             raise ConfigError(f"{p}: missing (run `coop train --fold {fold}` and `coop fit-cv`)")
     module = load_torchscript(model_path)
-    test = load_split(data, fold, "test")
+    social_path = models_dir / f"social_{fold}.pt"
+    scene = load_scene_split(data, fold, "test") if social_path.is_file() else None
+    test = scene.windows if scene is not None else load_split(data, fold, "test")
     if max_windows and len(test) > max_windows:
-        test = test.subset(np.random.default_rng(seed).permutation(len(test))[:max_windows])
+        pick_w = np.random.default_rng(seed).permutation(len(test))[:max_windows]
+        test = test.subset(pick_w)
+        scene = scene.subset(pick_w) if scene is not None else None
     truth = test.future.astype(np.float64)
     drawn = sample_windows(module, test.obs, samples, seed)
     scale = module.cov_scale.numpy().astype(np.float64)
     scores = score_samples(drawn, truth, scale, best_of)
     cv_means, cv_covs = ConstantVelocityForecaster.load(cv_path).forecast(test.obs.astype(np.float64))
     scores["constant_velocity"] = gaussian_scores(cv_means, cv_covs, truth)
+    if scene is not None:
+        social = load_torchscript(social_path)
+        s_drawn = sample_scene_windows(social, scene.windows.obs, scene.neighbours, scene.mask, samples, seed)
+        s_scale = social.cov_scale.numpy().astype(np.float64)
     result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores,
                                  "seconds": round(time.perf_counter() - t0, 1)}
+    if scene is not None:
+        result["social"] = score_samples(s_drawn, truth, s_scale, best_of)
     means, covs = predictive_from_samples(drawn, False, scale)
     pick = np.random.default_rng(seed).choice(len(test), size=min(4, len(test)), replace=False)
     figure.parent.mkdir(parents=True, exist_ok=True)
@@ -66,9 +93,11 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
 
 def markdown_table(results: dict[str, dict[str, object]], samples: int) -> str:
     """The per-scene table (and the average over scenes) as Markdown."""
+    social = all("social" in r for r in results.values())
     rows = ["| scene | windows | LSTM ADE/FDE | CV ADE/FDE | LSTM NLL | CV NLL | LSTM cov 1σ/2σ | CV cov 1σ/2σ "
-            "| raw cov 2σ | paper-variant cov 2σ | best-of-20 ADE/FDE |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| raw cov 2σ | paper-variant cov 2σ | best-of-20 ADE/FDE |"
+            + (" Social ADE/FDE | Social NLL | Social cov 1σ/2σ | Social best-of-20 ADE/FDE |" if social else ""),
+            "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|---|" if social else "")]
     keys = ("ade", "fde", "nll", "cov1", "cov2")
     acc: dict[str, list[float]] = {}
     for fold, r in results.items():
@@ -77,6 +106,11 @@ def markdown_table(results: dict[str, dict[str, object]], samples: int) -> str:
         c, v, raw, paper = s["calibrated"], s["constant_velocity"], s["raw"], s["spread_only"]
         bo = s.get("best_of", {"ade": float("nan"), "fde": float("nan")})
         vals = [*(c[k] for k in keys), *(v[k] for k in keys), raw["cov2"], paper["cov2"], bo["ade"], bo["fde"]]
+        if social:
+            sc = r["social"]
+            assert isinstance(sc, dict)
+            sbo = sc.get("best_of", {"ade": float("nan"), "fde": float("nan")})
+            vals += [*(sc["calibrated"][k] for k in keys), sbo["ade"], sbo["fde"]]
         for i, x in enumerate(vals):
             acc.setdefault(str(i), []).append(x)
         rows.append(_row(fold, str(r["windows"]), vals))
@@ -85,11 +119,17 @@ def markdown_table(results: dict[str, dict[str, object]], samples: int) -> str:
     head = (f"Per-scene test windows (leave one scene out), predictive mean and calibrated covariance from "
             f"N = {samples} MC-dropout samples; nominal coverage {100 * NOMINAL_1SIGMA:.1f} % / "
             f"{100 * NOMINAL_2SIGMA:.1f} %. NLL in nats per step. 'raw': total variance before calibration; "
-            f"'paper variant': spread of the sample means only. Best-of-20 is an oracle metric.\n\n")
+            f"'paper variant': spread of the sample means only. Best-of-20 is an oracle metric."
+            + (" Social: the social forecaster (calibrated, same windows, neighbours from the scene's same 8 "
+               "observed frames)." if social else "") + "\n\n")
     return head + "\n".join(rows) + "\n"
 
 
 def _row(name: str, windows: str, v: list[float]) -> str:
-    return (f"| {name} | {windows} | {v[0]:.3f}/{v[1]:.3f} | {v[5]:.3f}/{v[6]:.3f} | {v[2]:.3f} | {v[7]:.3f} "
-            f"| {100 * v[3]:.1f}/{100 * v[4]:.1f} % | {100 * v[8]:.1f}/{100 * v[9]:.1f} % | {100 * v[10]:.1f} % "
-            f"| {100 * v[11]:.1f} % | {v[12]:.3f}/{v[13]:.3f} |")
+    row = (f"| {name} | {windows} | {v[0]:.3f}/{v[1]:.3f} | {v[5]:.3f}/{v[6]:.3f} | {v[2]:.3f} | {v[7]:.3f} "
+           f"| {100 * v[3]:.1f}/{100 * v[4]:.1f} % | {100 * v[8]:.1f}/{100 * v[9]:.1f} % | {100 * v[10]:.1f} % "
+           f"| {100 * v[11]:.1f} % | {v[12]:.3f}/{v[13]:.3f} |")
+    if len(v) > 14:  # the social columns
+        row += (f" {v[14]:.3f}/{v[15]:.3f} | {v[16]:.3f} | {100 * v[17]:.1f}/{100 * v[18]:.1f} % "
+                f"| {v[19]:.3f}/{v[20]:.3f} |")
+    return row

@@ -1,7 +1,8 @@
 """One training run of `coop train`: a fold's windows, training, calibration, the TorchScript file and its card.
 
 `train_model` writes `<name>.pt` (TorchScript) and `<name>.card.json` (what it was trained on, with which
-settings, and its loss history) to the output folder.
+settings, and its loss history) to the output folder; `train_social_model` the same for the social
+forecaster (`social_<fold>.pt`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,11 @@ import torch
 
 from ego.training.eth_ucy import Windows, load_all_sources, load_split
 from ego.training.lstm_model import LstmEncoderDecoder
+from ego.training.scene_windows import load_scene_split
+from ego.training.social_model import SocialEncoderDecoder
+from ego.training.social_train import SocialConfig, fit_social_cov_scale, scene_tensors, train_social
 from ego.training.train import TrainConfig, canonical_tensors, export_torchscript, fit_cov_scale, train
+from shared.errors import ConfigError
 
 
 def fold_data(data: Path, name: str) -> tuple[Windows, Windows, str]:
@@ -68,6 +73,55 @@ def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoi
         "history": state.history,
     }
     (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=1) + "\n")
+    log(f"wrote {out} ({out.stat().st_size // 1024} KB), best epoch {state.best_epoch + 1}, "
+        f"val NLL {state.best_val:.4f}, {time.perf_counter() - t0:.0f} s")
+    return out
+
+
+def train_social_model(name: str, data: Path, cfg: TrainConfig, scfg: SocialConfig, out_dir: Path,
+                       checkpoint_dir: Path, resume: bool = False, max_windows: int = 0,
+                       calibration_samples: int = 50, threads: int = 1, command: str = "",
+                       log: Callable[[str], None] = print) -> Path:
+    """As `train_model`, for the social forecaster on scene windows of fold `name` (not 'default'): writes
+    `social_<name>.pt` and `social_<name>.card.json`; checkpoints in `checkpoint_dir`/social_<name>."""
+    if name == "default":
+        raise ConfigError("coop train --kind social: train folds (--fold/--all-folds), not --default")
+    t0 = time.perf_counter()
+    tr = load_scene_split(data, name, "train", scfg.max_neighbours)
+    va = load_scene_split(data, name, "val", scfg.max_neighbours)
+    if max_windows > 0:
+        gen = torch.Generator()
+        if len(tr) > max_windows:
+            tr = tr.subset(torch.randperm(len(tr), generator=gen.manual_seed(cfg.seed))[:max_windows].numpy())
+        if len(va) > max_windows:
+            va = va.subset(torch.randperm(len(va), generator=gen.manual_seed(cfg.seed + 1))[:max_windows].numpy())
+    described = f"{name}/train, {name}/val (scene windows)"
+    log(f"{len(tr)} train / {len(va)} val windows ({described}); {asdict(cfg)}; {asdict(scfg)}; "
+        f"data {time.perf_counter() - t0:.1f} s")
+    train_t, val_t = scene_tensors(tr, scfg.radius), scene_tensors(va, scfg.radius)
+    log(f"neighbours within {scfg.radius} m per window: train {float(train_t.usable.sum(1).float().mean()):.2f}, "
+        f"val {float(val_t.usable.sum(1).float().mean()):.2f}")
+    torch.manual_seed(cfg.seed)
+    model = SocialEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout, scfg.social, scfg.radius,
+                                 scfg.max_neighbours, scfg.gate_init)
+    stem = f"social_{name}"
+    state = train_social(model, train_t, val_t, cfg, scfg, checkpoint_dir / stem, resume=resume, log=log)
+    if calibration_samples > 0:
+        scale = fit_social_cov_scale(model, val_t, calibration_samples, cfg.seed)
+        model.get_buffer("cov_scale").copy_(scale)
+        log("covariance scale on val (2-sigma coverage 86.5 %): " + " ".join(f"{s:.2f}" for s in scale.tolist()))
+    out = out_dir / f"{stem}.pt"
+    export_torchscript(model, out)
+    card = {
+        "model": stem, "kind": "social", "file": out.name, "trained_on": described,
+        "train_windows": len(tr), "val_windows": len(va), "config": asdict(cfg), "social": asdict(scfg),
+        "best_epoch": state.best_epoch + 1, "best_val_nll": state.best_val, "epochs_run": state.epoch,
+        "gate": float(torch.sigmoid(model.gate.detach())),
+        "cov_scale": model.get_buffer("cov_scale").tolist(), "calibration_samples": calibration_samples,
+        "threads": threads, "seconds": round(time.perf_counter() - t0, 1), "command": command,
+        "history": state.history,
+    }
+    (out_dir / f"{stem}.card.json").write_text(json.dumps(card, indent=1) + "\n")
     log(f"wrote {out} ({out.stat().st_size // 1024} KB), best epoch {state.best_epoch + 1}, "
         f"val NLL {state.best_val:.4f}, {time.perf_counter() - t0:.0f} s")
     return out

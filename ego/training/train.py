@@ -249,7 +249,7 @@ def fit_cov_scale(
     return q / CHI2_2D_2SIGMA
 
 
-def export_torchscript(model: LstmEncoderDecoder, path: Path) -> None:
+def export_torchscript(model: torch.nn.Module, path: Path) -> None:
     """Scripts and saves `model` as a self-contained TorchScript file."""
     model.eval()
     with warnings.catch_warnings():

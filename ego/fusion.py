@@ -165,6 +165,23 @@ def filled_windows(ticks: np.ndarray, present: np.ndarray, pos: np.ndarray, vel:
     return np.concatenate([at[:, 1:], v], axis=2)
 
 
+def padded_backward(present: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """Windows (P, T, 4) {x, y, u, v} from the samples present (P, T) bool (the last column True), positions
+    (P, T, 2) m and velocities (P, T, 2) m/s: the run of samples ending at the last column is kept; the steps
+    before it are its first sample extrapolated backward at its velocity (constant velocity)."""
+    t = present.shape[1]
+    col = np.arange(t)
+    # first column of the run ending at the last one: one after the last absent column
+    gap = np.where(~present, col, -1).max(axis=1) + 1  # (P,)
+    rows = np.arange(len(present))
+    p0, v0 = pos[rows, gap], vel[rows, gap]
+    back = (col[None, :] - gap[:, None]).astype(float)[..., None] * STEP_S  # <= 0 before the run
+    inside = (col[None, :] >= gap[:, None])[..., None]
+    out_pos = np.where(inside, pos, p0[:, None] + v0[:, None] * back)
+    out_vel = np.where(inside, vel, v0[:, None])
+    return np.concatenate([out_pos, out_vel], axis=2)
+
+
 class _TickAssignment:
     """One tick's assignment of observations to global-track rows, built agent by agent.
 
@@ -412,6 +429,23 @@ class TrackFusion:
         self._last[s] = -1
         self._slot[gid] = s
         return s
+
+    def scene_rows(self, tick: int, obs_steps: int, exclude: set[int]) -> np.ndarray:
+        """Observed-state rows (Q, obs_steps, 4) {x, y, u, v} of the tracks within the age limit that are not
+        in `exclude` (the due ones): what a social forecaster needs of the pedestrians not due for a forecast
+        themselves (a short or broken history). Each row is the run of consecutive samples ending at the
+        track's last tick, padded backward by constant velocity from the run's first sample
+        (`padded_backward`)."""
+        gids = [g for g in sorted(self.tracks)
+                if g not in exclude and tick - self.tracks[g].last_tick <= self.max_age_ticks]
+        if not gids:
+            return np.zeros((0, obs_steps, 4))
+        slots = np.array([self._slot[g] for g in gids], np.int64)
+        last = self._last[slots]
+        ticks = last[:, None] + np.arange(-obs_steps + 1, 1)
+        at = ticks % self._ring
+        present = (self._stamp[slots[:, None], at] == ticks) & (ticks >= (last - self._ring + 1)[:, None])
+        return padded_backward(present, self._pos[slots[:, None], at], self._vel[slots[:, None], at])
 
     def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last

@@ -111,9 +111,15 @@ class EgoPipeline:
             due = chosen
         if due:
             obs = np.stack([arr for _, arr in due]).astype(np.float32)
+            if getattr(self.forecaster, "scene_batch", False):
+                # a social forecaster sees the batch as the scene: the pedestrians not due (short history)
+                # join it as extra rows, padded backward by constant velocity; their forecasts are dropped
+                extra = self.fusion.scene_rows(tick, OBS_STEPS, {tr.gid for tr, _ in due})
+                obs = np.concatenate([obs, extra.astype(np.float32)])
             tf = time.perf_counter()
             means, covs = self.forecaster.forecast(obs, seed=tick_seed(self.cfg.forecaster.seed, tick),
                                                    samples=samples)
+            means, covs = means[: len(due)], covs[: len(due)]
             self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
             for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]

@@ -1,8 +1,9 @@
 """The social forecaster: scene windows from annotation files, neighbour dependence of the model (and the
-plain LSTM's independence), TorchScript round trip and the runtime kind."""
+plain LSTM's independence), TorchScript round trip, the runtime kind, and the ego's scene batch."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import TypeVar
 
@@ -10,12 +11,17 @@ import numpy as np
 import pytest
 import torch
 
+from ego.config import EgoConfig, FusionConfig
 from ego.forecast.registry import make_forecaster
+from ego.fusion import padded_backward
+from ego.pipeline import EgoPipeline, tick_seed
+from ego.pose_registry import PoseRegistry
 from ego.training.eth_ucy import cut_windows, read_annotations, windows_from_positions
 from ego.training.lstm_model import LstmEncoderDecoder
 from ego.training.scene_windows import cut_scene_windows
 from ego.training.social_model import SocialEncoderDecoder
 from ego.training.train import export_torchscript
+from shared.wire import Header, Track, TrackBatch
 
 
 def walkers(frames: int = 30, n: int = 4, spacing: float = 1.0) -> np.ndarray:
@@ -158,3 +164,48 @@ def test_social_kind_rejects_bad_values(tmp_path: Path) -> None:
         make_forecaster("social", __file__, n_samples=0, threads=1)
     with pytest.raises(ConfigError, match="not a loadable TorchScript"):
         make_forecaster("social", __file__, n_samples=4, threads=1)
+
+
+def test_padded_backward_extends_the_last_run_at_constant_velocity() -> None:
+    present = np.array([[True, False, False, True, True], [True] * 5])
+    pos = np.arange(5.0)[None, :, None] * np.array([1.0, 0.5])[None, None] + np.zeros((2, 1, 1))
+    vel = np.broadcast_to(np.array([2.0, 1.0]), (2, 5, 2)).copy()
+    out = padded_backward(present, pos, vel)
+    # row 0: the run is columns 3-4; columns 0-2 go back from column 3 at (2, 1) m/s, 0.4 s a step
+    np.testing.assert_allclose(out[0, :3, 0:2], [[3.0 - 3 * 0.8, 1.5 - 3 * 0.4], [3.0 - 2 * 0.8, 1.5 - 0.8],
+                                                 [3.0 - 0.8, 1.5 - 0.4]])
+    np.testing.assert_allclose(out[0, 3:, 0:2], pos[0, 3:])
+    np.testing.assert_allclose(out[1, :, 0:2], pos[1])  # a full run is kept as it is
+
+
+def _batch(k: int, with_second: bool) -> dict[str, TrackBatch]:
+    tracks = [Track(1, np.array([0.5, 0.2, 4.0 + 0.4 * k]), np.array([0, 0, 1.0]), 0.01 * np.eye(3), True)]
+    if with_second and k >= 5:  # a second pedestrian, 1 m beside the first, seen for 3 ticks: not due
+        tracks.append(Track(2, np.array([1.5, 0.2, 4.2 + 0.4 * k]), np.array([0, 0, 1.0]), 0.01 * np.eye(3), True))
+    return {"cam2": TrackBatch(Header("cam2", k, 100 + k, 1.0), tracks)}
+
+
+def test_pipeline_puts_pedestrians_not_due_in_a_social_batch(tmp_path: Path) -> None:
+    model = trained_like(SocialEncoderDecoder(hidden=16, embed=16, social=8))
+    path = tmp_path / "social_x.pt"
+    export_torchscript(model, path)
+    cfg = EgoConfig(fusion=FusionConfig(state_uncertainty=False))
+    cfg = replace(cfg, budget=replace(cfg.budget, enabled=False))
+    means = {}
+    for second in (False, True):
+        fc = make_forecaster("social", str(path), n_samples=4, threads=1)
+        pipe = EgoPipeline(cfg, fc, PoseRegistry("cam2"))
+        for k in range(8):
+            result = pipe.process_tick(100 + k, _batch(k, second))
+        (f,) = result.batch.forecasts  # only the due pedestrian is published
+        assert f.gid == 1 or not second
+        means[second] = f.means
+        if second:
+            # what the model got: the due row and the other pedestrian's 3 samples padded backward
+            due = np.stack([arr for _, arr in pipe.fusion.due(107, 8)])
+            extra = pipe.fusion.scene_rows(107, 8, {1})
+            assert len(due) == 1 and extra.shape == (1, 8, 4)
+            expect, _ = fc.forecast(np.concatenate([due, extra]).astype(np.float32),
+                                    seed=tick_seed(cfg.forecaster.seed, 107), samples=4)
+            np.testing.assert_allclose(f.means, expect[0], rtol=1e-6, atol=1e-6)
+    assert np.abs(means[True] - means[False]).max() > 1e-4  # the neighbour not due changed the forecast

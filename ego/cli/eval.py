@@ -4,7 +4,9 @@
 (`ego.training.fold_eval`). For each fold, `ego/models/<fold>.pt` forecasts the fold's test windows with N
 MC-dropout samples; the table gives ADE/FDE of the predictive mean, Gaussian NLL per step and 1/2-sigma
 ellipse coverage, the constant-velocity baseline (`cv_<fold>.json`) on the same windows, and best-of-20 as
-an oracle column. Writes EVAL.md, EVAL.json and one PNG of example forecasts per fold.
+an oracle column. When every evaluated fold also has `social_<fold>.pt` (`coop train --kind social`), the
+social forecaster's columns (ADE/FDE, NLL, coverage, best-of-20) follow, on the same windows with their
+neighbours from the scene. Writes EVAL.md, EVAL.json and one PNG of example forecasts per fold.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from shared.paths import default_data_dir
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
                         help="ETH/UCY folder (default ../shared/data/eth_ucy)")
-    parser.add_argument("--models-dir", type=Path, default=MODELS_DIR, help="where <fold>.pt and cv_<fold>.json are")
+    parser.add_argument("--models-dir", type=Path, default=MODELS_DIR, help="where <fold>.pt, cv_<fold>.json (and social_<fold>.pt) are")
     parser.add_argument("--fold", choices=FOLDS, action="append", help="only these folds (default: all five)")
     parser.add_argument("--samples", type=int, default=100, help="MC-dropout samples per window (N)")
     parser.add_argument("--best-of", type=int, default=20, help="oracle best-of-K column (0: none)")

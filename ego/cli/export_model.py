@@ -1,7 +1,7 @@
 """re-export TorchScript forecasters with the current module code, same weights
 
 `coop export-model [PATH ...]`: `ego.training.train.reexport_torchscript` on each file (default: every
-ego/models/*.pt). The weights, the calibration (`cov_scale`) and the sizes are read from the file itself;
+ego/models/*.pt but the social forecaster's social_*.pt, another module). The weights, the calibration (`cov_scale`) and the sizes are read from the file itself;
 only the scripted code changes, so a change of `LstmEncoderDecoder` that keeps its function reaches the
 shipped files without retraining. Prints each file's largest deviation of the deterministic forecast on
 a few straight walks, new file against old (0 or float rounding when the function is unchanged).
@@ -21,11 +21,12 @@ from shared.errors import ConfigError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("paths", type=Path, nargs="*", help="TorchScript files (default: ego/models/*.pt)")
+    parser.add_argument("paths", type=Path, nargs="*", help="TorchScript files (default: ego/models/*.pt but social_*.pt)")
 
 
 def run(args: argparse.Namespace) -> int:
-    paths = args.paths or sorted(MODELS_DIR.glob("*.pt"))
+    # the social files (social_*.pt) hold another module: this re-export is the LSTM's
+    paths = args.paths or sorted(p for p in MODELS_DIR.glob("*.pt") if not p.name.startswith("social_"))
     obs = torch.zeros(4, 8, 4)
     obs[:, :, 0] = torch.arange(8) * 0.5
     obs[:, :, 2] = 1.25

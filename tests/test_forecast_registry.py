@@ -62,10 +62,10 @@ def test_a_kind_added_to_the_table_is_configured_built_and_run(tmp_path: Path,
     np.testing.assert_allclose(f.covs, np.broadcast_to(0.25 * np.eye(2), (12, 2, 2)))
     # without its entry the same file is refused, and the message lists what the table holds
     monkeypatch.delitem(FORECASTERS, "stand_still")
-    with pytest.raises(ConfigError, match=r"forecaster\.kind: expected one of \['constant_velocity', 'lstm'\], "
+    with pytest.raises(ConfigError, match=r"forecaster\.kind: expected one of \['constant_velocity', 'lstm', 'social'\], "
                                           r"got 'stand_still'"):
         load_ego_config(cfg_file)
-    with pytest.raises(ConfigError, match="forecaster.kind 'stand_still': expected one of constant_velocity, lstm"):
+    with pytest.raises(ConfigError, match="forecaster.kind 'stand_still': expected one of constant_velocity, lstm, social"):
         make_forecaster("stand_still", fc.model, 1, 1)
 
 

@@ -93,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if args.kind == "social":
+        if args.default:
+            raise ConfigError("coop train --kind social: train folds (--fold/--all-folds), not --default")
         if args.neighbours < 0 or args.radius <= 0 or not 0.0 <= args.neighbour_dropout < 1.0:
             raise ConfigError("coop train --kind social: expected --neighbours >= 0, --radius > 0 and "
                               "0 <= --neighbour-dropout < 1")

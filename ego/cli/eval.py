@@ -49,6 +49,11 @@ def run(args: argparse.Namespace) -> int:
         results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,
                                       args.max_windows, args.out_dir / "figures" / f"{fold}.png")
         print(f"{fold}: {results[fold]['windows']} windows in {results[fold]['seconds']} s", flush=True)
+        ab = results[fold].get("social_ablation")
+        if isinstance(ab, dict):
+            w, h = ab["neighbours"], ab["hidden"]
+            print(f"{fold}: social, dropout off: ADE/FDE {w['ade']:.3f}/{w['fde']:.3f} with neighbours, "
+                  f"{h['ade']:.3f}/{h['fde']:.3f} with them hidden", flush=True)
     table = markdown_table(results, args.samples)
     print(table)
     (args.out_dir / f"{args.name}.md").write_text(table)

@@ -21,7 +21,7 @@ from ego.forecast.lstm_runtime import load_torchscript
 from ego.training.eth_ucy import load_split
 from ego.training.evaluate import gaussian_scores, predictive_from_samples, score_samples
 from ego.training.figures import plot_examples
-from ego.training.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA
+from ego.training.metrics import NOMINAL_1SIGMA, NOMINAL_2SIGMA, ade_fde
 from ego.training.scene_windows import load_scene_split
 from shared.errors import ConfigError
 
@@ -48,6 +48,23 @@ def sample_scene_windows(module: torch.jit.ScriptModule, obs: np.ndarray, neighb
             out.append(module.scene_samples(torch.as_tensor(obs[s]), torch.as_tensor(neighbours[s]),
                                             torch.as_tensor(mask[s]), n, True).numpy().astype(np.float64))
     return np.concatenate(out, 0)
+
+
+def neighbour_ablation(module: torch.jit.ScriptModule, obs: np.ndarray, neighbours: np.ndarray, mask: np.ndarray,
+                       truth: np.ndarray, batch: int = 512) -> dict[str, dict[str, float]]:
+    """ADE/FDE (m) of a social module's deterministic pass (dropout off) with the windows' neighbours and with
+    every neighbour hidden (mask False): what the social context adds to the mean."""
+    out: dict[str, dict[str, float]] = {}
+    for name, m in (("neighbours", mask), ("hidden", np.zeros_like(mask))):
+        parts = []
+        with torch.inference_mode():
+            for i in range(0, len(obs), batch):
+                s = slice(i, i + batch)
+                parts.append(module.scene_samples(torch.as_tensor(obs[s]), torch.as_tensor(neighbours[s]),
+                                                  torch.as_tensor(m[s]), 1, False)[:, 0, :, 0:2].numpy())
+        ade, fde = ade_fde(np.concatenate(parts).astype(np.float64), truth)
+        out[name] = {"ade": ade, "fde": fde}
+    return out
 
 
 def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of: int, seed: int,
@@ -83,6 +100,7 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
                                  "seconds": round(time.perf_counter() - t0, 1)}
     if scene is not None:
         result["social"] = score_samples(s_drawn, truth, s_scale, best_of)
+        result["social_ablation"] = neighbour_ablation(social, scene.windows.obs, scene.neighbours, scene.mask, truth)
     means, covs = predictive_from_samples(drawn, False, scale)
     pick = np.random.default_rng(seed).choice(len(test), size=min(4, len(test)), replace=False)
     figure.parent.mkdir(parents=True, exist_ok=True)

@@ -32,7 +32,8 @@ bus:
   mode: peer
   listen: ["tcp/127.0.0.1:7447"]
 forecaster:
-  kind: lstm                # MC-dropout LSTM (ego/models/default.pt); or constant_velocity
+  kind: lstm                # MC-dropout LSTM (ego/models/default.pt); or constant_velocity; or social
+                            # (with model: ../ego/models/social_<fold>.pt, no social default shipped)
   n_samples: 50
   threads: 2
   seed: 7

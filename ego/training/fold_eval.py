@@ -69,7 +69,8 @@ def neighbour_ablation(module: torch.jit.ScriptModule, obs: np.ndarray, neighbou
 
 def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of: int, seed: int,
                   max_windows: int, figure: Path) -> dict[str, object]:
-    """Scores of `models_dir`/<fold>.pt (`samples` MC-dropout samples per window, best-of-`best_of`) and of
+    """Scores of `models_dir`/<fold>.pt (`samples` MC-dropout samples per window, best-of-`best_of`), of
+    social_<fold>.pt if present (as `social`, and its `social_ablation`) and of
     cv_<fold>.json on the test windows of `fold` (at most `max_windows`, 0: all, a `seed`ed subset), and a
     PNG of four example forecasts at `figure`. Returns {windows, samples, scores, seconds}."""
     t0 = time.perf_counter()
@@ -96,11 +97,11 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
         social = load_torchscript(social_path)
         s_drawn = sample_scene_windows(social, scene.windows.obs, scene.neighbours, scene.mask, samples, seed)
         s_scale = social.cov_scale.numpy().astype(np.float64)
-    result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores,
-                                 "seconds": round(time.perf_counter() - t0, 1)}
+    result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores}
     if scene is not None:
         result["social"] = score_samples(s_drawn, truth, s_scale, best_of)
         result["social_ablation"] = neighbour_ablation(social, scene.windows.obs, scene.neighbours, scene.mask, truth)
+    result["seconds"] = round(time.perf_counter() - t0, 1)
     means, covs = predictive_from_samples(drawn, False, scale)
     pick = np.random.default_rng(seed).choice(len(test), size=min(4, len(test)), replace=False)
     figure.parent.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,7 @@ from ego.fusion import padded_backward
 from ego.pipeline import EgoPipeline, tick_seed
 from ego.pose_registry import PoseRegistry
 from ego.training.eth_ucy import cut_windows, read_annotations, windows_from_positions
+from ego.training.fold_eval import markdown_table
 from ego.training.lstm_model import LstmEncoderDecoder
 from ego.training.scene_windows import cut_scene_windows
 from ego.training.social_model import SocialEncoderDecoder
@@ -209,3 +210,21 @@ def test_pipeline_puts_pedestrians_not_due_in_a_social_batch(tmp_path: Path) -> 
                                     seed=tick_seed(cfg.forecaster.seed, 107), samples=4)
             np.testing.assert_allclose(f.means, expect[0], rtol=1e-6, atol=1e-6)
     assert np.abs(means[True] - means[False]).max() > 1e-4  # the neighbour not due changed the forecast
+
+
+def test_eval_table_has_social_columns_only_when_every_fold_has_them() -> None:
+    def scores(ade: float) -> dict[str, dict[str, float]]:
+        g = {"ade": ade, "fde": 2 * ade, "nll": 0.5, "cov1": 0.4, "cov2": 0.86}
+        return {"calibrated": g, "raw": g, "spread_only": g, "constant_velocity": g}
+
+    plain = {"zara1": {"windows": 10, "scores": scores(0.4)}, "hotel": {"windows": 5, "scores": scores(0.3)}}
+    social = {k: {**v, "social": scores(0.2)} for k, v in plain.items()}
+    table = markdown_table(plain, 20)
+    assert "Social" not in table
+    mixed = markdown_table({"zara1": social["zara1"], "hotel": plain["hotel"]}, 20)
+    assert mixed == table  # one fold without its social file: today's table
+    rows = markdown_table(social, 20).splitlines()
+    head = next(r for r in rows if r.startswith("| scene"))
+    avg = next(r for r in rows if r.startswith("| **avg**"))
+    assert head.count("|") == avg.count("|") == table.splitlines()[2].count("|") + 4
+    assert avg.split("|")[12].strip() == "0.200/0.400"  # the social ADE/FDE averaged over the two folds

@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gamma", type=float, default=CalibrationConfig().gamma,
                         help="--online: the ACI step per check (default: the ego's calibration.gamma)")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="--online: seconds of each scene not counted")
+    parser.add_argument("--split", choices=("test", "val"), default="test",
+                        help="--online: the split streamed (val: to choose --gamma without the test scenes)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,10 +89,10 @@ def run_online(args: argparse.Namespace, folds: list[str]) -> int:
         regions = regions_for_model(model)
         forecaster = LstmForecaster(model, n_samples=args.samples, threads=args.threads)
         results[fold] = online_fold(forecaster, args.data, fold, regions, cal.targets, args.gamma, cal.max_log_scale,
-                                    args.warmup_s, args.seed)
+                                    args.warmup_s, args.seed, args.split)
         print(f"{fold}: {'fitted' if regions else 'Gaussian'} radii, "
               + ", ".join(f"{k} {s.checks} checks" for k, s in results[fold].items()), flush=True)
-    table = online_table(results, cal.targets, args.warmup_s)
+    table = online_table(results, cal.targets, args.warmup_s, args.split)
     print(table)
     (args.out_dir / f"{args.name}_online.md").write_text(table)
     print(f"wrote {args.out_dir / (args.name + '_online.md')}")

@@ -84,15 +84,16 @@ def stream_scene(forecaster: Forecaster, rows: np.ndarray, base: np.ndarray, tar
 
 
 def online_fold(forecaster: Forecaster, data: Path, fold: str, regions: Regions | None, targets: tuple[float, ...],
-                gamma: float, bound: float, warmup_s: float, seed: int) -> dict[str, OnlineScore]:
-    """file stem -> its OnlineScore, for every test file of `fold`; the offline radii from `regions` (None:
-    the Gaussian's)."""
+                gamma: float, bound: float, warmup_s: float, seed: int, split: str = "test") -> dict[str, OnlineScore]:
+    """file stem -> its OnlineScore, for every file of `fold`'s `split` (test; val to choose gamma without the
+    test scenes); the offline radii from `regions` (None: the Gaussian's)."""
     base = gaussian_radii(targets) if regions is None else regions.radii_for(targets)
     return {path.stem: stream_scene(forecaster, read_annotations(path), base, targets, gamma, bound, warmup_s, seed)
-            for path in split_files(data, fold, "test")}
+            for path in split_files(data, fold, split)}
 
 
-def online_table(results: dict[str, dict[str, OnlineScore]], targets: tuple[float, ...], warmup_s: float) -> str:
+def online_table(results: dict[str, dict[str, OnlineScore]], targets: tuple[float, ...], warmup_s: float,
+                 split: str = "test") -> str:
     """Markdown: per scene file, coverage of each target's regions after the warm-up, static vs online."""
     cols = " | ".join(f"{100 * p:.0f} % static / online" for p in targets)
     rows = [f"| fold | scene | checks | {cols} | within ±2 % (online) | ADE (m), windows |",
@@ -104,6 +105,6 @@ def online_table(results: dict[str, dict[str, OnlineScore]], targets: tuple[floa
             ok = sum(abs(s.coverage["online"][j] - p) <= 0.02 for j, p in enumerate(targets))
             rows.append(f"| {fold} | {stem} | {s.checks} | {cells} | {ok} of {len(targets)} | "
                         f"{s.ade:.3f}, {s.windows} |")
-    head = (f"Online: each test scene streamed tick by tick; coverage of the checks after its first {warmup_s:g} s "
+    head = (f"Online: each {split} scene streamed tick by tick; coverage of the checks after its first {warmup_s:g} s "
             "(every step pooled), offline radii (static) vs adapted online (ACI on the radius).\n\n")
     return head + "\n".join(rows) + "\n"

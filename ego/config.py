@@ -56,6 +56,11 @@ class FusionConfig:
     max_age_s: float = bounded(2.0, 0.0, 60.0)  # forecast tracks last seen at most this long ago
     # add the uncertainty of the fused state (tracker covariance, pose uncertainty) to the forecast covariance
     state_uncertainty: bool = True
+    # the observed window a forecast starts from: "kalman", every state estimated by a constant-velocity Kalman
+    # smoother over the track's fused positions and their covariances (ego/window_smoother.py); or
+    # "backward_difference", the fused positions as they are with velocities by backward difference
+    window: Literal["kalman", "backward_difference"] = "kalman"
+    window_accel_std: float = bounded(0.5, 0.01, 50.0)  # m/s^2, the "kalman" window's white-acceleration noise
 
 
 @dataclass(frozen=True)

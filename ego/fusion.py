@@ -26,6 +26,7 @@ from shared.geometry import (
     rotate_covariances_into_reference,
     rotate_vectors_into_reference,
 )
+from ego.window_smoother import smooth_states
 from shared.timegrid import STEP_S
 from shared.wire import TrackBatch
 
@@ -268,6 +269,7 @@ class TrackFusion:
         self._free_slots: list[int] = []
         self._pos = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m
         self._vel = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m/s
+        self._cov = np.zeros((0, self._ring, 2, 2))  # (slots, ring, 2, 2) m^2, the sample's position covariance
         self._stamp = np.zeros((0, self._ring), np.int64)  # (slots, ring) the tick held, _NO_TICK none
         self._source = np.zeros((0, self._ring), np.int64)  # (slots, ring) code of the sample's camera
         self._last = np.zeros(0, np.int64)  # (slots,) last tick with a sample
@@ -366,6 +368,7 @@ class TrackFusion:
         at = tick % self._ring
         self._pos[slots, at] = bpos
         self._vel[slots, at] = vel
+        self._cov[slots, at] = stacked([obs[b].cov for b in best_list], (2, 2))
         self._stamp[slots, at] = tick
         self._source[slots, at] = source
         self._last[slots] = tick
@@ -403,6 +406,7 @@ class TrackFusion:
             grow = max(n, 16)
             self._pos = np.concatenate([self._pos, np.zeros((grow, self._ring, 2))])
             self._vel = np.concatenate([self._vel, np.zeros((grow, self._ring, 2))])
+            self._cov = np.concatenate([self._cov, np.zeros((grow, self._ring, 2, 2))])
             self._stamp = np.concatenate([self._stamp, np.full((grow, self._ring), _NO_TICK)])
             self._source = np.concatenate([self._source, np.zeros((grow, self._ring), np.int64)])
             self._last = np.concatenate([self._last, np.full(grow, -1)])
@@ -413,13 +417,17 @@ class TrackFusion:
         self._slot[gid] = s
         return s
 
-    def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
+    def due(self, tick: int, obs_steps: int, max_gap: int = 2,
+            accel_std: float | None = None) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
         observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).
 
         A tick with no sample (a batch that came late, a tick the ego had to skip) is filled by linear
         interpolation between its neighbours if the hole is at most `max_gap` ticks; velocities are then
-        backward differences of the filled positions, as on the wire."""
+        backward differences of the filled positions, as on the wire. With `accel_std` (m/s^2) the window is
+        instead the constant-velocity Kalman smoother's states (ego/window_smoother.py) over every sample the
+        track keeps up to its last tick, weighted by their position covariances; which windows are due is the
+        same either way."""
         gids = [g for g in sorted(self.tracks) if tick - self.tracks[g].last_tick <= self.max_age_ticks]
         if not gids:
             return []
@@ -432,7 +440,16 @@ class TrackFusion:
         full = present[:, max_gap:].all(axis=1)
         arrs = np.concatenate([self._pos[slots[:, None], at], self._vel[slots[:, None], at]], axis=2)[:, max_gap:]
         holes = np.flatnonzero(~rejected & ~full)
-        if len(holes):
+        if accel_std is not None:
+            keep = np.flatnonzero(~rejected)
+            span = max(self._ring, obs_steps + max_gap)
+            kt = last[keep, None] + np.arange(-span + 1, 1)  # (K, span) every tick the ring may hold
+            kat = kt % self._ring
+            ks = slots[keep, None]
+            held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
+            states = smooth_states(self._pos[ks, kat], self._cov[ks, kat], held, accel_std)
+            arrs[keep] = states[:, -obs_steps:]
+        elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
                                          self._vel[slots[holes, None], at[holes]], max_gap)
         return [(self.tracks[gids[k]], arrs[k]) for k in np.flatnonzero(~rejected).tolist()]

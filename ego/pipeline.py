@@ -11,7 +11,7 @@ import numpy as np
 from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, priority_order
 from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
-from ego.fusion import Observation, TrackFusion, observations_from_batch
+from ego.fusion import GlobalTrack, Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
 from ego.track_pose import TrackPoses
 from shared.timegrid import OBS_STEPS, STEP_S
@@ -49,6 +49,12 @@ class EgoPipeline:
         tp = cfg.pose_from_tracks
         self.track_poses = TrackPoses(tp, cfg.camera, cfg.agents) if tp.enabled else None
 
+    def observed_windows(self, tick: int) -> list[tuple[GlobalTrack, np.ndarray]]:
+        """The tracks due for a forecast at `tick` and their observed windows (OBS_STEPS, 4) {x, y, u, v}, built
+        as cfg.fusion.window says (after this tick's `process_tick` has fused its batches)."""
+        fc = self.cfg.fusion
+        return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std if fc.window == "kalman" else None)
+
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
                      deadline: float | None = None) -> TickResult:
         """Fuse the batches of one tick (agent -> its batch for `tick`) and forecast the due tracks.
@@ -84,7 +90,7 @@ class EgoPipeline:
             )
         self.fusion.step(tick, observations)
         t1 = time.perf_counter()
-        due = self.fusion.due(tick, OBS_STEPS)
+        due = self.observed_windows(tick)
         forecasts = []
         decision = None
         model = self.forecaster.name

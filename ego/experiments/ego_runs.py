@@ -8,7 +8,7 @@ the camera each of those states came from. `match_forecasts` says which pedestri
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -49,37 +49,41 @@ class ForecastRecord:
 
 
 def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_down_deg: float = 0.0,
-               max_age_s: float = 2.0, seed: int = 7) -> EgoConfig:
+               max_age_s: float = 2.0, seed: int = 7, window: FusionConfig | None = None) -> EgoConfig:
     """An EgoConfig for offline runs: no bus, no recording, no tick budget (which would trade samples and
     tracks for wall time, and make the results depend on the machine's load), and no poses from co-observed
     pedestrians (the runs are given their poses, and the report's own section measures those from tracks);
-    `forecaster` is the kind (the instance is passed)."""
+    `forecaster` is the kind (the instance is passed); `window` a FusionConfig whose `window` and
+    `window_accel_std` say how the observed windows are built (None: the defaults)."""
+    fusion = FusionConfig(max_age_s=max_age_s)
+    if window is not None:
+        fusion = replace(fusion, window=window.window, window_accel_std=window.window_accel_std)
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),
-        fusion=FusionConfig(max_age_s=max_age_s), recording=EgoRecordingConfig(enabled=False),
+        fusion=fusion, recording=EgoRecordingConfig(enabled=False),
         budget=BudgetConfig(enabled=False), pose_from_tracks=PoseFromTracksConfig(enabled=False),
     )
 
 
 def run_ego(
     run: SimRun, ego: str, feed: list[str], poses: dict[str, PoseEntry], forecaster: Forecaster, kind: str,
-    pitch_down_deg: float = 0.0, seed: int = 7,
+    pitch_down_deg: float = 0.0, seed: int = 7, window: FusionConfig | None = None,
 ) -> list[ForecastRecord]:
     """Every tick of `run` through an EgoPipeline with ego camera `ego`, fed the batches of `feed` only.
 
     `poses`: camera -> its pose relative to the ego (X_C = R X_ego + t); a fed camera without one is
-    skipped by the pipeline, as live. Returns every forecast, tick by tick."""
+    skipped by the pipeline, as live; `window` as in `ego_config`. Returns every forecast, tick by tick."""
     registry = PoseRegistry(ego)
     for cam, entry in poses.items():
         if cam != ego:
             registry.set(cam, entry)
-    pipeline = EgoPipeline(ego_config(run.site, ego, list(feed), kind, pitch_down_deg, seed=seed), forecaster, registry)
+    pipeline = EgoPipeline(ego_config(run.site, ego, list(feed), kind, pitch_down_deg, seed=seed, window=window), forecaster, registry)
     out: list[ForecastRecord] = []
     for tick in run.ticks():
         batches = {c: run.cameras[c].batches[tick] for c in feed if tick in run.cameras[c].batches}
         result = pipeline.process_tick(tick, batches)
-        inputs = {tr.gid: (tr, arr) for tr, arr in pipeline.fusion.due(tick, OBS_STEPS)}
+        inputs = {tr.gid: (tr, arr) for tr, arr in pipeline.observed_windows(tick)}
         for f in result.batch.forecasts:
             tr, arr = inputs[f.gid]
             window = range(tr.last_tick - OBS_STEPS + 1, tr.last_tick + 1)

@@ -60,7 +60,10 @@ class FusionConfig:
     # smoother over the track's fused positions and their covariances (ego/window_smoother.py); or
     # "backward_difference", the fused positions as they are with velocities by backward difference
     window: Literal["kalman", "backward_difference"] = "kalman"
-    window_accel_std: float = bounded(0.5, 0.01, 50.0)  # m/s^2, the "kalman" window's white-acceleration noise
+    # m/s^2, the "kalman" window's white-acceleration noise: 0.23 m/s^2 is the RMS acceleration of the ETH/UCY
+    # training pedestrians at 0.4 s, and 0.25 gave the best constant-velocity ADE on their windows with tracker-like
+    # noise added (0.1: worse, 0.5: worse)
+    window_accel_std: float = bounded(0.25, 0.01, 50.0)
 
 
 @dataclass(frozen=True)

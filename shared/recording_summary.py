@@ -1,4 +1,5 @@
-"""What a recording holds: topics, counts, schemas, time span, gaps and the agent -> forecast latency."""
+"""What a recording holds: topics, counts, schemas, time span, gaps, the agent -> forecast latency and how much
+the forecasts jump from tick to tick (shared/forecast_jump.py)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 
 from shared import keys
 from shared.errors import MessageError
+from shared.forecast_jump import forecast_jump
 from shared.recording import Damage, check_mcap, read_records
 from shared.wire import FORECAST_BATCH, TRACK_BATCH, ForecastBatch, TrackBatch, decode
 
@@ -27,6 +29,7 @@ def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
         sizes[rec.topic] = sizes.get(rec.topic, 0) + len(rec.data)
         schema_of[rec.topic] = rec.schema
     latency = forecast_latency(path)
+    jump = recording_jump(path)
     topics = {}
     all_t = [t for ts in times.values() for t in ts]
     for topic, ts in sorted(times.items()):
@@ -46,6 +49,7 @@ def summarize(path: Path, gap_factor: float = 2.5) -> dict[str, object]:
         "file": str(path), "bytes": path.stat().st_size, "messages": len(all_t), "span_s": round(span, 3),
         "truncated": damage.torn_at, "damaged_chunks": damage.chunks, "damage": damage.describe(), "topics": topics, "latency_ms": latency,
         "bytes_per_minute": round(path.stat().st_size / span * 60.0) if span > 0 else None,
+        "forecast_jump": jump,
     }
 
 
@@ -71,3 +75,17 @@ def forecast_latency(path: Path) -> dict[str, float] | None:
     a = np.array(lat)
     return {"n": len(a), "p50": round(float(np.percentile(a, 50)), 2), "p99": round(float(np.percentile(a, 99)), 2),
             "max": round(float(a.max()), 2)}
+
+
+def recording_jump(path: Path) -> dict[str, object] | None:
+    """`forecast_jump` of every ForecastBatch in the file (JumpStats.as_dict), None if no gid was forecast from
+    two consecutive observation ticks."""
+    batches = []
+    for rec in read_records(path, recover=True):
+        if keys.leaf_of(rec.topic) == FORECAST_BATCH.leaf:
+            try:
+                batches.append(decode(rec.data, ForecastBatch))
+            except MessageError:
+                continue
+    stats = forecast_jump(batches)
+    return stats.as_dict() if stats.pairs else None

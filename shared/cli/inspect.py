@@ -1,4 +1,6 @@
-"""`coop inspect LOG.mcap`: topics, message counts, schemas, time span and gaps of a recording."""
+"""`coop inspect LOG.mcap`: topics, message counts, schemas, time span and gaps of a recording, and how much its
+forecasts jump from tick to tick (jump: the same horizon's mean of consecutive forecasts; revision: the
+forecasts of the same instant; shared/forecast_jump.py)."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from shared.errors import CoopError
 from shared.recording_summary import summarize
@@ -35,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
         lt = s["latency_ms"]
         print(f"  agent publish -> forecast: p50 {lt['p50']} ms, p99 {lt['p99']} ms, max {lt['max']} ms "  # type: ignore[index]
               f"over {lt['n']} ticks; {s['bytes_per_minute']} bytes per minute")  # type: ignore[index]
+    if s["forecast_jump"]:
+        print_jump(s["forecast_jump"])  # type: ignore[arg-type]
     topics = s["topics"]
     assert isinstance(topics, dict)
     tw = max((len(topic) for topic in topics), default=0)
@@ -45,3 +50,16 @@ def run(args: argparse.Namespace) -> int:
         for g in t["gaps"][:5]:
             print(f"      gap of {g['length_s']} s at +{g['after_s']} s")
     return 0
+
+
+def print_jump(j: dict[str, Any]) -> None:
+    """The forecast jump table (shared/forecast_jump.py): per horizon, median and p90 in m."""
+    mo = j["motion_m"]
+    print(f"  forecast jump over {j['pairs']} pairs of consecutive forecasts (the fused position moves median "
+          f"{mo['median']} m, p90 {mo['p90']} m per tick); m:")
+    hs = j["horizons"]
+    print("    horizon s        " + "".join(f"{h['horizon_s']:6.1f}" for h in hs))
+    for name, field, stat in (("jump median", "jump_m", "median"), ("jump p90", "jump_m", "p90"),
+                              ("jump max", "jump_m", "max"), ("revision median", "revision_m", "median"),
+                              ("revision p90", "revision_m", "p90")):
+        print(f"    {name:17s}" + "".join(f"{h[field][stat]:6.2f}" for h in hs))

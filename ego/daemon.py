@@ -67,6 +67,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="shared epoch of the simulated clock, s (overrides clock.epoch; agents must match)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
     p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
+    p.add_argument("--window", choices=["kalman", "backward_difference"], default=None,
+                   help="override fusion.window: how the observed window is built (backward_difference: as before "
+                        "the Kalman smoother, e.g. to replay a recording made then)")
     p.add_argument("--replay", default=None, metavar="LOG.mcap", help="run offline on a recording")
     p.add_argument("--out", default=None, metavar="OUT.mcap", help="with --replay: where forecasts go")
     p.add_argument("--force", action="store_true", help="with --replay: replace an existing --out file")
@@ -89,6 +92,8 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
         ))
     if args.forecaster:
         cfg = replace(cfg, forecaster=replace(cfg.forecaster, kind=args.forecaster, model=None))
+    if args.window:
+        cfg = replace(cfg, fusion=replace(cfg.fusion, window=args.window))
     if args.record_dir:
         cfg = replace(cfg, recording=replace(cfg.recording, dir=args.record_dir))
     return cfg

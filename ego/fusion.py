@@ -19,6 +19,7 @@ from itertools import repeat
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ego.window_smoother import smooth_states
 from shared.geometry import (
     camera_cov_to_ground,
     camera_to_ground,
@@ -26,7 +27,6 @@ from shared.geometry import (
     rotate_covariances_into_reference,
     rotate_vectors_into_reference,
 )
-from ego.window_smoother import smooth_states
 from shared.timegrid import STEP_S
 from shared.wire import TrackBatch
 

@@ -53,7 +53,9 @@ class EgoPipeline:
         """The tracks due for a forecast at `tick` and their observed windows (OBS_STEPS, 4) {x, y, u, v}, built
         as cfg.fusion.window says (after this tick's `process_tick` has fused its batches)."""
         fc = self.cfg.fusion
-        return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std if fc.window == "kalman" else None)
+        if fc.window == "kalman":
+            return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std)
+        return self.fusion.due(tick, OBS_STEPS)
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
                      deadline: float | None = None) -> TickResult:

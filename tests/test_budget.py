@@ -90,8 +90,8 @@ def test_tight_budget_degrades_samples_then_keeps_hidden_near_tracks() -> None:
     assert r.batch.model == "lstm@5"
     kept = r.batch.forecasts
     assert all(not f.ego_sees for f in kept)  # cam1's pedestrians are hidden from the ego: they go first
-    hidden = [tr for tr, _ in p.fusion.due(8, 8) if not tr.history[tr.last_tick].ego_sees]
-    dist = sorted(float(np.linalg.norm(tr.history[tr.last_tick].position)) for tr in hidden)
+    hidden = [arr for tr, arr in p.observed_windows(8) if not tr.history[tr.last_tick].ego_sees]
+    dist = sorted(float(np.linalg.norm(arr[-1, :2])) for arr in hidden)  # where the forecasts start from
     assert sorted(float(np.linalg.norm(f.state[:2])) for f in kept) == pytest.approx(dist[:6])
     assert "5/50 samples, 6/40 tracks" in d.describe()
 

@@ -6,6 +6,7 @@ crossings, coasting, id swaps, cameras dropping out and back, lost ticks)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,8 @@ def replay_both(recording: Path) -> tuple[int, int, int]:
     applied when it applied them) through two pipelines, one with the reference fusion; compare after every
     tick. Returns (ticks, ticks with a due window, most cameras in one fused sample)."""
     cfg = build_config(parse_args([]))
+    # the reference predates the smoothed window (fusion.window: kalman): both pipelines build plain windows
+    cfg = replace(cfg, fusion=replace(cfg.fusion, window="backward_difference"))
     batches, live, poses = load_recording(recording, cfg)
     registry = registry_from_config(cfg)
     pending = sorted((p for p in poses if p.camera != cfg.camera), key=lambda p: (p.header.tick, p.header.seq))

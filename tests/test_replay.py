@@ -1,7 +1,8 @@
 """Replay reproduces a recording made before the wire package (tests/fixtures/pre-wire.mcap: a 45 s `coop demo`
 run of the code at commit 356e7cd, LSTM forecaster, cam1's pose recovered from features during the run): the
 replayed ForecastBatches are the recorded ones byte for byte, but for their `sent_at` (the wall clock), up to
-the tick where today's fusion keeps two passing walkers apart and the recorded one swapped them. And the
+the tick where today's fusion keeps two passing walkers apart and the recorded one swapped them (replayed with
+the observed windows of then, `--window backward_difference`). And the
 comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batches that differ in any field."""
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ def test_only_sent_at_is_ignored() -> None:
 @pytest.mark.slow
 def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Path) -> None:
     out = tmp_path / "replayed.mcap"
-    live, replayed = replay_forecasts(RECORDING, out, timeout=300)
+    live, replayed = replay_forecasts(RECORDING, out, 300, "--window", "backward_difference")  # as recorded
     topic = keys.forecasts("demo", "ego1")
     assert len(live) > 60 and sum(b'"gid"' in x for x in live) > 30  # ticks with forecasts in them
     # Since this recording was made, fusion breaks a link whose camera contradicts another camera's visible

@@ -49,15 +49,15 @@ class ForecastRecord:
 
 
 def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_down_deg: float = 0.0,
-               max_age_s: float = 2.0, seed: int = 7, window: FusionConfig | None = None) -> EgoConfig:
+               max_age_s: float = 2.0, seed: int = 7, fusion_window: FusionConfig | None = None) -> EgoConfig:
     """An EgoConfig for offline runs: no bus, no recording, no tick budget (which would trade samples and
     tracks for wall time, and make the results depend on the machine's load), and no poses from co-observed
     pedestrians (the runs are given their poses, and the report's own section measures those from tracks);
-    `forecaster` is the kind (the instance is passed); `window` a FusionConfig whose `window` and
+    `forecaster` is the kind (the instance is passed); `fusion_window` a FusionConfig whose `window` and
     `window_accel_std` say how the observed windows are built (None: the defaults)."""
     fusion = FusionConfig(max_age_s=max_age_s)
-    if window is not None:
-        fusion = replace(fusion, window=window.window, window_accel_std=window.window_accel_std)
+    if fusion_window is not None:
+        fusion = replace(fusion, window=fusion_window.window, window_accel_std=fusion_window.window_accel_std)
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),
@@ -68,17 +68,17 @@ def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_do
 
 def run_ego(
     run: SimRun, ego: str, feed: list[str], poses: dict[str, PoseEntry], forecaster: Forecaster, kind: str,
-    pitch_down_deg: float = 0.0, seed: int = 7, window: FusionConfig | None = None,
+    pitch_down_deg: float = 0.0, seed: int = 7, fusion_window: FusionConfig | None = None,
 ) -> list[ForecastRecord]:
     """Every tick of `run` through an EgoPipeline with ego camera `ego`, fed the batches of `feed` only.
 
     `poses`: camera -> its pose relative to the ego (X_C = R X_ego + t); a fed camera without one is
-    skipped by the pipeline, as live; `window` as in `ego_config`. Returns every forecast, tick by tick."""
+    skipped by the pipeline, as live; `fusion_window` as in `ego_config`. Returns every forecast, tick by tick."""
     registry = PoseRegistry(ego)
     for cam, entry in poses.items():
         if cam != ego:
             registry.set(cam, entry)
-    pipeline = EgoPipeline(ego_config(run.site, ego, list(feed), kind, pitch_down_deg, seed=seed, window=window), forecaster, registry)
+    pipeline = EgoPipeline(ego_config(run.site, ego, list(feed), kind, pitch_down_deg, seed=seed, fusion_window=fusion_window), forecaster, registry)
     out: list[ForecastRecord] = []
     for tick in run.ticks():
         batches = {c: run.cameras[c].batches[tick] for c in feed if tick in run.cameras[c].batches}

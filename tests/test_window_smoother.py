@@ -1,0 +1,121 @@
+"""The constant-velocity Kalman smoother of the observed window (ego/window_smoother.py) and its use in fusion."""
+
+import numpy as np
+import pytest
+
+from ego.fusion import Observation, TrackFusion
+from ego.window_smoother import INITIAL_SPEED_STD, smooth_states
+from shared.timegrid import STEP_S
+
+
+def map_states(z: np.ndarray, R: np.ndarray, present: np.ndarray, accel_std: float) -> np.ndarray:
+    """The same model solved as one least-squares problem (an independent check of filter + RTS): unknowns the
+    state at the first sample and the accelerations w_k (2,) held over each step; cost the velocity prior at
+    the first sample, sum |w_k|^2 / a^2 and the measurements' Mahalanobis terms. z (T, 2), R (T, 2, 2)."""
+    j0 = int(np.flatnonzero(present)[0])
+    T = len(z)
+    n = 4 + 2 * (T - 1 - j0)
+    dt = STEP_S
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    G = np.zeros((4, 2))
+    G[0, 0] = G[1, 1] = dt**2 / 2
+    G[2, 0] = G[3, 1] = dt
+    # x_j = A_j u, u = [x_j0, w_j0, ..., w_{T-2}]
+    A = [np.zeros((4, n)) for _ in range(T)]
+    A[j0][:, :4] = np.eye(4)
+    for j in range(j0, T - 1):
+        A[j + 1] = F @ A[j]
+        c = 4 + 2 * (j - j0)
+        A[j + 1][:, c:c + 2] += G
+    rows, rhs = [], []
+    for i in (2, 3):  # velocity prior N(0, s^2)
+        rows.append(A[j0][i] / INITIAL_SPEED_STD)
+        rhs.append(0.0)
+    for c in range(4, n):
+        e = np.zeros(n)
+        e[c] = 1.0 / accel_std
+        rows.append(e)
+        rhs.append(0.0)
+    for j in range(j0, T):
+        if present[j]:
+            W = np.linalg.cholesky(np.linalg.inv(R[j])).T  # W^T W = R^-1
+            rows.extend(W @ A[j][:2])
+            rhs.extend(W @ z[j])
+    u = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    out = np.full((T, 4), np.nan)
+    for j in range(j0, T):
+        out[j] = A[j] @ u
+    return out
+
+
+def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
+    rng = np.random.default_rng(3)
+    T = 12
+    z = np.cumsum(rng.normal(0.4, 0.1, (2, T, 2)), axis=1)
+    R = np.stack([np.diag([0.09**2, 0.03**2]), np.array([[0.02, 0.005], [0.005, 0.01]])])[:, None].repeat(T, 1)
+    present = np.ones((2, T), bool)
+    present[0, [0, 1, 5, 6]] = False  # starts late, a hole of two ticks
+    present[1, 9] = False
+    got = smooth_states(z, R, present, 0.4)
+    for i in range(2):
+        np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.4), atol=1e-9, equal_nan=True)
+    assert np.isnan(got[0, :2]).all() and np.isfinite(got[0, 2:]).all()
+
+
+def test_kalman_velocity_is_closer_to_the_truth_than_backward_differences() -> None:
+    # tracked positions as the demo's agents publish them: about 0.09 m of noise in depth and 0.03 m across, and
+    # walkers whose heading turns slowly; the velocity of the window's last tick (where a forecast starts)
+    rng = np.random.default_rng(0)
+    n, T = 400, 14
+    t = np.arange(T) * STEP_S
+    speed = rng.uniform(0.6, 1.6, n)
+    heading = rng.uniform(0, 2 * np.pi, n)[:, None] + rng.uniform(-0.15, 0.15, n)[:, None] * t  # rad
+    vel = speed[:, None, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
+    pos = np.cumsum(vel * STEP_S, axis=1)
+    R = np.diag([0.09**2, 0.03**2])
+    z = pos + rng.multivariate_normal([0, 0], R, (n, T))
+    true_v = (pos[:, -1] - pos[:, -2]) / STEP_S
+    backward = (z[:, -1] - z[:, -2]) / STEP_S
+    smoothed = smooth_states(z, np.broadcast_to(R, (n, T, 2, 2)), np.ones((n, T), bool), 0.25)[:, -1, 2:]
+    err_b = np.sqrt(np.mean(np.sum((backward - true_v) ** 2, axis=1)))
+    err_k = np.sqrt(np.mean(np.sum((smoothed - true_v) ** 2, axis=1)))
+    assert err_k < 0.5 * err_b, (err_k, err_b)
+
+
+def test_bad_shapes_and_accel_std_are_refused() -> None:
+    with pytest.raises(ValueError, match="pos"):
+        smooth_states(np.zeros((1, 3, 3)), np.zeros((1, 3, 2, 2)), np.ones((1, 3), bool), 0.25)
+    with pytest.raises(ValueError, match="accel_std"):
+        smooth_states(np.zeros((1, 3, 2)), np.zeros((1, 3, 2, 2)), np.ones((1, 3), bool), 0.0)
+
+
+def _obs(k: int, rng: np.random.Generator) -> Observation:
+    return Observation("ego", 1, np.array([0.5 * k, 0.1 * k]) + rng.normal(0, 0.08, 2), np.zeros(2),
+                       0.08**2 * np.eye(2), True)
+
+
+def test_fusion_window_is_the_smoother_over_the_past_only() -> None:
+    rng = np.random.default_rng(1)
+    seq = [_obs(k, rng) for k in range(20)]
+    f = TrackFusion("ego", gate_m=2.0, max_age_ticks=5)
+    for k in range(12):
+        if k != 9:  # a one-tick hole inside the window
+            f.step(k, [seq[k]])
+        else:
+            f.step(k, [])
+    plain = f.due(11, 8)
+    (tr, win), = f.due(11, 8, accel_std=0.25)
+    assert [t.gid for t, _ in plain] == [tr.gid]  # the same windows are due
+    ticks = [k for k in range(12) if k != 9]
+    z = np.zeros((1, 12, 2))
+    z[0, ticks] = [seq[k].position for k in ticks]
+    present = np.zeros((1, 12), bool)
+    present[0, ticks] = True
+    expect = smooth_states(z, np.broadcast_to(0.08**2 * np.eye(2), (1, 12, 2, 2)), present, 0.25)[0, -8:]
+    np.testing.assert_allclose(win, expect, atol=1e-12)
+    # later samples would change the estimate of tick 11 (smoothing), but the window at 11 never sees them
+    for k in range(12, 15):
+        f.step(k, [seq[k]])
+    later = f.due(14, 8, accel_std=0.25)[0][1]
+    assert np.abs(later[-4] - win[-1]).max() > 1e-6

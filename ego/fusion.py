@@ -166,6 +166,26 @@ def filled_windows(ticks: np.ndarray, present: np.ndarray, pos: np.ndarray, vel:
     return np.concatenate([at[:, 1:], v], axis=2)
 
 
+def combined_measurements(pos: np.ndarray, cov: np.ndarray, visible: np.ndarray, track_of: np.ndarray,
+                          best: np.ndarray, n_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """One position measurement per track from a tick's N observations: the covariance-weighted mean of its
+    visible ones (each camera's independent measurement; coasting ones are its tracker's predictions, which
+    repeat the past), or its best-ranked observation if none is visible. pos (N, 2) m, cov (N, 2, 2) m^2,
+    visible (N,), track_of (N,) each observation's track in 0..n_tracks-1, best (n_tracks,) each track's
+    best-ranked observation. Returns positions (n_tracks, 2) m and covariances (n_tracks, 2, 2) m^2."""
+    n = len(pos)
+    has_visible = np.bincount(track_of[visible], minlength=n_tracks) > 0
+    use = np.where(has_visible[track_of], visible, np.arange(n) == best[track_of])
+    info = np.linalg.inv(cov[use])
+    total = np.zeros((n_tracks, 2, 2))
+    np.add.at(total, track_of[use], info)
+    weighted = np.zeros((n_tracks, 2))
+    np.add.at(weighted, track_of[use], np.einsum("nij,nj->ni", info, pos[use]))
+    out_cov = np.linalg.inv(total)
+    out_cov = 0.5 * (out_cov + out_cov.transpose(0, 2, 1))
+    return np.einsum("nij,nj->ni", out_cov, weighted), out_cov
+
+
 class _TickAssignment:
     """One tick's assignment of observations to global-track rows, built agent by agent.
 
@@ -269,7 +289,10 @@ class TrackFusion:
         self._free_slots: list[int] = []
         self._pos = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m
         self._vel = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m/s
-        self._cov = np.zeros((0, self._ring, 2, 2))  # (slots, ring, 2, 2) m^2, the sample's position covariance
+        # (slots, ring, 2) m and (slots, ring, 2, 2) m^2: every camera's visible observation of the track at the
+        # tick combined by their covariances (the best-ranked one if none is visible), what the smoother measures
+        self._zpos = np.zeros((0, self._ring, 2))
+        self._zcov = np.zeros((0, self._ring, 2, 2))
         self._stamp = np.zeros((0, self._ring), np.int64)  # (slots, ring) the tick held, _NO_TICK none
         self._source = np.zeros((0, self._ring), np.int64)  # (slots, ring) code of the sample's camera
         self._last = np.zeros(0, np.int64)  # (slots,) last tick with a sample
@@ -368,12 +391,13 @@ class TrackFusion:
         at = tick % self._ring
         self._pos[slots, at] = bpos
         self._vel[slots, at] = vel
-        self._cov[slots, at] = stacked([obs[b].cov for b in best_list], (2, 2))
         self._stamp[slots, at] = tick
         self._source[slots, at] = source
         self._last[slots] = tick
 
         track_of = np.searchsorted(rows, tab.row_of)  # each observation's index among `rows`
+        self._zpos[slots, at], self._zcov[slots, at] = combined_measurements(
+            pos, stacked([o.cov for o in obs], (2, 2)), tab.visible, track_of, best, len(rows))
         alphabetical = {a: i for i, a in enumerate(sorted(set(names)))}
         by_track = np.lexsort((np.array([alphabetical[a] for a in names]), track_of)).tolist()
         sorted_names = [names[i] for i in by_track]
@@ -406,7 +430,8 @@ class TrackFusion:
             grow = max(n, 16)
             self._pos = np.concatenate([self._pos, np.zeros((grow, self._ring, 2))])
             self._vel = np.concatenate([self._vel, np.zeros((grow, self._ring, 2))])
-            self._cov = np.concatenate([self._cov, np.zeros((grow, self._ring, 2, 2))])
+            self._zpos = np.concatenate([self._zpos, np.zeros((grow, self._ring, 2))])
+            self._zcov = np.concatenate([self._zcov, np.zeros((grow, self._ring, 2, 2))])
             self._stamp = np.concatenate([self._stamp, np.full((grow, self._ring), _NO_TICK)])
             self._source = np.concatenate([self._source, np.zeros((grow, self._ring), np.int64)])
             self._last = np.concatenate([self._last, np.full(grow, -1)])
@@ -425,9 +450,9 @@ class TrackFusion:
         A tick with no sample (a batch that came late, a tick the ego had to skip) is filled by linear
         interpolation between its neighbours if the hole is at most `max_gap` ticks; velocities are then
         backward differences of the filled positions, as on the wire. With `accel_std` (m/s^2) the window is
-        instead the constant-velocity Kalman smoother's states (ego/window_smoother.py) over every sample the
-        track keeps up to its last tick, weighted by their position covariances; which windows are due is the
-        same either way."""
+        instead the constant-velocity Kalman smoother's states (ego/window_smoother.py) over every tick the
+        track keeps up to its last, measured at each by all the cameras that saw it then (`combined_measurements`);
+        which windows are due is the same either way."""
         gids = [g for g in sorted(self.tracks) if tick - self.tracks[g].last_tick <= self.max_age_ticks]
         if not gids:
             return []
@@ -447,7 +472,7 @@ class TrackFusion:
             kat = kt % self._ring
             ks = slots[keep, None]
             held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
-            states = smooth_states(self._pos[ks, kat], self._cov[ks, kat], held, accel_std)
+            states = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std)
             arrs[keep] = states[:, -obs_steps:]
         elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],

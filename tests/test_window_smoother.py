@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ego.fusion import Observation, TrackFusion
+from ego.fusion import Observation, TrackFusion, combined_measurements
 from ego.window_smoother import INITIAL_SPEED_STD, smooth_states
 from shared.timegrid import STEP_S
 
@@ -119,3 +119,35 @@ def test_fusion_window_is_the_smoother_over_the_past_only() -> None:
         f.step(k, [seq[k]])
     later = f.due(14, 8, accel_std=0.25)[0][1]
     assert np.abs(later[-4] - win[-1]).max() > 1e-6
+
+
+def test_a_tick_measures_a_track_by_all_cameras_that_see_it() -> None:
+    # track 0: two cameras see it, one precise across x and one across y, and a third only coasts; track 1: only
+    # coasting observations, the best-ranked of which is its measurement
+    pos = np.array([[1.0, 0.0], [0.0, 1.0], [5.0, 5.0], [9.0, 9.0], [8.0, 8.0]])
+    cov = np.array([np.diag([0.01, 1.0]), np.diag([1.0, 0.01]), 0.001 * np.eye(2), np.eye(2), 2 * np.eye(2)])
+    visible = np.array([True, True, False, False, False])
+    track_of = np.array([0, 0, 0, 1, 1])
+    z, zc = combined_measurements(pos, cov, visible, track_of, np.array([0, 4]), 2)
+    info = np.linalg.inv(cov[0]) + np.linalg.inv(cov[1])
+    np.testing.assert_allclose(zc[0], np.linalg.inv(info))
+    np.testing.assert_allclose(z[0], np.linalg.solve(info, np.linalg.inv(cov[0]) @ pos[0] + np.linalg.inv(cov[1]) @ pos[1]))
+    assert abs(z[0, 0] - 1.0) < 0.02 and abs(z[0, 1] - 1.0) < 0.02  # each camera's precise axis wins
+    np.testing.assert_allclose(z[1], pos[4])
+    np.testing.assert_allclose(zc[1], cov[4])
+
+
+def test_fusion_window_measures_with_both_cameras_where_both_see() -> None:
+    rng = np.random.default_rng(2)
+    f = TrackFusion("ego", gate_m=2.0, max_age_ticks=5)
+    truth = [np.array([0.5 * k, 0.0]) for k in range(10)]
+    ego_cov, other_cov = np.diag([0.2**2, 0.02**2]), np.diag([0.02**2, 0.2**2])
+    for k, p in enumerate(truth):
+        f.step(k, [Observation("ego", 1, p + rng.multivariate_normal([0, 0], ego_cov), np.zeros(2), ego_cov, True),
+                   Observation("cam1", 4, p + rng.multivariate_normal([0, 0], other_cov), np.zeros(2), other_cov, True)])
+    (tr, win), = f.due(9, 8, accel_std=0.25)
+    assert tr.history[9].agent == "ego"  # the fused sample is still the ego's own
+    (_, plain), = f.due(9, 8)
+    err_both = np.abs(win[:, :2] - np.array(truth[2:])).max()
+    err_ego = np.abs(plain[:, :2] - np.array(truth[2:])).max()
+    assert err_both < 0.1 < err_ego, (err_both, err_ego)

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (lstm; default 1: the calls are small, and a second thread on a busy machine "
                         "made them 70x slower in a measurement here)")
+    p.add_argument("--window", choices=["kalman", "backward_difference"], default="kalman",
+                   help="how the ego builds the observed window (fusion.window; default kalman)")
     p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
     p.add_argument("--only", choices=["tracks-pose"], default=None,
                    help="run one section alone: tracks-pose (pose from pedestrians, no forecaster needed)")
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         if args.eth_ucy is None or not Path(args.eth_ucy).is_dir():
             raise CoopError(f"--eth-ucy: ETH/UCY folder not found ({args.eth_ucy}); give the path to shared/data/eth_ucy")
         common = dict(out=Path(args.out), eth_ucy=Path(args.eth_ucy), seed=args.seed, scenarios=tuple(args.scenario),
-                      ego=args.ego, jobs=args.jobs)
+                      ego=args.ego, jobs=args.jobs, window=args.window)
         cfg = SuiteConfig.quick_preset(**common) if args.quick else SuiteConfig(**common)  # type: ignore[arg-type]
         cfg.out.mkdir(parents=True, exist_ok=True)
         if args.only == "tracks-pose":
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         results["config"] = {
             "quick": cfg.quick, "seed": cfg.seed, "forecaster": kind, "model": str(args.model or default_model_path(kind)),
             "samples": args.samples, "threads": args.threads, "eth_ucy": str(cfg.eth_ucy),
-            "scenarios": [str(s) for s in cfg.scenarios], "command": " ".join(sys.argv),
+            "scenarios": [str(s) for s in cfg.scenarios], "window": cfg.window, "command": " ".join(sys.argv),
         }
         summary = write_outputs(cfg.out, results)
     except CoopError as exc:

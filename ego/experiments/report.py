@@ -115,15 +115,27 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
             f"{max(q2['kl_mc_floor_mean'], 0.0):.3f} nats.")
         cp, ct = q2["coverage_p"], q2["coverage_truth_input"]
         worse = q2["ade_p_m"] > q2["ade_truth_input_m"] and abs(cp[1] - NOMINAL_2SIGMA) > abs(ct[1] - NOMINAL_2SIGMA)
-        verdict = ("so tracking noise (through backward-difference velocities) costs that much accuracy and calibration: "
-                   "the forecast covariance carries the last fused position's uncertainty, but not the noise that "
-                   "backward differences put into the velocities" if worse else
+        window = q2.get("window", "backward_difference")
+        how = ("Kalman-smoothed windows" if window == "kalman" else "backward-difference velocities")
+        verdict = (f"so tracking noise (through {how}) costs that much accuracy and calibration: "
+                   "the forecast covariance carries the last fused position's uncertainty, but not the noise left "
+                   "in the window's velocities" if worse else
                    "so the tracked inputs cost no accuracy or calibration here")
         out.append(
             f"**Forecaster on tracked inputs.** The same forecaster fed the truth's own past positions at the same instants "
             f"gets ADE/FDE {q2['ade_truth_input_m']:.2f}/{q2['fde_truth_input_m']:.2f} m and 2-sigma coverage "
             f"{100 * ct[1]:.1f} %; on the ego's tracked inputs {q2['ade_p_m']:.2f}/{q2['fde_p_m']:.2f} m and "
             f"{100 * cp[1]:.1f} % (nominal {100 * NOMINAL_2SIGMA:.1f} %), {verdict}.")
+    jump = q2.get("jump") if q2 else None
+    if jump and jump["pairs"]:
+        far = jump["horizons"][-1]
+        out.append(
+            f"**Forecast jump** (observed window: {q2.get('window', 'backward_difference')}). Over {jump['pairs']} pairs of "
+            f"the ego's own-view forecasts of one pedestrian from consecutive ticks, the +{far['horizon_s']:.1f} s mean "
+            f"moves a median {far['jump_m']['median']:.2f} m (p90 {far['jump_m']['p90']:.2f} m, max "
+            f"{far['jump_m']['max']:.2f} m) from one tick to the next while the pedestrian's fused position moves "
+            f"{jump['motion_m']['median']:.2f} m; the forecast of the same instant is revised by a median "
+            f"{far['revision_m']['median']:.2f} m (p90 {far['revision_m']['p90']:.2f} m).")
     for sw in q.get("q3_ade", []):
         lv = sw["levels"]
         i5 = [i for i, v in enumerate(lv) if v <= 0.05 + 1e-9]
@@ -390,6 +402,19 @@ def write_outputs(out: Path, r: dict[str, Any]) -> str:
                f"{_f(q2['coverage_truth_input'][0], 3, True)}/{_f(q2['coverage_truth_input'][1], 3, True)}. Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats; "
                f"Monte Carlo floor (same histories, another dropout seed) {max(q2['kl_mc_floor_mean'], 0.0):.4f} nats.", "",
                "![KL](figures/q2_kl_entropy.png)", ""]
+        jump = q2.get("jump")
+        if jump and jump["pairs"]:
+            hs = jump["horizons"]
+            md += [f"Forecast jump (shared/forecast_jump.py; observed window {q2.get('window', 'backward_difference')}): "
+                   f"{jump['pairs']} pairs of own-view forecasts of one pedestrian from consecutive ticks; 'jump' is the "
+                   f"same horizon's mean moving from one tick to the next (the fused position itself moves median "
+                   f"{_f(jump['motion_m']['median'])} m, p90 {_f(jump['motion_m']['p90'])} m), 'revision' the forecast of "
+                   "the same instant changing, in m:", "",
+                   _table(["horizon s", *[f"{h['horizon_s']:.1f}" for h in hs]],
+                          [[name, *[_f(h[col][stat]) for h in hs]]
+                           for name, col, stat in (("jump median", "jump_m", "median"), ("jump p90", "jump_m", "p90"),
+                                                   ("revision median", "revision_m", "median"),
+                                                   ("revision p90", "revision_m", "p90"))]), ""]
     else:
         md += ["No pairs (no placement with an accepted pose).", ""]
     # Q3

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from ego.config import FusionConfig
 from ego.experiments import (
     cooperation,
     divergence,
@@ -29,7 +30,7 @@ from ego.experiments import (
     tracks_pose,
     transform_accuracy,
 )
-from ego.experiments.ego_runs import run_ego
+from ego.experiments.ego_runs import ForecastRecord, run_ego
 from ego.experiments.pose_noise import pose_params
 from ego.experiments.sim_recording import SimRun, load_sim_run
 from ego.experiments.tracks import pedestrian_tracks, truth_ground
@@ -39,6 +40,7 @@ from ego.pose.estimate import estimate_pose
 from ego.pose.metrics import rotation_error_deg
 from ego.pose_registry import PoseEntry
 from shared.errors import CoopError
+from shared.forecast_jump import jump_stats
 from shared.geometry import rotation_angle_deg
 from shared.scenario import Scenario, Turn, load_scenario
 from shared.timegrid import OBS_STEPS
@@ -72,6 +74,12 @@ class SuiteConfig:
     tracks_pose_s: float = 90.0  # pose from pedestrians: simulated seconds per world
     tracks_pose_turns_at_s: tuple[float, ...] = (45.0,)  # ... when camera B turns (one recording each)
     tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
+    window: str = "kalman"  # how the ego builds the observed window (fusion.window: kalman | backward_difference)
+
+    @property
+    def fusion_window(self) -> FusionConfig:
+        """The fusion settings the suite's ego runs build their observed windows with."""
+        return FusionConfig(window=self.window)  # type: ignore[arg-type]
 
     @classmethod
     def quick_preset(cls, **kw: Any) -> SuiteConfig:
@@ -243,6 +251,7 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
     all_peds: list[transform_accuracy.PedComparison] = []
     steps_rows: list[list[Any]] = []
     examples_case: tuple[noise_sweep.NoiseCase, int, float] | None = None
+    own_runs: list[tuple[str, list[ForecastRecord]]] = []  # (placement, the ego's forecasts from its own view)
     for pl in placements:
         assert pl.run is not None
         res, tries = recover_pose(pl.run, pl.ego, pl.other)
@@ -266,8 +275,10 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
         entry = pose_entry(res)
         if entry is not None:
             truth = truth_ground(pl.run.camera(pl.ego), pl.pitch_ego)
-            own = run_ego(pl.run, pl.ego, [pl.ego], {}, forecaster, kind, pl.pitch_ego)
-            trans = run_ego(pl.run, pl.ego, [pl.other], {pl.other: entry}, forecaster, kind, pl.pitch_ego)
+            own = run_ego(pl.run, pl.ego, [pl.ego], {}, forecaster, kind, pl.pitch_ego, fusion_window=cfg.fusion_window)
+            own_runs.append((pl.name, own))
+            trans = run_ego(pl.run, pl.ego, [pl.other], {pl.other: entry}, forecaster, kind, pl.pitch_ego,
+                            fusion_window=cfg.fusion_window)
             pairs = divergence.pair_forecasts(own, trans, truth)
             all_pairs.append(pairs)
             row["q2_pairs"] = len(pairs)
@@ -285,6 +296,9 @@ def part_q1_q2_q3(cfg: SuiteConfig, placements: list[Placement], forecaster: For
     pairs = divergence.ForecastPairs.concat(all_pairs)
     out["q2"] = divergence.summarize(pairs, forecaster, seed=cfg.seed)
     out["q2"]["pedestrians"] = sum(len(set(p.pid.tolist())) for p in all_pairs)  # per placement: ids repeat
+    # how much the own-view forecasts move from tick to tick (gids repeat across placements: one sender each)
+    out["q2"]["jump"] = jump_stats((name, r.tick, r.forecast) for name, recs in own_runs for r in recs).as_dict()
+    out["q2"]["window"] = cfg.window
     if len(pairs):
         q2 = out["q2"]
         fig.kl_figure(figures / "q2_kl_entropy.png", q2["kl_mean"], q2["entropy_mean"], q2["kl_mean_over_h_mean"])
@@ -348,8 +362,9 @@ def part_q4(cfg: SuiteConfig, q4: Placement, runs: dict[str, SimRun], forecaster
         res, tries = recover_pose(run, q4.ego, q4.other)
         entry = pose_entry(res)
         truth = truth_ground(run.camera(q4.ego), q4.pitch_ego)
-        alone = run_ego(run, q4.ego, [q4.ego], {}, forecaster, kind, q4.pitch_ego)
-        coop = run_ego(run, q4.ego, [q4.ego, q4.other], {q4.other: entry} if entry else {}, forecaster, kind, q4.pitch_ego)
+        alone = run_ego(run, q4.ego, [q4.ego], {}, forecaster, kind, q4.pitch_ego, fusion_window=cfg.fusion_window)
+        coop = run_ego(run, q4.ego, [q4.ego, q4.other], {q4.other: entry} if entry else {}, forecaster, kind, q4.pitch_ego,
+                       fusion_window=cfg.fusion_window)
         result, examples = occlusion.evaluate(run, q4.ego, coop, alone, truth, q4.pitch_ego)
         result["pose"] = pose_row(run, q4.ego, q4.other, res, tries)
         out[name] = result
@@ -382,8 +397,8 @@ def part_q5(cfg: SuiteConfig, crowds: list[tuple[str, Path, int]], runs: dict[st
                 poses[c] = entry
         truth = truth_ground(run.camera(ego), pitch)
         cls = cooperation.classes(run, ego)
-        alone = run_ego(run, ego, [ego], {}, forecaster, kind, pitch)
-        coop = run_ego(run, ego, [ego, *sorted(poses)], poses, forecaster, kind, pitch)
+        alone = run_ego(run, ego, [ego], {}, forecaster, kind, pitch, fusion_window=cfg.fusion_window)
+        coop = run_ego(run, ego, [ego, *sorted(poses)], poses, forecaster, kind, pitch, fusion_window=cfg.fusion_window)
         out["layouts"].append({
             "name": name, "ego": ego, "cameras": list(run.cameras), "pedestrians_in_window": n_peds,
             "pedestrians_seen": len({pid for (_, pid) in cls}), "poses": rows,

@@ -472,8 +472,7 @@ class TrackFusion:
             kat = kt % self._ring
             ks = slots[keep, None]
             held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
-            states = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std)
-            arrs[keep] = states[:, -obs_steps:]
+            arrs[keep] = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std, last=obs_steps)
         elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
                                          self._vel[slots[holes, None], at[holes]], max_gap)

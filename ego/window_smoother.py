@@ -24,26 +24,17 @@ from shared.timegrid import STEP_S
 INITIAL_SPEED_STD = 1.5  # m/s, 1-sigma per axis of a track's velocity before its second position
 
 
-def _transition(dt: float, accel_std: float) -> tuple[np.ndarray, np.ndarray]:
-    """F (4, 4) and Q (4, 4) of the state [x, y, u, v] over dt s."""
-    F = np.eye(4)
-    F[0, 2] = F[1, 3] = dt
-    q = accel_std**2
-    Q = np.zeros((4, 4))
-    Q[:2, :2] = q * dt**4 / 4 * np.eye(2)
-    Q[:2, 2:] = Q[2:, :2] = q * dt**3 / 2 * np.eye(2)
-    Q[2:, 2:] = q * dt**2 * np.eye(2)
-    return F, Q
-
-
 def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_std: float,
-                  step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD) -> np.ndarray:
+                  step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD,
+                  last: int | None = None) -> np.ndarray:
     """Smoothed states of P tracks over T consecutive grid ticks.
 
     pos (P, T, 2) m and cov (P, T, 2, 2) m^2 the fused positions and their covariances (anything where
     absent), present (P, T) bool which ticks have a sample; each row's last tick should have one. Returns
     (P, T, 4) {x, y, u, v} (m, m/s): at and after a row's first sample its smoothed state given all of that
-    row's samples; before its first sample NaN. ValueError for inconsistent shapes or an accel_std that is not > 0."""
+    row's samples; before its first sample NaN. With `last`, only the last `last` ticks are returned (P, last, 4)
+    (the backward pass stops there; the forward one still uses every tick). ValueError for inconsistent shapes
+    or an accel_std that is not > 0."""
     pos = np.asarray(pos, dtype=np.float64)
     cov = np.asarray(cov, dtype=np.float64)
     present = np.asarray(present, dtype=bool)
@@ -53,48 +44,74 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     if not accel_std > 0:
         raise ValueError(f"smooth_states: accel_std must be > 0 m/s^2, got {accel_std}")
     n, width = present.shape
-    F, Q = _transition(step_s, accel_std)
-    x = np.zeros((n, 4))
-    P = np.zeros((n, 4, 4))
-    xf = np.full((n, width, 4), np.nan)  # filtered
+    first = 0 if last is None else max(width - last, 0)  # the first tick returned
+    dt = step_s
+    q = accel_std**2
+    I2 = np.eye(2)
+    qpp, qpv, qvv = q * dt**4 / 4, q * dt**3 / 2, q * dt**2  # Q's blocks, times I2
+    # the state's covariance in 2x2 blocks: A position, B position-velocity, D velocity; every row goes through
+    # the same operations (masks, not index lists: one batched product per step)
+    p = np.zeros((n, 2))
+    v = np.zeros((n, 2))
+    A = np.broadcast_to(I2, (n, 2, 2)).copy()  # any finite value until a row's first sample
+    B = np.zeros((n, 2, 2))
+    D = np.broadcast_to(I2, (n, 2, 2)).copy()
+    xf = np.zeros((n, width, 4))  # filtered
     Pf = np.zeros((n, width, 4, 4))
-    xp = np.zeros((n, width, 4))  # predicted into each tick from the one before
-    Pp = np.zeros((n, width, 4, 4))
-    started = np.zeros(n, bool)
-    eye = np.eye(4)
+    Pp = np.zeros((n, width, 4, 4))  # predicted into each tick from the one before
+    started = np.zeros((n, width), bool)  # a row's first sample is at or before this tick
+    before = np.zeros(n, bool)
     for j in range(width):
-        # predict the started rows into tick j
-        x = np.where(started[:, None], x @ F.T, x)
-        P = np.where(started[:, None, None], F @ P @ F.T + Q, P)
-        xp[:, j], Pp[:, j] = x, P
-        born = present[:, j] & ~started
+        # predict: F = [[I, dt I], [0, I]]
+        p = p + dt * v
+        A = A + dt * (B + B.transpose(0, 2, 1)) + dt * dt * D + qpp * I2
+        B = B + dt * D + qpv * I2
+        D = D + qvv * I2
+        Pp[:, j, :2, :2], Pp[:, j, :2, 2:], Pp[:, j, 2:, :2], Pp[:, j, 2:, 2:] = A, B, B.transpose(0, 2, 1), D
+        here = present[:, j]
+        born = here & ~before
+        upd = (here & before)[:, None, None]
+        R = cov[:, j]
+        S = A + R
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        det = np.where(upd[:, 0, 0], det, 1.0)
+        S_inv = np.empty_like(S)
+        S_inv[:, 0, 0], S_inv[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
+        S_inv[:, 0, 1], S_inv[:, 1, 0] = -S[:, 0, 1] / det, -S[:, 1, 0] / det
+        Kp = np.where(upd, A @ S_inv, 0.0)  # gains of position and velocity, (n, 2, 2); 0: no update
+        Kv = np.where(upd, B.transpose(0, 2, 1) @ S_inv, 0.0)
+        r = (pos[:, j] - p)[..., None]
+        p = p + (Kp @ r)[..., 0]
+        v = v + (Kv @ r)[..., 0]
+        # P - K S K^T with K S = [A; B^T]: A - Kp A, B - Kp B, D - Kv B
+        A, B, D = A - Kp @ A, B - Kp @ B, D - Kv @ B
+        A = 0.5 * (A + A.transpose(0, 2, 1))
+        D = 0.5 * (D + D.transpose(0, 2, 1))
         if born.any():
-            x[born] = np.concatenate([pos[born, j], np.zeros((int(born.sum()), 2))], axis=1)
-            P[born] = 0.0
-            P[born, :2, :2] = cov[born, j]
-            P[born, 2:, 2:] = initial_speed_std**2 * np.eye(2)
-        upd = present[:, j] & started
-        if upd.any():
-            Pu = P[upd]
-            S = Pu[:, :2, :2] + cov[upd, j]
-            K = np.linalg.solve(S, Pu[:, :2, :]).transpose(0, 2, 1)  # (m, 4, 2) = P H^T S^-1 (S symmetric)
-            x[upd] = x[upd] + np.einsum("mij,mj->mi", K, pos[upd, j] - x[upd, :2])
-            IKH = eye - np.concatenate([K, np.zeros_like(K)], axis=2)
-            Pn = IKH @ Pu @ IKH.transpose(0, 2, 1) + K @ cov[upd, j] @ K.transpose(0, 2, 1)  # Joseph form
-            P[upd] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
-        started |= present[:, j]
-        xf[:, j] = np.where(started[:, None], x, np.nan)
-        Pf[:, j] = P
-    out = xf.copy()
-    xs, Ps = x.copy(), P.copy()  # the last tick: the filter's estimate
-    for j in range(width - 2, -1, -1):
-        ok = started & np.isfinite(xf[:, j, 0])
+            b = born[:, None]
+            p = np.where(b, pos[:, j], p)
+            v = np.where(b, 0.0, v)
+            b3 = born[:, None, None]
+            A = np.where(b3, R, A)
+            B = np.where(b3, 0.0, B)
+            D = np.where(b3, initial_speed_std**2 * I2, D)
+        before = before | here
+        started[:, j] = before
+        xf[:, j, :2], xf[:, j, 2:] = p, v
+        Pf[:, j, :2, :2], Pf[:, j, :2, 2:], Pf[:, j, 2:, :2], Pf[:, j, 2:, 2:] = A, B, B.transpose(0, 2, 1), D
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    eye = np.eye(4)
+    out = np.where(started[..., None], xf, np.nan)
+    xs, Ps = xf[:, -1], Pf[:, -1]  # the last tick: the filter's estimate
+    for j in range(width - 2, first - 1, -1):
+        ok = started[:, j]  # then tick j + 1 is started too
         if not ok.any():
-            continue
-        # C = Pf_j F^T Pp_{j+1}^-1
-        C = np.linalg.solve(Pp[ok, j + 1], F @ Pf[ok, j]).transpose(0, 2, 1)
-        xs_ok = xf[ok, j] + np.einsum("mij,mj->mi", C, xs[ok] - xp[ok, j + 1])
-        Ps_ok = Pf[ok, j] + C @ (Ps[ok] - Pp[ok, j + 1]) @ C.transpose(0, 2, 1)
-        xs[ok], Ps[ok] = xs_ok, Ps_ok
-        out[ok, j] = xs_ok
-    return out
+            break  # no row has begun this early
+        Pn = np.where(ok[:, None, None], Pp[:, j + 1], eye)
+        C = Pf[:, j] @ F.T @ np.linalg.inv(Pn)
+        pred = xf[:, j] @ F.T
+        xs = np.where(ok[:, None], xf[:, j] + (C @ (xs - pred)[..., None])[..., 0], xs)
+        Ps = np.where(ok[:, None, None], Pf[:, j] + C @ (Ps - Pn) @ C.transpose(0, 2, 1), Ps)
+        out[:, j] = np.where(ok[:, None], xs, np.nan)
+    return out[:, first:]

@@ -61,6 +61,7 @@ def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
     for i in range(2):
         np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.4), atol=1e-9, equal_nan=True)
     assert np.isnan(got[0, :2]).all() and np.isfinite(got[0, 2:]).all()
+    np.testing.assert_array_equal(smooth_states(z, R, present, 0.4, last=5), got[:, -5:])  # the window's part only
 
 
 def test_kalman_velocity_is_closer_to_the_truth_than_backward_differences() -> None:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
+from ego.config import FusionConfig
 from ego.fusion import Observation, TrackFusion
 from shared.timegrid import OBS_STEPS, STEP_S
 
@@ -110,12 +111,14 @@ class FusionTiming:
     reference_ms: float  # median per tick, step + due
     vectorised_ms: float
     same: bool  # every tick's due windows identical (gids, arrays)
+    kalman_ms: float = float("nan")  # the vectorised one building Kalman-smoothed windows (fusion.window: kalman)
 
 
-def _time_tick(f: TrackFusion | ReferenceFusion, tick: int, obs: list[Observation]) -> tuple[float, list]:
+def _time_tick(f: TrackFusion | ReferenceFusion, tick: int, obs: list[Observation],
+               accel_std: float | None = None) -> tuple[float, list]:
     t0 = time.perf_counter()
     f.step(tick, obs)
-    due = f.due(tick, OBS_STEPS)
+    due = f.due(tick, OBS_STEPS) if accel_std is None else f.due(tick, OBS_STEPS, accel_std=accel_std)  # type: ignore[call-arg]
     return (time.perf_counter() - t0) * 1e3, [(tr.gid, arr) for tr, arr in due]
 
 
@@ -125,15 +128,18 @@ def bench_site(spec: SiteSpec, ticks: int, warmup: int, seed: int = 0, gate_m: f
     association of everyone and the filling of the histories are not the steady state)."""
     ego = camera_names(spec.agents)[spec.ego]
     ref, vec = ReferenceFusion(ego, gate_m, max_age_ticks), TrackFusion(ego, gate_m, max_age_ticks)
-    t_ref, t_vec, n_obs, same = [], [], [], True
+    kal = TrackFusion(ego, gate_m, max_age_ticks)
+    t_ref, t_vec, t_kal, n_obs, same = [], [], [], [], True
     for tick, obs in enumerate(synthetic_site(spec, ticks, seed)):
         a, due_ref = _time_tick(ref, tick, obs)
         b, due_vec = _time_tick(vec, tick, obs)
+        c, _ = _time_tick(kal, tick, obs, FusionConfig().window_accel_std)
         same &= len(due_ref) == len(due_vec) and all(
             g == h and np.array_equal(x, y) for (g, x), (h, y) in zip(due_ref, due_vec))
         if tick >= warmup:
             t_ref.append(a)
             t_vec.append(b)
+            t_kal.append(c)
             n_obs.append(len(obs))
     return FusionTiming(spec.agents, spec.tracks, statistics.median(n_obs), statistics.median(t_ref),
-                        statistics.median(t_vec), same)
+                        statistics.median(t_vec), same, statistics.median(t_kal))

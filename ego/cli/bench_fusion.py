@@ -4,7 +4,8 @@
 reference (`ego.bench.fusion_reference`, the implementation of commit 1e4deec) and the vectorised one, side by
 side on the same synthetic sites (`ego.bench.fusion.synthetic_site`: every walker seen by two cameras, with
 coasting, id swaps, drop-outs and lost ticks) of `--agents` cameras x `--tracks` tracks. The ratio is
-reference / vectorised; `same` says whether both gave the same due windows at every tick.
+reference / vectorised; `same` says whether both gave the same due windows at every tick. `kalman` is the
+vectorised fusion building its due windows with the Kalman smoother (fusion.window: kalman, the default).
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     print(f"median ms per tick (step + due) over ticks {args.warmup}..{args.ticks - 1}")
-    print(f"{'agents':>6} {'tracks':>6} {'obs/tick':>8} {'reference':>10} {'vectorised':>10} {'ratio':>7} {'same':>5}")
+    print(f"{'agents':>6} {'tracks':>6} {'obs/tick':>8} {'reference':>10} {'vectorised':>10} {'ratio':>7} {'same':>5} {'kalman':>8}")
     for n in args.agents:
         r = bench_site(SiteSpec(n, args.tracks), args.ticks, args.warmup, args.seed)
         print(f"{r.agents:6d} {r.tracks:6d} {r.observations:8.0f} {r.reference_ms:10.1f} {r.vectorised_ms:10.1f} "
-              f"{r.reference_ms / r.vectorised_ms:7.1f} {'yes' if r.same else 'NO':>5}")
+              f"{r.reference_ms / r.vectorised_ms:7.1f} {'yes' if r.same else 'NO':>5} {r.kalman_ms:8.1f}")
     return 0

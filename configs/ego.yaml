@@ -39,6 +39,10 @@ forecaster:
 fusion:
   gate_m: 1.0
   max_age_s: 2.0
+  # the observed window a forecast starts from: Kalman-smoothed states of every camera's positions of the track
+  # (kalman, the default; window_accel_std 0.25 m/s^2) or the fused positions with backward differences
+  # window: kalman
+  # window_accel_std: 0.25
 max_wait_s: 0.25
 recording:
   dir: ../recordings

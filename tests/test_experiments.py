@@ -73,6 +73,12 @@ def test_q2_kl_and_entropy(quick: tuple[Path, dict[str, Any]]) -> None:
     h = q2["entropy_mean"]
     assert all(b > a for a, b in zip(h, h[1:]))  # uncertainty grows with the horizon
     assert len(q2["kl_mean"]) == 12
+    # the forecast jump of the own-view forecasts, with the default (Kalman-smoothed) observed windows
+    jump = q2["jump"]
+    assert q2["window"] == "kalman" and jump["pairs"] >= 20 and len(jump["horizons"]) == 12
+    far = jump["horizons"][-1]["jump_m"]
+    assert 0 < far["median"] <= far["p90"] <= far["max"]
+    assert "**Forecast jump** (observed window: kalman)" in (quick[0] / "report.md").read_text()
 
 
 def test_q3_noise_and_propagation(quick: tuple[Path, dict[str, Any]]) -> None:

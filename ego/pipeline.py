@@ -13,6 +13,7 @@ from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
 from ego.fusion import GlobalTrack, Observation, TrackFusion, observations_from_batch
 from ego.pose_registry import PoseRegistry
+from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
 from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
@@ -48,6 +49,7 @@ class EgoPipeline:
         self.last_seq: dict[str, int] = {}
         tp = cfg.pose_from_tracks
         self.track_poses = TrackPoses(tp, cfg.camera, cfg.agents) if tp.enabled else None
+        self.calibration = RegionCalibration.for_ego(cfg)  # None: no regions published
 
     def observed_windows(self, tick: int) -> list[tuple[GlobalTrack, np.ndarray]]:
         """The tracks due for a forecast at `tick` and their observed windows (OBS_STEPS, 4) {x, y, u, v}, built
@@ -119,9 +121,15 @@ class EgoPipeline:
             due = chosen
         if due:
             obs = np.stack([arr for _, arr in due]).astype(np.float32)
+            if getattr(self.forecaster, "scene_batch", False):
+                # a social forecaster sees the batch as the scene: the pedestrians not due (short history)
+                # join it as extra rows, padded backward by constant velocity; their forecasts are dropped
+                extra = self.fusion.scene_rows(tick, OBS_STEPS, {tr.gid for tr, _ in due})
+                obs = np.concatenate([obs, extra.astype(np.float32)])
             tf = time.perf_counter()
             means, covs = self.forecaster.forecast(obs, seed=tick_seed(self.cfg.forecaster.seed, tick),
                                                    samples=samples)
+            means, covs = means[: len(due)], covs[: len(due)]
             self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
             for (tr, arr), m, c in zip(due, means, covs):
                 last = tr.history[tr.last_tick]
@@ -136,9 +144,11 @@ class EgoPipeline:
                         np.asarray(c, float),
                     )
                 )
+        # every tick, forecasts or not: this tick's truths check the forecasts published before it
+        regions = None if self.calibration is None else self.calibration.step(tick, self.fusion, forecasts)
         t2 = time.perf_counter()
         inputs = sorted((a, b.header.seq) for a, b in batches.items())
-        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs)
+        batch = ForecastBatch(Header(self.cfg.name, self.seq, tick, time.time()), forecasts, model, inputs, regions)
         self.seq += 1
         timings = {"fuse_ms": (t1 - t0) * 1e3, "forecast_ms": (t2 - t1) * 1e3}
         if self.track_poses is not None:

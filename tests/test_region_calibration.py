@@ -30,8 +30,9 @@ def batches(k: int, wobble: float) -> dict[str, TrackBatch]:
                                [Track(1, p, np.array([0, 0, 1.0]), 0.01 * np.eye(3), True)])}
 
 
-def pipeline(tmp_path: Path | None = None, **calibration: object) -> EgoPipeline:
+def pipeline(tmp_path: Path | None = None, window: str = "kalman", **calibration: object) -> EgoPipeline:
     cfg = EgoConfig(forecaster=ForecasterConfig(kind="constant_velocity"))
+    cfg = replace(cfg, fusion=replace(cfg.fusion, window=window))  # type: ignore[arg-type]
     if tmp_path is not None:  # a copy of the CV fit with a regions fit beside it
         model = tmp_path / "cv.json"
         shutil.copy(default_model_path("constant_velocity"), model)
@@ -67,9 +68,11 @@ def test_pipeline_publishes_the_fitted_radii_then_adapts_them(tmp_path: Path) ->
 
 def test_a_swaying_walker_widens_the_regions_and_a_straight_one_narrows_them() -> None:
     # without a fit the radii start as the Gaussian's; the CV covariance is fitted on ETH/UCY, far wider than
-    # this walker's errors when straight, so the checks hit and the scale falls; a large sway misses
-    straight = run(pipeline(), 60)[-1].regions
-    sway = run(pipeline(), 60, wobble=3.0)[-1].regions
+    # this walker's errors when straight, so the checks hit and the scale falls; a large sway misses. Backward-
+    # difference windows put every sway into the forecast (a Kalman window averages this 2-tick sway out, and
+    # its forecasts hit the walker at every other step)
+    straight = run(pipeline(window="backward_difference"), 60)[-1].regions
+    sway = run(pipeline(window="backward_difference"), 60, wobble=3.0)[-1].regions
     assert straight is not None and sway is not None
     assert np.all(straight.scales[:4] < 1.0) and np.all(sway.scales[:4] > 1.0)
 

@@ -19,6 +19,7 @@ from itertools import repeat
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ego.window_smoother import smooth_states
 from shared.geometry import (
     camera_cov_to_ground,
     camera_to_ground,
@@ -165,6 +166,26 @@ def filled_windows(ticks: np.ndarray, present: np.ndarray, pos: np.ndarray, vel:
     return np.concatenate([at[:, 1:], v], axis=2)
 
 
+def combined_measurements(pos: np.ndarray, cov: np.ndarray, visible: np.ndarray, track_of: np.ndarray,
+                          best: np.ndarray, n_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """One position measurement per track from a tick's N observations: the covariance-weighted mean of its
+    visible ones (each camera's independent measurement; coasting ones are its tracker's predictions, which
+    repeat the past), or its best-ranked observation if none is visible. pos (N, 2) m, cov (N, 2, 2) m^2,
+    visible (N,), track_of (N,) each observation's track in 0..n_tracks-1, best (n_tracks,) each track's
+    best-ranked observation. Returns positions (n_tracks, 2) m and covariances (n_tracks, 2, 2) m^2."""
+    n = len(pos)
+    has_visible = np.bincount(track_of[visible], minlength=n_tracks) > 0
+    use = np.where(has_visible[track_of], visible, np.arange(n) == best[track_of])
+    info = np.linalg.inv(cov[use])
+    total = np.zeros((n_tracks, 2, 2))
+    np.add.at(total, track_of[use], info)
+    weighted = np.zeros((n_tracks, 2))
+    np.add.at(weighted, track_of[use], np.einsum("nij,nj->ni", info, pos[use]))
+    out_cov = np.linalg.inv(total)
+    out_cov = 0.5 * (out_cov + out_cov.transpose(0, 2, 1))
+    return np.einsum("nij,nj->ni", out_cov, weighted), out_cov
+
+
 def padded_backward(present: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
     """Windows (P, T, 4) {x, y, u, v} from the samples present (P, T) bool (the last column True), positions
     (P, T, 2) m and velocities (P, T, 2) m/s: the run of samples ending at the last column is kept; the steps
@@ -285,6 +306,10 @@ class TrackFusion:
         self._free_slots: list[int] = []
         self._pos = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m
         self._vel = np.zeros((0, self._ring, 2))  # (slots, ring, 2) m/s
+        # (slots, ring, 2) m and (slots, ring, 2, 2) m^2: every camera's visible observation of the track at the
+        # tick combined by their covariances (the best-ranked one if none is visible), what the smoother measures
+        self._zpos = np.zeros((0, self._ring, 2))
+        self._zcov = np.zeros((0, self._ring, 2, 2))
         self._stamp = np.zeros((0, self._ring), np.int64)  # (slots, ring) the tick held, _NO_TICK none
         self._source = np.zeros((0, self._ring), np.int64)  # (slots, ring) code of the sample's camera
         self._last = np.zeros(0, np.int64)  # (slots,) last tick with a sample
@@ -388,6 +413,8 @@ class TrackFusion:
         self._last[slots] = tick
 
         track_of = np.searchsorted(rows, tab.row_of)  # each observation's index among `rows`
+        self._zpos[slots, at], self._zcov[slots, at] = combined_measurements(
+            pos, stacked([o.cov for o in obs], (2, 2)), tab.visible, track_of, best, len(rows))
         alphabetical = {a: i for i, a in enumerate(sorted(set(names)))}
         by_track = np.lexsort((np.array([alphabetical[a] for a in names]), track_of)).tolist()
         sorted_names = [names[i] for i in by_track]
@@ -420,6 +447,8 @@ class TrackFusion:
             grow = max(n, 16)
             self._pos = np.concatenate([self._pos, np.zeros((grow, self._ring, 2))])
             self._vel = np.concatenate([self._vel, np.zeros((grow, self._ring, 2))])
+            self._zpos = np.concatenate([self._zpos, np.zeros((grow, self._ring, 2))])
+            self._zcov = np.concatenate([self._zcov, np.zeros((grow, self._ring, 2, 2))])
             self._stamp = np.concatenate([self._stamp, np.full((grow, self._ring), _NO_TICK)])
             self._source = np.concatenate([self._source, np.zeros((grow, self._ring), np.int64)])
             self._last = np.concatenate([self._last, np.full(grow, -1)])
@@ -447,13 +476,17 @@ class TrackFusion:
         present = (self._stamp[slots[:, None], at] == ticks) & (ticks >= (last - self._ring + 1)[:, None])
         return padded_backward(present, self._pos[slots[:, None], at], self._vel[slots[:, None], at])
 
-    def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
+    def due(self, tick: int, obs_steps: int, max_gap: int = 2,
+            accel_std: float | None = None) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
         observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).
 
         A tick with no sample (a batch that came late, a tick the ego had to skip) is filled by linear
         interpolation between its neighbours if the hole is at most `max_gap` ticks; velocities are then
-        backward differences of the filled positions, as on the wire."""
+        backward differences of the filled positions, as on the wire. With `accel_std` (m/s^2) the window is
+        instead the constant-velocity Kalman smoother's states (ego/window_smoother.py) over every tick the
+        track keeps up to its last, measured at each by all the cameras that saw it then (`combined_measurements`);
+        which windows are due is the same either way."""
         gids = [g for g in sorted(self.tracks) if tick - self.tracks[g].last_tick <= self.max_age_ticks]
         if not gids:
             return []
@@ -466,7 +499,15 @@ class TrackFusion:
         full = present[:, max_gap:].all(axis=1)
         arrs = np.concatenate([self._pos[slots[:, None], at], self._vel[slots[:, None], at]], axis=2)[:, max_gap:]
         holes = np.flatnonzero(~rejected & ~full)
-        if len(holes):
+        if accel_std is not None:
+            keep = np.flatnonzero(~rejected)
+            span = max(self._ring, obs_steps + max_gap)
+            kt = last[keep, None] + np.arange(-span + 1, 1)  # (K, span) every tick the ring may hold
+            kat = kt % self._ring
+            ks = slots[keep, None]
+            held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
+            arrs[keep] = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std, last=obs_steps)
+        elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
                                          self._vel[slots[holes, None], at[holes]], max_gap)
         return [(self.tracks[gids[k]], arrs[k]) for k in np.flatnonzero(~rejected).tolist()]

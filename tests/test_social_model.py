@@ -203,7 +203,7 @@ def test_pipeline_puts_pedestrians_not_due_in_a_social_batch(tmp_path: Path) -> 
         means[second] = f.means
         if second:
             # what the model got: the due row and the other pedestrian's 3 samples padded backward
-            due = np.stack([arr for _, arr in pipe.fusion.due(107, 8)])
+            due = np.stack([arr for _, arr in pipe.observed_windows(107)])
             extra = pipe.fusion.scene_rows(107, 8, {1})
             assert len(due) == 1 and extra.shape == (1, 8, 4)
             expect, _ = fc.forecast(np.concatenate([due, extra]).astype(np.float32),

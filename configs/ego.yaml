@@ -26,7 +26,7 @@ pose_from_tracks:
   default_std_m: 0.3          # sigma of a track sent without a covariance
   max_chain_pairs: 8          # extra pairs watched to chain a camera through one already placed
   max_estimates_per_tick: 1   # full estimates per tick on average, over all pairs
-  # estimator: {window_ticks: 25, accumulate_ticks: 25, min_associations: 3, ...}   # TrackPoseConfig, ego/pose/track_estimator.py
+  # estimator: {window_ticks: 25, accumulate_ticks: 25, min_associations: 3, ...}   # TrackPoseConfig, ego/pose/track_config.py
 state_dir: ../state
 bus:
   mode: peer
@@ -44,6 +44,9 @@ fusion:
   # (kalman, the default; window_accel_std 0.25 m/s^2) or the fused positions with backward differences
   # window: kalman
   # window_accel_std: 0.25
+# The regions published with every forecast (ForecastBatch v2: per step the Mahalanobis radius holding 90 % and
+# 95 %, from <model>.regions.json, `coop fit-regions`) and their online calibration by what the ego sees later
+# calibration: {regions: true, enabled: true, gamma: 0.02, targets: [0.9, 0.95], max_log_scale: 2.3}
 max_wait_s: 0.25
 recording:
   dir: ../recordings

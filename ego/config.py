@@ -133,7 +133,7 @@ class CalibrationConfig:
 
     regions: bool = True
     enabled: bool = True
-    gamma: float = bounded(0.005, 1e-5, 0.5)
+    gamma: float = bounded(0.02, 1e-5, 0.5)
     targets: tuple[float, ...] = bounded((0.90, 0.95), 0.5, 0.999)
     max_log_scale: float = bounded(2.3, 0.01, 10.0)
 

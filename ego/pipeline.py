@@ -137,11 +137,13 @@ class EgoPipeline:
                     # the forecast is anchored at the last fused position: an error there (tracker noise,
                     # pose uncertainty) moves every future step with it, so its covariance adds to each step
                     c = np.asarray(c, float) + last.cov[None]
+                # the published state: where the cameras saw it at obs_tick (the fused position) and the
+                # window's velocity; a smoothed window's last position (where the forecast starts) lags it at a turn
+                state = np.concatenate([last.position, arr[-1, 2:4]]).astype(float)
                 forecasts.append(
                     Forecast(
                         tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,
-                        (tick - tr.last_tick) * STEP_S, arr[-1].astype(float), np.asarray(m, float),
-                        np.asarray(c, float),
+                        (tick - tr.last_tick) * STEP_S, state, np.asarray(m, float), np.asarray(c, float),
                     )
                 )
         # every tick, forecasts or not: this tick's truths check the forecasts published before it

@@ -90,9 +90,11 @@ def test_tight_budget_degrades_samples_then_keeps_hidden_near_tracks() -> None:
     assert r.batch.model == "lstm@5"
     kept = r.batch.forecasts
     assert all(not f.ego_sees for f in kept)  # cam1's pedestrians are hidden from the ego: they go first
-    hidden = [arr for tr, arr in p.observed_windows(8) if not tr.history[tr.last_tick].ego_sees]
-    dist = sorted(float(np.linalg.norm(arr[-1, :2])) for arr in hidden)  # where the forecasts start from
-    assert sorted(float(np.linalg.norm(f.state[:2])) for f in kept) == pytest.approx(dist[:6])
+    hidden = [(tr, arr) for tr, arr in p.observed_windows(8) if not tr.history[tr.last_tick].ego_sees]
+    hidden.sort(key=lambda d: float(np.linalg.norm(d[1][-1, :2])))  # nearest by where the forecasts start from
+    # a published state holds the fused position the cameras saw (the window's last position may lag it)
+    nearest = sorted(float(np.linalg.norm(tr.history[tr.last_tick].position)) for tr, _ in hidden[:6])
+    assert sorted(float(np.linalg.norm(f.state[:2])) for f in kept) == pytest.approx(nearest)
     assert "5/50 samples, 6/40 tracks" in d.describe()
 
 

@@ -98,13 +98,18 @@ def online_table(results: dict[str, dict[str, OnlineScore]], targets: tuple[floa
     cols = " | ".join(f"{100 * p:.0f} % static / online" for p in targets)
     rows = [f"| fold | scene | checks | {cols} | within ±2 % (online) | ADE (m), windows |",
             "|---|---|---|" + "---|" * len(targets) + "---|---|"]
+    errors: list[float] = []
     for fold, scenes in results.items():
         for stem, s in scenes.items():
             cells = " | ".join(f"{100 * s.coverage['static'][j]:.1f} / {100 * s.coverage['online'][j]:.1f}"
                                for j in range(len(targets)))
             ok = sum(abs(s.coverage["online"][j] - p) <= 0.02 for j, p in enumerate(targets))
+            errors += [abs(float(s.coverage["online"][j]) - p) for j, p in enumerate(targets)]
             rows.append(f"| {fold} | {stem} | {s.checks} | {cells} | {ok} of {len(targets)} | "
                         f"{s.ade:.3f}, {s.windows} |")
+    if errors:
+        rows.append(f"\nOnline: {sum(e <= 0.02 for e in errors)} of {len(errors)} scene × coverage cells within ±2 %; "
+                    f"mean |error| {100 * sum(errors) / len(errors):.2f} %, largest {100 * max(errors):.1f} %.")
     head = (f"Online: each {split} scene streamed tick by tick; coverage of the checks after its first {warmup_s:g} s "
             "(every step pooled), offline radii (static) vs adapted online (ACI on the radius).\n\n")
     return head + "\n".join(rows) + "\n"

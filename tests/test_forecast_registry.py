@@ -58,7 +58,9 @@ def test_a_kind_added_to_the_table_is_configured_built_and_run(tmp_path: Path,
         result = pipe.process_tick(100 + k, walking_batch(k))
     (f,) = result.batch.forecasts
     assert result.batch.model == "stand_still"
-    np.testing.assert_allclose(f.means, np.repeat(f.state[None, :2], 12, axis=0))
+    ((_, window),) = pipe.observed_windows(107)
+    # it stands still where its observed window ends (the smoothed position, a few mm from the fused one)
+    np.testing.assert_allclose(f.means, np.repeat(window[None, -1, :2], 12, axis=0))
     np.testing.assert_allclose(f.covs, np.broadcast_to(0.25 * np.eye(2), (12, 2, 2)))
     # without its entry the same file is refused, and the message lists what the table holds
     monkeypatch.delitem(FORECASTERS, "stand_still")

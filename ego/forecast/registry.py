@@ -35,21 +35,23 @@ def _constant_velocity(path: Path, samples: int, threads: int) -> Forecaster:
     return ConstantVelocityForecaster.load(path)
 
 
-def _lstm(path: Path, samples: int, threads: int) -> Forecaster:
+def _check_sampling(samples: int, threads: int) -> None:
+    """ConfigError for a sampling forecaster's bad `samples` or `threads`."""
     if samples < 1:
         raise ConfigError(f"forecaster.n_samples {samples}: expected an integer >= 1")
     if threads < 1:
         raise ConfigError(f"forecaster.threads {threads}: expected an integer >= 1")
+
+
+def _lstm(path: Path, samples: int, threads: int) -> Forecaster:
+    _check_sampling(samples, threads)
     from ego.forecast.lstm_runtime import LstmForecaster
 
     return LstmForecaster(path, n_samples=samples, threads=threads)
 
 
 def _social(path: Path, samples: int, threads: int) -> Forecaster:
-    if samples < 1:
-        raise ConfigError(f"forecaster.n_samples {samples}: expected an integer >= 1")
-    if threads < 1:
-        raise ConfigError(f"forecaster.threads {threads}: expected an integer >= 1")
+    _check_sampling(samples, threads)
     from ego.forecast.lstm_runtime import SocialForecaster
 
     return SocialForecaster(path, n_samples=samples, threads=threads)

@@ -29,12 +29,16 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
                   last: int | None = None) -> np.ndarray:
     """Smoothed states of P tracks over T consecutive grid ticks.
 
-    pos (P, T, 2) m and cov (P, T, 2, 2) m^2 the fused positions and their covariances (anything where
+    pos (P, T, 2) m and cov (P, T, 2, 2) m^2 the fused positions and their covariances (anything finite where
     absent), present (P, T) bool which ticks have a sample; each row's last tick should have one. Returns
     (P, T, 4) {x, y, u, v} (m, m/s): at and after a row's first sample its smoothed state given all of that
     row's samples; before its first sample NaN. With `last`, only the last `last` ticks are returned (P, last, 4)
     (the backward pass stops there; the forward one still uses every tick). ValueError for inconsistent shapes
-    or an accel_std that is not > 0."""
+    or an accel_std that is not > 0.
+
+    Every row goes through the same operations (masks, not index lists), on the 2 x 2 blocks of the state's
+    covariance written out element by element: numpy's stacked products and inverses of thousands of 2 x 2
+    and 4 x 4 matrices cost far more than the few multiplications each needs."""
     pos = np.asarray(pos, dtype=np.float64)
     cov = np.asarray(cov, dtype=np.float64)
     present = np.asarray(present, dtype=bool)
@@ -47,71 +51,99 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     first = 0 if last is None else max(width - last, 0)  # the first tick returned
     dt = step_s
     q = accel_std**2
-    I2 = np.eye(2)
     qpp, qpv, qvv = q * dt**4 / 4, q * dt**3 / 2, q * dt**2  # Q's blocks, times I2
-    # the state's covariance in 2x2 blocks: A position, B position-velocity, D velocity; every row goes through
-    # the same operations (masks, not index lists: one batched product per step)
-    p = np.zeros((n, 2))
-    v = np.zeros((n, 2))
-    A = np.broadcast_to(I2, (n, 2, 2)).copy()  # any finite value until a row's first sample
-    B = np.zeros((n, 2, 2))
-    D = np.broadcast_to(I2, (n, 2, 2)).copy()
-    xf = np.zeros((n, width, 4))  # filtered
-    Pf = np.zeros((n, width, 4, 4))
-    Pp = np.zeros((n, width, 4, 4))  # predicted into each tick from the one before
-    started = np.zeros((n, width), bool)  # a row's first sample is at or before this tick
+    s0 = initial_speed_std**2
+    # tick-major copies, so that each tick's values are contiguous
+    zx, zy = np.ascontiguousarray(pos[..., 0].T), np.ascontiguousarray(pos[..., 1].T)
+    rxx, ryy = np.ascontiguousarray(cov[..., 0, 0].T), np.ascontiguousarray(cov[..., 1, 1].T)
+    rxy = np.ascontiguousarray(0.5 * (cov[..., 0, 1] + cov[..., 1, 0]).T)
+    pres_t = np.ascontiguousarray(present.T)
+    # the state and its covariance in 2 x 2 blocks: A position (symmetric: axx, axy, ayy), B position-velocity
+    # (bxu bxv / byu byv), D velocity (symmetric: duu, duv, dvv); any finite values until a row's first sample
+    px, py, vx, vy = (np.zeros(n) for _ in range(4))
+    axx, axy, ayy = np.ones(n), np.zeros(n), np.ones(n)
+    bxu, bxv, byu, byv = (np.zeros(n) for _ in range(4))
+    duu, duv, dvv = np.ones(n), np.zeros(n), np.ones(n)
+    xf = np.zeros((4, width, n))  # filtered states, component-major
+    Pf = np.zeros((10, width, n))  # filtered covariance: axx axy ayy bxu bxv byu byv duu duv dvv
+    Pp = np.zeros((10, width, n))  # predicted into each tick from the one before
+    started = np.zeros((width, n), bool)  # a row's first sample is at or before this tick
     before = np.zeros(n, bool)
     for j in range(width):
         # predict: F = [[I, dt I], [0, I]]
-        p = p + dt * v
-        A = A + dt * (B + B.transpose(0, 2, 1)) + dt * dt * D + qpp * I2
-        B = B + dt * D + qpv * I2
-        D = D + qvv * I2
-        Pp[:, j, :2, :2], Pp[:, j, :2, 2:], Pp[:, j, 2:, :2], Pp[:, j, 2:, 2:] = A, B, B.transpose(0, 2, 1), D
-        here = present[:, j]
+        px, py = px + dt * vx, py + dt * vy
+        axx, axy, ayy = (axx + dt * (bxu + bxu) + dt * dt * duu + qpp, axy + dt * (bxv + byu) + dt * dt * duv,
+                         ayy + dt * (byv + byv) + dt * dt * dvv + qpp)
+        bxu, bxv, byu, byv = bxu + dt * duu + qpv, bxv + dt * duv, byu + dt * duv, byv + dt * dvv + qpv
+        duu, dvv = duu + qvv, dvv + qvv
+        Pp[:, j] = axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv
+        here = pres_t[j]
         born = here & ~before
-        upd = (here & before)[:, None, None]
-        R = cov[:, j]
-        S = A + R
-        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-        det = np.where(upd[:, 0, 0], det, 1.0)
-        S_inv = np.empty_like(S)
-        S_inv[:, 0, 0], S_inv[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
-        S_inv[:, 0, 1], S_inv[:, 1, 0] = -S[:, 0, 1] / det, -S[:, 1, 0] / det
-        Kp = np.where(upd, A @ S_inv, 0.0)  # gains of position and velocity, (n, 2, 2); 0: no update
-        Kv = np.where(upd, B.transpose(0, 2, 1) @ S_inv, 0.0)
-        r = (pos[:, j] - p)[..., None]
-        p = p + (Kp @ r)[..., 0]
-        v = v + (Kv @ r)[..., 0]
-        # P - K S K^T with K S = [A; B^T]: A - Kp A, B - Kp B, D - Kv B
-        A, B, D = A - Kp @ A, B - Kp @ B, D - Kv @ B
-        A = 0.5 * (A + A.transpose(0, 2, 1))
-        D = 0.5 * (D + D.transpose(0, 2, 1))
+        upd = here & before
+        # S = A + R, its inverse [[si, sj], [sj, sk]]
+        sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
+        det = np.where(upd, sa * sc - sb * sb, 1.0)
+        si, sj, sk = sc / det, -sb / det, sa / det
+        # gains Kp = A S^-1, Kv = B^T S^-1 (0 where no update)
+        kp00, kp01 = np.where(upd, axx * si + axy * sj, 0.0), np.where(upd, axx * sj + axy * sk, 0.0)
+        kp10, kp11 = np.where(upd, axy * si + ayy * sj, 0.0), np.where(upd, axy * sj + ayy * sk, 0.0)
+        kv00, kv01 = np.where(upd, bxu * si + byu * sj, 0.0), np.where(upd, bxu * sj + byu * sk, 0.0)
+        kv10, kv11 = np.where(upd, bxv * si + byv * sj, 0.0), np.where(upd, bxv * sj + byv * sk, 0.0)
+        rx, ry = np.where(upd, zx[j] - px, 0.0), np.where(upd, zy[j] - py, 0.0)
+        px, py = px + kp00 * rx + kp01 * ry, py + kp10 * rx + kp11 * ry
+        vx, vy = vx + kv00 * rx + kv01 * ry, vy + kv10 * rx + kv11 * ry
+        # P - K S K^T with K S = [A; B^T]: A - Kp A, B - Kp B, D - Kv B (A and D symmetrised)
+        axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv = (
+            axx - (kp00 * axx + kp01 * axy),
+            axy - 0.5 * ((kp00 * axy + kp01 * ayy) + (kp10 * axx + kp11 * axy)),
+            ayy - (kp10 * axy + kp11 * ayy),
+            bxu - (kp00 * bxu + kp01 * byu), bxv - (kp00 * bxv + kp01 * byv),
+            byu - (kp10 * bxu + kp11 * byu), byv - (kp10 * bxv + kp11 * byv),
+            duu - (kv00 * bxu + kv01 * byu),
+            duv - 0.5 * ((kv00 * bxv + kv01 * byv) + (kv10 * bxu + kv11 * byu)),
+            dvv - (kv10 * bxv + kv11 * byv))
         if born.any():
-            b = born[:, None]
-            p = np.where(b, pos[:, j], p)
-            v = np.where(b, 0.0, v)
-            b3 = born[:, None, None]
-            A = np.where(b3, R, A)
-            B = np.where(b3, 0.0, B)
-            D = np.where(b3, initial_speed_std**2 * I2, D)
+            px, py = np.where(born, zx[j], px), np.where(born, zy[j], py)
+            vx, vy = np.where(born, 0.0, vx), np.where(born, 0.0, vy)
+            axx, axy, ayy = np.where(born, rxx[j], axx), np.where(born, rxy[j], axy), np.where(born, ryy[j], ayy)
+            bxu, bxv, byu, byv = (np.where(born, 0.0, x) for x in (bxu, bxv, byu, byv))
+            duu, duv, dvv = np.where(born, s0, duu), np.where(born, 0.0, duv), np.where(born, s0, dvv)
         before = before | here
-        started[:, j] = before
-        xf[:, j, :2], xf[:, j, 2:] = p, v
-        Pf[:, j, :2, :2], Pf[:, j, :2, 2:], Pf[:, j, 2:, :2], Pf[:, j, 2:, 2:] = A, B, B.transpose(0, 2, 1), D
-    F = np.eye(4)
-    F[0, 2] = F[1, 3] = dt
-    eye = np.eye(4)
-    out = np.where(started[..., None], xf, np.nan)
-    xs, Ps = xf[:, -1], Pf[:, -1]  # the last tick: the filter's estimate
+        started[j] = before
+        xf[:, j] = px, py, vx, vy
+        Pf[:, j] = axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv
+    out = np.where(started[..., None], xf.transpose(1, 2, 0), np.nan)  # (width, n, 4)
+    xs = xf[:, -1].copy()  # the last tick: the filter's estimate
     for j in range(width - 2, first - 1, -1):
-        ok = started[:, j]  # then tick j + 1 is started too
+        ok = started[j]  # then tick j + 1 is started too
         if not ok.any():
             break  # no row has begun this early
-        Pn = np.where(ok[:, None, None], Pp[:, j + 1], eye)
-        C = Pf[:, j] @ F.T @ np.linalg.inv(Pn)
-        pred = xf[:, j] @ F.T
-        xs = np.where(ok[:, None], xf[:, j] + (C @ (xs - pred)[..., None])[..., 0], xs)
-        Ps = np.where(ok[:, None, None], Pf[:, j] + C @ (Ps - Pn) @ C.transpose(0, 2, 1), Ps)
-        out[:, j] = np.where(ok[:, None], xs, np.nan)
-    return out[:, first:]
+        # x_s[j] = x_f[j] + Pf[j] F^T Pp[j+1]^-1 (x_s[j+1] - F x_f[j]); only the smoothed states are needed
+        fx, fy, fu, fv = xf[:, j]
+        d1x, d1y = xs[0] - (fx + dt * fu), xs[1] - (fy + dt * fv)
+        d2x, d2y = xs[2] - fu, xs[3] - fv
+        axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv = Pp[:, j + 1]
+        # y = Pp^-1 d by blocks: with A^-1 d1 and A^-1 B, the Schur complement T = D - B^T A^-1 B
+        da = axx * ayy - axy * axy
+        ia, ib, ic = ayy / da, -axy / da, axx / da
+        u1x, u1y = ia * d1x + ib * d1y, ib * d1x + ic * d1y  # A^-1 d1
+        w00, w01 = ia * bxu + ib * byu, ia * bxv + ib * byv  # A^-1 B
+        w10, w11 = ib * bxu + ic * byu, ib * bxv + ic * byv
+        t00 = duu - (bxu * w00 + byu * w10)
+        t01 = duv - (bxu * w01 + byu * w11)
+        t11 = dvv - (bxv * w01 + byv * w11)
+        r2x, r2y = d2x - (bxu * u1x + byu * u1y), d2y - (bxv * u1x + byv * u1y)  # d2 - B^T A^-1 d1
+        det_t = t00 * t11 - t01 * t01
+        y2x, y2y = (t11 * r2x - t01 * r2y) / det_t, (t00 * r2y - t01 * r2x) / det_t
+        y1x, y1y = u1x - (w00 * y2x + w01 * y2y), u1y - (w10 * y2x + w11 * y2y)
+        # Pf[j] F^T y, F^T y = [y1, dt y1 + y2]
+        axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv = Pf[:, j]
+        zx2, zy2 = dt * y1x + y2x, dt * y1y + y2y
+        cx = axx * y1x + axy * y1y + bxu * zx2 + bxv * zy2
+        cy = axy * y1x + ayy * y1y + byu * zx2 + byv * zy2
+        cu = bxu * y1x + byu * y1y + duu * zx2 + duv * zy2
+        cv = bxv * y1x + byv * y1y + duv * zx2 + dvv * zy2
+        new = np.stack([fx + cx, fy + cy, fu + cu, fv + cv])
+        xs = np.where(ok, new, xs)
+        out[j] = np.where(ok[:, None], xs.T, np.nan)
+    return out.transpose(1, 0, 2)[:, first:]

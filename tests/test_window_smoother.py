@@ -64,6 +64,21 @@ def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
     np.testing.assert_array_equal(smooth_states(z, R, present, 0.4, last=5), got[:, -5:])  # the window's part only
 
 
+def test_every_row_of_a_large_batch_is_its_own_least_squares_solution() -> None:
+    # the rows are smoothed together, element by element: each must still be the solution of its own problem,
+    # with its own start, holes and correlated covariances
+    rng = np.random.default_rng(8)
+    n, T = 400, 14
+    z = np.cumsum(rng.normal(0.3, 0.2, (n, T, 2)), axis=1)
+    L = rng.normal(0, 0.1, (n, T, 2, 2))
+    R = L @ L.transpose(0, 1, 3, 2) + 0.003 * np.eye(2)
+    present = rng.random((n, T)) > 0.25
+    present[:, -1] = True
+    got = smooth_states(z, R, present, 0.3)
+    for i in rng.choice(n, 25, replace=False):
+        np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.3), atol=1e-8, equal_nan=True)
+
+
 def test_kalman_velocity_is_closer_to_the_truth_than_backward_differences() -> None:
     # tracked positions as the demo's agents publish them: about 0.09 m of noise in depth and 0.03 m across, and
     # walkers whose heading turns slowly; the velocity of the window's last tick (where a forecast starts)

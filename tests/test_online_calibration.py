@@ -110,3 +110,25 @@ def test_streamed_scene_adapts_where_the_static_radii_are_off() -> None:
     assert s.checks > 5000 and s.windows > 500 and s.ade > 0.3
     assert np.all(s.coverage["static"] < 0.5)  # the covariance is much too small
     assert np.all(np.abs(s.coverage["online"] - np.array(TARGETS)) < 0.03), s.coverage
+
+
+def test_pending_forecasts_evict_as_their_rule_says_under_churn() -> None:
+    # more tracks than rows, forecasts of coasting tracks (older obs_ticks) among them, and checks expiring slots:
+    # after every operation the tracks kept are those a plain model of the rule keeps
+    rng = np.random.default_rng(5)
+    p = PendingForecasts(limit=12 * 16)
+    model: dict[int, set[int]] = {}  # gid -> obs_ticks kept
+    z, c, r = np.zeros((12, 2)), np.tile(np.eye(2), (12, 1, 1)), np.ones((12, 2))
+    for tick in range(3, 43):
+        for g in rng.choice(60, 25, replace=False).tolist():
+            t = tick - int(rng.integers(0, 3))
+            if g not in model and len(model) == 16:
+                del model[min(model, key=lambda h: (max(model[h]), h))]
+            model.setdefault(g, set()).add(t)
+            model[g] = {u for u in model[g] if u % 12 != t % 12 or u == t}  # the ring's slot is overwritten
+            p.add(g, t, z, c, r)
+            assert set(p.rows) == set(model)
+        p.check(tick + 1, {})
+        model = {g: {u for u in ts if u + 12 > tick + 1} for g, ts in model.items()}
+        model = {g: ts for g, ts in model.items() if ts}
+        assert set(p.rows) == set(model) and p.keys() == sorted((g, u) for g, ts in model.items() for u in ts)

@@ -24,6 +24,7 @@ from ego.forecast.regions import mahalanobis_sq
 from shared.timegrid import PRED_STEPS
 
 MAX_PENDING = 12 * 1024  # forecasts waiting for their truth: 12 ticks of a full ForecastBatch
+FREE_ROW = np.iinfo(np.int64).max  # `newest` of a row that holds no track: never the oldest
 
 
 def aci_update(log_scale: np.ndarray, steps: np.ndarray, misses: np.ndarray, alpha: np.ndarray, gamma: float,
@@ -41,7 +42,8 @@ def aci_update(log_scale: np.ndarray, steps: np.ndarray, misses: np.ndarray, alp
 class PendingForecasts:
     """Published forecasts by (gid, obs_tick) until the truth of their last step has come: per track a ring
     of 12 slots (obs_tick mod 12), in arrays, so a tick's checks are a few vectorised operations; at most
-    `limit` forecasts (limit // 12 tracks; beyond it, the track whose newest forecast is oldest goes)."""
+    `limit` forecasts (limit // 12 tracks; beyond it, the track whose newest forecast is oldest goes, the
+    smaller gid of equals: found from per-row arrays, as a site with more tracks than rows evicts on most adds)."""
 
     def __init__(self, limit: int = MAX_PENDING, coverages: int = 2) -> None:
         self.max_rows = max(1, limit // PRED_STEPS)
@@ -51,16 +53,18 @@ class PendingForecasts:
 
     def _alloc(self, n: int, c: int) -> None:
         self.obs = np.full((n, PRED_STEPS), -1, np.int64)  # obs_tick per slot, -1: empty
+        self.newest = np.full(n, FREE_ROW, np.int64)  # per row its newest obs_tick; FREE_ROW: no track
+        self.gid = np.zeros(n, np.int64)  # per row its track
         self.means = np.zeros((n, PRED_STEPS, PRED_STEPS, 2))
         self.covs = np.zeros((n, PRED_STEPS, PRED_STEPS, 2, 2))
         self.radii = np.zeros((n, PRED_STEPS, PRED_STEPS, c))
 
     def _grow(self) -> None:
-        old = (self.obs, self.means, self.covs, self.radii)
+        old = (self.obs, self.newest, self.gid, self.means, self.covs, self.radii)
         n = len(self.obs)
         size = min(max(8, 2 * n), self.max_rows)
         self._alloc(size, self.radii.shape[-1])
-        for new, a in zip((self.obs, self.means, self.covs, self.radii), old):
+        for new, a in zip((self.obs, self.newest, self.gid, self.means, self.covs, self.radii), old):
             new[:n] = a
         self.free = list(range(size - 1, n - 1, -1)) + self.free
 
@@ -78,11 +82,14 @@ class PendingForecasts:
             if not self.free and len(self.obs) < self.max_rows:
                 self._grow()
             if not self.free:  # full: the track whose newest forecast is the oldest goes
-                gone = min(self.rows, key=lambda g: (int(self.obs[self.rows[g]].max()), g))
-                self._drop(gone)
+                oldest = np.flatnonzero(self.newest == self.newest.min())
+                self._drop(int(self.gid[oldest].min()))
             row = self.free.pop()
             self.rows[gid] = row
+            self.gid[row] = gid
+            self.newest[row] = obs_tick
         slot = obs_tick % PRED_STEPS
+        self.newest[row] = max(int(self.newest[row]), obs_tick)
         self.obs[row, slot] = obs_tick
         self.means[row, slot] = means
         self.covs[row, slot] = covs
@@ -91,6 +98,7 @@ class PendingForecasts:
     def _drop(self, gid: int) -> None:
         row = self.rows.pop(gid)
         self.obs[row] = -1
+        self.newest[row] = FREE_ROW
         self.free.append(row)
 
     def check(self, tick: int, truths: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -114,8 +122,10 @@ class PendingForecasts:
                 misses = d2[:, None] > self.radii[r, slot, kk] ** 2
         used = self.obs >= 0
         self.obs[used & (self.obs + PRED_STEPS <= tick)] = -1
-        for g in [g for g, r in self.rows.items() if not (self.obs[r] >= 0).any()]:
-            self._drop(g)
+        held = self.newest != FREE_ROW
+        self.newest[held] = self.obs[held].max(axis=1)  # -1 for a row left without any: dropped below
+        for r in np.flatnonzero(self.newest == -1).tolist():
+            self._drop(int(self.gid[r]))
         return steps, misses
 
     def forget(self, alive: set[int]) -> None:

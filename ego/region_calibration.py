@@ -15,22 +15,12 @@ import numpy as np
 
 from ego.config import CalibrationConfig, EgoConfig
 from ego.forecast.online_calibration import OnlineCalibration
-from ego.forecast.regions import Regions, gaussian_radii, regions_for_model
+from ego.forecast.regions import Regions, base_radii, regions_for_model
 from ego.forecast.registry import default_model_path
 from ego.fusion import TrackFusion
 from shared.timegrid import PRED_STEPS
 from shared.wire import Forecast
 from shared.wire.forecasts import RegionState
-
-
-def base_radii(targets: tuple[float, ...], regions: Regions | None) -> np.ndarray:
-    """(12, C) offline radii for `targets`: the fit's where it holds that coverage, the Gaussian's otherwise."""
-    out = gaussian_radii(targets, PRED_STEPS)
-    if regions is not None:
-        for j, p in enumerate(targets):
-            if any(abs(p - q) < 1e-9 for q in regions.coverages):
-                out[:, j] = regions.radii_for((p,))[:, 0]
-    return out
 
 
 def model_file(cfg: EgoConfig) -> Path:

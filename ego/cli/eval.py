@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -46,8 +47,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gamma", type=float, default=CalibrationConfig().gamma,
                         help="--online: the ACI step per check (default: the ego's calibration.gamma)")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="--online: seconds of each scene not counted")
+    parser.add_argument("--targets", type=coverage_arg, nargs="+", metavar="P",
+                        help="--online: the coverages calibrated, fractions or Ks for the Gaussian's K-sigma "
+                             "ellipse (1s = 0.3935, 2s = 0.8647, 3s = 0.9889); default: the ego's "
+                             "calibration.targets, 0.9 0.95")
     parser.add_argument("--split", choices=("test", "val"), default="test",
                         help="--online: the split streamed (val: to choose --gamma without the test scenes)")
+
+
+def coverage_arg(text: str) -> float:
+    """A coverage on the command line: a fraction, or `Ks` for the coverage of a 2-D Gaussian's K-sigma ellipse,
+    1 - exp(-K^2 / 2) (what the model's region fit holds for K = 1, 2, 3)."""
+    try:
+        if text.endswith("s"):
+            return 1.0 - math.exp(-float(text[:-1]) ** 2 / 2.0)
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a fraction such as 0.9, or Ks such as 2s") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,6 +97,9 @@ def run_online(args: argparse.Namespace, folds: list[str]) -> int:
     cal = CalibrationConfig()
     if not 1e-5 <= args.gamma <= 0.5:
         raise ConfigError(f"--gamma {args.gamma}: expected a value in [1e-05, 0.5]")
+    targets = tuple(args.targets) if args.targets else cal.targets
+    if not 1 <= len(targets) <= 8 or not all(0.0 < p < 1.0 for p in targets) or len(set(targets)) != len(targets):
+        raise ConfigError(f"--targets {' '.join(map(str, targets))}: expected 1 to 8 different fractions in (0, 1)")
     results = {}
     for fold in folds:
         model = args.models_dir / f"{fold}.pt"
@@ -88,11 +107,11 @@ def run_online(args: argparse.Namespace, folds: list[str]) -> int:
             raise ConfigError(f"{model}: missing (run `coop train --fold {fold}`)")
         regions = regions_for_model(model)
         forecaster = LstmForecaster(model, n_samples=args.samples, threads=args.threads)
-        results[fold] = online_fold(forecaster, args.data, fold, regions, cal.targets, args.gamma, cal.max_log_scale,
+        results[fold] = online_fold(forecaster, args.data, fold, regions, targets, args.gamma, cal.max_log_scale,
                                     args.warmup_s, args.seed, args.split)
         print(f"{fold}: {'fitted' if regions else 'Gaussian'} radii, "
               + ", ".join(f"{k} {s.checks} checks" for k, s in results[fold].items()), flush=True)
-    table = online_table(results, cal.targets, args.warmup_s, args.split)
+    table = online_table(results, targets, args.warmup_s, args.split)
     print(table)
     (args.out_dir / f"{args.name}_online.md").write_text(table)
     print(f"wrote {args.out_dir / (args.name + '_online.md')}")

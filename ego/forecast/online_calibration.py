@@ -124,8 +124,8 @@ class PendingForecasts:
         self.obs[used & (self.obs + PRED_STEPS <= tick)] = -1
         held = self.newest != FREE_ROW
         self.newest[held] = self.obs[held].max(axis=1)  # -1 for a row left without any: dropped below
-        for r in np.flatnonzero(self.newest == -1).tolist():
-            self._drop(int(self.gid[r]))
+        for emptied in np.flatnonzero(self.newest == -1).tolist():
+            self._drop(int(self.gid[emptied]))
         return steps, misses
 
     def forget(self, alive: set[int]) -> None:

@@ -151,6 +151,16 @@ def regions_for_model(model_path: Path) -> Regions | None:
     return load_regions(side, model_path)
 
 
+def base_radii(targets: tuple[float, ...], regions: Regions | None) -> np.ndarray:
+    """(12, C) offline radii for `targets`: the fit's where it holds that coverage, the Gaussian's otherwise."""
+    out = gaussian_radii(targets, PRED_STEPS)
+    if regions is not None:
+        for j, p in enumerate(targets):
+            if any(abs(p - q) < 1e-9 for q in regions.coverages):
+                out[:, j] = regions.radii_for((p,))[:, 0]
+    return out
+
+
 def region_nll(d2: np.ndarray, covs: np.ndarray, coverages: tuple[float, ...] | np.ndarray,
                radii: np.ndarray) -> float:
     """Mean negative log-likelihood (nats per step) of the elliptical density the regions imply.

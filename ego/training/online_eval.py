@@ -17,7 +17,7 @@ import numpy as np
 
 from ego.forecast.base import Forecaster
 from ego.forecast.online_calibration import OnlineCalibration
-from ego.forecast.regions import Regions, gaussian_radii
+from ego.forecast.regions import Regions, base_radii
 from ego.training.eth_ucy import backward_velocities, read_annotations, split_files
 from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
@@ -87,7 +87,7 @@ def online_fold(forecaster: Forecaster, data: Path, fold: str, regions: Regions 
                 gamma: float, bound: float, warmup_s: float, seed: int, split: str = "test") -> dict[str, OnlineScore]:
     """file stem -> its OnlineScore, for every file of `fold`'s `split` (test; val to choose gamma without the
     test scenes); the offline radii from `regions` (None: the Gaussian's)."""
-    base = gaussian_radii(targets) if regions is None else regions.radii_for(targets)
+    base = base_radii(targets, regions)
     return {path.stem: stream_scene(forecaster, read_annotations(path), base, targets, gamma, bound, warmup_s, seed)
             for path in split_files(data, fold, split)}
 
@@ -95,7 +95,7 @@ def online_fold(forecaster: Forecaster, data: Path, fold: str, regions: Regions 
 def online_table(results: dict[str, dict[str, OnlineScore]], targets: tuple[float, ...], warmup_s: float,
                  split: str = "test") -> str:
     """Markdown: per scene file, coverage of each target's regions after the warm-up, static vs online."""
-    cols = " | ".join(f"{100 * p:.0f} % static / online" for p in targets)
+    cols = " | ".join(f"{100 * p:.3g} % static / online" for p in targets)
     rows = [f"| fold | scene | checks | {cols} | within ±2 % (online) | ADE (m), windows |",
             "|---|---|---|" + "---|" * len(targets) + "---|---|"]
     errors: list[float] = []

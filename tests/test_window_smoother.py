@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from ego.bench.smoother_reference import smooth_states_stacked
 from ego.fusion import Observation, TrackFusion, combined_measurements
 from ego.window_smoother import INITIAL_SPEED_STD, smooth_states
 from shared.timegrid import STEP_S
@@ -77,6 +78,20 @@ def test_every_row_of_a_large_batch_is_its_own_least_squares_solution() -> None:
     got = smooth_states(z, R, present, 0.3)
     for i in rng.choice(n, 25, replace=False):
         np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.3), atol=1e-8, equal_nan=True)
+
+
+def test_the_element_wise_smoother_gives_the_stacked_matrix_reference_s_states() -> None:
+    rng = np.random.default_rng(11)
+    n, T = 300, 14
+    z = np.cumsum(rng.normal(0.3, 0.2, (n, T, 2)), axis=1)
+    L = rng.normal(0, 0.1, (n, T, 2, 2))
+    R = L @ L.transpose(0, 1, 3, 2) + 0.003 * np.eye(2)
+    present = rng.random((n, T)) > 0.3
+    present[:, -1] = True
+    for last in (None, 8):
+        got, ref = smooth_states(z, R, present, 0.25, last=last), smooth_states_stacked(z, R, present, 0.25, last=last)
+        assert np.array_equal(np.isnan(got), np.isnan(ref))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-11, equal_nan=True)
 
 
 def test_kalman_velocity_is_closer_to_the_truth_than_backward_differences() -> None:

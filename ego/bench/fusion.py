@@ -18,8 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
+from ego.bench.smoother_reference import smooth_states_stacked
 from ego.config import FusionConfig
 from ego.fusion import Observation, TrackFusion
+from ego.window_smoother import smooth_states
 from shared.timegrid import OBS_STEPS, STEP_S
 
 GROUP_SPACING_M = 40.0  # groups this far apart never come within a gate of each other
@@ -143,3 +145,34 @@ def bench_site(spec: SiteSpec, ticks: int, warmup: int, seed: int = 0, gate_m: f
             n_obs.append(len(obs))
     return FusionTiming(spec.agents, spec.tracks, statistics.median(n_obs), statistics.median(t_ref),
                         statistics.median(t_vec), same, statistics.median(t_kal))
+
+
+@dataclass(frozen=True)
+class SmootherTiming:
+    tracks: int
+    ticks: int
+    elementwise_ms: float  # median per call, ego.window_smoother.smooth_states
+    stacked_ms: float  # ego.bench.smoother_reference.smooth_states_stacked
+    max_diff: float  # largest |difference| of the states the two give, m or m/s
+
+
+def bench_smoother(tracks: int, ticks: int = 14, last: int = OBS_STEPS, reps: int = 7, seed: int = 0) -> SmootherTiming:
+    """Both smoothers on the same `tracks` random walks of `ticks` ticks (a fusion ring's width at the default
+    max_age_s; every seventh track starts 3 ticks late, correlated covariances), returning the window's `last`
+    states; medians of `reps` calls each, interleaved."""
+    rng = np.random.default_rng(seed)
+    pos = np.cumsum(rng.normal(0.4, 0.2, (tracks, ticks, 2)), axis=1)
+    L = rng.normal(0.0, 0.1, (tracks, ticks, 2, 2))
+    cov = L @ L.transpose(0, 1, 3, 2) + 0.01 * np.eye(2)
+    present = np.ones((tracks, ticks), bool)
+    present[::7, :3] = False
+    accel = FusionConfig().window_accel_std
+    a, b = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        x = smooth_states(pos, cov, present, accel, last=last)
+        t1 = time.perf_counter()
+        y = smooth_states_stacked(pos, cov, present, accel, last=last)
+        a.append((t1 - t0) * 1e3)
+        b.append((time.perf_counter() - t1) * 1e3)
+    return SmootherTiming(tracks, ticks, statistics.median(a), statistics.median(b), float(np.nanmax(np.abs(x - y))))

@@ -141,7 +141,7 @@ INVENTED = ("evil", "evil2")  # egos nobody configured
 
 
 def large_forecast_batch(sender: str) -> bytes:
-    """A valid ForecastBatch of 1024 forecasts (the wire's most), about 740 KB."""
+    """A valid ForecastBatch of 1024 forecasts (a quarter of the wire's most), about 740 KB."""
     rng = np.random.default_rng(3)
     a = rng.uniform(0.05, 0.3, (12, 2, 2))
     covs = a @ np.swapaxes(a, 1, 2) + 0.01 * np.eye(2)

@@ -163,8 +163,31 @@ def test_one_registry() -> None:
     assert set(wire.published_by("ego")) == {"forecasts", "poses", "health"}
     for spec in wire.REGISTRY:
         assert wire.spec_of(spec.type) is spec and wire.BY_LEAF[spec.leaf] is spec and wire.BY_NAME[spec.name] is spec
-    assert wire.TRACK_BATCH.max_bytes == 256 * 1024 and wire.FORECAST_BATCH.max_bytes == 2 * 1024 * 1024
+    assert wire.TRACK_BATCH.max_bytes == 256 * 1024 and wire.FORECAST_BATCH.max_bytes == 8 * 1024 * 1024
     assert wire.TRACK_BATCH.schema["properties"]["tracks"]["maxItems"] == wire.MAX_TRACKS  # type: ignore[index]
+
+
+def test_a_site_of_4096_pedestrians_fits_one_forecast_batch_and_one_more_is_refused() -> None:
+    from shared.wire.forecasts import MAX_REGIONS, RegionState
+
+    rng = np.random.default_rng(2)
+    a = rng.uniform(0.05, 0.3, (12, 2, 2))
+    covs = a @ np.swapaxes(a, 1, 2) + 0.01 * np.eye(2)
+    radii = rng.uniform(0.5, 4.0, (12, MAX_REGIONS))
+    regions = RegionState((0.39, 0.86, 0.9, 0.95), True, 10**9, rng.uniform(0.5, 2.0, (12, MAX_REGIONS)))
+
+    def batch(n: int) -> wire.ForecastBatch:
+        fs = [wire.Forecast(10**9 + g, ["cam001", "cam002"], bool(g % 2), 4_400_000_000, 0.4,
+                            rng.uniform(-999, 999, 4), rng.uniform(-999, 999, (12, 2)), covs, radii)
+              for g in range(n)]
+        return wire.ForecastBatch(wire.Header("ego1", 1, 4_400_000_000, 1.76e9), fs, "lstm@20",
+                                  [(f"cam{i:03d}", 10**9) for i in range(200)], regions)
+
+    full = wire.encode(batch(wire.MAX_FORECASTS))  # the largest numbers the wire rounds to 1e-6, every region
+    assert len(full) <= wire.FORECAST_BATCH.max_bytes
+    assert len(wire.decode(full, wire.ForecastBatch).forecasts) == wire.MAX_FORECASTS
+    with pytest.raises(ValueError, match="ForecastBatch"):
+        wire.encode(batch(wire.MAX_FORECASTS + 1))
 
 
 def test_keys_parse() -> None:

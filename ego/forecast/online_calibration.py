@@ -22,8 +22,9 @@ import numpy as np
 
 from ego.forecast.regions import mahalanobis_sq
 from shared.timegrid import PRED_STEPS
+from shared.wire import MAX_FORECASTS
 
-MAX_PENDING = 12 * 1024  # forecasts waiting for their truth: 12 ticks of a full ForecastBatch
+MAX_PENDING = PRED_STEPS * MAX_FORECASTS  # forecasts waiting for their truth: 12 ticks of a full ForecastBatch
 FREE_ROW = np.iinfo(np.int64).max  # `newest` of a row that holds no track: never the oldest
 
 

@@ -44,9 +44,9 @@ from shared.wire.header import Header, WireHeader, check_sender
 from shared.wire.spec import MessageSpec
 
 NAME: Final = "coop.ForecastBatch"
-MAX_FORECASTS = 1024
+MAX_FORECASTS = 4096  # a site of 200 cameras x 20 pedestrians in one batch
 MAX_INPUTS = 1024
-MAX_BYTES = 2 * 1024 * 1024
+MAX_BYTES = 8 * 1024 * 1024  # 4096 forecasts with 4 regions each take about 5.5 MB
 MAX_REGIONS = 4  # coverages per batch
 DESCRIPTION = ("The ego's forecasts at one tick: 12 future means (m) and covariances [sxx, sxy, syy] (m^2), "
                "ego ground frame")

@@ -134,7 +134,7 @@ class CalibrationConfig:
     regions: bool = True
     enabled: bool = True
     gamma: float = bounded(0.02, 1e-5, 0.5)
-    targets: tuple[float, ...] = bounded((0.90, 0.95), 0.5, 0.999)
+    targets: tuple[float, ...] = bounded((0.90, 0.95), 0.05, 0.999)
     max_log_scale: float = bounded(2.3, 0.01, 10.0)
 
     def __post_init__(self) -> None:

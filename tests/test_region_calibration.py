@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ego.config import CalibrationConfig, EgoConfig, ForecasterConfig, load_ego_config
-from ego.forecast.regions import FIT_COVERAGES, Regions, file_sha256, gaussian_radii, regions_path
+from ego.forecast.regions import FIT_COVERAGES, Regions, base_radii, file_sha256, gaussian_radii, regions_path
 from ego.forecast.registry import default_model_path, make_forecaster
 from ego.health import build_health
 from ego.pipeline import EgoPipeline
@@ -114,6 +114,7 @@ def test_a_fit_of_another_model_file_is_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize("text, field, expected", [
     ("gamma: 0", "calibration.gamma", ">= 1e-05"),
     ("targets: [0.9, 1.2]", "calibration.targets[1]", "<= 0.999"),
+    ("targets: [0.01, 0.9]", "calibration.targets[0]", ">= 0.05"),
     ("targets: []", "targets", "1 to 4 coverages"),
     ("targets: [0.9, 0.9]", "targets", "distinct"),
     ("enabled: maybe", "calibration.enabled", "true or false"),
@@ -127,6 +128,19 @@ def test_calibration_config_errors_name_file_field_and_expectation(tmp_path: Pat
     with pytest.raises(ConfigError) as e:
         load_ego_config(path)
     assert str(path) in str(e.value) and field in str(e.value) and expected in str(e.value), str(e.value)
+
+
+def test_the_gaussian_sigma_levels_can_be_published_with_the_fit_s_radii(tmp_path: Path) -> None:
+    # the 1- and 2-sigma coverages (to 1e-6 as a user writes them) beside 90 and 95 %: loaded, and radii for all
+    # four; where the fit holds a level (1 sigma, 90 %) the base radius is the fit's, elsewhere the Gaussian's
+    path = tmp_path / "ego.yaml"
+    path.write_text("calibration:\n  targets: [0.393469, 0.864665, 0.9, 0.95]\n")
+    cfg = load_ego_config(path)
+    assert cfg.calibration.targets == (0.393469, 0.864665, 0.9, 0.95)
+    fit = Regions((0.393469340, 0.9), np.tile([0.3, 2.2], (12, 1)), "x")
+    base = base_radii(cfg.calibration.targets, fit)
+    np.testing.assert_allclose(base[:, [0, 2]], np.tile([0.3, 2.2], (12, 1)))
+    np.testing.assert_allclose(base[:, [1, 3]], gaussian_radii((0.864665, 0.95)))
 
 
 def test_calibration_defaults() -> None:

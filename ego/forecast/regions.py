@@ -152,12 +152,14 @@ def regions_for_model(model_path: Path) -> Regions | None:
 
 
 def base_radii(targets: tuple[float, ...], regions: Regions | None) -> np.ndarray:
-    """(12, C) offline radii for `targets`: the fit's where it holds that coverage, the Gaussian's otherwise."""
+    """(12, C) offline radii for `targets`: the fit's where it holds that coverage (to 1e-6, so 0.393469 finds
+    the 1-sigma level 0.39346934), the Gaussian's otherwise."""
     out = gaussian_radii(targets, PRED_STEPS)
     if regions is not None:
         for j, p in enumerate(targets):
-            if any(abs(p - q) < 1e-9 for q in regions.coverages):
-                out[:, j] = regions.radii_for((p,))[:, 0]
+            near = [q for q in regions.coverages if abs(p - q) < 1e-6]
+            if near:
+                out[:, j] = regions.radii_for((near[0],))[:, 0]
     return out
 
 

@@ -24,6 +24,21 @@ from shared.timegrid import STEP_S
 INITIAL_SPEED_STD = 1.5  # m/s, 1-sigma per axis of a track's velocity before its second position
 
 
+def checked_inputs(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
+                   accel_std: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`smooth_states`' inputs as float64, float64 and bool arrays; ValueError for inconsistent shapes or an
+    accel_std that is not > 0."""
+    pos = np.asarray(pos, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    present = np.asarray(present, dtype=bool)
+    if pos.ndim != 3 or pos.shape[2] != 2 or cov.shape != pos.shape + (2,) or present.shape != pos.shape[:2]:
+        raise ValueError(f"smooth_states: pos (P, T, 2), cov (P, T, 2, 2), present (P, T) expected, got "
+                         f"{pos.shape}, {cov.shape}, {present.shape}")
+    if not accel_std > 0:
+        raise ValueError(f"smooth_states: accel_std must be > 0 m/s^2, got {accel_std}")
+    return pos, cov, present
+
+
 def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_std: float,
                   step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD,
                   last: int | None = None) -> np.ndarray:
@@ -39,14 +54,7 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     Every row goes through the same operations (masks, not index lists), on the 2 x 2 blocks of the state's
     covariance written out element by element: numpy's stacked products and inverses of thousands of 2 x 2
     and 4 x 4 matrices cost far more than the few multiplications each needs."""
-    pos = np.asarray(pos, dtype=np.float64)
-    cov = np.asarray(cov, dtype=np.float64)
-    present = np.asarray(present, dtype=bool)
-    if pos.ndim != 3 or pos.shape[2] != 2 or cov.shape != pos.shape + (2,) or present.shape != pos.shape[:2]:
-        raise ValueError(f"smooth_states: pos (P, T, 2), cov (P, T, 2, 2), present (P, T) expected, got "
-                         f"{pos.shape}, {cov.shape}, {present.shape}")
-    if not accel_std > 0:
-        raise ValueError(f"smooth_states: accel_std must be > 0 m/s^2, got {accel_std}")
+    pos, cov, present = checked_inputs(pos, cov, present, accel_std)
     n, width = present.shape
     first = 0 if last is None else max(width - last, 0)  # the first tick returned
     dt = step_s

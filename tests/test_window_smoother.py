@@ -65,29 +65,30 @@ def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
     np.testing.assert_array_equal(smooth_states(z, R, present, 0.4, last=5), got[:, -5:])  # the window's part only
 
 
+def random_windows(rng: np.random.Generator, n: int, T: int, absent: float) -> tuple[np.ndarray, ...]:
+    """n walks of T ticks (z (n, T, 2)) with correlated covariances R (n, T, 2, 2), each tick absent with
+    probability `absent` but the last."""
+    z = np.cumsum(rng.normal(0.3, 0.2, (n, T, 2)), axis=1)
+    L = rng.normal(0, 0.1, (n, T, 2, 2))
+    R = L @ L.transpose(0, 1, 3, 2) + 0.003 * np.eye(2)
+    present = rng.random((n, T)) > absent
+    present[:, -1] = True
+    return z, R, present
+
+
 def test_every_row_of_a_large_batch_is_its_own_least_squares_solution() -> None:
     # the rows are smoothed together, element by element: each must still be the solution of its own problem,
     # with its own start, holes and correlated covariances
     rng = np.random.default_rng(8)
-    n, T = 400, 14
-    z = np.cumsum(rng.normal(0.3, 0.2, (n, T, 2)), axis=1)
-    L = rng.normal(0, 0.1, (n, T, 2, 2))
-    R = L @ L.transpose(0, 1, 3, 2) + 0.003 * np.eye(2)
-    present = rng.random((n, T)) > 0.25
-    present[:, -1] = True
+    n = 400
+    z, R, present = random_windows(rng, n, 14, 0.25)
     got = smooth_states(z, R, present, 0.3)
     for i in rng.choice(n, 25, replace=False):
         np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.3), atol=1e-8, equal_nan=True)
 
 
 def test_the_element_wise_smoother_gives_the_stacked_matrix_reference_s_states() -> None:
-    rng = np.random.default_rng(11)
-    n, T = 300, 14
-    z = np.cumsum(rng.normal(0.3, 0.2, (n, T, 2)), axis=1)
-    L = rng.normal(0, 0.1, (n, T, 2, 2))
-    R = L @ L.transpose(0, 1, 3, 2) + 0.003 * np.eye(2)
-    present = rng.random((n, T)) > 0.3
-    present[:, -1] = True
+    z, R, present = random_windows(np.random.default_rng(11), 300, 14, 0.3)
     for last in (None, 8):
         got, ref = smooth_states(z, R, present, 0.25, last=last), smooth_states_stacked(z, R, present, 0.25, last=last)
         assert np.array_equal(np.isnan(got), np.isnan(ref))

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ego.window_smoother import INITIAL_SPEED_STD
+from ego.window_smoother import INITIAL_SPEED_STD, checked_inputs
 from shared.timegrid import STEP_S
 
 
@@ -23,14 +23,7 @@ def smooth_states_stacked(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
     row's samples; before its first sample NaN. With `last`, only the last `last` ticks are returned (P, last, 4)
     (the backward pass stops there; the forward one still uses every tick). ValueError for inconsistent shapes
     or an accel_std that is not > 0."""
-    pos = np.asarray(pos, dtype=np.float64)
-    cov = np.asarray(cov, dtype=np.float64)
-    present = np.asarray(present, dtype=bool)
-    if pos.ndim != 3 or pos.shape[2] != 2 or cov.shape != pos.shape + (2,) or present.shape != pos.shape[:2]:
-        raise ValueError(f"smooth_states: pos (P, T, 2), cov (P, T, 2, 2), present (P, T) expected, got "
-                         f"{pos.shape}, {cov.shape}, {present.shape}")
-    if not accel_std > 0:
-        raise ValueError(f"smooth_states: accel_std must be > 0 m/s^2, got {accel_std}")
+    pos, cov, present = checked_inputs(pos, cov, present, accel_std)
     n, width = present.shape
     first = 0 if last is None else max(width - last, 0)  # the first tick returned
     dt = step_s

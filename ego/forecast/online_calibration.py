@@ -88,10 +88,9 @@ class PendingForecasts:
             row = self.free.pop()
             self.rows[gid] = row
             self.gid[row] = gid
-            self.newest[row] = obs_tick
         slot = obs_tick % PRED_STEPS
-        self.newest[row] = max(int(self.newest[row]), obs_tick)
         self.obs[row, slot] = obs_tick
+        self.newest[row] = self.obs[row].max()  # an older forecast may overwrite the newest's slot
         self.means[row, slot] = means
         self.covs[row, slot] = covs
         self.radii[row, slot] = radii

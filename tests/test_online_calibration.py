@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
+import argparse
+import math
+from pathlib import Path
 
+import numpy as np
+import pytest
+
+from ego.cli.eval import coverage_arg, run_online
 from ego.forecast.online_calibration import OnlineCalibration, PendingForecasts, aci_update
 from ego.forecast.regions import gaussian_radii
+from shared.errors import ConfigError
 
 TARGETS = (0.90, 0.95)
 
@@ -132,3 +139,17 @@ def test_pending_forecasts_evict_as_their_rule_says_under_churn() -> None:
         model = {g: {u for u in ts if u + 12 > tick + 1} for g, ts in model.items()}
         model = {g: ts for g, ts in model.items() if ts}
         assert set(p.rows) == set(model) and p.keys() == sorted((g, u) for g, ts in model.items() for u in ts)
+
+
+def test_eval_online_targets_take_fractions_and_sigma_levels() -> None:
+    assert coverage_arg("0.9") == 0.9
+    assert math.isclose(coverage_arg("1s"), 0.39346934, abs_tol=1e-8)
+    assert math.isclose(coverage_arg("3s"), 0.988891003, abs_tol=1e-8)
+    with pytest.raises(argparse.ArgumentTypeError, match="2s"):
+        coverage_arg("two")
+
+
+def test_eval_online_refuses_bad_targets_before_reading_data(tmp_path: Path) -> None:
+    args = argparse.Namespace(gamma=0.02, targets=[0.9, 1.5], models_dir=tmp_path, data=tmp_path)
+    with pytest.raises(ConfigError, match="--targets 0.9 1.5: expected 1 to 8 different fractions"):
+        run_online(args, ["eth"])

@@ -33,7 +33,6 @@ import zenoh
 from ego.budget import BudgetDecision
 from ego.config import EgoConfig, load_ego_config
 from ego.forecast.registry import FORECASTERS, make_forecaster
-from ego.gc_policy import quiet_gc
 from ego.health import build_health, clock_timings, encode_health_or_failure, health_status
 from ego.intake import Intake
 from ego.pipeline import EgoPipeline
@@ -254,7 +253,6 @@ class EgoDaemon:
             last_pose_checks: list[str] = []  # the health status parts of the pose checks, as last published
             log.info("ego %s up on camera %s, forecaster %s; %s; recording %s", cfg.name, cfg.camera,
                      self.pipeline.forecaster.name, endpoints_text(cfg.bus), self.recording_files())
-            quiet_gc()  # everything of the start-up is alive from here on (ego/gc_policy.py)
             sdnotify.ready(f"ego {cfg.name}: subscribed to {keys.everything(cfg.site)}")
             while not stop.is_set():
                 if duration is not None and time.monotonic() - started >= duration:

@@ -59,3 +59,17 @@ def test_bench_forecast_times_shipped_and_naive(capsys: pytest.CaptureFixture[st
     assert "| shipped, 1 thread(s) |" in out and "(shipped before)" in out
     assert "rows through the whole network (shipped)" in out and "tried: eager, int8" in out
     assert coop(["bench-forecast", "--compare", "1000"]) == 2  # a cell is P x N
+
+
+def test_bench_forecast_times_other_model_files_beside_the_shipped_one(capsys: pytest.CaptureFixture[str]) -> None:
+    assert coop(["bench-forecast", "--peds", "1", "--samples", "2", "--reps", "1", "--threads", "1", "--compare",
+                 "--no-steps", "--versus", str(MODELS_DIR / "eth.pt"), str(MODELS_DIR / "zara1.pt"),
+                 "--versus-cells", "4x3", "2x2"]) == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith("| P | N | default.pt"))
+    assert "eth.pt (hidden" in header and "zara1.pt / default.pt" in header.replace(" (hidden 16)", "").replace(
+        " (hidden 32)", "")
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith(("| 4 | 3 |", "| 2 | 2 |"))]
+    assert len(rows) == 2 and all(len(r) == 2 + 3 + 2 and r[-1].strip().endswith("x") for r in rows)
+    assert coop(["bench-forecast", "--versus", "missing.pt"]) == 2
+    assert coop(["bench-forecast", "--versus-cells", "7"]) == 2

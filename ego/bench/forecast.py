@@ -222,6 +222,26 @@ def old_vs_new(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int
             yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
 
 
+@dataclass(frozen=True)
+class ModelTiming:
+    """One (P, N) cell of `LstmForecaster.forecast` for each of several TorchScript files, timed alternately:
+    (median, minimum) ms per tick of each file, in the order given."""
+
+    peds: int
+    samples: int
+    times: list[tuple[float, float]]
+
+
+def models_side_by_side(paths: list[Path], obs_all: np.ndarray, cells: list[tuple[int, int]], threads: int,
+                        reps: int) -> Iterator[ModelTiming]:
+    """Times the forecasters of `paths` (each loaded by the shipped runtime) on the first P windows of
+    `obs_all` for every (P, N) in `cells`, all files alternating within each of `reps` rounds."""
+    forecasters = [LstmForecaster(path, n_samples=1, threads=threads) for path in paths]
+    for p, n in cells:
+        obs = obs_all[:p]
+        yield ModelTiming(p, n, alternating_ms([partial(f.forecast, obs, 1, n) for f in forecasters], reps))
+
+
 def engineering_steps(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int,
                       reps: int) -> Iterator[tuple[str, float]]:
     """(step, median ms per tick) of the engineering steps at P pedestrians x N samples, all timed in turn

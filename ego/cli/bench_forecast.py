@@ -6,7 +6,8 @@ samples in one call. Naive: the same weights as an eager module, N separate forw
 Both run in one process, one after the other, for P in {1, 8, 32, 100} x N in {20, 50, 100}; the ratio is
 naive / shipped. A second table times, in the same runtime, the formulation shipped before (one batch of
 P x N rows) against the shipped one (blocks of rows) with the same weights, at P x N in {1000 x 20,
-1000 x 50, 100 x 100}. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
+1000 x 50, 100 x 100}. `--versus FILE ...` adds a table timing other forecaster files (e.g. the
+previous default) beside `--model` at the `--versus-cells`, alternating within each round. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
 random weights (time does not depend on the weights' values), the rows timed in turn.
 """
 
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from ego.bench.forecast import bench_inputs, engineering_steps, old_vs_new, shipped_vs_naive
+from ego.bench.forecast import bench_inputs, engineering_steps, models_side_by_side, old_vs_new, shipped_vs_naive
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.registry import MODELS_DIR
 from ego.training.train import eager_from_torchscript
@@ -39,25 +40,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the naive timing when P x N exceeds this (it runs P x N forward passes)")
     parser.add_argument("--compare", nargs="*", default=["1000x20", "1000x50", "100x100"], metavar="PxN",
                         help="cells timed on the formulation shipped before vs the shipped one (none: skip)")
+    parser.add_argument("--versus", type=Path, nargs="*", default=[], metavar="FILE",
+                        help="other TorchScript forecasters timed beside --model, alternating (none: skip)")
+    parser.add_argument("--versus-cells", nargs="+", default=["1000x20", "100x100", "32x100"], metavar="PxN",
+                        help="cells of the --versus table (default 1000x20 100x100 32x100)")
     parser.add_argument("--steps-at", type=int, nargs=2, default=[1000, 20], metavar=("P", "N"),
                         help="(P, N) for the table of engineering steps")
     parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
 
 
-def parse_cell(text: str) -> tuple[int, int]:
-    """'1000x20' -> (1000, 20); ConfigError naming --compare otherwise."""
+def parse_cell(text: str, option: str = "--compare") -> tuple[int, int]:
+    """'1000x20' -> (1000, 20); ConfigError naming `option` otherwise."""
     p, sep, n = text.partition("x")
     if not sep or not p.isdigit() or not n.isdigit() or int(p) < 1 or int(n) < 1:
-        raise ConfigError(f"--compare: expected cells like 1000x20 (P pedestrians x N samples), got '{text}'")
+        raise ConfigError(f"{option}: expected cells like 1000x20 (P pedestrians x N samples), got '{text}'")
     return int(p), int(n)
 
 
 def run(args: argparse.Namespace) -> int:
     cells = [parse_cell(c) for c in args.compare]
+    versus_cells = [parse_cell(c, "--versus-cells") for c in args.versus_cells]
+    for path in args.versus:
+        if not path.is_file():
+            raise ConfigError(f"--versus {path}: no such file")
     torch.set_num_threads(args.threads)
     shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
     eager = eager_from_torchscript(args.model)
-    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells), args.steps_at[0]]))
+    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells + versus_cells), args.steps_at[0]]))
     print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
           f"median of {args.reps} (naive: 1 run)")
     print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
@@ -76,6 +85,16 @@ def run(args: argparse.Namespace) -> int:
         for c in old_vs_new(args.model, obs_all, cells, args.threads, args.reps):
             print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
                   f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
+    if args.versus:
+        files = [args.model, *args.versus]
+        names = [f"{path.name} (hidden {eager_from_torchscript(path).hidden})" for path in files]
+        print(f"\nForecaster files side by side, same runtime, timed alternately, median (min) ms/tick of {args.reps}:")
+        print("| P | N | " + " | ".join(names) + " | " + " | ".join(f"{n} / {names[0]}" for n in names[1:]) + " |")
+        print("|---|---|" + "---|" * (2 * len(files) - 1))
+        for m in models_side_by_side(files, obs_all, versus_cells, args.threads, args.reps):
+            own = m.times[0][0]
+            print(f"| {m.peds} | {m.samples} | " + " | ".join(f"{med:.1f} ({low:.1f})" for med, low in m.times)
+                  + " | " + " | ".join(f"{med / own:.2f}x" for med, _ in m.times[1:]) + " |", flush=True)
     if not args.no_steps:
         p, n = args.steps_at
         print(f"\nEngineering steps at P = {p}, N = {n} ({args.threads} threads unless noted; same-shape random "

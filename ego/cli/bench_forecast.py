@@ -18,7 +18,13 @@ from pathlib import Path
 
 import torch
 
-from ego.bench.forecast import bench_inputs, engineering_steps, models_side_by_side, old_vs_new, shipped_vs_naive
+from ego.bench.forecast import (
+    bench_inputs,
+    engineering_steps,
+    models_side_by_side,
+    old_vs_new,
+    shipped_vs_naive,
+)
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.registry import MODELS_DIR
 from ego.training.train import eager_from_torchscript

@@ -4,11 +4,17 @@
 every 0.4 s; the ego takes 50 of them a tick at a large site) and encode of one ForecastBatch of 20 forecasts
 (what the ego publishes each tick), each beside the plain parse or dump of the same JSON, the floor any JSON
 codec stands on.
+
+`bench_collector` times the encode of one large ForecastBatch (1000 forecasts: a 50-camera site) inside a
+heap of many live objects (as a busy ego holds), with the collector paused as every MessageSpec does
+(`shared.gc_pause`) and without, alternately.
 """
 
 from __future__ import annotations
 
+import gc
 import json
+import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -16,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.wire.forecasts import SPEC as FORECASTS
 from shared.wire.forecasts import Forecast, ForecastBatch, decode_forecast_batch, encode_forecast_batch
 from shared.wire.header import Header
 from shared.wire.tracks import Track, TrackBatch, decode_track_batch, encode_track_batch
@@ -85,3 +92,45 @@ def bench_wire(calls: int = 2000, rounds: int = 7) -> WireBench:
         per_call_s(lambda: encode_forecast_batch(fb), calls, rounds),
         per_call_s(lambda: decode_forecast_batch(forecasts), calls, rounds),
     )
+
+
+@dataclass(frozen=True)
+class CollectorBench:
+    """Median ms of one encode of a `forecasts`-forecast batch among `heap_objects` live tracked objects, with
+    the collector paused (as shipped) and not, and the collections each started (total over all calls)."""
+
+    forecasts: int
+    heap_objects: int
+    paused_ms: float
+    unpaused_ms: float
+    paused_collections: int
+    unpaused_collections: int
+
+
+def bench_collector(forecasts: int = 1000, heap_objects: int = 500_000, rounds: int = 9) -> CollectorBench:
+    """See the module docstring; the two alternate within every round."""
+    heap = [{"tick": i, "sources": ["cam1"]} for i in range(heap_objects // 2)]  # a dict and a list each
+    batch = forecast_batch(forecasts)
+    started = [0]
+
+    def count(phase: str, info: dict[str, int]) -> None:
+        started[0] += phase == "start"
+
+    calls = {"paused": lambda: FORECASTS.encode(batch), "unpaused": lambda: FORECASTS.encoder(batch)}
+    times: dict[str, list[float]] = {k: [] for k in calls}
+    collections = dict.fromkeys(calls, 0)
+    assert calls["paused"]() == calls["unpaused"]()
+    gc.callbacks.append(count)
+    try:
+        for _ in range(rounds):
+            for name, fn in calls.items():
+                before = started[0]
+                t0 = time.perf_counter()
+                fn()
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                collections[name] += started[0] - before
+    finally:
+        gc.callbacks.remove(count)
+    del heap
+    return CollectorBench(forecasts, heap_objects, statistics.median(times["paused"]),
+                          statistics.median(times["unpaused"]), collections["paused"], collections["unpaused"])

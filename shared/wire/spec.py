@@ -7,6 +7,7 @@ from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import Any, Generic, Literal, TypeVar
 
+from shared.gc_pause import gc_paused
 from shared.wire.codec import schema_bytes
 
 M = TypeVar("M")
@@ -35,13 +36,17 @@ class MessageSpec(Generic[M]):
     decoder: Callable[[bytes, AbstractSet[str] | None], M] = field(repr=False)
 
     def encode(self, msg: M) -> bytes:
-        """The wire bytes of `msg`; ValueError if it is not a valid message."""
-        return self.encoder(msg)
+        """The wire bytes of `msg`; ValueError if it is not a valid message. The collector waits meanwhile
+        (`shared.gc_pause`)."""
+        with gc_paused():
+            return self.encoder(msg)
 
     def decode(self, payload: bytes, known_senders: AbstractSet[str] | None = None) -> M:
         """Bytes from the bus -> message; raises MessageError whose `reason` is a counter key. With
-        `known_senders`, a message from any other sender is refused (`unknown_sender`)."""
-        return self.decoder(payload, known_senders)
+        `known_senders`, a message from any other sender is refused (`unknown_sender`). The collector waits
+        meanwhile (`shared.gc_pause`): what the decoded message keeps is tracked as usual afterwards."""
+        with gc_paused():
+            return self.decoder(payload, known_senders)
 
     def schema_json(self) -> bytes | None:
         """The JSON Schema as bytes for MCAP's `jsonschema` schema encoding (None for a binary message)."""

@@ -1,0 +1,124 @@
+"""One ego tick in-process, stage by stage: what a site of `agents` cameras x `tracks` pedestrians costs the ego's
+main thread, without the bus.
+
+Each tick, every simulated agent's TrackBatch (the walkers of `coop bench-load`, `ego.bench.load.walkers`) is
+encoded as the agent would, then decoded and validated as the ego's intake does; `EgoPipeline.process_tick`
+fuses them, builds the due windows, forecasts every due pedestrian and steps the online calibration; the
+ForecastBatch is encoded. The budget is set to its maximum, so every pedestrian is forecast with every
+sample: the figures are the work a tick asks for, not what the budget would let through. The collector's
+time and its full (generation 2) collections are counted by `gc.callbacks`.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import statistics
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import shared.gc_pause
+from ego.bench.load import agent_names, ego_config, forecaster_settings, walkers
+from ego.config import load_ego_config
+from ego.forecast.registry import default_model_path, make_forecaster
+from ego.pipeline import EgoPipeline
+from ego.pose_registry import registry_from_config
+from shared.timegrid import time_of
+from shared.wire import Header, Track, TrackBatch, decode, encode
+
+MAX_BUDGET_MS = 60000.0  # the config's upper bound: no tick is degraded
+FIRST_TICK = 100_000
+
+
+@dataclass(frozen=True)
+class TickStages:
+    """Median ms per tick of each stage over the timed ticks, the collector's ms and full collections per
+    tick (means), and the forecasts per tick."""
+
+    decode_ms: float
+    fuse_ms: float
+    forecast_ms: float  # due windows, the forecaster, the online calibration (EgoPipeline's forecast_ms)
+    encode_ms: float
+    total_ms: float  # median of the per-tick sums
+    collector_ms: float
+    full_collections: float
+    forecasts: float
+
+
+class CollectorProbe:
+    """Time spent in the collector and the collections of each generation, from gc.callbacks."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self.started = [0, 0, 0]
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            self.started[info["generation"]] += 1
+        else:
+            self.seconds += time.perf_counter() - self._t0
+
+
+def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples: int, threads: int, ticks: int,
+                warmup: int, collector_paused: bool = True) -> TickStages:
+    """Steps `ticks` ticks of the site and returns the medians over those after `warmup` (histories filling).
+    `collector_paused`: as shipped (`shared.gc_pause`); False measures the codecs with the collector running."""
+    names = agent_names(agents)
+    cov = np.diag([0.02, 0.02, 0.05])
+    rows: list[tuple[float, float, float, float, float, float, int, int]] = []
+    probe = CollectorProbe()
+    before = shared.gc_pause.ENABLED
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ego.json"
+        ego_config(path, names, "tcp/127.0.0.1:7447", Path(tmp) / "rec", forecaster_settings(kind, model, samples, threads),
+                   MAX_BUDGET_MS)
+        cfg = load_ego_config(path)
+        fc = cfg.forecaster
+        pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads),
+                               registry_from_config(cfg))
+        shared.gc_pause.ENABLED = collector_paused
+        gc.collect()
+        gc.callbacks.append(probe)
+        try:
+            for k in range(ticks):
+                tick = FIRST_TICK + k
+                payloads = []
+                for i, name in enumerate(names):
+                    p, v = walkers(i, tracks, time_of(tick))
+                    payloads.append(encode(TrackBatch(Header(name, k, tick, time.time()),
+                                                      [Track(j, p[j], v[j], cov, True) for j in range(tracks)])))
+                gc_s, full = probe.seconds, probe.started[2]
+                t0 = time.perf_counter()
+                batches = {b.header.sender: b for b in (decode(x, TrackBatch) for x in payloads)}
+                t1 = time.perf_counter()
+                result = pipeline.process_tick(tick, batches)
+                t2 = time.perf_counter()
+                encode(result.batch)
+                t3 = time.perf_counter()
+                rows.append(((t1 - t0) * 1e3, result.timings_ms["fuse_ms"], result.timings_ms["forecast_ms"],
+                             (t3 - t2) * 1e3, (t3 - t0) * 1e3, (probe.seconds - gc_s) * 1e3,
+                             probe.started[2] - full, len(result.batch.forecasts)))
+        finally:
+            gc.callbacks.remove(probe)
+            shared.gc_pause.ENABLED = before
+    timed = rows[warmup:]
+    med = [statistics.median(r[i] for r in timed) for i in range(5)]
+    return TickStages(med[0], med[1], med[2], med[3], med[4], float(np.mean([r[5] for r in timed])),
+                      float(np.mean([r[6] for r in timed])), float(np.mean([r[7] for r in timed])))
+
+
+def describe(kind: str, model: str | None) -> str:
+    """A table's name for a forecaster setting: its kind and, for a model file (None: the shipped one), its name
+    and hidden size."""
+    if kind not in ("lstm", "social"):
+        return kind
+    model = model or str(default_model_path(kind))
+    card = Path(model).with_suffix(".card.json")
+    hidden = json.loads(card.read_text()).get("config", {}).get("hidden") if card.is_file() else None
+    return f"{kind} {Path(model).name}" + (f" (hidden {hidden})" if hidden else "")

@@ -131,21 +131,22 @@ class EgoPipeline:
                                                    samples=samples)
             means, covs = means[: len(due)], covs[: len(due)]
             self.budget.observe_forecast(len(due), samples, (time.perf_counter() - tf) * 1e3)
-            for (tr, arr), m, c in zip(due, means, covs):
-                last = tr.history[tr.last_tick]
-                if self.cfg.fusion.state_uncertainty:
-                    # the forecast is anchored at the last fused position: an error there (tracker noise,
-                    # pose uncertainty) moves every future step with it, so its covariance adds to each step
-                    c = np.asarray(c, float) + last.cov[None]
-                # the published state: where the cameras saw it at obs_tick (the fused position) and the
-                # window's velocity; a smoothed window's last position (where the forecast starts) lags it at a turn
-                state = np.concatenate([last.position, arr[-1, 2:4]]).astype(float)
-                forecasts.append(
-                    Forecast(
-                        tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,
-                        (tick - tr.last_tick) * STEP_S, state, np.asarray(m, float), np.asarray(c, float),
-                    )
-                )
+            lasts = [tr.history[tr.last_tick] for tr, _ in due]
+            covs = np.asarray(covs, float)
+            if self.cfg.fusion.state_uncertainty:
+                # the forecast is anchored at the last fused position: an error there (tracker noise, pose
+                # uncertainty) moves every future step with it, so its covariance adds to each step
+                covs = covs + np.stack([last.cov for last in lasts])[:, None]
+            # the published state: where the cameras saw it at obs_tick (the fused position) and the window's
+            # velocity; a smoothed window's last position (where the forecast starts) lags it at a turn
+            states = np.concatenate([np.stack([last.position for last in lasts]),
+                                     np.stack([arr[-1, 2:4] for _, arr in due])], axis=1).astype(float)
+            means = np.asarray(means, float)
+            forecasts = [
+                Forecast(tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,
+                         (tick - tr.last_tick) * STEP_S, states[i], means[i], covs[i])
+                for i, ((tr, _), last) in enumerate(zip(due, lasts, strict=True))
+            ]
         # every tick, forecasts or not: this tick's truths check the forecasts published before it
         regions = None if self.calibration is None else self.calibration.step(tick, self.fusion, forecasts)
         t2 = time.perf_counter()

@@ -8,6 +8,7 @@ comparison itself (`ego.replay.forecasts_equal`, `unstamped`) tells apart batche
 from __future__ import annotations
 
 import copy
+import json
 import threading
 from collections.abc import Callable
 from dataclasses import replace
@@ -87,6 +88,37 @@ def test_only_sent_at_is_ignored() -> None:
         unstamped(b'{"schema":"coop.ForecastBatch"}')
 
 
+# The LSTM's float results depend on the CPU's vector instructions (oneDNN and ATen pick their kernels by
+# what the CPU offers): replayed on another CPU than the one that recorded, a number may differ in the wire's
+# last digits (on an AVX2-only AMD EPYC against this recording: 358 of 8362 numbers of the first 55 ticks, by
+# at most 3e-6). Replay on the recording's own machine is byte for byte (the live -> replay tests here).
+OTHER_CPU_TOLERANCE = 1e-5
+
+
+def float_distance(a: object, b: object) -> float:
+    """The largest |x - y| over the floats of two JSON documents of the same structure, whose other values
+    (keys, strings, integers, booleans, lengths) are all equal; infinity if they are not."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return float("inf")
+        return max((float_distance(a[k], b[k]) for k in a), default=0.0)
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return float("inf")
+        return max((float_distance(x, y) for x, y in zip(a, b)), default=0.0)
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(a - b)
+    return 0.0 if type(a) is type(b) and a == b else float("inf")
+
+
+def test_float_distance_tells_structure_from_last_digits() -> None:
+    assert float_distance({"a": [1.0, 2, "x"]}, {"a": [1.000001, 2, "x"]}) == pytest.approx(1e-6)
+    assert float_distance({"a": [1.0, 2]}, {"a": [1.0, 3]}) == float("inf")
+    assert float_distance({"a": [1.0]}, {"a": [1.0, 1.0]}) == float("inf")
+    assert float_distance({"a": 1.0}, {"b": 1.0}) == float("inf")
+    assert float_distance({"a": True}, {"a": 1}) == float("inf")
+
+
 @pytest.mark.slow
 def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Path) -> None:
     out = tmp_path / "replayed.mcap"
@@ -96,10 +128,14 @@ def test_replay_reproduces_a_recording_made_before_the_wire_package(tmp_path: Pa
     # Since this recording was made, fusion breaks a link whose camera contradicts another camera's visible
     # observation (ego/fusion.py). Here two walkers pass close by: at the 56th tick the recording's gid 1
     # jumps 2.5 m onto gid 2's walker, as cam1's stale link carried it; the replay's gid 1 walks on. Until
-    # then the replay is the recording, byte for byte; after it, every track of the replay moves by at most
-    # 1 m a tick (2.5 m/s), and the recording's did not.
-    first = next(i for i, (a, b) in enumerate(zip(live, replayed)) if a != b)
-    assert first == 55 and replayed[:first] == live[:first] and len(replayed) == len(live)
+    # then the replay is the recording: byte for byte on the recording's CPU, to the wire's last digits on
+    # another (OTHER_CPU_TOLERANCE); after it, every track of the replay moves by at most 1 m a tick
+    # (2.5 m/s), and the recording's did not.
+    distance = [float_distance(json.loads(a), json.loads(b)) for a, b in zip(live, replayed)]
+    first = next(i for i, d in enumerate(distance) if d > OTHER_CPU_TOLERANCE)
+    exact = sum(a == b for a, b in zip(live[:first], replayed[:first]))
+    print(f"first {first} ticks: {exact} byte for byte, the others within {max(distance[:first]):.1e}")
+    assert first == 55 and len(replayed) == len(live)
 
     def largest_step(batches: list[bytes]) -> float:
         last: dict[int, np.ndarray] = {}

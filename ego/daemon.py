@@ -42,7 +42,7 @@ from shared import keys, sdnotify
 from shared.bus import endpoints_text, open_session, reliable_publisher
 from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
-from shared.errors import CoopError, MessageError
+from shared.errors import ConfigError, CoopError, MessageError
 from shared.path_args import folder, input_file, output_file
 from shared.recording import Recorder, RetryingRecorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
@@ -67,6 +67,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="shared epoch of the simulated clock, s (overrides clock.epoch; agents must match)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of wall time")
     p.add_argument("--forecaster", choices=list(FORECASTERS), default=None, help="override forecaster.kind")
+    p.add_argument("--model", default=None, metavar="FILE.pt",
+                   help="override forecaster.model: the TorchScript file of the lstm or social kind (e.g. "
+                        "ego/models/fast/default.pt, or the model a recording was made with)")
     p.add_argument("--window", choices=["kalman", "backward_difference"], default=None,
                    help="override fusion.window: how the observed window is built (backward_difference: as before "
                         "the Kalman smoother, e.g. to replay a recording made then)")
@@ -92,6 +95,13 @@ def build_config(args: argparse.Namespace) -> EgoConfig:
         ))
     if args.forecaster:
         cfg = replace(cfg, forecaster=replace(cfg.forecaster, kind=args.forecaster, model=None))
+    if args.model:
+        if cfg.forecaster.kind not in ("lstm", "social"):
+            raise ConfigError(f"--model {args.model}: forecaster.kind is {cfg.forecaster.kind}, which takes no model "
+                              "file (give --forecaster lstm)")
+        if not Path(args.model).is_file():
+            raise ConfigError(f"--model {args.model}: no such file")
+        cfg = replace(cfg, forecaster=replace(cfg.forecaster, model=str(Path(args.model).resolve())))
     if args.window:
         cfg = replace(cfg, fusion=replace(cfg.fusion, window=args.window))
     if args.record_dir:

@@ -211,3 +211,30 @@ def test_replay_matches_live_byte_for_byte_after_hostile_batches(free_port: Call
     assert not diff, f"{len(diff)} of {len(live)} ticks differ, the first at {diff[0]}"
     unused = [decode(r.data, TrackBatch) for r in recs if r.topic == keys.unused(keys.tracks("demo", "cam1"))]
     assert {(b.header.seq, b.header.tick + 3) for b in unused} >= set(injected)  # recorded, marked unused
+
+
+def test_coop_ego_model_names_the_forecaster_file(tmp_path: Path) -> None:
+    from ego.daemon import build_config, parse_args
+    from ego.forecast.registry import MODELS_DIR
+    from shared.errors import ConfigError
+
+    fast = MODELS_DIR / "fast" / "default.pt"
+    assert build_config(parse_args(["--model", str(fast)])).forecaster.model == str(fast.resolve())
+    with pytest.raises(ConfigError, match="--model .*no such file"):
+        build_config(parse_args(["--model", str(tmp_path / "missing.pt")]))
+    with pytest.raises(ConfigError, match="takes no model file"):
+        build_config(parse_args(["--forecaster", "constant_velocity", "--model", str(fast)]))
+
+
+@pytest.mark.slow
+def test_a_recording_replays_through_another_model_file(tmp_path: Path) -> None:
+    """`coop-ego --replay --model`: the same ticks and tracks through the fast model; its forecasts differ."""
+    from ego.forecast.registry import MODELS_DIR
+
+    live, replayed = replay_forecasts(RECORDING, tmp_path / "fast.mcap", 300, "--window", "backward_difference",
+                                      "--model", str(MODELS_DIR / "fast" / "default.pt"))
+    a, b = json.loads(live[20]), json.loads(replayed[20])
+    assert len(replayed) == len(live) and a["tick"] == b["tick"] and a["forecasts"]
+    assert [f["gid"] for f in a["forecasts"]] == [f["gid"] for f in b["forecasts"]]
+    assert [f["state"] for f in a["forecasts"]] == [f["state"] for f in b["forecasts"]]  # the same fused tracks
+    assert float_distance(a, b) > 1e-3  # other means and covariances

@@ -28,6 +28,7 @@ from ego.forecast.regions import (
     region_nll,
     regions_for_model,
 )
+from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import load_split
 from ego.training.evaluate import gaussian_scores, predictive_from_samples, score_samples
 from ego.training.figures import plot_examples
@@ -81,11 +82,13 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
                   max_windows: int, figure: Path) -> dict[str, object]:
     """Scores of `models_dir`/<fold>.pt (`samples` MC-dropout samples per window, best-of-`best_of`), of
     social_<fold>.pt if present (as `social`, and its `social_ablation`) and of
-    cv_<fold>.json on the test windows of `fold` (at most `max_windows`, 0: all, a `seed`ed subset), and a
+    cv_<fold>.json (beside the models, else the shipped one) on the test windows of `fold` (at most `max_windows`, 0: all, a `seed`ed subset), and a
     PNG of four example forecasts at `figure`. Returns {windows, samples, scores, seconds}."""
     t0 = time.perf_counter()
     model_path = models_dir / f"{fold}.pt"
     cv_path = models_dir / f"cv_{fold}.json"
+    if not cv_path.is_file():  # the CV fit depends on the fold's data only: the shipped one serves any models_dir
+        cv_path = MODELS_DIR / f"cv_{fold}.json"
     for p in (model_path, cv_path):
         if not p.is_file():
             raise ConfigError(f"{p}: missing (run `coop train --fold {fold}` and `coop fit-cv`)")

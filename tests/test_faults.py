@@ -131,6 +131,7 @@ class FaultRun:
     forecasts_late_after_kill: list[ForecastBatch] = field(default_factory=list)
     health_after_return: Health | None = None
     sent_before_ego_kill: list[tuple[float, TrackBatch]] = field(default_factory=list)
+    heard_by_kill: list[tuple[float, TrackBatch]] = field(default_factory=list)  # until 0.5 s after the kill
     forecasts_before_ego_kill: list[tuple[float, ForecastBatch]] = field(default_factory=list)
     ego_kill_at: float = 0.0
     cam1_down: tuple[float, float] = (0.0, 0.0)  # from cam1's SIGKILL to the start of its new process
@@ -201,6 +202,8 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
             run.forecasts_before_ego_kill = [(t, f) for t, f in obs.forecasts if t < run.ego_kill_at]
         (run.first_recording,) = site.recordings()
         time.sleep(0.5)
+        with obs.lock:
+            run.heard_by_kill = [(t, b) for t, b in obs.tracks if t < run.ego_kill_at + 0.5]
         t_start = time.monotonic()
         site.start_ego(*ego_args)
         fig["ego_start_s"] = time.monotonic() - t_start
@@ -261,14 +264,17 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
                  (decode(r.data, TrackBatch) for r in recs if r.topic.endswith("/tracks"))}
     sent = fault_run.sent_before_ego_kill
     sent_ids = {(b.header.sender, b.header.tick, b.header.seq): t for t, b in sent}
+    # What the ego recorded just before it died, the observer may hear a little after the kill (each has its
+    # own delivery): every recovered batch must be one the observer heard by 0.5 s after the kill.
+    heard = {(b.header.sender, b.header.tick, b.header.seq) for t, b in fault_run.heard_by_kill}
     # The restarted cam1 dials the ego and the observer at once: its first batches can reach the ego before
     # its link to the observer is up. Recovered batches of cam1 in ticks the observer never heard between the
     # kill and its first batch of the new process are such batches, not invented ones.
     kill, start = fault_run.cam1_down
     before = max(b.header.tick for t, b in sent if b.header.sender == "cam1" and t < kill)
     first = min(b.header.tick for t, b in sent if b.header.sender == "cam1" and t >= start)
-    unheard = {k for k in recovered - set(sent_ids) if k[0] == "cam1" and before < k[1] < first}
-    assert recovered - unheard <= set(sent_ids), sorted(recovered - unheard - set(sent_ids))
+    unheard = {k for k in recovered - heard if k[0] == "cam1" and before < k[1] < first}
+    assert recovered - unheard <= heard, sorted(recovered - unheard - heard)
     flush_s = 1.0  # recording.flush_s
     margin = 0.5  # the subscriber and the ego hear a batch at slightly different times
     lost = {k: t for k, t in sent_ids.items() if k not in recovered}

@@ -66,9 +66,9 @@ def test_bench_forecast_times_other_model_files_beside_the_shipped_one(capsys: p
                  "--no-steps", "--versus", str(MODELS_DIR / "eth.pt"), str(MODELS_DIR / "zara1.pt"),
                  "--versus-cells", "4x3", "2x2"]) == 0
     out = capsys.readouterr().out
-    header = next(line for line in out.splitlines() if line.startswith("| P | N | default.pt"))
-    assert "eth.pt (hidden" in header and "zara1.pt / default.pt" in header.replace(" (hidden 16)", "").replace(
-        " (hidden 32)", "")
+    header = next(line for line in out.splitlines() if line.startswith("| P | N | models/default.pt"))
+    assert "models/eth.pt (hidden" in header and "models/zara1.pt / models/default.pt" in header.replace(
+        " (hidden 16)", "").replace(" (hidden 32)", "")
     rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith(("| 4 | 3 |", "| 2 | 2 |"))]
     assert len(rows) == 2 and all(len(r) == 2 + 3 + 2 and r[-1].strip().endswith("x") for r in rows)
     assert coop(["bench-forecast", "--versus", "missing.pt"]) == 2

@@ -39,13 +39,20 @@ NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$(?!\n)"
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
 Name = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN)]
-Count = Annotated[int, msgspec.Meta(ge=0, le=2**53)]
-TickNumber = Annotated[int, msgspec.Meta(ge=0, le=2**40)]
-TrackId = Annotated[int, msgspec.Meta(ge=0, le=2**31)]
-Stamp = Annotated[float, msgspec.Meta(ge=0.0, le=1.0e11)]  # seconds since the epoch
-Position = Annotated[float, msgspec.Meta(ge=-1.0e4, le=1.0e4)]  # metres: a site is far smaller
+NAME_RE = re.compile(NAME_PATTERN)  # matched as msgspec matches a pattern: re.search
+COUNT_MAX = 2**53
+TICK_MAX = 2**40
+TRACK_ID_MAX = 2**31
+STAMP_MAX = 1.0e11
+POSITION_MAX = 1.0e4
+COVARIANCE_MAX = 1.0e6
+Count = Annotated[int, msgspec.Meta(ge=0, le=COUNT_MAX)]
+TickNumber = Annotated[int, msgspec.Meta(ge=0, le=TICK_MAX)]
+TrackId = Annotated[int, msgspec.Meta(ge=0, le=TRACK_ID_MAX)]
+Stamp = Annotated[float, msgspec.Meta(ge=0.0, le=STAMP_MAX)]  # seconds since the epoch
+Position = Annotated[float, msgspec.Meta(ge=-POSITION_MAX, le=POSITION_MAX)]  # metres: a site is far smaller
 Velocity = Annotated[float, msgspec.Meta(ge=-100.0, le=100.0)]  # m/s: no pedestrian is faster
-Covariance = Annotated[float, msgspec.Meta(ge=-1.0e6, le=1.0e6)]  # m^2
+Covariance = Annotated[float, msgspec.Meta(ge=-COVARIANCE_MAX, le=COVARIANCE_MAX)]  # m^2
 Vec3Position = Annotated[list[Position], msgspec.Meta(min_length=3, max_length=3)]
 
 S = TypeVar("S", bound=msgspec.Struct)
@@ -224,10 +231,12 @@ def python_floats(data: bytes) -> bytes:
     return _FIXED_E5.sub(_fixed_e5, data) if b"0.0000" in data else data
 
 
-def encode_json(struct: msgspec.Struct, texts: tuple[str, ...], decoder: msgspec.json.Decoder[Any], name: str) -> bytes:
+def encode_json(struct: msgspec.Struct, texts: tuple[str, ...], decoder: msgspec.json.Decoder[Any] | None,
+                name: str) -> bytes:
     """Compact JSON bytes of `struct`, byte for byte what json.dumps writes, validated by `decoder` (the
     message's own); raises ValueError if the receiver would refuse them. `texts`: the struct's free-text
-    strings (those that no pattern or enum restricts); names, enums and field names are safe by construction."""
+    strings (those that no pattern or enum restricts); names, enums and field names are safe by construction.
+    `decoder` None: the caller has checked every field already (a message too large to decode twice)."""
     if all(isinstance(t, str) and _SAFE_TEXT.fullmatch(t) for t in texts):
         data = python_floats(_ENCODER.encode(struct))
     else:  # rare: a free text msgspec would write unlike json.dumps, or one that could look like a number
@@ -235,6 +244,8 @@ def encode_json(struct: msgspec.Struct, texts: tuple[str, ...], decoder: msgspec
             data = json.dumps(msgspec.to_builtins(struct), separators=(",", ":"), allow_nan=False).encode()
         except (TypeError, ValueError) as exc:
             raise ValueError(f"refusing to encode an invalid {name}: {exc}") from None
+    if decoder is None:
+        return data
     try:
         decoder.decode(data)
     except msgspec.MsgspecError as exc:  # our own bug, not a user's: surface it loudly

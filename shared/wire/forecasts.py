@@ -27,6 +27,13 @@ import numpy as np
 from shared.errors import MessageError
 from shared.timegrid import PRED_STEPS
 from shared.wire.codec import (
+    COUNT_MAX,
+    COVARIANCE_MAX,
+    NAME_RE,
+    POSITION_MAX,
+    STAMP_MAX,
+    TICK_MAX,
+    TRACK_ID_MAX,
     Count,
     Covariance,
     Name,
@@ -48,6 +55,10 @@ MAX_FORECASTS = 4096  # a site of 200 cameras x 20 pedestrians in one batch
 MAX_INPUTS = 1024
 MAX_BYTES = 8 * 1024 * 1024  # 4096 forecasts with 4 regions each take about 5.5 MB
 MAX_REGIONS = 4  # coverages per batch
+MAX_SOURCES = 64  # agents one forecast is fused from
+MAX_MODEL_CHARS = 64
+MAX_AGE_S = 1.0e6
+MAX_RADIUS = 1.0e4
 DESCRIPTION = ("The ego's forecasts at one tick: 12 future means (m) and covariances [sxx, sxy, syy] (m^2), "
                "ego ground frame")
 
@@ -94,15 +105,15 @@ class InputWire(msgspec.Struct, forbid_unknown_fields=True, gc=False):
     seq: Count
 
 
-Radius = Annotated[float, msgspec.Meta(ge=0.0, le=1.0e4)]
+Radius = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_RADIUS)]
 
 
 class ForecastWire(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True, gc=False):
     gid: TrackId
-    sources: Annotated[list[Name], msgspec.Meta(max_length=64)]
+    sources: Annotated[list[Name], msgspec.Meta(max_length=MAX_SOURCES)]
     ego_sees: bool
     obs_tick: TickNumber
-    age_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0e6)]
+    age_s: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_AGE_S)]
     state: Annotated[list[Position], msgspec.Meta(min_length=4, max_length=4)]
     means: Annotated[list[Annotated[list[Position], msgspec.Meta(min_length=2, max_length=2)]],
                      msgspec.Meta(min_length=PRED_STEPS, max_length=PRED_STEPS)]
@@ -126,7 +137,7 @@ class ForecastBatchWire(WireHeader, forbid_unknown_fields=True, omit_defaults=Tr
     schema: Literal["coop.ForecastBatch"]
     version: Literal[1, 2]
     frame: Literal["ego_ground"]
-    model: Annotated[str, msgspec.Meta(max_length=64)]
+    model: Annotated[str, msgspec.Meta(max_length=MAX_MODEL_CHARS)]
     inputs: Annotated[list[InputWire], msgspec.Meta(max_length=MAX_INPUTS)]
     forecasts: Annotated[list[ForecastWire], msgspec.Meta(max_length=MAX_FORECASTS)]
     regions: RegionsWire | None = None  # version 2 only, and then required
@@ -197,32 +208,131 @@ def _regions(w: ForecastBatchWire) -> RegionState | None:
 
 
 def encode_forecast_batch(batch: ForecastBatch) -> bytes:
-    """Compact JSON bytes of `batch` (floats rounded to 1e-6); ValueError if it is not a valid ForecastBatch."""
+    """Compact JSON bytes of `batch` (floats rounded to 1e-6); ValueError if it is not a valid ForecastBatch.
+
+    A batch of thousands of forecasts is not decoded again to be validated, as the other messages are
+    (`shared.wire.codec.encode_json`): its fields are checked on the arrays they are written from, against
+    the same bounds, before anything is built (`tests/test_wire_forecast_checks.py` holds the two equal)."""
+    return encode_json(_wire(batch, check=True), (batch.model,), None, NAME)
+
+
+def _wire(batch: ForecastBatch, check: bool) -> ForecastBatchWire:
+    """The wire struct of `batch`; with `check`, ValueError naming the first field the receiver's decoder
+    would refuse."""
     fs = batch.forecasts
     n = len(fs)
     forecasts = []
+    problems: list[str] = []
     if n:
-        state = round6(np.array([np.reshape(f.state, 4) for f in fs], dtype=float)).tolist()
-        means = round6(np.array([f.means for f in fs], dtype=float)).tolist()
+        state = round6(np.array([np.reshape(f.state, 4) for f in fs], dtype=float))
+        means = round6(np.array([f.means for f in fs], dtype=float))
         c = np.array([f.covs for f in fs], dtype=float)
-        covs = round6(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1)).tolist()
-        ages = round6(np.array([f.age_s for f in fs], dtype=float)).tolist()
-        radii: list[object] = [None] * n
+        covs = round6(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1))
+        ages = round6(np.array([f.age_s for f in fs], dtype=float))
+        radii_rows: list[object] = [None] * n
         if batch.regions is not None:
             if any(f.radii is None for f in fs):
                 raise ValueError(f"refusing to encode an invalid {NAME}: a batch with regions needs every "
                                  "forecast's radii")
-            radii = round6(np.array([f.radii for f in fs], dtype=float)).tolist()
-        forecasts = [ForecastWire(int(f.gid), list(f.sources), bool(f.ego_sees), int(f.obs_tick), ages[i], state[i],
-                                  means[i], covs[i], radii[i]) for i, f in enumerate(fs)]  # type: ignore[arg-type]
+            radii = round6(np.array([f.radii for f in fs], dtype=float))
+            if check:
+                problems += _out_of(radii, 0.0, MAX_RADIUS, "radii", shape=(n, PRED_STEPS, None))
+            radii_rows = radii.tolist()
+        if check:
+            problems += _out_of(state, -POSITION_MAX, POSITION_MAX, "state", shape=(n, 4))
+            problems += _out_of(means, -POSITION_MAX, POSITION_MAX, "means", shape=(n, PRED_STEPS, 2))
+            problems += _out_of(covs, -COVARIANCE_MAX, COVARIANCE_MAX, "covs", shape=(n, PRED_STEPS, 3))
+            problems += _out_of(ages, 0.0, MAX_AGE_S, "age_s", shape=(n,))
+            problems += _forecast_fields(fs)
+        state_rows, mean_rows, cov_rows, age_rows = state.tolist(), means.tolist(), covs.tolist(), ages.tolist()
+        forecasts = [ForecastWire(int(f.gid), list(f.sources), bool(f.ego_sees), int(f.obs_tick), age_rows[i],
+                                  state_rows[i], mean_rows[i], cov_rows[i], radii_rows[i])  # type: ignore[arg-type]
+                     for i, f in enumerate(fs)]
     h = batch.header
     g = batch.regions
-    regions = None if g is None else RegionsWire([float(p) for p in g.coverages], bool(g.online), int(g.updates),
-                                                 round6(np.asarray(g.scales, dtype=float)).tolist())
-    w = ForecastBatchWire(NAME, 1 if g is None else 2, h.sender, plain(h.seq), plain(h.tick), plain(h.sent_at),
-                          "ego_ground", batch.model, [InputWire(a, int(s)) for a, s in batch.inputs], forecasts,
-                          regions)
-    return encode_json(w, (batch.model,), _DECODER, NAME)
+    regions = None
+    if g is not None:
+        scales = round6(np.asarray(g.scales, dtype=float))
+        coverages = [float(p) for p in g.coverages]
+        if check:
+            problems += _out_of(scales, 0.0, MAX_RADIUS, "regions.scales", shape=(PRED_STEPS, None))
+            problems += _out_of(np.array(coverages), 0.0, 1.0, "regions.coverages", shape=(None,), open_ends=True)
+            if not 1 <= len(coverages) <= MAX_REGIONS:
+                problems.append(f"regions.coverages: {len(coverages)} coverages (1..{MAX_REGIONS})")
+            if not 0 <= int(g.updates) <= COUNT_MAX:
+                problems.append(f"regions.updates: {g.updates!r}")
+        regions = RegionsWire(coverages, bool(g.online), int(g.updates), scales.tolist())
+    if check:
+        problems += _batch_fields(batch)
+        if problems:
+            raise ValueError(f"refusing to encode an invalid {NAME}: {problems[0]}")
+    return ForecastBatchWire(NAME, 1 if g is None else 2, h.sender, plain(h.seq), plain(h.tick), plain(h.sent_at),
+                             "ego_ground", batch.model, [InputWire(a, int(s)) for a, s in batch.inputs], forecasts,
+                             regions)
+
+
+def _out_of(values: np.ndarray, lo: float, hi: float, name: str, shape: tuple[int | None, ...],
+            open_ends: bool = False) -> list[str]:
+    """[what is wrong] if `values` do not have `shape` (None: any length from 1 to MAX_REGIONS) or any is
+    non-finite or outside [lo, hi] ((lo, hi) with `open_ends`); [] otherwise."""
+    if values.ndim != len(shape) or any(
+            (want is None and not 1 <= got <= MAX_REGIONS) or (want is not None and got != want)
+            for got, want in zip(values.shape, shape, strict=True)):
+        return [f"{name}: shape {values.shape}"]
+    with np.errstate(invalid="ignore"):
+        inside = (values > lo) & (values < hi) if open_ends else (values >= lo) & (values <= hi)
+    if inside.all():
+        return []
+    at = np.unravel_index(int(np.flatnonzero(~inside.reshape(-1))[0]), values.shape)
+    return [f"{name}{list(map(int, at))}: {values[at]!r} is not within [{lo}, {hi}]"]
+
+
+def _is_int(x: object, lo: int, hi: int) -> bool:
+    """Whether `x` is written as a JSON integer within [lo, hi] (numpy integers are; bools and floats are not)."""
+    x = plain(x)
+    return type(x) is int and lo <= x <= hi
+
+
+def _is_number(x: object, lo: float, hi: float) -> bool:
+    """Whether `x` is written as a JSON number (integer or float, not a bool) within [lo, hi]."""
+    x = plain(x)
+    return isinstance(x, int | float) and not isinstance(x, bool) and lo <= x <= hi  # NaN is within nothing
+
+
+def _forecast_fields(fs: list[Forecast]) -> list[str]:
+    """What is wrong with the forecasts' non-array fields, first problem only ([] if nothing); gid and
+    obs_tick as the wire writes them, int() of the given values."""
+    if len(fs) > MAX_FORECASTS:
+        return [f"forecasts: {len(fs)} > {MAX_FORECASTS}"]
+    for i, f in enumerate(fs):
+        if not 0 <= int(f.gid) <= TRACK_ID_MAX:
+            return [f"forecasts[{i}].gid: {f.gid!r}"]
+        if not 0 <= int(f.obs_tick) <= TICK_MAX:
+            return [f"forecasts[{i}].obs_tick: {f.obs_tick!r}"]
+        if len(f.sources) > MAX_SOURCES or not all(isinstance(a, str) and NAME_RE.search(a) for a in f.sources):
+            return [f"forecasts[{i}].sources: {list(f.sources)[:4]!r}"]
+    return []
+
+
+def _batch_fields(batch: ForecastBatch) -> list[str]:
+    """What is wrong with the header, the model and the inputs, first problem only ([] if nothing)."""
+    h = batch.header
+    if not (isinstance(h.sender, str) and NAME_RE.search(h.sender)):
+        return [f"sender: {h.sender!r}"]
+    if not _is_int(h.seq, 0, COUNT_MAX):
+        return [f"seq: {h.seq!r}"]
+    if not _is_int(h.tick, 0, TICK_MAX):
+        return [f"tick: {h.tick!r}"]
+    if not _is_number(h.sent_at, 0.0, STAMP_MAX):
+        return [f"sent_at: {h.sent_at!r}"]
+    if not isinstance(batch.model, str) or len(batch.model) > MAX_MODEL_CHARS:
+        return [f"model: {str(batch.model)[:80]!r}"]
+    if len(batch.inputs) > MAX_INPUTS:
+        return [f"inputs: {len(batch.inputs)} > {MAX_INPUTS}"]
+    for j, (agent, seq) in enumerate(batch.inputs):
+        if not (isinstance(agent, str) and NAME_RE.search(agent)) or not 0 <= int(seq) <= COUNT_MAX:
+            return [f"inputs[{j}]: {(agent, seq)!r}"]
+    return []
 
 
 SPEC: MessageSpec[ForecastBatch] = MessageSpec(NAME, "forecasts", "ego", ForecastBatch, MAX_BYTES, "json", SCHEMA,

@@ -160,3 +160,13 @@ def test_any_float_anywhere_gets_the_decoders_verdict(field: str, index: int, va
         arr.reshape(-1)[index % arr.size] = value
         setattr(f, field, arr)
     same_verdict(batch)
+
+
+def test_bench_wire_prints_the_large_batch_side_by_side(capsys: pytest.CaptureFixture[str]) -> None:
+    from shared.cli import main as coop
+
+    assert coop(["bench-wire", "--calls", "3", "--rounds", "1", "--large", "20", "--heap-objects", "1000"]) == 0
+    out = capsys.readouterr().out
+    assert "collector paused (shipped)" in out and "collector running" in out
+    assert out.count("fields checked on the arrays (shipped)") == 2 and "ForecastBatch of 80 forecasts" in out
+    assert out.count("bytes decoded again (before)") == 2

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from shared.wire.bench import BENCH_FORECASTS, BENCH_TRACKS, bench_collector, bench_wire
+from shared.wire.bench import BENCH_FORECASTS, BENCH_TRACKS, bench_collector, bench_large_checks, bench_wire
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,4 +38,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"    collector paused (shipped)  {c.paused_ms:8.1f}   ({c.paused_collections} collections)")
         print(f"    collector running           {c.unpaused_ms:8.1f}   ({c.unpaused_collections} collections; "
               f"{c.unpaused_ms / c.paused_ms:.1f} x)")
+        for n in (args.large, 4 * args.large):
+            arrays, decoded = bench_large_checks(n, args.rounds)
+            print(f"  ForecastBatch of {n} forecasts, encode, median ms of {args.rounds}, alternating, collector paused:")
+            print(f"    fields checked on the arrays (shipped)  {arrays:8.1f}")
+            print(f"    bytes decoded again (before)            {decoded:8.1f}   ({decoded / arrays:.1f} x)")
     return 0

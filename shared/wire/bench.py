@@ -7,7 +7,8 @@ codec stands on.
 
 `bench_collector` times the encode of one large ForecastBatch (1000 forecasts: a 50-camera site) inside a
 heap of many live objects (as a busy ego holds), with the collector paused as every MessageSpec does
-(`shared.gc_pause`) and without, alternately.
+(`shared.gc_pause`) and without, alternately; and the same batch's encode as shipped (fields checked on the
+arrays) against the check it replaced (the bytes decoded again), alternately, the collector paused in both.
 """
 
 from __future__ import annotations
@@ -22,8 +23,13 @@ from typing import Any
 
 import numpy as np
 
+from shared.gc_pause import gc_paused
+from shared.wire.codec import encode_json
+from shared.wire.forecasts import _DECODER as FORECAST_DECODER
+from shared.wire.forecasts import NAME as FORECAST_NAME
 from shared.wire.forecasts import SPEC as FORECASTS
 from shared.wire.forecasts import Forecast, ForecastBatch, decode_forecast_batch, encode_forecast_batch
+from shared.wire.forecasts import _wire as forecast_wire
 from shared.wire.header import Header
 from shared.wire.tracks import Track, TrackBatch, decode_track_batch, encode_track_batch
 
@@ -134,3 +140,25 @@ def bench_collector(forecasts: int = 1000, heap_objects: int = 500_000, rounds: 
     del heap
     return CollectorBench(forecasts, heap_objects, statistics.median(times["paused"]),
                           statistics.median(times["unpaused"]), collections["paused"], collections["unpaused"])
+
+
+def bench_large_checks(forecasts: int = 1000, rounds: int = 9) -> tuple[float, float]:
+    """Median ms of encoding one `forecasts`-forecast batch as shipped and by the check it replaced (encode
+    unchecked, then decode the bytes with the receiver's decoder), alternately; both give the same bytes."""
+    batch = forecast_batch(forecasts)
+
+    def shipped() -> bytes:
+        return FORECASTS.encode(batch)
+
+    def decoded_again() -> bytes:
+        with gc_paused():
+            return encode_json(forecast_wire(batch, check=False), (batch.model,), FORECAST_DECODER, FORECAST_NAME)
+
+    assert shipped() == decoded_again()
+    times: list[list[float]] = [[], []]
+    for _ in range(rounds):
+        for fn, t in zip((shipped, decoded_again), times, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            t.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times[0]), statistics.median(times[1])

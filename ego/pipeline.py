@@ -15,6 +15,7 @@ from ego.fusion import GlobalTrack, Observation, TrackFusion, observations_from_
 from ego.pose_registry import PoseRegistry
 from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
+from shared.gc_pause import gc_paused
 from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
 
@@ -65,7 +66,15 @@ class EgoPipeline:
 
         Every due track is forecast with the forecaster's samples unless the tick budget (cfg.budget,
         ego/budget.py) says otherwise: `deadline` (a time.perf_counter() value) is when the tick's output
-        must be out at the latest; `plan` imposes a recorded tick's decision instead (replay)."""
+        must be out at the latest; `plan` imposes a recorded tick's decision instead (replay).
+
+        The automatic garbage collector waits until the tick is done (`shared.gc_pause`): the tick's
+        temporaries are freed by their reference counts, and what it keeps is tracked from then on."""
+        with gc_paused():
+            return self._process_tick(tick, batches, plan, deadline)
+
+    def _process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None,
+                      deadline: float | None) -> TickResult:
         tp0 = time.perf_counter()
         withheld: list[str] = []
         if self.track_poses is not None:

@@ -13,7 +13,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.wire.codec import encode_json
-from shared.wire.forecasts import _DECODER, NAME, Forecast, ForecastBatch, RegionState, _wire, encode_forecast_batch
+from shared.wire.forecasts import (
+    _DECODER,
+    NAME,
+    Forecast,
+    ForecastBatch,
+    RegionState,
+    _wire,
+    encode_forecast_batch,
+)
 from shared.wire.header import Header
 
 

@@ -268,12 +268,18 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
     # own delivery): every recovered batch must be one the observer heard by 0.5 s after the kill.
     heard = {(b.header.sender, b.header.tick, b.header.seq) for t, b in fault_run.heard_by_kill}
     # The restarted cam1 dials the ego and the observer at once: its first batches can reach the ego before
-    # its link to the observer is up. Recovered batches of cam1 in ticks the observer never heard between the
-    # kill and its first batch of the new process are such batches, not invented ones.
+    # its link to the observer is up, and while that link settles the observer can miss one it then hears
+    # the next of. A recovered batch of cam1's new process that the observer did not hear is such a batch,
+    # not an invented one, when it lies between the kill and a batch of the new process the observer heard,
+    # in both its tick and its seq, and its tick and seq are the new process's (it counts its seq from 0, one
+    # batch a tick).
     kill, start = fault_run.cam1_down
     before = max(b.header.tick for t, b in sent if b.header.sender == "cam1" and t < kill)
-    first = min(b.header.tick for t, b in sent if b.header.sender == "cam1" and t >= start)
-    unheard = {k for k in recovered - heard if k[0] == "cam1" and before < k[1] < first}
+    new_process = [(b.header.tick, b.header.seq) for t, b in fault_run.heard_by_kill
+                   if b.header.sender == "cam1" and t >= start]
+    offsets = {tick - seq for tick, seq in new_process}  # tick of its seq 0 (more than one if it skipped a tick)
+    unheard = {k for k in recovered - heard if k[0] == "cam1" and k[1] > before and k[1] - k[2] in offsets
+               and any(k[1] < tick and k[2] < seq for tick, seq in new_process)}
     assert recovered - unheard <= heard, sorted(recovered - unheard - heard)
     flush_s = 1.0  # recording.flush_s
     margin = 0.5  # the subscriber and the ego hear a batch at slightly different times

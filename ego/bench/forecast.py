@@ -222,6 +222,12 @@ def old_vs_new(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int
             yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
 
 
+def model_label(path: Path) -> str:
+    """A forecaster file as benchmark tables name it: its folder, name and hidden size ("models/default.pt
+    (hidden 32)")."""
+    return f"{path.parent.name}/{path.name} (hidden {eager_from_torchscript(path).hidden})"
+
+
 @dataclass(frozen=True)
 class ModelTiming:
     """One (P, N) cell of `LstmForecaster.forecast` for each of several TorchScript files, timed alternately:

@@ -11,8 +11,8 @@ time and its full (generation 2) collections are counted by `gc.callbacks`.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
-import json
 import statistics
 import tempfile
 import time
@@ -23,14 +23,16 @@ import numpy as np
 
 import shared.gc_pause
 from ego.bench.load import agent_names, ego_config, forecaster_settings, walkers
-from ego.config import load_ego_config
+from ego.config import BudgetConfig, load_ego_config
 from ego.forecast.registry import default_model_path, make_forecaster
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import registry_from_config
+from shared.gc_pause import CollectorProbe
 from shared.timegrid import time_of
 from shared.wire import Header, Track, TrackBatch, decode, encode
 
-MAX_BUDGET_MS = 60000.0  # the config's upper bound: no tick is degraded
+# the config's upper bound of tick_budget_ms: no tick is degraded
+MAX_BUDGET_MS = next(f.metadata["hi"] for f in dataclasses.fields(BudgetConfig) if f.name == "tick_budget_ms")
 FIRST_TICK = 100_000
 
 
@@ -49,22 +51,6 @@ class TickStages:
     forecasts: float
 
 
-class CollectorProbe:
-    """Time spent in the collector and the collections of each generation, from gc.callbacks."""
-
-    def __init__(self) -> None:
-        self.seconds = 0.0
-        self.started = [0, 0, 0]
-        self._t0 = 0.0
-
-    def __call__(self, phase: str, info: dict[str, int]) -> None:
-        if phase == "start":
-            self._t0 = time.perf_counter()
-            self.started[info["generation"]] += 1
-        else:
-            self.seconds += time.perf_counter() - self._t0
-
-
 def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples: int, threads: int, ticks: int,
                 warmup: int, collector_paused: bool = True) -> TickStages:
     """Steps `ticks` ticks of the site and returns the medians over those after `warmup` (histories filling).
@@ -72,7 +58,6 @@ def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples:
     names = agent_names(agents)
     cov = np.diag([0.02, 0.02, 0.05])
     rows: list[tuple[float, float, float, float, float, float, int, int]] = []
-    probe = CollectorProbe()
     before = shared.gc_pause.ENABLED
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ego.json"
@@ -84,28 +69,27 @@ def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples:
                                registry_from_config(cfg))
         shared.gc_pause.ENABLED = collector_paused
         gc.collect()
-        gc.callbacks.append(probe)
         try:
-            for k in range(ticks):
-                tick = FIRST_TICK + k
-                payloads = []
-                for i, name in enumerate(names):
-                    p, v = walkers(i, tracks, time_of(tick))
-                    payloads.append(encode(TrackBatch(Header(name, k, tick, time.time()),
-                                                      [Track(j, p[j], v[j], cov, True) for j in range(tracks)])))
-                gc_s, full = probe.seconds, probe.started[2]
-                t0 = time.perf_counter()
-                batches = {b.header.sender: b for b in (decode(x, TrackBatch) for x in payloads)}
-                t1 = time.perf_counter()
-                result = pipeline.process_tick(tick, batches)
-                t2 = time.perf_counter()
-                encode(result.batch)
-                t3 = time.perf_counter()
-                rows.append(((t1 - t0) * 1e3, result.timings_ms["fuse_ms"], result.timings_ms["forecast_ms"],
-                             (t3 - t2) * 1e3, (t3 - t0) * 1e3, (probe.seconds - gc_s) * 1e3,
-                             probe.started[2] - full, len(result.batch.forecasts)))
+            with CollectorProbe() as probe:
+                for k in range(ticks):
+                    tick = FIRST_TICK + k
+                    payloads = []
+                    for i, name in enumerate(names):
+                        p, v = walkers(i, tracks, time_of(tick))
+                        payloads.append(encode(TrackBatch(Header(name, k, tick, time.time()),
+                                                          [Track(j, p[j], v[j], cov, True) for j in range(tracks)])))
+                    gc_s, full = probe.seconds, probe.started[2]
+                    t0 = time.perf_counter()
+                    batches = {b.header.sender: b for b in (decode(x, TrackBatch) for x in payloads)}
+                    t1 = time.perf_counter()
+                    result = pipeline.process_tick(tick, batches)
+                    t2 = time.perf_counter()
+                    encode(result.batch)
+                    t3 = time.perf_counter()
+                    rows.append(((t1 - t0) * 1e3, result.timings_ms["fuse_ms"], result.timings_ms["forecast_ms"],
+                                 (t3 - t2) * 1e3, (t3 - t0) * 1e3, (probe.seconds - gc_s) * 1e3,
+                                 probe.started[2] - full, len(result.batch.forecasts)))
         finally:
-            gc.callbacks.remove(probe)
             shared.gc_pause.ENABLED = before
     timed = rows[warmup:]
     med = [statistics.median(r[i] for r in timed) for i in range(5)]
@@ -114,11 +98,10 @@ def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples:
 
 
 def describe(kind: str, model: str | None) -> str:
-    """A table's name for a forecaster setting: its kind and, for a model file (None: the shipped one), its name
-    and hidden size."""
+    """A table's name for a forecaster setting: its kind and, for a model file (None: the shipped one), its
+    folder, name and hidden size."""
     if kind not in ("lstm", "social"):
         return kind
-    model = model or str(default_model_path(kind))
-    card = Path(model).with_suffix(".card.json")
-    hidden = json.loads(card.read_text()).get("config", {}).get("hidden") if card.is_file() else None
-    return f"{kind} {Path(model).name}" + (f" (hidden {hidden})" if hidden else "")
+    from ego.bench.forecast import model_label  # torch and the training code: only for a model file
+
+    return f"{kind} {model_label(Path(model) if model else default_model_path(kind))}"

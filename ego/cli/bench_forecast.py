@@ -21,6 +21,7 @@ import torch
 from ego.bench.forecast import (
     bench_inputs,
     engineering_steps,
+    model_label,
     models_side_by_side,
     old_vs_new,
     shipped_vs_naive,
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
                   f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
     if args.versus:
         files = [args.model, *args.versus]
-        names = [f"{path.parent.name}/{path.name} (hidden {eager_from_torchscript(path).hidden})" for path in files]
+        names = [model_label(path) for path in files]
         print(f"\nForecaster files side by side, same runtime, timed alternately, median (min) ms/tick of {args.reps}:")
         print("| P | N | " + " | ".join(names) + " | " + " | ".join(f"{n} / {names[0]}" for n in names[1:]) + " |")
         print("|---|---|" + "---|" * (2 * len(files) - 1))

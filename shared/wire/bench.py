@@ -13,7 +13,6 @@ arrays) against the check it replaced (the bytes decoded again), alternately, th
 
 from __future__ import annotations
 
-import gc
 import json
 import statistics
 import time
@@ -23,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.gc_pause import gc_paused
+from shared.gc_pause import CollectorProbe, gc_paused
 from shared.wire.codec import encode_json
 from shared.wire.forecasts import _DECODER as FORECAST_DECODER
 from shared.wire.forecasts import NAME as FORECAST_NAME
@@ -113,33 +112,31 @@ class CollectorBench:
     unpaused_collections: int
 
 
+def alternating_ms(fns: list[Callable[[], object]], rounds: int) -> tuple[list[float], list[int]]:
+    """Median ms of each of `fns`, called in turn within every round, and the collections started during
+    each one's calls (all rounds)."""
+    times: list[list[float]] = [[] for _ in fns]
+    collections = [0] * len(fns)
+    with CollectorProbe() as probe:
+        for _ in range(rounds):
+            for i, fn in enumerate(fns):
+                before = probe.collections
+                t0 = time.perf_counter()
+                fn()
+                times[i].append((time.perf_counter() - t0) * 1e3)
+                collections[i] += probe.collections - before
+    return [statistics.median(t) for t in times], collections
+
+
 def bench_collector(forecasts: int = 1000, heap_objects: int = 500_000, rounds: int = 9) -> CollectorBench:
     """See the module docstring; the two alternate within every round."""
     heap = [{"tick": i, "sources": ["cam1"]} for i in range(heap_objects // 2)]  # a dict and a list each
     batch = forecast_batch(forecasts)
-    started = [0]
-
-    def count(phase: str, info: dict[str, int]) -> None:
-        started[0] += phase == "start"
-
-    calls = {"paused": lambda: FORECASTS.encode(batch), "unpaused": lambda: FORECASTS.encoder(batch)}
-    times: dict[str, list[float]] = {k: [] for k in calls}
-    collections = dict.fromkeys(calls, 0)
-    assert calls["paused"]() == calls["unpaused"]()
-    gc.callbacks.append(count)
-    try:
-        for _ in range(rounds):
-            for name, fn in calls.items():
-                before = started[0]
-                t0 = time.perf_counter()
-                fn()
-                times[name].append((time.perf_counter() - t0) * 1e3)
-                collections[name] += started[0] - before
-    finally:
-        gc.callbacks.remove(count)
+    paused, unpaused = (lambda: FORECASTS.encode(batch)), (lambda: FORECASTS.encoder(batch))
+    assert paused() == unpaused()
+    (paused_ms, unpaused_ms), (paused_n, unpaused_n) = alternating_ms([paused, unpaused], rounds)
     del heap
-    return CollectorBench(forecasts, heap_objects, statistics.median(times["paused"]),
-                          statistics.median(times["unpaused"]), collections["paused"], collections["unpaused"])
+    return CollectorBench(forecasts, heap_objects, paused_ms, unpaused_ms, paused_n, unpaused_n)
 
 
 def bench_large_checks(forecasts: int = 1000, rounds: int = 9) -> tuple[float, float]:
@@ -155,10 +152,5 @@ def bench_large_checks(forecasts: int = 1000, rounds: int = 9) -> tuple[float, f
             return encode_json(forecast_wire(batch, check=False), (batch.model,), FORECAST_DECODER, FORECAST_NAME)
 
     assert shipped() == decoded_again()
-    times: list[list[float]] = [[], []]
-    for _ in range(rounds):
-        for fn, t in zip((shipped, decoded_again), times, strict=True):
-            t0 = time.perf_counter()
-            fn()
-            t.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times[0]), statistics.median(times[1])
+    (arrays_ms, decoded_ms), _ = alternating_ms([shipped, decoded_again], rounds)
+    return arrays_ms, decoded_ms

@@ -257,8 +257,6 @@ def _wire(batch: ForecastBatch, check: bool) -> ForecastBatchWire:
         if check:
             problems += _out_of(scales, 0.0, MAX_RADIUS, "regions.scales", shape=(PRED_STEPS, None))
             problems += _out_of(np.array(coverages), 0.0, 1.0, "regions.coverages", shape=(None,), open_ends=True)
-            if not 1 <= len(coverages) <= MAX_REGIONS:
-                problems.append(f"regions.coverages: {len(coverages)} coverages (1..{MAX_REGIONS})")
             if not 0 <= int(g.updates) <= COUNT_MAX:
                 problems.append(f"regions.updates: {g.updates!r}")
         regions = RegionsWire(coverages, bool(g.online), int(g.updates), scales.tolist())

@@ -594,15 +594,18 @@ def test_flood_does_not_starve_the_real_agents(tmp_path: Path) -> None:
 def test_a_frozen_agent_resumes_on_the_current_tick_without_catch_up_batches(tmp_path: Path) -> None:
     """cam1 frozen (SIGSTOP) for 10 ticks of its clock, then continued: its first batch after SIGCONT is for
     the tick then current and none for the ticks it slept through (they would all be late, their tracks
-    interpolated across the freeze and marked visible); the ego counts at most that first one late."""
+    interpolated across the freeze and marked visible); the ego counts at most that first one late.
+
+    cam1's batches are read from the ego's recording, which keeps every valid batch the ego received, late
+    ones included (on their `unused` topic): a test subscriber's own link to cam1 may come back later than
+    the ego's after the freeze (CI once saw none in the 4 ticks after it) and would miss the first ones."""
     site = Site(free_port(), tmp_path, speed=SPEED)
     site.start_ego("--forecaster", "constant_velocity")
-    obs_endpoint = f"tcp/127.0.0.1:{free_port()}"
-    obs = Observer(BusConfig(connect=[site.endpoint], listen=[obs_endpoint]), agents=("cam1",))
+    obs = Observer(BusConfig(connect=[site.endpoint]), agents=())
     clock = Clock(site.speed, site.epoch)
     try:
         for cam in ("cam1", "cam2"):
-            site.start_agent(cam, "--connect", site.endpoint, "--connect", obs_endpoint)
+            site.start_agent(cam, "--connect", site.endpoint)
         obs.wait_health(lambda h: fresh(h, "cam1") and fresh(h, "cam2"), 20.0)
         time.sleep(1.0)
         os.kill(site.procs["cam1"].pid, signal.SIGSTOP)
@@ -611,21 +614,22 @@ def test_a_frozen_agent_resumes_on_the_current_tick_without_catch_up_batches(tmp
         before = obs.health()
         assert before is not None
         os.kill(site.procs["cam1"].pid, signal.SIGCONT)
-        t_cont, cont_tick = time.monotonic(), tick_of(clock.now())
+        cont_tick = tick_of(clock.now())
         obs.wait_health(lambda h: fresh(h, "cam1", 0.3), 20.0, 0.02)
         time.sleep(4 * STEP_S / SPEED)
         after = obs.health()
         assert after is not None
-        with obs.lock:
-            resumed = [b for t, b in obs.tracks if t >= t_cont]
     finally:
         obs.close()
         codes = site.stop()
     assert codes["ego"] == 0, site.log("ego")[-3000:]
-    ticks = [b.header.tick for b in resumed]
+    (recording,) = site.recordings()
+    cam1 = [decode(r.data, TrackBatch) for r in read_records(recording)
+            if r.topic in (keys.tracks("demo", "cam1"), keys.unused(keys.tracks("demo", "cam1")))]
+    ticks = sorted(b.header.tick for b in cam1 if b.header.tick > stopped_tick)  # all sent after SIGCONT
     print(f"\nresume: cam1 stopped at tick {stopped_tick}, continued at {cont_tick}; batches after SIGCONT for ticks "
           f"{[t - cont_tick for t in ticks]} (relative); late {after.counters.get('late', 0) - before.counters.get('late', 0)}")
-    assert ticks and ticks[0] >= cont_tick - 1, ticks  # no catch-up batch for the ticks it slept through
+    assert len(ticks) >= 4 and ticks[0] >= cont_tick - 1, ticks  # no catch-up batch for the ticks it slept through
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # then one per tick
     # at most the batch of the tick current at SIGCONT is late: the ego does not wait for an agent it lost
     assert after.counters.get("late", 0) - before.counters.get("late", 0) <= 1, after.counters

@@ -477,7 +477,8 @@ class TrackFusion:
         return padded_backward(present, self._pos[slots[:, None], at], self._vel[slots[:, None], at])
 
     def due(self, tick: int, obs_steps: int, max_gap: int = 2,
-            accel_std: float | None = None) -> list[tuple[GlobalTrack, np.ndarray]]:
+            accel_std: float | None = None,
+            maneuver_accel_std: float | None = None) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
         observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).
 
@@ -506,7 +507,8 @@ class TrackFusion:
             kat = kt % self._ring
             ks = slots[keep, None]
             held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
-            arrs[keep] = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std, last=obs_steps)
+            arrs[keep] = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std, last=obs_steps,
+                                       maneuver_accel_std=maneuver_accel_std)
         elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
                                          self._vel[slots[holes, None], at[holes]], max_gap)

@@ -57,7 +57,8 @@ class EgoPipeline:
         as cfg.fusion.window says (after this tick's `process_tick` has fused its batches)."""
         fc = self.cfg.fusion
         if fc.window == "kalman":
-            return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std)
+            return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std,
+                                   maneuver_accel_std=fc.window_maneuver_accel_std or None)
         return self.fusion.due(tick, OBS_STEPS)
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,

@@ -13,6 +13,14 @@ Model (per axis, white acceleration held over each step, as in agent/tracker.py)
 F = [[1, dt], [0, 1]], Q = a^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] with `accel_std` a (m/s^2); position
 measurement z_k = x_k + e, e ~ N(0, R_k). A track starts at its first sample with that position and
 velocity 0 +- `initial_speed_std`.
+
+Pedestrians walk straight most of the time and turn or stop now and then. A low `accel_std` smooths the
+straight stretches (the forecast then barely moves from one tick to the next) but lags a turn by seconds. With
+`maneuver_accel_std`, a step the prediction cannot explain (the measurement beyond the chi^2_2(0.99) gate of
+the predicted position) gets that larger noise instead, so the estimate follows the turn within a step or
+two: noise-level switching on the innovation test (Bar-Shalom, Li & Kirubarajan, "Estimation with
+Applications to Tracking and Navigation", 2001, sec. 11.2), cheaper than an interacting multiple model and
+as exact to replay.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import numpy as np
 from shared.timegrid import STEP_S
 
 INITIAL_SPEED_STD = 1.5  # m/s, 1-sigma per axis of a track's velocity before its second position
+MANEUVER_GATE = 9.21  # chi^2 with 2 degrees of freedom at 0.99
 
 
 def checked_inputs(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
@@ -41,20 +50,26 @@ def checked_inputs(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
 
 def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_std: float,
                   step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD,
-                  last: int | None = None) -> np.ndarray:
+                  last: int | None = None, maneuver_accel_std: float | None = None,
+                  maneuver_gate: float = MANEUVER_GATE) -> np.ndarray:
     """Smoothed states of P tracks over T consecutive grid ticks.
 
     pos (P, T, 2) m and cov (P, T, 2, 2) m^2 the fused positions and their covariances (anything finite where
     absent), present (P, T) bool which ticks have a sample; each row's last tick should have one. Returns
     (P, T, 4) {x, y, u, v} (m, m/s): at and after a row's first sample its smoothed state given all of that
     row's samples; before its first sample NaN. With `last`, only the last `last` ticks are returned (P, last, 4)
-    (the backward pass stops there; the forward one still uses every tick). ValueError for inconsistent shapes
-    or an accel_std that is not > 0.
+    (the backward pass stops there; the forward one still uses every tick). With `maneuver_accel_std`, a step
+    whose measurement lies beyond `maneuver_gate` (squared Mahalanobis distance of the innovation) from its
+    prediction is a manoeuvre: its process noise is that white acceleration's instead of `accel_std`'s (the
+    filter re-predicts that step with it, and the backward pass uses the same noise). ValueError for
+    inconsistent shapes or a noise that is not > 0.
 
     Every row goes through the same operations (masks, not index lists), on the 2 x 2 blocks of the state's
     covariance written out element by element: numpy's stacked products and inverses of thousands of 2 x 2
     and 4 x 4 matrices cost far more than the few multiplications each needs."""
     pos, cov, present = checked_inputs(pos, cov, present, accel_std)
+    if maneuver_accel_std is not None and not maneuver_accel_std > 0:
+        raise ValueError(f"smooth_states: maneuver_accel_std must be > 0 m/s^2 or None, got {maneuver_accel_std}")
     n, width = present.shape
     first = 0 if last is None else max(width - last, 0)  # the first tick returned
     dt = step_s
@@ -84,10 +99,25 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
                          ayy + dt * (byv + byv) + dt * dt * dvv + qpp)
         bxu, bxv, byu, byv = bxu + dt * duu + qpv, bxv + dt * duv, byu + dt * duv, byv + dt * dvv + qpv
         duu, dvv = duu + qvv, dvv + qvv
-        Pp[:, j] = axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv
         here = pres_t[j]
         born = here & ~before
         upd = here & before
+        if maneuver_accel_std is not None:
+            # a position that the prediction does not explain (its squared Mahalanobis distance beyond the
+            # gate) is a turn or a stop: this step's process noise is raised to the manoeuvre's
+            sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
+            det = np.where(upd, sa * sc - sb * sb, 1.0)
+            rx, ry = zx[j] - px, zy[j] - py
+            turned = upd & ((sc * rx * rx - 2.0 * sb * rx * ry + sa * ry * ry) > maneuver_gate * det)
+            if turned.any():
+                extra = maneuver_accel_std**2 - q
+                axx = axx + np.where(turned, extra * dt**4 / 4, 0.0)
+                ayy = ayy + np.where(turned, extra * dt**4 / 4, 0.0)
+                bxu = bxu + np.where(turned, extra * dt**3 / 2, 0.0)
+                byv = byv + np.where(turned, extra * dt**3 / 2, 0.0)
+                duu = duu + np.where(turned, extra * dt**2, 0.0)
+                dvv = dvv + np.where(turned, extra * dt**2, 0.0)
+        Pp[:, j] = axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv
         # S = A + R, its inverse [[si, sj], [sj, sk]]
         sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
         det = np.where(upd, sa * sc - sb * sb, 1.0)

@@ -183,3 +183,59 @@ def test_fusion_window_measures_with_both_cameras_where_both_see() -> None:
     err_both = np.abs(win[:, :2] - np.array(truth[2:])).max()
     err_ego = np.abs(plain[:, :2] - np.array(truth[2:])).max()
     assert err_both < 0.1 < err_ego, (err_both, err_ego)
+
+
+def turning_walkers(rng: np.random.Generator, n: int, T: int, turn_at: int, noise: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """n walkers at 1.2 m/s that turn by 90 degrees (left or right) at tick `turn_at`, as the demo's loops do;
+    (noisy positions (n, T, 2), true velocity of the last tick (n, 2))."""
+    heading = rng.uniform(0, 2 * np.pi, n)[:, None] + np.where(np.arange(T) >= turn_at, 1.0, 0.0) * \
+        rng.choice([-np.pi / 2, np.pi / 2], n)[:, None]
+    vel = 1.2 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    pos = np.cumsum(vel * STEP_S, axis=1)
+    return pos + rng.multivariate_normal([0, 0], noise, (n, T)), vel[:, -1]
+
+
+def velocity_rms(z: np.ndarray, noise: np.ndarray, true_v: np.ndarray, accel: float, maneuver: float | None) -> float:
+    n, T = z.shape[:2]
+    v = smooth_states(z, np.broadcast_to(noise, (n, T, 2, 2)), np.ones((n, T), bool), accel,
+                      maneuver_accel_std=maneuver)[:, -1, 2:]
+    return float(np.sqrt(np.mean(np.sum((v - true_v) ** 2, axis=1))))
+
+
+def test_manoeuvre_noise_follows_a_turn_the_low_noise_filter_lags() -> None:
+    # 2 ticks (0.8 s) after a 90-degree turn, the shipped low noise without manoeuvres still points the
+    # velocity far from the new heading; with the manoeuvre step it has mostly turned
+    rng = np.random.default_rng(4)
+    noise = np.diag([0.09**2, 0.03**2])
+    z, true_v = turning_walkers(rng, 400, 16, 14, noise)
+    lagging = velocity_rms(z, noise, true_v, 0.1, None)
+    following = velocity_rms(z, noise, true_v, 0.1, 0.4)
+    print(f"\nvelocity RMS error 0.8 s after a 90 deg turn: {lagging:.3f} m/s without manoeuvres, {following:.3f} with")
+    assert following < 0.75 * lagging, (following, lagging)
+
+
+def test_manoeuvre_noise_keeps_a_straight_walk_as_smooth_as_without() -> None:
+    # on straight walks the gate is rarely crossed (1 % of steps by chance): the velocity is as good as the
+    # plain low-noise filter's, and much better than the earlier default's 0.25 m/s^2
+    rng = np.random.default_rng(5)
+    noise = np.diag([0.09**2, 0.03**2])
+    z, true_v = turning_walkers(rng, 400, 16, 99, noise)
+    plain, switching, earlier = (velocity_rms(z, noise, true_v, a, m) for a, m in ((0.1, None), (0.1, 0.4), (0.25, None)))
+    print(f"\nvelocity RMS error on straight walks: {plain:.3f} m/s plain, {switching:.3f} switching, {earlier:.3f} at 0.25")
+    assert switching < 1.1 * plain and switching < 0.8 * earlier, (plain, switching, earlier)
+
+
+def test_manoeuvre_noise_changes_nothing_where_no_step_crosses_the_gate() -> None:
+    # noise-free straight walks: no innovation beyond the gate, so the states are the plain smoother's exactly;
+    # and a manoeuvre noise equal to accel_std is the plain model whatever crosses the gate
+    z = np.cumsum(np.full((3, 12, 2), 0.45), axis=1)
+    R = np.broadcast_to(np.eye(2) * 0.05**2, (3, 12, 2, 2))
+    present = np.ones((3, 12), bool)
+    plain = smooth_states(z, R, present, 0.1)
+    np.testing.assert_array_equal(smooth_states(z, R, present, 0.1, maneuver_accel_std=0.4), plain)
+    zn, Rn, pn = random_windows(np.random.default_rng(2), 50, 14, 0.2)
+    np.testing.assert_allclose(smooth_states(zn, Rn, pn, 0.3, maneuver_accel_std=0.3), smooth_states(zn, Rn, pn, 0.3),
+                               rtol=0, atol=1e-12, equal_nan=True)
+    with pytest.raises(ValueError, match="maneuver_accel_std"):
+        smooth_states(z, R, present, 0.1, maneuver_accel_std=0.0)

@@ -47,6 +47,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "made them 70x slower in a measurement here)")
     p.add_argument("--window", choices=["kalman", "backward_difference"], default="kalman",
                    help="how the ego builds the observed window (fusion.window; default kalman)")
+    p.add_argument("--window-accel-std", type=float, default=None, metavar="M_S2",
+                   help="the kalman window's white acceleration (fusion.window_accel_std; default the config's)")
+    p.add_argument("--window-maneuver-accel-std", type=float, default=None, metavar="M_S2",
+                   help="its manoeuvre noise (fusion.window_maneuver_accel_std, 0 = off; default the config's)")
     p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
     p.add_argument("--only", choices=["tracks-pose"], default=None,
                    help="run one section alone: tracks-pose (pose from pedestrians, no forecaster needed)")
@@ -58,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         if args.eth_ucy is None or not Path(args.eth_ucy).is_dir():
             raise CoopError(f"--eth-ucy: ETH/UCY folder not found ({args.eth_ucy}); give the path to shared/data/eth_ucy")
         common = dict(out=Path(args.out), eth_ucy=Path(args.eth_ucy), seed=args.seed, scenarios=tuple(args.scenario),
-                      ego=args.ego, jobs=args.jobs, window=args.window)
+                      ego=args.ego, jobs=args.jobs, window=args.window, window_accel_std=args.window_accel_std,
+                      window_maneuver_accel_std=args.window_maneuver_accel_std)
         cfg = SuiteConfig.quick_preset(**common) if args.quick else SuiteConfig(**common)  # type: ignore[arg-type]
         cfg.out.mkdir(parents=True, exist_ok=True)
         if args.only == "tracks-pose":
@@ -74,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
         results["config"] = {
             "quick": cfg.quick, "seed": cfg.seed, "forecaster": kind, "model": str(args.model or default_model_path(kind)),
             "samples": args.samples, "threads": args.threads, "eth_ucy": str(cfg.eth_ucy),
-            "scenarios": [str(s) for s in cfg.scenarios], "window": cfg.window, "command": " ".join(sys.argv),
+            "scenarios": [str(s) for s in cfg.scenarios], "window": cfg.window,
+            "window_accel_std": cfg.fusion_window.window_accel_std,
+            "window_maneuver_accel_std": cfg.fusion_window.window_maneuver_accel_std, "command": " ".join(sys.argv),
         }
         summary = write_outputs(cfg.out, results)
     except CoopError as exc:

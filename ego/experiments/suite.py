@@ -75,11 +75,18 @@ class SuiteConfig:
     tracks_pose_turns_at_s: tuple[float, ...] = (45.0,)  # ... when camera B turns (one recording each)
     tracks_pose_turns_deg: tuple[float, ...] = (5.0, 10.0)
     window: str = "kalman"  # how the ego builds the observed window (fusion.window: kalman | backward_difference)
+    window_accel_std: float | None = None  # the smoother's noises (fusion.window_*; None: the config's default)
+    window_maneuver_accel_std: float | None = None
 
     @property
     def fusion_window(self) -> FusionConfig:
         """The fusion settings the suite's ego runs build their observed windows with."""
-        return FusionConfig(window=self.window)  # type: ignore[arg-type]
+        default = FusionConfig()
+        return FusionConfig(
+            window=self.window,  # type: ignore[arg-type]
+            window_accel_std=default.window_accel_std if self.window_accel_std is None else self.window_accel_std,
+            window_maneuver_accel_std=(default.window_maneuver_accel_std if self.window_maneuver_accel_std is None
+                                       else self.window_maneuver_accel_std))
 
     @classmethod
     def quick_preset(cls, **kw: Any) -> SuiteConfig:

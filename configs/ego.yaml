@@ -41,9 +41,11 @@ fusion:
   gate_m: 1.0
   max_age_s: 2.0
   # the observed window a forecast starts from: Kalman-smoothed states of every camera's positions of the track
-  # (kalman, the default; window_accel_std 0.25 m/s^2) or the fused positions with backward differences
+  # (kalman, the default) or the fused positions with backward differences; the smoother's white acceleration
+  # and, on two steps in a row its prediction cannot explain, its manoeuvre noise (m/s^2, `coop fit-window`)
   # window: kalman
-  # window_accel_std: 0.25
+  # window_accel_std: 0.125
+  # window_maneuver_accel_std: 0.4   # 0 = off
 # The regions published with every forecast (ForecastBatch v2: per step the Mahalanobis radius holding 90 % and
 # 95 %, from <model>.regions.json, `coop fit-regions`) and their online calibration by what the ego sees later
 # calibration: {regions: true, enabled: true, gamma: 0.02, targets: [0.9, 0.95], max_log_scale: 2.3}

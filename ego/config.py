@@ -61,12 +61,12 @@ class FusionConfig:
     # "backward_difference", the fused positions as they are with velocities by backward difference
     window: Literal["kalman", "backward_difference"] = "kalman"
     # m/s^2, the "kalman" window's white-acceleration noise, and its manoeuvre noise: a step whose position the
-    # prediction does not explain (squared Mahalanobis distance of the innovation beyond chi^2_2(0.99)) gets that
-    # white acceleration instead (0 = off). Both chosen by `coop fit-window` on the ETH/UCY train split with
-    # 0.07 m of white position noise: within 0.5 % of the best constant-velocity ADE and FDE, the lowest jump of
-    # the +4.8 s forecast from one step to the next (0.25 without manoeuvres, the earlier default: 1 % worse
-    # ADE, 2 % worse FDE, a 58 % larger jump)
-    window_accel_std: float = bounded(0.1, 0.01, 50.0)
+    # prediction does not explain (squared Mahalanobis distance of the innovation beyond chi^2_2(0.99)), on the
+    # second step in a row, gets that white acceleration instead (0 = off). Both chosen by `coop fit-window` on
+    # the ETH/UCY train split with 0.07 m of white position noise: within 0.5 % of the best constant-velocity ADE
+    # and FDE, the lowest jump of the +4.8 s forecast from one step to the next (0.25 without manoeuvres, the
+    # earlier default: about the same ADE, 1.5 % worse FDE, a 48 % larger jump)
+    window_accel_std: float = bounded(0.125, 0.01, 50.0)
     window_maneuver_accel_std: float = bounded(0.4, 0.0, 50.0)
 
 

@@ -17,8 +17,10 @@ velocity 0 +- `initial_speed_std`.
 Pedestrians walk straight most of the time and turn or stop now and then. A low `accel_std` smooths the
 straight stretches (the forecast then barely moves from one tick to the next) but lags a turn by seconds. With
 `maneuver_accel_std`, a step the prediction cannot explain (the measurement beyond the chi^2_2(0.99) gate of
-the predicted position) gets that larger noise instead, so the estimate follows the turn within a step or
-two: noise-level switching on the innovation test (Bar-Shalom, Li & Kirubarajan, "Estimation with
+the predicted position) on the second step in a row gets that larger noise instead, so the estimate follows
+the turn within two or three steps; one step beyond the gate alone is as often an outlier of the detector (the
+simulated agents' positions have heavier tails than a Gaussian), and giving it the large noise swung the
+forecasts: noise-level switching on the innovation test (Bar-Shalom, Li & Kirubarajan, "Estimation with
 Applications to Tracking and Navigation", 2001, sec. 11.2), cheaper than an interacting multiple model and
 as exact to replay.
 """
@@ -31,6 +33,7 @@ from shared.timegrid import STEP_S
 
 INITIAL_SPEED_STD = 1.5  # m/s, 1-sigma per axis of a track's velocity before its second position
 MANEUVER_GATE = 9.21  # chi^2 with 2 degrees of freedom at 0.99
+MANEUVER_STEPS = 2  # consecutive steps beyond the gate that make a manoeuvre (one is an outlier as often)
 
 
 def checked_inputs(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
@@ -51,7 +54,7 @@ def checked_inputs(pos: np.ndarray, cov: np.ndarray, present: np.ndarray,
 def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_std: float,
                   step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD,
                   last: int | None = None, maneuver_accel_std: float | None = None,
-                  maneuver_gate: float = MANEUVER_GATE) -> np.ndarray:
+                  maneuver_gate: float = MANEUVER_GATE, maneuver_steps: int = MANEUVER_STEPS) -> np.ndarray:
     """Smoothed states of P tracks over T consecutive grid ticks.
 
     pos (P, T, 2) m and cov (P, T, 2, 2) m^2 the fused positions and their covariances (anything finite where
@@ -60,9 +63,10 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     row's samples; before its first sample NaN. With `last`, only the last `last` ticks are returned (P, last, 4)
     (the backward pass stops there; the forward one still uses every tick). With `maneuver_accel_std`, a step
     whose measurement lies beyond `maneuver_gate` (squared Mahalanobis distance of the innovation) from its
-    prediction is a manoeuvre: its process noise is that white acceleration's instead of `accel_std`'s (the
-    filter re-predicts that step with it, and the backward pass uses the same noise). ValueError for
-    inconsistent shapes or a noise that is not > 0.
+    prediction, and so were the `maneuver_steps` - 1 updated steps before it, is a manoeuvre: its process noise
+    is that white acceleration's instead of `accel_std`'s (the filter re-predicts that step with it, and the
+    backward pass uses the same noise). ValueError for inconsistent shapes, a noise that is not > 0 or
+    maneuver_steps < 1.
 
     Every row goes through the same operations (masks, not index lists), on the 2 x 2 blocks of the state's
     covariance written out element by element: numpy's stacked products and inverses of thousands of 2 x 2
@@ -70,6 +74,8 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     pos, cov, present = checked_inputs(pos, cov, present, accel_std)
     if maneuver_accel_std is not None and not maneuver_accel_std > 0:
         raise ValueError(f"smooth_states: maneuver_accel_std must be > 0 m/s^2 or None, got {maneuver_accel_std}")
+    if maneuver_steps < 1:
+        raise ValueError(f"smooth_states: maneuver_steps must be >= 1, got {maneuver_steps}")
     n, width = present.shape
     first = 0 if last is None else max(width - last, 0)  # the first tick returned
     dt = step_s
@@ -92,6 +98,7 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     Pp = np.zeros((10, width, n))  # predicted into each tick from the one before
     started = np.zeros((width, n), bool)  # a row's first sample is at or before this tick
     before = np.zeros(n, bool)
+    beyond = np.zeros(n, int)  # consecutive updated steps whose innovation crossed the gate, up to this one
     for j in range(width):
         # predict: F = [[I, dt I], [0, I]]
         px, py = px + dt * vx, py + dt * vy
@@ -103,12 +110,15 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
         born = here & ~before
         upd = here & before
         if maneuver_accel_std is not None:
-            # a position that the prediction does not explain (its squared Mahalanobis distance beyond the
-            # gate) is a turn or a stop: this step's process noise is raised to the manoeuvre's
+            # positions that the prediction does not explain (squared Mahalanobis distance beyond the gate) on
+            # `maneuver_steps` updates in a row are a turn or a stop: this step's process noise is raised to
+            # the manoeuvre's
             sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
             det = np.where(upd, sa * sc - sb * sb, 1.0)
             rx, ry = zx[j] - px, zy[j] - py
-            turned = upd & ((sc * rx * rx - 2.0 * sb * rx * ry + sa * ry * ry) > maneuver_gate * det)
+            crossed = upd & ((sc * rx * rx - 2.0 * sb * rx * ry + sa * ry * ry) > maneuver_gate * det)
+            beyond = np.where(crossed, beyond + 1, np.where(here, 0, beyond))
+            turned = crossed & (beyond >= maneuver_steps)
             if turned.any():
                 extra = maneuver_accel_std**2 - q
                 axx = axx + np.where(turned, extra * dt**4 / 4, 0.0)

@@ -58,7 +58,7 @@ def test_fit_window_chooses_the_configured_default_on_real_data(eth_ucy_dir: Pat
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     # the shipped fusion.window_* are what the command chooses; it also scores them on the val split
     default = FusionConfig()
-    assert coop(["fit-window", "--data", str(eth_ucy_dir), "--accel", "0.1", "0.25", "--maneuver", "0", "0.4"]) == 0
+    assert coop(["fit-window", "--data", str(eth_ucy_dir), "--accel", "0.1", "0.125", "0.25", "--maneuver", "0", "0.4"]) == 0
     out = capsys.readouterr().out
     print(out)
     assert (f"chosen: window_accel_std {default.window_accel_std:g}, window_maneuver_accel_std "
@@ -66,8 +66,8 @@ def test_fit_window_chooses_the_configured_default_on_real_data(eth_ucy_dir: Pat
     train = out.split("val split")[0]
     rows = {tuple(float(x) for x in line.split("|")[1:3]): line for line in train.splitlines()
             if line.startswith("| 0.")}
-    assert set(rows) == {(0.1, 0.0), (0.1, 0.4), (0.25, 0.0), (0.25, 0.4)}
-    assert "chosen configured" in rows[(0.1, 0.4)]
+    assert set(rows) == {(a, m) for a in (0.1, 0.125, 0.25) for m in (0.0, 0.4)}
+    assert "chosen configured" in rows[(default.window_accel_std, default.window_maneuver_accel_std)]
 
 
 def test_the_manoeuvre_noise_reaches_the_fused_track_s_window() -> None:

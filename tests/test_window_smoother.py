@@ -204,19 +204,19 @@ def velocity_rms(z: np.ndarray, noise: np.ndarray, true_v: np.ndarray, accel: fl
 
 
 def test_manoeuvre_noise_follows_a_turn_the_low_noise_filter_lags() -> None:
-    # 2 ticks (0.8 s) after a 90-degree turn, the shipped low noise without manoeuvres still points the
-    # velocity far from the new heading; with the manoeuvre step it has mostly turned
+    # 3 ticks (1.2 s) after a 90-degree turn, the shipped low noise without manoeuvres still points the
+    # velocity far from the new heading; with the manoeuvre step (two steps beyond the gate) it has mostly turned
     rng = np.random.default_rng(4)
     noise = np.diag([0.09**2, 0.03**2])
-    z, true_v = turning_walkers(rng, 400, 16, 14, noise)
+    z, true_v = turning_walkers(rng, 400, 16, 13, noise)
     lagging = velocity_rms(z, noise, true_v, 0.1, None)
     following = velocity_rms(z, noise, true_v, 0.1, 0.4)
-    print(f"\nvelocity RMS error 0.8 s after a 90 deg turn: {lagging:.3f} m/s without manoeuvres, {following:.3f} with")
+    print(f"\nvelocity RMS error 1.2 s after a 90 deg turn: {lagging:.3f} m/s without manoeuvres, {following:.3f} with")
     assert following < 0.75 * lagging, (following, lagging)
 
 
 def test_manoeuvre_noise_keeps_a_straight_walk_as_smooth_as_without() -> None:
-    # on straight walks the gate is rarely crossed (1 % of steps by chance): the velocity is as good as the
+    # on straight walks the gate is rarely crossed twice in a row by chance: the velocity is as good as the
     # plain low-noise filter's, and much better than the earlier default's 0.25 m/s^2
     rng = np.random.default_rng(5)
     noise = np.diag([0.09**2, 0.03**2])
@@ -239,3 +239,19 @@ def test_manoeuvre_noise_changes_nothing_where_no_step_crosses_the_gate() -> Non
                                rtol=0, atol=1e-12, equal_nan=True)
     with pytest.raises(ValueError, match="maneuver_accel_std"):
         smooth_states(z, R, present, 0.1, maneuver_accel_std=0.0)
+
+
+def test_one_step_beyond_the_gate_is_an_outlier_not_a_manoeuvre() -> None:
+    # a straight walk with one position 0.26 m (about 5 sigma) off, a detection glitch: only its own step
+    # crosses the gate. Were one step enough for a manoeuvre, the outlier would get the large noise and swing
+    # the last velocity (by 0.024 m/s here, 0.12 m at +4.8 s); with two it does not: the plain filter's states.
+    # (A far larger outlier pulls the filter so much that the next step crosses too; that one is taken for a
+    # manoeuvre either way.)
+    z = np.cumsum(np.full((1, 14, 2), [0.48, 0.0]), axis=1)
+    z[0, 10, 1] += 0.26
+    R = np.broadcast_to(np.eye(2) * 0.05**2, (1, 14, 2, 2))
+    present = np.ones((1, 14), bool)
+    plain = smooth_states(z, R, present, 0.1)
+    np.testing.assert_array_equal(smooth_states(z, R, present, 0.1, maneuver_accel_std=0.4), plain)
+    single = smooth_states(z, R, present, 0.1, maneuver_accel_std=0.4, maneuver_steps=1)
+    assert abs(single[0, -1, 3] - plain[0, -1, 3]) > 0.02

@@ -29,6 +29,7 @@ from ego.training.window_fit import (
 )
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
+from shared.timegrid import OBS_STEPS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=float, default=0.005,
                         help="a setting within this fraction of the best ADE and FDE is as accurate (default 0.005)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the added noise")
+    parser.add_argument("--history", type=int, default=8,
+                        help="observed steps the smoother runs over (default 8; the ego's tracks often have more: "
+                             "windows of history + 12 steps, so a longer one keeps fewer, longer-lived pedestrians)")
     parser.add_argument("--versus", default="0.25,0", metavar="ACCEL,MANEUVER",
                         help="a setting scored beside the chosen one on val and the test scenes (default 0.25,0: "
                              "the default before manoeuvres)")
@@ -60,6 +64,8 @@ def row(s: WindowScore, mark: str = "") -> str:
 def run(args: argparse.Namespace) -> int:
     if args.data is None:
         raise ConfigError("--data: ETH/UCY folder not given and ../shared/data/eth_ucy not found")
+    if args.history < OBS_STEPS:
+        raise ConfigError(f"--history {args.history}: expected at least {OBS_STEPS} observed steps")
     if not args.noise > 0:
         raise ConfigError(f"--noise {args.noise}: expected metres > 0")
     try:
@@ -74,11 +80,11 @@ def run(args: argparse.Namespace) -> int:
         lo, hi = bounds[name]
         if any(not lo <= v <= hi for v in values):
             raise ConfigError(f"--{name.split('_')[1]}: {name} must lie in [{lo:g}, {hi:g}], got {values}")
-    clean, noisy = load_noisy(args.data, "train", args.noise, args.seed)
+    clean, noisy = load_noisy(args.data, "train", args.noise, args.seed, args.history)
     scores = score_grid(clean, noisy, args.noise, args.accel, args.maneuver)
     chosen = select(scores, args.tolerance)
     default = FusionConfig()
-    print(f"fit-window: {len(clean)} train windows (every source once), white noise {args.noise:g} m per axis "
+    print(f"fit-window: {len(clean)} train windows of {args.history} + 12 steps (every source once), white noise {args.noise:g} m per axis "
           f"(seed {args.seed}); constant velocity from the smoothed last state; jump: the +4.8 s mean between "
           f"windows on consecutive frames ({scores[0].pairs} pairs, the pedestrian moves a median "
           f"{scores[0].motion_median:.3f} m per step)")
@@ -92,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"chosen: window_accel_std {chosen.accel_std:g}, window_maneuver_accel_std {chosen.maneuver_accel_std:g} "
           f"(lowest jump within {100 * args.tolerance:g} % of the best ADE {min(s.ade for s in scores):.4f} and "
           f"FDE {min(s.fde for s in scores):.4f})")
-    vc, vn = load_noisy(args.data, "val", args.noise, args.seed)
+    vc, vn = load_noisy(args.data, "val", args.noise, args.seed, args.history)
     print(f"val split ({len(vc)} windows):")
     print("| accel_std | maneuver_accel_std | ADE | FDE | jump median | jump p90 |")
     print("|---|---|---|---|---|---|")
@@ -112,7 +118,7 @@ def scene_table(args: argparse.Namespace, both: tuple[tuple[float, float, str], 
     print("|---|---|---|---|---|---|---|")
     sums: dict[str, np.ndarray] = {}
     for fold in FOLDS:
-        clean, noisy = load_scene(args.data, fold, args.noise, args.seed)
+        clean, noisy = load_scene(args.data, fold, args.noise, args.seed, args.history)
         lstm = make_forecaster("lstm", str(MODELS_DIR / f"{fold}.pt"), 20, 2)
         for a, m, mark in both:
             cv = score_setting(clean, noisy, args.noise, a, m)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ego.forecast.base import Forecaster
-from ego.training.eth_ucy import FOLDS, WINDOW_STEPS, cut_windows, read_annotations, split_files
+from ego.training.eth_ucy import FOLDS, cut_windows, read_annotations, split_files
 from ego.window_smoother import smooth_states
 from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
@@ -41,66 +41,72 @@ class WindowScore:
     motion_median: float
 
 
-def noisy_windows(rows: np.ndarray, noise_m: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(clean, noisy) positions (W, 20, 2) of one file's `frame_id, ped_id, x, y` rows: the same windows, the
-    noisy ones cut from positions with N(0, noise_m^2) added once per annotated position."""
+def noisy_windows(rows: np.ndarray, noise_m: float, rng: np.random.Generator,
+                  history: int = OBS_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """(clean, noisy) positions (W, history + 12, 2) of one file's `frame_id, ped_id, x, y` rows: the same
+    windows, the noisy ones cut from positions with N(0, noise_m^2) added once per annotated position."""
     noisy = rows.copy()
     noisy[:, 2:4] += rng.normal(0.0, noise_m, size=(len(rows), 2))
-    return cut_windows(rows, WINDOW_STEPS), cut_windows(noisy, WINDOW_STEPS)
+    return cut_windows(rows, history + PRED_STEPS), cut_windows(noisy, history + PRED_STEPS)
 
 
 def consecutive(obs: np.ndarray) -> np.ndarray:
-    """Indices i where window i + 1 is window i one frame later (its observed steps shifted by one): the
-    windows of one pedestrian are cut in start order, so equal overlapping positions mark the pair."""
+    """Indices i where window i + 1 is window i one frame later (its observed steps `obs` (W, H, 2) shifted by
+    one): the windows of one pedestrian are cut in start order, so equal overlapping positions mark the pair."""
     if len(obs) < 2:
         return np.zeros(0, int)
-    same = np.all(obs[1:, : OBS_STEPS - 1] == obs[:-1, 1:OBS_STEPS], axis=(1, 2))
+    same = np.all(obs[1:, :-1] == obs[:-1, 1:], axis=(1, 2))
     return np.flatnonzero(same)
 
 
 def score_setting(clean: np.ndarray, noisy: np.ndarray, noise_m: float, accel_std: float,
                   maneuver_accel_std: float) -> WindowScore:
-    """Scores of one smoother setting on windows `clean` / `noisy` (W, 20, 2); maneuver 0 = off."""
-    obs = noisy[:, :OBS_STEPS]
+    """Scores of one smoother setting on windows `clean` / `noisy` (W, H + 12, 2), the smoother run over the H
+    observed steps; maneuver 0 = off."""
+    h = noisy.shape[1] - PRED_STEPS
+    obs = noisy[:, :h]
     w = len(obs)
-    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, OBS_STEPS, 2, 2))
-    present = np.ones((w, OBS_STEPS), bool)
+    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, h, 2, 2))
+    present = np.ones((w, h), bool)
     last = smooth_states(obs, cov, present, accel_std, last=1,
                          maneuver_accel_std=maneuver_accel_std or None)[:, -1]
     k = np.arange(1, PRED_STEPS + 1)[None, :, None] * STEP_S
     forecast = last[:, None, 0:2] + k * last[:, None, 2:4]  # (W, 12, 2)
-    err = np.linalg.norm(forecast - clean[:, OBS_STEPS:], axis=-1)
+    err = np.linalg.norm(forecast - clean[:, h:], axis=-1)
     pairs = consecutive(obs)
     jump = np.linalg.norm(forecast[pairs + 1, -1] - forecast[pairs, -1], axis=-1)
-    motion = np.linalg.norm(clean[pairs + 1, OBS_STEPS - 1] - clean[pairs, OBS_STEPS - 1], axis=-1)
+    motion = np.linalg.norm(clean[pairs + 1, h - 1] - clean[pairs, h - 1], axis=-1)
     return WindowScore(accel_std, maneuver_accel_std, w, float(err.mean()), float(err[:, -1].mean()), len(pairs),
                        float(np.median(jump)), float(np.percentile(jump, 90)), float(np.median(motion)))
 
 
 def forecast_scores(clean: np.ndarray, noisy: np.ndarray, noise_m: float, accel_std: float,
                     maneuver_accel_std: float, forecaster: Forecaster) -> tuple[float, float, float]:
-    """ADE, FDE and median +4.8 s jump (m) of `forecaster`'s mean fed the whole smoothed observed window
-    (8 states, as the ego feeds it) of every noisy window; maneuver 0 = off."""
-    obs = noisy[:, :OBS_STEPS]
+    """ADE, FDE and median +4.8 s jump (m) of `forecaster`'s mean fed the smoothed observed window (its last 8
+    states, as the ego feeds it) of every noisy window (W, H + 12, 2); maneuver 0 = off."""
+    h = noisy.shape[1] - PRED_STEPS
+    obs = noisy[:, :h]
     w = len(obs)
-    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, OBS_STEPS, 2, 2))
-    states = smooth_states(obs, cov, np.ones((w, OBS_STEPS), bool), accel_std,
+    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, h, 2, 2))
+    states = smooth_states(obs, cov, np.ones((w, h), bool), accel_std, last=OBS_STEPS,
                            maneuver_accel_std=maneuver_accel_std or None)
     means, _ = forecaster.forecast(states.astype(np.float32), seed=0)
-    err = np.linalg.norm(means - clean[:, OBS_STEPS:], axis=-1)
+    err = np.linalg.norm(means - clean[:, h:], axis=-1)
     pairs = consecutive(obs)
     jump = np.linalg.norm(means[pairs + 1, -1] - means[pairs, -1], axis=-1)
     return float(err.mean()), float(err[:, -1].mean()), float(np.median(jump))
 
 
-def load_scene(root: Path, fold: str, noise_m: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def load_scene(root: Path, fold: str, noise_m: float, seed: int,
+               history: int = OBS_STEPS) -> tuple[np.ndarray, np.ndarray]:
     """(clean, noisy) windows of one fold's test scene, one noise stream seeded `seed`."""
     rng = np.random.default_rng(seed)
-    parts = [noisy_windows(read_annotations(path), noise_m, rng) for path in split_files(root, fold, "test")]
+    parts = [noisy_windows(read_annotations(path), noise_m, rng, history) for path in split_files(root, fold, "test")]
     return np.concatenate([c for c, _ in parts]), np.concatenate([n for _, n in parts])
 
 
-def load_noisy(root: Path, split: str, noise_m: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def load_noisy(root: Path, split: str, noise_m: float, seed: int,
+               history: int = OBS_STEPS) -> tuple[np.ndarray, np.ndarray]:
     """(clean, noisy) windows of every source's `split` part once (train or val; each fold holds the same
     files), files in name order, one noise stream seeded `seed`."""
     seen: dict[str, Path] = {}
@@ -108,7 +114,7 @@ def load_noisy(root: Path, split: str, noise_m: float, seed: int) -> tuple[np.nd
         for path in split_files(root, fold, split):
             seen.setdefault(path.name, path)
     rng = np.random.default_rng(seed)
-    parts = [noisy_windows(read_annotations(seen[name]), noise_m, rng) for name in sorted(seen)]
+    parts = [noisy_windows(read_annotations(seen[name]), noise_m, rng, history) for name in sorted(seen)]
     return np.concatenate([c for c, _ in parts]), np.concatenate([n for _, n in parts])
 
 

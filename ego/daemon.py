@@ -144,7 +144,8 @@ class EgoDaemon:
             inf = float("inf")
             rec = Recorder(r.dir, f"{cfg.site}-{cfg.name}", r.rotate_mb * 1e6, r.rotate_s, r.chunk_kb * 1024,
                            r.flush_s, max_total_bytes=inf if r.max_total_mb is None else r.max_total_mb * 1e6,
-                           keep_s=inf if r.keep_days is None else r.keep_days * 86400.0, lock=True)
+                           keep_s=inf if r.keep_days is None else r.keep_days * 86400.0, lock=True,
+                           live=True)  # log times are receipt times: flush_s counts from receipt
             try:
                 rec.lock()  # RecordingError (exit 2) if another ego records under this name here
             except OSError:  # a disk fault, not another ego: the first write reports it and retries

@@ -3,8 +3,10 @@
 Each key expression is one channel; the wire registry (`shared.wire`) gives by the key's leaf the message
 and its encoding: JSON messages use the `jsonschema` schema encoding with the message's JSON Schema, so
 standard MCAP tools can read them; the binary features message names its format as the message encoding.
-Files are chunked with CRCs and rotated by size or age; the writer closes the open chunk every `flush_s`, so
-a daemon killed with SIGKILL leaves a file whose chunks up to the last flush are readable with
+Files are chunked with CRCs and rotated by size or age; the writer closes the open chunk every `flush_s` (a
+`live` recorder, whose log times are the receipt times on this host's clock, also once the chunk's oldest
+message was received `flush_s` ago, however late it was written), so a daemon killed with SIGKILL leaves a
+file whose chunks up to the last flush are readable with
 `read_records(..., recover=True)` or `mcap recover`; recovery reads every intact chunk (by the file's chunk
 index when it has one), not only those before the first damaged one.
 
@@ -134,9 +136,13 @@ class Recorder:
         max_total_bytes: float = float("inf"),
         keep_s: float = float("inf"),
         lock: bool = False,
+        live: bool = False,
     ) -> None:
         """`lock`: take the prefix's lock in the directory before the first file (a daemon's recording, which
-        no other process may share); `max_total_bytes`, `keep_s`: what `_prune` keeps."""
+        no other process may share); `max_total_bytes`, `keep_s`: what `_prune` keeps; `live`: the log times
+        written are when this host received the messages (time.time_ns), so a flush is also due once the
+        oldest unflushed one is `flush_s` old: a message that waited before it was written (while the ego
+        processed a tick) is not kept in memory a full `flush_s` more."""
         self.directory = Path(directory)
         self.locking = lock
         self.prefix = prefix
@@ -145,6 +151,8 @@ class Recorder:
         self.chunk_bytes = chunk_bytes
         self.flush_s = flush_s
         self.fsync = fsync
+        self.live = live
+        self._oldest_ns: int | None = None  # live: the earliest log time written since the last flush
         self.max_total_bytes = max_total_bytes
         self.keep_s = keep_s
         self.files: list[Path] = []
@@ -224,6 +232,7 @@ class Recorder:
         self._channels.clear()
         self._schemas.clear()
         self._opened_at = self._last_flush = time.monotonic()
+        self._oldest_ns = None
         self._durable = [(0, self.messages)]
         self._guarded(lambda: self._writer.start(profile="", library="coop"))  # type: ignore[union-attr]
 
@@ -322,12 +331,20 @@ class Recorder:
             writer.add_message(self._channel(topic, schema), log_time=now, data=data,
                                publish_time=publish_time_ns or now, sequence=self.messages)
             self.messages += 1
+            if self.live and (self._oldest_ns is None or now < self._oldest_ns):
+                self._oldest_ns = now
 
         self._guarded(add)
         self.maybe_flush()
 
     def maybe_flush(self) -> None:
-        if self._writer is not None and time.monotonic() - self._last_flush >= self.flush_s:
+        """Flush if `flush_s` has passed since the last flush or, live, since the oldest unflushed message was
+        received."""
+        if self._writer is None:
+            return
+        if time.monotonic() - self._last_flush >= self.flush_s or (
+            self._oldest_ns is not None and time.time_ns() - self._oldest_ns >= self.flush_s * 1e9
+        ):
             self.flush()
 
     def flush(self) -> None:
@@ -339,6 +356,7 @@ class Recorder:
         if self.fsync:
             self._guarded(lambda: os.fsync(sink.fd))
         self._last_flush = time.monotonic()
+        self._oldest_ns = None
 
     def close(self, unlock: bool = True) -> None:
         """Finish the file properly (summary and index), so readers need no recovery; with `unlock`, let go

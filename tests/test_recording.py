@@ -92,3 +92,20 @@ def test_inspect_piped_into_a_reader_that_leaves_ends_quietly() -> None:
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=60) in (0, 141)
     assert "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+def test_a_live_recorder_flushes_once_its_oldest_message_was_received_flush_s_ago(tmp_path: Path) -> None:
+    # a message received 1.2 s ago and only now written (it waited while the ego processed a tick) is on disk
+    # at once in a live recording with flush_s 1 s; a recorder that is not live (replay: log times from the
+    # past) keeps it in the open chunk until flush_s after its last flush, as before
+    received = time.time_ns() - 1_200_000_000
+    for live in (True, False):
+        rec = Recorder(tmp_path / str(live), "t", flush_s=1.0, fsync=False, live=live)
+        rec.write("coop/s/cam1/tracks", batch(0), log_time_ns=time.time_ns())  # opens the file: a flush is 1 s away
+        rec.write("coop/s/cam1/tracks", batch(1), log_time_ns=received)
+        on_disk = [decode(r.data, TrackBatch).header.seq for r in read_records(rec.path, recover=True)]  # type: ignore[arg-type]
+        assert on_disk == ([0, 1] if live else []), (live, on_disk)
+        rec.write("coop/s/cam1/tracks", batch(2), log_time_ns=time.time_ns())  # just written: not due yet
+        on_disk = [decode(r.data, TrackBatch).header.seq for r in read_records(rec.path, recover=True)]  # type: ignore[arg-type]
+        assert on_disk == ([0, 1] if live else []), (live, on_disk)
+        rec.close()

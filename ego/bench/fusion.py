@@ -113,14 +113,19 @@ class FusionTiming:
     reference_ms: float  # median per tick, step + due
     vectorised_ms: float
     same: bool  # every tick's due windows identical (gids, arrays)
-    kalman_ms: float = float("nan")  # the vectorised one building Kalman-smoothed windows (fusion.window: kalman)
+    kalman_ms: float = float("nan")  # the vectorised one building Kalman-smoothed windows (fusion.window: kalman,
+    # with the configured noises, manoeuvres included)
 
 
 def _time_tick(f: TrackFusion | ReferenceFusion, tick: int, obs: list[Observation],
-               accel_std: float | None = None) -> tuple[float, list]:
+               window: FusionConfig | None = None) -> tuple[float, list]:
     t0 = time.perf_counter()
     f.step(tick, obs)
-    due = f.due(tick, OBS_STEPS) if accel_std is None else f.due(tick, OBS_STEPS, accel_std=accel_std)  # type: ignore[call-arg]
+    if window is None:
+        due = f.due(tick, OBS_STEPS)
+    else:
+        due = f.due(tick, OBS_STEPS, accel_std=window.window_accel_std,  # type: ignore[call-arg]
+                    maneuver_accel_std=window.window_maneuver_accel_std or None)
     return (time.perf_counter() - t0) * 1e3, [(tr.gid, arr) for tr, arr in due]
 
 
@@ -135,7 +140,7 @@ def bench_site(spec: SiteSpec, ticks: int, warmup: int, seed: int = 0, gate_m: f
     for tick, obs in enumerate(synthetic_site(spec, ticks, seed)):
         a, due_ref = _time_tick(ref, tick, obs)
         b, due_vec = _time_tick(vec, tick, obs)
-        c, _ = _time_tick(kal, tick, obs, FusionConfig().window_accel_std)
+        c, _ = _time_tick(kal, tick, obs, FusionConfig())
         same &= len(due_ref) == len(due_vec) and all(
             g == h and np.array_equal(x, y) for (g, x), (h, y) in zip(due_ref, due_vec))
         if tick >= warmup:
@@ -154,25 +159,32 @@ class SmootherTiming:
     elementwise_ms: float  # median per call, ego.window_smoother.smooth_states
     stacked_ms: float  # ego.bench.smoother_reference.smooth_states_stacked
     max_diff: float  # largest |difference| of the states the two give, m or m/s
+    maneuver_ms: float = float("nan")  # smooth_states with the configured manoeuvre noise (the shipped default)
 
 
 def bench_smoother(tracks: int, ticks: int = 14, last: int = OBS_STEPS, reps: int = 7, seed: int = 0) -> SmootherTiming:
     """Both smoothers on the same `tracks` random walks of `ticks` ticks (a fusion ring's width at the default
     max_age_s; every seventh track starts 3 ticks late, correlated covariances), returning the window's `last`
-    states; medians of `reps` calls each, interleaved."""
+    states; medians of `reps` calls each, interleaved. Both without manoeuvres (the reference has none), and
+    the element-wise one again with the configured manoeuvre noise."""
     rng = np.random.default_rng(seed)
     pos = np.cumsum(rng.normal(0.4, 0.2, (tracks, ticks, 2)), axis=1)
     L = rng.normal(0.0, 0.1, (tracks, ticks, 2, 2))
     cov = L @ L.transpose(0, 1, 3, 2) + 0.01 * np.eye(2)
     present = np.ones((tracks, ticks), bool)
     present[::7, :3] = False
-    accel = FusionConfig().window_accel_std
-    a, b = [], []
+    cfg = FusionConfig()
+    accel = cfg.window_accel_std
+    a, b, m = [], [], []
     for _ in range(reps):
         t0 = time.perf_counter()
         x = smooth_states(pos, cov, present, accel, last=last)
         t1 = time.perf_counter()
         y = smooth_states_stacked(pos, cov, present, accel, last=last)
+        t2 = time.perf_counter()
+        smooth_states(pos, cov, present, accel, last=last, maneuver_accel_std=cfg.window_maneuver_accel_std or None)
         a.append((t1 - t0) * 1e3)
-        b.append((time.perf_counter() - t1) * 1e3)
-    return SmootherTiming(tracks, ticks, statistics.median(a), statistics.median(b), float(np.nanmax(np.abs(x - y))))
+        b.append((t2 - t1) * 1e3)
+        m.append((time.perf_counter() - t2) * 1e3)
+    return SmootherTiming(tracks, ticks, statistics.median(a), statistics.median(b), float(np.nanmax(np.abs(x - y))),
+                          statistics.median(m))

@@ -36,9 +36,9 @@ def run(args: argparse.Namespace) -> int:
               f"{r.reference_ms / r.vectorised_ms:7.1f} {'yes' if r.same else 'NO':>5} {r.kalman_ms:8.1f}")
     if args.smoother_tracks:
         print("\nwindow smoother alone, median ms per call (14 ticks, the window's 8 returned)")
-        print(f"{'tracks':>6} {'stacked':>8} {'element-wise':>12} {'ratio':>6} {'max |diff|':>10}")
+        print(f"{'tracks':>6} {'stacked':>8} {'element-wise':>12} {'ratio':>6} {'max |diff|':>10} {'with manoeuvres':>15}")
         for n in args.smoother_tracks:
             t = bench_smoother(n)
             print(f"{n:6d} {t.stacked_ms:8.2f} {t.elementwise_ms:12.2f} {t.stacked_ms / t.elementwise_ms:6.1f} "
-                  f"{t.max_diff:10.1e}")
+                  f"{t.max_diff:10.1e} {t.maneuver_ms:15.2f}")
     return 0

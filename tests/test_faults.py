@@ -135,6 +135,7 @@ class FaultRun:
     forecasts_before_ego_kill: list[tuple[float, ForecastBatch]] = field(default_factory=list)
     ego_kill_at: float = 0.0
     cam1_down: tuple[float, float] = (0.0, 0.0)  # from cam1's SIGKILL to the start of its new process
+    cam1_continued: tuple[float, float] = (0.0, 0.0)  # from cam1's SIGCONT to the ego hearing it fresh again
     first_recording: Path | None = None
     restarted_health: Health | None = None
     restarted_poses: list[PoseEstimate] = field(default_factory=list)
@@ -190,7 +191,9 @@ def fault_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultRun]:
         fig["freeze_lease_s"] = time.monotonic() - t_stop
         time.sleep(0.5)
         os.kill(site.procs["cam1"].pid, signal.SIGCONT)
+        t_cont = time.monotonic()
         fig["continue_resume_s"] = obs.wait_health(lambda h: fresh(h, "cam1", 0.3), 20.0, 0.02)
+        run.cam1_continued = (t_cont, time.monotonic())
 
         # --- the ego killed with SIGKILL while recording, then started again on the same state ---
         time.sleep(1.5)
@@ -262,7 +265,13 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
     recs = list(read_records(path, recover=True))
     recovered = {(b.header.sender, b.header.tick, b.header.seq) for b in
                  (decode(r.data, TrackBatch) for r in recs if r.topic.endswith("/tracks"))}
-    sent = fault_run.sent_before_ego_kill
+    # The freeze outlasted the lease, so cam1's links to the ego and to the observer both closed; after SIGCONT
+    # they come back at different times, and what cam1 sent while only the observer's was up never reached the
+    # ego (a run here saw three such batches "lost", heard 2.3-2.6 s before the kill; CI at 843f3e3 one, 1.57 s
+    # before it). From the ego's hearing cam1 fresh again on, every batch the observer hears reaches it too.
+    cont, heard_again = fault_run.cam1_continued
+    sent = [(t, b) for t, b in fault_run.sent_before_ego_kill
+            if not (b.header.sender == "cam1" and cont <= t < heard_again)]
     sent_ids = {(b.header.sender, b.header.tick, b.header.seq): t for t, b in sent}
     # What the ego recorded just before it died, the observer may hear a little after the kill (each has its
     # own delivery): every recovered batch must be one the observer heard by 0.5 s after the kill.
@@ -284,16 +293,18 @@ def test_ego_killed_while_recording_keeps_everything_up_to_the_last_flush(fault_
     flush_s = 1.0  # recording.flush_s
     margin = 0.5  # the subscriber and the ego hear a batch at slightly different times
     lost = {k: t for k, t in sent_ids.items() if k not in recovered}
-    assert all(t > fault_run.ego_kill_at - flush_s - margin for t in lost.values()), sorted(
-        fault_run.ego_kill_at - t for t in lost.values())
+    ages = sorted(fault_run.ego_kill_at - t for t in lost.values())
+    assert all(age < flush_s + margin for age in ages), (
+        f"{len(ages)} lost, the oldest {ages[-3:]} s before the kill; cam1 down {kill - fault_run.ego_kill_at:.2f} .. "
+        f"{start - fault_run.ego_kill_at:.2f} s; lost {sorted((k, round(t - fault_run.ego_kill_at, 2)) for k, t in lost.items())}")
     n_fc = sum(1 for r in recs if r.topic.endswith("/forecasts"))
     gap = time.time() - (time.monotonic() - fault_run.ego_kill_at) - max(r.log_time_ns for r in recs) * 1e-9
-    print(f"\nego SIGKILL: {len(recovered)} of {len(sent_ids)} track batches sent before the kill recovered "
+    print(f"\nego SIGKILL: {len(recovered & sent_ids.keys())} of {len(sent_ids)} track batches sent before the kill recovered "
           f"({len(lost)} lost, all within {flush_s + margin:.1f} s of the kill; {len(unheard)} more of the "
           f"restarted cam1 before the observer heard it); {n_fc} of "
           f"{len(fault_run.forecasts_before_ego_kill)} forecast batches; {len(recs)} messages in all; the last "
           f"recovered one was logged {gap:.2f} s before the kill (recording.flush_s {flush_s} s)")
-    assert len(recovered) >= len(sent_ids) - 2 * SPEED * flush_s / STEP_S * 2  # at most 2 agents x 2 flushes
+    assert len(recovered & sent_ids.keys()) >= len(sent_ids) - 2 * SPEED * flush_s / STEP_S * 2  # at most 2 agents x 2 flushes
 
 
 def test_restarted_ego_takes_poses_from_its_state_file_without_asking(fault_run: FaultRun) -> None:

@@ -69,6 +69,11 @@ class FusionConfig:
     window_accel_std: float = bounded(0.125, 0.01, 50.0)
     window_maneuver_accel_std: float = bounded(0.4, 0.0, 50.0)
 
+    @property
+    def maneuver_noise(self) -> float | None:
+        """`window_maneuver_accel_std` as the smoother takes it: None when off (0)."""
+        return self.window_maneuver_accel_std or None
+
 
 @dataclass(frozen=True)
 class PoseRecoveryConfig:

@@ -58,7 +58,7 @@ class EgoPipeline:
         fc = self.cfg.fusion
         if fc.window == "kalman":
             return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std,
-                                   maneuver_accel_std=fc.window_maneuver_accel_std or None)
+                                   maneuver_accel_std=fc.maneuver_noise)
         return self.fusion.due(tick, OBS_STEPS)
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,

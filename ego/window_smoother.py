@@ -109,12 +109,13 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
         here = pres_t[j]
         born = here & ~before
         upd = here & before
+        # S = A + R, its inverse [[si, sj], [sj, sk]] below
+        sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
+        det = np.where(upd, sa * sc - sb * sb, 1.0)
         if maneuver_accel_std is not None:
             # positions that the prediction does not explain (squared Mahalanobis distance beyond the gate) on
             # `maneuver_steps` updates in a row are a turn or a stop: this step's process noise is raised to
-            # the manoeuvre's
-            sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
-            det = np.where(upd, sa * sc - sb * sb, 1.0)
+            # the manoeuvre's (and S with it)
             rx, ry = zx[j] - px, zy[j] - py
             crossed = upd & ((sc * rx * rx - 2.0 * sb * rx * ry + sa * ry * ry) > maneuver_gate * det)
             beyond = np.where(crossed, beyond + 1, np.where(here, 0, beyond))
@@ -127,10 +128,9 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
                 byv = byv + np.where(turned, extra * dt**3 / 2, 0.0)
                 duu = duu + np.where(turned, extra * dt**2, 0.0)
                 dvv = dvv + np.where(turned, extra * dt**2, 0.0)
+                sa, sc = axx + rxx[j], ayy + ryy[j]
+                det = np.where(upd, sa * sc - sb * sb, 1.0)
         Pp[:, j] = axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv
-        # S = A + R, its inverse [[si, sj], [sj, sk]]
-        sa, sb, sc = axx + rxx[j], axy + rxy[j], ayy + ryy[j]
-        det = np.where(upd, sa * sc - sb * sb, 1.0)
         si, sj, sk = sc / det, -sb / det, sa / det
         # gains Kp = A S^-1, Kv = B^T S^-1 (0 where no update)
         kp00, kp01 = np.where(upd, axx * si + axy * sj, 0.0), np.where(upd, axx * sj + axy * sk, 0.0)

@@ -125,7 +125,7 @@ def _time_tick(f: TrackFusion | ReferenceFusion, tick: int, obs: list[Observatio
         due = f.due(tick, OBS_STEPS)
     else:
         due = f.due(tick, OBS_STEPS, accel_std=window.window_accel_std,  # type: ignore[call-arg]
-                    maneuver_accel_std=window.window_maneuver_accel_std or None)
+                    maneuver_accel_std=window.maneuver_noise)
     return (time.perf_counter() - t0) * 1e3, [(tr.gid, arr) for tr, arr in due]
 
 
@@ -182,7 +182,7 @@ def bench_smoother(tracks: int, ticks: int = 14, last: int = OBS_STEPS, reps: in
         t1 = time.perf_counter()
         y = smooth_states_stacked(pos, cov, present, accel, last=last)
         t2 = time.perf_counter()
-        smooth_states(pos, cov, present, accel, last=last, maneuver_accel_std=cfg.window_maneuver_accel_std or None)
+        smooth_states(pos, cov, present, accel, last=last, maneuver_accel_std=cfg.maneuver_noise)
         a.append((t1 - t0) * 1e3)
         b.append((t2 - t1) * 1e3)
         m.append((time.perf_counter() - t2) * 1e3)

@@ -10,7 +10,6 @@ into `fusion:` (`window_accel_std`, `window_maneuver_accel_std`) by hand; nothin
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from ego.training.window_fit import (
     score_setting,
     select,
 )
+from shared.config_loader import load_dataclass
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
 from shared.timegrid import OBS_STEPS
@@ -74,12 +74,10 @@ def run(args: argparse.Namespace) -> int:
         versus = ()
     if len(versus) != 2:
         raise ConfigError(f"--versus {args.versus!r}: expected ACCEL,MANEUVER, e.g. 0.25,0")
-    bounds = {f.name: (f.metadata["lo"], f.metadata["hi"]) for f in fields(FusionConfig) if "lo" in f.metadata}
-    for name, values in (("window_accel_std", [*args.accel, versus[0]]),
-                         ("window_maneuver_accel_std", [*args.maneuver, versus[1]])):
-        lo, hi = bounds[name]
-        if any(not lo <= v <= hi for v in values):
-            raise ConfigError(f"--{name.split('_')[1]}: {name} must lie in [{lo:g}, {hi:g}], got {values}")
+    for a in [*args.accel, versus[0]]:  # every value as the config loader would take it (its bounds, its message)
+        load_dataclass(FusionConfig, {"window_accel_std": a}, "fit-window --accel/--versus")
+    for m in [*args.maneuver, versus[1]]:
+        load_dataclass(FusionConfig, {"window_maneuver_accel_std": m}, "fit-window --maneuver/--versus")
     clean, noisy = load_noisy(args.data, "train", args.noise, args.seed, args.history)
     scores = score_grid(clean, noisy, args.noise, args.accel, args.maneuver)
     chosen = select(scores, args.tolerance)

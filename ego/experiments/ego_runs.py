@@ -53,12 +53,9 @@ def ego_config(site: str, ego: str, agents: list[str], forecaster: str, pitch_do
     """An EgoConfig for offline runs: no bus, no recording, no tick budget (which would trade samples and
     tracks for wall time, and make the results depend on the machine's load), and no poses from co-observed
     pedestrians (the runs are given their poses, and the report's own section measures those from tracks);
-    `forecaster` is the kind (the instance is passed); `fusion_window` a FusionConfig whose `window`,
-    `window_accel_std` and `window_maneuver_accel_std` say how the observed windows are built (None: the defaults)."""
-    fusion = FusionConfig(max_age_s=max_age_s)
-    if fusion_window is not None:
-        fusion = replace(fusion, window=fusion_window.window, window_accel_std=fusion_window.window_accel_std,
-                         window_maneuver_accel_std=fusion_window.window_maneuver_accel_std)
+    `forecaster` is the kind (the instance is passed); `fusion_window` the FusionConfig the observed windows
+    are built with (`SuiteConfig.fusion_window`; None: the defaults), `max_age_s` put on it."""
+    fusion = replace(fusion_window or FusionConfig(), max_age_s=max_age_s)
     return EgoConfig(
         site=site, name="ego", camera=ego, agents=sorted(set(agents) | {ego}), ground_pitch_down_deg=pitch_down_deg,
         forecaster=ForecasterConfig(kind="lstm" if forecaster == "lstm" else "constant_velocity", seed=seed),

@@ -81,12 +81,10 @@ class SuiteConfig:
     @property
     def fusion_window(self) -> FusionConfig:
         """The fusion settings the suite's ego runs build their observed windows with."""
-        default = FusionConfig()
-        return FusionConfig(
-            window=self.window,  # type: ignore[arg-type]
-            window_accel_std=default.window_accel_std if self.window_accel_std is None else self.window_accel_std,
-            window_maneuver_accel_std=(default.window_maneuver_accel_std if self.window_maneuver_accel_std is None
-                                       else self.window_maneuver_accel_std))
+        given: dict[str, Any] = {"window_accel_std": self.window_accel_std,
+                                 "window_maneuver_accel_std": self.window_maneuver_accel_std}
+        return replace(FusionConfig(window=self.window),  # type: ignore[arg-type]
+                       **{k: v for k, v in given.items() if v is not None})
 
     @classmethod
     def quick_preset(cls, **kw: Any) -> SuiteConfig:

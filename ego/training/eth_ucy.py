@@ -116,19 +116,25 @@ def load_folds(root: Path, folds: tuple[str, ...], split: str) -> Windows:
     return concat([load_split(root, fold, split) for fold in folds])
 
 
-def load_all_sources(root: Path, split: str) -> Windows:
-    """Every source's `split` part once (train or val): the union over folds, deduplicated by file name
-    (each fold holds byte-identical copies of the shared files). This is what a model of all scenes uses."""
+def all_source_files(root: Path, split: str) -> list[Path]:
+    """Every source's `split` file once (train or val), in name order: the union over folds, deduplicated by
+    file name (each fold holds byte-identical copies of the shared files)."""
     if split not in ("train", "val"):
         raise ConfigError(f"split '{split}': all-sources data exists only for 'train' and 'val'")
     seen: dict[str, Path] = {}
     for fold in FOLDS:
         for path in split_files(root, fold, split):
             seen.setdefault(path.name, path)
+    return [seen[name] for name in sorted(seen)]
+
+
+def load_all_sources(root: Path, split: str) -> Windows:
+    """Every source's `split` part once (train or val, `all_source_files`). This is what a model of all
+    scenes uses."""
     parts = []
-    for name in sorted(seen):
-        stem = Path(name).stem.removesuffix("_train").removesuffix("_val")
-        parts.append(windows_from_positions(cut_windows(read_annotations(seen[name])), stem))
+    for path in all_source_files(root, split):
+        stem = path.stem.removesuffix("_train").removesuffix("_val")
+        parts.append(windows_from_positions(cut_windows(read_annotations(path)), stem))
     return concat(parts)
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ego.forecast.base import Forecaster
-from ego.training.eth_ucy import FOLDS, cut_windows, read_annotations, split_files
+from ego.training.eth_ucy import all_source_files, cut_windows, read_annotations, split_files
 from ego.window_smoother import smooth_states
 from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
@@ -59,17 +59,24 @@ def consecutive(obs: np.ndarray) -> np.ndarray:
     return np.flatnonzero(same)
 
 
+def smoothed(noisy: np.ndarray, noise_m: float, accel_std: float, maneuver_accel_std: float,
+             last: int) -> tuple[np.ndarray, np.ndarray]:
+    """(observed steps (W, H, 2), the smoother's last `last` states (W, last, 4)) of windows `noisy`
+    (W, H + 12, 2), every position measured with `noise_m` per axis; maneuver 0 = off."""
+    h = noisy.shape[1] - PRED_STEPS
+    obs = noisy[:, :h]
+    cov = np.broadcast_to(np.eye(2) * noise_m**2, (len(obs), h, 2, 2))
+    states = smooth_states(obs, cov, np.ones((len(obs), h), bool), accel_std, last=last,
+                           maneuver_accel_std=maneuver_accel_std or None)
+    return obs, states
+
+
 def score_setting(clean: np.ndarray, noisy: np.ndarray, noise_m: float, accel_std: float,
                   maneuver_accel_std: float) -> WindowScore:
     """Scores of one smoother setting on windows `clean` / `noisy` (W, H + 12, 2), the smoother run over the H
     observed steps; maneuver 0 = off."""
-    h = noisy.shape[1] - PRED_STEPS
-    obs = noisy[:, :h]
-    w = len(obs)
-    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, h, 2, 2))
-    present = np.ones((w, h), bool)
-    last = smooth_states(obs, cov, present, accel_std, last=1,
-                         maneuver_accel_std=maneuver_accel_std or None)[:, -1]
+    obs, states = smoothed(noisy, noise_m, accel_std, maneuver_accel_std, 1)
+    h, w, last = obs.shape[1], len(obs), states[:, -1]
     k = np.arange(1, PRED_STEPS + 1)[None, :, None] * STEP_S
     forecast = last[:, None, 0:2] + k * last[:, None, 2:4]  # (W, 12, 2)
     err = np.linalg.norm(forecast - clean[:, h:], axis=-1)
@@ -84,14 +91,9 @@ def forecast_scores(clean: np.ndarray, noisy: np.ndarray, noise_m: float, accel_
                     maneuver_accel_std: float, forecaster: Forecaster) -> tuple[float, float, float]:
     """ADE, FDE and median +4.8 s jump (m) of `forecaster`'s mean fed the smoothed observed window (its last 8
     states, as the ego feeds it) of every noisy window (W, H + 12, 2); maneuver 0 = off."""
-    h = noisy.shape[1] - PRED_STEPS
-    obs = noisy[:, :h]
-    w = len(obs)
-    cov = np.broadcast_to(np.eye(2) * noise_m**2, (w, h, 2, 2))
-    states = smooth_states(obs, cov, np.ones((w, h), bool), accel_std, last=OBS_STEPS,
-                           maneuver_accel_std=maneuver_accel_std or None)
+    obs, states = smoothed(noisy, noise_m, accel_std, maneuver_accel_std, OBS_STEPS)
     means, _ = forecaster.forecast(states.astype(np.float32), seed=0)
-    err = np.linalg.norm(means - clean[:, h:], axis=-1)
+    err = np.linalg.norm(means - clean[:, obs.shape[1]:], axis=-1)
     pairs = consecutive(obs)
     jump = np.linalg.norm(means[pairs + 1, -1] - means[pairs, -1], axis=-1)
     return float(err.mean()), float(err[:, -1].mean()), float(np.median(jump))
@@ -107,14 +109,10 @@ def load_scene(root: Path, fold: str, noise_m: float, seed: int,
 
 def load_noisy(root: Path, split: str, noise_m: float, seed: int,
                history: int = OBS_STEPS) -> tuple[np.ndarray, np.ndarray]:
-    """(clean, noisy) windows of every source's `split` part once (train or val; each fold holds the same
-    files), files in name order, one noise stream seeded `seed`."""
-    seen: dict[str, Path] = {}
-    for fold in FOLDS:
-        for path in split_files(root, fold, split):
-            seen.setdefault(path.name, path)
+    """(clean, noisy) windows of every source's `split` part once (train or val, `all_source_files`), one
+    noise stream seeded `seed`."""
     rng = np.random.default_rng(seed)
-    parts = [noisy_windows(read_annotations(seen[name]), noise_m, rng, history) for name in sorted(seen)]
+    parts = [noisy_windows(read_annotations(path), noise_m, rng, history) for path in all_source_files(root, split)]
     return np.concatenate([c for c, _ in parts]), np.concatenate([n for _, n in parts])
 
 

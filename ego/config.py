@@ -56,6 +56,10 @@ class FusionConfig:
     max_age_s: float = bounded(2.0, 0.0, 60.0)  # forecast tracks last seen at most this long ago
     # add the uncertainty of the fused state (tracker covariance, pose uncertainty) to the forecast covariance
     state_uncertainty: bool = True
+    # with state_uncertainty and the "kalman" window, also add the uncertainty of the smoothed window's velocity
+    # (and its correlation with the position), propagated by constant velocity to each forecast step: a velocity
+    # error of the observed window moves the forecast by k * 0.4 s times itself at step k
+    velocity_uncertainty: bool = True
     # the observed window a forecast starts from: "kalman", every state estimated by a constant-velocity Kalman
     # smoother over the track's fused positions and their covariances (ego/window_smoother.py); or
     # "backward_difference", the fused positions as they are with velocities by backward difference

@@ -19,7 +19,7 @@ from itertools import repeat
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ego.window_smoother import smooth_states
+from ego.window_smoother import smooth_states_and_cov
 from shared.geometry import (
     camera_cov_to_ground,
     camera_to_ground,
@@ -479,6 +479,12 @@ class TrackFusion:
     def due(self, tick: int, obs_steps: int, max_gap: int = 2,
             accel_std: float | None = None,
             maneuver_accel_std: float | None = None) -> list[tuple[GlobalTrack, np.ndarray]]:
+        """`due_with_cov`'s windows alone."""
+        return self.due_with_cov(tick, obs_steps, max_gap, accel_std, maneuver_accel_std)[0]
+
+    def due_with_cov(self, tick: int, obs_steps: int, max_gap: int = 2, accel_std: float | None = None,
+                     maneuver_accel_std: float | None = None
+                     ) -> tuple[list[tuple[GlobalTrack, np.ndarray]], np.ndarray | None]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
         observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).
 
@@ -487,10 +493,11 @@ class TrackFusion:
         backward differences of the filled positions, as on the wire. With `accel_std` (m/s^2) the window is
         instead the constant-velocity Kalman smoother's states (ego/window_smoother.py) over every tick the
         track keeps up to its last, measured at each by all the cameras that saw it then (`combined_measurements`);
-        which windows are due is the same either way."""
+        which windows are due is the same either way. Returns the windows and, with `accel_std`, the covariance
+        (len(windows), 4, 4) of each window's last state (`smooth_states_and_cov`; None without)."""
         gids = [g for g in sorted(self.tracks) if tick - self.tracks[g].last_tick <= self.max_age_ticks]
         if not gids:
-            return []
+            return [], (np.zeros((0, 4, 4)) if accel_std is not None else None)
         slots = np.array([self._slot[g] for g in gids], np.int64)
         last = self._last[slots]
         ticks = last[:, None] + np.arange(-(obs_steps + max_gap) + 1, 1)  # (P, max_gap + obs_steps)
@@ -500,6 +507,7 @@ class TrackFusion:
         full = present[:, max_gap:].all(axis=1)
         arrs = np.concatenate([self._pos[slots[:, None], at], self._vel[slots[:, None], at]], axis=2)[:, max_gap:]
         holes = np.flatnonzero(~rejected & ~full)
+        state_cov = None
         if accel_std is not None:
             keep = np.flatnonzero(~rejected)
             span = max(self._ring, obs_steps + max_gap)
@@ -507,9 +515,9 @@ class TrackFusion:
             kat = kt % self._ring
             ks = slots[keep, None]
             held = (self._stamp[ks, kat] == kt) & (kt >= (last[keep] - self._ring + 1)[:, None])
-            arrs[keep] = smooth_states(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std, last=obs_steps,
-                                       maneuver_accel_std=maneuver_accel_std)
+            arrs[keep], state_cov = smooth_states_and_cov(self._zpos[ks, kat], self._zcov[ks, kat], held, accel_std,
+                                                          last=obs_steps, maneuver_accel_std=maneuver_accel_std)
         elif len(holes):
             arrs[holes] = filled_windows(ticks[holes], present[holes], self._pos[slots[holes, None], at[holes]],
                                          self._vel[slots[holes, None], at[holes]], max_gap)
-        return [(self.tracks[gids[k]], arrs[k]) for k in np.flatnonzero(~rejected).tolist()]
+        return [(self.tracks[gids[k]], arrs[k]) for k in np.flatnonzero(~rejected).tolist()], state_cov

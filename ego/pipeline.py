@@ -15,6 +15,7 @@ from ego.fusion import GlobalTrack, Observation, TrackFusion, observations_from_
 from ego.pose_registry import PoseRegistry
 from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
+from ego.window_smoother import propagated_state_cov
 from shared.gc_pause import gc_paused
 from shared.timegrid import OBS_STEPS, STEP_S
 from shared.wire import MAX_FORECASTS, Forecast, ForecastBatch, Header, TrackBatch
@@ -55,11 +56,16 @@ class EgoPipeline:
     def observed_windows(self, tick: int) -> list[tuple[GlobalTrack, np.ndarray]]:
         """The tracks due for a forecast at `tick` and their observed windows (OBS_STEPS, 4) {x, y, u, v}, built
         as cfg.fusion.window says (after this tick's `process_tick` has fused its batches)."""
+        return self.observed_windows_with_cov(tick)[0]
+
+    def observed_windows_with_cov(self, tick: int) -> tuple[list[tuple[GlobalTrack, np.ndarray]], np.ndarray | None]:
+        """`observed_windows` and, for the "kalman" window, the covariance (len, 4, 4) of each window's last
+        state (None for backward differences)."""
         fc = self.cfg.fusion
         if fc.window == "kalman":
-            return self.fusion.due(tick, OBS_STEPS, accel_std=fc.window_accel_std,
-                                   maneuver_accel_std=fc.maneuver_noise)
-        return self.fusion.due(tick, OBS_STEPS)
+            return self.fusion.due_with_cov(tick, OBS_STEPS, accel_std=fc.window_accel_std,
+                                            maneuver_accel_std=fc.maneuver_noise)
+        return self.fusion.due_with_cov(tick, OBS_STEPS)
 
     def process_tick(self, tick: int, batches: dict[str, TrackBatch], plan: BudgetPlan | None = None,
                      deadline: float | None = None) -> TickResult:
@@ -104,7 +110,8 @@ class EgoPipeline:
             )
         self.fusion.step(tick, observations)
         t1 = time.perf_counter()
-        due = self.observed_windows(tick)
+        due, window_cov = self.observed_windows_with_cov(tick)
+        state_cov = {} if window_cov is None else {tr.gid: c for (tr, _), c in zip(due, window_cov, strict=True)}
         forecasts = []
         decision = None
         model = self.forecaster.name
@@ -146,7 +153,12 @@ class EgoPipeline:
             if self.cfg.fusion.state_uncertainty:
                 # the forecast is anchored at the last fused position: an error there (tracker noise, pose
                 # uncertainty) moves every future step with it, so its covariance adds to each step
-                covs = covs + np.stack([last.cov for last in lasts])[:, None]
+                anchor = np.stack([last.cov for last in lasts])
+                if self.cfg.fusion.velocity_uncertainty and state_cov:
+                    # and so does the error of the smoothed window's velocity, growing with the horizon
+                    covs = covs + propagated_state_cov(np.stack([state_cov[tr.gid] for tr, _ in due]), anchor)
+                else:
+                    covs = covs + anchor[:, None]
             # the published state: where the cameras saw it at obs_tick (the fused position) and the window's
             # velocity; a smoothed window's last position (where the forecast starts) lags it at a turn
             states = np.concatenate([np.stack([last.position for last in lasts]),

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.timegrid import STEP_S
+from shared.timegrid import PRED_STEPS, STEP_S
 
 INITIAL_SPEED_STD = 1.5  # m/s, 1-sigma per axis of a track's velocity before its second position
 MANEUVER_GATE = 9.21  # chi^2 with 2 degrees of freedom at 0.99
@@ -71,6 +71,17 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
     Every row goes through the same operations (masks, not index lists), on the 2 x 2 blocks of the state's
     covariance written out element by element: numpy's stacked products and inverses of thousands of 2 x 2
     and 4 x 4 matrices cost far more than the few multiplications each needs."""
+    return smooth_states_and_cov(pos, cov, present, accel_std, step_s, initial_speed_std, last, maneuver_accel_std,
+                                 maneuver_gate, maneuver_steps)[0]
+
+
+def smooth_states_and_cov(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_std: float,
+                          step_s: float = STEP_S, initial_speed_std: float = INITIAL_SPEED_STD,
+                          last: int | None = None, maneuver_accel_std: float | None = None,
+                          maneuver_gate: float = MANEUVER_GATE,
+                          maneuver_steps: int = MANEUVER_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """`smooth_states` and the covariance (P, 4, 4) of each row's state at the last tick (the filter's there, so the
+    smoother's too), in the order {x, y, u, v}: the uncertainty of the state a forecast starts from."""
     pos, cov, present = checked_inputs(pos, cov, present, accel_std)
     if maneuver_accel_std is not None and not maneuver_accel_std > 0:
         raise ValueError(f"smooth_states: maneuver_accel_std must be > 0 m/s^2 or None, got {maneuver_accel_std}")
@@ -194,4 +205,24 @@ def smooth_states(pos: np.ndarray, cov: np.ndarray, present: np.ndarray, accel_s
         new = np.stack([fx + cx, fy + cy, fu + cu, fv + cv])
         xs = np.where(ok, new, xs)
         out[j] = np.where(ok[:, None], xs.T, np.nan)
-    return out.transpose(1, 0, 2)[:, first:]
+    axx, axy, ayy, bxu, bxv, byu, byv, duu, duv, dvv = Pf[:, -1]
+    last_cov = np.stack([np.stack([axx, axy, bxu, bxv], -1), np.stack([axy, ayy, byu, byv], -1),
+                         np.stack([bxu, byu, duu, duv], -1), np.stack([bxv, byv, duv, dvv], -1)], 1)
+    return out.transpose(1, 0, 2)[:, first:], last_cov
+
+
+def propagated_state_cov(state_cov: np.ndarray, anchor_cov: np.ndarray, steps: int = PRED_STEPS,
+                         step_s: float = STEP_S) -> np.ndarray:
+    """(K, steps, 2, 2) covariance, at each forecast step k, of the position a constant-velocity extrapolation
+    of a window's last state reaches k * step_s later: A_k P A_k^T with A_k = [I, k step_s I] and P the state's
+    covariance `state_cov` (K, 4, 4) {x, y, u, v}; plus the part of the position's own covariance `anchor_cov`
+    (K, 2, 2) (the fused position's: the pose's error is systematic, so the smoother does not reduce it) that
+    exceeds the state's position block, (anchor - P_xx) with negative eigenvalues clipped to 0. So it is
+    the anchor's covariance plus what the velocity's uncertainty adds, k step_s (P_xv + P_vx) + (k step_s)^2
+    P_vv, whenever the anchor's covariance is at least the state's (the usual case), and never indefinite."""
+    pxx, pxv, pvv = state_cov[:, 0:2, 0:2], state_cov[:, 0:2, 2:4], state_cov[:, 2:4, 2:4]
+    w, v = np.linalg.eigh(anchor_cov - pxx)
+    excess = np.einsum("kij,kj,klj->kil", v, np.maximum(w, 0.0), v)
+    h = (np.arange(1, steps + 1) * step_s)[None, :, None, None]
+    cross = pxv + np.swapaxes(pxv, 1, 2)
+    return (pxx + excess)[:, None] + h * cross[:, None] + h * h * pvv[:, None]

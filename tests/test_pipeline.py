@@ -11,6 +11,7 @@ from ego.forecast.registry import make_forecaster
 from ego.fusion import observations_from_batch
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseRegistry
+from ego.window_smoother import propagated_state_cov, smooth_states_and_cov
 from shared.wire import Header, Track, TrackBatch
 
 
@@ -19,8 +20,8 @@ def batches(k: int, cov: float) -> dict[str, TrackBatch]:
     return {"cam2": TrackBatch(Header("cam2", k, 100 + k, 1.0), [Track(1, p, np.array([0, 0, 1.0]), cov * np.eye(3), True)])}
 
 
-def run(state_uncertainty: bool, cov: float = 0.01) -> np.ndarray:
-    cfg = EgoConfig(fusion=FusionConfig(state_uncertainty=state_uncertainty))
+def run(state_uncertainty: bool, cov: float = 0.01, velocity_uncertainty: bool = True) -> np.ndarray:
+    cfg = EgoConfig(fusion=FusionConfig(state_uncertainty=state_uncertainty, velocity_uncertainty=velocity_uncertainty))
     cfg = replace(cfg, budget=replace(cfg.budget, enabled=False))
     pipe = EgoPipeline(cfg, make_forecaster("constant_velocity", None, 1, 1), PoseRegistry("cam2"))
     for k in range(8):
@@ -30,9 +31,20 @@ def run(state_uncertainty: bool, cov: float = 0.01) -> np.ndarray:
 
 
 def test_forecast_covariance_carries_the_state_covariance() -> None:
-    with_state, without = run(True), run(False)
+    without = run(False)
+    anchored = run(True, velocity_uncertainty=False)
     # the ego ground covariance of a level camera's (x, z) block of 0.01 I is 0.01 I at every step
-    np.testing.assert_allclose(with_state - without, np.broadcast_to(0.01 * np.eye(2), (12, 2, 2)), atol=1e-6)
+    np.testing.assert_allclose(anchored - without, np.broadcast_to(0.01 * np.eye(2), (12, 2, 2)), atol=1e-6)
+    # with the smoothed window's velocity uncertainty, the same track's 8 positions through the smoother: its last
+    # state's covariance propagated by constant velocity, on top of the anchor's 0.01 I
+    pos = np.array([[[0.5, 4.0 + 0.4 * k] for k in range(8)]])
+    fc = FusionConfig()
+    _, state_cov = smooth_states_and_cov(pos, np.broadcast_to(0.01 * np.eye(2), (1, 8, 2, 2)), np.ones((1, 8), bool),
+                                         fc.window_accel_std, maneuver_accel_std=fc.maneuver_noise)
+    added = run(True) - without
+    np.testing.assert_allclose(added, propagated_state_cov(state_cov, np.array([0.01 * np.eye(2)]))[0], atol=1e-6)
+    grows = np.diff(np.linalg.eigvalsh(added)[:, 0])
+    assert np.all(grows > 0) and added[-1, 0, 0] > 2 * added[0, 0, 0]
 
 
 def test_pose_uncertainty_widens_observations_with_distance() -> None:

@@ -5,11 +5,15 @@ import pytest
 
 from ego.bench.smoother_reference import smooth_states_stacked
 from ego.fusion import Observation, TrackFusion, combined_measurements
-from ego.window_smoother import INITIAL_SPEED_STD, smooth_states
+from ego.window_smoother import INITIAL_SPEED_STD, propagated_state_cov, smooth_states, smooth_states_and_cov
 from shared.timegrid import STEP_S
 
 
 def map_states(z: np.ndarray, R: np.ndarray, present: np.ndarray, accel_std: float) -> np.ndarray:
+    return map_solution(z, R, present, accel_std)[0]
+
+
+def map_solution(z: np.ndarray, R: np.ndarray, present: np.ndarray, accel_std: float) -> tuple[np.ndarray, np.ndarray]:
     """The same model solved as one least-squares problem (an independent check of filter + RTS): unknowns the
     state at the first sample and the accelerations w_k (2,) held over each step; cost the velocity prior at
     the first sample, sum |w_k|^2 / a^2 and the measurements' Mahalanobis terms. z (T, 2), R (T, 2, 2)."""
@@ -43,11 +47,13 @@ def map_states(z: np.ndarray, R: np.ndarray, present: np.ndarray, accel_std: flo
             W = np.linalg.cholesky(np.linalg.inv(R[j])).T  # W^T W = R^-1
             rows.extend(W @ A[j][:2])
             rhs.extend(W @ z[j])
-    u = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    J = np.array(rows)
+    u = np.linalg.lstsq(J, np.array(rhs), rcond=None)[0]
     out = np.full((T, 4), np.nan)
     for j in range(j0, T):
         out[j] = A[j] @ u
-    return out
+    # the posterior covariance of the unknowns is (J^T J)^-1 (every row is whitened): the last state's follows
+    return out, A[T - 1] @ np.linalg.inv(J.T @ J) @ A[T - 1].T
 
 
 def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
@@ -63,6 +69,33 @@ def test_smoother_is_the_least_squares_solution_of_its_model() -> None:
         np.testing.assert_allclose(got[i], map_states(z[i], R[i], present[i], 0.4), atol=1e-9, equal_nan=True)
     assert np.isnan(got[0, :2]).all() and np.isfinite(got[0, 2:]).all()
     np.testing.assert_array_equal(smooth_states(z, R, present, 0.4, last=5), got[:, -5:])  # the window's part only
+
+
+def test_the_last_state_covariance_is_the_least_squares_posterior() -> None:
+    rng = np.random.default_rng(5)
+    z, R, present = random_windows(rng, 6, 14, 0.2)
+    states, cov = smooth_states_and_cov(z, R, present, 0.3, last=8)
+    np.testing.assert_array_equal(states, smooth_states(z, R, present, 0.3, last=8))
+    assert cov.shape == (6, 4, 4)
+    for i in range(6):
+        np.testing.assert_allclose(cov[i], map_solution(z[i], R[i], present[i], 0.3)[1], atol=1e-9)
+
+
+def test_propagated_state_cov_adds_the_velocity_s_uncertainty_and_is_never_indefinite() -> None:
+    rng = np.random.default_rng(8)
+    z, R, present = random_windows(rng, 50, 10, 0.1)
+    _, P = smooth_states_and_cov(z, R, present, 0.3)
+    k = (np.arange(1, 13) * STEP_S)[:, None, None]
+    anchor = P[:, 0:2, 0:2] + 0.01 * np.eye(2)  # at least the state's position covariance: exact formula
+    got = propagated_state_cov(P, anchor)
+    for i in range(50):
+        expected = anchor[i] + k * (P[i, 0:2, 2:4] + P[i, 2:4, 0:2]) + k * k * P[i, 2:4, 2:4]
+        np.testing.assert_allclose(got[i], expected, atol=1e-12)
+    # an anchor below the state's own position covariance (or none) adds nothing below it: A_k P A_k^T
+    low = propagated_state_cov(P, np.zeros((50, 2, 2)))
+    Ak = np.concatenate([np.broadcast_to(np.eye(2), (12, 2, 2)), k * np.eye(2)], axis=2)  # (12, 2, 4)
+    np.testing.assert_allclose(low, np.einsum("kab,pbc,kdc->pkad", Ak, P, Ak), atol=1e-12)
+    assert np.linalg.eigvalsh(low).min() > 0 and np.linalg.eigvalsh(got).min() > 0
 
 
 def random_windows(rng: np.random.Generator, n: int, T: int, absent: float) -> tuple[np.ndarray, ...]:

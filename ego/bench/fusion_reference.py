@@ -123,6 +123,11 @@ class TrackFusion:
                 self.tracks[gid] = GlobalTrack(gid)
                 assigned[gid] = [o]
 
+    def due_with_cov(self, tick: int, obs_steps: int, max_gap: int = 2
+                     ) -> tuple[list[tuple[GlobalTrack, np.ndarray]], None]:
+        """`due`, in the shape of `TrackFusion.due_with_cov` for plain windows (no state covariance)."""
+        return self.due(tick, obs_steps, max_gap), None
+
     def due(self, tick: int, obs_steps: int, max_gap: int = 2) -> list[tuple[GlobalTrack, np.ndarray]]:
         """Global tracks seen within the age limit whose last `obs_steps` ticks (ending at their last
         observation) are covered: (track, (obs_steps, 4) array of {x, y, u, v}).

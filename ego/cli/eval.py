@@ -24,6 +24,7 @@ from ego.forecast.regions import regions_for_model
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import FOLDS
 from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table
+from ego.training.noise_eval import noise_fold, noise_table
 from ego.training.online_eval import online_fold, online_table
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
@@ -51,6 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--online: the coverages calibrated, fractions or Ks for the Gaussian's K-sigma "
                              "ellipse (1s = 0.3935, 2s = 0.8647, 3s = 0.9889); default: the ego's "
                              "calibration.targets, 0.9 0.95")
+    parser.add_argument("--obs-noise", type=float, metavar="M",
+                        help="instead: score on the test windows clean and with M m of observation noise smoothed as "
+                             "the ego smooths it, the models of --models-dir and of each --versus folder side by side")
+    parser.add_argument("--versus", type=Path, action="append", default=[], metavar="DIR",
+                        help="--obs-noise: another folder of <fold>.pt to score beside --models-dir (repeatable)")
     parser.add_argument("--split", choices=("test", "val"), default="test",
                         help="--online: the split streamed (val: to choose --gamma without the test scenes)")
 
@@ -74,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     if args.online:
         return run_online(args, folds)
+    if args.obs_noise is not None:
+        return run_noise(args, folds)
     results: dict[str, dict[str, object]] = {}
     for fold in folds:
         results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,
@@ -89,6 +97,22 @@ def run(args: argparse.Namespace) -> int:
     (args.out_dir / f"{args.name}.md").write_text(table)
     (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")
     print(f"wrote {args.out_dir / (args.name + '.md')}, .json and figures/")
+    return 0
+
+
+def run_noise(args: argparse.Namespace, folds: list[str]) -> int:
+    """`--obs-noise`: each folder's fold models on clean and on smoothed noisy test windows (ego.training.noise_eval)."""
+    if not 0.0 < args.obs_noise <= 1.0:
+        raise ConfigError(f"--obs-noise {args.obs_noise}: expected a noise in (0, 1] m")
+    dirs = [args.models_dir, *args.versus]
+    results = {}
+    for fold in folds:
+        results[fold] = noise_fold(args.data, dirs, fold, args.obs_noise, args.samples, args.seed, args.max_windows)
+        print(f"{fold}: {results[fold]['windows']} windows", flush=True)
+    table = noise_table(results, dirs, args.obs_noise, args.samples)
+    print(table)
+    (args.out_dir / f"{args.name}_obs_noise.md").write_text(table)
+    print(f"wrote {args.out_dir / (args.name + '_obs_noise.md')}")
     return 0
 
 

@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the kalman window's white acceleration (fusion.window_accel_std; default the config's)")
     p.add_argument("--window-maneuver-accel-std", type=float, default=None, metavar="M_S2",
                    help="its manoeuvre noise (fusion.window_maneuver_accel_std, 0 = off; default the config's)")
+    p.add_argument("--velocity-uncertainty", choices=["on", "off"], default=None,
+                   help="add the smoothed window's velocity uncertainty to the forecast covariance "
+                        "(fusion.velocity_uncertainty; default the config's, on)")
     p.add_argument("--jobs", type=int, default=2, help="simulations run at the same time (default 2)")
     p.add_argument("--only", choices=["tracks-pose"], default=None,
                    help="run one section alone: tracks-pose (pose from pedestrians, no forecaster needed)")
@@ -63,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
             raise CoopError(f"--eth-ucy: ETH/UCY folder not found ({args.eth_ucy}); give the path to shared/data/eth_ucy")
         common = dict(out=Path(args.out), eth_ucy=Path(args.eth_ucy), seed=args.seed, scenarios=tuple(args.scenario),
                       ego=args.ego, jobs=args.jobs, window=args.window, window_accel_std=args.window_accel_std,
-                      window_maneuver_accel_std=args.window_maneuver_accel_std)
+                      window_maneuver_accel_std=args.window_maneuver_accel_std,
+                      velocity_uncertainty=None if args.velocity_uncertainty is None else args.velocity_uncertainty == "on")
         cfg = SuiteConfig.quick_preset(**common) if args.quick else SuiteConfig(**common)  # type: ignore[arg-type]
         cfg.out.mkdir(parents=True, exist_ok=True)
         if args.only == "tracks-pose":
@@ -81,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
             "samples": args.samples, "threads": args.threads, "eth_ucy": str(cfg.eth_ucy),
             "scenarios": [str(s) for s in cfg.scenarios], "window": cfg.window,
             "window_accel_std": cfg.fusion_window.window_accel_std,
-            "window_maneuver_accel_std": cfg.fusion_window.window_maneuver_accel_std, "command": " ".join(sys.argv),
+            "window_maneuver_accel_std": cfg.fusion_window.window_maneuver_accel_std,
+            "velocity_uncertainty": cfg.fusion_window.velocity_uncertainty, "command": " ".join(sys.argv),
         }
         summary = write_outputs(cfg.out, results)
     except CoopError as exc:

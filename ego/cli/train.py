@@ -66,6 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="train the mean on squared error alone for this many first epochs (0: none)")
     parser.add_argument("--ema", type=float, default=d.ema,
                         help="validate and keep a moving average of the weights with this decay per step (0: off)")
+    parser.add_argument("--obs-noise", type=float, default=d.obs_noise,
+                        help="m per axis: train on observed windows with this white position noise, smoothed as "
+                             "the ego smooths them (0: clean annotated windows, the paper)")
+    parser.add_argument("--obs-noise-uniform", action="store_true",
+                        help="draw each window's noise uniformly up to --obs-noise (a range of trackers) instead")
     parser.add_argument("--no-mirror", action="store_true", help="no left/right mirror augmentation")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--calibration-samples", type=int, default=50,
@@ -89,10 +94,16 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(epochs=args.epochs, batch=args.batch, lr=args.lr, hidden=args.hidden, embed=args.embed,
                       dropout=args.dropout, seed=args.seed, patience=args.patience, mirror=not args.no_mirror,
                       schedule=args.schedule, beta=args.beta,
-                      mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema)
+                      mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema,
+                      obs_noise=args.obs_noise, obs_noise_uniform=args.obs_noise_uniform)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if not 0.0 <= args.obs_noise <= 1.0:
+        raise ConfigError(f"coop train --obs-noise: expected 0 to 1 m, got {args.obs_noise}")
     if args.kind == "social":
+        if args.obs_noise:
+            raise ConfigError("coop train --kind social: --obs-noise is for the LSTM (its neighbours' windows "
+                              "would need the same noise)")
         if args.default:
             raise ConfigError("coop train --kind social: train folds (--fold/--all-folds), not --default")
         if args.neighbours < 0 or args.radius <= 0 or not 0.0 <= args.neighbour_dropout < 1.0:

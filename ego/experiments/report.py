@@ -114,12 +114,12 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
             f"(transformed). Controls: KL of identical inputs {q2['kl_identical_inputs_max']:.1e} nats, Monte Carlo floor "
             f"{max(q2['kl_mc_floor_mean'], 0.0):.3f} nats.")
         cp, ct = q2["coverage_p"], q2["coverage_truth_input"]
-        worse = q2["ade_p_m"] > q2["ade_truth_input_m"] and abs(cp[1] - NOMINAL_2SIGMA) > abs(ct[1] - NOMINAL_2SIGMA)
         window = q2.get("window", "backward_difference")
         how = ("Kalman-smoothed windows" if window == "kalman" else "backward-difference velocities")
-        verdict = (f"so tracking noise (through {how}) costs that much accuracy and calibration: "
-                   "the forecast covariance carries the last fused position's uncertainty, but not the noise left "
-                   "in the window's velocities" if worse else
+        less_accurate = q2["ade_p_m"] > q2["ade_truth_input_m"]
+        less_calibrated = abs(cp[1] - NOMINAL_2SIGMA) > abs(ct[1] - NOMINAL_2SIGMA)
+        costs = [w for w, hit in (("accuracy", less_accurate), ("calibration", less_calibrated)) if hit]
+        verdict = (f"so tracking noise (through {how}) costs {' and '.join(costs)} here" if costs else
                    "so the tracked inputs cost no accuracy or calibration here")
         out.append(
             f"**Forecaster on tracked inputs.** The same forecaster fed the truth's own past positions at the same instants "

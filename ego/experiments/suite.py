@@ -77,12 +77,14 @@ class SuiteConfig:
     window: str = "kalman"  # how the ego builds the observed window (fusion.window: kalman | backward_difference)
     window_accel_std: float | None = None  # the smoother's noises (fusion.window_*; None: the config's default)
     window_maneuver_accel_std: float | None = None
+    velocity_uncertainty: bool | None = None  # fusion.velocity_uncertainty (None: the config's default)
 
     @property
     def fusion_window(self) -> FusionConfig:
         """The fusion settings the suite's ego runs build their observed windows with."""
         given: dict[str, Any] = {"window_accel_std": self.window_accel_std,
-                                 "window_maneuver_accel_std": self.window_maneuver_accel_std}
+                                 "window_maneuver_accel_std": self.window_maneuver_accel_std,
+                                 "velocity_uncertainty": self.velocity_uncertainty}
         return replace(FusionConfig(window=self.window),  # type: ignore[arg-type]
                        **{k: v for k, v in given.items() if v is not None})
 

@@ -21,6 +21,7 @@ from ego.forecast.regions import (
 from ego.training.eth_ucy import load_all_sources, load_split
 from ego.training.evaluate import predictive_from_samples
 from ego.training.fold_eval import sample_windows
+from ego.training.obs_noise import VAL_STREAM, epoch_seed, trained_obs_noise, with_noise
 from shared.errors import ConfigError
 
 
@@ -41,8 +42,9 @@ def fit_model_regions(model_path: Path, obs: np.ndarray, future: np.ndarray, sam
 def fit_folds(data: Path, models_dir: Path, targets: list[str], samples: int, seed: int,
               max_windows: int) -> Iterator[tuple[Path, int, Regions]]:
     """Fits and writes `models_dir`/<target>.regions.json for each target (a fold: its val split; 'default':
-    the val split of every source), on at most `max_windows` val windows (a seeded subset; 0: all). Yields
-    (file written, windows, fit)."""
+    the val split of every source), on at most `max_windows` val windows (a seeded subset; 0: all); for a
+    model trained with observation noise (its card's obs_noise), on those windows smoothed with that noise, the
+    validation draw of a training run seeded `seed`. Yields (file written, windows, fit)."""
     for target in targets:
         model = models_dir / f"{target}.pt"
         if not model.is_file():
@@ -50,9 +52,11 @@ def fit_folds(data: Path, models_dir: Path, targets: list[str], samples: int, se
         val = load_all_sources(data, "val") if target == "default" else load_split(data, target, "val")
         if max_windows and len(val) > max_windows:
             val = val.subset(np.random.default_rng(seed).permutation(len(val))[:max_windows])
+        noise, uniform = trained_obs_noise(model)  # a model trained on noisy windows is fitted on them too
+        val = with_noise(val, noise, epoch_seed(seed, VAL_STREAM), uniform)
         regions, _ = fit_model_regions(model, val.obs, val.future, samples, seed)
         meta = {"fitted_on": "val split of every source" if target == "default" else f"{target}/val",
-                "windows": len(val), "samples": samples, "seed": seed,
+                "windows": len(val), "samples": samples, "seed": seed, "obs_noise": noise, "obs_noise_uniform": uniform,
                 "quantile": "numpy 'higher' of the squared Mahalanobis distances, per step"}
         regions = Regions(regions.coverages, regions.radii, regions.model_sha256, meta)
         out = regions_path(model)

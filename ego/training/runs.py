@@ -17,6 +17,7 @@ import torch
 
 from ego.training.eth_ucy import Windows, load_all_sources, load_split
 from ego.training.lstm_model import LstmEncoderDecoder
+from ego.training.obs_noise import VAL_STREAM, epoch_seed, with_noise
 from ego.training.scene_windows import load_scene_split
 from ego.training.social_model import SocialEncoderDecoder
 from ego.training.social_train import SocialConfig, fit_social_cov_scale, scene_tensors, train_social
@@ -39,6 +40,22 @@ def cap_windows(w: Windows, n: int, seed: int) -> Windows:
     return w.subset(idx)
 
 
+def training_tensors(tr: Windows, va: Windows, cfg: TrainConfig) -> tuple[
+        tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor],
+        Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None]:
+    """Canonical (train, val) tensors and the per-epoch inputs for `train`. With `cfg.obs_noise`, the observed
+    windows are smoothed noisy ones (ego/training/obs_noise.py): validation (and so the choice of epoch and the
+    covariance scale) on one fixed draw, training on a fresh draw each epoch."""
+    if cfg.obs_noise <= 0.0:
+        return canonical_tensors(tr.obs, tr.future), canonical_tensors(va.obs, va.future), None
+
+    def drawn(w: Windows, epoch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        noisy = with_noise(w, cfg.obs_noise, epoch_seed(cfg.seed, epoch), cfg.obs_noise_uniform)
+        return canonical_tensors(noisy.obs, noisy.future)
+
+    return drawn(tr, 0), drawn(va, VAL_STREAM), lambda epoch: drawn(tr, epoch)
+
+
 def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoint_dir: Path, resume: bool = False,
                 max_windows: int = 0, calibration_samples: int = 50, threads: int = 1, command: str = "",
                 log: Callable[[str], None] = print) -> Path:
@@ -52,11 +69,10 @@ def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoi
     tr, va, described = fold_data(data, name)
     tr, va = cap_windows(tr, max_windows, cfg.seed), cap_windows(va, max_windows, cfg.seed + 1)
     log(f"{len(tr)} train / {len(va)} val windows ({described}); {asdict(cfg)}")
-    train_xy = canonical_tensors(tr.obs, tr.future)
-    val_xy = canonical_tensors(va.obs, va.future)
+    train_xy, val_xy, inputs = training_tensors(tr, va, cfg)
     torch.manual_seed(cfg.seed)
     model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
-    state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log)
+    state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log, inputs=inputs)
     if calibration_samples > 0:
         scale = fit_cov_scale(model, *val_xy, n_samples=calibration_samples, seed=cfg.seed)
         model.get_buffer("cov_scale").copy_(scale)

@@ -43,6 +43,8 @@ class TrainConfig:
     mse_weight: float = 0.0  # loss = NLL + mse_weight * squared error of the mean (m^2 per step); 0 = NLL
     mse_warmup: int = 0  # train the mean on squared error only for this many first epochs; 0 = none
     ema: float = 0.0  # decay per step of an exponential moving average of the weights, validated and kept; 0 = off
+    obs_noise: float = 0.0  # m per axis: train on smoothed noisy observed windows (ego/training/obs_noise.py); 0 = clean
+    obs_noise_uniform: bool = False  # each window's noise drawn uniformly up to obs_noise instead of obs_noise
 
 
 @dataclass
@@ -134,9 +136,12 @@ def train(
     checkpoint_dir: Path,
     resume: bool = False,
     log: Callable[[str], None] = print,
+    inputs: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
 ) -> TrainState:
     """Trains `model` in place, then loads its best-on-validation weights (with `cfg.ema`, those of the
-    moving average of the weights, which is what is validated then).
+    moving average of the weights, which is what is validated then). With `inputs`, epoch e (0-based) trains
+    on the canonical inputs and targets `inputs(e)` instead of `train_xy` (the same windows, e.g. with a
+    fresh draw of observation noise, which moves the canonical frame too).
 
     Writes `last.pt` (weights, optimiser, RNG, state; every epoch) and `best.pt` (weights) in
     `checkpoint_dir`; with `resume`, continues from `last.pt` if present.
@@ -170,6 +175,8 @@ def train(
             log(f"early stop: no better val loss for {cfg.patience} epochs (best epoch {state.best_epoch + 1})")
             break
         t0 = time.perf_counter()
+        if inputs is not None:
+            x, y = inputs(state.epoch)
         model.train()
         perm = torch.randperm(n, generator=gen)
         flips = torch.rand(n, generator=gen) < 0.5 if cfg.mirror else torch.zeros(n, dtype=torch.bool)

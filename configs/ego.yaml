@@ -46,6 +46,10 @@ fusion:
   # window: kalman
   # window_accel_std: 0.125
   # window_maneuver_accel_std: 0.4   # 0 = off
+  # each forecast's covariance carries the uncertainty of the state it starts from: the fused position's
+  # (tracker and pose) and, with the kalman window, the smoothed velocity's, propagated by constant velocity
+  # state_uncertainty: true
+  # velocity_uncertainty: true
 # The regions published with every forecast (ForecastBatch v2: per step the Mahalanobis radius holding 90 % and
 # 95 %, from <model>.regions.json, `coop fit-regions`) and their online calibration by what the ego sees later
 # calibration: {regions: true, enabled: true, gamma: 0.02, targets: [0.9, 0.95], max_log_scale: 2.3}

@@ -111,7 +111,9 @@ class EgoPipeline:
         self.fusion.step(tick, observations)
         t1 = time.perf_counter()
         due, window_cov = self.observed_windows_with_cov(tick)
-        state_cov = {} if window_cov is None else {tr.gid: c for (tr, _), c in zip(due, window_cov, strict=True)}
+        fc = self.cfg.fusion
+        state_cov = ({tr.gid: c for (tr, _), c in zip(due, window_cov, strict=True)}
+                     if window_cov is not None and fc.state_uncertainty and fc.velocity_uncertainty else {})
         forecasts = []
         decision = None
         model = self.forecaster.name
@@ -154,7 +156,7 @@ class EgoPipeline:
                 # the forecast is anchored at the last fused position: an error there (tracker noise, pose
                 # uncertainty) moves every future step with it, so its covariance adds to each step
                 anchor = np.stack([last.cov for last in lasts])
-                if self.cfg.fusion.velocity_uncertainty and state_cov:
+                if state_cov:
                     # and so does the error of the smoothed window's velocity, growing with the horizon
                     covs = covs + propagated_state_cov(np.stack([state_cov[tr.gid] for tr, _ in due]), anchor)
                 else:

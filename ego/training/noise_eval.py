@@ -18,7 +18,7 @@ import numpy as np
 
 from ego.forecast.constant_velocity import ConstantVelocityForecaster
 from ego.forecast.lstm_runtime import load_torchscript
-from ego.forecast.regions import gaussian_radii, mahalanobis_sq, regions_for_model
+from ego.forecast.regions import gaussian_radii, mahalanobis_sq, region_coverage, regions_for_model
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import Windows, load_split
 from ego.training.evaluate import gaussian_scores, predictive_from_samples
@@ -45,8 +45,7 @@ def model_scores(model_path: Path, obs: np.ndarray, truth: np.ndarray, samples: 
     out = []
     for c in (covs,) if state_cov is None else (covs, covs + state_cov):
         s = gaussian_scores(means, c, truth)
-        d2 = mahalanobis_sq(means, c, truth)
-        s["r90"], s["r95"] = (float(np.mean(d2 <= radii[None, :, i] ** 2)) for i in range(len(REGION_COVERAGES)))
+        s["r90"], s["r95"] = region_coverage(mahalanobis_sq(means, c, truth), radii).mean(axis=0).tolist()
         out.append(s)
     return out
 
@@ -114,9 +113,10 @@ def noise_table(results: dict[str, dict[str, Any]], model_dirs: list[Path], nois
                     acc.setdefault((inputs, key, metric), []).append(v)
     if len(results) > 1:
         for inputs in ("clean", "noisy"):
-            keys = {k for (i, k, _) in acc if i == inputs}
-            mean = {key: {m: float(np.mean(acc[(inputs, key, m)])) for (i, k, m) in acc if i == inputs and k == key}
-                    for key in keys}
+            mean: dict[str, dict[str, float]] = {}
+            for (i, key, metric), v in acc.items():
+                if i == inputs:
+                    mean.setdefault(key, {})[metric] = float(np.mean(v))
             rows.append(_row("**avg**", inputs, mean, names))
     return head + "\n".join(rows) + "\n"
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from ego.config import FusionConfig
 from ego.training.eth_ucy import Windows
-from ego.window_smoother import smooth_states_and_cov
+from ego.training.window_fit import smoothed_positions
 
 
 def noisy_states(positions: np.ndarray, noise_m: float | np.ndarray, rng: np.random.Generator,
@@ -36,11 +36,8 @@ def noisy_states_and_cov(positions: np.ndarray, noise_m: float | np.ndarray, rng
     if not np.all(sigma > 0.0):
         raise ValueError(f"noisy_states: noise_m must be > 0 m, got {float(sigma.min())}")
     fusion = fusion or FusionConfig()
-    w, h = positions.shape[:2]
-    noisy = positions.astype(np.float64) + rng.normal(0.0, 1.0, size=(w, h, 2)) * sigma[:, None, None]
-    cov = np.eye(2)[None, None] * (sigma**2)[:, None, None, None] * np.ones((1, h, 1, 1))
-    states, last_cov = smooth_states_and_cov(noisy, cov, np.ones((w, h), bool), fusion.window_accel_std,
-                                             maneuver_accel_std=fusion.maneuver_noise)
+    noisy = positions.astype(np.float64) + rng.normal(0.0, 1.0, size=(*positions.shape[:2], 2)) * sigma[:, None, None]
+    states, last_cov = smoothed_positions(noisy, sigma, fusion.window_accel_std, fusion.window_maneuver_accel_std)
     return states.astype(np.float32), last_cov
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from ego.forecast.base import Forecaster
 from ego.training.eth_ucy import all_source_files, cut_windows, read_annotations, split_files
-from ego.window_smoother import smooth_states
+from ego.window_smoother import smooth_states_and_cov
 from shared.timegrid import OBS_STEPS, PRED_STEPS, STEP_S
 
 
@@ -59,16 +59,24 @@ def consecutive(obs: np.ndarray) -> np.ndarray:
     return np.flatnonzero(same)
 
 
+def smoothed_positions(obs: np.ndarray, noise_m: float | np.ndarray, accel_std: float, maneuver_accel_std: float,
+                       last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The smoother's states (W, last or H, 4) over observed positions `obs` (W, H, 2), each measured with
+    `noise_m` per axis (one value, or one per window (W,)), and the covariance (W, 4, 4) of each window's
+    last state; maneuver 0 = off."""
+    w, h = obs.shape[:2]
+    sigma = np.broadcast_to(np.asarray(noise_m, np.float64), (w,))
+    cov = np.eye(2)[None, None] * (sigma**2)[:, None, None, None] * np.ones((1, h, 1, 1))
+    return smooth_states_and_cov(obs, cov, np.ones((w, h), bool), accel_std, last=last,
+                                 maneuver_accel_std=maneuver_accel_std or None)
+
+
 def smoothed(noisy: np.ndarray, noise_m: float, accel_std: float, maneuver_accel_std: float,
              last: int) -> tuple[np.ndarray, np.ndarray]:
     """(observed steps (W, H, 2), the smoother's last `last` states (W, last, 4)) of windows `noisy`
     (W, H + 12, 2), every position measured with `noise_m` per axis; maneuver 0 = off."""
-    h = noisy.shape[1] - PRED_STEPS
-    obs = noisy[:, :h]
-    cov = np.broadcast_to(np.eye(2) * noise_m**2, (len(obs), h, 2, 2))
-    states = smooth_states(obs, cov, np.ones((len(obs), h), bool), accel_std, last=last,
-                           maneuver_accel_std=maneuver_accel_std or None)
-    return obs, states
+    obs = noisy[:, : noisy.shape[1] - PRED_STEPS]
+    return obs, smoothed_positions(obs, noise_m, accel_std, maneuver_accel_std, last)[0]
 
 
 def score_setting(clean: np.ndarray, noisy: np.ndarray, noise_m: float, accel_std: float,

@@ -61,6 +61,8 @@ def trained_like(model: M) -> M:
             prm.copy_(torch.randn_like(prm) * 0.3)
         if isinstance(model, SocialEncoderDecoder):
             model.gate.fill_(2.0)
+            if model.future:
+                model.f_gate.fill_(2.0)
     return model.eval()
 
 
@@ -128,8 +130,36 @@ def test_social_row_depends_on_near_neighbours_only() -> None:
     assert (alone - base).abs().max() > 1e-4  # and nobody around is not the same as two near neighbours
 
 
-def test_social_torchscript_round_trip_and_runtime(tmp_path: Path) -> None:
-    model = trained_like(SocialEncoderDecoder(hidden=16, embed=16, social=8))
+def test_future_attention_sees_where_a_neighbour_is_heading() -> None:
+    plain = SocialEncoderDecoder(hidden=16, embed=16, social=8)
+    model = trained_like(SocialEncoderDecoder(hidden=16, embed=16, social=8, future=True))
+    assert set(model.state_dict()) - set(plain.state_dict()) == {
+        f"f_{n}" for n in ("mlp.weight", "mlp.bias", "key.weight", "key.bias", "value.weight", "value.bias",
+                           "query.weight", "query.bias", "nobody", "out.weight", "out.bias", "gate")}
+    obs = scene(3, gap=1.0)
+    base = model.deterministic(obs)[0]
+    # neighbour 1 keeps every position but its last velocity turns it towards row 0: only the constant-velocity
+    # extrapolation of the future attention changes (the observed-step attention sees the velocity too, so
+    # compare with the future gate shut)
+    turned = obs.clone()
+    turned[1, -1, 3] = -1.0
+    assert (model.deterministic(turned)[0] - base).abs().max() > 1e-4
+    with torch.no_grad():
+        model.f_gate.fill_(-1e4)  # sigmoid 0: no future context
+    shut = model.deterministic(obs)[0]
+    shut_turned = model.deterministic(turned)[0]
+    with torch.no_grad():
+        model.f_gate.fill_(2.0)
+    assert (model.deterministic(turned)[0] - base - (shut_turned - shut)).abs().max() > 1e-4
+    far = torch.cat([obs, obs[1:2] + torch.tensor([0.0, 50.0, 0.0, 0.0])])
+    far_turned = far.clone()
+    far_turned[3, -1, 3] = -1.0  # a neighbour outside the radius heads this way: ignored
+    torch.testing.assert_close(model.deterministic(far_turned)[0], model.deterministic(far)[0], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("future", [False, True])
+def test_social_torchscript_round_trip_and_runtime(tmp_path: Path, future: bool) -> None:
+    model = trained_like(SocialEncoderDecoder(hidden=16, embed=16, social=8, future=future))
     model.get_buffer("cov_scale").fill_(1.5)
     path = tmp_path / "social_x.pt"
     export_torchscript(model, path)

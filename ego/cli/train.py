@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="social: probability to hide a neighbour in a training batch (default %(default)s)")
     parser.add_argument("--gate-init", type=float, default=sd.gate_init,
                         help="social: initial logit of the context gate (default %(default)s)")
+    parser.add_argument("--social-future", action="store_true",
+                        help="social: also attend, at every decoder step, to the neighbours extrapolated by "
+                             "constant velocity")
     parser.add_argument("--data", type=Path, default=default_data_dir("eth_ucy"),
                         help="ETH/UCY folder (default ../shared/data/eth_ucy)")
     parser.add_argument("--fold", choices=FOLDS, action="append", help="train without this scene (repeatable)")
@@ -109,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
         if args.neighbours < 0 or args.radius <= 0 or not 0.0 <= args.neighbour_dropout < 1.0:
             raise ConfigError("coop train --kind social: expected --neighbours >= 0, --radius > 0 and "
                               "0 <= --neighbour-dropout < 1")
-        scfg = SocialConfig(args.social_size, args.radius, args.neighbours, args.neighbour_dropout, args.gate_init)
+        scfg = SocialConfig(args.social_size, args.radius, args.neighbours, args.neighbour_dropout, args.gate_init,
+                            args.social_future)
         for name in names:
             train_social_model(name, args.data, cfg, scfg, args.out_dir, args.checkpoint_dir, resume=args.resume,
                                max_windows=args.max_windows, calibration_samples=args.calibration_samples,

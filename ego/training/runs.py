@@ -119,7 +119,7 @@ def train_social_model(name: str, data: Path, cfg: TrainConfig, scfg: SocialConf
         f"val {float(val_t.usable.sum(1).float().mean()):.2f}")
     torch.manual_seed(cfg.seed)
     model = SocialEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout, scfg.social, scfg.radius,
-                                 scfg.max_neighbours, scfg.gate_init)
+                                 scfg.max_neighbours, scfg.gate_init, scfg.future)
     stem = f"social_{name}"
     state = train_social(model, train_t, val_t, cfg, scfg, checkpoint_dir / stem, resume=resume, log=log)
     if calibration_samples > 0:
@@ -133,6 +133,7 @@ def train_social_model(name: str, data: Path, cfg: TrainConfig, scfg: SocialConf
         "train_windows": len(tr), "val_windows": len(va), "config": asdict(cfg), "social": asdict(scfg),
         "best_epoch": state.best_epoch + 1, "best_val_nll": state.best_val, "epochs_run": state.epoch,
         "gate": float(torch.sigmoid(model.gate.detach())),
+        **({"future_gate": float(torch.sigmoid(model.f_gate.detach()))} if model.future else {}),
         "cov_scale": model.get_buffer("cov_scale").tolist(), "calibration_samples": calibration_samples,
         "threads": threads, "seconds": round(time.perf_counter() - t0, 1), "command": command,
         "history": state.history,

@@ -28,6 +28,7 @@ from ego.training.lstm_model import aggregate, params_from_canonical, rotate, to
 from shared.timegrid import PRED_STEPS, STEP_S
 
 NEIGHBOUR_FEATURES = 8 * 4 + 8  # per neighbour: 8 steps x {dx, dy, du, dv} and 8 validity bits
+FUTURE_FEATURES = 5  # per neighbour and forecast step: {dx, dy, du, dv, distance}, constant velocity
 FAR_M = 1e6  # distance of an absent neighbour
 
 
@@ -72,11 +73,21 @@ class SocialEncoderDecoder(nn.Module):
     (B, K, 40) / usable flags (B, K) to canonical per-step Gaussians (B * N, 12, 5) {x, y, sxx, sxy, syy}.
 
     `social`: size of the attention's keys and values; `radius` m; `max_neighbours`: the K nearest the
-    runtime entry points take from a scene; `gate_init`: the gate's initial logit (sigmoid(-4) = 0.018)."""
+    runtime entry points take from a scene; `gate_init`: the gate's initial logit (sigmoid(-4) = 0.018).
+
+    `future` adds attention at every decoder step: each neighbour seen at the last observed step is
+    extrapolated, as the pedestrian is, by constant velocity, and its relative position, velocity and distance
+    at forecast step k are what decoder 1 attends to at step k (query from the encoded vector, a "nobody" slot
+    of its own, its own gate started at `gate_init` and its own MC-dropout mask); the context enters decoder
+    1's input at that step. No recurrence is added: the extrapolations are known before decoding."""
+
+    __constants__ = ["future"]
 
     def __init__(self, hidden: int = 32, embed: int = 32, dropout: float = 0.1, social: int = 16,
-                 radius: float = 4.0, max_neighbours: int = 16, gate_init: float = -4.0) -> None:
+                 radius: float = 4.0, max_neighbours: int = 16, gate_init: float = -4.0,
+                 future: bool = False) -> None:
         super().__init__()
+        self.future = future
         self.hidden = hidden
         self.embed_size = embed
         self.social = social
@@ -94,6 +105,14 @@ class SocialEncoderDecoder(nn.Module):
         self.nobody = nn.Parameter(torch.zeros(1))  # score of the "no neighbour" slot
         self.out = nn.Linear(social, hidden)
         self.gate = nn.Parameter(torch.full((1,), gate_init))
+        if future:  # only then in the state dict: files without it load unchanged
+            self.f_mlp = nn.Linear(FUTURE_FEATURES, social)
+            self.f_key = nn.Linear(social, social)
+            self.f_value = nn.Linear(social, social)
+            self.f_query = nn.Linear(hidden, social)
+            self.f_nobody = nn.Parameter(torch.zeros(1))
+            self.f_out = nn.Linear(social, hidden)
+            self.f_gate = nn.Parameter(torch.full((1,), gate_init))
         self.dec1 = nn.LSTM(hidden, hidden)
         self.dec2 = nn.LSTM(hidden, hidden)
         self.head = nn.Linear(hidden, 5)
@@ -135,7 +154,10 @@ class SocialEncoderDecoder(nn.Module):
         ctx = ctx * self._mask(rows, self.social, drop, x)
         z = z + torch.sigmoid(self.gate) * self.out(ctx)
         z = z * self._mask(rows, self.hidden, drop, x)
-        d1, _ = self.dec1(z.expand(12, rows, self.hidden), (h1, c1))
+        dec_in = z.expand(12, rows, self.hidden)
+        if self.future:
+            dec_in = dec_in + self._future_context(z, feat, usable, b, n, drop, x)
+        d1, _ = self.dec1(dec_in, (h1, c1))
         d1 = F.relu(d1) * self._mask(rows, self.hidden, drop, x)
         d2, _ = self.dec2(d1, (h2, c2))
         d2 = F.relu(d2) * self._mask(rows, self.hidden, drop, x)
@@ -150,6 +172,27 @@ class SocialEncoderDecoder(nn.Module):
         sxy = la * lb
         syy = lb * lb + lc * lc + 1e-4
         return torch.cat([mean, torch.stack([sxx, sxy, syy], dim=-1)], dim=-1).transpose(0, 1)
+
+    def _future_context(self, z: torch.Tensor, feat: torch.Tensor, usable: torch.Tensor, b: int, n: int,
+                        drop: bool, x: torch.Tensor) -> torch.Tensor:
+        """Decoder 1's per-step social input (12, B * N, H): attention at each forecast step over the
+        neighbours extrapolated by constant velocity (`future_features`), queried by the encoded vector `z`
+        (B * N, H)."""
+        rows = b * n
+        ff, seen = future_features(feat, usable, self.step_s)  # (12, B, K, 5), (B, K)
+        if ff.shape[2] == 0:
+            return torch.zeros(12, rows, self.hidden, dtype=x.dtype)
+        hid = F.relu(self.f_mlp(ff))
+        keys = self.f_key(hid)  # (12, B, K, S)
+        vals = self.f_value(hid)
+        q = self.f_query(z).view(b, n, self.social)
+        scores = torch.einsum("bns,tbks->tbnk", q, keys) / math.sqrt(self.social)
+        scores = scores.masked_fill(~seen.view(1, b, 1, -1), -1e9)
+        scores = torch.cat([self.f_nobody.expand(12, b, n, 1), scores], dim=-1)
+        att = torch.softmax(scores, dim=-1)[..., 1:]
+        ctx = torch.einsum("tbnk,tbks->tbns", att, vals).reshape(12, rows, self.social)
+        ctx = ctx * self._mask(rows, self.social, drop, x)
+        return torch.sigmoid(self.f_gate) * self.f_out(ctx)
 
     def _scene_inputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
                                                          torch.Tensor, torch.Tensor]:
@@ -190,6 +233,22 @@ class SocialEncoderDecoder(nn.Module):
         feat, usable = neighbour_features(x, nb, mask, self.radius)
         out = self.core(x, feat, usable, n_samples, sample).reshape(x.shape[0], n_samples, 12, 5)
         return params_from_canonical(out, origin, cos, sin)
+
+
+def future_features(feat: torch.Tensor, usable: torch.Tensor, step_s: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each usable neighbour seen at the last observed step, extrapolated with the pedestrian by constant
+    velocity: per forecast step k = 1..12 its relative position, relative velocity and distance (12, B, K, 5)
+    in the canonical frame, zero for the others, and which neighbours those are (B, K) bool. Read from the
+    neighbour features (`neighbour_features`: columns 28..31 the last step's relative state, 39 its
+    validity), so the mirror augmentation of those features mirrors these as well."""
+    last = feat[..., 28:32]  # (B, K, 4) dx, dy, du, dv at the last observed step
+    seen = usable & (feat[..., 39] > 0.5)
+    k = torch.arange(1, 13, dtype=feat.dtype).reshape(12, 1, 1, 1) * step_s
+    pos = last[..., 0:2].unsqueeze(0) + last[..., 2:4].unsqueeze(0) * k  # (12, B, K, 2)
+    dist = torch.sqrt((pos * pos).sum(-1, keepdim=True))
+    vel = last[..., 2:4].unsqueeze(0).expand(pos.shape)
+    out = torch.cat([pos, vel, dist], dim=-1) * seen.unsqueeze(0).unsqueeze(-1).to(feat.dtype)
+    return out, seen
 
 
 def canonical_neighbours(nb: torch.Tensor, origin: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor

@@ -35,6 +35,7 @@ class SocialConfig:
     max_neighbours: int = 16  # K nearest neighbours the model sees
     neighbour_dropout: float = 0.2  # probability to hide a neighbour in a training batch
     gate_init: float = -4.0  # initial logit of the context gate (near "no neighbours")
+    future: bool = False  # attention at every decoder step over the neighbours extrapolated by constant velocity
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,8 @@ def train_social(model: SocialEncoderDecoder, tr: SceneTensors, va: SceneTensors
                     "config": asdict(cfg), "social": asdict(scfg)}, last_path)
         log(f"epoch {state.epoch:3d}/{cfg.epochs}  train NLL {train_loss:.4f}  val NLL {val:.4f}  "
             f"ADE/FDE {val_ade:.3f}/{val_fde:.3f}  gate {float(torch.sigmoid(model.gate.detach())):.3f}"
-            f"{'  *best' if better else ''}  {time.perf_counter() - t0:.1f} s")
+            + (f"  future gate {float(torch.sigmoid(model.f_gate.detach())):.3f}" if model.future else "")
+            + f"{'  *best' if better else ''}  {time.perf_counter() - t0:.1f} s")
     if state.best_epoch >= 0:
         model.load_state_dict(torch.load(best_path, weights_only=True))
     model.eval()

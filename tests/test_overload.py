@@ -58,11 +58,15 @@ def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int],
 
             def behind() -> bool:
                 h = query_health(q, "ov")
-                statuses.append(h.status if h else "")
+                statuses.append(f"queued {h.counters.get('queued', 0)}: {h.status}" if h else "no answer")
                 # every batch has arrived (queued) and the ego is still working through them
                 return h is not None and h.counters.get("queued", 0) == MESSAGES and "behind: " in h.status
 
-            wait_until(behind, 10.0, "a health status saying the ego is behind, with every batch received")
+            # the 5000 batches are about 47 MB; on a busy machine their receipt alone may take over 10 s
+            try:
+                wait_until(behind, 30.0, "a health status saying the ego is behind, with every batch received")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; the last health answers: {statuses[-3:]}") from None
             for p in pubs:
                 p.undeclare()
         ego.send_signal(signal.SIGTERM)

@@ -140,17 +140,9 @@ class SocialEncoderDecoder(nn.Module):
         _, (h2, c2) = self.enc2(o1)
         z = F.relu(h2[0])  # (rows, H)
         # attention once, after the last observed step: keys/values per window, queries per pass
-        k = feat.shape[1]
         hid = F.relu(self.nb_mlp(feat))  # (B, K, S)
-        keys = self.key(hid)
-        vals = self.value(hid)
         q = self.query(z).view(b, n, self.social)
-        scores = torch.einsum("bns,bks->bnk", q, keys) / math.sqrt(self.social)
-        scores = scores.masked_fill(~usable.unsqueeze(1), -1e9)
-        scores = torch.cat([self.nobody.expand(b, n, 1), scores], dim=-1)
-        att = torch.softmax(scores, dim=-1)[..., 1:]  # the nobody slot's value is zero
-        ctx = torch.einsum("bnk,bks->bns", att, vals).reshape(rows, self.social) if k > 0 else \
-            torch.zeros(rows, self.social, dtype=x.dtype)
+        ctx = attend(q, self.key(hid), self.value(hid), usable, self.nobody).reshape(rows, self.social)
         ctx = ctx * self._mask(rows, self.social, drop, x)
         z = z + torch.sigmoid(self.gate) * self.out(ctx)
         z = z * self._mask(rows, self.hidden, drop, x)
@@ -180,17 +172,11 @@ class SocialEncoderDecoder(nn.Module):
         (B * N, H)."""
         rows = b * n
         ff, seen = future_features(feat, usable, self.step_s)  # (12, B, K, 5), (B, K)
-        if ff.shape[2] == 0:
+        if ff.shape[2] == 0:  # no neighbour slots: zero, where refused neighbours give f_out(0) (as trained)
             return torch.zeros(12, rows, self.hidden, dtype=x.dtype)
-        hid = F.relu(self.f_mlp(ff))
-        keys = self.f_key(hid)  # (12, B, K, S)
-        vals = self.f_value(hid)
+        hid = F.relu(self.f_mlp(ff))  # (12, B, K, S)
         q = self.f_query(z).view(b, n, self.social)
-        scores = torch.einsum("bns,tbks->tbnk", q, keys) / math.sqrt(self.social)
-        scores = scores.masked_fill(~seen.view(1, b, 1, -1), -1e9)
-        scores = torch.cat([self.f_nobody.expand(12, b, n, 1), scores], dim=-1)
-        att = torch.softmax(scores, dim=-1)[..., 1:]
-        ctx = torch.einsum("tbnk,tbks->tbns", att, vals).reshape(12, rows, self.social)
+        ctx = attend(q, self.f_key(hid), self.f_value(hid), seen, self.f_nobody).reshape(12, rows, self.social)
         ctx = ctx * self._mask(rows, self.social, drop, x)
         return torch.sigmoid(self.f_gate) * self.f_out(ctx)
 
@@ -233,6 +219,21 @@ class SocialEncoderDecoder(nn.Module):
         feat, usable = neighbour_features(x, nb, mask, self.radius)
         out = self.core(x, feat, usable, n_samples, sample).reshape(x.shape[0], n_samples, 12, 5)
         return params_from_canonical(out, origin, cos, sin)
+
+
+def attend(q: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor, ok: torch.Tensor,
+           nobody: torch.Tensor) -> torch.Tensor:
+    """Scaled dot-product attention of the queries `q` (B, N, S) over K keys and values (..., B, K, S) (the
+    leading dims: none, or the forecast steps), only where `ok` (B, K), beside a "nobody" slot of score
+    `nobody` (1,) and value zero, so that the weights may go to no one: contexts (..., B, N, S), zero when
+    K = 0 (as when every neighbour is refused)."""
+    if keys.shape[-2] == 0:
+        return torch.zeros(keys.shape[:-2] + q.shape, dtype=q.dtype)
+    scores = torch.einsum("bns,...bks->...bnk", q, keys) / math.sqrt(q.shape[-1])
+    scores = scores.masked_fill(~ok.unsqueeze(1), -1e9)
+    scores = torch.cat([nobody.expand(scores[..., :1].shape), scores], dim=-1)
+    att = torch.softmax(scores, dim=-1)[..., 1:]  # the nobody slot's value is zero
+    return torch.einsum("...bnk,...bks->...bns", att, vals)
 
 
 def future_features(feat: torch.Tensor, usable: torch.Tensor, step_s: float) -> tuple[torch.Tensor, torch.Tensor]:

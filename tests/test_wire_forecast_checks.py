@@ -5,8 +5,10 @@ every batch, valid or not, `encode_forecast_batch` must refuse exactly what the 
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -178,3 +180,26 @@ def test_bench_wire_prints_the_large_batch_side_by_side(capsys: pytest.CaptureFi
     assert "collector paused (shipped)" in out and "collector running" in out
     assert out.count("fields checked on the arrays (shipped)") == 2 and "ForecastBatch of 80 forecasts" in out
     assert out.count("bytes decoded again (before)") == 2
+
+
+def test_small_floats_in_every_field_are_written_as_json_dumps_writes_them() -> None:
+    # msgspec writes floats below 1e-4 unlike repr ("0.00005", "3e-6"); the ForecastBatch lays them out
+    # itself (shared.wire.codec.laid_out_as_repr) instead of fixing the bytes afterwards
+    rng = np.random.default_rng(5)
+    batch = base(6)
+    small = np.array([1e-6, -1e-6, 3e-6, 9.9e-5, -5e-5, 1.5e-5, 4.4e-5, 1e-4, 2.5e-6, 0.0, -0.0, 7e-7])
+    for f in batch.forecasts:
+        f.state = rng.choice(small, 4)
+        f.means = rng.choice(small, (12, 2))
+        d = rng.choice(small[small > 0], (12, 2))
+        f.covs = np.stack([np.stack([d[:, 0], np.full(12, 1e-6)], -1), np.stack([np.full(12, 1e-6), d[:, 1]], -1)], 1)
+        f.radii = np.abs(rng.choice(small, (12, 2)))
+        f.age_s = 5e-5
+    assert batch.regions is not None
+    batch.regions.scales = np.abs(rng.choice(small, (12, 2)))
+    batch.regions.coverages = (5e-5, 0.9)
+    batch.header.sent_at = 3e-6
+    data = encode_forecast_batch(batch)
+    assert data == by_decoding(batch)
+    assert data == json.dumps(msgspec.to_builtins(_wire(batch, check=False)), separators=(",", ":")).encode()
+    assert b"e-06" in data and b"e-05" in data and b"0.0000" not in data

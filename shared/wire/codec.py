@@ -231,13 +231,53 @@ def python_floats(data: bytes) -> bytes:
     return _FIXED_E5.sub(_fixed_e5, data) if b"0.0000" in data else data
 
 
+def safe_texts(texts: tuple[str, ...]) -> bool:
+    """Whether msgspec writes each of these free texts as json.dumps does, and none could look like a number."""
+    return all(isinstance(t, str) and _SAFE_TEXT.fullmatch(t) for t in texts)
+
+
+# the floats below 1e-4 that rounding to 1e-6 leaves (k / 1e6, 0 < |k| < 100), as `repr` writes them
+_SMALL_RAW = {k / 1e6: msgspec.Raw(repr(k / 1e6).encode()) for k in range(-99, 100) if k}
+
+
+def _unlike_repr(values: np.ndarray) -> np.ndarray:
+    """Where msgspec lays a float out unlike `repr`: finite, non-zero, below 1e-4 or from 1e16 in magnitude."""
+    with np.errstate(invalid="ignore"):
+        a = np.abs(values)
+        return (a > 0) & ((a < 1e-4) | ((a >= 1e16) & np.isfinite(a)))
+
+
+def laid_out_as_repr(rows: list[Any], values: np.ndarray) -> list[Any]:
+    """`rows`, the nested lists of `values.tolist()` (float64), with each float msgspec would lay out unlike
+    `repr` replaced by its repr as `msgspec.Raw`, which msgspec writes as it is: then every float of them is
+    written as json.dumps writes it without a pass over the bytes (`python_floats`), and where a message has
+    thousands of small numbers (covariance terms near zero), without a Python call for each."""
+    for *outer, j in np.argwhere(_unlike_repr(values)).tolist():
+        row = rows
+        for k in outer:
+            row = row[k]
+        x = row[j]
+        raw = _SMALL_RAW.get(x)
+        row[j] = msgspec.Raw(repr(x).encode()) if raw is None else raw
+    return rows
+
+
+def float_as_repr(x: float) -> float | msgspec.Raw:
+    """One float as `laid_out_as_repr` writes it."""
+    return msgspec.Raw(repr(x).encode()) if _unlike_repr(np.array(x)) else x
+
+
 def encode_json(struct: msgspec.Struct, texts: tuple[str, ...], decoder: msgspec.json.Decoder[Any] | None,
-                name: str) -> bytes:
+                name: str, floats_as_repr: bool = False) -> bytes:
     """Compact JSON bytes of `struct`, byte for byte what json.dumps writes, validated by `decoder` (the
     message's own); raises ValueError if the receiver would refuse them. `texts`: the struct's free-text
     strings (those that no pattern or enum restricts); names, enums and field names are safe by construction.
-    `decoder` None: the caller has checked every field already (a message too large to decode twice)."""
-    if all(isinstance(t, str) and _SAFE_TEXT.fullmatch(t) for t in texts):
+    `decoder` None: the caller has checked every field already (a message too large to decode twice).
+    `floats_as_repr`: every float of `struct` is laid out already (`laid_out_as_repr`, `float_as_repr`) and
+    `texts` are safe (`safe_texts`), so the bytes need no `python_floats`."""
+    if floats_as_repr:
+        data = _ENCODER.encode(struct)
+    elif safe_texts(texts):
         data = python_floats(_ENCODER.encode(struct))
     else:  # rare: a free text msgspec would write unlike json.dumps, or one that could look like a number
         try:
@@ -272,7 +312,10 @@ def round6(values: Any) -> np.ndarray:
         y = a * 1e6
         r = np.rint(y)
         out = r / 1e6
-        doubt = ~(np.abs(np.abs(y - r) - 0.5) > 2 * np.abs(np.spacing(y))) | ~(np.abs(y) < 2.0**52)
+        ay = np.abs(y)
+        # |y| 2^-51 (+ a normal floor for |y| near 0) bounds twice the spacing of y from above, so this doubts
+        # all that twice the spacing would, and avoids the subnormal spacings of small y, which are slow
+        doubt = ~(np.abs(np.abs(y - r) - 0.5) > ay * 2.0**-51 + 1e-300) | ~(ay < 2.0**52)
     if doubt.any():
         flat, src = out.reshape(-1), a.reshape(-1)
         for i in np.flatnonzero(doubt):

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from itertools import chain
-from typing import Annotated, Final, Literal
+from typing import Annotated, Any, Final, Literal
 
 import msgspec
 import numpy as np
@@ -42,10 +42,13 @@ from shared.wire.codec import (
     TrackId,
     decode_json,
     encode_json,
+    float_as_repr,
     json_decoder,
     json_schema,
+    laid_out_as_repr,
     plain,
     round6,
+    safe_texts,
 )
 from shared.wire.header import Header, WireHeader, check_sender
 from shared.wire.spec import MessageSpec
@@ -213,18 +216,21 @@ def encode_forecast_batch(batch: ForecastBatch) -> bytes:
     A batch of thousands of forecasts is not decoded again to be validated, as the other messages are
     (`shared.wire.codec.encode_json`): its fields are checked on the arrays they are written from, against
     the same bounds, before anything is built (`tests/test_wire_forecast_checks.py` holds the two equal)."""
-    return encode_json(_wire(batch, check=True), (batch.model,), None, NAME)
+    texts = (batch.model,)
+    laid_out = safe_texts(texts)
+    return encode_json(_wire(batch, check=True, floats_as_repr=laid_out), texts, None, NAME, floats_as_repr=laid_out)
 
 
-def _wire(batch: ForecastBatch, check: bool) -> ForecastBatchWire:
+def _wire(batch: ForecastBatch, check: bool, floats_as_repr: bool = False) -> ForecastBatchWire:
     """The wire struct of `batch`; with `check`, ValueError naming the first field the receiver's decoder
-    would refuse."""
+    would refuse; with `floats_as_repr`, its floats laid out as `repr` (`shared.wire.codec.laid_out_as_repr`)."""
+    lay = laid_out_as_repr if floats_as_repr else _as_is
     fs = batch.forecasts
     n = len(fs)
     forecasts = []
     problems: list[str] = []
     if n:
-        state = round6(np.array([np.reshape(f.state, 4) for f in fs], dtype=float))
+        state = round6(_rows([f.state for f in fs], 4))
         means = round6(np.array([f.means for f in fs], dtype=float))
         c = np.array([f.covs for f in fs], dtype=float)
         covs = round6(np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1))
@@ -237,14 +243,15 @@ def _wire(batch: ForecastBatch, check: bool) -> ForecastBatchWire:
             radii = round6(np.array([f.radii for f in fs], dtype=float))
             if check:
                 problems += _out_of(radii, 0.0, MAX_RADIUS, "radii", shape=(n, PRED_STEPS, None))
-            radii_rows = radii.tolist()
+            radii_rows = lay(radii.tolist(), radii)
         if check:
             problems += _out_of(state, -POSITION_MAX, POSITION_MAX, "state", shape=(n, 4))
             problems += _out_of(means, -POSITION_MAX, POSITION_MAX, "means", shape=(n, PRED_STEPS, 2))
             problems += _out_of(covs, -COVARIANCE_MAX, COVARIANCE_MAX, "covs", shape=(n, PRED_STEPS, 3))
             problems += _out_of(ages, 0.0, MAX_AGE_S, "age_s", shape=(n,))
             problems += _forecast_fields(fs)
-        state_rows, mean_rows, cov_rows, age_rows = state.tolist(), means.tolist(), covs.tolist(), ages.tolist()
+        state_rows, mean_rows = lay(state.tolist(), state), lay(means.tolist(), means)
+        cov_rows, age_rows = lay(covs.tolist(), covs), lay(ages.tolist(), ages)
         forecasts = [ForecastWire(int(f.gid), list(f.sources), bool(f.ego_sees), int(f.obs_tick), age_rows[i],
                                   state_rows[i], mean_rows[i], cov_rows[i], radii_rows[i])  # type: ignore[arg-type]
                      for i, f in enumerate(fs)]
@@ -259,14 +266,30 @@ def _wire(batch: ForecastBatch, check: bool) -> ForecastBatchWire:
             problems += _out_of(np.array(coverages), 0.0, 1.0, "regions.coverages", shape=(None,), open_ends=True)
             if not 0 <= int(g.updates) <= COUNT_MAX:
                 problems.append(f"regions.updates: {g.updates!r}")
-        regions = RegionsWire(coverages, bool(g.online), int(g.updates), scales.tolist())
+        regions = RegionsWire(lay(list(coverages), np.array(coverages)), bool(g.online), int(g.updates),
+                              lay(scales.tolist(), scales))
     if check:
         problems += _batch_fields(batch)
         if problems:
             raise ValueError(f"refusing to encode an invalid {NAME}: {problems[0]}")
-    return ForecastBatchWire(NAME, 1 if g is None else 2, h.sender, plain(h.seq), plain(h.tick), plain(h.sent_at),
+    sent_at = plain(h.sent_at)
+    if floats_as_repr and type(sent_at) is float:
+        sent_at = float_as_repr(sent_at)
+    return ForecastBatchWire(NAME, 1 if g is None else 2, h.sender, plain(h.seq), plain(h.tick), sent_at,
                              "ego_ground", batch.model, [InputWire(a, int(s)) for a, s in batch.inputs], forecasts,
                              regions)
+
+
+def _as_is(rows: list[Any], values: np.ndarray) -> list[Any]:
+    return rows
+
+
+def _rows(values: list[Any], size: int) -> np.ndarray:
+    """(n, size) float array of n values of `size` numbers each, as np.reshape(value, size) reads them: in one
+    call when they are all 1-D arrays of that size (numpy's per-call overhead is the cost otherwise)."""
+    if all(type(v) is np.ndarray and v.shape == (size,) for v in values):
+        return np.array(values, dtype=float).reshape(len(values), size)
+    return np.array([np.reshape(v, size) for v in values], dtype=float).reshape(len(values), size)
 
 
 def _out_of(values: np.ndarray, lo: float, hi: float, name: str, shape: tuple[int | None, ...],
@@ -302,14 +325,26 @@ def _forecast_fields(fs: list[Forecast]) -> list[str]:
     obs_tick as the wire writes them, int() of the given values."""
     if len(fs) > MAX_FORECASTS:
         return [f"forecasts: {len(fs)} > {MAX_FORECASTS}"]
+    named: set[str] = set()  # sources already found to be names: a site has a few, each in many forecasts
     for i, f in enumerate(fs):
         if not 0 <= int(f.gid) <= TRACK_ID_MAX:
             return [f"forecasts[{i}].gid: {f.gid!r}"]
         if not 0 <= int(f.obs_tick) <= TICK_MAX:
             return [f"forecasts[{i}].obs_tick: {f.obs_tick!r}"]
-        if len(f.sources) > MAX_SOURCES or not all(isinstance(a, str) and NAME_RE.search(a) for a in f.sources):
+        if len(f.sources) > MAX_SOURCES or not all(_is_name(a, named) for a in f.sources):
             return [f"forecasts[{i}].sources: {list(f.sources)[:4]!r}"]
     return []
+
+
+def _is_name(a: object, named: set[str]) -> bool:
+    """Whether `a` is a name (`NAME_RE`), remembering those that are in `named`."""
+    if type(a) is str and a in named:
+        return True
+    if isinstance(a, str) and NAME_RE.search(a):
+        if type(a) is str:
+            named.add(a)
+        return True
+    return False
 
 
 def _batch_fields(batch: ForecastBatch) -> list[str]:

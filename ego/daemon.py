@@ -44,7 +44,7 @@ from shared.cli import LOG_LEVELS, package_version
 from shared.config import ClockConfig
 from shared.errors import ConfigError, CoopError, MessageError
 from shared.path_args import folder, input_file, output_file
-from shared.recording import Recorder, RetryingRecorder
+from shared.recording import BackgroundRecorder, Recorder, RetryingRecorder
 from shared.timegrid import STEP_S, Clock, tick_of, time_of
 from shared.wire import Features, decode_features, encode
 
@@ -136,7 +136,7 @@ class EgoDaemon:
         self.health_bytes = b""
         self.poses_bytes: list[tuple[str, bytes]] = []  # (camera, encoded PoseEstimate) of every current pose
         self.session: object = None
-        self.recorder: RetryingRecorder | None = None
+        self.recorder: BackgroundRecorder | None = None
         self.state_failed: str | None = None  # the state file's fault as last logged
         self.state_retry_at = 0.0
         if cfg.recording.enabled:
@@ -150,7 +150,8 @@ class EgoDaemon:
                 rec.lock()  # RecordingError (exit 2) if another ego records under this name here
             except OSError:  # a disk fault, not another ego: the first write reports it and retries
                 pass
-            self.recorder = RetryingRecorder(rec, r.retry_s)
+            # written by a thread of its own: the chunks' compression is off the tick's thread
+            self.recorder = BackgroundRecorder(RetryingRecorder(rec, r.retry_s))
         self.scene: SceneStream | None = None
         if cfg.recording.enabled and cfg.recording.scene:
             from ego.scene.build import SceneSettings, SceneStream

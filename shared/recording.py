@@ -24,8 +24,9 @@ import fcntl
 import logging
 import os
 import struct
+import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -437,6 +438,94 @@ class RetryingRecorder:
             self.recorder.close()
         except RecordingError as exc:
             self._fault(exc)
+
+
+
+class BackgroundRecorder:
+    """A RetryingRecorder written by a thread of its own (a daemon's): `write` only queues the message, in
+    order; the thread writes the queue, closes and compresses the chunks (zstd, which lets the caller's thread
+    run meanwhile) and flushes them when due (`maybe_flush` is its business, checked every `poll_s`). When
+    `max_pending_bytes` wait, `write` waits for the thread: nothing is dropped. `close` writes everything
+    queued, then closes. `messages`, `failed` and `counters` are the recorder's (what the thread has done);
+    a fault the thread hits outside the disk (a bug) counts the message `unrecorded` and is logged."""
+
+    def __init__(self, inner: RetryingRecorder, max_pending_bytes: float = 64e6, poll_s: float = 0.05) -> None:
+        self.inner = inner
+        self.recorder = inner.recorder
+        self.max_pending_bytes = max_pending_bytes
+        self.poll_s = poll_s
+        self._cond = threading.Condition()
+        self._queue: deque[tuple[str, bytes, int | None, ChannelSchema | None]] = deque()
+        self._pending_bytes = 0
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    @property
+    def messages(self) -> int:
+        return self.inner.messages
+
+    @property
+    def path(self) -> Path | None:
+        return self.inner.path
+
+    @property
+    def failed(self) -> str | None:
+        return self.inner.failed
+
+    @property
+    def counters(self) -> Counter[str]:
+        return Counter(dict(self.inner.counters))  # a copy: the thread adds to it
+
+    @property
+    def pending(self) -> int:
+        """Messages queued and not yet written."""
+        return len(self._queue)
+
+    def write(self, topic: str, data: bytes, log_time_ns: int | None = None,
+              schema: ChannelSchema | None = None) -> None:
+        stamp = time.time_ns() if log_time_ns is None else log_time_ns  # when it was given, not written
+        with self._cond:
+            while self._pending_bytes > self.max_pending_bytes and self._thread.is_alive():
+                self._cond.wait(self.poll_s)
+            self._queue.append((topic, data, stamp, schema))
+            self._pending_bytes += len(data)
+            self._cond.notify_all()
+
+    def maybe_flush(self) -> None:
+        """Nothing to do: the thread flushes."""
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                if not self._queue and not self._closing:
+                    self._cond.wait(self.poll_s)
+                items = list(self._queue)
+                self._queue.clear()
+                closing = self._closing
+            for topic, data, stamp, schema in items:
+                try:
+                    self.inner.write(topic, data, stamp, schema=schema)
+                except Exception:  # not the disk (that is the inner recorder's): keep recording the rest
+                    self.inner.counters["unrecorded"] += 1
+                    log.exception("recording %s failed", topic)
+            try:
+                self.inner.maybe_flush()
+            except Exception:
+                log.exception("recording flush failed")
+            with self._cond:
+                self._pending_bytes -= sum(len(item[1]) for item in items)
+                self._cond.notify_all()
+                if closing and not self._queue:
+                    return
+
+    def close(self) -> None:
+        """Write what is queued, stop the thread, close the recording."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self._thread.join()
+        self.inner.close()
 
 
 @dataclass

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from shared.recording import Recorder, channel_schemas, read_records
+from shared.recording import BackgroundRecorder, Recorder, RetryingRecorder, channel_schemas, read_records
 from shared.wire import Header, Track, TrackBatch, decode, encode
 
 
@@ -109,3 +109,34 @@ def test_a_live_recorder_flushes_once_its_oldest_message_was_received_flush_s_ag
         on_disk = [decode(r.data, TrackBatch).header.seq for r in read_records(rec.path, recover=True)]  # type: ignore[arg-type]
         assert on_disk == ([0, 1] if live else []), (live, on_disk)
         rec.close()
+
+
+def test_a_background_recorder_writes_everything_in_order_and_waits_rather_than_drops(tmp_path: Path) -> None:
+    # the ego's recorder is written by a thread of its own (shared.recording.BackgroundRecorder): the caller
+    # only queues; with at most ~3 messages' bytes allowed to wait, the caller waits for the thread instead of
+    # dropping anything, and the file holds every message, in order, with the log time it was given
+    rec = BackgroundRecorder(RetryingRecorder(Recorder(tmp_path, "t", fsync=False)), max_pending_bytes=3 * len(batch(0)))
+    sent = []
+    for i in range(400):
+        topic = "coop/s/cam1/tracks" if i % 3 else "coop/s/ego/e/other"
+        data = batch(i) if i % 3 else b'{"i":%d}' % i
+        rec.write(topic, data, 1_000_000 + i)
+        sent.append((topic, 1_000_000 + i, data))
+    rec.close()
+    assert rec.messages == 400 and rec.pending == 0 and not rec.counters
+    assert [(r.topic, r.log_time_ns, r.data) for r in read_records(rec.path)] == sent  # type: ignore[arg-type]
+
+
+def test_a_background_recorder_flushes_by_itself(tmp_path: Path) -> None:
+    # nobody calls maybe_flush: the thread flushes a live recording once its oldest message is flush_s old
+    rec = BackgroundRecorder(RetryingRecorder(Recorder(tmp_path, "t", flush_s=0.3, fsync=False, live=True)))
+    rec.write("coop/s/cam1/tracks", batch(7), time.time_ns())
+    deadline = time.monotonic() + 10.0
+    on_disk: list[int] = []
+    while time.monotonic() < deadline and not on_disk:
+        time.sleep(0.1)
+        if rec.path is not None:
+            on_disk = [decode(r.data, TrackBatch).header.seq for r in read_records(rec.path, recover=True)]
+    assert on_disk == [7]
+    rec.close()
+    assert [decode(r.data, TrackBatch).header.seq for r in read_records(rec.path)] == [7]  # type: ignore[arg-type]

@@ -52,6 +52,7 @@ import numpy as np
 
 from ego.config import PoseFromTracksConfig
 from ego.pose.from_tracks import MonitorStatus, PoseMonitor, TrackPose, TrackSnapshot
+from ego.pose.track_estimator import MIN_VAR, above_floor
 from ego.pose_registry import PoseEntry, PoseRegistry, agrees, compose, rotation_angle_deg
 from shared.timegrid import time_of
 from shared.wire import TrackBatch
@@ -76,6 +77,47 @@ def snapshot_of(batch: TrackBatch, default_std_m: float) -> TrackSnapshot:
         np.array([t.p for t in tracks], dtype=float).reshape(n, 3),
         np.array([default if t.cov is None else t.cov for t in tracks], dtype=float).reshape(n, 3, 3),
     )
+
+
+def snapshots_of(batches: dict[str, TrackBatch], default_std_m: float) -> dict[str, TrackSnapshot]:
+    """`snapshot_of` of every batch (camera -> its batch), array for array, sanitized in one pass over all the
+    tick's visible tracks instead of one per camera (numpy's per-call overhead is the cost of 20 tracks).
+    Batches as the wire decodes them take that pass (integer ids below 2^31, positions of 3 and covariances of
+    3 x 3 numbers, or None); a tick with any other sends every camera through `snapshot_of`."""
+    cams = sorted(batches)
+    out = {cam: TrackSnapshot.empty() for cam in cams}
+    tracks = [(k, t) for k, cam in enumerate(cams) for t in batches[cam].tracks if t.visible]
+    if not tracks:
+        return out
+    n = len(tracks)
+    default = default_std_m**2 * np.eye(3)
+    try:
+        ids = np.array([t.id for _, t in tracks])
+        pos = np.array([t.p for _, t in tracks], dtype=float)
+        cov = np.array([default if t.cov is None else t.cov for _, t in tracks], dtype=float)
+        usual = (ids.dtype == np.int64 and pos.shape == (n, 3) and cov.shape == (n, 3, 3)
+                 and bool(((ids >= 0) & (ids < 2**31)).all()))
+    except (TypeError, ValueError, OverflowError):
+        usual = False
+    if not usual:
+        return {cam: snapshot_of(batches[cam], default_std_m) for cam in cams}
+    cam = np.array([k for k, _ in tracks], np.int64)
+    # as TrackSnapshot.sanitized, per camera: rows with a non-finite number out, the first of a repeated id kept
+    ok = np.flatnonzero(np.isfinite(pos).all(axis=1) & np.isfinite(cov).all(axis=(1, 2)))
+    _, first = np.unique((cam[ok] << 31) | ids[ok], return_index=True)
+    keep = ok[np.sort(first)]
+    cam, ids, pos, cov = cam[keep], ids[keep], pos[keep], cov[keep]
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    bounds = np.searchsorted(cam, np.arange(len(cams) + 1)).tolist()
+    for k in np.unique(cam[~above_floor(cov)]).tolist():
+        # a camera with a covariance at the floor has all its covariances floored, as sanitized does
+        s, e = bounds[k], bounds[k + 1]
+        lam, vec = np.linalg.eigh(cov[s:e])
+        cov[s:e] = (vec * np.maximum(lam, MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
+    for k in sorted({k for k, _ in tracks}):  # a camera with visible tracks, even if none was usable
+        s, e = bounds[k], bounds[k + 1]
+        out[cams[k]] = TrackSnapshot(ids[s:e], pos[s:e], cov[s:e], True)
+    return out
 
 
 def entry_of(pose: TrackPose, tick: int) -> PoseEntry:
@@ -156,7 +198,7 @@ class TrackPoses:
         ego = batches.get(self.ego_camera)
         if ego is None:
             return self.withhold(out, batches)
-        snaps = {a: snapshot_of(b, self.cfg.default_std_m) for a, b in sorted(batches.items())}
+        snaps = snapshots_of(batches, self.cfg.default_std_m)
         for cam in sorted(batches):
             if cam == self.ego_camera:
                 continue

@@ -18,7 +18,15 @@ from ego.config import EgoConfig, load_ego_config
 from ego.health import health_status
 from ego.pose.from_tracks import TrackPose
 from ego.pose_registry import PoseEntry, PoseRegistry, registry_from_config, rotation_angle_deg
-from ego.track_pose import TrackPoses, TrackPoseTick, chained_entry, disagree, entry_of, snapshot_of
+from ego.track_pose import (
+    TrackPoses,
+    TrackPoseTick,
+    chained_entry,
+    disagree,
+    entry_of,
+    snapshot_of,
+    snapshots_of,
+)
 from shared.errors import ConfigError
 from shared.geometry import euler_to_matrix
 from shared.scenario import load_scenario, relative_pose, world_to_camera
@@ -44,6 +52,45 @@ def test_snapshot_holds_the_visible_tracks_with_a_default_covariance() -> None:
     np.testing.assert_allclose(s.covariances[1], 0.09 * np.eye(3))
     assert len(snapshot_of(batch("east", 5, []), 0.3).ids) == 0
 
+
+
+def same_snapshot(a: object, b: object) -> bool:
+    """Two TrackSnapshots equal array for array: values to the bit, dtypes and shapes."""
+    return all(x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+               for x, y in ((a.ids, b.ids), (a.positions, b.positions), (a.covariances, b.covariances))) \
+        and a.clean == b.clean  # type: ignore[attr-defined]
+
+
+def test_all_cameras_snapshot_at_once_as_each_alone() -> None:
+    # snapshots_of sanitizes a tick's cameras in one pass: the same arrays as snapshot_of camera by camera,
+    # including repeated ids, non-finite rows, covariances below the floor (that camera's all floored), a
+    # camera without visible tracks, one whose tracks are all unusable, and batches off the wire
+    rng = np.random.default_rng(3)
+
+    def tracks(n: int, start: int = 0) -> list[Track]:
+        return [Track(start + j, rng.normal(size=3) * 5, rng.normal(size=3), np.diag(rng.uniform(0.01, 0.1, 3))
+                      if j % 3 else None, bool(j % 5)) for j in range(n)]
+
+    site = {f"cam{k}": batch(f"cam{k}", 5, tracks(20, 100 * k)) for k in range(12)}
+    site["cam3"].tracks[4] = Track(site["cam3"].tracks[1].id, np.ones(3), np.zeros(3), None, True)  # repeated id
+    site["cam4"].tracks[2].p[1] = np.nan
+    site["cam4"].tracks[6].cov = np.full((3, 3), np.inf)
+    site["cam5"].tracks[3].cov = np.zeros((3, 3))  # below the floor
+    site["cam6"] = batch("cam6", 5, [Track(1, np.ones(3), np.zeros(3), None, False)])  # none visible
+    site["cam7"] = batch("cam7", 5, [Track(1, np.array([np.nan, 0.0, 1.0]), np.zeros(3), None, True)])
+    site["cam8"] = batch("cam8", 5, [])
+    site["cam9"].tracks[1].cov = np.array([[0.1, 0.02, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]])  # not symmetric
+    wire = {c: decode(encode(b), TrackBatch) for c, b in site.items() if c not in ("cam3", "cam4", "cam7", "cam9")}
+    for batches in (site, wire):
+        together = snapshots_of(batches, 0.3)
+        assert sorted(together) == sorted(batches)
+        for cam, b in batches.items():
+            assert same_snapshot(together[cam], snapshot_of(b, 0.3)), cam
+    assert len(snapshots_of(site, 0.3)["cam3"].ids) == 15 and len(snapshots_of(site, 0.3)["cam7"].ids) == 0
+    # an id beyond what the one pass takes (2^31) sends every camera through snapshot_of: the same result
+    site["cam2"].tracks[0] = Track(2**40, np.ones(3), np.zeros(3), None, True)
+    together = snapshots_of(site, 0.3)
+    assert all(same_snapshot(together[c], snapshot_of(b, 0.3)) for c, b in site.items())
 
 def ok_pose(yaw_deg: float, t: tuple[float, float, float], sigma_deg: float = 0.5) -> TrackPose:
     return TrackPose("ok", "", "test", euler_to_matrix([0.0, yaw_deg, 0.0]), np.array(t), np.eye(6) * 1e-4,

@@ -59,7 +59,7 @@ DEGENERATE_MOTION = "degenerate_motion"
 PENDING_REASONS = (NO_DATA, TOO_FEW_ASSOCIATIONS, TOO_FEW_POINTS)
 REFUSED_REASONS = (AMBIGUOUS, DEGENERATE_MOTION)
 
-_MIN_VAR = 1e-8  # m^2: floor on a variance (a track covariance of exactly zero would make a gate infinitely tight)
+MIN_VAR = 1e-8  # m^2: floor on a variance (a track covariance of exactly zero would make a gate infinitely tight)
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,20 +102,25 @@ class TrackSnapshot:
             c = 0.5 * (c + np.swapaxes(c, 1, 2))
             if len(c) and not _all_above_floor(c):
                 lam, vec = np.linalg.eigh(c)
-                c = (vec * np.maximum(lam, _MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
+                c = (vec * np.maximum(lam, MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
             return TrackSnapshot(i, p, c, True)
         except (TypeError, ValueError, OverflowError, np.linalg.LinAlgError):
             return TrackSnapshot.empty()
 
 
-def _all_above_floor(c: np.ndarray) -> bool:
-    """Whether every symmetric c (n, 3, 3) has all eigenvalues above _MIN_VAR (then flooring changes nothing):
-    c - _MIN_VAR I positive definite by its leading principal minors (Sylvester), in closed form."""
-    m = c - _MIN_VAR * np.eye(3)
+def above_floor(c: np.ndarray) -> np.ndarray:
+    """Which symmetric c (n, 3, 3) have all eigenvalues above MIN_VAR (then flooring changes nothing), (n,)
+    bool: c - MIN_VAR I positive definite by its leading principal minors (Sylvester), in closed form."""
+    m = c - MIN_VAR * np.eye(3)
     a, b, cc, e, f, i = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
     m2 = a * e - b * b
     det = a * (e * i - f * f) - b * (b * i - f * cc) + cc * (b * f - e * cc)
-    return bool(np.all(a > 0) and np.all(m2 > 0) and np.all(det > 0))
+    return (a > 0) & (m2 > 0) & (det > 0)
+
+
+def _all_above_floor(c: np.ndarray) -> bool:
+    """Whether every symmetric c (n, 3, 3) is `above_floor`."""
+    return bool(above_floor(c).all())
 
 
 @dataclass(frozen=True, eq=False)
@@ -537,7 +542,7 @@ class TrackPoseEstimator:
         da, db = np.nan_to_num(sPA[1:] - sPA[:-1]), np.nan_to_num(sPB[1:] - sPB[:-1])
         na, nb = np.linalg.norm(da, axis=-1), np.linalg.norm(db, axis=-1)
         ua, ub = da / np.maximum(na, 1e-9)[..., None], db / np.maximum(nb, 1e-9)[..., None]
-        var = _quad(ua, sCA[1:] + sCA[:-1]) + _quad(ub, sCB[1:] + sCB[:-1]) + _MIN_VAR
+        var = _quad(ua, sCA[1:] + sCA[:-1]) + _quad(ub, sCB[1:] + sCB[:-1]) + MIN_VAR
         z2 = np.where(m, (na - nb) ** 2 / var, 0.0).sum(0)
         ok_shape = z2 <= chi2_quantile_int(gate, m.sum(0))
         if ok_shape.sum() > cfg.max_candidates:  # keep those co-visible longest
@@ -573,7 +578,7 @@ class TrackPoseEstimator:
             ix, jx = np.ix_(ia, ia), np.ix_(ib, ib)
             mm = mA[:, ix[0], ix[1]] & mB[:, jx[0], jx[1]]  # (S, C, C)
             z2 = np.where(mm, (nA[:, ix[0], ix[1]] - nB[:, jx[0], jx[1]]) ** 2
-                          / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + _MIN_VAR), 0.0).sum(0)
+                          / (varA[:, ix[0], ix[1]] + varB[:, jx[0], jx[1]] + MIN_VAR), 0.0).sum(0)
             dof = mm.sum(0)
             distinct = (ci[:, None] != ci[None, :]) & (cj[:, None] != cj[None, :])
             compatible = distinct & (dof >= 2) & (z2 <= chi2_quantile_int(gate, dof))
@@ -588,14 +593,14 @@ class TrackPoseEstimator:
             # Minimal fits: both pairs' positions over the window, weighted by their (isotropic) precision.
             isoA = np.trace(CA, axis1=-2, axis2=-1) / d
             isoB = np.trace(CB, axis1=-2, axis2=-1) / d
-            wts = np.where(both, 1.0 / (isoA + isoB + _MIN_VAR), 0.0)  # (T, C)
+            wts = np.where(both, 1.0 / (isoA + isoB + MIN_VAR), 0.0)  # (T, C)
             Ph = np.concatenate([np.nan_to_num(PA[:, c1]), np.nan_to_num(PA[:, c2])], 0).transpose(1, 0, 2)
             Qh = np.concatenate([np.nan_to_num(PB[:, c1]), np.nan_to_num(PB[:, c2])], 0).transpose(1, 0, 2)
             Wh = np.concatenate([wts[:, c1], wts[:, c2]], 0).T
             Rh, th = weighted_kabsch(Ph, Qh, Wh)  # (H, d, d), (H, d)
             # Scores: candidates whose sampled positions fit the hypothesis (isotropic bound of the covariances).
             sP, sQ, sm = np.nan_to_num(PA[srow]), np.nan_to_num(PB[srow]), both[srow]  # (S, C, d)
-            lmax = np.trace(CA[srow] + CB[srow], axis1=-2, axis2=-1) + _MIN_VAR  # (S, C): bounds the largest eigenvalue
+            lmax = np.trace(CA[srow] + CB[srow], axis1=-2, axis2=-1) + MIN_VAR  # (S, C): bounds the largest eigenvalue
             e2 = np.zeros((len(Rh), *sm.shape))  # (H, S, C): squared residual of each hypothesis, candidate, tick
             for i in range(d):
                 ri = sQ[None, ..., i] - th[:, None, None, i]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from itertools import repeat
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -35,9 +36,9 @@ from shared.wire import TrackBatch
 RELINK_TICKS = 25
 
 
-@dataclass(frozen=True)
-class Observation:
-    """One camera's state of one track at one tick, in the ego ground frame (m, m/s, m^2)."""
+class Observation(NamedTuple):
+    """One camera's state of one track at one tick, in the ego ground frame (m, m/s, m^2). A named tuple:
+    immutable, and thousands are made every tick (a frozen dataclass took 10x as long to make)."""
 
     agent: str
     local_id: int

@@ -8,6 +8,8 @@ Euler angles are roll (x), pitch (y), yaw (z) in degrees with R = Rz(yaw) Ry(pit
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -124,13 +126,17 @@ def mahalanobis_sq(x: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> np.ndarray
     return np.asarray((np.swapaxes(diff, -1, -2) @ np.linalg.inv(cov) @ diff)[..., 0, 0])
 
 
+@functools.lru_cache(maxsize=64)
 def level_from_camera(pitch_down_deg: float) -> np.ndarray:
     """Rotation R_L_C taking OpenCV camera axes to a level frame (x right, y down along gravity, z forward).
 
     A camera pitched down by `pitch_down_deg` has its optical axis (0, sin p, cos p) in the level frame.
-    The ground plane coordinates of a point are then (X_L[0], X_L[2]).
+    The ground plane coordinates of a point are then (X_L[0], X_L[2]). Computed once per pitch (the ego maps
+    every agent's tracks with its one pitch, tick after tick): the array is shared, hence read-only.
     """
-    return rot_x(-np.radians(pitch_down_deg))
+    level = rot_x(-np.radians(pitch_down_deg))
+    level.setflags(write=False)
+    return level
 
 
 def camera_to_ground(points: np.ndarray, pitch_down_deg: float = 0.0) -> np.ndarray:

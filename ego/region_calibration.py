@@ -52,8 +52,12 @@ class RegionCalibration:
                   if tr.last_tick == tick and tr.history[tick].visible}
         self.state.observe(tick, truths, set(fusion.tracks))
         scales = self.state.scales()
-        for f in forecasts:
-            f.radii = self.state.publish(f.gid, f.obs_tick, f.means, f.covs)
+        if forecasts:
+            radii = self.state.publish_many([f.gid for f in forecasts], [f.obs_tick for f in forecasts],
+                                            np.array([f.means for f in forecasts], np.float64),
+                                            np.array([f.covs for f in forecasts], np.float64))
+            for f, r in zip(forecasts, radii, strict=True):
+                f.radii = r
         return RegionState(self.cfg.targets, self.cfg.enabled, self.state.updates, scales)
 
     def coverage_map(self) -> dict[str, float]:

@@ -153,3 +153,30 @@ def test_eval_online_refuses_bad_targets_before_reading_data(tmp_path: Path) -> 
     args = argparse.Namespace(gamma=0.02, targets=[0.9, 1.5], models_dir=tmp_path, data=tmp_path)
     with pytest.raises(ConfigError, match="--targets 0.9 1.5: expected 1 to 8 different fractions"):
         run_online(args, ["eth"])
+
+
+def pending_state(p: PendingForecasts) -> tuple[object, ...]:
+    return (dict(p.rows), list(p.free), p.obs.tobytes(), p.newest.tobytes(), p.gid.tobytes(), p.means.tobytes(),
+            p.covs.tobytes(), p.radii.tobytes(), p.obs.shape)
+
+
+def test_a_ticks_forecasts_kept_at_once_as_one_by_one() -> None:
+    # add_many (one tick's forecasts) leaves every array, the rows and the free list exactly as add in turn:
+    # growing from empty, tracks already kept, coasting ones (older obs_ticks), evictions once the rows run out
+    # (then it adds one by one), a gid twice
+    rng = np.random.default_rng(8)
+    together, one_by_one = PendingForecasts(limit=12 * 40), PendingForecasts(limit=12 * 40)
+    for tick in range(5, 45):
+        n = int(rng.integers(0, 30)) if tick < 30 else int(rng.integers(35, 60))
+        gids = rng.choice(200 if tick < 40 else 12, n, replace=tick >= 40).tolist()
+        ticks = [tick - int(rng.integers(0, 3)) for _ in gids]
+        means, covs = rng.normal(size=(n, 12, 2)), rng.normal(size=(n, 12, 2, 2))
+        radii = rng.uniform(1, 3, (12, 2))
+        together.add_many(gids, ticks, means, covs, radii)
+        for i, (g, t) in enumerate(zip(gids, ticks, strict=True)):
+            one_by_one.add(g, t, means[i], covs[i], radii)
+        assert pending_state(together) == pending_state(one_by_one), tick
+        truths = {g: rng.normal(size=2) for g in rng.choice(200, 50).tolist()}
+        a, b = together.check(tick + 1, truths), one_by_one.check(tick + 1, truths)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert len(one_by_one.obs) == 40  # the rows ran out: evictions were exercised

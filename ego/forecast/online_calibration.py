@@ -95,6 +95,32 @@ class PendingForecasts:
         self.covs[row, slot] = covs
         self.radii[row, slot] = radii
 
+    def add_many(self, gids: list[int], obs_ticks: list[int], means: np.ndarray, covs: np.ndarray,
+                 radii: np.ndarray) -> None:
+        """`add` of each forecast in turn, with the same result: means (P, 12, 2), covs (P, 12, 2, 2), radii
+        (12, C), the same for all. A tick's forecasts (distinct gids) are kept in a few array operations when
+        the rows they need are free or can be grown; otherwise (evictions, a gid twice) one by one."""
+        new = [g for g in gids if g not in self.rows]
+        if len(set(gids)) == len(gids) and min(obs_ticks, default=0) >= 0:
+            while len(new) > len(self.free) and len(self.obs) < self.max_rows:
+                self._grow()  # as `add` grows, and the rows are taken in the same order
+        if len(new) > len(self.free) or len(set(gids)) != len(gids) or min(obs_ticks, default=0) < 0:
+            for i, (g, t) in enumerate(zip(gids, obs_ticks, strict=True)):
+                self.add(g, t, means[i], covs[i], radii)
+            return
+        for g in new:
+            row = self.free.pop()
+            self.rows[g] = row
+            self.gid[row] = g
+        rows = np.array([self.rows[g] for g in gids], np.intp)
+        ticks = np.array(obs_ticks, np.int64)
+        slots = ticks % PRED_STEPS
+        self.obs[rows, slots] = ticks
+        self.newest[rows] = self.obs[rows].max(axis=1)
+        self.means[rows, slots] = means
+        self.covs[rows, slots] = covs
+        self.radii[rows, slots] = radii
+
     def _drop(self, gid: int) -> None:
         row = self.rows.pop(gid)
         self.obs[row] = -1
@@ -184,6 +210,11 @@ class OnlineCalibration:
         """Keeps a forecast for checking and returns the radii (12, C) published with it."""
         self.pending.add(gid, obs_tick, means, covs, self._radii)
         return self._radii.copy()
+
+    def publish_many(self, gids: list[int], obs_ticks: list[int], means: np.ndarray, covs: np.ndarray) -> np.ndarray:
+        """`publish` of each forecast in turn (means (P, 12, 2), covs (P, 12, 2, 2)): the radii (P, 12, C)."""
+        self.pending.add_many(gids, obs_ticks, means, covs, self._radii)
+        return np.repeat(self._radii[None], len(gids), axis=0)
 
     def coverage(self) -> np.ndarray:
         """(12, C) running share of checked truths inside the published regions (NaN where none was checked)."""

@@ -45,6 +45,7 @@ from shared.wire import Header, Track, TrackBatch, encode
 SITE = "bench"
 ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"  # the shipped Zenoh configs (routers, clients)
 WARMUP_S = 6.0  # not measured: 8 ticks to fill the histories, and fusion's first association of everyone
+PUBLISHERS_START_S = 3.0  # about how long the publisher processes take to start (imports, sessions)
 ABSENT = "absent"  # a configured agent that never runs: the flood's misbehaving sender uses its key
 
 
@@ -90,12 +91,15 @@ def ego_config(path: Path, names: list[str], endpoint: str, record_dir: Path, fo
 # --- the simulated agents (a publisher process) ---
 def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: int, duration: float, out: Path,
                    mode: str = "peer", speed: float = 1.0, epoch: float = 0.0, site: str = SITE,
-                   prefix: str = "") -> None:
-    """Agents first..first+count-1 publish one TrackBatch per tick for `duration` s; writes the (agent, seq,
-    tick) of every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON.
-    `endpoint`: the ego's (a peer), or with `mode` "client" the routers to connect to. `speed`, `epoch`: the
-    site's simulated clock (shared.timegrid.Clock); `duration` is wall seconds. `site`, and `prefix` before
-    each agent's name (a000, ...)."""
+                   prefix: str = "", end_at: float | None = None) -> None:
+    """Agents first..first+count-1 publish one TrackBatch per tick for `duration` s (or until the wall time
+    `end_at`, so that several publisher processes end after the same tick); writes the (agent, seq, tick) of
+    every batch sent, and per tick how long after it the last put returned (ms), to `out` as JSON. After the
+    last batch the agents stay alive one more tick before their liveliness tokens go, as an agent that stops
+    does: a token withdrawn at once can reach the ego before the last batches and let it close their tick
+    without them (which then count as late). `endpoint`: the ego's (a peer), or with `mode` "client" the
+    routers to connect to. `speed`, `epoch`: the site's simulated clock (shared.timegrid.Clock); `duration` is
+    wall seconds. `site`, and `prefix` before each agent's name (a000, ...)."""
     clock = Clock(speed, epoch)
     names = [prefix + n for n in agent_names(first + count)[first:]]
     sent: list[tuple[str, int, int]] = []
@@ -108,7 +112,7 @@ def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: in
         pubs = [reliable_publisher(session, keys.tracks(site, n)) for n in names]
         print("up", flush=True)
         tick = tick_of(clock.now()) + 2
-        end = time.time() + duration
+        end = time.time() + duration if end_at is None else end_at
         seq = 0
         cov = np.diag([0.02, 0.02, 0.05])
         while clock.wall_of(time_of(tick)) < end:
@@ -130,6 +134,7 @@ def publish_agents(endpoint: str | list[str], first: int, count: int, tracks: in
             spread.append((time.time() - clock.wall_of(time_of(tick))) * 1e3)
             seq += 1
             tick += 1
+        time.sleep(STEP_S / speed)
         for t in tokens:
             t.undeclare()
     out.write_text(json.dumps({"sent": sent, "spread_ms": spread}))
@@ -317,12 +322,13 @@ def _run_in(tmp: Path, load: SiteLoad, agents: int, duration: float) -> RunResul
         n_pub = max(1, min(load.publishers, agents))
         per = math.ceil(agents / n_pub)
         pubs = []
+        end_at = time.time() + PUBLISHERS_START_S + WARMUP_S + duration  # one last tick for every publisher
         for k in range(n_pub):
             first, count = k * per, min(per, agents - k * per)
             out = tmp / f"sent-{k}.json"
             code = ("import sys; from pathlib import Path; from ego.bench.load import publish_agents; "
                     f"publish_agents({endpoint!r}, {first}, {count}, {load.tracks}, {WARMUP_S + duration}, "
-                    f"Path({str(out)!r}))")
+                    f"Path({str(out)!r}), end_at={end_at!r})")
             pubs.append((subprocess.Popen([sys.executable, "-c", code], cwd=PROJECT_ROOT, stdout=subprocess.PIPE), out))
         for p, _ in pubs:
             assert p.stdout is not None

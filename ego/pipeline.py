@@ -139,7 +139,8 @@ class EgoPipeline:
                                       (t1 - t0) * 1e3 + self.budget.expected_ms(len(chosen), samples))
             due = chosen
         if due:
-            obs = np.stack([arr for _, arr in due]).astype(np.float32)
+            # np.array, not np.stack, of thousands of small arrays: the same array, 2-4x faster
+            obs = np.array([arr for _, arr in due]).astype(np.float32)
             if getattr(self.forecaster, "scene_batch", False):
                 # a social forecaster sees the batch as the scene: the pedestrians not due (short history)
                 # join it as extra rows, padded backward by constant velocity; their forecasts are dropped
@@ -155,16 +156,16 @@ class EgoPipeline:
             if self.cfg.fusion.state_uncertainty:
                 # the forecast is anchored at the last fused position: an error there (tracker noise, pose
                 # uncertainty) moves every future step with it, so its covariance adds to each step
-                anchor = np.stack([last.cov for last in lasts])
+                anchor = np.array([last.cov for last in lasts])
                 if state_cov:
                     # and so does the error of the smoothed window's velocity, growing with the horizon
-                    covs = covs + propagated_state_cov(np.stack([state_cov[tr.gid] for tr, _ in due]), anchor)
+                    covs = covs + propagated_state_cov(np.array([state_cov[tr.gid] for tr, _ in due]), anchor)
                 else:
                     covs = covs + anchor[:, None]
             # the published state: where the cameras saw it at obs_tick (the fused position) and the window's
             # velocity; a smoothed window's last position (where the forecast starts) lags it at a turn
-            states = np.concatenate([np.stack([last.position for last in lasts]),
-                                     np.stack([arr[-1, 2:4] for _, arr in due])], axis=1).astype(float)
+            states = np.concatenate([np.array([last.position for last in lasts]),
+                                     np.array([arr[-1, 2:4] for _, arr in due])], axis=1).astype(float)
             means = np.asarray(means, float)
             forecasts = [
                 Forecast(tr.gid, list(last.sources), last.ego_sees and tr.last_tick == tick, tr.last_tick,

@@ -76,8 +76,10 @@ def observations_from_batch(
     ]
 
 
-@dataclass
-class Sample:
+class Sample(NamedTuple):
+    """A global track's fused state at one tick (ego ground frame), as its history keeps it; a named tuple,
+    as thousands are made every tick."""
+
     position: np.ndarray
     velocity: np.ndarray
     cov: np.ndarray

@@ -27,7 +27,7 @@ from tests.daemons import query_health, wait_until
 pytestmark = pytest.mark.slow
 AGENTS = [f"a{i:02d}" for i in range(20)]
 MESSAGES = 5000
-TRACKS = 128  # per batch: a batch takes the ego longer to validate than the publisher to put it
+TRACKS = 256  # per batch: a batch takes the ego far longer to validate than the publisher to put it
 
 
 def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int], int]:

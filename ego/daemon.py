@@ -312,8 +312,6 @@ class EgoDaemon:
                 elif pose_checks != last_pose_checks:  # a camera withheld, used again, found disagreeing: at once
                     self.publish(hpub, self.health_bytes)
                 last_pose_checks = pose_checks
-                if self.recorder is not None:
-                    self.recorder.maybe_flush()
                 self.retry_state(time.monotonic())
                 sdnotify.watchdog()
                 tick += 1

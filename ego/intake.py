@@ -96,11 +96,10 @@ class Intake:
         self.inbox: FairInbox[InboxItem] = FairInbox([*agents, *(PEER + p for p in sorted(self.peer_set))],
                                                      LANE_ITEMS, LANE_BYTES)
         self.work: dict[str, tuple[float, float]] = {}  # lane -> (start of its one-second window, s spent)
-        self.item_s: dict[str, float] = {}  # lane -> main-thread seconds its last item took
         # what over_budget and too_costly look at, kept as the work is noted: they run before every item the
         # loop takes, and walking every lane each time made a tick's intake quadratic in the agents
         self.heavy: set[str] = set()  # lanes whose current window's total exceeds LANE_WORK_S
-        self.other_item_s: dict[str, float] = {}  # item_s of the lanes that are no configured agent's
+        self.item_s: dict[str, float] = {}  # lane that is no configured agent's -> seconds its last item took
         self.counters: Counter[str] = Counter()  # counted on the main thread
         self.bus_counters: Counter[str] = Counter()  # counted in the bus callbacks, under bus_lock
         self.bus_lock = threading.Lock()
@@ -299,13 +298,12 @@ class Intake:
         if now - start > 1.0:
             start, total = now, 0.0
         self.work[lane] = (start, total + spent_s)
-        self.item_s[lane] = spent_s
         if total + spent_s > LANE_WORK_S:
             self.heavy.add(lane)
         else:
             self.heavy.discard(lane)
         if lane not in self.agent_set:
-            self.other_item_s[lane] = spent_s
+            self.item_s[lane] = spent_s
 
     def over_budget(self) -> set[str]:
         """The lanes that took more than LANE_WORK_S of the main thread in their current one-second window:
@@ -321,7 +319,7 @@ class Intake:
         batches arrive meanwhile. An agent's own lane is never held back this way: its batches are what the
         tick waits for, and one slow item (a garbage collection, a hostile message on its key) would
         otherwise hold back all its later batches whenever the waits are short, as at a sped-up clock."""
-        return {lane for lane, spent in self.other_item_s.items() if spent > max(left_s / 2, LANE_WORK_S)}
+        return {lane for lane, spent in self.item_s.items() if spent > max(left_s / 2, LANE_WORK_S)}
 
     def current_suspects(self) -> set[str]:
         """The lanes suspect now (those whose SUSPECT_S have passed are let in again)."""

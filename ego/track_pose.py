@@ -52,7 +52,7 @@ import numpy as np
 
 from ego.config import PoseFromTracksConfig
 from ego.pose.from_tracks import MonitorStatus, PoseMonitor, TrackPose, TrackSnapshot
-from ego.pose.track_estimator import MIN_VAR, above_floor
+from ego.pose.track_estimator import sanitized_rows
 from ego.pose_registry import PoseEntry, PoseRegistry, agrees, compose, rotation_angle_deg
 from shared.timegrid import time_of
 from shared.wire import TrackBatch
@@ -81,9 +81,10 @@ def snapshot_of(batch: TrackBatch, default_std_m: float) -> TrackSnapshot:
 
 def snapshots_of(batches: dict[str, TrackBatch], default_std_m: float) -> dict[str, TrackSnapshot]:
     """`snapshot_of` of every batch (camera -> its batch), array for array, sanitized in one pass over all the
-    tick's visible tracks instead of one per camera (numpy's per-call overhead is the cost of 20 tracks).
-    Batches as the wire decodes them take that pass (integer ids below 2^31, positions of 3 and covariances of
-    3 x 3 numbers, or None); a tick with any other sends every camera through `snapshot_of`."""
+    tick's visible tracks (`sanitized_rows`) instead of one per camera (numpy's per-call overhead is the cost
+    of 20 tracks). Batches as the wire decodes them take that pass (integer ids, which `sanitized` reads as
+    floats, exact below 2^53; positions of 3 and covariances of 3 x 3 numbers, or None); a tick with any
+    other sends every camera through `snapshot_of`."""
     cams = sorted(batches)
     out = {cam: TrackSnapshot.empty() for cam in cams}
     tracks = [(k, t) for k, cam in enumerate(cams) for t in batches[cam].tracks if t.visible]
@@ -96,24 +97,13 @@ def snapshots_of(batches: dict[str, TrackBatch], default_std_m: float) -> dict[s
         pos = np.array([t.p for _, t in tracks], dtype=float)
         cov = np.array([default if t.cov is None else t.cov for _, t in tracks], dtype=float)
         usual = (ids.dtype == np.int64 and pos.shape == (n, 3) and cov.shape == (n, 3, 3)
-                 and bool(((ids >= 0) & (ids < 2**31)).all()))
+                 and bool((np.abs(ids) < 2**53).all()))
     except (TypeError, ValueError, OverflowError):
         usual = False
     if not usual:
         return {cam: snapshot_of(batches[cam], default_std_m) for cam in cams}
-    cam = np.array([k for k, _ in tracks], np.int64)
-    # as TrackSnapshot.sanitized, per camera: rows with a non-finite number out, the first of a repeated id kept
-    ok = np.flatnonzero(np.isfinite(pos).all(axis=1) & np.isfinite(cov).all(axis=(1, 2)))
-    _, first = np.unique((cam[ok] << 31) | ids[ok], return_index=True)
-    keep = ok[np.sort(first)]
-    cam, ids, pos, cov = cam[keep], ids[keep], pos[keep], cov[keep]
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    cam, ids, pos, cov = sanitized_rows(np.array([k for k, _ in tracks], np.int64), ids, pos, cov)
     bounds = np.searchsorted(cam, np.arange(len(cams) + 1)).tolist()
-    for k in np.unique(cam[~above_floor(cov)]).tolist():
-        # a camera with a covariance at the floor has all its covariances floored, as sanitized does
-        s, e = bounds[k], bounds[k + 1]
-        lam, vec = np.linalg.eigh(cov[s:e])
-        cov[s:e] = (vec * np.maximum(lam, MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
     for k in sorted({k for k, _ in tracks}):  # a camera with visible tracks, even if none was usable
         s, e = bounds[k], bounds[k + 1]
         out[cams[k]] = TrackSnapshot(ids[s:e], pos[s:e], cov[s:e], True)

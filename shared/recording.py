@@ -444,7 +444,7 @@ class RetryingRecorder:
 class BackgroundRecorder:
     """A RetryingRecorder written by a thread of its own (a daemon's): `write` only queues the message, in
     order; the thread writes the queue, closes and compresses the chunks (zstd, which lets the caller's thread
-    run meanwhile) and flushes them when due (`maybe_flush` is its business, checked every `poll_s`). When
+    run meanwhile) and flushes them when due (checked every `poll_s`; no caller flushes). When
     `max_pending_bytes` wait, `write` waits for the thread: nothing is dropped. `close` writes everything
     queued, then closes. `messages`, `failed` and `counters` are the recorder's (what the thread has done);
     a fault the thread hits outside the disk (a bug) counts the message `unrecorded` and is logged."""
@@ -455,7 +455,7 @@ class BackgroundRecorder:
         self.max_pending_bytes = max_pending_bytes
         self.poll_s = poll_s
         self._cond = threading.Condition()
-        self._queue: deque[tuple[str, bytes, int | None, ChannelSchema | None]] = deque()
+        self._queue: deque[tuple[str, bytes, int, ChannelSchema | None]] = deque()
         self._pending_bytes = 0
         self._closing = False
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
@@ -491,9 +491,6 @@ class BackgroundRecorder:
             self._queue.append((topic, data, stamp, schema))
             self._pending_bytes += len(data)
             self._cond.notify_all()
-
-    def maybe_flush(self) -> None:
-        """Nothing to do: the thread flushes."""
 
     def _run(self) -> None:
         while True:

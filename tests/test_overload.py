@@ -28,6 +28,7 @@ pytestmark = pytest.mark.slow
 AGENTS = [f"a{i:02d}" for i in range(20)]
 MESSAGES = 5000
 TRACKS = 256  # per batch: a batch takes the ego far longer to validate than the publisher to put it
+COV = np.diag([0.01, 0.01, 0.04])  # on every track: its check is most of a batch's validation (28 kB a batch)
 
 
 def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int], int]:
@@ -49,7 +50,7 @@ def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int],
         with open_session(BusConfig(connect=[endpoint])) as s, open_session(BusConfig(connect=[endpoint])) as q:
             wait_until(lambda: query_health(q, "ov") is not None, 60.0, "the ego's health queryable")
             pubs = [reliable_publisher(s, keys.tracks("ov", a)) for a in AGENTS]
-            tracks = [Track(i, np.array([0.1 * i, 0.0, 5.0]), np.zeros(3), None, True) for i in range(TRACKS)]
+            tracks = [Track(i, np.array([0.1 * i, 0.0, 5.0]), np.zeros(3), COV, True) for i in range(TRACKS)]
             base = tick_of(time.time())
             payloads = [encode(TrackBatch(Header(AGENTS[i % len(AGENTS)], i // len(AGENTS), base + i // len(AGENTS),
                                                  time.time()), tracks)) for i in range(MESSAGES)]
@@ -62,7 +63,7 @@ def flood_and_stop(tmp_path: Path, stop_drain_s: float) -> tuple[dict[str, int],
                 # every batch has arrived (queued) and the ego is still working through them
                 return h is not None and h.counters.get("queued", 0) == MESSAGES and "behind: " in h.status
 
-            # the 5000 batches are about 47 MB; on a busy machine their receipt alone may take over 10 s
+            # the 5000 batches are about 140 MB; on a busy machine their receipt alone may take over 10 s
             try:
                 wait_until(behind, 30.0, "a health status saying the ego is behind, with every batch received")
             except AssertionError as exc:

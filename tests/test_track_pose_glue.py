@@ -87,8 +87,9 @@ def test_all_cameras_snapshot_at_once_as_each_alone() -> None:
         for cam, b in batches.items():
             assert same_snapshot(together[cam], snapshot_of(b, 0.3)), cam
     assert len(snapshots_of(site, 0.3)["cam3"].ids) == 15 and len(snapshots_of(site, 0.3)["cam7"].ids) == 0
-    # an id beyond what the one pass takes (2^31) sends every camera through snapshot_of: the same result
-    site["cam2"].tracks[0] = Track(2**40, np.ones(3), np.zeros(3), None, True)
+    # an id beyond what the one pass takes (2^53: sanitized reads ids as floats) sends every camera through
+    # snapshot_of: the same result
+    site["cam2"].tracks[0] = Track(2**60 + 1, np.ones(3), np.zeros(3), None, True)
     together = snapshots_of(site, 0.3)
     assert all(same_snapshot(together[c], snapshot_of(b, 0.3)) for c, b in site.items())
 

@@ -101,10 +101,10 @@ class PendingForecasts:
         (12, C), the same for all. A tick's forecasts (distinct gids) are kept in a few array operations when
         the rows they need are free or can be grown; otherwise (evictions, a gid twice) one by one."""
         new = [g for g in gids if g not in self.rows]
-        if len(set(gids)) == len(gids) and min(obs_ticks, default=0) >= 0:
-            while len(new) > len(self.free) and len(self.obs) < self.max_rows:
-                self._grow()  # as `add` grows, and the rows are taken in the same order
-        if len(new) > len(self.free) or len(set(gids)) != len(gids) or min(obs_ticks, default=0) < 0:
+        plain = len(set(gids)) == len(gids) and min(obs_ticks, default=0) >= 0  # distinct gids, valid ticks
+        while plain and len(new) > len(self.free) and len(self.obs) < self.max_rows:
+            self._grow()  # as `add` grows, and the rows are taken in the same order
+        if not plain or len(new) > len(self.free):
             for i, (g, t) in enumerate(zip(gids, obs_ticks, strict=True)):
                 self.add(g, t, means[i], covs[i], radii)
             return

@@ -93,16 +93,8 @@ class TrackSnapshot:
             if n == 0 or p.shape != (n, 3) or c.shape != (n, 3, 3) or not np.issubdtype(i.dtype, np.number):
                 return TrackSnapshot.empty()
             fi = np.asarray(i, dtype=float)
-            ok = np.isfinite(fi) & (np.abs(fi) < 2.0**62) & (fi == np.round(fi))
-            ok &= np.isfinite(p).all(axis=1) & np.isfinite(c).all(axis=(1, 2))
-            i, p, c = fi[ok].astype(np.int64), p[ok], c[ok]
-            _, first = np.unique(i, return_index=True)
-            keep = np.sort(first)
-            i, p, c = i[keep], p[keep], c[keep]
-            c = 0.5 * (c + np.swapaxes(c, 1, 2))
-            if len(c) and not _all_above_floor(c):
-                lam, vec = np.linalg.eigh(c)
-                c = (vec * np.maximum(lam, MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
+            rows = np.flatnonzero(np.isfinite(fi) & (np.abs(fi) < 2.0**62) & (fi == np.round(fi)))
+            _, i, p, c = sanitized_rows(np.zeros(len(rows), np.int64), fi[rows].astype(np.int64), p[rows], c[rows])
             return TrackSnapshot(i, p, c, True)
         except (TypeError, ValueError, OverflowError, np.linalg.LinAlgError):
             return TrackSnapshot.empty()
@@ -118,9 +110,25 @@ def above_floor(c: np.ndarray) -> np.ndarray:
     return (a > 0) & (m2 > 0) & (det > 0)
 
 
-def _all_above_floor(c: np.ndarray) -> bool:
-    """Whether every symmetric c (n, 3, 3) is `above_floor`."""
-    return bool(above_floor(c).all())
+def sanitized_rows(group: np.ndarray, ids: np.ndarray, positions: np.ndarray, covariances: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows of several snapshots at once, as `TrackSnapshot.sanitized` keeps those of one: `group` (n,)
+    int64, each row's snapshot (non-decreasing), `ids` (n,) int64, `positions` (n, 3), `covariances`
+    (n, 3, 3). Rows with a non-finite number are dropped, and repeated ids of a snapshot (its first is kept);
+    covariances are symmetrised, and in a snapshot where one has an eigenvalue at or below MIN_VAR all are
+    floored there. Returns the rows kept, in their order: (group, ids, positions, covariances)."""
+    ok = np.flatnonzero(np.isfinite(positions).all(axis=1) & np.isfinite(covariances).all(axis=(1, 2)))
+    order = ok[np.lexsort((ids[ok], group[ok]))]  # stable: a repeated id's rows keep their order
+    first = np.ones(len(order), bool)
+    first[1:] = (group[order][1:] != group[order][:-1]) | (ids[order][1:] != ids[order][:-1])
+    keep = np.sort(order[first])
+    g, i, p, c = group[keep], ids[keep], positions[keep], covariances[keep]
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    low = np.isin(g, g[~above_floor(c)])
+    if low.any():
+        lam, vec = np.linalg.eigh(c[low])
+        c[low] = (vec * np.maximum(lam, MIN_VAR)[:, None, :]) @ np.swapaxes(vec, 1, 2)
+    return g, i, p, c
 
 
 @dataclass(frozen=True, eq=False)

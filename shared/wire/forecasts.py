@@ -266,7 +266,7 @@ def _wire(batch: ForecastBatch, check: bool, floats_as_repr: bool = False) -> Fo
             problems += _out_of(np.array(coverages), 0.0, 1.0, "regions.coverages", shape=(None,), open_ends=True)
             if not 0 <= int(g.updates) <= COUNT_MAX:
                 problems.append(f"regions.updates: {g.updates!r}")
-        regions = RegionsWire(lay(list(coverages), np.array(coverages)), bool(g.online), int(g.updates),
+        regions = RegionsWire(lay(coverages, np.array(coverages)), bool(g.online), int(g.updates),
                               lay(scales.tolist(), scales))
     if check:
         problems += _batch_fields(batch)

@@ -46,6 +46,26 @@ def test_fit_cv_train_eval_chain(eth_ucy_dir: Path, tmp_path: Path, capsys: pyte
     assert {"calibrated", "constant_velocity", "raw", "spread_only", "best_of"} <= set(scores)
     assert scores["constant_velocity"]["ade"] > 0 and (tmp_path / "eval" / "figures" / "zara1.png").stat().st_size > 0
 
+    # a compact shape trained the same way, scored beside the first by --versus: the same figures as its own run
+    compact = tmp_path / "compact"
+    assert coop(["train", "--data", str(eth_ucy_dir), "--fold", "zara1", "--epochs", "1", "--max-windows", "300",
+                 "--hidden", "16", "--embed", "16", "--layers", "1", "--decoder-stride", "2",
+                 "--calibration-samples", "5", "--out-dir", str(compact), "--checkpoint-dir", str(tmp_path / "ck2")]) == 0
+    card = json.loads((compact / "zara1.card.json").read_text())
+    assert (card["config"]["layers"], card["config"]["stride"]) == (1, 2)
+    common = ["--data", str(eth_ucy_dir), "--fold", "zara1", "--samples", "5", "--best-of", "0", "--max-windows", "50",
+              "--threads", "1"]
+    assert coop(["eval", *common, "--models-dir", str(tmp_path), "--versus", str(compact),
+                 "--out-dir", str(tmp_path / "versus")]) == 0
+    out = capsys.readouterr().out
+    assert f"| scene | {tmp_path} ADE/FDE" in out and f"| {compact} ADE/FDE" in out
+    assert coop(["eval", *common, "--models-dir", str(compact), "--out-dir", str(tmp_path / "alone")]) == 0
+    beside = json.loads((tmp_path / "versus" / "EVAL.json").read_text())["zara1"]
+    alone = json.loads((tmp_path / "alone" / "EVAL.json").read_text())["zara1"]["scores"]
+    assert beside["versus"][str(compact)]["calibrated"] == alone["calibrated"]
+    ade = alone["calibrated"]["ade"]
+    assert f"| zara1 | {beside['scores']['calibrated']['ade']:.3f}/" in out and f"| {ade:.3f}/" in out
+
 
 def test_bench_forecast_times_shipped_and_naive(capsys: pytest.CaptureFixture[str]) -> None:
     assert coop(["bench-forecast", "--model", str(MODELS_DIR / "default.pt"), "--peds", "1", "3", "--samples", "2",

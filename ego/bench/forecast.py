@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -43,7 +44,11 @@ class OneBatchModel(LstmEncoderDecoder):
     """The formulation shipped before the row blocks: batch-major LSTMs over all P x N rows at once, the
     embedding expanded to the rows by a copy, one `torch.rand` call per dropout mask (the same random
     stream as `dropout_masks`). Same weights and state dict as `LstmEncoderDecoder`: the reference the
-    blocked module is tested and timed against."""
+    blocked module is tested and timed against. Always the paper's shape (two layers on each side)."""
+
+    if TYPE_CHECKING:  # for the type checker only: TorchScript reads class annotations and knows no module types
+        enc2: torch.nn.LSTM
+        dec2: torch.nn.LSTM
 
     def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1) -> None:
         super().__init__(hidden, embed, dropout)

@@ -23,7 +23,7 @@ from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.regions import regions_for_model
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import FOLDS
-from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table
+from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table, versus_table
 from ego.training.noise_eval import noise_fold, noise_table
 from ego.training.online_eval import online_fold, online_table
 from shared.errors import ConfigError
@@ -56,7 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="instead: score on the test windows clean and with M m of observation noise smoothed as "
                              "the ego smooths it, the models of --models-dir and of each --versus folder side by side")
     parser.add_argument("--versus", type=Path, action="append", default=[], metavar="DIR",
-                        help="--obs-noise: another folder of <fold>.pt to score beside --models-dir (repeatable)")
+                        help="another folder of <fold>.pt (and regions fits) scored on the same windows beside --models-dir, "
+                             "in a table of its own (and with --obs-noise beside it there; repeatable)")
     parser.add_argument("--split", choices=("test", "val"), default="test",
                         help="--online: the split streamed (val: to choose --gamma without the test scenes)")
 
@@ -85,14 +86,14 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, dict[str, object]] = {}
     for fold in folds:
         results[fold] = evaluate_fold(args.data, args.models_dir, fold, args.samples, args.best_of, args.seed,
-                                      args.max_windows, args.out_dir / "figures" / f"{fold}.png")
+                                      args.max_windows, args.out_dir / "figures" / f"{fold}.png", args.versus)
         print(f"{fold}: {results[fold]['windows']} windows in {results[fold]['seconds']} s", flush=True)
         ab = results[fold].get("social_ablation")
         if isinstance(ab, dict):
             w, h = ab["neighbours"], ab["hidden"]
             print(f"{fold}: social, dropout off: ADE/FDE {w['ade']:.3f}/{w['fde']:.3f} with neighbours, "
                   f"{h['ade']:.3f}/{h['fde']:.3f} with them hidden", flush=True)
-    table = markdown_table(results, args.samples) + regions_table(results)
+    table = markdown_table(results, args.samples) + regions_table(results) + versus_table(results, args.models_dir)
     print(table)
     (args.out_dir / f"{args.name}.md").write_text(table)
     (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")

@@ -55,6 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (default %(default)s)")
     parser.add_argument("--hidden", type=int, default=d.hidden, help="LSTM hidden size")
     parser.add_argument("--embed", type=int, default=d.embed, help="input embedding size")
+    parser.add_argument("--layers", type=int, choices=(1, 2), default=d.layers,
+                        help="LSTM layers on each side (default %(default)s, the paper's)")
+    parser.add_argument("--decoder-stride", type=int, choices=(1, 2, 3, 4, 6, 12), default=d.stride,
+                        help="forecast steps each decoder step emits (default %(default)s; 2 halves the decoder)")
     parser.add_argument("--dropout", type=float, default=d.dropout, help="dropout probability p")
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the initial weights and the batches (default %(default)s)")
     parser.add_argument("--patience", type=int, default=d.patience,
@@ -98,12 +102,15 @@ def run(args: argparse.Namespace) -> int:
                       dropout=args.dropout, seed=args.seed, patience=args.patience, mirror=not args.no_mirror,
                       schedule=args.schedule, beta=args.beta,
                       mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema,
-                      obs_noise=args.obs_noise, obs_noise_uniform=args.obs_noise_uniform)
+                      obs_noise=args.obs_noise, obs_noise_uniform=args.obs_noise_uniform,
+                      layers=args.layers, stride=args.decoder_stride)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if not 0.0 <= args.obs_noise <= 1.0:
         raise ConfigError(f"coop train --obs-noise: expected 0 to 1 m, got {args.obs_noise}")
     if args.kind == "social":
+        if (args.layers, args.decoder_stride) != (2, 1):
+            raise ConfigError("coop train --kind social: --layers and --decoder-stride are for the LSTM")
         if args.obs_noise:
             raise ConfigError("coop train --kind social: --obs-noise is for the LSTM (its neighbours' windows "
                               "would need the same noise)")

@@ -5,7 +5,9 @@ of the predictive mean, Gaussian NLL per step and 1/2-sigma ellipse coverage, be
 baseline (`cv_<fold>.json`) on the same windows, and best-of-K as an oracle. When `social_<fold>.pt` exists,
 the social forecaster is scored on the same windows too, each window with its neighbours from the scene
 (`scene_windows`: the other pedestrians over the same 8 observed frames). `markdown_table` lays the folds
-out as the per-scene table (with the social columns when every fold has them).
+out as the per-scene table (with the social columns when every fold has them). Folders given as `versus` have
+their own `<fold>.pt` (and regions fit) scored on the same windows with the same samples; `versus_table`
+puts every folder's model beside constant velocity.
 """
 
 from __future__ import annotations
@@ -79,17 +81,19 @@ def neighbour_ablation(module: torch.jit.ScriptModule, obs: np.ndarray, neighbou
 
 
 def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of: int, seed: int,
-                  max_windows: int, figure: Path) -> dict[str, object]:
+                  max_windows: int, figure: Path, versus: list[Path] | None = None) -> dict[str, object]:
     """Scores of `models_dir`/<fold>.pt (`samples` MC-dropout samples per window, best-of-`best_of`), of
     social_<fold>.pt if present (as `social`, and its `social_ablation`) and of
     cv_<fold>.json (beside the models, else the shipped one) on the test windows of `fold` (at most `max_windows`, 0: all, a `seed`ed subset), and a
-    PNG of four example forecasts at `figure`. Returns {windows, samples, scores, seconds}."""
+    PNG of four example forecasts at `figure`. Each folder of `versus` has its <fold>.pt scored on the same
+    windows (`versus`: {folder: scores}, as `scores` without best-of). Returns {windows, samples, scores,
+    seconds[, social, social_ablation, versus]}."""
     t0 = time.perf_counter()
     model_path = models_dir / f"{fold}.pt"
     cv_path = models_dir / f"cv_{fold}.json"
     if not cv_path.is_file():  # the CV fit depends on the fold's data only: the shipped one serves any models_dir
         cv_path = MODELS_DIR / f"cv_{fold}.json"
-    for p in (model_path, cv_path):
+    for p in (model_path, cv_path, *(d / f"{fold}.pt" for d in versus or [])):
         if not p.is_file():
             raise ConfigError(f"{p}: missing (run `coop train --fold {fold}` and `coop fit-cv`)")
     module = load_torchscript(model_path)
@@ -113,11 +117,14 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
         cv_d2 = mahalanobis_sq(cv_means, cv_covs, truth)
         scores["regions"]["cv_gaussian"] = {f"{p:.4f}": float(np.mean(cv_d2 <= r * r))
                                             for p, r in zip(FIT_COVERAGES, gaussian_radii(FIT_COVERAGES)[0])}
+    other = {str(d): model_scores(d / f"{fold}.pt", test.obs, truth, samples, seed) for d in versus or []}
     if scene is not None:
         social = load_torchscript(social_path)
         s_drawn = sample_scene_windows(social, scene.windows.obs, scene.neighbours, scene.mask, samples, seed)
         s_scale = social.cov_scale.numpy().astype(np.float64)
     result: dict[str, object] = {"windows": len(test), "samples": samples, "scores": scores}
+    if other:
+        result["versus"] = other
     if scene is not None:
         result["social"] = score_samples(s_drawn, truth, s_scale, best_of)
         result["social_ablation"] = neighbour_ablation(social, scene.windows.obs, scene.neighbours, scene.mask, truth)
@@ -127,6 +134,70 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
     plot_examples(figure, f"{fold}: {samples} MC-dropout samples, calibrated", test.obs[pick],
                   truth[pick], means[pick], covs[pick], cv_means[pick])
     return result
+
+
+def model_scores(path: Path, obs: np.ndarray, truth: np.ndarray, samples: int, seed: int) -> dict[str, Any]:
+    """The scores of the model file `path` on windows `obs` (W, 8, 4) against `truth` (W, 12, 2), as
+    `evaluate_fold` scores its own (no best-of), with its regions' scores when it has a fit."""
+    module = load_torchscript(path)
+    drawn = sample_windows(module, obs, samples, seed)
+    scale = module.cov_scale.numpy().astype(np.float64)
+    scores: dict[str, Any] = dict(score_samples(drawn, truth, scale, 0))
+    regions = regions_for_model(path)
+    if regions is not None:
+        means, covs = predictive_from_samples(drawn, False, scale)
+        scores["regions"] = region_scores(means, covs, truth, regions)
+    return scores
+
+
+def versus_table(results: dict[str, dict[str, object]], models_dir: Path) -> str:
+    """Every folder's fold model beside constant velocity on the same windows: ADE/FDE, NLL, 1σ/2σ coverage of
+    the Gaussian and how many of the five calibrated region levels lie within ±3 % (with the regions' NLL),
+    per scene and averaged; "" without `versus` folders."""
+    first = next(iter(results.values()))
+    if "versus" not in first:
+        return ""
+    others = first["versus"]
+    assert isinstance(others, dict)
+    dirs = [str(models_dir), *others]
+    head = "| scene | " + " | ".join(f"{d} ADE/FDE, NLL, cov 1σ/2σ, regions ±3 % (NLL)" for d in dirs) + \
+        " | CV ADE/FDE, NLL, cov 1σ/2σ |"
+    rows = [head, "|---|" + "---|" * (len(dirs) + 1)]
+    acc: dict[int, list[list[float]]] = {}
+    for fold, r in results.items():
+        own = r["scores"]
+        assert isinstance(own, dict)
+        vs = r["versus"]
+        assert isinstance(vs, dict)
+        cells = []
+        for i, s in enumerate([own, *(vs[d] for d in dirs[1:])]):
+            c = s["calibrated"]
+            g = s.get("regions")
+            within = (sum(abs(g["calibrated"][f"{p:.4f}"] - p) <= 0.03 for p in FIT_COVERAGES) if g else float("nan"))
+            v = [c["ade"], c["fde"], c["nll"], c["cov1"], c["cov2"], within, g["nll"] if g else float("nan")]
+            acc.setdefault(i, []).append(v)
+            cells.append(_versus_cell(v))
+        cv = own["constant_velocity"]
+        v = [cv["ade"], cv["fde"], cv["nll"], cv["cov1"], cv["cov2"]]
+        acc.setdefault(len(dirs), []).append(v)
+        rows.append(f"| {fold} | " + " | ".join(cells) + f" | {_versus_cell(v)} |")
+    if len(results) > 1:
+        means = [np.mean(np.array(acc[i])[:, :5], axis=0).tolist() for i in range(len(dirs) + 1)]
+        totals = [f"{int(np.nansum(np.array(acc[i])[:, 5]))} of {5 * len(results)}" for i in range(len(dirs))]
+        rows.append("| **avg** | " + " | ".join(_versus_cell(m[:5], total) for m, total in zip(means, totals))
+                    + f" | {_versus_cell(means[-1])} |")
+    return ("\nEvery folder's model on the same windows with the same samples (`coop eval --versus DIR`).\n\n"
+            + "\n".join(rows) + "\n")
+
+
+def _versus_cell(v: list[float], total: str = "") -> str:
+    """ADE/FDE, NLL, cov 1σ/2σ[, regions within ±3 % (regions NLL)] of one model on one scene."""
+    text = f"{v[0]:.3f}/{v[1]:.3f}, {v[2]:.3f}, {100 * v[3]:.1f}/{100 * v[4]:.1f} %"
+    if total:
+        return text + f", {total}"
+    if len(v) > 5:
+        return text + (f", {int(v[5])} of 5 ({v[6]:.3f})" if v[5] == v[5] else ", –")
+    return text
 
 
 def region_scores(means: np.ndarray, covs: np.ndarray, truth: np.ndarray, regions: Regions) -> dict[str, Any]:

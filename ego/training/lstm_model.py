@@ -2,7 +2,10 @@
 
 Encoder: Linear embedding of {x, y, u, v} -> LSTM -> LSTM (8 steps). Decoder: LSTM -> LSTM (12 steps) fed the
 encoded vector, started from the encoder's states, then a Linear head giving per step a mean offset from
-constant velocity and a Cholesky factor of the 2x2 covariance. ReLU and dropout follow every layer. Dropout
+constant velocity and a Cholesky factor of the 2x2 covariance. `layers=1` keeps one LSTM on each side;
+`stride=k` lets each decoder step emit k forecast steps (12 / k decoder steps, a head k times as wide): the
+cost of a call is nearly proportional to the LSTM steps it runs, 40 for the paper's shape, 14 for 1 layer
+with stride 2. ReLU and dropout follow every layer. Dropout
 is explicit, one mask per sequence shared over its time steps (variational RNN dropout), and switchable
 by a flag so it stays on at inference (MC dropout), unlike `nn.LSTM(dropout=)`. The module canonicalises its input (origin at the last observed position, +x along
 the observed displacement) and maps its outputs back, so callers use any 2-D frame.
@@ -79,19 +82,29 @@ class LstmEncoderDecoder(nn.Module):
     the state dict: files exported by older code load into this module unchanged.
     """
 
-    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1, chunk_rows: int = 2048) -> None:
+    __constants__ = ["layers", "stride"]
+
+    def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1, chunk_rows: int = 2048,
+                 layers: int = 2, stride: int = 1) -> None:
         super().__init__()
+        if layers not in (1, 2):
+            raise ValueError(f"layers must be 1 or 2, got {layers}")
+        if stride < 1 or PRED_STEPS % stride:
+            raise ValueError(f"stride must divide {PRED_STEPS}, got {stride}")
         self.hidden = hidden
         self.embed_size = embed
         self.p = dropout
         self.chunk_rows = chunk_rows
+        self.layers = layers
+        self.stride = stride
         self.step_s = STEP_S  # s between grid ticks: TorchScript keeps module attributes, not globals
         self.embed = nn.Linear(4, embed)
         self.enc1 = nn.LSTM(embed, hidden)
-        self.enc2 = nn.LSTM(hidden, hidden)
+        # the second layers exist only in the paper's shape (layers=2): a 1-layer file holds no unused weights
+        self.enc2 = nn.LSTM(hidden, hidden) if layers == 2 else None
         self.dec1 = nn.LSTM(hidden, hidden)
-        self.dec2 = nn.LSTM(hidden, hidden)
-        self.head = nn.Linear(hidden, 5)
+        self.dec2 = nn.LSTM(hidden, hidden) if layers == 2 else None
+        self.head = nn.Linear(hidden, 5 * stride)
         # per-step scale of the predictive covariance, fitted on validation data (1 = uncalibrated)
         self.register_buffer("cov_scale", torch.ones(PRED_STEPS))
 
@@ -109,9 +122,9 @@ class LstmEncoderDecoder(nn.Module):
         k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(12, 1, 1)
         cv = x[:, -1, 2:4].unsqueeze(0) * (k * self.step_s)  # (12, B, 2)
         if drop:
-            masks = dropout_masks(rows, self.embed_size, self.hidden, self.p, x.dtype, x.device)
+            masks = dropout_masks(rows, self.embed_size, self.hidden, self.p, x.dtype, x.device, 2 * self.layers)
             e_mask = masks[: rows * self.embed_size].view(rows, self.embed_size)
-            h_mask = masks[rows * self.embed_size :].view(4, rows, self.hidden)
+            h_mask = masks[rows * self.embed_size :].view(2 * self.layers, rows, self.hidden)
         else:
             e_mask = torch.empty(0, dtype=x.dtype, device=x.device)
             h_mask = e_mask
@@ -132,26 +145,31 @@ class LstmEncoderDecoder(nn.Module):
         `e_mask` (W * N, E) and `h_mask` (4, W * N, H) already scaled by 1 / (1 - p) (unused unless
         `drop`). Returns (W * N, 12, 5) canonical (a transposed view)."""
         z, h1, c1, h2, c2 = self.encode(e, e_mask, h_mask, n_samples, drop)
-        d1, _ = self.dec1(z.expand(12, z.shape[0], self.hidden), (h1, c1))
+        d1, _ = self.dec1(z.expand(12 // self.stride, z.shape[0], self.hidden), (h1, c1))
         return self.decode_rest(F.relu(d1), h2, c2, cv, h_mask, n_samples, drop)
 
     def encode(self, e: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor, n_samples: int,
                drop: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The encoders of `block`: the encoded vector z (W * N, H) and both encoders' final (h, c)."""
+        """The encoders of `block`: the encoded vector z (W * N, H) and both encoders' final (h, c) (with one
+        layer, the second pair repeats the first: unused)."""
         t, w, f = e.shape
         rows = w * n_samples
         if drop:  # the product broadcasts the window's embedding over its samples: no expanded copy
             xin = (e.unsqueeze(2) * e_mask.view(1, w, n_samples, f)).view(t, rows, f)
         else:
             xin = e.unsqueeze(2).expand(t, w, n_samples, f).reshape(t, rows, f)
-        o1, (h1, c1) = self.enc1(xin)
-        o1 = F.relu(o1)
-        if drop:
-            o1 = o1 * h_mask[0]
-        _, (h2, c2) = self.enc2(o1)
+        if self.enc2 is None:
+            _, (h1, c1) = self.enc1(xin)
+            h2, c2 = h1, c1
+        else:
+            o1, (h1, c1) = self.enc1(xin)
+            o1 = F.relu(o1)
+            if drop:
+                o1 = o1 * h_mask[0]
+            _, (h2, c2) = self.enc2(o1)
         z = F.relu(h2[0])
         if drop:
-            z = z * h_mask[1]
+            z = z * h_mask[self.layers - 1]
         return z, h1, c1, h2, c2
 
     def decode_rest(self, d1: torch.Tensor, h2: torch.Tensor, c2: torch.Tensor, cv: torch.Tensor,
@@ -160,13 +178,19 @@ class LstmEncoderDecoder(nn.Module):
         encoder 2's state) and the head, to (W * N, 12, 5) canonical (a transposed view)."""
         rows = d1.shape[1]
         w = cv.shape[1]
+        if self.dec2 is None:
+            d2 = d1
+        else:
+            if drop:
+                d1 = d1 * h_mask[2]
+            d2, _ = self.dec2(d1, (h2, c2))
+            d2 = F.relu(d2)
         if drop:
-            d1 = d1 * h_mask[2]
-        d2, _ = self.dec2(d1, (h2, c2))
-        d2 = F.relu(d2)
-        if drop:
-            d2 = d2 * h_mask[3]
-        out = self.head(d2)  # (12, rows, 5)
+            d2 = d2 * h_mask[2 * self.layers - 1]
+        out = self.head(d2)  # (12 / stride, rows, 5 * stride)
+        if self.stride > 1:  # decoder step j emits forecast steps j * stride .. j * stride + stride - 1
+            k = out.shape[0]
+            out = out.view(k, rows, self.stride, 5).transpose(1, 2).reshape(12, rows, 5)
         # mean = constant-velocity extrapolation + learned offset; covariance from a Cholesky factor
         mean = (out[..., 0:2].view(12, w, n_samples, 2) + cv.unsqueeze(2)).view(12, rows, 2)
         la = torch.exp(out[..., 2].clamp(-7.0, 4.0))
@@ -206,12 +230,13 @@ class LstmEncoderDecoder(nn.Module):
 
 
 def dropout_masks(rows: int, embed: int, hidden: int, p: float, dtype: torch.dtype,
-                  device: torch.device) -> torch.Tensor:
+                  device: torch.device, hidden_masks: int = 4) -> torch.Tensor:
     """Every variational dropout mask of one pass (Gal & Ghahramani 2016, the RNN dropout MC dropout is
     grounded on: one mask per sequence, shared by its time steps), flat: rows x `embed` for the embedding,
-    then 4 x rows x `hidden` (encoder 1's output, the encoded vector, decoder 1, decoder 2). Kept units
-    are 1 / (1 - p), dropped ones 0. One `torch.rand` call, the same stream as one call per mask in turn."""
-    u = torch.rand(rows * (embed + 4 * hidden), dtype=dtype, device=device)
+    then `hidden_masks` x rows x `hidden` (two layers: encoder 1's output, the encoded vector, decoder 1,
+    decoder 2; one layer: the encoded vector, decoder 1). Kept units are 1 / (1 - p), dropped ones 0. One
+    `torch.rand` call, the same stream as one call per mask in turn."""
+    u = torch.rand(rows * (embed + hidden_masks * hidden), dtype=dtype, device=device)
     return (u >= p) * (1.0 / (1.0 - p))  # bool x float: the kept units in one pass
 
 

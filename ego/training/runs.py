@@ -71,7 +71,7 @@ def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoi
     log(f"{len(tr)} train / {len(va)} val windows ({described}); {asdict(cfg)}")
     train_xy, val_xy, inputs = training_tensors(tr, va, cfg)
     torch.manual_seed(cfg.seed)
-    model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
+    model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout, layers=cfg.layers, stride=cfg.stride)
     state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log, inputs=inputs)
     if calibration_samples > 0:
         scale = fit_cov_scale(model, *val_xy, n_samples=calibration_samples, seed=cfg.seed)

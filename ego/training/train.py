@@ -45,6 +45,8 @@ class TrainConfig:
     ema: float = 0.0  # decay per step of an exponential moving average of the weights, validated and kept; 0 = off
     obs_noise: float = 0.0  # m per axis: train on smoothed noisy observed windows (ego/training/obs_noise.py); 0 = clean
     obs_noise_uniform: bool = False  # each window's noise drawn uniformly up to obs_noise instead of obs_noise
+    layers: int = 2  # LSTM layers per side (the paper's 2, or 1)
+    stride: int = 1  # forecast steps per decoder step (a divisor of 12)
 
 
 @dataclass
@@ -268,9 +270,20 @@ def export_torchscript(model: torch.nn.Module, path: Path) -> None:
 def eager_from_torchscript(path: Path) -> LstmEncoderDecoder:
     """The same weights as a plain eager module (for the naive-runtime benchmark and for fine-tuning)."""
     scripted = load_torchscript(path)
-    model = LstmEncoderDecoder(int(scripted.hidden), int(scripted.embed_size), float(scripted.p))
+    model = LstmEncoderDecoder(int(scripted.hidden), int(scripted.embed_size), float(scripted.p),
+                               layers=model_layers(scripted), stride=model_stride(scripted))
     model.load_state_dict(scripted.state_dict())
     return model.eval()
+
+
+def model_layers(scripted: torch.nn.Module) -> int:
+    """LSTM layers per side of a TorchScript LSTM file (files from before `layers` existed have 2)."""
+    return int(getattr(scripted, "layers", 2))
+
+
+def model_stride(scripted: torch.nn.Module) -> int:
+    """Forecast steps per decoder step of a TorchScript LSTM file (files from before `stride` existed: 1)."""
+    return int(getattr(scripted, "stride", 1))
 
 
 def reexport_torchscript(path: Path) -> LstmEncoderDecoder:

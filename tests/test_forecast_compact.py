@@ -14,7 +14,7 @@ from torch import nn
 
 from ego.bench.forecast import script
 from ego.forecast.lstm_runtime import load_torchscript
-from ego.training.lstm_model import LstmEncoderDecoder, to_canonical
+from ego.training.lstm_model import LstmEncoderDecoder, to_canonical, windows_per_block
 from ego.training.train import eager_from_torchscript, export_torchscript, reexport_torchscript
 from tests.test_forecast_model import walks
 
@@ -125,3 +125,36 @@ def test_a_file_from_before_the_shapes_loads_as_the_paper_shape(tmp_path: Path) 
         b = torch.jit.script(eager).predictive(obs, 7, False)
     assert torch.equal(a, b)
     np.testing.assert_array_equal(a.numpy(), b.numpy())
+
+
+def test_blocks_are_even_multiples_of_the_tasks_and_cover_every_window() -> None:
+    assert windows_per_block(1000, 20, 2048, 2) == 100  # 20000 rows: 10 blocks of 100 windows
+    assert windows_per_block(32, 100, 2048, 2) == 16  # 3200 rows: 2 blocks (one would hold 1152 rows more)
+    assert windows_per_block(32, 100, 2048, 1) == 16  # one task: as many blocks as 2048-row ones, evened out
+    assert windows_per_block(1, 100, 2048, 2) == 1  # one window cannot be split
+    assert windows_per_block(3, 1, 2048, 2) == 2  # 3 windows in 2 blocks (2 + 1)
+    for windows in range(1, 60):
+        for n, chunk, tasks in ((1, 8, 2), (7, 16, 3), (20, 2048, 2), (5, 3, 1)):
+            per = windows_per_block(windows, n, chunk, tasks)
+            least = -(-windows * n // chunk)  # blocks of chunk rows at most
+            assert 1 <= per <= -(-windows // min(windows, least))  # split at least as finely as the chunks ask
+            assert per <= -(-windows // min(windows, tasks))  # split at least as finely as the tasks ask
+            assert (per - 1) * n < chunk or per == 1  # one window fewer would fit in a chunk
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("layers,stride", [(2, 1), (1, 2)])
+def test_parallel_blocks_give_the_samples_of_one_task(layers: int, stride: int) -> None:
+    # the blocks of a call, run as 1, 2 or 3 TorchScript tasks, cut the same masks from the same draw: the
+    # same samples, bit for bit
+    torch.manual_seed(0)
+    m = script(LstmEncoderDecoder(hidden=8, embed=6, dropout=0.3, chunk_rows=10, layers=layers, stride=stride).eval())
+    obs = torch.as_tensor(walks(7, seed=1))
+    outs = []
+    for tasks in (1, 2, 3):
+        m.tasks = tasks
+        torch.manual_seed(5)
+        outs.append(m.predictive(obs, 4, False))
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    torch.manual_seed(6)
+    assert not torch.equal(m.predictive(obs, 4, False), outs[0])

@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
             model = reexport_torchscript(path)
             after = load_torchscript(path).deterministic(obs)
         dev = float((after - before).abs().max())
-        print(f"{path}: hidden {model.hidden}, embed {model.embed_size}, p {model.p}; deterministic max |new - old| "
+        print(f"{path}: hidden {model.hidden}, embed {model.embed_size}, p {model.p}, layers {model.layers}, stride "
+              f"{model.stride}; deterministic max |new - old| "
               f"{dev:.2e}")
     return 0

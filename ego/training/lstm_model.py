@@ -78,14 +78,16 @@ class LstmEncoderDecoder(nn.Module):
 
     The LSTMs run time-major (T, rows, F), the layout of the CPU's fused (oneDNN) kernel, so no transposes go
     in or out of them; `chunk_rows` bounds the rows run through the network at once (whole windows, each
-    with all its samples), which keeps one block's activations in the CPU's L2 cache. Neither is part of
-    the state dict: files exported by older code load into this module unchanged.
+    with all its samples), which keeps one block's activations in the CPU's L2 cache; the blocks, a multiple of
+    `tasks` of them when the call has enough windows, run as parallel TorchScript tasks (`torch.jit.fork`, on
+    torch's inter-op threads; a runtime may set `tasks` on a loaded file). None of these is part of the state
+    dict: files exported by older code load into this module unchanged.
     """
 
     __constants__ = ["layers", "stride"]
 
     def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1, chunk_rows: int = 2048,
-                 layers: int = 2, stride: int = 1) -> None:
+                 layers: int = 2, stride: int = 1, tasks: int = 2) -> None:
         super().__init__()
         if layers not in (1, 2):
             raise ValueError(f"layers must be 1 or 2, got {layers}")
@@ -95,6 +97,7 @@ class LstmEncoderDecoder(nn.Module):
         self.embed_size = embed
         self.p = dropout
         self.chunk_rows = chunk_rows
+        self.tasks = tasks
         self.layers = layers
         self.stride = stride
         self.step_s = STEP_S  # s between grid ticks: TorchScript keeps module attributes, not globals
@@ -128,14 +131,16 @@ class LstmEncoderDecoder(nn.Module):
         else:
             e_mask = torch.empty(0, dtype=x.dtype, device=x.device)
             h_mask = e_mask
-        per = max(1, self.chunk_rows // max(n_samples, 1))  # windows per block
-        out: list[torch.Tensor] = []
+        per = windows_per_block(b, n_samples, self.chunk_rows, self.tasks)
+        # the blocks run as parallel TorchScript tasks: oneDNN's LSTM uses one core per call at these sizes
+        futures: list[torch.jit.Future[torch.Tensor]] = []
         for w0 in range(0, b, per):
             w1 = min(b, w0 + per)
             r0 = w0 * n_samples
             r1 = w1 * n_samples
-            out.append(self.block(e[:, w0:w1], cv[:, w0:w1], e_mask[r0:r1] if drop else e_mask,
-                                  h_mask[:, r0:r1] if drop else h_mask, n_samples, drop))
+            futures.append(torch.jit.fork(self.block, e[:, w0:w1], cv[:, w0:w1], e_mask[r0:r1] if drop else e_mask,
+                                          h_mask[:, r0:r1] if drop else h_mask, n_samples, drop))
+        out = [torch.jit.wait(f) for f in futures]
         # contiguous as before: the aggregation's sums then add in the same order, to the last bit
         return torch.cat(out, 0) if len(out) > 1 else out[0].contiguous()
 
@@ -227,6 +232,18 @@ class LstmEncoderDecoder(nn.Module):
         s = self.core(x, n_samples, True).reshape(x.shape[0], n_samples, 12, 5)
         scale = self.cov_scale  # a buffer; nn.Module.__getattr__ types it Tensor | Module
         return params_from_canonical(aggregate(s, spread_only, scale), origin, cos, sin)  # type: ignore[arg-type]
+
+
+def windows_per_block(windows: int, n_samples: int, chunk_rows: int, tasks: int) -> int:
+    """Windows per block of a call of `windows` x `n_samples` rows: as many blocks as `chunk_rows`-row ones
+    would take, rounded up to a multiple of `tasks` (the TorchScript tasks that run them side by side) and
+    at most one per window, as even as whole windows allow (so a block may pass `chunk_rows` by less than a
+    window)."""
+    rows = windows * max(n_samples, 1)
+    blocks = max(1, (rows + chunk_rows - 1) // chunk_rows)
+    if tasks > 1:
+        blocks = min(windows, (blocks + tasks - 1) // tasks * tasks)
+    return max(1, (windows + blocks - 1) // blocks)
 
 
 def dropout_masks(rows: int, embed: int, hidden: int, p: float, dtype: torch.dtype,

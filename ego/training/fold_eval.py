@@ -183,7 +183,8 @@ def versus_table(results: dict[str, dict[str, object]], models_dir: Path) -> str
         rows.append(f"| {fold} | " + " | ".join(cells) + f" | {_versus_cell(v)} |")
     if len(results) > 1:
         means = [np.mean(np.array(acc[i])[:, :5], axis=0).tolist() for i in range(len(dirs) + 1)]
-        totals = [f"{int(np.nansum(np.array(acc[i])[:, 5]))} of {5 * len(results)}" for i in range(len(dirs))]
+        within = [np.array(acc[i])[:, 5] for i in range(len(dirs))]
+        totals = [f"{int(np.nansum(w))} of {5 * len(results)}" if np.all(np.isfinite(w)) else "–" for w in within]
         rows.append("| **avg** | " + " | ".join(_versus_cell(m[:5], total) for m, total in zip(means, totals))
                     + f" | {_versus_cell(means[-1])} |")
     return ("\nEvery folder's model on the same windows with the same samples (`coop eval --versus DIR`).\n\n"

@@ -147,7 +147,7 @@ class LstmEncoderDecoder(nn.Module):
     def block(self, e: torch.Tensor, cv: torch.Tensor, e_mask: torch.Tensor, h_mask: torch.Tensor,
               n_samples: int, drop: bool) -> torch.Tensor:
         """One block of W windows: embeddings `e` (8, W, E), constant-velocity means `cv` (12, W, 2), masks
-        `e_mask` (W * N, E) and `h_mask` (4, W * N, H) already scaled by 1 / (1 - p) (unused unless
+        `e_mask` (W * N, E) and `h_mask` (2 * layers, W * N, H) already scaled by 1 / (1 - p) (unused unless
         `drop`). Returns (W * N, 12, 5) canonical (a transposed view)."""
         z, h1, c1, h2, c2 = self.encode(e, e_mask, h_mask, n_samples, drop)
         d1, _ = self.dec1(z.expand(12 // self.stride, z.shape[0], self.hidden), (h1, c1))
@@ -179,8 +179,8 @@ class LstmEncoderDecoder(nn.Module):
 
     def decode_rest(self, d1: torch.Tensor, h2: torch.Tensor, c2: torch.Tensor, cv: torch.Tensor,
                     h_mask: torch.Tensor, n_samples: int, drop: bool) -> torch.Tensor:
-        """`block` after decoder 1: its activated output `d1` (12, W * N, H) through decoder 2 (started from
-        encoder 2's state) and the head, to (W * N, 12, 5) canonical (a transposed view)."""
+        """`block` after decoder 1: its activated output `d1` (12 / stride, W * N, H) through decoder 2 (two
+        layers; started from encoder 2's state) and the head, to (W * N, 12, 5) canonical (a transposed view)."""
         rows = d1.shape[1]
         w = cv.shape[1]
         if self.dec2 is None:

@@ -110,12 +110,15 @@ def test_shapes_are_checked_and_a_one_layer_file_holds_only_its_weights(tmp_path
     assert torch.equal(before, after)
 
 
-def test_a_file_from_before_the_shapes_loads_as_the_paper_shape(tmp_path: Path) -> None:
-    # the shipped files were written before `layers` and `stride` existed: their shape is the paper's
-    path = Path(__file__).resolve().parents[1] / "ego" / "models" / "default.pt"
+@pytest.mark.parametrize("name", ["obs_noise/default.pt", "default.pt"])
+def test_shipped_files_old_and_new_load_as_the_paper_shape(name: str) -> None:
+    # obs_noise/default.pt was written before `layers`, `stride` and `tasks` existed (it was not re-exported):
+    # its shape is read as the paper's; default.pt was re-exported and names its shape
+    path = Path(__file__).resolve().parents[1] / "ego" / "models" / name
+    shipped = load_torchscript(path)
+    assert hasattr(shipped, "layers") == (name == "default.pt")
     eager = eager_from_torchscript(path)
     assert (eager.layers, eager.stride) == (2, 1)
-    shipped = load_torchscript(path)
     obs = torch.as_tensor(walks(6, seed=9))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)

@@ -56,8 +56,6 @@ class LstmForecaster:
         self.spread_only = spread_only
         self.mc_dropout = mc_dropout
         torch.set_num_threads(threads)
-        if hasattr(self.module, "tasks"):  # files from before the parallel blocks have none
-            self.module.tasks = threads  # the blocks of a call run as this many tasks side by side
         # TorchScript's profiling executor optimises on the first calls (tens of ms each): pay that here,
         # not on the first tick
         warm = torch.zeros(2, OBS_STEPS, 4)

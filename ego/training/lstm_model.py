@@ -78,16 +78,17 @@ class LstmEncoderDecoder(nn.Module):
 
     The LSTMs run time-major (T, rows, F), the layout of the CPU's fused (oneDNN) kernel, so no transposes go
     in or out of them; `chunk_rows` bounds the rows run through the network at once (whole windows, each
-    with all its samples), which keeps one block's activations in the CPU's L2 cache; the blocks, a multiple of
-    `tasks` of them when the call has enough windows, run as parallel TorchScript tasks (`torch.jit.fork`, on
-    torch's inter-op threads; a runtime may set `tasks` on a loaded file). None of these is part of the state
+    with all its samples), which keeps one block's activations in the CPU's L2 cache. With `tasks` > 1 the
+    blocks, a multiple of `tasks` of them, run as parallel TorchScript tasks (`torch.jit.fork`, on torch's
+    inter-op threads): off by default (1) and set by no runtime, as its gain did not hold up from run to run
+    here and a process that had forked them once aborted at exit (README "Parallel blocks"). None of these is part of the state
     dict: files exported by older code load into this module unchanged.
     """
 
     __constants__ = ["layers", "stride"]
 
     def __init__(self, hidden: int = 64, embed: int = 64, dropout: float = 0.1, chunk_rows: int = 2048,
-                 layers: int = 2, stride: int = 1, tasks: int = 2) -> None:
+                 layers: int = 2, stride: int = 1, tasks: int = 1) -> None:
         super().__init__()
         if layers not in (1, 2):
             raise ValueError(f"layers must be 1 or 2, got {layers}")
@@ -132,7 +133,7 @@ class LstmEncoderDecoder(nn.Module):
             e_mask = torch.empty(0, dtype=x.dtype, device=x.device)
             h_mask = e_mask
         per = windows_per_block(b, n_samples, self.chunk_rows, self.tasks)
-        # the blocks run as parallel TorchScript tasks: oneDNN's LSTM uses one core per call at these sizes
+        # with tasks > 1 the blocks run as parallel TorchScript tasks (oneDNN's LSTM uses one core per call here)
         futures: list[torch.jit.Future[torch.Tensor]] = []
         for w0 in range(0, b, per):
             w1 = min(b, w0 + per)

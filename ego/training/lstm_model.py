@@ -135,13 +135,17 @@ class LstmEncoderDecoder(nn.Module):
         per = windows_per_block(b, n_samples, self.chunk_rows, self.tasks)
         # with tasks > 1 the blocks run as parallel TorchScript tasks (oneDNN's LSTM uses one core per call here)
         futures: list[torch.jit.Future[torch.Tensor]] = []
+        done: list[torch.Tensor] = []
         for w0 in range(0, b, per):
             w1 = min(b, w0 + per)
             r0 = w0 * n_samples
             r1 = w1 * n_samples
-            futures.append(torch.jit.fork(self.block, e[:, w0:w1], cv[:, w0:w1], e_mask[r0:r1] if drop else e_mask,
-                                          h_mask[:, r0:r1] if drop else h_mask, n_samples, drop))
-        out = [torch.jit.wait(f) for f in futures]
+            args = (e[:, w0:w1], cv[:, w0:w1], e_mask[r0:r1] if drop else e_mask, h_mask[:, r0:r1] if drop else h_mask)
+            if self.tasks > 1:
+                futures.append(torch.jit.fork(self.block, args[0], args[1], args[2], args[3], n_samples, drop))
+            else:  # one task: no fork at all, so torch's inter-op pool is never started
+                done.append(self.block(args[0], args[1], args[2], args[3], n_samples, drop))
+        out = done + [torch.jit.wait(f) for f in futures]
         # contiguous as before: the aggregation's sums then add in the same order, to the last bit
         return torch.cat(out, 0) if len(out) > 1 else out[0].contiguous()
 

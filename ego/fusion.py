@@ -21,13 +21,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ego.window_smoother import smooth_states_and_cov
-from shared.geometry import (
-    camera_cov_to_ground,
-    camera_to_ground,
-    into_reference,
-    rotate_covariances_into_reference,
-    rotate_vectors_into_reference,
-)
+from shared.geometry import level_from_camera
 from shared.timegrid import STEP_S
 from shared.wire import TrackBatch
 
@@ -48,6 +42,37 @@ class Observation(NamedTuple):
     visible: bool
 
 
+class ObservationSet(NamedTuple):
+    """A tick's observations as arrays, row i being one `Observation`: what `observations_from_batches` makes
+    and `TrackFusion.step` takes (a list of Observation objects is turned into one)."""
+
+    agent: list[str]  # (N,)
+    local_id: np.ndarray  # (N,) int64
+    position: np.ndarray  # (N, 2) m
+    velocity: np.ndarray  # (N, 2) m/s
+    cov: np.ndarray  # (N, 2, 2) m^2
+    visible: np.ndarray  # (N,) bool
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return len(self.agent)
+
+    @classmethod
+    def of(cls, observations: list[Observation] | ObservationSet) -> ObservationSet:
+        """The set of a list of observations (a set as it is)."""
+        if isinstance(observations, ObservationSet):
+            return observations
+        n = len(observations)
+        return cls([o.agent for o in observations], np.array([o.local_id for o in observations], np.int64),
+                   stacked([o.position for o in observations], (2,)), stacked([o.velocity for o in observations], (2,)),
+                   stacked([o.cov for o in observations], (2, 2)),
+                   np.array([bool(o.visible) for o in observations], bool).reshape(n))
+
+    def rows(self) -> list[Observation]:
+        """The observations one by one."""
+        return [Observation(*r) for r in zip(self.agent, self.local_id.tolist(), list(self.position),
+                                             list(self.velocity), list(self.cov), self.visible.tolist(), strict=True)]
+
+
 def observations_from_batch(
     batch: TrackBatch, R: np.ndarray, t: np.ndarray, ground_pitch_down_deg: float = 0.0,
     default_std: float = 0.3, rot_std_deg: float = 0.0, trans_std_m: float = 0.0,
@@ -58,22 +83,66 @@ def observations_from_batch(
     each observation's covariance to first order and isotropically: a rotation error of s rad moves a point
     r metres from the ego camera by about r s, a translation error moves it by s_t, so the ground covariance
     gains (s_t^2 + (r s)^2) I."""
-    if not batch.tracks:
-        return []
-    p = np.array([tr.p for tr in batch.tracks])
-    v = np.array([tr.v for tr in batch.tracks])
-    cov = np.array([tr.cov if tr.cov is not None else default_std**2 * np.eye(3) for tr in batch.tracks])
-    p_e = camera_to_ground(into_reference(R, t, p), ground_pitch_down_deg)
-    v_e = camera_to_ground(rotate_vectors_into_reference(R, v), ground_pitch_down_deg)
-    c_e = camera_cov_to_ground(rotate_covariances_into_reference(R, cov), ground_pitch_down_deg)
-    if rot_std_deg > 0 or trans_std_m > 0:
+    return observations_from_batches([PlacedBatch(batch, R, t, rot_std_deg, trans_std_m)], ground_pitch_down_deg,
+                                     default_std).rows()
+
+
+class PlacedBatch(NamedTuple):
+    """A camera's TrackBatch with the pose that places it: (R, t) of the camera relative to the ego, and the
+    pose's 1-sigma uncertainty (`observations_from_batch`)."""
+
+    batch: TrackBatch
+    R: np.ndarray
+    t: np.ndarray
+    rot_std_deg: float = 0.0
+    trans_std_m: float = 0.0
+
+
+def ground_maps(R: np.ndarray, ground_pitch_down_deg: float) -> np.ndarray:
+    """(2, 3) map from camera-C coordinates (relative to the ego camera's origin) to the ego's ground plane:
+    the rows x and z of level_from_camera(pitch) R^T."""
+    return (level_from_camera(ground_pitch_down_deg) @ np.asarray(R, dtype=float).T)[[0, 2]]
+
+
+def observations_from_batches(placed: list[PlacedBatch], ground_pitch_down_deg: float = 0.0,
+                              default_std: float = 0.3) -> ObservationSet:
+    """`observations_from_batch` of several batches, in their order, as one set of array operations over all
+    their tracks (a tick of a large site has hundreds of batches of a few tracks each, where numpy's cost per
+    call was the cost). Each camera's map M (`ground_maps`) takes p to M (p - t), v to M v and S to M S M^T,
+    written out per element."""
+    placed = [pb for pb in placed if pb.batch.tracks]
+    if not placed:
+        return ObservationSet([], np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)),
+                              np.zeros(0, bool))
+    counts = [len(pb.batch.tracks) for pb in placed]
+    tracks = [tr for pb in placed for tr in pb.batch.tracks]
+    n = len(tracks)
+    default = default_std**2 * np.eye(3)
+    p = np.array([tr.p for tr in tracks], dtype=float).reshape(n, 3)
+    v = np.array([tr.v for tr in tracks], dtype=float).reshape(n, 3)
+    cov = np.array([tr.cov if tr.cov is not None else default for tr in tracks], dtype=float).reshape(n, 3, 3)
+    maps = np.repeat(np.array([ground_maps(pb.R, ground_pitch_down_deg) for pb in placed]), counts, axis=0)
+    origin = np.repeat(np.array([np.asarray(pb.t, dtype=float).reshape(3) for pb in placed]), counts, axis=0)
+    d = p - origin
+    m0, m1 = maps[:, 0], maps[:, 1]  # (n, 3) each
+    p_e = np.stack([(m0 * d).sum(1), (m1 * d).sum(1)], axis=1)
+    v_e = np.stack([(m0 * v).sum(1), (m1 * v).sum(1)], axis=1)
+    a0 = (cov * m0[:, None, :]).sum(2)  # (n, 3): S m0 (S symmetric to the wire's checks: the rows of M S)
+    a1 = (cov * m1[:, None, :]).sum(2)
+    c00 = (m0 * a0).sum(1)
+    c01 = (m0 * a1).sum(1)
+    c10 = (m1 * a0).sum(1)
+    c11 = (m1 * a1).sum(1)
+    c_e = np.stack([np.stack([c00, c01], 1), np.stack([c10, c11], 1)], 1)
+    rot = np.repeat([pb.rot_std_deg for pb in placed], counts)
+    trans = np.repeat([pb.trans_std_m for pb in placed], counts)
+    if (rot > 0).any() or (trans > 0).any():
         r = np.linalg.norm(p_e, axis=1)
-        extra = trans_std_m**2 + (r * np.radians(rot_std_deg)) ** 2
+        extra = trans**2 + (r * np.radians(rot)) ** 2
         c_e = c_e + extra[:, None, None] * np.eye(2)
-    return [
-        Observation(batch.header.sender, tr.id, p_e[i], v_e[i], c_e[i], tr.visible)
-        for i, tr in enumerate(batch.tracks)
-    ]
+    senders = [name for pb, c in zip(placed, counts, strict=True) for name in [pb.batch.header.sender] * c]
+    return ObservationSet(senders, np.array([tr.id for tr in tracks], np.int64), p_e, v_e, c_e,
+                          np.array([bool(tr.visible) for tr in tracks], bool))
 
 
 class Sample(NamedTuple):
@@ -318,12 +387,12 @@ class TrackFusion:
         self._last = np.zeros(0, np.int64)  # (slots,) last tick with a sample
         self._codes: dict[str, int] = {}  # camera name -> code
 
-    def step(self, tick: int, observations: list[Observation]) -> None:
+    def step(self, tick: int, observations: list[Observation] | ObservationSet) -> None:
         """Associate this tick's observations and append one fused sample per observed global track.
 
         A camera's local ids are unique within the tick (as TrackBatch validation guarantees)."""
-        if observations:
-            self._fuse(tick, observations)
+        if len(observations):
+            self._fuse(tick, ObservationSet.of(observations))
         horizon = tick - self.max_age_ticks - 1
         old = [g for g, t in self.tracks.items() if t.last_tick < horizon]
         if old:
@@ -348,21 +417,22 @@ class TrackFusion:
                 self._next_gid += 1
         return np.array(gids, np.int64)
 
-    def _fuse(self, tick: int, observations: list[Observation]) -> None:
+    def _fuse(self, tick: int, observations: ObservationSet) -> None:
         """Link, gate and assign one tick's (non-empty) observations, agent by agent, then record them."""
-        agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
+        agents = sorted(set(observations.agent), key=lambda a: (a != self.ego_camera, a))
         index = {a: i for i, a in enumerate(agents)}
-        of_agent = np.array([index[o.agent] for o in observations])
-        order = np.lexsort((np.array([o.local_id for o in observations]), of_agent))
-        obs = [observations[i] for i in order.tolist()]  # by agent, then local id
+        of_agent = np.array([index[a] for a in observations.agent])
+        order = np.lexsort((observations.local_id, of_agent))
+        obs = ObservationSet(*(x[order] for x in (np.array(observations.agent, object), *observations[1:])))
         starts = np.searchsorted(of_agent[order], np.arange(len(agents) + 1)).tolist()
-        keys = [(o.agent, o.local_id) for o in obs]
-        pos = stacked([o.position for o in obs], (2,))
-        visible = np.array([o.visible for o in obs], bool)
+        names = obs.agent.tolist()  # type: ignore[attr-defined]  # by agent, then local id
+        keys = list(zip(names, obs.local_id.tolist(), strict=True))
+        pos = obs.position
+        visible = obs.visible
         own = np.zeros(len(obs), bool)
         if agents[0] == self.ego_camera:
             own[: starts[1]] = True
-        ranks = preference_ranks(visible, own, stacked([o.cov for o in obs], (2, 2)))
+        ranks = preference_ranks(visible, own, obs.cov)
 
         gids = sorted(self.tracks)
         slots = np.array([self._slot[g] for g in gids], np.int64)
@@ -388,20 +458,22 @@ class TrackFusion:
             tab.commit(matched, to)
             new = free[~np.isin(free, matched)]
             tab.commit(new, tab.born(self._reborn([keys[i] for i in new.tolist()], reborn)))
-        self._record(tick, obs, keys, pos, own & visible, [agents[i] for i in of_agent[order].tolist()], tab)
+        self._record(tick, obs, keys, own & visible, names, tab)
 
-    def _record(self, tick: int, obs: list[Observation], keys: list[tuple[str, int]], pos: np.ndarray,
-                ego_visible: np.ndarray, names: list[str], tab: _TickAssignment) -> None:
+    def _record(self, tick: int, obs: ObservationSet, keys: list[tuple[str, int]], ego_visible: np.ndarray,
+                names: list[str], tab: _TickAssignment) -> None:
         """Append each assigned track's fused sample (its best-ranked observation; the velocity a backward
         difference within one camera, else the tick before's) to its history and ring, and renew the links.
-        obs, keys, pos (N, 2) m, ego_visible (N,), names: the tick's observations in the assignment's order."""
+        obs, keys, ego_visible (N,), names (each observation's camera): the tick's observations in the
+        assignment's order."""
         rows = np.flatnonzero(tab.best[: tab.rows] >= 0)
         gids = tab.gids[rows].tolist()
         slots = np.array([self._slot[g] if g in self._slot else self._new_slot(g) for g in gids], np.int64)
         best = tab.best[rows]
         best_list = best.tolist()
+        pos = obs.position
         bpos = pos[best]
-        obs_vel = stacked([obs[b].velocity for b in best_list], (2,))
+        obs_vel = obs.velocity[best]
         source = np.array([self._code(a) for a in names], np.int64)[best]
         prev_at = (tick - 1) % self._ring
         has_prev = (self._stamp[slots, prev_at] == tick - 1) & (self._last[slots] - self._ring + 1 <= tick - 1)
@@ -417,7 +489,7 @@ class TrackFusion:
 
         track_of = np.searchsorted(rows, tab.row_of)  # each observation's index among `rows`
         self._zpos[slots, at], self._zcov[slots, at] = combined_measurements(
-            pos, stacked([o.cov for o in obs], (2, 2)), tab.visible, track_of, best, len(rows))
+            pos, obs.cov, tab.visible, track_of, best, len(rows))
         alphabetical = {a: i for i, a in enumerate(sorted(set(names)))}
         by_track = np.lexsort((np.array([alphabetical[a] for a in names]), track_of)).tolist()
         sorted_names = [names[i] for i in by_track]
@@ -425,8 +497,10 @@ class TrackFusion:
         sees = (np.bincount(track_of[ego_visible], minlength=len(rows)) > 0).tolist()
         cut = tick - self._ring + 1  # the first tick a history keeps
         tracks = self.tracks
-        for k, (g, b, v) in enumerate(zip(gids, best_list, vel)):
-            o = obs[b]
+        b_pos, b_cov = list(bpos), list(obs.cov[best])
+        b_agent = [names[b] for b in best_list]
+        b_visible = obs.visible[best].tolist()
+        for k, (g, v) in enumerate(zip(gids, vel)):
             tr = tracks.get(g)
             if tr is None:
                 tr = tracks[g] = GlobalTrack(g)
@@ -435,7 +509,7 @@ class TrackFusion:
             else:
                 for old in range(tr.last_tick - self._ring + 1, cut):  # the ticks that fell out of it
                     tr.history.pop(old, None)
-            tr.history[tick] = Sample(o.position, v, o.cov, o.agent, o.visible,
+            tr.history[tick] = Sample(b_pos[k], v, b_cov[k], b_agent[k], b_visible[k],
                                       tuple(sorted_names[bounds[k]:bounds[k + 1]]), sees[k])
             tr.last_tick = tick
         self.links.update(zip(keys, zip(tab.gids[tab.row_of].tolist(), repeat(tick))))

@@ -11,7 +11,7 @@ import numpy as np
 from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, priority_order
 from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
-from ego.fusion import GlobalTrack, Observation, TrackFusion, observations_from_batch
+from ego.fusion import GlobalTrack, ObservationSet, PlacedBatch, TrackFusion, observations_from_batches
 from ego.pose_registry import PoseRegistry
 from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
@@ -29,7 +29,7 @@ def tick_seed(seed: int, tick: int) -> int:
 @dataclass
 class TickResult:
     batch: ForecastBatch
-    observations: list[Observation]
+    observations: ObservationSet
     timings_ms: dict[str, float] = field(default_factory=dict)
     unknown_pose: list[str] = field(default_factory=list)
     budget: BudgetDecision | None = None  # how the due tracks were served (None: nothing was due)
@@ -87,7 +87,7 @@ class EgoPipeline:
         if self.track_poses is not None:
             withheld = self.track_poses.step(tick, batches, self.registry).withheld
         t0 = time.perf_counter()
-        observations: list[Observation] = []
+        placed: list[PlacedBatch] = []
         unknown = []
         restarted = []
         for agent in sorted(batches):
@@ -103,11 +103,10 @@ class EgoPipeline:
             if pose is None:
                 unknown.append(agent)  # no pose yet: cannot place its tracks
                 continue
-            observations += observations_from_batch(
-                batches[agent], pose.R, pose.t, self.cfg.ground_pitch_down_deg,
-                rot_std_deg=pose.rot_std_deg if self.cfg.fusion.state_uncertainty else 0.0,
-                trans_std_m=pose.trans_std_m if self.cfg.fusion.state_uncertainty else 0.0,
-            )
+            with_pose = self.cfg.fusion.state_uncertainty
+            placed.append(PlacedBatch(batches[agent], pose.R, pose.t, pose.rot_std_deg if with_pose else 0.0,
+                                      pose.trans_std_m if with_pose else 0.0))
+        observations = observations_from_batches(placed, self.cfg.ground_pitch_down_deg)
         self.fusion.step(tick, observations)
         t1 = time.perf_counter()
         due, window_cov = self.observed_windows_with_cov(tick)

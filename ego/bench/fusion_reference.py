@@ -3,7 +3,8 @@ against (tests/test_fusion_vectorised.py) and to time it beside it (`coop bench-
 
 Verbatim but for this docstring, the imports and links that outlive their track by `relink_ticks` (a track
 a camera brings back under the same local id after a short gap is born again with its old gid; added to both
-implementations with issue 15's item 26): `observations_from_batch`, `Observation`, `Sample` and
+implementations with issue 15's item 26), and a tick's observations taken as the array set the pipeline
+gives too (`ObservationSet`, turned into the list this code reads): `observations_from_batch`, `Observation`, `Sample` and
 `GlobalTrack` are ego/fusion.py's own, so both implementations take and give the same objects.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ego.fusion import RELINK_TICKS, GlobalTrack, Observation, Sample
+from ego.fusion import RELINK_TICKS, GlobalTrack, Observation, ObservationSet, Sample
 from shared.timegrid import STEP_S
 
 
@@ -42,8 +43,10 @@ class TrackFusion:
         seen = [a for a in others if a.visible]
         return o.visible and bool(seen) and bool(np.linalg.norm(o.position - min(seen, key=self._rank).position) > self.gate_m)
 
-    def step(self, tick: int, observations: list[Observation]) -> None:
+    def step(self, tick: int, observations: list[Observation] | ObservationSet) -> None:
         """Associate this tick's observations and append one fused sample per observed global track."""
+        if isinstance(observations, ObservationSet):  # as the pipeline gives them (not in 1e4deec)
+            observations = observations.rows()
         agents = sorted({o.agent for o in observations}, key=lambda a: (a != self.ego_camera, a))
         assigned: dict[int, list[Observation]] = {}
         alive = set(self.tracks)  # a link to a track expired before this tick only gives its gid back at birth

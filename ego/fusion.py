@@ -423,9 +423,11 @@ class TrackFusion:
         index = {a: i for i, a in enumerate(agents)}
         of_agent = np.array([index[a] for a in observations.agent])
         order = np.lexsort((observations.local_id, of_agent))
-        obs = ObservationSet(*(x[order] for x in (np.array(observations.agent, object), *observations[1:])))
+        names = [observations.agent[i] for i in order.tolist()]  # by agent, then local id
+        o = observations
+        obs = ObservationSet(names, o.local_id[order], o.position[order], o.velocity[order], o.cov[order],
+                             o.visible[order])
         starts = np.searchsorted(of_agent[order], np.arange(len(agents) + 1)).tolist()
-        names = obs.agent.tolist()  # type: ignore[attr-defined]  # by agent, then local id
         keys = list(zip(names, obs.local_id.tolist(), strict=True))
         pos = obs.position
         visible = obs.visible

@@ -111,8 +111,9 @@ class EgoPipeline:
         t1 = time.perf_counter()
         due, window_cov = self.observed_windows_with_cov(tick)
         fc = self.cfg.fusion
-        state_cov = ({tr.gid: c for (tr, _), c in zip(due, window_cov, strict=True)}
-                     if window_cov is not None and fc.state_uncertainty and fc.velocity_uncertainty else {})
+        # each due window's last-state covariance, by its index in `due` (kept through the budget's choice)
+        with_state_cov = window_cov is not None and fc.state_uncertainty and fc.velocity_uncertainty
+        picked = np.arange(len(due))
         forecasts = []
         decision = None
         model = self.forecaster.name
@@ -120,7 +121,9 @@ class EgoPipeline:
         if due:
             if plan is not None:
                 samples = plan.samples if plan.samples is not None else full
-                chosen = due if plan.gids is None else [d for d in due if d[0].gid in plan.gids]
+                if plan.gids is not None:
+                    picked = np.array([i for i, d in enumerate(due) if d[0].gid in plan.gids], np.intp)
+                chosen = [due[i] for i in picked.tolist()]
             else:
                 left = None if deadline is None else (deadline - time.perf_counter()) * 1e3
                 samples, keep = self.budget.plan(len(due), (t1 - t0) * 1e3, left)
@@ -131,7 +134,8 @@ class EgoPipeline:
                         [tr.history[tr.last_tick].ego_sees and tr.last_tick == tick for tr, _ in due],
                         np.array([arr[-1, :2] for _, arr in due]), [tr.gid for tr, _ in due])
                     kept = set(order[:keep])
-                    chosen = [d for i, d in enumerate(due) if i in kept]
+                    picked = np.array([i for i in range(len(due)) if i in kept], np.intp)
+                    chosen = [due[i] for i in picked.tolist()]
             if full is not None and samples is not None and samples != full:
                 model = f"{model}@{samples}"
             decision = BudgetDecision(samples or 1, full or 1, len(due), len(chosen), self.budget.budget_ms,
@@ -156,9 +160,9 @@ class EgoPipeline:
                 # the forecast is anchored at the last fused position: an error there (tracker noise, pose
                 # uncertainty) moves every future step with it, so its covariance adds to each step
                 anchor = np.array([last.cov for last in lasts])
-                if state_cov:
+                if with_state_cov and len(due):
                     # and so does the error of the smoothed window's velocity, growing with the horizon
-                    covs = covs + propagated_state_cov(np.array([state_cov[tr.gid] for tr, _ in due]), anchor)
+                    covs = covs + propagated_state_cov(window_cov[picked], anchor)  # type: ignore[index]
                 else:
                     covs = covs + anchor[:, None]
             # the published state: where the cameras saw it at obs_tick (the fused position) and the window's

@@ -29,6 +29,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -300,6 +301,25 @@ def run_once(load: SiteLoad, agents: int, duration: float, keep: Path | None = N
     return result
 
 
+class _SeenInput(msgspec.Struct):
+    agent: str
+    seq: int
+
+
+class _Seen(msgspec.Struct):
+    """What the bench reads of a ForecastBatch: its forecasts are counted, not read (a json.loads of a tick's
+    4000 forecasts took a tenth of a core from the ego it measures)."""
+
+    tick: int
+    sent_at: float
+    model: str
+    inputs: list[_SeenInput]
+    forecasts: list[msgspec.Raw]
+
+
+_SEEN = msgspec.json.Decoder(_Seen)
+
+
 def _run_in(tmp: Path, load: SiteLoad, agents: int, duration: float) -> RunResult:
     """run_once in the folder `tmp`."""
     names = agent_names(agents)
@@ -312,10 +332,10 @@ def _run_in(tmp: Path, load: SiteLoad, agents: int, duration: float) -> RunResul
     lock = threading.Lock()
 
     def on_forecast(sample: object) -> None:
-        d = json.loads(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        d = _SEEN.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
         with lock:
-            forecasts.append((time.time(), d["tick"], d["sent_at"], len(d["forecasts"]), d["model"],
-                              [[i["agent"], i["seq"]] for i in d["inputs"]]))
+            forecasts.append((time.time(), d.tick, d.sent_at, len(d.forecasts), d.model,
+                              [[i.agent, i.seq] for i in d.inputs]))
 
     try:
         _wait_ready(notify, ego, 120.0)

@@ -196,8 +196,10 @@ class OnlineCalibration:
         state, forgets tracks not in `alive` (None: none forgotten); returns the number of checks."""
         steps, misses = self.pending.check(tick, truths)
         if len(steps):
-            np.add.at(self.checks, steps, 1)
-            np.add.at(self.hits, steps, (~misses).astype(np.int64))
+            # counts: bincount adds the same integers as np.add.at would, far faster
+            self.checks += np.bincount(steps, minlength=PRED_STEPS)[:PRED_STEPS]
+            self.hits += np.stack([np.bincount(steps, weights=~misses[:, j], minlength=PRED_STEPS)[:PRED_STEPS]
+                                   for j in range(misses.shape[1])], axis=1).astype(np.int64)
             if self.adapt:
                 self.log_scale = aci_update(self.log_scale, steps, misses, self.alpha, self.gamma, self.bound)
                 self._radii = self.base * np.exp(self.log_scale)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from itertools import repeat
 from typing import NamedTuple
 
+import msgspec
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -145,9 +146,11 @@ def observations_from_batches(placed: list[PlacedBatch], ground_pitch_down_deg: 
                           np.array([bool(tr.visible) for tr in tracks], bool))
 
 
-class Sample(NamedTuple):
-    """A global track's fused state at one tick (ego ground frame), as its history keeps it; a named tuple,
-    as thousands are made every tick."""
+class Sample(msgspec.Struct, frozen=True, gc=False):
+    """A global track's fused state at one tick (ego ground frame), as its history keeps it. Thousands are
+    made every tick and a history keeps each for seconds: a frozen struct outside the garbage collector's
+    view (it holds arrays, strings and a tuple of strings, so it can be in no reference cycle), made in a
+    fraction of a named tuple's time. As tuples, they were most of the objects each full collection walked."""
 
     position: np.ndarray
     velocity: np.ndarray

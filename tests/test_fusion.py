@@ -155,3 +155,38 @@ def test_a_camera_back_after_a_short_pause_keeps_its_pedestrians_global_ids() ->
             f.step(k, [obs("ego", 1, 0.0, -5.0)])
         f.step(50, [obs("cam1", 7, 8.0, 0.0)])
         assert f.links[("cam1", 7)][0] not in (*before.values(), after[9])
+
+
+def test_a_tick_of_many_batches_is_mapped_as_each_camera_maps_its_own() -> None:
+    # observations_from_batches maps every batch of a tick at once: each camera's track must land where the
+    # definitions put it (X_ego = R^T (X_C - t), v_ego = R^T v_C, S_ego = R^T S_C R, then the pitched ego's
+    # ground plane, plus the pose's own uncertainty), whatever the other cameras in the same call are
+    from ego.fusion import PlacedBatch, observations_from_batches
+    from shared.geometry import level_from_camera
+
+    rng = np.random.default_rng(3)
+    placed, expected = [], []
+    pitch = 12.0
+    L = level_from_camera(pitch)[[0, 2]]
+    for c in range(7):
+        R = euler_to_matrix(rng.uniform(-180, 180, 3))
+        t = rng.normal(0, 4, 3)
+        rot_std, trans_std = [(0.0, 0.0), (0.4, 0.03)][c % 2]
+        tracks = []
+        for j in range(int(rng.integers(0, 5))):  # some cameras see nobody
+            a = rng.normal(0, 0.2, (3, 3))
+            cov = None if j == 1 else a @ a.T
+            tracks.append(Track(10 * c + j, rng.normal(0, 5, 3), rng.normal(0, 1, 3), cov, bool(j % 3)))
+            S = 0.3**2 * np.eye(3) if cov is None else cov
+            p = L @ (R.T @ (tracks[-1].p - t))
+            extra = trans_std**2 + (np.linalg.norm(p) * np.radians(rot_std)) ** 2
+            expected.append((f"cam{c}", 10 * c + j, p, L @ (R.T @ tracks[-1].v), L @ R.T @ S @ R @ L.T + extra * np.eye(2),
+                             bool(j % 3)))
+        placed.append(PlacedBatch(TrackBatch(Header(f"cam{c}", 0, 1, 1.0), tracks), R, t, rot_std, trans_std))
+    got = observations_from_batches(placed, pitch)
+    assert len(got) == len(expected) > 8
+    for o, (agent, lid, p, v, S, visible) in zip(got.rows(), expected, strict=True):
+        assert (o.agent, o.local_id, o.visible) == (agent, lid, visible)
+        np.testing.assert_allclose(o.position, p, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(o.velocity, v, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(o.cov, S, rtol=0, atol=1e-12)

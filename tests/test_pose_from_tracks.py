@@ -23,8 +23,10 @@ from ego.pose.from_tracks import (
     TrackPoseConfig,
     TrackPoseEstimator,
     TrackSnapshot,
+    exp_so3,
     log_so3,
 )
+from ego.pose.track_monitor import joint_statistic, pair_terms
 from shared.errors import ConfigError
 
 
@@ -249,6 +251,39 @@ def test_monitor_raises_no_alarm_on_a_steady_run() -> None:
     assert alarms == 0
     assert sum(s.refined_now for s in st) >= 1  # the pose is refined as evidence accumulates
     assert all(s.reference_agrees is not False for s in st[first_ok + 5:])
+
+
+def test_the_joint_window_statistic_is_chi_square_with_the_pose_error_shared_by_every_term() -> None:
+    # an accepted pose's error is one draw from its covariance, the same in every pair and tick of a window;
+    # over 2000 windows (5 pairs x 5 ticks, 75 degrees of freedom) the joint statistic must be the chi-square
+    # its threshold assumes. Summing each term's own statistic counts the shared error once per term: it is
+    # the same on average, but over the 1 % quantile ten times as often (a steady camera declared moved).
+    rng = np.random.default_rng(7)
+    R, t = pan(90), np.array([6.0, 0.0, 6.0])
+    T, n = 5, 5
+    W = crowd(rng, n, T)
+    sd = np.array([math.radians(0.3)] * 3 + [0.04] * 3)
+    P = np.corrcoef(rng.normal(size=(6, 12))) * np.outer(sd, sd)
+    pairs = tuple((k, 100 + k) for k in range(n))
+    joint, summed = [], []
+    for _ in range(2000):
+        e = np.linalg.cholesky(P) @ rng.normal(size=6)
+        pose = (exp_so3(e[:3]) @ R, t + e[3:])
+        noise, jr, jj, each = 0.0, np.zeros(6), np.zeros((6, 6)), 0.0
+        for k in range(T):
+            pa, ca = observe(rng, W[k])
+            pb, cb = observe(rng, W[k] @ R.T + t)
+            _, v, terms = pair_terms(pose, TrackSnapshot(np.arange(n), pa, ca), TrackSnapshot(np.arange(n) + 100, pb, cb),
+                                     pairs, False, P)
+            assert terms.jr is not None and terms.jj is not None
+            noise, jr, jj, each = noise + terms.noise.sum(), jr + terms.jr.sum(0), jj + terms.jj.sum(0), each + v.sum()
+        joint.append(joint_statistic(noise, jr, jj, P))
+        summed.append(each)
+    dof = 3 * n * T
+    q = chi2.ppf(0.99, dof)
+    assert abs(np.mean(joint) - dof) < 2.0, np.mean(joint)
+    assert 0.004 <= np.mean(np.array(joint) > q) <= 0.018, np.mean(np.array(joint) > q)  # 1 %: binomial +-3.6 sd
+    assert np.mean(np.array(summed) > q) > 0.05
 
 
 def test_estimate_is_deterministic() -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -47,38 +48,45 @@ def pair_chi2(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSna
     """(id_a, id_b) -> r^T S^-1 r of each associated pair present in both snapshots under pose (R, t),
     r = q - R p - t, S = R Ca R^T + Cb (+ the pose's own covariance mapped through the fit when given);
     d = 2 (planar, X and Y) or 3 degrees of freedom each."""
-    present, m = _pair_values(pose, a, b, pairs, planar, pose_cov)
+    present, m, _ = pair_terms(pose, a, b, pairs, planar, pose_cov)
     return {pr: float(v) for pr, v in zip(present, m)}
 
 
-def _pair_values(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSnapshot,
-                 pairs: tuple[tuple[int, int], ...], planar: bool, pose_cov: np.ndarray | None = None
-                 ) -> tuple[list[tuple[int, int]], np.ndarray]:
-    """`pair_chi2` as (the pairs present, their values (n,))."""
+def pair_terms(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSnapshot,
+               pairs: tuple[tuple[int, int], ...], planar: bool, pose_cov: np.ndarray | None = None
+               ) -> tuple[list[tuple[int, int]], np.ndarray, PairTerms]:
+    """(the pairs present, their `pair_chi2` values (n,), their terms of the joint test over a window
+    (`PairTerms`, `joint_statistic`))."""
     R, t = pose
     d = 2 if planar else 3
+    none = PairTerms(np.zeros(0), None, None)
     if not pairs or not len(a.ids) or not len(b.ids):
-        return [], np.zeros(0)
+        return [], np.zeros(0), none
     pr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
     na, ok_a = _rows(a.ids, pr[:, 0])
     nb, ok_b = _rows(b.ids, pr[:, 1])
     ok = np.nonzero(ok_a & ok_b)[0]
     if not len(ok):
-        return [], np.zeros(0)
+        return [], np.zeros(0), none
     present = [pairs[i] for i in ok.tolist()]
     na, nb = na[ok], nb[ok]
     p, q = a.positions[na], b.positions[nb]
     Rp = p @ R.T
-    S = rotate_cov(R, a.covariances[na]) + b.covariances[nb]
+    S0 = rotate_cov(R, a.covariances[na]) + b.covariances[nb]
+    r = q - Rp - t
+    S = S0
+    terms = PairTerms(np.sum(whiten(S0[:, :d, :d], r[:, :d]) ** 2, 1), None, None)
     if pose_cov is not None:
         # J P J^T for J = [skew(Rp), -I]: the rotation block through the cross products, in closed form
         W, X, D = pose_cov[:3, :3], pose_cov[:3, 3:], pose_cov[3:, 3:]
         K = skew(Rp)
         KX = K @ X
-        S = S + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
-    r = q - Rp - t
-    S, r = S[:, :d, :d], r[:, :d]
-    return present, np.sum(whiten(S, r) ** 2, 1)  # r^T S^-1 r = |L^-1 r|^2
+        S = S0 + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
+        J = np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], 2)[:, :d]  # (n, d, 6)
+        SiJr = np.linalg.solve(S0[:, :d, :d], np.concatenate([J, r[:, :d, None]], 2))  # S^-1 [J r]
+        terms = PairTerms(terms.noise, np.einsum("nik,ni->nk", J, SiJr[:, :, 6]),
+                       np.einsum("nik,nil->nkl", J, SiJr[:, :, :6]))
+    return present, np.sum(whiten(S[:, :d, :d], r[:, :d]) ** 2, 1), terms  # r^T S^-1 r = |L^-1 r|^2
 
 
 def _rows(ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -89,14 +97,50 @@ def _rows(ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows, ids[rows] == wanted
 
 
+class PairTerms(NamedTuple):
+    """Per pair of one tick, for the joint test over a window (`joint_statistic`): noise, r^T S^-1 r with S
+    the two tracks' covariances only (n,); jr, J^T S^-1 r (n, 6) and jj, J^T S^-1 J (n, 6, 6) for J the
+    residual's derivative by the pose (rotation vector, translation), None when no pose covariance is given."""
+
+    noise: np.ndarray
+    jr: np.ndarray | None
+    jj: np.ndarray | None
+
+
 @dataclass
 class _TickStats:
-    """One tick of a change test's window: which pairs (indices into the monitor's pair numbering) and their
-    r^T S^-1 r."""
+    """One tick of a change test's window: which pairs (indices into the monitor's pair numbering), their
+    r^T S^-1 r with the pose's covariance in S (`values`, each pair on its own), and their terms of the joint
+    test (`terms`)."""
 
     tick: int
     pairs: np.ndarray
     values: np.ndarray
+    terms: PairTerms
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the pairs where `mask` is True."""
+        t = self.terms
+        self.pairs, self.values = self.pairs[mask], self.values[mask]
+        self.terms = PairTerms(t.noise[mask], None if t.jr is None else t.jr[mask], None if t.jj is None else t.jj[mask])
+
+
+def joint_statistic(noise: float, jr: np.ndarray, jj: np.ndarray, pose_cov: np.ndarray) -> float:
+    """r^T (S + J P J^T)^-1 r over all the terms of a window at once, S block-diagonal (the tracks' noise of
+    each pair and tick, independent) and P the pose's covariance, one error shared by every term:
+    noise - b^T (P^-1 + A)^-1 b (Woodbury) with noise = sum r_i^T S_i^-1 r_i, b = sum J_i^T S_i^-1 r_i (6,),
+    A = sum J_i^T S_i^-1 J_i (6, 6), written P (I + A P)^-1 so that P need not be invertible (a planar pose's).
+    Chi-square with as many degrees of freedom as the terms' dimensions if the covariances are right. Summing
+    each term's own r_i^T (S_i + J_i P J_i^T)^-1 r_i instead counts the shared pose error once per term: its
+    tail is far heavier than that chi-square's when the pose's uncertainty is a fair share of the residuals'
+    (right after a pose is accepted), and a steady camera is declared moved. Not below 0."""
+    if not (np.all(np.isfinite(pose_cov)) and np.all(np.isfinite(jj)) and np.all(np.isfinite(jr))):
+        return noise
+    try:
+        shared = float(jr @ (pose_cov @ np.linalg.solve(np.eye(6) + jj @ pose_cov, jr)))
+    except np.linalg.LinAlgError:
+        return noise
+    return max(noise - shared, 0.0) if math.isfinite(shared) else noise
 
 
 def pose_distance(new: TrackPose, old: TrackPose, planar: bool) -> tuple[float, int]:
@@ -190,7 +234,7 @@ class PoseMonitor:
         self.last_estimate = self.estimator.estimate(prior, since)
         return self.last_estimate
 
-    def _entry(self, tick: int, present: list[tuple[int, int]], values: np.ndarray) -> _TickStats:
+    def _entry(self, tick: int, present: list[tuple[int, int]], values: np.ndarray, terms: PairTerms) -> _TickStats:
         if len(self._numbers) > 4 * len(self._pairs) + 64:  # ids come and go: number only the pairs in the window
             live = np.unique(np.concatenate([e.pairs for e in self._window])) if self._window else np.zeros(0, np.int64)
             remap = np.full(len(self._numbers), -1, dtype=np.int64)
@@ -199,13 +243,15 @@ class PoseMonitor:
                 e.pairs = remap[e.pairs]
             self._numbers = {pr: int(remap[k]) for pr, k in self._numbers.items() if remap[k] >= 0}
         idx = np.array([self._numbers.setdefault(pr, len(self._numbers)) for pr in present], dtype=np.int64)
-        return _TickStats(tick, idx, values)
+        return _TickStats(tick, idx, values, terms)
 
-    def _test(self, window: list[_TickStats], scale: float, rho: float) -> tuple[float, float, float, list[int]]:
+    def _test(self, window: list[_TickStats], scale: float, rho: float, pose_cov: np.ndarray | None = None
+              ) -> tuple[float, float, float, list[int]]:
         """(statistic, threshold, degrees of freedom, the left-out pairs (numbers) that fail on their own) of a
-        change test over `window`: the pairs with the largest mean statistic, at most half of them, are left
-        out, and each kept value is capped at the gate_probability quantile of its d degrees of freedom (both
-        only lower the statistic)."""
+        change test over `window`: the pairs with the largest mean statistic (each on its own, `values`), at
+        most half of them, are left out; the kept ones are tested jointly (`joint_statistic`, with the pose's
+        shared error when `pose_cov` is given), each kept term's noise part capped at the gate_probability
+        quantile of its d degrees of freedom (both only lower the statistic)."""
         d = 2 if self.planar else 3
         if not window:
             return math.nan, math.nan, math.nan, []
@@ -219,8 +265,9 @@ class PoseMonitor:
         seen = np.nonzero(count)[0]
         mean = total[seen] / count[seen]
         order = seen[np.lexsort((seen, -mean))]  # worst first, ties by number (deterministic)
-        shrink = (1 - rho) / (1 + rho) / max(scale, 1.0)
+        s = max(scale, 1.0)
         dof_shrink = (1 - rho) / (1 + rho)
+        shrink = dof_shrink / s
         out_n = len(order) // 2  # two pairs, one failing: a switched track as likely as a move (the fresh test decides)
         # (a quantile exceeds its degrees of freedom: only pairs above theirs can fail)
         worst = order[:out_n]
@@ -230,9 +277,17 @@ class PoseMonitor:
         kept = order[out_n:]
         if len(kept) < 2:
             return math.nan, math.nan, math.nan, failing
-        cap = chi2_quantile_cached(self.config.gate_probability, d) * max(scale, 1.0)
-        capped = np.bincount(idx, np.minimum(vals, cap), minlength=n)
-        x = float(capped[kept].sum()) * shrink
+        cap = chi2_quantile_cached(self.config.gate_probability, d) * s
+        in_kept = np.zeros(n, dtype=bool)
+        in_kept[kept] = True
+        mask = in_kept[idx]
+        noise = float(np.minimum(np.concatenate([e.terms.noise for e in window]), cap)[mask].sum())
+        terms = [e.terms for e in window if len(e.pairs)]
+        if pose_cov is not None and all(t.jr is not None and t.jj is not None for t in terms):
+            jr = np.concatenate([t.jr for t in terms])[mask].sum(0)  # type: ignore[misc]
+            jj = np.concatenate([t.jj for t in terms])[mask].sum(0)  # type: ignore[misc]
+            noise = joint_statistic(noise, jr, jj, pose_cov / s)  # the tracks' S scaled by s: P / s against it
+        x = noise * shrink
         dof = max(d * float(count[kept].sum()) * dof_shrink, 1.0)
         return x, chi2_isf_cached(self.alpha, dof), dof, failing
 
@@ -250,7 +305,7 @@ class PoseMonitor:
         for k in est.ticks()[-self.config.monitor_ticks:]:
             snap = est.snapshot(k)
             if snap is not None:
-                window.append(self._entry(k, *_pair_values((R, t), snap[0], snap[1], self._pairs, self.planar)))
+                window.append(self._entry(k, *pair_terms((R, t), snap[0], snap[1], self._pairs, self.planar)))
         scale = self.pose.scale if self.pose else (self.last_estimate.scale if self.last_estimate else 1.0)
         rho = self.pose.correlation if self.pose else (self.last_estimate.correlation if self.last_estimate else 0.0)
         x, thr, _, _ = self._test(window, scale, rho)
@@ -285,9 +340,9 @@ class PoseMonitor:
         cfg = self.config
         if self.state == "ok" and self.pose is not None and snap is not None:
             assert self.pose.R is not None and self.pose.t is not None
-            present, values = _pair_values((self.pose.R, self.pose.t), snap[0], snap[1], self._pairs, self.planar,
-                                           self.pose.covariance)
-            self._window.append(self._entry(tick, present, values))
+            present, values, terms = pair_terms((self.pose.R, self.pose.t), snap[0], snap[1], self._pairs,
+                                                 self.planar, self.pose.covariance)
+            self._window.append(self._entry(tick, present, values, terms))
             while self._window and self._window[0].tick <= tick - cfg.accumulate_ticks:
                 self._window.popleft()
             if len(present) >= cfg.min_associations:
@@ -295,8 +350,9 @@ class PoseMonitor:
             elif self._thin_since is None:
                 self._thin_since = tick
             short = [e for e in self._window if e.tick > tick - cfg.monitor_ticks]
-            stat, thr, dof, failing = self._test(short, self.pose.scale, self.pose.correlation)
-            lstat, lthr, ldof, _ = self._test(list(self._window), self.pose.scale, self.pose.correlation)
+            P = self.pose.covariance
+            stat, thr, dof, failing = self._test(short, self.pose.scale, self.pose.correlation, P)
+            lstat, lthr, ldof, _ = self._test(list(self._window), self.pose.scale, self.pose.correlation, P)
             quiet = (not math.isfinite(stat) or stat <= dof) and (not math.isfinite(lstat) or lstat <= ldof)
             if math.isfinite(stat) and stat > thr:
                 detail = self._change(self._change_tick(cfg.monitor_ticks), f"the accepted pose no longer fits: "
@@ -310,8 +366,7 @@ class PoseMonitor:
                 gone = {pr for pr, k in self._numbers.items() if k in set(failing)}
                 self._pairs = tuple(p for p in self._pairs if p not in gone)
                 for e in self._window:
-                    keep = ~np.isin(e.pairs, failing)
-                    e.pairs, e.values = e.pairs[keep], e.values[keep]
+                    e.keep(~np.isin(e.pairs, failing))
                 detail = f"associations {sorted(gone)} no longer fit on their own: dropped"
         if self.state in ("searching", "changed"):
             if self._due(tick) and not changed:

@@ -43,7 +43,8 @@ class Observation(NamedTuple):
     visible: bool
 
 
-class ObservationSet(NamedTuple):
+@dataclass(frozen=True)
+class ObservationSet:
     """A tick's observations as arrays, row i being one `Observation`: what `observations_from_batches` makes
     and `TrackFusion.step` takes (a list of Observation objects is turned into one)."""
 
@@ -54,7 +55,7 @@ class ObservationSet(NamedTuple):
     cov: np.ndarray  # (N, 2, 2) m^2
     visible: np.ndarray  # (N,) bool
 
-    def __len__(self) -> int:  # type: ignore[override]
+    def __len__(self) -> int:
         return len(self.agent)
 
     @classmethod
@@ -110,7 +111,7 @@ def observations_from_batches(placed: list[PlacedBatch], ground_pitch_down_deg: 
     """`observations_from_batch` of several batches, in their order, as one set of array operations over all
     their tracks (a tick of a large site has hundreds of batches of a few tracks each, where numpy's cost per
     call was the cost). Each camera's map M (`ground_maps`) takes p to M (p - t), v to M v and S to M S M^T,
-    written out per element."""
+    as stacked matrix products over all tracks."""
     placed = [pb for pb in placed if pb.batch.tracks]
     if not placed:
         return ObservationSet([], np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)),
@@ -124,17 +125,9 @@ def observations_from_batches(placed: list[PlacedBatch], ground_pitch_down_deg: 
     cov = np.array([tr.cov if tr.cov is not None else default for tr in tracks], dtype=float).reshape(n, 3, 3)
     maps = np.repeat(np.array([ground_maps(pb.R, ground_pitch_down_deg) for pb in placed]), counts, axis=0)
     origin = np.repeat(np.array([np.asarray(pb.t, dtype=float).reshape(3) for pb in placed]), counts, axis=0)
-    d = p - origin
-    m0, m1 = maps[:, 0], maps[:, 1]  # (n, 3) each
-    p_e = np.stack([(m0 * d).sum(1), (m1 * d).sum(1)], axis=1)
-    v_e = np.stack([(m0 * v).sum(1), (m1 * v).sum(1)], axis=1)
-    a0 = (cov * m0[:, None, :]).sum(2)  # (n, 3): S m0 (S symmetric to the wire's checks: the rows of M S)
-    a1 = (cov * m1[:, None, :]).sum(2)
-    c00 = (m0 * a0).sum(1)
-    c01 = (m0 * a1).sum(1)
-    c10 = (m1 * a0).sum(1)
-    c11 = (m1 * a1).sum(1)
-    c_e = np.stack([np.stack([c00, c01], 1), np.stack([c10, c11], 1)], 1)
+    p_e = (maps @ (p - origin)[..., None])[..., 0]
+    v_e = (maps @ v[..., None])[..., 0]
+    c_e = maps @ cov @ maps.transpose(0, 2, 1)
     rot = np.repeat([pb.rot_std_deg for pb in placed], counts)
     trans = np.repeat([pb.trans_std_m for pb in placed], counts)
     if (rot > 0).any() or (trans > 0).any():
@@ -426,8 +419,8 @@ class TrackFusion:
         index = {a: i for i, a in enumerate(agents)}
         of_agent = np.array([index[a] for a in observations.agent])
         order = np.lexsort((observations.local_id, of_agent))
-        names = [observations.agent[i] for i in order.tolist()]  # by agent, then local id
         o = observations
+        names = [o.agent[i] for i in order.tolist()]  # by agent, then local id
         obs = ObservationSet(names, o.local_id[order], o.position[order], o.velocity[order], o.cov[order],
                              o.visible[order])
         starts = np.searchsorted(of_agent[order], np.arange(len(agents) + 1)).tolist()

@@ -88,6 +88,7 @@ class EgoPipeline:
             withheld = self.track_poses.step(tick, batches, self.registry).withheld
         t0 = time.perf_counter()
         placed: list[PlacedBatch] = []
+        with_pose = self.cfg.fusion.state_uncertainty  # the pose's own uncertainty joins each observation's
         unknown = []
         restarted = []
         for agent in sorted(batches):
@@ -103,7 +104,6 @@ class EgoPipeline:
             if pose is None:
                 unknown.append(agent)  # no pose yet: cannot place its tracks
                 continue
-            with_pose = self.cfg.fusion.state_uncertainty
             placed.append(PlacedBatch(batches[agent], pose.R, pose.t, pose.rot_std_deg if with_pose else 0.0,
                                       pose.trans_std_m if with_pose else 0.0))
         observations = observations_from_batches(placed, self.cfg.ground_pitch_down_deg)
@@ -111,8 +111,8 @@ class EgoPipeline:
         t1 = time.perf_counter()
         due, window_cov = self.observed_windows_with_cov(tick)
         fc = self.cfg.fusion
-        # each due window's last-state covariance, by its index in `due` (kept through the budget's choice)
-        with_state_cov = window_cov is not None and fc.state_uncertainty and fc.velocity_uncertainty
+        # each due window's last-state covariance, by its index in `due` (`picked`: those the budget serves)
+        state_cov = window_cov if fc.state_uncertainty and fc.velocity_uncertainty else None
         picked = np.arange(len(due))
         forecasts = []
         decision = None
@@ -123,19 +123,16 @@ class EgoPipeline:
                 samples = plan.samples if plan.samples is not None else full
                 if plan.gids is not None:
                     picked = np.array([i for i, d in enumerate(due) if d[0].gid in plan.gids], np.intp)
-                chosen = [due[i] for i in picked.tolist()]
             else:
                 left = None if deadline is None else (deadline - time.perf_counter()) * 1e3
                 samples, keep = self.budget.plan(len(due), (t1 - t0) * 1e3, left)
                 keep = min(keep, MAX_FORECASTS)  # what one ForecastBatch may carry
-                chosen = due
                 if keep < len(due):
                     order = priority_order(
                         [tr.history[tr.last_tick].ego_sees and tr.last_tick == tick for tr, _ in due],
                         np.array([arr[-1, :2] for _, arr in due]), [tr.gid for tr, _ in due])
-                    kept = set(order[:keep])
-                    picked = np.array([i for i in range(len(due)) if i in kept], np.intp)
-                    chosen = [due[i] for i in picked.tolist()]
+                    picked = np.sort(np.asarray(order[:keep], np.intp))  # the kept, in due's order
+            chosen = [due[i] for i in picked.tolist()]
             if full is not None and samples is not None and samples != full:
                 model = f"{model}@{samples}"
             decision = BudgetDecision(samples or 1, full or 1, len(due), len(chosen), self.budget.budget_ms,
@@ -160,9 +157,9 @@ class EgoPipeline:
                 # the forecast is anchored at the last fused position: an error there (tracker noise, pose
                 # uncertainty) moves every future step with it, so its covariance adds to each step
                 anchor = np.array([last.cov for last in lasts])
-                if with_state_cov and len(due):
+                if state_cov is not None:
                     # and so does the error of the smoothed window's velocity, growing with the horizon
-                    covs = covs + propagated_state_cov(window_cov[picked], anchor)  # type: ignore[index]
+                    covs = covs + propagated_state_cov(state_cov[picked], anchor)
                 else:
                     covs = covs + anchor[:, None]
             # the published state: where the cameras saw it at obs_tick (the fused position) and the window's

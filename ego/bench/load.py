@@ -307,8 +307,8 @@ class _SeenInput(msgspec.Struct):
 
 
 class _Seen(msgspec.Struct):
-    """What the bench reads of a ForecastBatch: its forecasts are counted, not read (a json.loads of a tick's
-    4000 forecasts took a tenth of a core from the ego it measures)."""
+    """What the bench reads of a ForecastBatch: its forecasts are counted, not read (json.loads took 270 ms
+    for a tick's 4000 forecasts, on the cores the ego it measures shares)."""
 
     tick: int
     sent_at: float

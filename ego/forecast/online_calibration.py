@@ -197,9 +197,9 @@ class OnlineCalibration:
         steps, misses = self.pending.check(tick, truths)
         if len(steps):
             # counts: bincount adds the same integers as np.add.at would, far faster
-            self.checks += np.bincount(steps, minlength=PRED_STEPS)[:PRED_STEPS]
-            self.hits += np.stack([np.bincount(steps, weights=~misses[:, j], minlength=PRED_STEPS)[:PRED_STEPS]
-                                   for j in range(misses.shape[1])], axis=1).astype(np.int64)
+            self.checks += np.bincount(steps, minlength=PRED_STEPS)
+            self.hits += np.stack([np.bincount(steps[~misses[:, j]], minlength=PRED_STEPS)
+                                   for j in range(misses.shape[1])], axis=1)
             if self.adapt:
                 self.log_scale = aci_update(self.log_scale, steps, misses, self.alpha, self.gamma, self.bound)
                 self._radii = self.base * np.exp(self.log_scale)

@@ -5,7 +5,8 @@ searching -> ok (a pose accepted) -> changed (the accepted pose no longer fits) 
 and the pose re-estimated -> ok again. Three tests while ok, each at a third of `false_alarm_rate`, so that a
 steady pose is declared changed with probability at most `false_alarm_rate` per tick:
 
-* short: the associated pairs' chi-square under the accepted pose over `monitor_ticks` (a bump of every pair);
+* short: the associated pairs' joint chi-square under the accepted pose over `monitor_ticks` (a bump of every
+  pair); the pose's own error is one draw shared by all of them (`joint_statistic`);
 * accumulating: the same over `accumulate_ticks` (a small shift of every pair, within one tick's noise, adds up);
 * fresh: when fewer than `min_associations` associated pairs are in view at a tick (a camera that turned drops
   all its tracks, its tracker starts new ones under new ids, and the first two tests have nothing left to test;
@@ -189,8 +190,9 @@ class PoseMonitor:
     TrackPoseEstimator; the tests in the module's docstring). Deterministic for the same inputs; bounded work per
     step (the full estimates only every `estimate_every_ticks`).
 
-    The windowed tests: X = sum of the associated pairs' r^T S^-1 r under the accepted pose over the window (S
-    includes the pose's covariance), divided by the fit's chi-square scale and multiplied by (1 - rho) / (1 + rho)
+    The windowed tests: X = r^T S^-1 r of all the associated pairs' residuals under the accepted pose over the
+    window at once, S the tracks' covariances plus the pose's error, one error shared by every pair and tick
+    (`joint_statistic`), divided by the fit's chi-square scale and multiplied by (1 - rho) / (1 + rho)
     for the residuals' lag-1 correlation, against the chi-square quantile of 1 - false_alarm_rate / 3 at as many
     (equally corrected) degrees of freedom. A bumped camera moves every pair, a track that coasts off its person
     or switches pedestrian moves one or two: so at most half of the pairs, those that fit worst, are left

@@ -39,6 +39,9 @@ forecaster:
   seed: 7
 fusion:
   gate_m: 1.0
+  # a camera's new sighting joins a track another camera sees at the same tick only if the two agree
+  # within their covariances at this probability (chi^2, 2 dof; 1.0 = the gate alone)
+  # consistency_probability: 0.9999
   max_age_s: 2.0
   # the observed window a forecast starts from: Kalman-smoothed states of every camera's positions of the track
   # (kalman, the default) or the fused positions with backward differences; the smoother's white acceleration

@@ -53,6 +53,9 @@ class ForecasterConfig:
 @dataclass(frozen=True)
 class FusionConfig:
     gate_m: float = bounded(1.0, 0.05, 20.0)  # association gate in the ego ground plane
+    # a camera's new sighting joins a track another camera sees at the same tick only if the two agree within
+    # their covariances at this probability (chi^2 with 2 degrees of freedom; 1.0 = off, the gate alone)
+    consistency_probability: float = bounded(0.9999, 0.5, 1.0)
     max_age_s: float = bounded(2.0, 0.0, 60.0)  # forecast tracks last seen at most this long ago
     # add the uncertainty of the fused state (tracker covariance, pose uncertainty) to the forecast covariance
     state_uncertainty: bool = True

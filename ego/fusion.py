@@ -5,14 +5,17 @@ drops to the ego's ground plane. `TrackFusion.step` associates each tick's obser
 (persisting (agent, local id) links, gated Hungarian assignment for new ones, the ego's own camera first; a
 link outlives its track by RELINK_TICKS, so a track a camera brings back after a short gap under the same local
 id is born again with its old global id; a link is broken when its visible observation lies beyond the gate from another camera's visible observation of
-the track at the same tick, as when a camera's tracker swapped two people) and
-keeps one history per global track, preferring the ego's own visible observation, then another camera's.
+the track at the same tick, as when a camera's tracker swapped two people; with `consistency_chi2`, a new
+visible observation joins a track another camera sees at the same tick only if the two sightings agree within
+their covariances) and keeps one history per global track, preferring the ego's own visible observation, then
+another camera's.
 A tick is handled as arrays (gating, assignment, the histories' rings, the due windows); the results are those
 of the per-observation implementation it replaced (ego/bench/fusion_reference.py), figure for figure.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from itertools import repeat
 from typing import NamedTuple
@@ -175,6 +178,23 @@ def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.vecdot(d, d))
 
 
+def consistency_chi2(probability: float) -> float:
+    """The chi-square quantile with 2 degrees of freedom at `probability`, -2 ln(1 - p) (inf at 1: no test):
+    the `TrackFusion.consistency_chi2` of a configured `fusion.consistency_probability`."""
+    return math.inf if probability >= 1.0 else -2.0 * math.log1p(-probability)
+
+
+def mahalanobis_2d(d: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """d^T C^-1 d of broadcast (..., 2) differences and (..., 2, 2) covariances, by the 2 x 2 inverse written
+    out (inf where C is not positive definite)."""
+    a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 1, 1]
+    det = a * c - b * b
+    q = d[..., 0] ** 2 * c - 2 * d[..., 0] * d[..., 1] * b + d[..., 1] ** 2 * a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(det > 0, q / np.where(det > 0, det, 1.0), np.inf)
+
+
+
 def preference_ranks(visible: np.ndarray, own: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Where each observation stands in the order fusion prefers them, smaller first: by class (0 the ego
     camera's visible, 1 another camera's visible, 2 the ego's coasting, 3 another's coasting), then by the
@@ -280,7 +300,8 @@ class _TickAssignment:
     best-ranked assigned observation, overall and among the visible ones (-1 none)."""
 
     def __init__(self, gids: np.ndarray, pred: np.ndarray, pred_ok: np.ndarray, pos: np.ndarray,
-                 visible: np.ndarray, ranks: np.ndarray, gate_m: float) -> None:
+                 visible: np.ndarray, ranks: np.ndarray, gate_m: float, cov: np.ndarray,
+                 consistency_chi2: float = math.inf) -> None:
         m, n = len(gids), len(visible)
         cap = m + n + 1  # each observation makes at most one row; the last row is a sentinel
         self.rows = m
@@ -295,9 +316,11 @@ class _TickAssignment:
         self.claim = np.full(cap, -1)  # scratch: which of one agent's observations linked a row first
         self.row_of = np.full(n, -1)  # (n,) each observation's row once assigned
         self.pos = np.concatenate([pos, np.zeros((1, 2))])  # (n + 1, 2) m
+        self.cov = np.concatenate([cov, np.eye(2)[None]])  # (n + 1, 2, 2) m^2
         self.visible = visible
         self.ranks = np.concatenate([ranks, [n + 1]])
         self.gate_m = gate_m
+        self.consistency_chi2 = consistency_chi2
 
     def linked(self, s: int, e: int, rows: np.ndarray) -> np.ndarray:
         """Which of one agent's observations s:e keep the row their link names (rows (e - s,), -1 none):
@@ -314,7 +337,8 @@ class _TickAssignment:
     def associate(self, free: np.ndarray, taken: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gated Hungarian assignment of one agent's unlinked observations (indices `free`, increasing) to
         the rows it has not `taken` by its links: an assigned row is where its best-ranked observation is,
-        another where it is predicted. Returns (observations, rows) matched."""
+        another where it is predicted; a visible observation and a row another camera sees visibly this tick
+        pair only if they pass the consistency test (`consistency_chi2`). Returns (observations, rows) matched."""
         candidate = (self.best[: self.rows] >= 0) | self.pred_ok[: self.rows]
         candidate[taken] = False
         cols = np.flatnonzero(candidate)
@@ -325,6 +349,13 @@ class _TickAssignment:
         ref = np.where((best >= 0)[:, None], self.pos[best], self.pred[cols])
         cost = distances(self.pos[free][:, None, :], ref[None, :, :])
         within = cost <= self.gate_m
+        if math.isfinite(self.consistency_chi2):
+            # a visible sighting joins a track another camera sees this tick only if the two sightings can be
+            # one person (their difference within chi^2_2 under their summed covariances), not merely within
+            # the gate: two people walking side by side are well within it
+            vis = self.best_vis[cols]
+            d2 = mahalanobis_2d(self.pos[free][:, None] - self.pos[vis][None], self.cov[free][:, None] + self.cov[vis][None])
+            within &= ~(self.visible[free][:, None] & (vis >= 0)[None] & (d2 > self.consistency_chi2))
         i, j = np.nonzero(within)
         if len(np.unique(i)) == len(i) and len(np.unique(j)) == len(j):
             # no observation and no track with two pairs within the gate: any assignment that minimises the
@@ -357,12 +388,19 @@ class TrackFusion:
     (the ego camera first, then by name), as each agent's links and association depend on those before it.
     Besides the public `tracks` (gid -> GlobalTrack, its `history` tick -> Sample) and `links`, every track
     keeps its retained history in a ring of `keep_ticks + max_age_ticks + 1` ticks (positions, velocities,
-    source camera), from which `due` builds the windows and `step` the velocities."""
+    source camera), from which `due` builds the windows and `step` the velocities.
+
+    consistency_chi2: a camera's new (unlinked) visible observation and a track that another camera sees
+    visibly at this tick are paired only if d^T (C_o + C_t)^-1 d <= consistency_chi2 for d the two sightings'
+    difference and C their covariances (inf: the gate alone, as before). Without it a walker seen only by
+    another camera is merged into the ego's track of the person beside them whenever that track is within the
+    gate: their histories mix and both forecasts go wrong."""
 
     def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8,
-                 relink_ticks: int = RELINK_TICKS) -> None:
+                 relink_ticks: int = RELINK_TICKS, consistency_chi2: float = math.inf) -> None:
         self.ego_camera = ego_camera
         self.gate_m = gate_m
+        self.consistency_chi2 = consistency_chi2
         self.max_age_ticks = max_age_ticks
         self.keep_ticks = keep_ticks
         self.relink_ticks = max(relink_ticks, max_age_ticks)
@@ -439,7 +477,7 @@ class TrackFusion:
         age = tick - last
         pred = (self._pos[slots, at] + self._vel[slots, at] * age[:, None] * STEP_S).reshape(-1, 2)
         tab = _TickAssignment(np.array(gids, np.int64), pred, (last >= 0) & (age <= self.max_age_ticks),
-                              pos, visible, ranks, self.gate_m)
+                              pos, visible, ranks, self.gate_m, obs.cov, self.consistency_chi2)
         row_of = dict(zip(gids, range(len(gids))))
         no_link = (0, 0)  # gid 0 is never given
         reborn: set[int] = set()

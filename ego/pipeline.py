@@ -11,7 +11,14 @@ import numpy as np
 from ego.budget import BudgetDecision, BudgetPlan, ForecastBudget, priority_order
 from ego.config import EgoConfig
 from ego.forecast.base import Forecaster
-from ego.fusion import GlobalTrack, ObservationSet, PlacedBatch, TrackFusion, observations_from_batches
+from ego.fusion import (
+    GlobalTrack,
+    ObservationSet,
+    PlacedBatch,
+    TrackFusion,
+    consistency_chi2,
+    observations_from_batches,
+)
 from ego.pose_registry import PoseRegistry
 from ego.region_calibration import RegionCalibration
 from ego.track_pose import TrackPoses
@@ -45,7 +52,8 @@ class EgoPipeline:
         self.forecaster = forecaster
         self.registry = registry
         max_age_ticks = int(round(cfg.fusion.max_age_s / STEP_S))
-        self.fusion = TrackFusion(cfg.camera, cfg.fusion.gate_m, max_age_ticks)
+        self.fusion = TrackFusion(cfg.camera, cfg.fusion.gate_m, max_age_ticks,
+                                  consistency_chi2=consistency_chi2(cfg.fusion.consistency_probability))
         self.seq = 0
         self.budget = ForecastBudget(cfg.budget, forecaster, cfg.clock.speed)
         self.last_seq: dict[str, int] = {}

@@ -1,6 +1,7 @@
 import numpy as np
 
-from ego.fusion import Observation, TrackFusion, observations_from_batch
+from ego.config import FusionConfig
+from ego.fusion import Observation, TrackFusion, consistency_chi2, observations_from_batch
 from shared.geometry import euler_to_matrix
 from shared.wire import Header, Track, TrackBatch
 
@@ -32,6 +33,25 @@ def test_hidden_from_ego_is_filled_from_other_camera_and_ego_takes_over_again() 
     due = f.due(19, 8)
     assert len(due) == 1 and due[0][1].shape == (8, 4)
     np.testing.assert_allclose(due[0][1][-1, 2:], [1.0, 0.0], atol=1e-9)  # backward-difference velocity
+
+
+def test_a_walker_only_another_camera_sees_is_not_merged_into_the_ego_track_beside_them() -> None:
+    # A walks at y = 0, seen by the ego; B walks beside A at y = 0.7 m, seen only by cam1 (hidden from the
+    # ego); both sightings 0.1 m sigma. Within the 1 m gate, B's new track used to join A's: the shipped
+    # consistency test (0.7^2 / 0.02 = 24.5 > 18.4) keeps B apart, while cam1's sighting of A itself, 0.2 m
+    # off, still joins A's track
+    def run(chi2: float, b_y: float) -> TrackFusion:
+        f = TrackFusion("ego", gate_m=1.0, max_age_ticks=5, consistency_chi2=chi2)
+        for k in range(10):
+            f.step(k, [obs("ego", 1, 0.4 * k, 0.0), obs("cam1", 7, 0.4 * k + 0.1, b_y)])
+        return f
+
+    shipped = consistency_chi2(FusionConfig().consistency_probability)
+    assert shipped == consistency_chi2(0.9999) and abs(shipped - 18.4207) < 1e-4
+    assert len(run(shipped, 0.7).tracks) == 2  # A and B
+    assert len(run(consistency_chi2(1.0), 0.7).tracks) == 1  # the gate alone: B merged into A's track
+    one = run(shipped, 0.2)
+    assert len(one.tracks) == 1 and next(iter(one.tracks.values())).history[9].sources == ("cam1", "ego")
 
 
 def test_gate_separates_people() -> None:

@@ -6,6 +6,7 @@ crossings, coasting, id swaps, cameras dropping out and back, lost ticks)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -14,9 +15,10 @@ import pytest
 
 from ego.bench.fusion import SiteSpec, camera_names, synthetic_site
 from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
+from ego.config import FusionConfig
 from ego.daemon import build_config, parse_args
 from ego.forecast.registry import make_forecaster
-from ego.fusion import TrackFusion
+from ego.fusion import TrackFusion, consistency_chi2
 from ego.pipeline import EgoPipeline
 from ego.pose_registry import PoseEntry, registry_from_config
 from ego.replay import load_recording, used_batches
@@ -58,7 +60,8 @@ def replay_both(recording: Path) -> tuple[int, int, int]:
     registry = registry_from_config(cfg)
     pending = sorted((p for p in poses if p.camera != cfg.camera), key=lambda p: (p.header.tick, p.header.seq))
     vec, ref = (EgoPipeline(cfg, make_forecaster("constant_velocity", None, 1, 1), registry) for _ in range(2))
-    ref.fusion = ReferenceFusion(cfg.camera, cfg.fusion.gate_m, vec.fusion.max_age_ticks)  # type: ignore[assignment]
+    ref.fusion = ReferenceFusion(cfg.camera, cfg.fusion.gate_m, vec.fusion.max_age_ticks,  # type: ignore[assignment]
+                                 consistency_chi2=vec.fusion.consistency_chi2)
     if live:
         plan = [(fb.header.tick, used_batches(batches, fb)) for fb in live]
     else:
@@ -91,12 +94,12 @@ def test_replay_of_the_pre_wire_recording_fuses_exactly_as_before() -> None:
 
 
 def run_both(spec: SiteSpec, ticks: int, seed: int, gate_m: float = 1.0, max_age_ticks: int = 5,
-             keep_ticks: int = 8) -> tuple[int, int]:
+             keep_ticks: int = 8, consistency_chi2: float = math.inf) -> tuple[int, int]:
     """Step both over a synthetic site, comparing at every tick (and due windows of other lengths and gaps
     at some). Returns (global tracks made, ticks at which some track's window had a hole filled)."""
     ego = camera_names(spec.agents)[spec.ego]
-    vec = TrackFusion(ego, gate_m, max_age_ticks, keep_ticks)
-    ref = ReferenceFusion(ego, gate_m, max_age_ticks, keep_ticks)
+    vec = TrackFusion(ego, gate_m, max_age_ticks, keep_ticks, consistency_chi2=consistency_chi2)
+    ref = ReferenceFusion(ego, gate_m, max_age_ticks, keep_ticks, consistency_chi2=consistency_chi2)
     filled = 0
     for tick, obs in enumerate(synthetic_site(spec, ticks, seed)):
         vec.step(tick, obs)
@@ -120,6 +123,18 @@ def test_a_site_full_of_swaps_drop_outs_and_lost_ticks_fuses_exactly_as_before(s
     spec = SiteSpec(12, 20, ego=5, swap_p=0.1, coast_p=0.25, leave_p=0.03, dropout_p=0.05, lost_tick_p=0.08)
     gids, filled = run_both(spec, ticks=300, seed=seed, gate_m=1.5, max_age_ticks=3, keep_ticks=6)
     assert gids > 500 and filled > 20
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_with_the_consistency_test_on_a_site_full_of_swaps_fuses_as_the_reference_does(seed: int) -> None:
+    # the shipped default (fusion.consistency_probability 0.9999) on the swap site above, and a strict one
+    # under which far more sightings are refused: both implementations make the same tracks tick for tick
+    spec = SiteSpec(12, 20, ego=5, swap_p=0.1, coast_p=0.25, leave_p=0.03, dropout_p=0.05, lost_tick_p=0.08)
+    made = {}
+    for p in (1.0, FusionConfig().consistency_probability, 0.6):
+        made[p], _ = run_both(spec, ticks=300, seed=seed, gate_m=1.5, max_age_ticks=3, keep_ticks=6,
+                              consistency_chi2=consistency_chi2(p))
+    assert made[1.0] < made[0.6]  # the test refused sightings: more tracks were born
 
 
 def test_noiseless_cameras_tie_everywhere_and_still_fuse_exactly_as_before() -> None:

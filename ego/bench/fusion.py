@@ -20,7 +20,7 @@ import numpy as np
 from ego.bench.fusion_reference import TrackFusion as ReferenceFusion
 from ego.bench.smoother_reference import smooth_states_stacked
 from ego.config import FusionConfig
-from ego.fusion import Observation, TrackFusion
+from ego.fusion import Observation, TrackFusion, consistency_chi2
 from ego.window_smoother import smooth_states
 from shared.timegrid import OBS_STEPS, STEP_S
 
@@ -134,8 +134,9 @@ def bench_site(spec: SiteSpec, ticks: int, warmup: int, seed: int = 0, gate_m: f
     """Both implementations over the same `ticks` ticks; medians of the ticks after `warmup` (the first
     association of everyone and the filling of the histories are not the steady state)."""
     ego = camera_names(spec.agents)[spec.ego]
-    ref, vec = ReferenceFusion(ego, gate_m, max_age_ticks), TrackFusion(ego, gate_m, max_age_ticks)
-    kal = TrackFusion(ego, gate_m, max_age_ticks)
+    chi2 = consistency_chi2(FusionConfig().consistency_probability)  # as shipped
+    ref = ReferenceFusion(ego, gate_m, max_age_ticks, consistency_chi2=chi2)
+    vec, kal = (TrackFusion(ego, gate_m, max_age_ticks, consistency_chi2=chi2) for _ in range(2))
     t_ref, t_vec, t_kal, n_obs, same = [], [], [], [], True
     for tick, obs in enumerate(synthetic_site(spec, ticks, seed)):
         a, due_ref = _time_tick(ref, tick, obs)

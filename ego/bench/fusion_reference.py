@@ -3,12 +3,16 @@ against (tests/test_fusion_vectorised.py) and to time it beside it (`coop bench-
 
 Verbatim but for this docstring, the imports and links that outlive their track by `relink_ticks` (a track
 a camera brings back under the same local id after a short gap is born again with its old gid; added to both
-implementations with issue 15's item 26), and a tick's observations taken as the array set the pipeline
+implementations with issue 15's item 26), the consistency test of a new visible observation against a
+track another camera sees at the same tick (`consistency_chi2`, added to both implementations; inf by
+default, the test off), and a tick's observations taken as the array set the pipeline
 gives too (`ObservationSet`, turned into the list this code reads): `observations_from_batch`, `Observation`, `Sample` and
 `GlobalTrack` are ego/fusion.py's own, so both implementations take and give the same objects.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -21,9 +25,10 @@ class TrackFusion:
     """Keeps global tracks across ticks. Deterministic: same observations in, same tracks out."""
 
     def __init__(self, ego_camera: str, gate_m: float, max_age_ticks: int, keep_ticks: int = 8,
-                 relink_ticks: int = RELINK_TICKS) -> None:
+                 relink_ticks: int = RELINK_TICKS, consistency_chi2: float = math.inf) -> None:
         self.ego_camera = ego_camera
         self.gate_m = gate_m
+        self.consistency_chi2 = consistency_chi2
         self.max_age_ticks = max_age_ticks
         self.keep_ticks = keep_ticks
         self.relink_ticks = max(relink_ticks, max_age_ticks)
@@ -42,6 +47,19 @@ class TrackFusion:
         camera's guess and may drift; it never breaks a link.)"""
         seen = [a for a in others if a.visible]
         return o.visible and bool(seen) and bool(np.linalg.norm(o.position - min(seen, key=self._rank).position) > self.gate_m)
+
+    def _inconsistent(self, o: Observation, seen: Observation | None) -> bool:
+        """Whether a visible observation cannot be the same person as another camera's visible one of a track
+        at this tick: their difference beyond `consistency_chi2` under their summed covariances."""
+        if not (o.visible and seen is not None and math.isfinite(self.consistency_chi2)):
+            return False
+        d = o.position - seen.position
+        C = o.cov + seen.cov
+        det = C[0, 0] * C[1, 1] - C[0, 1] * C[0, 1]
+        if not det > 0:
+            return True
+        q = d[0] ** 2 * C[1, 1] - 2 * d[0] * d[1] * C[0, 1] + d[1] ** 2 * C[0, 0]
+        return bool(q / det > self.consistency_chi2)
 
     def step(self, tick: int, observations: list[Observation] | ObservationSet) -> None:
         """Associate this tick's observations and append one fused sample per observed global track."""
@@ -96,20 +114,26 @@ class TrackFusion:
                       if (v[1] >= horizon and v[0] in self.tracks) or (v[1] >= relink and v[0] not in self.tracks)}
 
     def _associate(self, tick: int, agent: str, free: list[Observation], assigned: dict[int, list[Observation]]) -> None:
-        candidates = []
+        candidates: list[tuple[int, np.ndarray, Observation | None]] = []
         for gid, tr in sorted(self.tracks.items()):
             if any(o.agent == agent for o in assigned.get(gid, [])):
                 continue  # one camera cannot see one pedestrian twice
             if gid in assigned:
                 ref = min(assigned[gid], key=self._rank).position
+                seen = [a for a in assigned[gid] if a.visible]
+                if seen:
+                    vis = min(seen, key=self._rank)
+                    candidates.append((gid, ref, vis))
+                    continue
             elif tr.last_tick >= 0 and tick - tr.last_tick <= self.max_age_ticks:
                 ref = tr.predicted(tick)
             else:
                 continue
-            candidates.append((gid, ref))
+            candidates.append((gid, ref, None))
         taken: set[int] = set()
         if candidates:
-            cost = np.array([[np.linalg.norm(o.position - ref) for _, ref in candidates] for o in free])
+            cost = np.array([[np.inf if self._inconsistent(o, vis) else np.linalg.norm(o.position - ref)
+                              for _, ref, vis in candidates] for o in free])
             rows, cols = linear_sum_assignment(np.where(cost <= self.gate_m, cost, 1e6))
             for i, j in zip(rows, cols):
                 if cost[i, j] <= self.gate_m:

@@ -177,12 +177,13 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
             tracked.append(f"{lay['name']} {_f(c['hidden_tracked_by_other']['share_with_forecast'], 2, True)}")
             ps = lay["paired"]["ego_sees"]
             if ps["n"]:
-                paired.append(f"{lay['name']} {_f(ps['ade_alone_median_m'])} -> {_f(ps['ade_coop_median_m'])} m")
+                paired.append(f"{lay['name']} {_f(ps['ade_alone_median_m'])} -> {_f(ps['ade_coop_median_m'])} m "
+                              f"(mean {_f(ps['ade_alone_m'])} -> {_f(ps['ade_coop_m'])} m, {ps['n']} forecasts)")
         out.append(
             "**Q5 value of cooperation.** Share of the time a pedestrian hidden from the ego has a forecast at all, ego "
             "alone -> with the other cameras: " + "; ".join(parts) + ". Of the hidden time in which another camera has "
             "tracked the pedestrian for the last 3.2 s, the cooperative ego forecasts " + "; ".join(tracked) + ". "
-            "Median ADE on pedestrians the ego sees, same (tick, pedestrian), alone -> cooperative: "
+            "Median (mean) ADE on pedestrians the ego sees, same (tick, pedestrian), alone -> cooperative: "
             + ("; ".join(paired) if paired else "-") + ".")
     tp_line = tracks_pose_summary(r.get("tracks_pose", {}))
     if tp_line:

@@ -349,14 +349,18 @@ class _TickAssignment:
         ref = np.where((best >= 0)[:, None], self.pos[best], self.pred[cols])
         cost = distances(self.pos[free][:, None, :], ref[None, :, :])
         within = cost <= self.gate_m
-        if math.isfinite(self.consistency_chi2):
+        i, j = np.nonzero(within)
+        if math.isfinite(self.consistency_chi2) and len(i):
             # a visible sighting joins a track another camera sees this tick only if the two sightings can be
             # one person (their difference within chi^2_2 under their summed covariances), not merely within
-            # the gate: two people walking side by side are well within it
-            vis = self.best_vis[cols]
-            d2 = mahalanobis_2d(self.pos[free][:, None] - self.pos[vis][None], self.cov[free][:, None] + self.cov[vis][None])
-            within &= ~(self.visible[free][:, None] & (vis >= 0)[None] & (d2 > self.consistency_chi2))
-        i, j = np.nonzero(within)
+            # the gate: two people walking side by side are well within it (tested on the pairs in the gate)
+            o, vis = free[i], self.best_vis[cols[j]]
+            test = np.flatnonzero(self.visible[o] & (vis >= 0))
+            d2 = mahalanobis_2d(self.pos[o[test]] - self.pos[vis[test]], self.cov[o[test]] + self.cov[vis[test]])
+            out = test[d2 > self.consistency_chi2]
+            if len(out):
+                within[i[out], j[out]] = False
+                i, j = np.nonzero(within)
         if len(np.unique(i)) == len(i) and len(np.unique(j)) == len(j):
             # no observation and no track with two pairs within the gate: any assignment that minimises the
             # cost keeps all of them (leaving one out costs 1e6 - its cost), as the Hungarian one would

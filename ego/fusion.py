@@ -194,7 +194,6 @@ def mahalanobis_2d(d: np.ndarray, C: np.ndarray) -> np.ndarray:
         return np.where(det > 0, q / np.where(det > 0, det, 1.0), np.inf)
 
 
-
 def preference_ranks(visible: np.ndarray, own: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Where each observation stands in the order fusion prefers them, smaller first: by class (0 the ego
     camera's visible, 1 another camera's visible, 2 the ego's coasting, 3 another's coasting), then by the

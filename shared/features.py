@@ -88,7 +88,7 @@ def extract_features(
     )
     kps, desc = orb.detectAndCompute(grey, None)
     n = len(kps)
-    keypoints = np.asarray(cv2.KeyPoint_convert(kps), np.float32).reshape(n, 2)  # 40x the list's speed, same figures
+    keypoints = np.asarray(cv2.KeyPoint.convert(kps), np.float32).reshape(n, 2)  # 40x the list's speed, same figures
     octaves = np.array([k.octave for k in kps], np.uint8).reshape(n)
     descriptors = np.zeros((0, DESCRIPTOR_BYTES), np.uint8) if desc is None else np.ascontiguousarray(desc)
     depth = None if depth_m is None else sample_depth(depth_m, keypoints)

@@ -315,7 +315,7 @@ class _TickAssignment:
         self.claim = np.full(cap, -1)  # scratch: which of one agent's observations linked a row first
         self.row_of = np.full(n, -1)  # (n,) each observation's row once assigned
         self.pos = np.concatenate([pos, np.zeros((1, 2))])  # (n + 1, 2) m
-        self.cov = np.concatenate([cov, np.eye(2)[None]])  # (n + 1, 2, 2) m^2
+        self.cov = cov  # (n, 2, 2) m^2 (no sentinel: only real observations are tested for consistency)
         self.visible = visible
         self.ranks = np.concatenate([ranks, [n + 1]])
         self.gate_m = gate_m

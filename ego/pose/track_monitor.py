@@ -75,19 +75,19 @@ def pair_terms(pose: tuple[np.ndarray, np.ndarray], a: TrackSnapshot, b: TrackSn
     Rp = p @ R.T
     S0 = rotate_cov(R, a.covariances[na]) + b.covariances[nb]
     r = q - Rp - t
-    S = S0
-    terms = PairTerms(np.sum(whiten(S0[:, :d, :d], r[:, :d]) ** 2, 1), None, None)
-    if pose_cov is not None:
-        # J P J^T for J = [skew(Rp), -I]: the rotation block through the cross products, in closed form
-        W, X, D = pose_cov[:3, :3], pose_cov[:3, 3:], pose_cov[3:, 3:]
-        K = skew(Rp)
-        KX = K @ X
-        S = S0 + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
-        J = np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], 2)[:, :d]  # (n, d, 6)
-        SiJr = np.linalg.solve(S0[:, :d, :d], np.concatenate([J, r[:, :d, None]], 2))  # S^-1 [J r]
-        terms = PairTerms(terms.noise, np.einsum("nik,ni->nk", J, SiJr[:, :, 6]),
-                       np.einsum("nik,nil->nkl", J, SiJr[:, :, :6]))
-    return present, np.sum(whiten(S[:, :d, :d], r[:, :d]) ** 2, 1), terms  # r^T S^-1 r = |L^-1 r|^2
+    terms = PairTerms(np.sum(whiten(S0[:, :d, :d], r[:, :d]) ** 2, 1), None, None)  # r^T S^-1 r = |L^-1 r|^2
+    if pose_cov is None:
+        return present, terms.noise, terms
+    # J P J^T for J = [skew(Rp), -I]: the rotation block through the cross products, in closed form
+    W, X, D = pose_cov[:3, :3], pose_cov[:3, 3:], pose_cov[3:, 3:]
+    K = skew(Rp)
+    KX = K @ X
+    S = S0 + K @ W @ np.swapaxes(K, 1, 2) - KX - np.swapaxes(KX, 1, 2) + D
+    J = np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], 2)[:, :d]  # (n, d, 6)
+    SiJr = np.linalg.solve(S0[:, :d, :d], np.concatenate([J, r[:, :d, None]], 2))  # S^-1 [J r]
+    terms = PairTerms(terms.noise, np.einsum("nik,ni->nk", J, SiJr[:, :, 6]),
+                      np.einsum("nik,nil->nkl", J, SiJr[:, :, :6]))
+    return present, np.sum(whiten(S[:, :d, :d], r[:, :d]) ** 2, 1), terms
 
 
 def _rows(ids: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

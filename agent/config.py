@@ -12,6 +12,7 @@ from agent.detect.base import DetectorSettings
 from agent.detect.registry import SETTINGS, resolve
 from shared.config import DEFAULT_ENDPOINT, DEMO_SCENARIO, BusConfig, ClockConfig, resolve_bus, resolve_path
 from shared.config_loader import bounded, load_dataclass, read_yaml, tagged
+from shared.features import DEFAULT_N_FEATURES
 from shared.keys import check_name
 
 
@@ -75,6 +76,8 @@ class SourceConfig:
     foot_to_centre_m: foot points are moved this far away from the camera on the ground, towards the
       body's centre; unset = 0 (the blob's foot point, a mean over its lowest rows, is about central).
     min_separation_m: detections horizontally nearer than this are one person (merged): 0 turns it off.
+    orb_features: the most ORB keypoints of the features the agent serves the pose registry (README "Relative
+      pose between two cameras": fewer make the pose estimate faster, more help weakly textured views).
     """
 
     kind: SourceKind = "simulated"
@@ -102,6 +105,7 @@ class SourceConfig:
     surface_to_centre_m: float | None = bounded(None, 0.0, 2.0)
     foot_to_centre_m: float | None = bounded(None, 0.0, 2.0)
     min_separation_m: float = bounded(0.4, 0.0, 5.0)
+    orb_features: int = bounded(DEFAULT_N_FEATURES, 20, 10_000)
 
     def __post_init__(self) -> None:
         kind = self.kind

@@ -82,7 +82,7 @@ def run(cfg: AgentConfig, stop: threading.Event, duration: float | None = None) 
     clock = Clock(cfg.clock.speed, cfg.clock.epoch)
     frame_dt = 1.0 / source.fps
     # the pose registry asks for these once per agent: a static camera's view does not change
-    features_bytes = encode_features(source.features(cfg.camera, time.time()))
+    features_bytes = encode_features(source.features(cfg.camera, time.time(), cfg.source.orb_features))
     t0 = clock.now()
     pipeline = AgentPipeline(cfg.camera, cfg.tracker, cfg.publish_coasting_s, tick_of(t0) + 1, source.frame)
     started = time.monotonic()

@@ -25,7 +25,7 @@ from agent.detect.base import Detections, Detector
 from agent.ground_mapping import GroundMapping, PositionFrame
 from agent.sources import Frame
 from shared.errors import ConfigError
-from shared.features import extract_features
+from shared.features import DEFAULT_N_FEATURES, extract_features
 from shared.wire import Features, Intrinsics
 
 log = logging.getLogger("coop-agent")
@@ -289,7 +289,7 @@ class RecordedImageSource:
         """The appearance descriptors of what the latest `detections` call returned (None: none given)."""
         return self._appearance
 
-    def features(self, sender: str, stamp: float) -> Features:
+    def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
         """ORB features (with depth where the source has it) of the recording's first frame (live: of the
         newest frame). The frame is read through the playing iterator, so a device is opened only once."""
         if self.live:
@@ -306,4 +306,4 @@ class RecordedImageSource:
             log.warning("%s: no intrinsics configured: features for the pose registry use a nominal pinhole "
                         "(fx = fy = %d px): poses recovered from them are not metric", self.name, w)
             intr = Intrinsics(float(w), float(w), (w - 1) / 2.0, (h - 1) / 2.0)
-        return extract_features(first.image, intr, first.depth, sender=sender, stamp=stamp)
+        return extract_features(first.image, intr, first.depth, n_features=n_features, sender=sender, stamp=stamp)

@@ -24,6 +24,7 @@ from agent.ground_mapping import (
 from agent.image_source import ImageDetector, RecordedImageSource
 from agent.sources import Frame, ImageFolderSource, TumRgbdSource, VideoSource, parse_capture_spec
 from shared.errors import ConfigError
+from shared.features import DEFAULT_N_FEATURES
 from shared.wire import Features, Intrinsics
 
 # From a detected point to the body's centre, metres, when the config leaves it unset. Depth: a body's
@@ -59,8 +60,8 @@ class DetectionSource(Protocol):
         where the detector does not describe them."""
         ...
 
-    def features(self, sender: str, stamp: float) -> Features:
-        """ORB features of the camera's view."""
+    def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
+        """ORB features (at most `n_features` keypoints) of the camera's view."""
         ...
 
 

@@ -8,6 +8,7 @@ source:
   kind: simulated
   scenario: demo_scenario.yaml
   seed: 1
+  # orb_features: 1500   # keypoints of the features served to the pose registry (README, "Relative pose")
 tracker:
   accel_std: 3.0
   min_hits: 3

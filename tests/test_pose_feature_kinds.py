@@ -81,3 +81,15 @@ def test_false_matches_count_what_the_truth_rejects(multiview_dir: Path) -> None
 def test_pose_eval_rejects_an_unknown_feature_kind(multiview_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["pose-eval", str(multiview_dir / "tum_fr1_xyz"), "--features", "orb,surf"]) == 2
     assert "surf" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind, most", [("orb500", 500), ("orb1000", 1000)])
+def test_fewer_orb_keypoints_still_place_the_tum_rgbd_pair(multiview_dir: Path, kind: str, most: int) -> None:
+    """The kinds `coop pose-eval` measured the estimate's speed against (README "Fewer features"): at most that
+    many keypoints, and the RGB-D pair still accepted within 1 degree."""
+    cv2.setNumThreads(1)
+    spec = next(p for p in load_pairs(multiview_dir / "tum_fr1_xyz") if p.depth_a and p.depth_b)
+    fa, fb, _, _ = pair_features(spec, kind=kind)
+    assert most * 0.9 <= len(fa) <= most and most * 0.9 <= len(fb) <= most
+    r = estimate_pose(fa, fb, "auto")
+    assert r.ok and r.R is not None and rotation_error_deg(r.R, spec.T_ba[:3, :3]) < 1.0

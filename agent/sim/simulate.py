@@ -48,7 +48,7 @@ from agent.sim.simulator import (
 from agent.sim.sources import SimulatedSource
 from shared import keys
 from shared.errors import ConfigError
-from shared.features import extract_features
+from shared.features import DEFAULT_N_FEATURES, extract_features
 from shared.recording import Recorder
 from shared.scenario import Scenario, SimCamera, relative_pose, world_to_camera
 from shared.timegrid import time_of
@@ -115,7 +115,8 @@ IMAGE_NOISE = 2.0  # grey levels, as `agent.sim.render.render` adds
 
 
 def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: bool = True, seq: int = 0,
-                    stamp: float = 0.0, view: tuple[np.ndarray, np.ndarray] | None = None) -> Features:
+                    stamp: float = 0.0, view: tuple[np.ndarray, np.ndarray] | None = None,
+                    n_features: int = DEFAULT_N_FEATURES) -> Features:
     """ORB features with depth of the camera's rendered view of the static scene (sender = camera name);
     `seed` draws the image and depth noise of this frame. `view`: the noise-free (image, depth) of
     `render(scenario, cam, None, noise_seed=None)`, to render the static scene once for many frames."""
@@ -125,7 +126,8 @@ def camera_features(scenario: Scenario, cam: SimCamera, seed: int, depth_noise: 
     if depth_noise:
         depth = noisy_depth(cam, depth, seed + 1)
     k = cam.intrinsics
-    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=cam.name, seq=seq, stamp=stamp)
+    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=cam.name,
+                            seq=seq, stamp=stamp)
 
 
 def truth_message(

@@ -35,7 +35,7 @@ from agent.sim.simulator import (
 from agent.source_factory import build_image_detector
 from agent.sources import Frame
 from shared.errors import ConfigError
-from shared.features import extract_features
+from shared.features import DEFAULT_N_FEATURES, extract_features
 from shared.scenario import Scenario, SimCamera, load_scenario
 from shared.wire import Features, Intrinsics
 
@@ -70,11 +70,12 @@ class SimulatedSource:
         """Simulated detections carry no appearance."""
         return None
 
-    def features(self, sender: str, stamp: float) -> Features:
+    def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
         """ORB features with depth of the camera's view of the static scene (for the pose registry)."""
         image, depth, _ = render(self.scenario, self.cam)
         k = self.cam.intrinsics
-        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=sender, stamp=stamp)
+        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=sender,
+                                stamp=stamp)
 
 
 class SimulatedImageSource:
@@ -110,11 +111,12 @@ class SimulatedImageSource:
         """The appearance descriptors of the latest frame's detections (None: the detector gives none)."""
         return self.last_detections.appearance if self.last_detections is not None else None
 
-    def features(self, sender: str, stamp: float) -> Features:
+    def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
         """ORB features with depth of the camera's view of the static scene (as `SimulatedSource`)."""
         image, depth, _ = render(self.scenario, self.cam)
         k = self.cam.intrinsics
-        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, sender=sender, stamp=stamp)
+        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=sender,
+                                stamp=stamp)
 
 
 def simulated_background_depth(zdepth: np.ndarray) -> np.ndarray:

@@ -5,8 +5,8 @@ feature type gives better poses before the message changes, the estimators also 
 same fields with float descriptors (N, D) float32 (SIFT: D = 128), matched by L2 distance with the same ratio
 test (`ego.pose.base.match_descriptors` picks the norm by the descriptors' dtype).
 
-Kinds (`FEATURE_KINDS`): "orb" (the agents' extraction, `DEFAULT_N_FEATURES` keypoints), "orb3000" (the
-same with 3000), "sift" (OpenCV's SIFT, `DEFAULT_N_FEATURES` keypoints).
+Kinds (`FEATURE_KINDS`): "orb" (the agents' extraction, `DEFAULT_N_FEATURES` keypoints), "orb500", "orb1000"
+and "orb3000" (the same with that many), "sift" (OpenCV's SIFT, `DEFAULT_N_FEATURES` keypoints).
 
 SIFT keypoints get a pyramid "octave" in the wire's sense, the level whose `scale_factor ** level` is the
 keypoint's scale relative to the full-resolution image: level = round(3 log2(size / SIFT_BASE_SIZE)),
@@ -23,12 +23,11 @@ import cv2
 import numpy as np
 
 from shared.errors import MessageError
-from shared.features import extract_features, sample_depth
+from shared.features import DEFAULT_N_FEATURES, extract_features, sample_depth
 from shared.wire import Features, Intrinsics
 from shared.wire.features import DESCRIPTOR_BYTES
 
-FEATURE_KINDS = ("orb", "orb3000", "sift")
-DEFAULT_N_FEATURES = 1500
+FEATURE_KINDS = ("orb", "orb500", "orb1000", "orb3000", "sift")
 
 # Diameter (pixels) OpenCV gives a SIFT keypoint of octave 0, layer 0: 2 x its base sigma of 1.6.
 SIFT_BASE_SIZE = 3.2
@@ -102,11 +101,14 @@ def extract_kind(
     n_features: int = DEFAULT_N_FEATURES,
 ) -> Features | FloatFeatures:  # fmt: skip
     """Features of `kind` (FEATURE_KINDS) of one image; n_features is the count of "orb" and "sift" ("orb3000"
-    takes 3000 or n_features, whichever is more). ValueError for an unknown kind."""
+    takes 3000 or n_features, whichever is more; "orb500" and "orb1000" exactly that many). ValueError for an
+    unknown kind."""
     if kind == "orb":
         return extract_features(image, intrinsics, depth_m, n_features=n_features)
     if kind == "orb3000":
         return extract_features(image, intrinsics, depth_m, n_features=max(3000, n_features))
+    if kind in ("orb500", "orb1000"):  # fewer than the agents send: what the estimate's speed costs in accuracy
+        return extract_features(image, intrinsics, depth_m, n_features=int(kind[3:]))
     if kind == "sift":
         return extract_sift(image, intrinsics, depth_m, n_features)
     raise ValueError(f"feature kind must be one of {FEATURE_KINDS}, got {kind!r}")

@@ -35,7 +35,8 @@ forecaster:
   kind: lstm                # MC-dropout LSTM (ego/models/default.pt); or constant_velocity; or social
                             # (with model: ../ego/models/social_<fold>.pt, no social default shipped)
   n_samples: 50
-  threads: 2
+  threads: 2                # cores per call: the LSTM runs its pedestrians as that many parts at once
+  # parts: true             # false: one call on `threads` torch threads (the runtime before 2026-12-18)
   seed: 7
 fusion:
   gate_m: 1.0

@@ -40,7 +40,8 @@ class PoseConfig:
 @dataclass(frozen=True)
 class ForecasterConfig:
     """Which forecaster the ego runs: `kind`, a name of the registry; `model`, its file (None: the shipped
-    one); `n_samples` MC samples per pedestrian and `threads` torch threads where they apply; `seed` of the
+    one); `n_samples` MC samples per pedestrian and `threads` the cores a call uses (the LSTM: its pedestrians as
+    that many parts at once, `ego.forecast.lstm_runtime.LstmForecaster`); `seed` of the
     per-tick sampling seeds."""
 
     kind: str = one_of("lstm", FORECASTERS)
@@ -48,6 +49,9 @@ class ForecasterConfig:
     n_samples: int = bounded(50, 1, 1000)
     threads: int = bounded(2, 1, 64)
     seed: int = 7
+    # the LSTM runs a call's pedestrians as `threads` parts at once, one thread each (false: one call on
+    # `threads` torch intra-op threads, the runtime before 2026-12-18)
+    parts: bool = True
 
 
 @dataclass(frozen=True)
@@ -250,7 +254,7 @@ def load_ego_config(path: str | Path) -> EgoConfig:
     base = Path(path).resolve().parent
     f = cfg.forecaster
     r = cfg.recording
-    forecaster = ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed)
+    forecaster = ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed, f.parts)
     updates = {
         "poses_from_scenario": resolve_path(base, cfg.poses_from_scenario),
         "recording": replace(r, dir=str(resolve_path(base, r.dir))),

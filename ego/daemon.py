@@ -124,7 +124,7 @@ class EgoDaemon:
         self.clock = Clock(cfg.clock.speed, cfg.clock.epoch)
         self.registry = registry_from_config(cfg, load_state=True)
         fc = cfg.forecaster
-        forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads)
+        forecaster = make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads, fc.parts)
         self.pipeline = EgoPipeline(cfg, forecaster, self.registry)
         self.intake = Intake(cfg.name, cfg.agents, wall=time.time, monotonic=time.monotonic,
                              clock_speed=cfg.clock.speed, peers=cfg.peer_egos)

@@ -87,7 +87,7 @@ def replay_file(cfg: EgoConfig, log_path: Path, out_path: Path, force: bool = Fa
     elif live and live[0].regions is not None and live[0].regions.online != cfg.calibration.enabled:
         cfg = replace(cfg, calibration=replace(cfg.calibration, enabled=live[0].regions.online))
     fc = cfg.forecaster
-    pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads), registry)
+    pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads, fc.parts), registry)
     if live:
         # each tick with exactly the batches and the budget plan (samples, tracks served) the live ego used
         plan: list[tuple[int, dict[str, TrackBatch], BudgetPlan | None]] = [

@@ -1,6 +1,6 @@
 """Time per tick of the shipped MC-dropout runtime vs the naive reading of the paper (`coop bench-forecast`).
 
-Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N samples in one call.
+Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N samples per call.
 Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
 `engineering_steps` times the steps from one to the other at one (P, N) on same-shape random weights (time
 does not depend on the weights' values); `old_vs_new` times the runtime on the formulation shipped before
@@ -55,7 +55,9 @@ class OneBatchModel(LstmEncoderDecoder):
         for lstm in (self.enc1, self.enc2, self.dec1, self.dec2):
             lstm.batch_first = True
 
-    def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
+    def core(self, x: torch.Tensor, n_samples: int, sample: bool, u: torch.Tensor | None = None) -> torch.Tensor:
+        if u is not None:  # it draws a mask at a time: a given draw has no meaning here
+            raise RuntimeError("the formulation shipped before draws its own masks: no given draw")
         p = self.p
         b = x.shape[0]
         rows = b * n_samples
@@ -96,7 +98,9 @@ class PerStepDropout(OneBatchModel):
     """Reference for the steps table: a fresh dropout mask at every time step and element (`F.dropout`),
     the input expanded to P x N rows before the embedding, as a direct batched reading would do."""
 
-    def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
+    def core(self, x: torch.Tensor, n_samples: int, sample: bool, u: torch.Tensor | None = None) -> torch.Tensor:
+        if u is not None:
+            raise RuntimeError("a fresh mask per step: no given draw")
         p = self.p
         b = x.shape[0]
         rows = b * n_samples
@@ -218,7 +222,7 @@ def old_vs_new(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int
     with tempfile.TemporaryDirectory() as tmp:
         old_path = Path(tmp) / "one_batch.pt"
         export_torchscript(old, old_path)
-        old_fc = LstmForecaster(old_path, n_samples=1, threads=threads)
+        old_fc = LstmForecaster(old_path, n_samples=1, threads=threads, split=False)  # it draws its own masks
         new_fc = LstmForecaster(model_path, n_samples=1, threads=threads)
         for p, n in cells:
             obs = obs_all[:p]
@@ -251,6 +255,21 @@ def models_side_by_side(paths: list[Path], obs_all: np.ndarray, cells: list[tupl
     for p, n in cells:
         obs = obs_all[:p]
         yield ModelTiming(p, n, alternating_ms([partial(f.forecast, obs, 1, n) for f in forecasters], reps))
+
+
+def split_vs_one_call(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int]], threads: int,
+                      reps: int) -> Iterator[OldNewTiming]:
+    """Times `model_path` as the runtime ships it (a call's pedestrians as `threads` parts in parallel threads,
+    torch on 1 thread each) against one call on `threads` torch threads (`split=False`), same file, on the first
+    P windows of `obs_all` for every (P, N) in `cells`, alternating within each of `reps` rounds: `old_ms` is the
+    one call, `new_ms` the parts."""
+    one = LstmForecaster(model_path, n_samples=1, threads=threads, split=False)
+    parts = LstmForecaster(model_path, n_samples=1, threads=threads)
+    for p, n in cells:
+        obs = obs_all[:p]
+        (o_med, o_min), (n_med, n_min) = alternating_ms(
+            [partial(one.forecast, obs, 1, n), partial(parts.forecast, obs, 1, n)], reps)
+        yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
 
 
 def engineering_steps(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int,

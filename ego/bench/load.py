@@ -274,12 +274,13 @@ def _wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], timeout: flo
     raise RuntimeError(f"{what} did not become ready")
 
 
-def forecaster_settings(kind: str, model: str | None, samples: int, threads: int) -> dict[str, object]:
+def forecaster_settings(kind: str, model: str | None, samples: int, threads: int,
+                        parts: bool = True) -> dict[str, object]:
     """The ego config's `forecaster` section for `kind` ("auto": lstm when ego/models/default.pt exists, else
-    constant_velocity), its `model` file (None: the shipped one), MC `samples` and torch `threads`."""
+    constant_velocity), its `model` file (None: the shipped one), MC `samples`, `threads` and `parts`."""
     if kind == "auto":
         kind = "lstm" if default_model_path("lstm").is_file() else "constant_velocity"
-    out: dict[str, object] = {"kind": kind, "threads": threads, "n_samples": samples}
+    out: dict[str, object] = {"kind": kind, "threads": threads, "n_samples": samples, "parts": parts}
     if model:
         out["model"] = str(Path(model).resolve())
     return out

@@ -65,7 +65,7 @@ def bench_ticks(agents: int, tracks: int, kind: str, model: str | None, samples:
                    MAX_BUDGET_MS)
         cfg = load_ego_config(path)
         fc = cfg.forecaster
-        pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads),
+        pipeline = EgoPipeline(cfg, make_forecaster(fc.kind, fc.model, fc.n_samples, fc.threads, fc.parts),
                                registry_from_config(cfg))
         shared.gc_pause.ENABLED = collector_paused
         gc.collect()

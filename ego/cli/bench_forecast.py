@@ -2,12 +2,13 @@
 
 `coop bench-forecast`: time per tick of the shipped MC-dropout runtime vs the naive reading of the paper
 (`ego.bench.forecast`). Shipped: `LstmForecaster.forecast` on the TorchScript file, P pedestrians x N
-samples in one call. Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
+samples per call (the pedestrians as `--threads` parts in parallel threads). Naive: the same weights as an eager module, N separate forward passes per pedestrian, aggregated after.
 Both run in one process, one after the other, for P in {1, 8, 32, 100} x N in {20, 50, 100}; the ratio is
 naive / shipped. A second table times, in the same runtime, the formulation shipped before (one batch of
 P x N rows) against the shipped one (blocks of rows) with the same weights, at P x N in {1000 x 20,
 1000 x 50, 100 x 100}. `--versus FILE ...` adds a table timing other forecaster files (e.g. the
-previous default) beside `--model` at the `--versus-cells`, alternating within each round. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
+previous default) beside `--model` at the `--versus-cells`, alternating within each round; `--split-cells` the
+shipped parts against one call on `--threads` torch threads, same file. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
 random weights (time does not depend on the weights' values), the rows timed in turn.
 """
 
@@ -25,6 +26,7 @@ from ego.bench.forecast import (
     models_side_by_side,
     old_vs_new,
     shipped_vs_naive,
+    split_vs_one_call,
 )
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.registry import MODELS_DIR
@@ -51,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="other TorchScript forecasters timed beside --model, alternating (none: skip)")
     parser.add_argument("--versus-cells", nargs="+", default=["1000x20", "100x100", "32x100"], metavar="PxN",
                         help="cells of the --versus table (default 1000x20 100x100 32x100)")
+    parser.add_argument("--split-cells", nargs="*", default=["1000x20", "100x100", "32x100", "8x20"], metavar="PxN",
+                        help="cells timed as the runtime runs a call (pedestrians in parts, one thread each) against "
+                             "one call on --threads torch threads (none: skip)")
     parser.add_argument("--steps-at", type=int, nargs=2, default=[1000, 20], metavar=("P", "N"),
                         help="(P, N) for the table of engineering steps")
     parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
@@ -67,13 +72,15 @@ def parse_cell(text: str, option: str = "--compare") -> tuple[int, int]:
 def run(args: argparse.Namespace) -> int:
     cells = [parse_cell(c) for c in args.compare]
     versus_cells = [parse_cell(c, "--versus-cells") for c in args.versus_cells]
+    split_cells = [parse_cell(c, "--split-cells") for c in args.split_cells]
     for path in args.versus:
         if not path.is_file():
             raise ConfigError(f"--versus {path}: no such file")
     torch.set_num_threads(args.threads)
     shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
     eager = eager_from_torchscript(args.model)
-    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells + versus_cells), args.steps_at[0]]))
+    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells + versus_cells + split_cells),
+                                           args.steps_at[0]]))
     print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
           f"median of {args.reps} (naive: 1 run)")
     print("| P | N | shipped ms/tick (median) | shipped min | naive ms/tick | naive / shipped (median) |")
@@ -90,6 +97,14 @@ def run(args: argparse.Namespace) -> int:
         print("| P | N | before ms/tick (median) | before min | shipped ms/tick (median) | shipped min | before / shipped |")
         print("|---|---|---|---|---|---|---|")
         for c in old_vs_new(args.model, obs_all, cells, args.threads, args.reps):
+            print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
+                  f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
+    if split_cells and args.threads > 1:
+        print(f"\nA call's pedestrians in {args.threads} parts at once, one thread each (shipped), against one call "
+              f"on {args.threads} torch threads, same file, timed alternately, median of {args.reps}:")
+        print("| P | N | one call ms/tick (median) | one call min | parts ms/tick (median) | parts min | one call / parts |")
+        print("|---|---|---|---|---|---|---|")
+        for c in split_vs_one_call(args.model, obs_all, split_cells, args.threads, args.reps):
             print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
                   f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
     if args.versus:

@@ -70,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="TorchScript file for --forecaster lstm")
     p.add_argument("--samples", type=int, default=50, help="MC samples per pedestrian (lstm)")
     p.add_argument("--threads", type=int, default=2, help="torch threads of the ego (lstm)")
+    p.add_argument("--one-call", action="store_true",
+                   help="forecaster.parts false: the LSTM's call on --threads torch threads, not in parts")
     p.add_argument("--budget-ms", type=float, default=None, help="budget.tick_budget_ms (default: the config's)")
     p.add_argument("--publishers", type=int, default=1, help="processes the simulated agents are spread over")
     p.add_argument("--flood", type=float, default=0.0, help="hostile messages per second during the run")
@@ -103,11 +105,12 @@ def run_egos(args: argparse.Namespace, fc: dict[str, object]) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    fc = forecaster_settings(args.forecaster, args.model, args.samples, args.threads)
+    fc = forecaster_settings(args.forecaster, args.model, args.samples, args.threads, not args.one_call)
     if args.egos:
         return run_egos(args, fc)
     load = SiteLoad(args.tracks, fc, args.budget_ms, args.publishers, args.flood, args.impersonate)
-    print(f"coop bench-load: forecaster {fc['kind']}" + (f" ({fc['n_samples']} samples, {fc['threads']} threads)"
+    print(f"coop bench-load: forecaster {fc['kind']}" + (f" ({fc['n_samples']} samples, {fc['threads']} threads, "
+                                                          + ("in parts)" if fc["parts"] else "one call)")
                                                         if fc["kind"] == "lstm" else "")
           + f", {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     def keep(agents: int) -> Path | None:

@@ -4,6 +4,7 @@ social sibling, whose P rows of a call are one scene at one time (each row sees 
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +34,22 @@ class LstmForecaster:
     """Forecaster protocol over a TorchScript file from `coop train` (or any file with the same methods).
 
     `n_samples`: MC-dropout samples per pedestrian a call draws unless told otherwise (kept as `samples`);
-    `threads`: torch intra-op threads (process-wide);
+    `threads`: the cores a call uses. With `split` (default) and a file that has `predictive_drawn`, a call's
+    pedestrians run as `threads` parts at once, one per thread (this one and `threads` - 1 workers), each part
+    given its share of the call's one dropout draw, with torch's intra-op threads at 1; else one call on
+    `threads` torch intra-op threads (process-wide). oneDNN's LSTM keeps about one core busy, so the split
+    is the faster (README "Forecaster"). The forecast is a function of the inputs, the seed and `threads`
+    (the parts' float sums may round differently in the last bit from one call's).
     `spread_only`: the paper's covariance (spread of the sample means only) instead of the law of total
     variance; `mc_dropout=False` runs one deterministic pass (covariance = the model's own).
     """
 
     name = "lstm"
     samples: int | None
+    scene_batch = False  # the rows of a call are independent of each other
 
     def __init__(self, path: Path, n_samples: int = 100, threads: int = 2, spread_only: bool = False,
-                 mc_dropout: bool = True) -> None:
+                 mc_dropout: bool = True, split: bool = True) -> None:
         try:
             self.module = load_torchscript(Path(path))
         except (RuntimeError, ValueError, OSError) as exc:
@@ -55,7 +62,11 @@ class LstmForecaster:
         self.threads = threads
         self.spread_only = spread_only
         self.mc_dropout = mc_dropout
-        torch.set_num_threads(threads)
+        # parts in parallel threads: only where rows are independent and the file takes a given draw
+        self.parts = threads if split and not self.scene_batch and hasattr(self.module, "predictive_drawn") else 1
+        self._pool = ThreadPoolExecutor(self.parts - 1, thread_name_prefix="forecast") if self.parts > 1 else None
+        self.torch_threads = 1 if self.parts > 1 else threads
+        torch.set_num_threads(self.torch_threads)
         # TorchScript's profiling executor optimises on the first calls (tens of ms each): pay that here,
         # not on the first tick
         warm = torch.zeros(2, OBS_STEPS, 4)
@@ -79,14 +90,39 @@ class LstmForecaster:
             return np.zeros((0, PRED_STEPS, 2)), np.zeros((0, PRED_STEPS, 2, 2))
         x = torch.as_tensor(obs, dtype=torch.float32)
         torch.manual_seed(seed)
+        if torch.get_num_threads() != self.torch_threads:  # another forecaster of this process changed it
+            torch.set_num_threads(self.torch_threads)
         with torch.inference_mode():
             if self.samples is not None:
                 n = self.samples if samples is None else samples
-                out = self.module.predictive(x, n, self.spread_only)
+                if self.parts > 1 and x.shape[0] > 1:
+                    out = self._predictive_in_parts(x, n)
+                else:
+                    out = self.module.predictive(x, n, self.spread_only)
             else:
                 out = self.module.deterministic(x)[:, 0]
         params = out.numpy().astype(np.float64)
         return params[..., 0:2], params_to_covs(params)
+
+    def _predictive_in_parts(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        """`predictive` of (P, 8, 4) `x` as min(parts, P) runs of consecutive pedestrians at once: the call's
+        dropout draw is made here, as `predictive` would make it after the seed, and each part gets the masks
+        of its own rows (`uniform_rows`), so the samples are those of one call."""
+        p = x.shape[0]
+        k = min(self.parts, p)
+        rows = p * n
+        u = torch.rand(self.module.uniform_size(rows), dtype=x.dtype)
+        bounds = [round(i * p / k) for i in range(k + 1)]
+        mod, spread = self.module, self.spread_only
+
+        def part(i: int) -> torch.Tensor:
+            w0, w1 = bounds[i], bounds[i + 1]
+            with torch.inference_mode():  # per thread, as the mode is
+                return mod.predictive_drawn(x[w0:w1], n, spread, mod.uniform_rows(u, rows, w0 * n, w1 * n))
+
+        assert self._pool is not None
+        others = [self._pool.submit(part, i) for i in range(1, k)]
+        return torch.cat([part(0)] + [f.result() for f in others])
 
 
 class SocialForecaster(LstmForecaster):

@@ -22,14 +22,15 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 @dataclass(frozen=True)
 class ForecasterKind:
     """One kind of forecaster: `default_model`, its shipped file in ego/models/; `build(path, samples,
-    threads)`, the forecaster of model file `path` drawing `samples` per pedestrian on `threads` torch
-    threads (a kind uses what applies to it; ConfigError for a bad value or file)."""
+    threads, parts)`, the forecaster of model file `path` drawing `samples` per pedestrian on `threads` cores,
+    with `parts` a call's pedestrians as that many parts at once (a kind uses what applies to it; ConfigError
+    for a bad value or file)."""
 
     default_model: str
-    build: Callable[[Path, int, int], Forecaster]
+    build: Callable[[Path, int, int, bool], Forecaster]
 
 
-def _constant_velocity(path: Path, samples: int, threads: int) -> Forecaster:
+def _constant_velocity(path: Path, samples: int, threads: int, parts: bool) -> Forecaster:
     from ego.forecast.constant_velocity import ConstantVelocityForecaster
 
     return ConstantVelocityForecaster.load(path)
@@ -43,14 +44,14 @@ def _check_sampling(samples: int, threads: int) -> None:
         raise ConfigError(f"forecaster.threads {threads}: expected an integer >= 1")
 
 
-def _lstm(path: Path, samples: int, threads: int) -> Forecaster:
+def _lstm(path: Path, samples: int, threads: int, parts: bool) -> Forecaster:
     _check_sampling(samples, threads)
     from ego.forecast.lstm_runtime import LstmForecaster
 
-    return LstmForecaster(path, n_samples=samples, threads=threads)
+    return LstmForecaster(path, n_samples=samples, threads=threads, split=parts)
 
 
-def _social(path: Path, samples: int, threads: int) -> Forecaster:
+def _social(path: Path, samples: int, threads: int, parts: bool) -> Forecaster:  # one scene: never in parts
     _check_sampling(samples, threads)
     from ego.forecast.lstm_runtime import SocialForecaster
 
@@ -70,16 +71,18 @@ def default_model_path(kind: str) -> Path:
     return MODELS_DIR / FORECASTERS[kind].default_model
 
 
-def make_forecaster(kind: str, model_path: str | None, n_samples: int, threads: int) -> Forecaster:
+def make_forecaster(kind: str, model_path: str | None, n_samples: int, threads: int,
+                    parts: bool = True) -> Forecaster:
     """A forecaster of `kind` (a name in FORECASTERS).
 
     `model_path`: its model file (the CV fit JSON, the TorchScript file); None takes the shipped default.
-    `n_samples`: MC-dropout samples per pedestrian (lstm, social); `threads`: torch intra-op threads (lstm,
-    social).
+    `n_samples`: MC-dropout samples per pedestrian (lstm, social); `threads`: the cores a call uses (lstm,
+    social); `parts`: the LSTM runs a call's pedestrians as `threads` parts at once (else one call on
+    `threads` torch intra-op threads).
     """
     if kind not in FORECASTERS:
         raise ConfigError(f"forecaster.kind '{kind}': expected one of {', '.join(FORECASTERS)}")
     path = Path(model_path) if model_path else default_model_path(kind)
     if not path.is_file():
         raise ConfigError(f"forecaster.model_path '{path}': file not found (kind '{kind}')")
-    return FORECASTERS[kind].build(path, n_samples, threads)
+    return FORECASTERS[kind].build(path, n_samples, threads, parts)

@@ -8,7 +8,9 @@ cost of a call is nearly proportional to the LSTM steps it runs, 40 for the pape
 with stride 2. ReLU and dropout follow every layer. Dropout
 is explicit, one mask per sequence shared over its time steps (variational RNN dropout), and switchable
 by a flag so it stays on at inference (MC dropout), unlike `nn.LSTM(dropout=)`. The module canonicalises its input (origin at the last observed position, +x along
-the observed displacement) and maps its outputs back, so callers use any 2-D frame.
+the observed displacement) and maps its outputs back, so callers use any 2-D frame. `predictive_drawn` takes a
+call's dropout draw from the caller, so that the runtime can run a call's pedestrians as parts in parallel
+threads with the one call's masks (`uniform_rows` cuts each part's share).
 """
 
 from __future__ import annotations
@@ -112,13 +114,14 @@ class LstmEncoderDecoder(nn.Module):
         # per-step scale of the predictive covariance, fitted on validation data (1 = uncalibrated)
         self.register_buffer("cov_scale", torch.ones(PRED_STEPS))
 
-    def core(self, x: torch.Tensor, n_samples: int, sample: bool) -> torch.Tensor:
+    def core(self, x: torch.Tensor, n_samples: int, sample: bool, u: torch.Tensor | None = None) -> torch.Tensor:
         """`x` (B, 8, 4) canonical states; `n_samples` passes per row (dropout masks differ between them);
         `sample` keeps dropout on. Returns (B * n_samples, 12, 5) canonical, row b * n_samples + i being
         pass i of window b. The embedding (deterministic before its dropout) and the constant-velocity
         extrapolation run once per window. Every dropout mask of the call comes from one `torch.rand`
         draw, in the order the layers use them (embedding, encoder 1, encoded vector, decoder 1, decoder 2;
-        within a layer row by row): the same random stream as one draw per layer."""
+        within a layer row by row): the same random stream as one draw per layer. `u`: that draw, given
+        (`uniform_size` long) instead of drawn here."""
         b = x.shape[0]
         rows = b * n_samples
         drop = sample and self.p > 0.0
@@ -126,7 +129,7 @@ class LstmEncoderDecoder(nn.Module):
         k = torch.arange(1, 13, dtype=x.dtype, device=x.device).reshape(12, 1, 1)
         cv = x[:, -1, 2:4].unsqueeze(0) * (k * self.step_s)  # (12, B, 2)
         if drop:
-            masks = dropout_masks(rows, self.embed_size, self.hidden, self.p, x.dtype, x.device, 2 * self.layers)
+            masks = dropout_masks(rows, self.embed_size, self.hidden, self.p, x.dtype, x.device, 2 * self.layers, u)
             e_mask = masks[: rows * self.embed_size].view(rows, self.embed_size)
             h_mask = masks[rows * self.embed_size :].view(2 * self.layers, rows, self.hidden)
         else:
@@ -227,6 +230,36 @@ class LstmEncoderDecoder(nn.Module):
         return params_from_canonical(out, origin, cos, sin)
 
     @torch.jit.export
+    def uniform_size(self, rows: int) -> int:
+        """Length of the one uniform draw behind every dropout mask of a call of `rows` passes (P x N); 0
+        without dropout (the call then draws nothing)."""
+        if self.p <= 0.0:
+            return 0
+        return rows * (self.embed_size + 2 * self.layers * self.hidden)
+
+    @torch.jit.export
+    def uniform_rows(self, u: torch.Tensor, rows: int, r0: int, r1: int) -> torch.Tensor:
+        """The part of a call's draw `u` (of `rows` passes) that passes r0 .. r1 - 1 use, laid out as a call of
+        r1 - r0 passes draws it: a call split by pedestrians then gives each part the masks the whole call
+        gives its rows (`predictive_drawn`)."""
+        if self.p <= 0.0:
+            return u[:0]
+        ne = rows * self.embed_size
+        e = u[r0 * self.embed_size : r1 * self.embed_size]
+        h = u[ne:].view(2 * self.layers, rows, self.hidden)[:, r0:r1].reshape(-1)
+        return torch.cat([e, h])
+
+    @torch.jit.export
+    def predictive_drawn(self, obs: torch.Tensor, n_samples: int, spread_only: bool, u: torch.Tensor) -> torch.Tensor:
+        """`predictive` with the call's uniform draw `u` given (`uniform_size(P * n_samples)` long, or a part
+        cut by `uniform_rows`): the same output as `predictive` after torch.rand drew `u`, so the pedestrians
+        of a call can run as parts in parallel threads and give the one call's result bit for bit."""
+        x, origin, cos, sin = to_canonical(obs)
+        s = self.core(x, n_samples, True, u).reshape(x.shape[0], n_samples, 12, 5)
+        scale = self.cov_scale  # a buffer; nn.Module.__getattr__ types it Tensor | Module
+        return params_from_canonical(aggregate(s, spread_only, scale), origin, cos, sin)  # type: ignore[arg-type]
+
+    @torch.jit.export
     def predictive(self, obs: torch.Tensor, n_samples: int, spread_only: bool = False) -> torch.Tensor:
         """MC-dropout predictive Gaussian (P, 12, 5) in the input frame, calibration (`cov_scale`) applied.
 
@@ -252,13 +285,17 @@ def windows_per_block(windows: int, n_samples: int, chunk_rows: int, tasks: int)
 
 
 def dropout_masks(rows: int, embed: int, hidden: int, p: float, dtype: torch.dtype,
-                  device: torch.device, hidden_masks: int = 4) -> torch.Tensor:
+                  device: torch.device, hidden_masks: int = 4, u: torch.Tensor | None = None) -> torch.Tensor:
     """Every variational dropout mask of one pass (Gal & Ghahramani 2016, the RNN dropout MC dropout is
     grounded on: one mask per sequence, shared by its time steps), flat: rows x `embed` for the embedding,
     then `hidden_masks` x rows x `hidden` (two layers: encoder 1's output, the encoded vector, decoder 1,
     decoder 2; one layer: the encoded vector, decoder 1). Kept units are 1 / (1 - p), dropped ones 0. One
-    `torch.rand` call, the same stream as one call per mask in turn."""
-    u = torch.rand(rows * (embed + hidden_masks * hidden), dtype=dtype, device=device)
+    `torch.rand` call, the same stream as one call per mask in turn; or `u`, that draw made by the caller."""
+    size = rows * (embed + hidden_masks * hidden)
+    if u is None:
+        u = torch.rand(size, dtype=dtype, device=device)
+    elif u.numel() != size:
+        raise ValueError(f"the uniform draw of {rows} passes holds {size} values, got {u.numel()}")
     return (u >= p) * (1.0 / (1.0 - p))  # bool x float: the kept units in one pass
 
 

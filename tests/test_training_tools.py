@@ -93,3 +93,13 @@ def test_bench_forecast_times_other_model_files_beside_the_shipped_one(capsys: p
     assert len(rows) == 2 and all(len(r) == 2 + 3 + 2 and r[-1].strip().endswith("x") for r in rows)
     assert coop(["bench-forecast", "--versus", "missing.pt"]) == 2
     assert coop(["bench-forecast", "--versus-cells", "7"]) == 2
+
+
+def test_bench_forecast_times_the_parts_beside_one_call(capsys: pytest.CaptureFixture[str]) -> None:
+    assert coop(["bench-forecast", "--peds", "1", "--samples", "2", "--reps", "1", "--threads", "2", "--compare",
+                 "--no-steps", "--naive-max-passes", "0", "--split-cells", "6x3"]) == 0
+    out = capsys.readouterr().out
+    assert "| P | N | one call ms/tick (median) | one call min | parts ms/tick (median) |" in out
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| 6 | 3 |")]
+    assert len(rows) == 1 and len(rows[0]) == 7 and rows[0][-1].strip().endswith("x")
+    assert coop(["bench-forecast", "--split-cells", "6"]) == 2

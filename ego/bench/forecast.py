@@ -224,11 +224,18 @@ def old_vs_new(model_path: Path, obs_all: np.ndarray, cells: list[tuple[int, int
         export_torchscript(old, old_path)
         old_fc = LstmForecaster(old_path, n_samples=1, threads=threads, split=False)  # it draws its own masks
         new_fc = LstmForecaster(model_path, n_samples=1, threads=threads)
-        for p, n in cells:
-            obs = obs_all[:p]
-            (o_med, o_min), (n_med, n_min) = alternating_ms(
-                [partial(old_fc.forecast, obs, 1, n), partial(new_fc.forecast, obs, 1, n)], reps)
-            yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
+        yield from pair_alternating(old_fc, new_fc, obs_all, cells, reps)
+
+
+def pair_alternating(old: LstmForecaster, new: LstmForecaster, obs_all: np.ndarray, cells: list[tuple[int, int]],
+                     reps: int) -> Iterator[OldNewTiming]:
+    """Times `old` against `new` on the first P windows of `obs_all` for every (P, N) in `cells`, the two
+    alternating within each of `reps` rounds."""
+    for p, n in cells:
+        obs = obs_all[:p]
+        (o_med, o_min), (n_med, n_min) = alternating_ms(
+            [partial(old.forecast, obs, 1, n), partial(new.forecast, obs, 1, n)], reps)
+        yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
 
 
 def model_label(path: Path) -> str:
@@ -265,11 +272,7 @@ def split_vs_one_call(model_path: Path, obs_all: np.ndarray, cells: list[tuple[i
     one call, `new_ms` the parts."""
     one = LstmForecaster(model_path, n_samples=1, threads=threads, split=False)
     parts = LstmForecaster(model_path, n_samples=1, threads=threads)
-    for p, n in cells:
-        obs = obs_all[:p]
-        (o_med, o_min), (n_med, n_min) = alternating_ms(
-            [partial(one.forecast, obs, 1, n), partial(parts.forecast, obs, 1, n)], reps)
-        yield OldNewTiming(p, n, o_med, o_min, n_med, n_min)
+    yield from pair_alternating(one, parts, obs_all, cells, reps)
 
 
 def engineering_steps(obs_all: np.ndarray, shipped: LstmEncoderDecoder, p: int, n: int, threads: int,

@@ -15,11 +15,13 @@ random weights (time does not depend on the weights' values), the rows timed in 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 from pathlib import Path
 
 import torch
 
 from ego.bench.forecast import (
+    OldNewTiming,
     bench_inputs,
     engineering_steps,
     model_label,
@@ -69,6 +71,16 @@ def parse_cell(text: str, option: str = "--compare") -> tuple[int, int]:
     return int(p), int(n)
 
 
+def print_pair_table(title: str, old: str, new: str, rows: Iterable[OldNewTiming]) -> None:
+    """A table of two forecasters timed side by side, `old` and `new` naming its columns."""
+    print(f"\n{title}")
+    print(f"| P | N | {old} ms/tick (median) | {old} min | {new} ms/tick (median) | {new} min | {old} / {new} |")
+    print("|---|---|---|---|---|---|---|")
+    for c in rows:
+        print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
+              f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     cells = [parse_cell(c) for c in args.compare]
     versus_cells = [parse_cell(c, "--versus-cells") for c in args.versus_cells]
@@ -92,21 +104,14 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"| {r.peds} | {r.samples} | {r.shipped_ms:.1f} | {r.shipped_min_ms:.1f} | (skipped) | |", flush=True)
     if cells:
-        print(f"\nBefore (one batch of P x N rows) vs shipped (blocks of rows), same weights, same runtime, timed "
-              f"alternately, median of {args.reps}:")
-        print("| P | N | before ms/tick (median) | before min | shipped ms/tick (median) | shipped min | before / shipped |")
-        print("|---|---|---|---|---|---|---|")
-        for c in old_vs_new(args.model, obs_all, cells, args.threads, args.reps):
-            print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
-                  f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
+        print_pair_table(f"Before (one batch of P x N rows) vs shipped (blocks of rows), same weights, same runtime, "
+                         f"timed alternately, median of {args.reps}:", "before", "shipped",
+                         old_vs_new(args.model, obs_all, cells, args.threads, args.reps))
     if split_cells and args.threads > 1:
-        print(f"\nA call's pedestrians in {args.threads} parts at once, one thread each (shipped), against one call "
-              f"on {args.threads} torch threads, same file, timed alternately, median of {args.reps}:")
-        print("| P | N | one call ms/tick (median) | one call min | parts ms/tick (median) | parts min | one call / parts |")
-        print("|---|---|---|---|---|---|---|")
-        for c in split_vs_one_call(args.model, obs_all, split_cells, args.threads, args.reps):
-            print(f"| {c.peds} | {c.samples} | {c.old_ms:.1f} | {c.old_min_ms:.1f} | {c.new_ms:.1f} | {c.new_min_ms:.1f} "
-                  f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
+        print_pair_table(f"A call's pedestrians in {args.threads} parts at once, one thread each (shipped), against "
+                         f"one call on {args.threads} torch threads, same file, timed alternately, median of "
+                         f"{args.reps}:", "one call", "parts",
+                         split_vs_one_call(args.model, obs_all, split_cells, args.threads, args.reps))
     if args.versus:
         files = [args.model, *args.versus]
         names = [model_label(path) for path in files]

@@ -117,3 +117,31 @@ def test_sidecar_round_trip_and_refusals(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="m.regions.json"):
         load_regions(regions_path(model))
     assert regions_for_model(tmp_path / "other.pt") is None
+
+
+def test_coverage_by_observed_speed_counts_each_bin_on_its_own() -> None:
+    """`coop eval`'s table by speed: standing windows whose errors are a tenth of their covariance's and walking
+    ones whose errors are twice it show as over- and under-covered, where the pooled coverage looks right."""
+    from ego.forecast.regions import Regions, gaussian_radii
+    from ego.training.fold_eval import SIGMA_COVERAGES, region_scores, speed_bin_labels, speed_table
+
+    rng = np.random.default_rng(0)
+    w = 4000
+    speeds = np.where(np.arange(w) < w // 2, 0.05, 1.0)  # half standing, half walking at 1 m/s
+    scale = np.where(speeds < 0.1, 0.1, 2.0)[:, None, None]
+    means = np.zeros((w, 12, 2))
+    covs = np.broadcast_to(np.eye(2), (w, 12, 2, 2)).copy()
+    truth = rng.normal(0.0, 1.0, (w, 12, 2)) * scale
+    coverages = tuple(sorted({*SIGMA_COVERAGES, 0.9, 0.95}))
+    regions = Regions(coverages, gaussian_radii(coverages))
+    by = region_scores(means, covs, truth, regions, speeds)["by_speed"]
+    assert set(by) == {speed_bin_labels()[0], "0.8-1.2"}  # bins without windows are left out
+    standing, walking = by["< 0.1"], by["0.8-1.2"]
+    assert standing["windows"] == walking["windows"] == w // 2
+    one_sigma = f"{SIGMA_COVERAGES[0]:.4f}"
+    assert standing["coverage"][one_sigma] > 0.99  # 1-sigma radius 1 against errors of sigma 0.1
+    assert abs(walking["coverage"][one_sigma] - (1 - math.exp(-1 / 8))) < 0.02  # errors of sigma 2
+    table = speed_table({"hotel": {"scores": {"regions": {"by_speed": by}}}})
+    row = next(line for line in table.splitlines() if line.startswith("| hotel |"))
+    assert row.count("(2000)") == 2 and row.count("–") == 3
+    assert speed_table({"hotel": {"scores": {}}}) == ""

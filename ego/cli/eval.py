@@ -23,7 +23,7 @@ from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.regions import regions_for_model
 from ego.forecast.registry import MODELS_DIR
 from ego.training.eth_ucy import FOLDS
-from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table, versus_table
+from ego.training.fold_eval import evaluate_fold, markdown_table, regions_table, speed_table, versus_table
 from ego.training.noise_eval import noise_fold, noise_table
 from ego.training.online_eval import online_fold, online_table
 from shared.errors import ConfigError
@@ -93,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
             w, h = ab["neighbours"], ab["hidden"]
             print(f"{fold}: social, dropout off: ADE/FDE {w['ade']:.3f}/{w['fde']:.3f} with neighbours, "
                   f"{h['ade']:.3f}/{h['fde']:.3f} with them hidden", flush=True)
-    table = markdown_table(results, args.samples) + regions_table(results) + versus_table(results, args.models_dir)
+    table = (markdown_table(results, args.samples) + regions_table(results) + speed_table(results)
+             + versus_table(results, args.models_dir))
     print(table)
     (args.out_dir / f"{args.name}.md").write_text(table)
     (args.out_dir / f"{args.name}.json").write_text(json.dumps(results, indent=1) + "\n")

@@ -23,6 +23,7 @@ from ego.forecast.constant_velocity import ConstantVelocityForecaster
 from ego.forecast.lstm_runtime import load_torchscript
 from ego.forecast.regions import (
     FIT_COVERAGES,
+    SIGMA_COVERAGES,
     Regions,
     gaussian_radii,
     mahalanobis_sq,
@@ -113,7 +114,7 @@ def evaluate_fold(data: Path, models_dir: Path, fold: str, samples: int, best_of
     means, covs = predictive_from_samples(drawn, False, scale)
     regions = regions_for_model(model_path)
     if regions is not None:
-        scores["regions"] = region_scores(means, covs, truth, regions)
+        scores["regions"] = region_scores(means, covs, truth, regions, last_speeds(test.obs))
         cv_d2 = mahalanobis_sq(cv_means, cv_covs, truth)
         scores["regions"]["cv_gaussian"] = {f"{p:.4f}": float(np.mean(cv_d2 <= r * r))
                                             for p, r in zip(FIT_COVERAGES, gaussian_radii(FIT_COVERAGES)[0])}
@@ -201,15 +202,66 @@ def _versus_cell(v: list[float], total: str = "") -> str:
     return text
 
 
-def region_scores(means: np.ndarray, covs: np.ndarray, truth: np.ndarray, regions: Regions) -> dict[str, Any]:
+# m/s, the edges of the observed-speed bins the regions' coverage is also reported in (standing, slow, walking)
+SPEED_BINS = (0.1, 0.4, 0.8, 1.2)
+
+
+def last_speeds(obs: np.ndarray) -> np.ndarray:
+    """(W,) m/s: the speed of each window's last observed state (`obs` (W, 8, 4) {x, y, u, v})."""
+    return np.hypot(obs[:, -1, 2], obs[:, -1, 3]).astype(np.float64)
+
+
+def speed_bin_labels() -> list[str]:
+    """The labels of the bins SPEED_BINS cuts speeds into: '< 0.1', '0.1-0.4', ..., '>= 1.2' (m/s)."""
+    e = SPEED_BINS
+    return [f"< {e[0]:g}", *(f"{a:g}-{b:g}" for a, b in zip(e[:-1], e[1:])), f">= {e[-1]:g}"]
+
+
+def region_scores(means: np.ndarray, covs: np.ndarray, truth: np.ndarray, regions: Regions,
+                  speeds: np.ndarray | None = None) -> dict[str, Any]:
     """Coverage at FIT_COVERAGES of the fitted regions and of the Gaussian's own ellipses, and the NLL of the
-    density the regions imply (nats per step), for `means` (W, 12, 2), `covs` (W, 12, 2, 2), `truth` (W, 12, 2)."""
+    density the regions imply (nats per step), for `means` (W, 12, 2), `covs` (W, 12, 2, 2), `truth` (W, 12, 2);
+    with `speeds` (W,) m/s, also the fitted regions' 1/2/3-sigma coverage per bin of SPEED_BINS (`by_speed`:
+    label -> {windows, coverage}; a bin without windows is left out)."""
     d2 = mahalanobis_sq(means, covs, truth)
     fitted = region_coverage(d2, regions.radii_for(FIT_COVERAGES)).mean(0)
     gauss = region_coverage(d2, gaussian_radii(FIT_COVERAGES)).mean(0)
-    return {"calibrated": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, fitted)},
-            "gaussian": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, gauss)},
-            "nll": region_nll(d2, covs, regions.coverages, regions.radii)}
+    out: dict[str, Any] = {"calibrated": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, fitted)},
+                           "gaussian": {f"{p:.4f}": float(c) for p, c in zip(FIT_COVERAGES, gauss)},
+                           "nll": region_nll(d2, covs, regions.coverages, regions.radii)}
+    if speeds is not None:
+        which = np.digitize(speeds, SPEED_BINS)
+        radii = regions.radii_for(SIGMA_COVERAGES)
+        out["by_speed"] = {
+            label: {"windows": int(np.sum(which == b)),
+                    "coverage": {f"{p:.4f}": float(c)
+                                 for p, c in zip(SIGMA_COVERAGES, region_coverage(d2[which == b], radii).mean(0))}}
+            for b, label in enumerate(speed_bin_labels()) if np.any(which == b)}
+    return out
+
+
+def speed_table(results: dict[str, dict[str, object]]) -> str:
+    """The calibrated regions' 1/2/3-sigma coverage per scene and bin of observed speed ("" when no fold has
+    them): where a region fitted over all speeds holds too much or too little."""
+    labels = speed_bin_labels()
+    rows = ["| scene | " + " | ".join(f"{lab} m/s" for lab in labels) + " |", "|---|" + "---|" * len(labels)]
+    for fold, r in results.items():
+        s = r["scores"]
+        assert isinstance(s, dict)
+        by = (s.get("regions") or {}).get("by_speed")
+        if not by:
+            continue
+        cells = []
+        for lab in labels:
+            b = by.get(lab)
+            cells.append("–" if b is None else " / ".join(f"{100 * b['coverage'][f'{p:.4f}']:.0f}"
+                                                        for p in SIGMA_COVERAGES) + f" ({b['windows']})")
+        rows.append(f"| {fold} | " + " | ".join(cells) + " |")
+    if len(rows) == 2:
+        return ""
+    names = " / ".join(f"{100 * p:.1f}" for p in SIGMA_COVERAGES)
+    return (f"\nThe calibrated regions' coverage ({names} % nominal) by the speed of the last observed state, "
+            "per scene (windows in parentheses). The radii are fitted over all speeds.\n\n" + "\n".join(rows) + "\n")
 
 
 def regions_table(results: dict[str, dict[str, object]]) -> str:

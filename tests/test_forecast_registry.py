@@ -46,7 +46,7 @@ def test_a_kind_added_to_the_table_is_configured_built_and_run(tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     (tmp_path / "still.json").write_text(json.dumps({"cov_m2": 0.25}))
     monkeypatch.setitem(FORECASTERS, "stand_still", ForecasterKind(
-        "still.json", lambda path, samples, threads: StandStill(json.loads(path.read_text())["cov_m2"])))
+        "still.json", lambda path, samples, threads, parts: StandStill(json.loads(path.read_text())["cov_m2"])))
     cfg_file = tmp_path / "ego.yaml"
     cfg_file.write_text("forecaster: {kind: stand_still, model: still.json}\n"
                         "fusion: {state_uncertainty: false}\nbudget: {enabled: false}\n")

@@ -75,6 +75,8 @@ class LstmForecaster:
             for _ in range(2):
                 self.module.predictive(warm, n_samples, spread_only)
                 self.module.deterministic(warm)
+                if self.parts > 1:  # the methods the parts run (one pedestrian each here)
+                    self._predictive_in_parts(warm, n_samples)
 
     def forecast(self, obs: np.ndarray, seed: int = 0,
                  samples: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -167,6 +167,29 @@ def test_coop_router_serves_clients_and_reports_to_systemd(free_port: Callable[[
         assert router.proc.wait(10) == 0
 
 
+def test_coop_router_whose_session_close_hangs_exits_with_every_thread_s_traceback() -> None:
+    """The shutdown deadline: `serve` stands in for a Zenoh close that never returns once stopped (seen once in
+    CI); SIGTERM then ends the process with status 1 after STOP_DEADLINE_S (here 1 s), the tracebacks on stderr."""
+    code = (
+        "import os, signal, threading, time, types\n"
+        "import shared.cli.router as r\n"
+        "r.STOP_DEADLINE_S = 1.0\n"
+        "def serve(bus, stop, notifier, period, tap):\n"
+        "    threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()\n"
+        "    stop.wait()\n"
+        "    time.sleep(60)  # the close that hangs\n"
+        "    return 0\n"
+        "r.serve = serve\n"
+        "raise SystemExit(r.run(types.SimpleNamespace(log_level='INFO', listen=None, connect=None, config=None,\n"
+        "                                             status_period=1.0)))\n"
+    )
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=30)
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert time.monotonic() - t0 < 20
+    assert "Timeout" in done.stderr and "in serve" in done.stderr  # faulthandler's dump names the hung frame
+
+
 def test_coop_router_bad_config_exits_with_config_status(tmp_path: Path) -> None:
     bad = tmp_path / "router.json5"
     bad.write_text('{ mode: "router", transport: { link: { tx: { leese: 2000 } } } }')

@@ -13,6 +13,7 @@ same JSON5 files instead: `zenohd -c /etc/coop/zenoh/router.json5`.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import signal
 import threading
@@ -29,6 +30,10 @@ log = logging.getLogger("coop-router")
 
 # A config error is final: systemd should not restart-loop on it (see deploy/systemd, exit status 2).
 EXIT_CONFIG = 2
+# s from SIGTERM/SIGINT to a forced exit (status 1, every thread's traceback on stderr) if closing the Zenoh
+# session hangs (a hang seen once in CI, 2026-12-18, not reproduced); under systemd's TimeoutStopSec=10, so
+# the journal gets the traceback before systemd's SIGKILL would come
+STOP_DEADLINE_S = 8.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,6 +92,7 @@ def serve(bus: BusConfig, stop: threading.Event, notifier: Notifier, status_peri
             notifier.watchdog()
             notifier.status(status(now.values()))
         notifier.stopping(f"router {zid}: stopping")
+        log.info("router %s: closing its Zenoh session", zid)
     log.info("router %s stopped%s", zid, f"; {tap.summary()}: {dict(tap.counts)}" if tap is not None and tap.summary() else "")
     return 0
 
@@ -95,11 +101,20 @@ def run(args: argparse.Namespace) -> int:
     tap = start_router_log(log)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+
+    def on_signal(*_: object) -> None:
+        if not stop.is_set():
+            # faulthandler's watchdog is a C thread: it fires even if the close below never returns
+            faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
     bus = BusConfig(mode="router", listen=args.listen or [], connect=args.connect or [], zenoh_config=args.config)
     try:
         return serve(bus, stop, Notifier.from_env(), args.status_period, tap)
     except CoopError as exc:
         log.error("%s", exc)
         return EXIT_CONFIG
+    finally:
+        faulthandler.cancel_dump_traceback_later()

@@ -253,7 +253,8 @@ class LstmEncoderDecoder(nn.Module):
     def predictive_drawn(self, obs: torch.Tensor, n_samples: int, spread_only: bool, u: torch.Tensor) -> torch.Tensor:
         """`predictive` with the call's uniform draw `u` given (`uniform_size(P * n_samples)` long, or a part
         cut by `uniform_rows`): the same output as `predictive` after torch.rand drew `u`, so the pedestrians
-        of a call can run as parts in parallel threads and give the one call's result bit for bit."""
+        of a call can run as parts in parallel threads with the one call's masks (their forecasts equal the one
+        call's up to float rounding in the last bits)."""
         x, origin, cos, sin = to_canonical(obs)
         s = self.core(x, n_samples, True, u).reshape(x.shape[0], n_samples, 12, 5)
         scale = self.cov_scale  # a buffer; nn.Module.__getattr__ types it Tensor | Module

@@ -252,9 +252,8 @@ def load_ego_config(path: str | Path) -> EgoConfig:
     data = read_yaml(path)
     cfg = load_dataclass(EgoConfig, data, path)
     base = Path(path).resolve().parent
-    f = cfg.forecaster
     r = cfg.recording
-    forecaster = ForecasterConfig(f.kind, resolve_path(base, f.model), f.n_samples, f.threads, f.seed, f.parts)
+    forecaster = replace(cfg.forecaster, model=resolve_path(base, cfg.forecaster.model))  # every other field kept
     updates = {
         "poses_from_scenario": resolve_path(base, cfg.poses_from_scenario),
         "recording": replace(r, dir=str(resolve_path(base, r.dir))),
@@ -263,5 +262,5 @@ def load_ego_config(path: str | Path) -> EgoConfig:
         "bus": resolve_bus(base, cfg.bus),
     }
     if forecaster.model is not None and not Path(forecaster.model).exists():
-        raise ConfigError(f"{path}: forecaster.model: file {f.model} does not exist")
+        raise ConfigError(f"{path}: forecaster.model: file {cfg.forecaster.model} does not exist")
     return EgoConfig(**{**cfg.__dict__, **updates})

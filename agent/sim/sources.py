@@ -72,10 +72,7 @@ class SimulatedSource:
 
     def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
         """ORB features with depth of the camera's view of the static scene (for the pose registry)."""
-        image, depth, _ = render(self.scenario, self.cam)
-        k = self.cam.intrinsics
-        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=sender,
-                                stamp=stamp)
+        return static_view_features(self.scenario, self.cam, sender, stamp, n_features)
 
 
 class SimulatedImageSource:
@@ -113,10 +110,15 @@ class SimulatedImageSource:
 
     def features(self, sender: str, stamp: float, n_features: int = DEFAULT_N_FEATURES) -> Features:
         """ORB features with depth of the camera's view of the static scene (as `SimulatedSource`)."""
-        image, depth, _ = render(self.scenario, self.cam)
-        k = self.cam.intrinsics
-        return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=sender,
-                                stamp=stamp)
+        return static_view_features(self.scenario, self.cam, sender, stamp, n_features)
+
+
+def static_view_features(scenario: Scenario, cam: SimCamera, sender: str, stamp: float, n_features: int) -> Features:
+    """ORB features (at most `n_features`) with depth of camera `cam`'s rendered view of the static scene."""
+    image, depth, _ = render(scenario, cam)
+    k = cam.intrinsics
+    return extract_features(image, Intrinsics(k.fx, k.fy, k.cx, k.cy), depth, n_features=n_features, sender=sender,
+                            stamp=stamp)
 
 
 def simulated_background_depth(zdepth: np.ndarray) -> np.ndarray:

@@ -28,6 +28,8 @@ from shared.wire import Features, Intrinsics
 from shared.wire.features import DESCRIPTOR_BYTES
 
 FEATURE_KINDS = ("orb", "orb500", "orb1000", "orb3000", "sift")
+# the kinds with fewer keypoints than the agents send: what the estimate's speed costs in accuracy
+FEWER_ORB = {"orb500": 500, "orb1000": 1000}
 
 # Diameter (pixels) OpenCV gives a SIFT keypoint of octave 0, layer 0: 2 x its base sigma of 1.6.
 SIFT_BASE_SIZE = 3.2
@@ -107,8 +109,8 @@ def extract_kind(
         return extract_features(image, intrinsics, depth_m, n_features=n_features)
     if kind == "orb3000":
         return extract_features(image, intrinsics, depth_m, n_features=max(3000, n_features))
-    if kind in ("orb500", "orb1000"):  # fewer than the agents send: what the estimate's speed costs in accuracy
-        return extract_features(image, intrinsics, depth_m, n_features=int(kind[3:]))
+    if kind in FEWER_ORB:
+        return extract_features(image, intrinsics, depth_m, n_features=FEWER_ORB[kind])
     if kind == "sift":
         return extract_sift(image, intrinsics, depth_m, n_features)
     raise ValueError(f"feature kind must be one of {FEATURE_KINDS}, got {kind!r}")

@@ -129,7 +129,11 @@ def _boot(machine: str, binds: list[str], log: Path) -> Container:
         while not box.leader:
             assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
             for child in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split():
-                if Path(f"/proc/{child}/comm").read_text().strip() == "systemd":
+                try:  # nspawn's short-lived helpers can exit between the listing and the read
+                    comm = Path(f"/proc/{child}/comm").read_text().strip()
+                except OSError:
+                    continue
+                if comm == "systemd":
                     box.leader = int(child)
             time.sleep(0.05)
         box.pid_ns = os.readlink(f"/proc/{box.leader}/ns/pid")

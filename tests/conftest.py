@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from shared.bus import free_loopback_port
 from shared.paths import default_data_dir
@@ -52,14 +54,22 @@ def free_port() -> Callable[[], int]:
 
 
 @pytest.fixture(scope="session")
-def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def demo_recording(tmp_path_factory: pytest.TempPathFactory, worker_id: str) -> Path:
     """The ego's recording of one `coop demo --duration 30 --speed 3 --no-view` (the Quick start's command,
-    configs/ego.yaml with its scene channels), made once per session for the tests that read one."""
-    d = tmp_path_factory.mktemp("demo")
-    # 30 s: coop-ego takes 8-17 s to come up on a loaded 2-core machine, forecasts need 8 ticks after that
-    r = subprocess.run([*program_argv("coop"), "demo", "--duration", "30", "--speed", "3", "--no-view",
-                        "--record-dir", str(d)], capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    configs/ego.yaml with its scene channels), made once per test run for the tests that read one: the first
+    parallel worker to need it makes it under a file lock, the others read the same file (nobody writes to it)."""
+    base = tmp_path_factory.getbasetemp()
+    root = base if worker_id == "master" else base.parent  # a worker's base is one folder of the run's own
+    d = root / "demo-recording"
+    with FileLock(str(root / "demo-recording.lock")):
+        if not (d / "done").exists():
+            shutil.rmtree(d, ignore_errors=True)
+            d.mkdir()
+            # 30 s: coop-ego takes 8-17 s to come up on a loaded 2-core machine, forecasts need 8 ticks after
+            r = subprocess.run([*program_argv("coop"), "demo", "--duration", "30", "--speed", "3", "--no-view",
+                                "--record-dir", str(d)], capture_output=True, text=True, timeout=240)
+            assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+            (d / "done").touch()
     files = sorted(d.glob("demo-ego1-*.mcap"))
     assert len(files) == 1, files
     return files[0]

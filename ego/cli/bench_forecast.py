@@ -8,7 +8,9 @@ naive / shipped. A second table times, in the same runtime, the formulation ship
 P x N rows) against the shipped one (blocks of rows) with the same weights, at P x N in {1000 x 20,
 1000 x 50, 100 x 100}. `--versus FILE ...` adds a table timing other forecaster files (e.g. the
 previous default) beside `--model` at the `--versus-cells`, alternating within each round; `--split-cells` the
-shipped parts against one call on `--threads` torch threads, same file. A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
+shipped parts against one call on `--threads` torch threads, same file; `--floor` the shipped call beside its
+matrix products alone and the machine's peak product rate (`ego.bench.floor`: the floors below which no
+formulation with per-sample masks can go). A third times the engineering steps at one (P, N), default 1000 x 20, on same-shape
 random weights (time does not depend on the weights' values), the rows timed in turn.
 """
 
@@ -18,8 +20,10 @@ import argparse
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from ego.bench.floor import floor_table, peak_gflops
 from ego.bench.forecast import (
     OldNewTiming,
     bench_inputs,
@@ -32,6 +36,7 @@ from ego.bench.forecast import (
 )
 from ego.forecast.lstm_runtime import LstmForecaster
 from ego.forecast.registry import MODELS_DIR
+from ego.training.lstm_model import LstmEncoderDecoder
 from ego.training.train import eager_from_torchscript
 from shared.errors import ConfigError
 from shared.paths import default_data_dir
@@ -58,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split-cells", nargs="*", default=["1000x20", "100x100", "32x100", "8x20"], metavar="PxN",
                         help="cells timed as the runtime runs a call (pedestrians in parts, one thread each) against "
                              "one call on --threads torch threads (none: skip)")
+    parser.add_argument("--floor", nargs="*", default=[], metavar="PxN",
+                        help="cells at which the shipped call is timed beside its matrix products alone (the "
+                             "same shapes and blocks, no gates), with the machine's peak product rate")
     parser.add_argument("--steps-at", type=int, nargs=2, default=[1000, 20], metavar=("P", "N"),
                         help="(P, N) for the table of engineering steps")
     parser.add_argument("--no-steps", action="store_true", help="skip the engineering-steps table")
@@ -81,17 +89,35 @@ def print_pair_table(title: str, old: str, new: str, rows: Iterable[OldNewTiming
               f"| {c.old_ms / c.new_ms:.2f}x |", flush=True)
 
 
+def print_floor_table(shipped: LstmForecaster, eager: LstmEncoderDecoder, obs_all: np.ndarray,
+                      cells: list[tuple[int, int]], threads: int, reps: int) -> None:
+    """The shipped call beside its matrix products alone, and the bound the machine's peak rate gives."""
+    peak = peak_gflops(threads)
+    print(f"\nThe shipped call against its matrix products alone (every LSTM's input and recurrent products and "
+          f"the head's, the same shapes and blocks as plain torch.addmm: no gates, no state updates), timed in "
+          f"turn, median of {reps}; the machine's peak: a 2048^3 product at {peak:.1f} GFLOP/s on {threads} "
+          f"thread(s), fastest of 7:")
+    print("| P | N | GFLOP of products (irreducible) | shipped ms | products alone, one call ms | products alone, "
+          "in parts ms | irreducible at the peak rate ms | shipped GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in floor_table(shipped, eager, obs_all, cells, threads, reps):
+        print(f"| {r.peds} | {r.samples} | {r.gflop:.2f} ({r.irreducible_gflop:.2f}) | {r.shipped_ms:.1f} | "
+              f"{r.one_call_ms:.1f} | {r.parts_ms:.1f} | {r.irreducible_gflop / peak * 1000:.1f} | "
+              f"{r.gflop / r.shipped_ms * 1000:.1f} |", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     cells = [parse_cell(c) for c in args.compare]
     versus_cells = [parse_cell(c, "--versus-cells") for c in args.versus_cells]
     split_cells = [parse_cell(c, "--split-cells") for c in args.split_cells]
+    floor_cells = [parse_cell(c, "--floor") for c in args.floor]
     for path in args.versus:
         if not path.is_file():
             raise ConfigError(f"--versus {path}: no such file")
     torch.set_num_threads(args.threads)
     shipped = LstmForecaster(args.model, n_samples=1, threads=args.threads)
     eager = eager_from_torchscript(args.model)
-    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells + versus_cells + split_cells),
+    obs_all = bench_inputs(args.data, max([*args.peds, *(p for p, _ in cells + versus_cells + split_cells + floor_cells),
                                            args.steps_at[0]]))
     print(f"model {args.model} (hidden {eager.hidden}, p {eager.p}), torch threads {torch.get_num_threads()}, "
           f"median of {args.reps} (naive: 1 run)")
@@ -112,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
                          f"one call on {args.threads} torch threads, same file, timed alternately, median of "
                          f"{args.reps}:", "one call", "parts",
                          split_vs_one_call(args.model, obs_all, split_cells, args.threads, args.reps))
+    if floor_cells:
+        print_floor_table(shipped, eager, obs_all, floor_cells, args.threads, args.reps)
     if args.versus:
         files = [args.model, *args.versus]
         names = [model_label(path) for path in files]

@@ -132,6 +132,10 @@ class PartsAlone:
         for f in others:
             f.result()
 
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
 
 @dataclass(frozen=True)
 class FloorTiming:
@@ -152,6 +156,7 @@ def floor_table(forecaster: LstmForecaster, model: LstmEncoderDecoder, obs_all: 
     `model`'s shape alone in both layouts (one call on `threads` torch threads; `threads` parts on one each),
     the three timed in turn within each of `reps` rounds. Leaves torch on the forecaster's threads."""
     products = pass_products(model.hidden, model.embed_size, model.layers, model.stride)
+    irreducible = pass_products(model.hidden, model.embed_size, model.layers, model.stride, hoisted=True)
     chunk = int(getattr(forecaster.module, "chunk_rows", model.chunk_rows))  # the file's own blocks
     own_threads = forecaster.torch_threads
     for p, n in cells:
@@ -172,9 +177,11 @@ def floor_table(forecaster: LstmForecaster, model: LstmEncoderDecoder, obs_all: 
             finally:
                 torch.set_num_threads(own_threads)
 
-        with torch.inference_mode():
-            (shipped, _), (one_ms, _), (parts_ms, _) = alternating_ms(
-                [partial(forecaster.forecast, obs_all[:p], 1, n), one_call, in_parts], reps)
-        irreducible = pass_products(model.hidden, model.embed_size, model.layers, model.stride, hoisted=True)
+        try:
+            with torch.inference_mode():
+                (shipped, _), (one_ms, _), (parts_ms, _) = alternating_ms(
+                    [partial(forecaster.forecast, obs_all[:p], 1, n), one_call, in_parts], reps)
+        finally:
+            parts.close()
         yield FloorTiming(p, n, call_flops(products, p * n) / 1e9, call_flops(irreducible, p * n) / 1e9, shipped,
                           one_ms, parts_ms)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 
 from ego.bench.timing import alternating_ms, timings_ms
-from ego.forecast.lstm_runtime import LstmForecaster
+from ego.forecast.lstm_runtime import LstmForecaster, part_bounds
 from ego.training.lstm_model import LstmEncoderDecoder, windows_per_block
 from shared.timegrid import OBS_STEPS, PRED_STEPS
 
@@ -96,26 +97,32 @@ class ProductsAlone:
                 torch.addmm(bias, a, w, out=out)
 
 
-def peak_gflops(threads: int, size: int = 2048, reps: int = 7) -> float:
-    """GFLOP/s of one (size x size) by (size x size) float32 product on `threads` torch threads, from the fastest
-    of `reps` (the run least disturbed by other load: on a shared machine the median understates the rate)."""
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op threads at `threads` inside the block, as they were after it."""
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        a, b = torch.randn(size, size), torch.randn(size, size)
-        out = torch.empty(size, size)
-        _, fastest = timings_ms(lambda: torch.mm(a, b, out=out), reps)
+        yield
     finally:
         torch.set_num_threads(before)
+
+
+def peak_gflops(threads: int, size: int = 2048, reps: int = 7) -> float:
+    """GFLOP/s of one (size x size) by (size x size) float32 product on `threads` torch threads, from the fastest
+    of `reps` (the run least disturbed by other load: on a shared machine the median understates the rate)."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    out = torch.empty(size, size)
+    with torch_threads(threads):
+        _, fastest = timings_ms(lambda: torch.mm(a, b, out=out), reps)
     return 2 * size**3 / (fastest / 1000.0) / 1e9
 
 
 def part_blocks(windows: int, n_samples: int, chunk_rows: int, parts: int) -> list[list[int]]:
     """The blocks' rows of each part of a call cut as `LstmForecaster` cuts it (`parts` runs of consecutive
     pedestrians, each a call of its own)."""
-    k = max(1, min(parts, windows))
-    bounds = [round(i * windows / k) for i in range(k + 1)]
-    return [block_rows(bounds[i + 1] - bounds[i], n_samples, chunk_rows) for i in range(k)]
+    bounds = part_bounds(windows, parts)
+    return [block_rows(w1 - w0, n_samples, chunk_rows) for w0, w1 in zip(bounds, bounds[1:])]
 
 
 class PartsAlone:
@@ -154,28 +161,22 @@ def floor_table(forecaster: LstmForecaster, model: LstmEncoderDecoder, obs_all: 
                 cells: list[tuple[int, int]], threads: int, reps: int) -> Iterator[FloorTiming]:
     """For every (P, N) in `cells`: `forecaster` on the first P windows of `obs_all`, against the products of
     `model`'s shape alone in both layouts (one call on `threads` torch threads; `threads` parts on one each),
-    the three timed in turn within each of `reps` rounds. Leaves torch on the forecaster's threads."""
+    the three timed in turn within each of `reps` rounds. The products' thread counts hold only around their
+    own runs."""
     products = pass_products(model.hidden, model.embed_size, model.layers, model.stride)
     irreducible = pass_products(model.hidden, model.embed_size, model.layers, model.stride, hoisted=True)
     chunk = int(getattr(forecaster.module, "chunk_rows", model.chunk_rows))  # the file's own blocks
-    own_threads = forecaster.torch_threads
     for p, n in cells:
         one = ProductsAlone(products, block_rows(p, n, chunk))
         parts = PartsAlone(products, part_blocks(p, n, chunk, threads))
 
         def one_call(one: ProductsAlone = one) -> None:
-            torch.set_num_threads(threads)
-            try:
+            with torch_threads(threads):
                 one()
-            finally:
-                torch.set_num_threads(own_threads)
 
         def in_parts(parts: PartsAlone = parts) -> None:
-            torch.set_num_threads(1)
-            try:
+            with torch_threads(1):
                 parts()
-            finally:
-                torch.set_num_threads(own_threads)
 
         try:
             with torch.inference_mode():

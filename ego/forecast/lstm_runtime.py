@@ -111,10 +111,10 @@ class LstmForecaster:
         dropout draw is made here, as `predictive` would make it after the seed, and each part gets the masks
         of its own rows (`uniform_rows`), so the samples are those of one call."""
         p = x.shape[0]
-        k = min(self.parts, p)
         rows = p * n
         u = torch.rand(self.module.uniform_size(rows), dtype=x.dtype)
-        bounds = [round(i * p / k) for i in range(k + 1)]
+        bounds = part_bounds(p, self.parts)
+        k = len(bounds) - 1
         mod, spread = self.module, self.spread_only
 
         def part(i: int) -> torch.Tensor:
@@ -125,6 +125,13 @@ class LstmForecaster:
         assert self._pool is not None
         others = [self._pool.submit(part, i) for i in range(1, k)]
         return torch.cat([part(0)] + [f.result() for f in others])
+
+
+def part_bounds(windows: int, parts: int) -> list[int]:
+    """Where a call of `windows` pedestrians is cut into min(parts, windows) runs of consecutive pedestrians, as
+    even as whole pedestrians allow: part i is windows bounds[i] .. bounds[i + 1] - 1."""
+    k = max(1, min(parts, windows))
+    return [round(i * windows / k) for i in range(k + 1)]
 
 
 class SocialForecaster(LstmForecaster):

@@ -16,6 +16,10 @@ from shared.wire.features import DESCRIPTOR_BYTES, MAX_DEPTH_M, Features, Intrin
 
 # ORB keypoints an agent extracts for the pose registry unless its config says otherwise (`source.orb_features`)
 DEFAULT_N_FEATURES = 1500
+# ORB's other settings (`extract_features`' defaults): FAST threshold, pyramid scale and levels
+FAST_THRESHOLD = 10
+SCALE_FACTOR = 1.2
+N_LEVELS = 8
 
 
 def sample_depth(depth_m: np.ndarray, keypoints: np.ndarray, max_relative_spread: float = 0.05) -> np.ndarray:
@@ -57,15 +61,25 @@ def smallest_image_px(scale_factor: float, n_levels: int) -> int:
     return max(1, math.ceil(scale_factor ** (n_levels - 1) - 1e-9))
 
 
+def orb_detector(
+    n_features: int = DEFAULT_N_FEATURES, fast_threshold: int = FAST_THRESHOLD, scale_factor: float = SCALE_FACTOR,
+    n_levels: int = N_LEVELS,
+) -> cv2.ORB:
+    """OpenCV's ORB with these settings (what `extract_features` runs, and `coop bench-pose --floor` times)."""
+    return cv2.ORB.create(
+        nfeatures=n_features, scaleFactor=scale_factor, nlevels=n_levels, fastThreshold=fast_threshold
+    )
+
+
 def extract_features(
     image: np.ndarray,
     intrinsics: Intrinsics,
     depth_m: np.ndarray | None = None,
     *,
     n_features: int = DEFAULT_N_FEATURES,
-    fast_threshold: int = 10,
-    scale_factor: float = 1.2,
-    n_levels: int = 8,
+    fast_threshold: int = FAST_THRESHOLD,
+    scale_factor: float = SCALE_FACTOR,
+    n_levels: int = N_LEVELS,
     sender: str = "",
     seq: int = 0,
     stamp: float = 0.0,
@@ -87,10 +101,7 @@ def extract_features(
                                         f"{scale_factor:g}) needs at least {least} on each side")
     if depth_m is not None and depth_m.shape != (h, w):
         raise MessageError("bad_shape", f"depth image is {depth_m.shape[1::-1]}, colour image is {(w, h)}")
-    orb = cv2.ORB.create(
-        nfeatures=n_features, scaleFactor=scale_factor, nlevels=n_levels, fastThreshold=fast_threshold
-    )
-    kps, desc = orb.detectAndCompute(grey, None)
+    kps, desc = orb_detector(n_features, fast_threshold, scale_factor, n_levels).detectAndCompute(grey, None)
     n = len(kps)
     keypoints = np.asarray(cv2.KeyPoint.convert(kps), np.float32).reshape(n, 2)  # 40x the list's speed, same figures
     octaves = np.array([k.octave for k in kps], np.uint8).reshape(n)

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.errors import MessageError
-from shared.features import extract_features, sample_depth
+from shared.features import extract_features, orb_detector, sample_depth
 from shared.wire.features import (
     HEADER_BYTES,
     MAX_KEYPOINTS,
@@ -57,6 +57,15 @@ def test_extraction_on_a_real_frame(tum_features: Features, tum_frame: tuple[np.
     yi = np.rint(f.keypoints[valid, 1]).astype(int)
     assert np.all(np.abs(depth[yi, xi] - f.depth[valid]) <= 0.05 * f.depth[valid] + 1e-6)
     assert 0.3 < float(np.median(f.depth[valid])) < 3.0  # a desk scene, metres
+
+
+def test_the_detector_bench_pose_floor_times_is_the_one_extraction_runs(
+    tum_features: Features, tum_frame: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """`orb_detector()` with its defaults gives exactly the keypoints and descriptors of `extract_features`."""
+    kps, desc = orb_detector().detectAndCompute(cv2.cvtColor(tum_frame[0], cv2.COLOR_BGR2GRAY), None)
+    assert np.array_equal(desc, tum_features.descriptors)
+    assert np.array_equal(np.asarray(cv2.KeyPoint.convert(kps), np.float32), tum_features.keypoints)
 
 
 def test_sample_depth_rejects_edges_and_holes() -> None:

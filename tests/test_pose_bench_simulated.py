@@ -27,3 +27,8 @@ def test_bench_pose_times_a_simulated_depthless_pair(capsys: pytest.CaptureFixtu
 def test_bench_pose_takes_a_pair_or_a_simulation_not_both(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench-pose", "--simulated", "0", "--pair", "c", "a", "b", "-", "-"]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+def test_bench_pose_floor_needs_images(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench-pose", "--simulated", "0", "--floor"]) == 2
+    assert "--floor times OpenCV on images" in capsys.readouterr().err

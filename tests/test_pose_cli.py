@@ -240,6 +240,27 @@ def test_bench_pose_prints_stages_beside_the_paper(
         assert o[3] == "matches" and o[5] == "inliers" and 0 < int(o[6]) <= int(o[4])
 
 
+def test_bench_pose_floor_times_opencv_alone_beside_the_pipeline(
+    multiview_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--floor adds OpenCV's ORB and the two matchers alone, and the floors are the sums it says they are."""
+    rc, out, _ = _run(capsys, "bench-pose", "--repeat", "2", "--floor", "--n-features", "700")
+    assert rc == 0
+    floor = [ln for ln in out.splitlines() if ln.startswith("floor")]
+    assert len(floor) == 2, out
+    m = re.fullmatch(r"floor \(OpenCV alone, same runs\): ORB 700 on one image ([\d.]+) ms; kNN \(k = 2\) of "
+                     r"700 x 700 descriptors: FLANN-LSH ([\d.]+) ms \(index built\), brute force ([\d.]+) ms",
+                     floor[0])  # fmt: skip
+    assert m, floor[0]
+    orb, flann, bf = (float(g) for g in m.groups())
+    assert min(orb, flann, bf) > 0
+    m2 = re.fullmatch(r"floor of the estimate \(fastest matcher alone\) ([\d.]+) ms, goal 10 ms; of the pair "
+                      r"\(2 ORB \+ fastest matcher\) ([\d.]+) ms, goal 30 ms", floor[1])  # fmt: skip
+    assert m2, floor[1]
+    assert float(m2[1]) == pytest.approx(min(flann, bf), abs=0.006)
+    assert float(m2[2]) == pytest.approx(2 * orb + min(flann, bf), abs=0.02)
+
+
 @pytest.mark.parametrize("size", [(1, 1), (1, 40), (3, 3)])
 def test_pose_on_a_tiny_image_is_bad_input(tmp_path: Path, size: tuple[int, int],
                                            capsys: pytest.CaptureFixture[str]) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,12 +10,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ego.pose.base import PoseConfig, PoseResult
+from ego.pose.base import PoseConfig, PoseResult, lsh_matcher
 from ego.pose.datasets import parse_intrinsics, read_depth, read_image
 from ego.pose.estimate import estimate_pose
 from ego.pose.simulated import simulated_pair
 from shared.errors import ConfigError
-from shared.features import extract_features
+from shared.features import extract_features, orb_detector
 from shared.paths import default_data_dir
 from shared.wire import Features
 
@@ -32,6 +33,29 @@ class PoseBench:
     totals: dict[str, list[float]]
     last: dict[str, PoseResult]
     orb_reference_ms: list[float]
+    floor: PoseFloor | None = None
+
+
+@dataclass
+class PoseFloor:
+    """What OpenCV alone takes for the pair's two costliest steps, ms per run, timed in the same runs as the
+    pipeline: ORB (`orb_detector`, the agents' settings) on the grey image A with nothing else (no depth, no
+    conversion to the wire message), and the k = 2 nearest neighbours of A's descriptors among B's with
+    nothing after them (no ratio test), by FLANN-LSH (`lsh_matcher`, its index built in the time) and by
+    brute-force Hamming. No estimate that matches every keypoint of A against B, and no pair that also
+    extracts both images, can take less with these OpenCV calls."""
+
+    orb_ms: list[float]
+    flann_ms: list[float]
+    bf_ms: list[float]
+
+    def estimate_ms(self) -> float:
+        """The fastest matcher alone (median)."""
+        return min(statistics.median(self.flann_ms), statistics.median(self.bf_ms))
+
+    def pair_ms(self) -> float:
+        """Two ORB extractions and the fastest matcher alone (medians)."""
+        return 2 * statistics.median(self.orb_ms) + self.estimate_ms()
 
 
 def default_bench_pair() -> list[str]:
@@ -45,11 +69,14 @@ def default_bench_pair() -> list[str]:
             str(d / "depth/1305031102.160407.png"), str(d / "depth/1305031102.262886.png")]  # fmt: skip
 
 
-def bench_pose(pair: list[str], methods: list[str], config: PoseConfig, n_features: int, repeat: int) -> PoseBench:
+def bench_pose(
+    pair: list[str], methods: list[str], config: PoseConfig, n_features: int, repeat: int, floor: bool = False
+) -> PoseBench:
     """Times `methods` on `pair` ([camera file, rgb A, rgb B, depth A or '-', depth B or '-']), `repeat` runs.
 
     The features are extracted once for the estimates; each run times one more extraction of image A, then
-    every method in turn (interleaved, so changes of the machine's load hit them alike)."""
+    every method in turn, then (with `floor`) the `PoseFloor` steps: interleaved, so changes of the machine's
+    load hit them alike."""
     cam_file, rgb_a, rgb_b, dep_a, dep_b = pair
     if repeat < 1:
         raise ConfigError(f"--repeat must be >= 1, got {repeat}")
@@ -66,6 +93,13 @@ def bench_pose(pair: list[str], methods: list[str], config: PoseConfig, n_featur
         return extract_features(imgs[i], cam.intrinsics, depths[i], n_features=n_features)
 
     fa, fb = extract(0), extract(1)
+    grey = cv2.cvtColor(imgs[0], cv2.COLOR_BGR2GRAY) if imgs[0].ndim == 3 else imgs[0]
+    orb = orb_detector(n_features)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    steps = {"orb": lambda: orb.detectAndCompute(grey, None),
+             "flann": lambda: lsh_matcher(config.seed).knnMatch(fa.descriptors, fb.descriptors, k=2),
+             "bf": lambda: bf.knnMatch(fa.descriptors, fb.descriptors, k=2)}  # fmt: skip
+    floor_ms: dict[str, list[float]] = {k: [] for k in steps}
     extract_ms: list[float] = []
     stage_ms: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
     totals: dict[str, list[float]] = {m: [] for m in methods}
@@ -80,7 +114,12 @@ def bench_pose(pair: list[str], methods: list[str], config: PoseConfig, n_featur
             totals[m].append(r.time_ms)
             for k, v in r.stage_ms.items():
                 stage_ms[m].setdefault(k, []).append(v)
-    return PoseBench((w, h), extract_ms, stage_ms, totals, last, time_orb_reference(imgs[0], repeat))
+        for k, step in steps.items() if floor else ():
+            t0 = time.perf_counter()
+            step()
+            floor_ms[k].append(1e3 * (time.perf_counter() - t0))
+    lower = PoseFloor(floor_ms["orb"], floor_ms["flann"], floor_ms["bf"]) if floor else None
+    return PoseBench((w, h), extract_ms, stage_ms, totals, last, time_orb_reference(imgs[0], repeat), lower)
 
 
 def bench_simulated(

@@ -26,6 +26,9 @@ from shared.paths import default_data_dir
 # ORB on 2000 features takes about this long (ms) on an idle machine of the class this was developed on;
 # absolute times move several-fold with the load of a shared machine, so it is printed for orientation only.
 IDLE_ORB_2000_MS = 9.0
+# issue 11's speed goals on one core: features -> pose, and the whole pair with two extractions (ms)
+GOAL_ESTIMATE_MS = 10.0
+GOAL_PAIR_MS = 30.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +55,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_METHOD,
         help="the method set beside the paper's",
     )
+    p.add_argument(
+        "--floor", action="store_true",
+        help="also time OpenCV alone in the same runs: ORB on one image, and the kNN of all descriptors by "
+        "FLANN-LSH and by brute force, with nothing else (the least an estimate and a pair can take)",
+    )  # fmt: skip
     add_estimator_arguments(p)
 
 
@@ -65,6 +73,8 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--threads must be >= 0, got {args.threads}")
     if args.simulated is not None and args.pair:
         raise ConfigError("give --pair or --simulated, not both")
+    if args.simulated is not None and args.floor:
+        raise ConfigError("--floor times OpenCV on images: give --pair (or nothing), not --simulated")
     cv2.setNumThreads(args.threads if args.threads > 0 else -1)
     methods = [args.method, "paper"]
     cfg = PoseConfig(matcher=args.matcher)
@@ -77,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{args.repeat} runs, median ms (cv2 threads {cv2.getNumThreads()}, load {os.getloadavg()[0]:.2f})")  # fmt: skip
     else:
         pair = args.pair or default_bench_pair()
-        b = bench_pose(pair, methods, cfg, args.n_features, args.repeat)
+        b = bench_pose(pair, methods, cfg, args.n_features, args.repeat, args.floor)
         (w, h), n, rgb_a, rgb_b = b.size, args.n_features, pair[1], pair[2]
         print(f"bench-pose: {w}x{h} pair {Path(rgb_a).name} -> {Path(rgb_b).name}, ORB {n} features, {args.repeat} runs, "
               f"median ms (cv2 threads {cv2.getNumThreads()}, load {os.getloadavg()[0]:.2f})")  # fmt: skip
@@ -110,6 +120,13 @@ def _run(args: argparse.Namespace) -> int:
     if all(k in ps for k in ("match", "undistort", "essential")):
         to_e = med([sum(v) for v in zip(ps["match"], ps["undistort"], ps["essential"], strict=True)])
         print(f"paper: matching to essential matrix {to_e:.2f} ms (the paper reports 87 ms on its machine)")
+    if b.floor is not None:
+        f, r = b.floor, last["paper"]
+        print(f"floor (OpenCV alone, same runs): ORB {args.n_features} on one image {med(f.orb_ms):.2f} ms; kNN "
+              f"(k = 2) of {r.features_a} x {r.features_b} descriptors: FLANN-LSH {med(f.flann_ms):.2f} ms "
+              f"(index built), brute force {med(f.bf_ms):.2f} ms")  # fmt: skip
+        print(f"floor of the estimate (fastest matcher alone) {f.estimate_ms():.2f} ms, goal {GOAL_ESTIMATE_MS:g} ms; "
+              f"of the pair (2 ORB + fastest matcher) {f.pair_ms():.2f} ms, goal {GOAL_PAIR_MS:g} ms")  # fmt: skip
     for m in methods:
         r = last[m]
         print(f"  {m:10s} {r.method:9s} {r.status:8s} matches {r.matches} inliers {r.inliers} {r.reason}")

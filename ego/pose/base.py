@@ -207,6 +207,22 @@ def rotation_from_body_rpy_deg(rpy_deg: np.ndarray | tuple[float, float, float])
 # Matching and keypoint geometry
 
 
+def lsh_matcher(seed: int) -> cv2.FlannBasedMatcher:
+    """The FLANN-LSH matcher of binary descriptors, its hash functions drawn with `seed`.
+
+    FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1, the usual ORB setting: 2.5 times faster
+    than brute force at 1500 features with nearly the same matches. (4 x 16 bits is twice as fast again but
+    finds the second neighbour less often, so the ratio test lets 3-10 times more false matches through on
+    the wide pairs of ../shared/data/multiview: measured, not used.) Its hash functions are drawn from
+    OpenCV's (per-thread) random generator: seeded, so that the same features always give the same matches
+    (and the same pose).
+    """
+    cv2.setRNGSeed(seed)
+    return cv2.FlannBasedMatcher(
+        {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}, {"checks": 50}
+    )
+
+
 def match_descriptors(
     desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.7, matcher: str = "bf", one_to_one: bool = True,
     seed: int = 0,
@@ -235,17 +251,7 @@ def match_descriptors(
         m = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
         knn = list(m.knnMatch(desc_a, desc_b, k=2))
     else:
-        # FLANN_INDEX_LSH = 6; 6 tables of 12-bit keys with multi-probe 1, the usual ORB setting: 2.5 times
-        # faster than brute force at 1500 features with nearly the same matches. (4 x 16 bits is twice as fast
-        # again but finds the second neighbour less often, so the ratio test lets 3-10 times more false
-        # matches through on the wide pairs of ../shared/data/multiview: measured, not used.) Its hash
-        # functions are drawn from OpenCV's (per-thread) random generator: seeded, so that the same features
-        # always give the same matches (and the same pose).
-        cv2.setRNGSeed(seed)
-        m = cv2.FlannBasedMatcher(
-            {"algorithm": 6, "table_number": 6, "key_size": 12, "multi_probe_level": 1}, {"checks": 50}
-        )
-        knn = list(m.knnMatch(desc_a, desc_b, k=2))
+        knn = list(lsh_matcher(seed).knnMatch(desc_a, desc_b, k=2))
         # A query whose buckets held fewer than two candidates has no ratio test: brute force for those
         # (few with real ORB descriptors, which crowd the buckets; most with uniformly random ones).
         short = [i for i, p in enumerate(knn) if len(p) < 2]

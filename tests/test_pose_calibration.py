@@ -98,3 +98,38 @@ def test_sigmas_on_simulated_pairs_cover_the_errors_as_the_model_says() -> None:
     for method, errs in by.items():  # and no method far off on its own
         table = calibration_table(errs)
         assert table["rot"]["within"][1] >= 0.85, (method, table["rot"])
+
+
+def test_simulated_accuracy_scores_each_group_and_method_from_its_runs() -> None:
+    """The table beside the calibration (`coop pose-eval --simulated N`): per group and method, counts, the
+    median errors of the accepted and both AUCs, recomputed here from the runs and the metrics."""
+    from ego.pose.evaluation import SHORT_BASELINE_M, simulated_accuracy, simulated_runs
+    from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
+
+    cfg = PoseConfig()
+    runs = simulated_runs(3, cfg, seed=70, methods=("auto", "paper"))
+    assert [r.group for r in runs] == ["rgbd", "one_depth", "no_depth"] * 3 + ["no_depth short"] * 3
+    for r in runs[-3:]:  # the short ones: their baseline within SHORT_BASELINE_M
+        centre = -r.pair.R.T @ r.pair.t
+        assert SHORT_BASELINE_M[0] <= float(np.linalg.norm(centre)) <= SHORT_BASELINE_M[1]
+    table = simulated_accuracy(runs, cfg)
+    assert list(table) == ["rgbd", "one_depth", "no_depth", "no_depth short"]
+
+    def err(R: np.ndarray | None, t: np.ndarray | None, p: object) -> float:
+        if R is None or t is None:
+            return math.inf
+        return max(rotation_error_deg(R, p.R), translation_direction_error_deg(t, p.t))  # type: ignore[attr-defined]
+
+    for group, per in table.items():
+        assert list(per) == ["auto", "paper"]
+        for method, a in per.items():
+            mine = [(r.pair, r.results[method]) for r in runs if r.group == group]
+            ok = [(p, res) for p, res in mine if res.ok]
+            assert (a["pairs"], a["accepted"]) == (3, len(ok))
+            rot = [rotation_error_deg(res.R, p.R) for p, res in ok]
+            assert a["median_rot_err_deg"] == (pytest.approx(float(np.median(rot))) if rot else None)
+            assert [a["auc5"], a["auc10"]] == pytest.approx(pose_auc([err(res.R, res.t, p) for p, res in mine]))
+            cand = [err(res.candidate_R, res.candidate_t, p) for p, res in mine]
+            assert a["candidate_auc5"] == pytest.approx(pose_auc(cand, (5.0,))[0])
+            assert a["candidate_auc5"] >= a["auc5"] - 1e-12  # a refusal only loses
+    assert table["rgbd"]["auto"]["accepted"] == 3 and table["rgbd"]["auto"]["wrong_accepted"] == 0

@@ -240,6 +240,28 @@ def test_bench_pose_prints_stages_beside_the_paper(
         assert o[3] == "matches" and o[5] == "inliers" and 0 < int(o[6]) <= int(o[4])
 
 
+def test_pose_eval_prints_the_simulated_accuracy_beside_the_paper(
+    multiview_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--simulated N adds the accuracy table: each group of simulated pairs, the default and the paper's
+    pipeline, N pairs each, the accepted never more than N and the refusals' AUC never above the candidates'."""
+    rc, out, _ = _run(capsys, "pose-eval", str(multiview_dir), "--methods", "auto", "--simulated", "2")
+    assert rc == 0
+    lines = out.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("accuracy on the simulated pairs"))
+    assert lines[start + 1].split() == ["pairs", "method", "n", "ok", "wrong", "med", "R", "med", "dir", "AUC@5",
+                                        "AUC@10", "cand.@5"]  # fmt: skip
+    groups = [ln[:15].strip() for ln in lines[start + 2 : start + 10]]
+    methods = [ln[15:].split()[0] for ln in lines[start + 2 : start + 10]]
+    assert groups == ["rgbd", "rgbd", "one_depth", "one_depth", "no_depth", "no_depth", "no_depth short", "no_depth short"]
+    assert methods == ["auto", "paper"] * 4
+    for ln in lines[start + 2 : start + 10]:
+        cells = ln[15:].split()
+        n, ok, wrong = int(cells[1]), int(cells[2]), int(cells[3])
+        assert n == 2 and 0 <= wrong <= ok <= n
+        assert float(cells[6]) <= float(cells[8]) + 1e-9  # refusals only lose
+
+
 def test_bench_pose_floor_times_opencv_alone_beside_the_pipeline(
     multiview_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -24,12 +24,15 @@ from ego.pose.datasets import load_pairs
 from ego.pose.estimate import METHODS
 from ego.pose.evaluation import (
     FALSE_MATCH_PX,
+    SHORT_BASELINE_M,
     calibration_by_dataset,
     calibration_errors,
     evaluate_pairs,
     ground_truth_timing,
     row_dict,
+    simulated_accuracy,
     simulated_calibration,
+    simulated_runs,
     summarize,
     time_shift_scan,
 )
@@ -119,15 +122,19 @@ def _run(args: argparse.Namespace) -> int:
     scan = time_shift_scan(rows, pairs, [1e-3 * s for s in GT_SHIFTS_MS])
     sim: dict[str, dict[str, Any]] = {}
     sim_counts: dict[str, int] = {}
+    sim_accuracy: dict[str, dict[str, dict[str, Any]]] = {}
     if args.simulated:
-        by, sim_counts = simulated_calibration(args.simulated, cfg, args.seed)
+        runs = simulated_runs(args.simulated, cfg, args.seed, ("auto", "paper"))
+        by, sim_counts = simulated_calibration(args.simulated, cfg, args.seed, runs)
         sim = {m: calibration_table(v) for m, v in by.items()}
+        sim_accuracy = simulated_accuracy(runs, cfg)
     if args.json:
         print(json.dumps({"pairs": [row_dict(r) for r in rows], "summary": summary,
                           "features": {k: {"pairs": [row_dict(r) for r in by_kind[k]], "summary": summaries[k]}
                                        for k in by_kind},
                           "calibration": {"pairs": real, "by_dataset": per_dataset, "simulated": sim,
                                           "simulated_counts": sim_counts},
+                          "simulated_accuracy": _finite(sim_accuracy),
                           "ground_truth": {"time_sigma_ms": args.gt_time_sigma_ms, "timing": _finite(timing),
                                            "shift_scan": _finite(scan)}}))  # fmt: skip
         return 0
@@ -204,6 +211,18 @@ def _run(args: argparse.Namespace) -> int:
               f"{sim_counts['accepted']} accepted, {sim_counts['wrong']} of them wrong")  # fmt: skip
         for m, table in sim.items():
             print("\n".join(format_calibration(f"{m} on simulated pairs", table)))
+        print()
+        lo, hi = SHORT_BASELINE_M
+        print(f"accuracy on the simulated pairs, the default beside the paper's pipeline (baselines 0.1-1 m; 'no_depth "
+              f"short': {100 * lo:g}-{100 * hi:g} cm; errors of accepted poses; AUC of max(R err, t dir) up to 5/10 deg, "
+              f"refusals = failures; 'cand.': AUC@5 of every estimate computed, refused or not)")  # fmt: skip
+        print(f"{'pairs':15s} {'method':7s} {'n':>4s} {'ok':>4s} {'wrong':>5s} {'med R':>6s} {'med dir':>7s} "
+              f"{'AUC@5':>6s} {'AUC@10':>6s} {'cand.@5':>7s}")  # fmt: skip
+        for group, per in sim_accuracy.items():
+            for m, a in per.items():
+                print(f"{group:15s} {m:7s} {a['pairs']:4d} {a['accepted']:4d} {a['wrong_accepted']:5d} "
+                      f"{fmt(a['median_rot_err_deg']):>6s} {fmt(a['median_dir_err_deg'], digits=1):>7s} "
+                      f"{a['auc5']:6.3f} {a['auc10']:6.3f} {a['candidate_auc5']:7.3f}")  # fmt: skip
     return 0
 
 

@@ -24,7 +24,7 @@ from ego.pose.datasets import DEFAULT_N_FEATURES, PairSpec, pair_features
 from ego.pose.estimate import estimate_pose
 from ego.pose.ground_truth import Trajectory, read_trajectory, relative_pose, timing_sigma
 from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
-from ego.pose.simulated import simulated_pairs
+from ego.pose.simulated import SimulatedPair, simulated_pairs
 
 
 @dataclass
@@ -281,26 +281,97 @@ def time_shift_scan(
     return out
 
 
+@dataclass
+class SimulatedRun:
+    """Each method's result on one simulated pair; `group` names the set of pairs it belongs to."""
+
+    pair: SimulatedPair
+    results: dict[str, PoseResult]
+    group: str
+
+
+# The simulated pairs of `coop pose-eval --simulated N`: each kind with `simulated_pair`'s default baselines
+# (0.1-1 m), and the depth-less kind again at short ones, where the direction of t is hardest.
+SHORT_BASELINE_M = (0.02, 0.1)
+
+
+def simulated_runs(count: int, config: PoseConfig, seed: int = 0, methods: tuple[str, ...] = ("auto",)) -> list[SimulatedRun]:
+    """`methods` on `count` simulated pairs of each kind (RGB-D, depth on one side, no depth; seeds seed,
+    seed + 1, ...; group = the kind), then on `count` depth-less pairs with baselines of SHORT_BASELINE_M
+    (other seeds; group 'no_depth short')."""
+    runs = [SimulatedRun(p, {m: estimate_pose(p.a, p.b, m, config) for m in methods}, p.kind)
+            for p in simulated_pairs(count, seed, config)]  # fmt: skip
+    short = simulated_pairs(count, seed + 1_000_000, config, ("no_depth",), baseline=SHORT_BASELINE_M)
+    runs += [SimulatedRun(p, {m: estimate_pose(p.a, p.b, m, config) for m in methods}, "no_depth short") for p in short]
+    return runs
+
+
 def simulated_calibration(
-    count: int, config: PoseConfig, seed: int = 0
+    count: int, config: PoseConfig, seed: int = 0, runs: list[SimulatedRun] | None = None
 ) -> tuple[dict[str, list[NormalizedError]], dict[str, int]]:
     """The default method on `count` simulated pairs of each kind (RGB-D, depth on one side, no depth;
     `ego.pose.simulated`): normalized errors per method used, and how many were accepted / refused /
-    accepted but wrong (rotation > 5 deg, or direction > 30 deg without metric scale)."""
+    accepted but wrong (rotation > 5 deg, or direction > 30 deg without metric scale). `runs`: those of
+    `simulated_runs` (with "auto") instead of new ones; only its groups of the three kinds are used."""
     by: dict[str, list[NormalizedError]] = {}
     counts = {"pairs": 0, "accepted": 0, "wrong": 0}
-    for p in simulated_pairs(count, seed, config):
-        r = estimate_pose(p.a, p.b, "auto", config)
+    if runs is None:
+        runs = [SimulatedRun(p, {"auto": estimate_pose(p.a, p.b, "auto", config)}, p.kind)
+                for p in simulated_pairs(count, seed, config)]  # fmt: skip
+    for run in runs:
+        if run.group != run.pair.kind:
+            continue
+        p, r = run.pair, run.results["auto"]
         counts["pairs"] += 1
         e = normalized_error(p.name, r, p.R, p.t)
         if r.ok:
             counts["accepted"] += 1
-            rot = rotation_error_deg(r.R, p.R) if r.R is not None else math.inf
-            dire = translation_direction_error_deg(r.t, p.t) if r.t is not None else math.inf
-            counts["wrong"] += int(rot > config.max_rotation_error_deg or (not r.scale_known and dire > config.max_direction_error_deg))
+            counts["wrong"] += int(_simulated_wrong(r, p, config))
         if e is not None:
             by.setdefault(r.method, []).append(e)
     return by, counts
+
+
+def _simulated_errors(R: np.ndarray | None, t: np.ndarray | None, p: SimulatedPair) -> tuple[float, float]:
+    """Rotation and direction-of-t errors (deg) of an estimate against the pair's truth; inf without one."""
+    rot = rotation_error_deg(R, p.R) if R is not None else math.inf
+    dire = translation_direction_error_deg(t, p.t) if t is not None else math.inf
+    return rot, dire
+
+
+def _simulated_wrong(r: PoseResult, p: SimulatedPair, config: PoseConfig) -> bool:
+    rot, dire = _simulated_errors(r.R, r.t, p)
+    return rot > config.max_rotation_error_deg or (not r.scale_known and dire > config.max_direction_error_deg)
+
+
+def simulated_accuracy(runs: list[SimulatedRun], config: PoseConfig) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per group of `simulated_runs` and method: pairs, accepted, accepted but wrong, median rotation and
+    direction errors of the accepted (deg), AUC@5 and @10 of max(rotation, direction) error with refusals
+    as failures (`pose_auc`, as on the real pairs), and the same AUC@5 over every estimate the method
+    computed, refused or not (`candidate_R`, `candidate_t`): how good the estimates are before the rule
+    that accepts them."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for group in dict.fromkeys(r.group for r in runs):
+        mine = [r for r in runs if r.group == group]
+        out[group] = {}
+        for method in mine[0].results:
+            res = [(r.pair, r.results[method]) for r in mine]
+            ok = [(p, r) for p, r in res if r.ok]
+            errs = [_simulated_errors(r.R, r.t, p) for p, r in ok]
+            pose = [max(_simulated_errors(r.R, r.t, p)) if r.ok else math.inf for p, r in res]
+            cand = [max(_simulated_errors(r.candidate_R, r.candidate_t, p)) for p, r in res]
+            auc5, auc10 = pose_auc(pose)
+            out[group][method] = {
+                "pairs": len(res),
+                "accepted": len(ok),
+                "wrong_accepted": sum(_simulated_wrong(r, p, config) for p, r in ok),
+                "median_rot_err_deg": statistics.median(e[0] for e in errs) if errs else None,
+                "median_dir_err_deg": statistics.median(e[1] for e in errs) if errs else None,
+                "auc5": auc5,
+                "auc10": auc10,
+                "candidate_auc5": pose_auc(cand, (5.0,))[0],
+            }
+    return out
 
 
 def row_dict(r: EvalRow) -> dict[str, Any]:

@@ -10,8 +10,14 @@ import pytest
 
 from ego.pose.base import PoseConfig
 from ego.pose.calibration import calibration_table
-from ego.pose.covariance import chi2_quantile, point_noise, pose_covariance, rigid_noise, truncation_factor
-from ego.pose.estimate import error_bound
+from ego.pose.covariance import (
+    chi2_quantile,
+    error_bound,
+    point_noise,
+    pose_covariance,
+    rigid_noise,
+    truncation_factor,
+)
 from ego.pose.evaluation import pose_auc, simulated_calibration
 
 
@@ -133,3 +139,28 @@ def test_simulated_accuracy_scores_each_group_and_method_from_its_runs() -> None
             assert a["candidate_auc5"] == pytest.approx(pose_auc(cand, (5.0,))[0])
             assert a["candidate_auc5"] >= a["auc5"] - 1e-12  # a refusal only loses
     assert table["rgbd"]["auto"]["accepted"] == 3 and table["rgbd"]["auto"]["wrong_accepted"] == 0
+
+
+def test_short_depthless_baselines_are_accepted_only_where_the_matches_fix_the_direction() -> None:
+    """The essential matrix at 2-10 cm (the median parallax of its inliers below 20 keypoint-noise units,
+    which a fixed check used to refuse outright): some pairs accepted, none wrong; at 0.5-2 cm every pair is
+    refused by the profile of the cost over the direction of t, which is flat there (the linear covariance
+    alone would report a direction sigma of a few degrees for errors of up to 170)."""
+    from ego.pose.estimate import estimate_pose
+    from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
+    from ego.pose.simulated import simulated_pairs
+
+    cfg = PoseConfig()
+    accepted = 0
+    for p in simulated_pairs(30, 0, cfg, ("no_depth",), baseline=(0.02, 0.1)):
+        r = estimate_pose(p.a, p.b, "auto", cfg)
+        assert r.method == "essential"
+        if r.ok:
+            assert r.R is not None and r.t is not None
+            accepted += 1
+            assert rotation_error_deg(r.R, p.R) <= cfg.max_rotation_error_deg, p.name
+            assert translation_direction_error_deg(r.t, p.t) <= cfg.max_direction_error_deg, p.name
+    assert accepted >= 3, accepted  # 4 of these 30; the parallax check accepted none
+    for p in simulated_pairs(10, 0, cfg, ("no_depth",), baseline=(0.005, 0.02)):
+        r = estimate_pose(p.a, p.b, "auto", cfg)
+        assert not r.ok and r.detail.startswith("the direction of t is not determined"), (p.name, r.detail)

@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from ego.pose import base as pe
 from ego.pose.base import (
     DEGENERATE,
-    LOW_PARALLAX,
     NO_DEPTH,
     NO_OVERLAP,
     TOO_FEW_INLIERS,
@@ -229,7 +228,7 @@ def test_pure_rotation_is_refused_by_the_essential_method_but_not_by_pnp() -> No
     a, b = synthetic_pair(R_TRUE, np.array([0.002, 0.0, 0.0]), depth_a=False, depth_b=False)
     r = estimate_pose(a, b)
     assert r.method == "essential" and r.status == "refused"
-    assert r.reason in (LOW_PARALLAX, DEGENERATE)
+    assert r.reason == DEGENERATE
     assert r.R is None and r.t is None and r.rpy_deg is None
     # With depth the rotation and the 2 mm translation are fine.
     a, b = synthetic_pair(R_TRUE, np.array([0.002, 0.0, 0.0]), depth_b=False)

@@ -30,7 +30,6 @@ TOO_FEW_FEATURES = "too_few_features"
 NO_OVERLAP = "no_overlap"
 NO_DEPTH = "no_depth"
 TOO_FEW_INLIERS = "too_few_inliers"
-LOW_PARALLAX = "low_parallax"
 DEGENERATE = "degenerate_geometry"
 UNCERTAIN_ROTATION = "uncertain_rotation"
 UNCERTAIN_TRANSLATION = "uncertain_translation"
@@ -70,7 +69,6 @@ class PoseConfig:
     max_direction_error_deg: float = 30.0  # direction of t, when the scale is unknown
     accept_confidence: float = 0.999
     max_translation_sigma_m: float = 0.05  # 1-sigma (RMS) of metric t
-    min_parallax_sigmas: float = 20.0  # essential: median parallax >= 20 noise units (1/20 rad ~ 3 deg)
     max_homography_fraction: float = 0.9  # essential: a homography explaining this share means degenerate
     seed: int = 0
     refine_iterations: int = 10  # final Levenberg-Marquardt iterations at most
@@ -486,9 +484,9 @@ class SampsonModel(ResidualModel):
 
     def residuals_of(self, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """The residuals (k, n) of k poses at once (Rs (k, 3, 3), unit ts (k, 3))."""
-        Es = np.stack([skew(t) for t in ts]) @ Rs
-        Ex = np.einsum("kij,nj->kni", Es, self.xa)
-        Etx = np.einsum("kji,nj->kni", Es, self.xb)
+        Es = -neg_skew_rows(ts) @ Rs
+        Ex = self.xa @ np.swapaxes(Es, 1, 2)  # (k, n, 3): E x_a of every point, as rows
+        Etx = self.xb @ Es  # E^T x_b
         num = np.sum(self.xb[None] * Ex, 2)
         var = (Ex[..., 0] ** 2 + Ex[..., 1] ** 2) * self.ib2 + (Etx[..., 0] ** 2 + Etx[..., 1] ** 2) * self.ia2
         return num / np.sqrt(np.maximum(var, 1e-300))

@@ -274,3 +274,13 @@ def metric_quality(
     out.trans_sigma = math.sqrt(max(float(np.trace(cov[3:, 3:])), 0.0))
     out.dir_sigma = direction_sigma_deg(cov[3:, 3:], out.t)
     return out
+
+
+def error_bound(cov: np.ndarray, confidence: float) -> float:
+    """A bound (in the units of cov, e.g. radians) that a Gaussian error of covariance cov (k, k) exceeds
+    with probability at most 1 - confidence: sqrt(largest eigenvalue * chi2_k quantile). NaN when cov is
+    not finite."""
+    if not np.all(np.isfinite(cov)):
+        return math.nan
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (cov + cov.T))))
+    return math.sqrt(max(lam, 0.0) * chi2_quantile(confidence, len(cov)))

@@ -2,8 +2,8 @@
 
 One-to-one matches, MAGSAC++ (USAC) essential matrix, Levenberg-Marquardt refinement of the Sampson error of
 the inliers (each match weighed by its two keypoints' noise; the final fit on a 2.5-sigma gate), the checks of
-wrong geometry (chance-level inliers, a homography explaining nearly everything, too little parallax, a rival
-minimum), the covariance of rotation and direction of t (`ego.pose.covariance`), and metric scale (when depth
+wrong geometry (chance-level inliers, a homography explaining nearly everything, another minimum or a direction
+of t the matches do not fix: `_rival_minimum`), the covariance of rotation and direction of t (`ego.pose.covariance`), and metric scale (when depth
 is known on either side) from the reprojection of the depth points along the recovered direction, which is
 not biased the way depth / triangulated depth is at short baselines.
 """
@@ -19,7 +19,6 @@ import numpy as np
 from ego.pose.base import (
     DEGENERATE,
     ESSENTIAL_ESTIMATORS,
-    LOW_PARALLAX,
     MEDIAN_CHI2_1D,
     ROUND_ITERATIONS,
     SOLVER_FAILED,
@@ -39,7 +38,7 @@ from ego.pose.base import (
     tangent_basis,
 )
 from ego.pose.chi2 import chi2_quantile
-from ego.pose.covariance import angle_sigma_deg, pose_covariance, unit_t_covariance
+from ego.pose.covariance import angle_sigma_deg, error_bound, pose_covariance, unit_t_covariance
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -102,6 +101,18 @@ def _two_ray_depths(
     return (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
 
 
+def _two_ray_depths_of(
+    xa: np.ndarray, xb: np.ndarray, Rs: np.ndarray, ts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_two_ray_depths` for k poses at once (Rs (k, 3, 3), ts (k, 3)): (k, n) each."""
+    ra = xa @ np.swapaxes(Rs, 1, 2)  # (k, n, 3)
+    aa, ab, bb = np.sum(ra * ra, 2), -np.sum(ra * xb[None], 2), np.sum(xb * xb, 1)[None]
+    ga, gb = -np.sum(ra * ts[:, None, :], 2), ts @ xb.T
+    det = aa * bb - ab * ab
+    det = np.where(np.abs(det) < 1e-18, np.inf, det)
+    return (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
+
+
 def _in_front_counts(xa: np.ndarray, xb: np.ndarray, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
     """For each pose (Rs (k, 3, 3), ts (k, 3)), how many of the rays xa, xb (n, 3) `_two_ray_depths` puts in
     front of both cameras, (k,): the same test for k poses at once."""
@@ -148,10 +159,24 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     timer.lap("ransac")
     everything = SampsonModel(m.ua, m.ub, m.fa / m.sa, m.fb / m.sb)
 
+    ray_a, ray_b = xa / np.linalg.norm(xa, axis=1)[:, None], xb / np.linalg.norm(xb, axis=1)[:, None]
+    angle_noise = s / f  # a keypoint's noise as an angle, rad
+
     def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """|Sampson distance| of every match in noise units, inf where cheirality fails."""
-        la, lb = _two_ray_depths(xa, xb, R, t)  # cheirality: in front of both cameras
-        return np.where((la > 0) & (lb > 0), np.abs(everything.residual(R, t)[:, 0]), np.inf)
+        """|Sampson distance| of every match in noise units, inf where cheirality fails: where the match is
+        behind a camera and its parallax (the angle between its two rays) exceeds the gate of its noise, so
+        that the sign of its depth is determined (a point of less parallax is as likely behind as in front)."""
+        la, lb = _two_ray_depths(xa, xb, R, t)
+        parallax = np.arccos(np.clip(np.sum((ray_a @ R.T) * ray_b, 1), -1.0, 1.0))
+        behind = ((la <= 0) | (lb <= 0)) & (parallax > cfg.gate_sigmas * angle_noise)
+        return np.where(behind, np.inf, np.abs(everything.residual(R, t)[:, 0]))
+
+    def errors_of(Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """`errors` of k poses at once (Rs (k, 3, 3), unit ts (k, 3)): (k, n)."""
+        la, lb = _two_ray_depths_of(xa, xb, Rs, ts)
+        parallax = np.arccos(np.clip(np.sum((ray_a @ np.swapaxes(Rs, 1, 2)) * ray_b[None], 2), -1.0, 1.0))
+        behind = ((la <= 0) | (lb <= 0)) & (parallax > cfg.gate_sigmas * angle_noise)
+        return np.where(behind, np.inf, np.abs(everything.residuals_of(Rs, ts)))
 
     def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         e = errors(R, t)
@@ -202,13 +227,6 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
             out.reason = DEGENERATE
             out.detail = f"a homography explains {100 * frac:.0f} % of the inliers (planar scene, or too little baseline)"
             return out
-    # Too little baseline: the direction of t rests on the parallax, which must dwarf the keypoint noise.
-    parallax_px = math.radians(out.parallax) * f
-    need_px = cfg.min_parallax_sigmas * cfg.pixel_sigma
-    if not parallax_px >= need_px:
-        out.reason = LOW_PARALLAX
-        out.detail = f"median parallax {parallax_px:.1f} px < {need_px:.0f} px: too little baseline for the essential matrix"
-        return out
     timer.lap("checks")
     fit = pose_covariance(J, r, np.full(len(inl), final_gate))
     if fit is None:
@@ -219,9 +237,12 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     out.cov, out.noise_sigma = cov, math.sqrt(s2)
     out.rot_sigma = angle_sigma_deg(cov[:3, :3])
     out.dir_sigma = angle_sigma_deg(cov[3:5, 3:5])
+    if not math.degrees(error_bound(cov[:3, :3], cfg.accept_confidence)) <= cfg.max_rotation_error_deg:
+        timer.lap("covariance")
+        return out  # its rotation is refused already (`acceptance`): no need to look for rivals
     # Another minimum the inliers cannot tell from this one (near-planar scenes, the rotation-translation
     # trade-off of a narrow view) makes the local covariance meaningless: refuse.
-    alt = _rival_minimum(m, inl, R, t, H, cov, s2, errors, model_of, final_gate, cfg)
+    alt = _rival_minimum(m, inl, R, t, H, cov, s2, errors, errors_of, model_of, final_gate, cfg)
     if alt:
         out.reason, out.detail = DEGENERATE, alt
         return out
@@ -289,6 +310,60 @@ def _starts(m: Matched, inl: np.ndarray, H: np.ndarray | None, cfg: PoseConfig) 
     return out
 
 
+# Directions of t on which the profile of the cost is evaluated (`_profile`): a Fibonacci grid of the sphere
+PROFILE_DIRECTIONS = 100
+PROFILE_ITERATIONS = 3
+PROFILE_STARTS = 8  # of them, the lowest outside the estimate's basin refined as starts of another minimum
+
+
+def _fibonacci_sphere(k: int) -> np.ndarray:
+    """k nearly evenly spread unit vectors (k, 3)."""
+    i = np.arange(k) + 0.5
+    z = 1.0 - 2.0 * i / k
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.column_stack((r * np.cos(phi), r * np.sin(phi), z))
+
+
+def _so3_exp_rows(W: np.ndarray) -> np.ndarray:
+    """Rotation matrices (k, 3, 3) of the rotation vectors W (k, 3) (Rodrigues)."""
+    theta = np.linalg.norm(W, axis=1)
+    K = np.zeros((len(W), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -W[:, 2], W[:, 1], -W[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = W[:, 2], -W[:, 1], W[:, 0]
+    safe = np.maximum(theta, 1e-12)
+    a = np.where(theta < 1e-12, 1.0, np.sin(safe) / safe)[:, None, None]
+    b = np.where(theta < 1e-12, 0.5, (1.0 - np.cos(safe)) / safe**2)[:, None, None]
+    return np.eye(3)[None] + a * K + b * (K @ K)
+
+
+def _rotation_vectors(Rs: np.ndarray) -> np.ndarray:
+    """Rotation vectors (k, 3) of rotations Rs (k, 3, 3) of less than 180 deg (the log map)."""
+    c = np.clip(0.5 * (np.trace(Rs, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
+    theta = np.arccos(c)
+    v = np.stack((Rs[:, 2, 1] - Rs[:, 1, 2], Rs[:, 0, 2] - Rs[:, 2, 0], Rs[:, 1, 0] - Rs[:, 0, 1]), axis=1)
+    sin = np.sin(theta)
+    scale = np.where(sin > 1e-9, theta / np.maximum(2.0 * sin, 1e-300), 0.5)
+    return v * scale[:, None]
+
+
+def _profile(model: SampsonModel, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each direction of a grid (PROFILE_DIRECTIONS unit t's), the rotation that fits the inliers' Sampson
+    errors best with t held there (Gauss-Newton from R, numeric Jacobian): the profile of the cost over the
+    direction of t. Returns (Rs (k, 3, 3), ts (k, 3))."""
+    ts = _fibonacci_sphere(PROFILE_DIRECTIONS)
+    Rs = np.repeat(R[None], len(ts), axis=0)
+    h = 1e-6
+    steps = [_so3_exp_rows(np.tile(h * e, (len(ts), 1))) for e in np.eye(3)]
+    for _ in range(PROFILE_ITERATIONS):
+        r0 = model.residuals_of(Rs, ts)  # (k, n)
+        J = np.stack([(model.residuals_of(S @ Rs, ts) - r0) / h for S in steps], axis=2)  # (k, n, 3)
+        A = np.einsum("kni,knj->kij", J, J) + 1e-9 * np.eye(3)[None]
+        g = np.einsum("kni,kn->ki", J, r0)
+        Rs = _so3_exp_rows(-np.linalg.solve(A, g[..., None])[..., 0]) @ Rs
+    return Rs, ts
+
+
 # Random minimal samples of the inliers whose essential matrices start the search for another minimum.
 RIVAL_SAMPLES = 6
 
@@ -296,12 +371,16 @@ RIVAL_SAMPLES = 6
 def _rival_minimum(
     m: Matched, inliers: np.ndarray, R: np.ndarray, t: np.ndarray, H: np.ndarray | None, cov: np.ndarray,
     s2: float, errors: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    model_of: Callable[[np.ndarray], SampsonModel], gate: float, cfg: PoseConfig,
+    errors_of: Callable[[np.ndarray, np.ndarray], np.ndarray], model_of: Callable[[np.ndarray], SampsonModel],
+    gate: float, cfg: PoseConfig,
 ) -> str:  # fmt: skip
     """'' or why another pose explains the matches as well as (R, t), or better.
 
-    Candidates (`_starts`) outside (R, t)'s basin that explain at least half as many matches are refined on
-    the inliers of their own gate. The score of a pose is the
+    First the profile of the cost over the direction of t (`_profile`: for each direction of a grid, the
+    best rotation for it) is scored as it is; then candidates outside (R, t)'s basin (`_starts`, and the
+    profile's lowest points) that explain at least half as many matches are refined on the inliers of their
+    own gate. At a short baseline the cost is flat along the direction of t, far from the quadratic its
+    covariance assumes, and another minimum may lie in a basin narrower than the grid. The score of a pose is the
     truncated quadratic (MSAC) over all matches, sum min(e^2, gate^2) / s^2. A candidate beyond the
     confidence bound chi2_5(accept_confidence) of (R, t)'s covariance whose score is within that bound of
     (R, t)'s (or below it), and rises less than half of what the covariance's quadratic model predicts at
@@ -322,7 +401,27 @@ def _rival_minimum(
         d = np.concatenate((w, B.T @ (t2 - t)))
         return w, float(d @ info @ d)
 
-    for R2, t2 in _starts(m, inliers, H, cfg):
+    # the best rotation for each direction of a grid, scored as it is: where the cost is flatter than the
+    # quadratic model says
+    Rp, tp = _profile(model_of(inliers), R)
+    wp = _rotation_vectors(Rp @ R.T)
+    dp = np.concatenate((wp, (tp - t) @ B), axis=1)
+    predicted_p = np.einsum("ki,ij,kj->k", dp, info, dp)
+    rise_p = np.sum(np.minimum(errors_of(Rp, tp), gate) ** 2, axis=1) / s2 - best
+    flat = np.nonzero((predicted_p > bound) & (rise_p < bound) & (rise_p < 0.5 * predicted_p))[0]
+    if len(flat):
+        k = int(flat[0])
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, float(tp[k] @ t)))))
+        return (
+            f"the direction of t is not determined: {ang:.0f} deg away (with the best rotation for it) fits the "
+            f"matches nearly as well (score {rise_p[k]:+.0f}, bound {bound:.0f}; the covariance predicts {predicted_p[k]:.0f})"
+        )
+    outside = np.nonzero(predicted_p > bound)[0]
+    lowest = outside[np.argsort(rise_p[outside], kind="stable")[:PROFILE_STARTS]]
+    profile = [(Rp[k], tp[k]) for k in lowest]
+    # the lowest of the profile outside (R, t)'s basin start a full refinement too: a narrow basin of another
+    # minimum lies between the grid's directions
+    for R2, t2 in [*_starts(m, inliers, H, cfg), *profile]:
         if distance(R2, t2)[1] <= bound:
             continue  # starts in (R, t)'s own basin: it would refine back to it
         own = np.nonzero(errors(R2, t2) < gate)[0]

@@ -29,7 +29,7 @@ from ego.pose.base import (
     match_descriptors,
     prepare_matches,
 )
-from ego.pose.chi2 import chi2_quantile
+from ego.pose.covariance import error_bound
 from shared.geometry import matrix_to_euler
 
 METHODS = ("auto", "rigid3d", "pnp", "essential", "paper")
@@ -102,16 +102,6 @@ def estimate_pose(
     m = prepare_matches(a, b, matches, cfg)
     timer.lap("undistort")
     return result(_METHODS[chosen](m, cfg, timer), len(matches))
-
-
-def error_bound(cov: np.ndarray, confidence: float) -> float:
-    """A bound (in the units of cov, e.g. radians) that a Gaussian error of covariance cov (k, k) exceeds
-    with probability at most 1 - confidence: sqrt(largest eigenvalue * chi2_k quantile). NaN when cov is
-    not finite."""
-    if not np.all(np.isfinite(cov)):
-        return math.nan
-    lam = float(np.max(np.linalg.eigvalsh(0.5 * (cov + cov.T))))
-    return math.sqrt(max(lam, 0.0) * chi2_quantile(confidence, len(cov)))
 
 
 def acceptance(out: Outcome, cfg: PoseConfig) -> tuple[str, str]:

@@ -242,10 +242,15 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
         return out  # its rotation is refused already (`acceptance`): no need to look for rivals
     # Another minimum the inliers cannot tell from this one (near-planar scenes, the rotation-translation
     # trade-off of a narrow view) makes the local covariance meaningless: refuse.
-    alt = _rival_minimum(m, inl, R, t, H, cov, s2, errors, errors_of, model_of, final_gate, cfg)
+    alt, inflation = _rival_minimum(m, inl, R, t, H, cov, s2, errors, errors_of, model_of, final_gate, cfg)
     if alt:
         out.reason, out.detail = DEGENERATE, alt
         return out
+    if inflation > 1.0:  # the profile is flatter than the quadratic at its bound: the direction's variance widened to it
+        widen = np.diag([1.0, 1.0, 1.0, math.sqrt(inflation), math.sqrt(inflation)])
+        cov = widen @ cov @ widen
+        out.cov = cov
+        out.dir_sigma = angle_sigma_deg(cov[3:5, 3:5])
     timer.lap("covariance")
     metric = _depth_scale(m, R, t, inl, cfg)
     if metric is not None and metric[0] > 0:
@@ -347,11 +352,11 @@ def _rotation_vectors(Rs: np.ndarray) -> np.ndarray:
     return v * scale[:, None]
 
 
-def _profile(model: SampsonModel, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each direction of a grid (PROFILE_DIRECTIONS unit t's), the rotation that fits the inliers' Sampson
-    errors best with t held there (Gauss-Newton from R, numeric Jacobian): the profile of the cost over the
-    direction of t. Returns (Rs (k, 3, 3), ts (k, 3))."""
-    ts = _fibonacci_sphere(PROFILE_DIRECTIONS)
+def _profile(model: SampsonModel, R: np.ndarray, ts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each direction of t in ts (k, 3) (default: a grid of PROFILE_DIRECTIONS over the sphere), the
+    rotation that fits the inliers' Sampson errors best with t held there (Gauss-Newton from R, numeric
+    Jacobian): the profile of the cost over the direction of t. Returns (Rs (k, 3, 3), ts (k, 3))."""
+    ts = _fibonacci_sphere(PROFILE_DIRECTIONS) if ts is None else ts
     Rs = np.repeat(R[None], len(ts), axis=0)
     h = 1e-6
     steps = [_so3_exp_rows(np.tile(h * e, (len(ts), 1))) for e in np.eye(3)]
@@ -373,8 +378,10 @@ def _rival_minimum(
     s2: float, errors: Callable[[np.ndarray, np.ndarray], np.ndarray],
     errors_of: Callable[[np.ndarray, np.ndarray], np.ndarray], model_of: Callable[[np.ndarray], SampsonModel],
     gate: float, cfg: PoseConfig,
-) -> str:  # fmt: skip
-    """'' or why another pose explains the matches as well as (R, t), or better.
+) -> tuple[str, float]:  # fmt: skip
+    """('', inflation) or (why another pose explains the matches as well as (R, t), or better, 1.0);
+    inflation >= 1: how many times (R, t)'s covariance must be widened for its quadratic to rise no more than the
+    profile at its bound.
 
     First the profile of the cost over the direction of t (`_profile`: for each direction of a grid, the
     best rotation for it) is scored as it is; then candidates outside (R, t)'s basin (`_starts`, and the
@@ -401,6 +408,25 @@ def _rival_minimum(
         d = np.concatenate((w, B.T @ (t2 - t)))
         return w, float(d @ info @ d)
 
+    # At the covariance's own bound, along the two axes of the direction's uncertainty (both ways), the
+    # profile must rise as the quadratic says: where it rises less, the covariance is widened to match
+    # (`inflation`), and where it rises less than half, the direction is not determined.
+    lam, vec = np.linalg.eigh(0.5 * (cov[3:5, 3:5] + cov[3:5, 3:5].T))
+    offsets = np.concatenate([s * math.sqrt(bound * max(float(lam[i]), 0.0)) * vec[:, i][None] for i in (0, 1) for s in (1.0, -1.0)])
+    near = t[None] + offsets @ B.T
+    Rl, tl = _profile(model_of(inliers), R, near / np.linalg.norm(near, axis=1)[:, None])
+    wl = _rotation_vectors(Rl @ R.T)
+    dl = np.concatenate((wl, (tl - t) @ B), axis=1)
+    predicted_l = np.einsum("ki,ij,kj->k", dl, info, dl)
+    rise_l = np.sum(np.minimum(errors_of(Rl, tl), gate) ** 2, axis=1) / s2 - best
+    ratio = float(np.max(predicted_l / np.maximum(rise_l, 1e-9)))
+    if not ratio < 2.0:
+        k = int(np.argmax(predicted_l / np.maximum(rise_l, 1e-9)))
+        return (
+            f"the direction of t is not determined: at the bound of its covariance the fit rises by {rise_l[k]:.1f}, "
+            f"not the {predicted_l[k]:.1f} the covariance predicts"
+        ), 1.0
+    inflation = max(1.0, ratio)
     # the best rotation for each direction of a grid, scored as it is: where the cost is flatter than the
     # quadratic model says
     Rp, tp = _profile(model_of(inliers), R)
@@ -415,7 +441,7 @@ def _rival_minimum(
         return (
             f"the direction of t is not determined: {ang:.0f} deg away (with the best rotation for it) fits the "
             f"matches nearly as well (score {rise_p[k]:+.0f}, bound {bound:.0f}; the covariance predicts {predicted_p[k]:.0f})"
-        )
+        ), 1.0
     outside = np.nonzero(predicted_p > bound)[0]
     lowest = outside[np.argsort(rise_p[outside], kind="stable")[:PROFILE_STARTS]]
     profile = [(Rp[k], tp[k]) for k in lowest]
@@ -437,5 +463,5 @@ def _rival_minimum(
             return (
                 f"another pose ({rot:.1f} deg of rotation, {ang:.0f} deg of direction away) fits the matches "
                 f"{how} (score {rise:+.0f}, bound {bound:.0f}): ambiguous geometry"
-            )
-    return ""
+            ), 1.0
+    return "", inflation

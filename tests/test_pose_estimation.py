@@ -405,3 +405,28 @@ def test_hostile_features_are_refused_or_answered_never_raise(data: st.DataObjec
             assert r.R is not None and r.t is not None
             assert np.all(np.isfinite(r.R)) and np.all(np.isfinite(r.t))
             assert np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-6)
+
+
+def test_the_batched_geometry_of_the_direction_profile_equals_the_one_pose_forms() -> None:
+    """`_profile` and its scores run k poses at once: rotations, their log map, two-ray depths and Sampson
+    residuals agree with the one-pose functions they stand for."""
+    from ego.pose.base import SampsonModel, rotation_vector, so3_exp
+    from ego.pose.essential import _rotation_vectors, _so3_exp_rows, _two_ray_depths, _two_ray_depths_of
+
+    rng = np.random.default_rng(3)
+    W = rng.normal(0.0, 0.6, (7, 3))
+    W[0] = 0.0  # the identity
+    Rs = _so3_exp_rows(W)
+    ts = rng.normal(size=(7, 3))
+    ts /= np.linalg.norm(ts, axis=1)[:, None]
+    ua, ub = rng.normal(0.0, 0.3, (20, 2)), rng.normal(0.0, 0.3, (20, 2))
+    xa, xb = np.column_stack((ua, np.ones(20))), np.column_stack((ub, np.ones(20)))
+    model = SampsonModel(ua, ub, np.full(20, 500.0), np.full(20, 400.0))
+    la, lb = _two_ray_depths_of(xa, xb, Rs, ts)
+    res = model.residuals_of(Rs, ts)
+    for k in range(7):
+        assert np.allclose(Rs[k], so3_exp(W[k]), atol=1e-12)
+        assert np.allclose(_rotation_vectors(Rs[k : k + 1])[0], rotation_vector(Rs[k]), atol=1e-9)
+        one_a, one_b = _two_ray_depths(xa, xb, Rs[k], ts[k])
+        assert np.allclose(la[k], one_a) and np.allclose(lb[k], one_b)
+        assert np.allclose(res[k], model.residual(Rs[k], ts[k])[:, 0])

@@ -2,10 +2,11 @@
 
 One-to-one matches, MAGSAC++ (USAC) essential matrix, Levenberg-Marquardt refinement of the Sampson error of
 the inliers (each match weighed by its two keypoints' noise; the final fit on a 2.5-sigma gate), the checks of
-wrong geometry (chance-level inliers, a homography explaining nearly everything, another minimum or a direction
-of t the matches do not fix: `_rival_minimum`), the covariance of rotation and direction of t (`ego.pose.covariance`), and metric scale (when depth
-is known on either side) from the reprojection of the depth points along the recovered direction, which is
-not biased the way depth / triangulated depth is at short baselines.
+wrong geometry (chance-level inliers, a homography explaining nearly everything, another minimum or a
+direction of t the matches do not fix: `_rival_minimum`), the covariance of rotation and direction of t
+(`ego.pose.covariance`), and metric scale (when depth is known on either side) from the reprojection of the
+depth points along the recovered direction, which is not biased the way depth / triangulated depth is at
+short baselines.
 """
 
 from __future__ import annotations
@@ -380,8 +381,8 @@ def _rival_minimum(
     gate: float, cfg: PoseConfig,
 ) -> tuple[str, float]:  # fmt: skip
     """('', inflation) or (why another pose explains the matches as well as (R, t), or better, 1.0);
-    inflation >= 1: how many times (R, t)'s covariance must be widened for its quadratic to rise no more than the
-    profile at its bound.
+    inflation >= 1: how many times the variance of (R, t)'s direction must be widened for its quadratic to rise
+    no more than the profile at its bound.
 
     First the profile of the cost over the direction of t (`_profile`: for each direction of a grid, the
     best rotation for it) is scored as it is; then candidates outside (R, t)'s basin (`_starts`, and the
@@ -408,32 +409,32 @@ def _rival_minimum(
         d = np.concatenate((w, B.T @ (t2 - t)))
         return w, float(d @ info @ d)
 
+    def profile_scores(ts: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The profile at the directions ts (`_profile`), with what the quadratic model predicts there and
+        how much the score rises: (Rs, ts, predicted, rise)."""
+        Rs, ts = _profile(model_of(inliers), R, ts)
+        d = np.concatenate((_rotation_vectors(Rs @ R.T), (ts - t) @ B), axis=1)
+        predicted = np.einsum("ki,ij,kj->k", d, info, d)
+        return Rs, ts, predicted, np.sum(np.minimum(errors_of(Rs, ts), gate) ** 2, axis=1) / s2 - best
+
     # At the covariance's own bound, along the two axes of the direction's uncertainty (both ways), the
-    # profile must rise as the quadratic says: where it rises less, the covariance is widened to match
-    # (`inflation`), and where it rises less than half, the direction is not determined.
+    # profile must rise as the quadratic says: where it rises less, the direction's variance is widened to
+    # match (`inflation`), and where it rises less than half, the direction is not determined.
     lam, vec = np.linalg.eigh(0.5 * (cov[3:5, 3:5] + cov[3:5, 3:5].T))
-    offsets = np.concatenate([s * math.sqrt(bound * max(float(lam[i]), 0.0)) * vec[:, i][None] for i in (0, 1) for s in (1.0, -1.0)])
-    near = t[None] + offsets @ B.T
-    Rl, tl = _profile(model_of(inliers), R, near / np.linalg.norm(near, axis=1)[:, None])
-    wl = _rotation_vectors(Rl @ R.T)
-    dl = np.concatenate((wl, (tl - t) @ B), axis=1)
-    predicted_l = np.einsum("ki,ij,kj->k", dl, info, dl)
-    rise_l = np.sum(np.minimum(errors_of(Rl, tl), gate) ** 2, axis=1) / s2 - best
-    ratio = float(np.max(predicted_l / np.maximum(rise_l, 1e-9)))
-    if not ratio < 2.0:
-        k = int(np.argmax(predicted_l / np.maximum(rise_l, 1e-9)))
+    axes = [math.sqrt(bound * max(float(lam[i]), 0.0)) * vec[:, i] for i in (0, 1)]
+    near = t[None] + np.stack([sign * a for a in axes for sign in (1.0, -1.0)]) @ B.T
+    _, _, predicted_l, rise_l = profile_scores(near / np.linalg.norm(near, axis=1)[:, None])
+    ratios = predicted_l / np.maximum(rise_l, 1e-9)
+    k = int(np.argmax(ratios))
+    if not ratios[k] < 2.0:
         return (
             f"the direction of t is not determined: at the bound of its covariance the fit rises by {rise_l[k]:.1f}, "
             f"not the {predicted_l[k]:.1f} the covariance predicts"
         ), 1.0
-    inflation = max(1.0, ratio)
+    inflation = max(1.0, float(ratios[k]))
     # the best rotation for each direction of a grid, scored as it is: where the cost is flatter than the
     # quadratic model says
-    Rp, tp = _profile(model_of(inliers), R)
-    wp = _rotation_vectors(Rp @ R.T)
-    dp = np.concatenate((wp, (tp - t) @ B), axis=1)
-    predicted_p = np.einsum("ki,ij,kj->k", dp, info, dp)
-    rise_p = np.sum(np.minimum(errors_of(Rp, tp), gate) ** 2, axis=1) / s2 - best
+    Rp, tp, predicted_p, rise_p = profile_scores(None)
     flat = np.nonzero((predicted_p > bound) & (rise_p < bound) & (rise_p < 0.5 * predicted_p))[0]
     if len(flat):
         k = int(flat[0])

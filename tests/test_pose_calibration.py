@@ -18,7 +18,13 @@ from ego.pose.covariance import (
     rigid_noise,
     truncation_factor,
 )
-from ego.pose.evaluation import pose_auc, simulated_calibration
+from ego.pose.evaluation import (
+    SHORT_BASELINE_M,
+    pose_auc,
+    simulated_accuracy,
+    simulated_calibration,
+    simulated_runs,
+)
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3])
@@ -92,7 +98,7 @@ def test_sigmas_on_simulated_pairs_cover_the_errors_as_the_model_says() -> None:
     # 93 % within 2 (the RMS sigma of a 2- or 3-D error covers 61-68 % and 95-99 %), the NEES near 1, and no
     # accepted pose wrong.
     cfg = PoseConfig()
-    by, counts = simulated_calibration(40, cfg, seed=500)
+    by, counts = simulated_calibration(simulated_runs(40, cfg, seed=500, short=False), cfg)
     assert set(by) == {"rigid3d", "pnp", "essential"}
     assert counts["pairs"] == 120 and counts["accepted"] >= 100 and counts["wrong"] == 0
     pooled = calibration_table([e for errs in by.values() for e in errs])
@@ -109,7 +115,6 @@ def test_sigmas_on_simulated_pairs_cover_the_errors_as_the_model_says() -> None:
 def test_simulated_accuracy_scores_each_group_and_method_from_its_runs() -> None:
     """The table beside the calibration (`coop pose-eval --simulated N`): per group and method, counts, the
     median errors of the accepted and both AUCs, recomputed here from the runs and the metrics."""
-    from ego.pose.evaluation import SHORT_BASELINE_M, simulated_accuracy, simulated_runs
     from ego.pose.metrics import rotation_error_deg, translation_direction_error_deg
 
     cfg = PoseConfig()

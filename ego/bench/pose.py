@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,12 +94,13 @@ def bench_pose(
         return extract_features(imgs[i], cam.intrinsics, depths[i], n_features=n_features)
 
     fa, fb = extract(0), extract(1)
-    grey = cv2.cvtColor(imgs[0], cv2.COLOR_BGR2GRAY) if imgs[0].ndim == 3 else imgs[0]
-    orb = orb_detector(n_features)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    steps = {"orb": lambda: orb.detectAndCompute(grey, None),
-             "flann": lambda: lsh_matcher(config.seed).knnMatch(fa.descriptors, fb.descriptors, k=2),
-             "bf": lambda: bf.knnMatch(fa.descriptors, fb.descriptors, k=2)}  # fmt: skip
+    steps: dict[str, Callable[[], object]] = {}
+    if floor:
+        grey = cv2.cvtColor(imgs[0], cv2.COLOR_BGR2GRAY) if imgs[0].ndim == 3 else imgs[0]
+        orb, bf = orb_detector(n_features), cv2.BFMatcher(cv2.NORM_HAMMING)
+        steps = {"orb": lambda: orb.detectAndCompute(grey, None),
+                 "flann": lambda: lsh_matcher(config.seed).knnMatch(fa.descriptors, fb.descriptors, k=2),
+                 "bf": lambda: bf.knnMatch(fa.descriptors, fb.descriptors, k=2)}  # fmt: skip
     floor_ms: dict[str, list[float]] = {k: [] for k in steps}
     extract_ms: list[float] = []
     stage_ms: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
@@ -114,7 +116,7 @@ def bench_pose(
             totals[m].append(r.time_ms)
             for k, v in r.stage_ms.items():
                 stage_ms[m].setdefault(k, []).append(v)
-        for k, step in steps.items() if floor else ():
+        for k, step in steps.items():
             t0 = time.perf_counter()
             step()
             floor_ms[k].append(1e3 * (time.perf_counter() - t0))

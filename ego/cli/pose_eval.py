@@ -125,7 +125,7 @@ def _run(args: argparse.Namespace) -> int:
     sim_accuracy: dict[str, dict[str, dict[str, Any]]] = {}
     if args.simulated:
         runs = simulated_runs(args.simulated, cfg, args.seed, ("auto", "paper"))
-        by, sim_counts = simulated_calibration(args.simulated, cfg, args.seed, runs)
+        by, sim_counts = simulated_calibration(runs, cfg)
         sim = {m: calibration_table(v) for m, v in by.items()}
         sim_accuracy = simulated_accuracy(runs, cfg)
     if args.json:

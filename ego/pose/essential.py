@@ -30,6 +30,7 @@ from ego.pose.base import (
     SampsonModel,
     Timer,
     backproject,
+    neg_skew_rows,
     noise_scale,
     parallax_deg,
     refine,
@@ -117,12 +118,7 @@ def _two_ray_depths_of(
 def _in_front_counts(xa: np.ndarray, xb: np.ndarray, Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
     """For each pose (Rs (k, 3, 3), ts (k, 3)), how many of the rays xa, xb (n, 3) `_two_ray_depths` puts in
     front of both cameras, (k,): the same test for k poses at once."""
-    ra = np.einsum("kij,nj->kni", Rs, xa)
-    aa, ab, bb = np.sum(ra * ra, 2), -np.sum(ra * xb[None], 2), np.sum(xb * xb, 1)[None]
-    ga, gb = -np.einsum("kni,ki->kn", ra, ts), ts @ xb.T
-    det = aa * bb - ab * ab
-    det = np.where(np.abs(det) < 1e-18, np.inf, det)
-    la, lb = (bb * ga - ab * gb) / det, (aa * gb - ab * ga) / det
+    la, lb = _two_ray_depths_of(xa, xb, Rs, ts)
     return np.sum((la > 0) & (lb > 0), axis=1)
 
 
@@ -163,21 +159,24 @@ def estimate(m: Matched, cfg: PoseConfig, timer: Timer) -> Outcome:
     ray_a, ray_b = xa / np.linalg.norm(xa, axis=1)[:, None], xb / np.linalg.norm(xb, axis=1)[:, None]
     angle_noise = s / f  # a keypoint's noise as an angle, rad
 
+    def behind(la: np.ndarray, lb: np.ndarray, cos_parallax: np.ndarray) -> np.ndarray:
+        """Cheirality fails: the match is behind a camera and its parallax (the angle between its two rays)
+        exceeds the gate of its noise, so that the sign of its depth is determined (a point of less parallax
+        is as likely behind as in front)."""
+        parallax = np.arccos(np.clip(cos_parallax, -1.0, 1.0))
+        return ((la <= 0) | (lb <= 0)) & (parallax > cfg.gate_sigmas * angle_noise)
+
     def errors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """|Sampson distance| of every match in noise units, inf where cheirality fails: where the match is
-        behind a camera and its parallax (the angle between its two rays) exceeds the gate of its noise, so
-        that the sign of its depth is determined (a point of less parallax is as likely behind as in front)."""
+        """|Sampson distance| of every match in noise units, inf where cheirality fails (`behind`)."""
         la, lb = _two_ray_depths(xa, xb, R, t)
-        parallax = np.arccos(np.clip(np.sum((ray_a @ R.T) * ray_b, 1), -1.0, 1.0))
-        behind = ((la <= 0) | (lb <= 0)) & (parallax > cfg.gate_sigmas * angle_noise)
-        return np.where(behind, np.inf, np.abs(everything.residual(R, t)[:, 0]))
+        back = behind(la, lb, np.sum((ray_a @ R.T) * ray_b, 1))
+        return np.where(back, np.inf, np.abs(everything.residual(R, t)[:, 0]))
 
     def errors_of(Rs: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """`errors` of k poses at once (Rs (k, 3, 3), unit ts (k, 3)): (k, n)."""
         la, lb = _two_ray_depths_of(xa, xb, Rs, ts)
-        parallax = np.arccos(np.clip(np.sum((ray_a @ np.swapaxes(Rs, 1, 2)) * ray_b[None], 2), -1.0, 1.0))
-        behind = ((la <= 0) | (lb <= 0)) & (parallax > cfg.gate_sigmas * angle_noise)
-        return np.where(behind, np.inf, np.abs(everything.residuals_of(Rs, ts)))
+        back = behind(la, lb, np.sum((ray_a @ np.swapaxes(Rs, 1, 2)) * ray_b[None], 2))
+        return np.where(back, np.inf, np.abs(everything.residuals_of(Rs, ts)))
 
     def gated(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, float]:
         e = errors(R, t)
@@ -334,9 +333,7 @@ def _fibonacci_sphere(k: int) -> np.ndarray:
 def _so3_exp_rows(W: np.ndarray) -> np.ndarray:
     """Rotation matrices (k, 3, 3) of the rotation vectors W (k, 3) (Rodrigues)."""
     theta = np.linalg.norm(W, axis=1)
-    K = np.zeros((len(W), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -W[:, 2], W[:, 1], -W[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = W[:, 2], -W[:, 1], W[:, 0]
+    K = -neg_skew_rows(W)  # [w]x of each row
     safe = np.maximum(theta, 1e-12)
     a = np.where(theta < 1e-12, 1.0, np.sin(safe) / safe)[:, None, None]
     b = np.where(theta < 1e-12, 0.5, (1.0 - np.cos(safe)) / safe**2)[:, None, None]

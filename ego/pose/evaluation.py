@@ -295,29 +295,27 @@ class SimulatedRun:
 SHORT_BASELINE_M = (0.02, 0.1)
 
 
-def simulated_runs(count: int, config: PoseConfig, seed: int = 0, methods: tuple[str, ...] = ("auto",)) -> list[SimulatedRun]:
+def simulated_runs(
+    count: int, config: PoseConfig, seed: int = 0, methods: tuple[str, ...] = ("auto",), short: bool = True
+) -> list[SimulatedRun]:
     """`methods` on `count` simulated pairs of each kind (RGB-D, depth on one side, no depth; seeds seed,
-    seed + 1, ...; group = the kind), then on `count` depth-less pairs with baselines of SHORT_BASELINE_M
-    (other seeds; group 'no_depth short')."""
-    runs = [SimulatedRun(p, {m: estimate_pose(p.a, p.b, m, config) for m in methods}, p.kind)
-            for p in simulated_pairs(count, seed, config)]  # fmt: skip
-    short = simulated_pairs(count, seed + 1_000_000, config, ("no_depth",), baseline=SHORT_BASELINE_M)
-    runs += [SimulatedRun(p, {m: estimate_pose(p.a, p.b, m, config) for m in methods}, "no_depth short") for p in short]
-    return runs
+    seed + 1, ...; group = the kind), then (with `short`) on `count` depth-less pairs with baselines of
+    SHORT_BASELINE_M (other seeds; group 'no_depth short')."""
+    pairs = [(p, p.kind) for p in simulated_pairs(count, seed, config)]
+    if short:
+        more = simulated_pairs(count, seed + 1_000_000, config, ("no_depth",), baseline=SHORT_BASELINE_M)
+        pairs += [(p, "no_depth short") for p in more]
+    return [SimulatedRun(p, {m: estimate_pose(p.a, p.b, m, config) for m in methods}, g) for p, g in pairs]
 
 
 def simulated_calibration(
-    count: int, config: PoseConfig, seed: int = 0, runs: list[SimulatedRun] | None = None
+    runs: list[SimulatedRun], config: PoseConfig
 ) -> tuple[dict[str, list[NormalizedError]], dict[str, int]]:
-    """The default method on `count` simulated pairs of each kind (RGB-D, depth on one side, no depth;
-    `ego.pose.simulated`): normalized errors per method used, and how many were accepted / refused /
-    accepted but wrong (rotation > 5 deg, or direction > 30 deg without metric scale). `runs`: those of
-    `simulated_runs` (with "auto") instead of new ones; only its groups of the three kinds are used."""
+    """The default method ("auto") on the runs of `simulated_runs` whose group is their kind (RGB-D, depth
+    on one side, no depth; `ego.pose.simulated`): normalized errors per method used, and how many were
+    accepted / refused / accepted but wrong (rotation > 5 deg, or direction > 30 deg without metric scale)."""
     by: dict[str, list[NormalizedError]] = {}
     counts = {"pairs": 0, "accepted": 0, "wrong": 0}
-    if runs is None:
-        runs = [SimulatedRun(p, {"auto": estimate_pose(p.a, p.b, "auto", config)}, p.kind)
-                for p in simulated_pairs(count, seed, config)]  # fmt: skip
     for run in runs:
         if run.group != run.pair.kind:
             continue

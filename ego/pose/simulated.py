@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 
 from ego.pose.base import PoseConfig, project, so3_exp
+from shared.features import N_LEVELS as LEVELS
+from shared.features import SCALE_FACTOR
 from shared.wire import Features, Intrinsics
 
 SIM_INTRINSICS = Intrinsics(525.0, 525.0, 319.5, 239.5)  # the demo cameras: 640 x 480, f = 525 px
 SIM_SIZE = (640, 480)
-SCALE_FACTOR = 1.2  # ORB's pyramid
-LEVELS = 8
 
 
 @dataclass(frozen=True)

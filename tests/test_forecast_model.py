@@ -22,11 +22,14 @@ from ego.training.train import (
     TrainConfig,
     canonical_tensors,
     evaluate_loss,
+    evaluate_val,
     export_torchscript,
     gaussian_nll,
+    source_weights,
     train,
     training_loss,
 )
+from shared.cli import main as coop
 from shared.errors import ConfigError
 from shared.paths import PROJECT_ROOT
 
@@ -257,3 +260,39 @@ def test_mse_warmup_and_weight_average_train_select_and_resume(eth_ucy_dir: Path
     for part in ("model", "ema"):
         for k, v in a[part].items():
             assert torch.equal(v, b[part][k]), (part, k)
+
+
+def test_source_weights_balance_the_sources() -> None:
+    sources = np.array(["a"] * 6 + ["b"] * 2 + ["c"])
+    assert torch.equal(source_weights(sources, 0.0), torch.ones(9, dtype=torch.float64))
+    w = source_weights(sources, 1.0)
+    assert [float(w[sources == s].sum()) for s in "abc"] == pytest.approx([1.0, 1.0, 1.0])
+    half = source_weights(sources, 0.5)
+    assert float(half[0]) == pytest.approx(6 ** -0.5) and float(half[-1]) == 1.0
+
+
+def test_balanced_training_never_draws_or_validates_a_window_of_weight_zero(tmp_path: Path) -> None:
+    obs = walks(256, seed=2)
+    future = obs[:, -1:, :2] + 0.52 * np.arange(1, 13)[None, :, None] * obs[:, -1:, 2:] / 1.3
+    x, y = canonical_tensors(obs, future.astype(np.float32))
+    poisoned = torch.arange(256) % 4 == 0
+    y[poisoned] = float("nan")  # a window drawn or validated would make the loss NaN
+    weights = torch.where(poisoned, 0.0, 1.0).double()
+    cfg = TrainConfig(epochs=2, batch=32, hidden=8, embed=8, seed=3, balance=1.0)
+    torch.manual_seed(cfg.seed)
+    model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout)
+    state = train(model, (x, y), (x, y), cfg, tmp_path, log=lambda s: None, weights=(weights, weights))
+    assert all(np.isfinite(h["train_nll"]) and np.isfinite(h["val_nll"]) for h in state.history)
+    assert state.best_epoch >= 0
+    ones = torch.ones(256, dtype=torch.float64)
+    clean = ~poisoned
+    assert evaluate_val(model, x[clean], y[clean]) == pytest.approx(evaluate_val(model, x[clean], y[clean], weights=ones[clean]))
+    assert evaluate_val(model, x, y, weights=weights) == pytest.approx(evaluate_val(model, x[clean], y[clean]))
+
+
+def test_train_refuses_a_balance_outside_0_to_1_and_for_the_social_kind(eth_ucy_dir: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert coop(["train", "--data", str(eth_ucy_dir), "--fold", "zara1", "--balance", "1.5"]) == 2
+    assert "coop train --balance: expected 0 to 1, got 1.5" in capsys.readouterr().err
+    assert coop(["train", "--data", str(eth_ucy_dir), "--fold", "zara1", "--kind", "social", "--balance", "0.5"]) == 2
+    assert "--balance is for the LSTM" in capsys.readouterr().err

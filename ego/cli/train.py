@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the ego smooths them (0: clean annotated windows, the paper)")
     parser.add_argument("--obs-noise-uniform", action="store_true",
                         help="draw each window's noise uniformly up to --obs-noise (a range of trackers) instead")
+    parser.add_argument("--balance", type=float, default=d.balance,
+                        help="weigh a window count(its source file)^-B in batches and validation (0: the files' "
+                             "own mix, 1: every source the same; default %(default)s)")
     parser.add_argument("--no-mirror", action="store_true", help="no left/right mirror augmentation")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--calibration-samples", type=int, default=50,
@@ -103,9 +106,11 @@ def run(args: argparse.Namespace) -> int:
                       schedule=args.schedule, beta=args.beta,
                       mse_weight=args.mse_weight, mse_warmup=args.mse_warmup, ema=args.ema,
                       obs_noise=args.obs_noise, obs_noise_uniform=args.obs_noise_uniform,
-                      layers=args.layers, stride=args.decoder_stride)
+                      layers=args.layers, stride=args.decoder_stride, balance=args.balance)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     command = "coop " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if not 0.0 <= args.balance <= 1.0:
+        raise ConfigError(f"coop train --balance: expected 0 to 1, got {args.balance}")
     if not 0.0 <= args.obs_noise <= 1.0:
         raise ConfigError(f"coop train --obs-noise: expected 0 to 1 m, got {args.obs_noise}")
     if args.kind == "social":
@@ -114,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
         if args.obs_noise:
             raise ConfigError("coop train --kind social: --obs-noise is for the LSTM (its neighbours' windows "
                               "would need the same noise)")
+        if args.balance:
+            raise ConfigError("coop train --kind social: --balance is for the LSTM")
         if args.default:
             raise ConfigError("coop train --kind social: train folds (--fold/--all-folds), not --default")
         if args.neighbours < 0 or args.radius <= 0 or not 0.0 <= args.neighbour_dropout < 1.0:

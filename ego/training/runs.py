@@ -21,7 +21,14 @@ from ego.training.obs_noise import VAL_STREAM, epoch_seed, with_noise
 from ego.training.scene_windows import load_scene_split
 from ego.training.social_model import SocialEncoderDecoder
 from ego.training.social_train import SocialConfig, fit_social_cov_scale, scene_tensors, train_social
-from ego.training.train import TrainConfig, canonical_tensors, export_torchscript, fit_cov_scale, train
+from ego.training.train import (
+    TrainConfig,
+    canonical_tensors,
+    export_torchscript,
+    fit_cov_scale,
+    source_weights,
+    train,
+)
 from shared.errors import ConfigError
 
 
@@ -72,7 +79,10 @@ def train_model(name: str, data: Path, cfg: TrainConfig, out_dir: Path, checkpoi
     train_xy, val_xy, inputs = training_tensors(tr, va, cfg)
     torch.manual_seed(cfg.seed)
     model = LstmEncoderDecoder(cfg.hidden, cfg.embed, cfg.dropout, layers=cfg.layers, stride=cfg.stride)
-    state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log, inputs=inputs)
+    weights = ((source_weights(tr.source, cfg.balance), source_weights(va.source, cfg.balance))
+               if cfg.balance else None)
+    state = train(model, train_xy, val_xy, cfg, checkpoint_dir / name, resume=resume, log=log, inputs=inputs,
+                  weights=weights)
     if calibration_samples > 0:
         scale = fit_cov_scale(model, *val_xy, n_samples=calibration_samples, seed=cfg.seed)
         model.get_buffer("cov_scale").copy_(scale)

@@ -47,6 +47,7 @@ class TrainConfig:
     obs_noise_uniform: bool = False  # each window's noise drawn uniformly up to obs_noise instead of obs_noise
     layers: int = 2  # LSTM layers per side (the paper's 2, or 1)
     stride: int = 1  # forecast steps per decoder step (a divisor of 12)
+    balance: float = 0.0  # a window weighs count(its source)^-balance in batches and validation; 0 = as the files give
 
 
 @dataclass
@@ -116,18 +117,39 @@ def evaluate_loss(model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, b
 
 
 def evaluate_val(
-    model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, batch: int = 4096
+    model: LstmEncoderDecoder, x: torch.Tensor, y: torch.Tensor, batch: int = 4096,
+    weights: torch.Tensor | None = None,
 ) -> tuple[float, float, float]:
-    """Mean per-step NLL, ADE and FDE (m) of the deterministic pass (dropout off) over canonical windows."""
+    """Mean per-step NLL, ADE and FDE (m) of the deterministic pass (dropout off) over canonical windows; with
+    `weights` (W,) >= 0, the weighted means (windows of weight 0 are not evaluated)."""
+    if weights is None:
+        nll = ade = fde = 0.0
+        with torch.no_grad():
+            for i in range(0, len(x), batch):
+                out, yb = model.core(x[i : i + batch], 1, False), y[i : i + batch]
+                nll += float(gaussian_nll(out, yb).sum())
+                err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1))
+                ade += float(err.mean(1).sum())
+                fde += float(err[:, -1].sum())
+        return nll / (len(x) * y.shape[1]), ade / len(x), fde / len(x)
+    keep = weights > 0  # a window of weight 0 is not evaluated at all
+    x, y, w = x[keep], y[keep], weights[keep].double() / float(weights[keep].double().sum())
     nll = ade = fde = 0.0
     with torch.no_grad():
         for i in range(0, len(x), batch):
-            out, yb = model.core(x[i : i + batch], 1, False), y[i : i + batch]
-            nll += float(gaussian_nll(out, yb).sum())
-            err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1))
-            ade += float(err.mean(1).sum())
-            fde += float(err[:, -1].sum())
-    return nll / (len(x) * y.shape[1]), ade / len(x), fde / len(x)
+            out, yb, wb = model.core(x[i : i + batch], 1, False), y[i : i + batch], w[i : i + batch]
+            nll += float((gaussian_nll(out, yb).double().mean(1) * wb).sum())
+            err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1)).double()
+            ade += float((err.mean(1) * wb).sum())
+            fde += float((err[:, -1] * wb).sum())
+    return nll, ade, fde
+
+
+def source_weights(sources: np.ndarray, balance: float) -> torch.Tensor:
+    """Weights (W,) float64 of windows from `sources` (W,) file stems: count(source)^-balance, so that with
+    balance 1 every source weighs the same in total, with 0 every window (the files' own mix)."""
+    _, index, counts = np.unique(sources, return_inverse=True, return_counts=True)
+    return torch.as_tensor(counts.astype(np.float64) ** -balance)[torch.as_tensor(index)]
 
 
 def train(
@@ -139,6 +161,7 @@ def train(
     resume: bool = False,
     log: Callable[[str], None] = print,
     inputs: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None,
+    weights: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> TrainState:
     """Trains `model` in place, then loads its best-on-validation weights (with `cfg.ema`, those of the
     moving average of the weights, which is what is validated then). With `inputs`, epoch e (0-based) trains
@@ -146,7 +169,9 @@ def train(
     fresh draw of observation noise, which moves the canonical frame too).
 
     Writes `last.pt` (weights, optimiser, RNG, state; every epoch) and `best.pt` (weights) in
-    `checkpoint_dir`; with `resume`, continues from `last.pt` if present.
+    `checkpoint_dir`; with `resume`, continues from `last.pt` if present. With `weights` (train (W,), val
+    (V,)), an epoch's windows are drawn with replacement in proportion to the train weights (as many as there
+    are windows) and validation is the val weights' weighted mean (`cfg.balance`, `source_weights`).
     """
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
     last_path, best_path = checkpoint_dir / "last.pt", checkpoint_dir / "best.pt"
@@ -180,7 +205,8 @@ def train(
         if inputs is not None:
             x, y = inputs(state.epoch)
         model.train()
-        perm = torch.randperm(n, generator=gen)
+        perm = (torch.randperm(n, generator=gen) if weights is None
+                else torch.multinomial(weights[0], n, replacement=True, generator=gen))
         flips = torch.rand(n, generator=gen) < 0.5 if cfg.mirror else torch.zeros(n, dtype=torch.bool)
         running = 0.0
         for b in range(batches):
@@ -206,7 +232,7 @@ def train(
             sched.step()
         model.eval()
         kept = model if ema is None else ema
-        val, val_ade, val_fde = evaluate_val(kept, *val_xy)
+        val, val_ade, val_fde = evaluate_val(kept, *val_xy, weights=None if weights is None else weights[1])
         warm = state.epoch < cfg.mse_warmup
         state.epoch += 1
         train_loss = running / batches  # "train_nll" below: the training loss (NLL unless mse_* are set)

@@ -122,27 +122,18 @@ def evaluate_val(
 ) -> tuple[float, float, float]:
     """Mean per-step NLL, ADE and FDE (m) of the deterministic pass (dropout off) over canonical windows; with
     `weights` (W,) >= 0, the weighted means (windows of weight 0 are not evaluated)."""
-    if weights is None:
-        nll = ade = fde = 0.0
-        with torch.no_grad():
-            for i in range(0, len(x), batch):
-                out, yb = model.core(x[i : i + batch], 1, False), y[i : i + batch]
-                nll += float(gaussian_nll(out, yb).sum())
-                err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1))
-                ade += float(err.mean(1).sum())
-                fde += float(err[:, -1].sum())
-        return nll / (len(x) * y.shape[1]), ade / len(x), fde / len(x)
-    keep = weights > 0  # a window of weight 0 is not evaluated at all
-    x, y, w = x[keep], y[keep], weights[keep].double() / float(weights[keep].double().sum())
-    nll = ade = fde = 0.0
+    if weights is not None:
+        keep = weights > 0
+        x, y, w = x[keep], y[keep], weights[keep].double()
+    parts = []
     with torch.no_grad():
         for i in range(0, len(x), batch):
-            out, yb, wb = model.core(x[i : i + batch], 1, False), y[i : i + batch], w[i : i + batch]
-            nll += float((gaussian_nll(out, yb).double().mean(1) * wb).sum())
-            err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1)).double()
-            ade += float((err.mean(1) * wb).sum())
-            fde += float((err[:, -1] * wb).sum())
-    return nll, ade, fde
+            out, yb = model.core(x[i : i + batch], 1, False), y[i : i + batch]
+            err = torch.sqrt(((out[..., 0:2] - yb) ** 2).sum(-1))
+            parts.append(torch.stack([gaussian_nll(out, yb).mean(1), err.mean(1), err[:, -1]], 1).double())
+    per_window = torch.cat(parts)  # (W, 3): NLL per step, ADE, FDE
+    m = per_window.mean(0) if weights is None else (per_window * w[:, None]).sum(0) / w.sum()
+    return float(m[0]), float(m[1]), float(m[2])
 
 
 def source_weights(sources: np.ndarray, balance: float) -> torch.Tensor:

@@ -60,12 +60,13 @@ def test_conditioned_fits_hold_nominal_where_the_mix_shifts_and_the_pooled_fit_d
     p = np.asarray(SIGMA_COVERAGES)
     pooled = stepwise_coverage(d2_test, quantile_radii(d2_fit, SIGMA_COVERAGES))
     assert abs(pooled[0] - p[0]) > 0.15  # the pooled 1-sigma radius is set by the walking half of the fit
-    speed = np.exp(f_fit[:, 0]) - 0.05, np.exp(f_test[:, 0]) - 0.05
+    speed = np.exp(f_fit[:, 0]) - 0.05, np.exp(f_test[:, 0]) - 0.05  # 0 or 1.5 m/s
     by_speed = stepwise_coverage(d2_test, speed_bin_radii(d2_fit, speed[0], speed[1], SIGMA_COVERAGES))
     near = stepwise_coverage(d2_test, nearest_radii(d2_fit, f_fit[:, :1], f_test[:, :1], 300, SIGMA_COVERAGES))
     assert np.all(np.abs(by_speed - p) < 0.015)
     assert np.all(np.abs(near - p) < 0.03)
-    scores = shift_scores(d2_fit, f_fit[:, :1], d2_test, f_test[:, :1], quantile_radii(d2_fit, SIGMA_COVERAGES), 300)
+    scores = shift_scores(d2_fit, f_fit[:, :1], speed[0], d2_test, f_test[:, :1], speed[1],
+                          quantile_radii(d2_fit, SIGMA_COVERAGES), 300)
     assert scores["shipped"] == pytest.approx(pooled.tolist())
     assert scores["by_speed"] == pytest.approx(by_speed.tolist())
     assert scores["nearest"] == pytest.approx(near.tolist())
@@ -84,7 +85,8 @@ def test_nearest_radii_over_every_window_are_the_pooled_radii_and_k_is_checked()
 def test_own_ratio_is_the_scale_between_the_scenes() -> None:
     rng = np.random.default_rng(5)
     d2, feats = two_populations(rng, 500, 0.3)
-    scores = shift_scores(d2, feats, 4.0 * d2, feats, quantile_radii(d2, SIGMA_COVERAGES), 50)
+    speed = np.exp(feats[:, 0]) - 0.05
+    scores = shift_scores(d2, feats, speed, 4.0 * d2, feats, speed, quantile_radii(d2, SIGMA_COVERAGES), 50)
     assert scores["own_ratio"] == pytest.approx([2.0, 2.0, 2.0])
     row = shift_table({"x": {**scores, "val_windows": 500, "test_windows": 500}}).splitlines()[-1]
     assert row.startswith("| x | 500 / 500 | ") and row.endswith(" | 2.00 / 2.00 / 2.00 |")

@@ -32,7 +32,6 @@ from ego.training.scene_windows import SceneWindows, load_scene_split
 from shared.errors import ConfigError
 
 NEAR_RADIUS_M = 4.0  # m: the neighbours a window's crowding feature counts (the social model's radius)
-FEATURE_NAMES = ("log speed", "log roughness", "log neighbours within 4 m", "log nearest distance")
 MIN_BIN_WINDOWS = 30  # a speed bin with fewer validation windows takes the radii of all of them
 
 
@@ -96,12 +95,12 @@ def nearest_radii(d2_fit: np.ndarray, feat_fit: np.ndarray, feat_test: np.ndarra
     return out
 
 
-def shift_scores(d2_fit: np.ndarray, feat_fit: np.ndarray, d2_test: np.ndarray, feat_test: np.ndarray,
-                 shipped: np.ndarray, k: int, coverages: tuple[float, ...] = SIGMA_COVERAGES) -> dict[str, Any]:
-    """Coverage at `coverages` on the test windows of the `shipped` radii (K, C), of radii per speed bin and of
-    the k-nearest local fit (features column 0 is log(speed + 0.05)), each from the fit windows only, and
-    `own_ratio`: the test windows' own radii over the shipped ones, mean over steps (C,)."""
-    speed_fit, speed_test = np.exp(feat_fit[:, 0]) - 0.05, np.exp(feat_test[:, 0]) - 0.05
+def shift_scores(d2_fit: np.ndarray, feat_fit: np.ndarray, speed_fit: np.ndarray, d2_test: np.ndarray,
+                 feat_test: np.ndarray, speed_test: np.ndarray, shipped: np.ndarray, k: int,
+                 coverages: tuple[float, ...] = SIGMA_COVERAGES) -> dict[str, Any]:
+    """Coverage at `coverages` on the test windows (d² (W, K), features (W, F), last speeds (W,) m/s) of the
+    `shipped` radii (K, C), of radii per speed bin and of the k-nearest local fit, each from the fit windows
+    only, and `own_ratio`: the test windows' own radii over the shipped ones, mean over steps (C,)."""
     return {
         "shipped": stepwise_coverage(d2_test, shipped).tolist(),
         "by_speed": stepwise_coverage(d2_test, speed_bin_radii(d2_fit, speed_fit, speed_test, coverages)).tolist(),
@@ -137,10 +136,11 @@ def fold_shift(data: Path, models_dir: Path, fold: str, samples: int, seed: int,
             scene = SceneWindows(with_noise(scene.windows, noise, epoch_seed(seed, VAL_STREAM), uniform),
                                  scene.neighbours, scene.mask)
         feats = window_features(scene.windows.obs, scene.neighbours, scene.mask)
-        parts[split] = (_distances(model, scene, samples, seed), feats)
-    (d2_val, f_val), (d2_test, f_test) = parts["val"], parts["test"]
-    scores = shift_scores(d2_val, f_val, d2_test, f_test, regions.radii_for(SIGMA_COVERAGES), min(k, len(d2_val)))
-    return {**scores, "val_windows": len(d2_val), "test_windows": len(d2_test), "k": min(k, len(d2_val))}
+        parts[split] = (_distances(model, scene, samples, seed), feats, last_speeds(scene.windows.obs))
+    val_windows, test_windows = len(parts["val"][0]), len(parts["test"][0])
+    k = min(k, val_windows)
+    scores = shift_scores(*parts["val"], *parts["test"], regions.radii_for(SIGMA_COVERAGES), k)
+    return {**scores, "val_windows": val_windows, "test_windows": test_windows, "k": k}
 
 
 def shift_table(results: dict[str, dict[str, Any]], tolerance: float = 0.03) -> str:

@@ -11,14 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ego.forecast.regions import SIGMA_COVERAGES
+from ego.forecast.regions import SIGMA_COVERAGES, fit_radii, region_coverage
 from ego.training.region_shift import (
     nearest_radii,
-    quantile_radii,
     shift_scores,
     shift_table,
     speed_bin_radii,
-    stepwise_coverage,
     window_features,
 )
 from shared.cli import main as coop
@@ -58,15 +56,15 @@ def test_conditioned_fits_hold_nominal_where_the_mix_shifts_and_the_pooled_fit_d
     d2_fit, f_fit = two_populations(rng, 6000, 0.5)
     d2_test, f_test = two_populations(rng, 6000, 0.1)
     p = np.asarray(SIGMA_COVERAGES)
-    pooled = stepwise_coverage(d2_test, quantile_radii(d2_fit, SIGMA_COVERAGES))
+    pooled = region_coverage(d2_test, fit_radii(d2_fit, SIGMA_COVERAGES)).mean(0)
     assert abs(pooled[0] - p[0]) > 0.15  # the pooled 1-sigma radius is set by the walking half of the fit
     speed = np.exp(f_fit[:, 0]) - 0.05, np.exp(f_test[:, 0]) - 0.05  # 0 or 1.5 m/s
-    by_speed = stepwise_coverage(d2_test, speed_bin_radii(d2_fit, speed[0], speed[1], SIGMA_COVERAGES))
-    near = stepwise_coverage(d2_test, nearest_radii(d2_fit, f_fit[:, :1], f_test[:, :1], 300, SIGMA_COVERAGES))
+    by_speed = region_coverage(d2_test, speed_bin_radii(d2_fit, speed[0], speed[1], SIGMA_COVERAGES)).mean(0)
+    near = region_coverage(d2_test, nearest_radii(d2_fit, f_fit[:, :1], f_test[:, :1], 300, SIGMA_COVERAGES)).mean(0)
     assert np.all(np.abs(by_speed - p) < 0.015)
     assert np.all(np.abs(near - p) < 0.03)
     scores = shift_scores(d2_fit, f_fit[:, :1], speed[0], d2_test, f_test[:, :1], speed[1],
-                          quantile_radii(d2_fit, SIGMA_COVERAGES), 300)
+                          fit_radii(d2_fit, SIGMA_COVERAGES), 300)
     assert scores["shipped"] == pytest.approx(pooled.tolist())
     assert scores["by_speed"] == pytest.approx(by_speed.tolist())
     assert scores["nearest"] == pytest.approx(near.tolist())
@@ -76,7 +74,7 @@ def test_nearest_radii_over_every_window_are_the_pooled_radii_and_k_is_checked()
     rng = np.random.default_rng(4)
     d2, feats = two_populations(rng, 200, 0.5)
     every = nearest_radii(d2, feats, feats[:7], 200, SIGMA_COVERAGES)
-    assert np.array_equal(every, np.broadcast_to(quantile_radii(d2, SIGMA_COVERAGES), every.shape))
+    assert np.array_equal(every, np.broadcast_to(fit_radii(d2, SIGMA_COVERAGES), every.shape))
     for k in (0, 201):
         with pytest.raises(ValueError, match="expected 1 <= k <= 200"):
             nearest_radii(d2, feats, feats, k, SIGMA_COVERAGES)
@@ -86,7 +84,7 @@ def test_own_ratio_is_the_scale_between_the_scenes() -> None:
     rng = np.random.default_rng(5)
     d2, feats = two_populations(rng, 500, 0.3)
     speed = np.exp(feats[:, 0]) - 0.05
-    scores = shift_scores(d2, feats, speed, 4.0 * d2, feats, speed, quantile_radii(d2, SIGMA_COVERAGES), 50)
+    scores = shift_scores(d2, feats, speed, 4.0 * d2, feats, speed, fit_radii(d2, SIGMA_COVERAGES), 50)
     assert scores["own_ratio"] == pytest.approx([2.0, 2.0, 2.0])
     row = shift_table({"x": {**scores, "val_windows": 500, "test_windows": 500}}).splitlines()[-1]
     assert row.startswith("| x | 500 / 500 | ") and row.endswith(" | 2.00 / 2.00 / 2.00 |")

@@ -65,10 +65,11 @@ def fit_radii(d2: np.ndarray, coverages: tuple[float, ...] | np.ndarray = FIT_CO
 
 
 def region_coverage(d2: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Shares (K, C) of the windows of `d2` (W, K) inside each step's region of radius `radii` (K, C)."""
+    """Shares (K, C) of the windows of `d2` (W, K) inside each step's region of radius `radii`: one per step and
+    coverage (K, C), or one per window too (W, K, C)."""
     d2 = np.asarray(d2, np.float64)
     r = np.asarray(radii, np.float64)
-    return np.mean(d2[:, :, None] <= r[None] ** 2, axis=0)
+    return np.mean(d2[:, :, None] <= np.broadcast_to(r, (*d2.shape, r.shape[-1])) ** 2, axis=0)
 
 
 def _checked_coverages(coverages: tuple[float, ...] | np.ndarray) -> np.ndarray:

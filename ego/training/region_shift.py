@@ -23,12 +23,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ego.forecast.lstm_runtime import load_torchscript
-from ego.forecast.regions import SIGMA_COVERAGES, mahalanobis_sq, regions_for_model
-from ego.training.evaluate import predictive_from_samples
-from ego.training.fold_eval import SPEED_BINS, last_speeds, sample_windows
-from ego.training.obs_noise import VAL_STREAM, epoch_seed, trained_obs_noise, with_noise
-from ego.training.scene_windows import SceneWindows, load_scene_split
+from ego.forecast.regions import SIGMA_COVERAGES, fit_radii, region_coverage, regions_for_model
+from ego.training.fit_regions import fit_windows, model_distances
+from ego.training.fold_eval import SPEED_BINS, last_speeds
+from ego.training.scene_windows import load_scene_split
 from shared.errors import ConfigError
 
 NEAR_RADIUS_M = 4.0  # m: the neighbours a window's crowding feature counts (the social model's radius)
@@ -51,28 +49,16 @@ def window_features(obs: np.ndarray, neighbours: np.ndarray, mask: np.ndarray) -
     return np.stack([np.log(speed + 0.05), np.log(rough + 0.005), np.log1p(near), np.log(nearest + 0.1)], 1)
 
 
-def stepwise_coverage(d2: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Share (C,) of the (window, step) pairs of `d2` (W, K) inside radii `radii` (K, C) or per window (W, K, C)."""
-    r = np.asarray(radii, np.float64)
-    r = np.broadcast_to(r, (*d2.shape, r.shape[-1]))
-    return np.mean(d2[:, :, None] <= r * r, axis=(0, 1))
-
-
-def quantile_radii(d2: np.ndarray, coverages: tuple[float, ...]) -> np.ndarray:
-    """Radii (K, C): per step the square root of the 'higher' p-quantile of `d2` (W, K), as `fit_radii`."""
-    return np.sqrt(np.quantile(d2, coverages, axis=0, method="higher").T)
-
-
 def speed_bin_radii(d2_fit: np.ndarray, speed_fit: np.ndarray, speed_test: np.ndarray,
                     coverages: tuple[float, ...]) -> np.ndarray:
     """Radii (W_test, K, C) for each test window from the fit windows of its bin of SPEED_BINS (m/s); a bin with
     fewer than MIN_BIN_WINDOWS fit windows takes the radii of all of them."""
-    every = quantile_radii(d2_fit, coverages)
+    every = fit_radii(d2_fit, coverages)
     fit_bin, test_bin = np.digitize(speed_fit, SPEED_BINS), np.digitize(speed_test, SPEED_BINS)
     out = np.empty((len(speed_test), *every.shape))
     for b in range(len(SPEED_BINS) + 1):
         rows = d2_fit[fit_bin == b]
-        out[test_bin == b] = quantile_radii(rows, coverages) if len(rows) >= MIN_BIN_WINDOWS else every
+        out[test_bin == b] = fit_radii(rows, coverages) if len(rows) >= MIN_BIN_WINDOWS else every
     return out
 
 
@@ -101,19 +87,15 @@ def shift_scores(d2_fit: np.ndarray, feat_fit: np.ndarray, speed_fit: np.ndarray
     """Coverage at `coverages` on the test windows (d² (W, K), features (W, F), last speeds (W,) m/s) of the
     `shipped` radii (K, C), of radii per speed bin and of the k-nearest local fit, each from the fit windows
     only, and `own_ratio`: the test windows' own radii over the shipped ones, mean over steps (C,)."""
+    def pooled(radii: np.ndarray) -> list[float]:  # every (window, step) pair of the test windows
+        return region_coverage(d2_test, radii).mean(0).tolist()
+
     return {
-        "shipped": stepwise_coverage(d2_test, shipped).tolist(),
-        "by_speed": stepwise_coverage(d2_test, speed_bin_radii(d2_fit, speed_fit, speed_test, coverages)).tolist(),
-        "nearest": stepwise_coverage(d2_test, nearest_radii(d2_fit, feat_fit, feat_test, k, coverages)).tolist(),
-        "own_ratio": np.mean(quantile_radii(d2_test, coverages) / shipped, 0).tolist(),
+        "shipped": pooled(shipped),
+        "by_speed": pooled(speed_bin_radii(d2_fit, speed_fit, speed_test, coverages)),
+        "nearest": pooled(nearest_radii(d2_fit, feat_fit, feat_test, k, coverages)),
+        "own_ratio": np.mean(fit_radii(d2_test, coverages) / shipped, 0).tolist(),
     }
-
-
-def _distances(module_path: Path, scene: SceneWindows, samples: int, seed: int) -> np.ndarray:
-    module = load_torchscript(module_path)
-    drawn = sample_windows(module, scene.windows.obs.astype(np.float32), samples, seed)
-    means, covs = predictive_from_samples(drawn, False, module.cov_scale.numpy().astype(np.float64))
-    return mahalanobis_sq(means, covs, scene.windows.future.astype(np.float64))
 
 
 def fold_shift(data: Path, models_dir: Path, fold: str, samples: int, seed: int, k: int,
@@ -131,12 +113,9 @@ def fold_shift(data: Path, models_dir: Path, fold: str, samples: int, seed: int,
         scene = load_scene_split(data, fold, split)
         if max_windows and len(scene) > max_windows:
             scene = scene.subset(np.random.default_rng(seed).permutation(len(scene))[:max_windows])
-        if split == "val":
-            noise, uniform = trained_obs_noise(model)
-            scene = SceneWindows(with_noise(scene.windows, noise, epoch_seed(seed, VAL_STREAM), uniform),
-                                 scene.neighbours, scene.mask)
-        feats = window_features(scene.windows.obs, scene.neighbours, scene.mask)
-        parts[split] = (_distances(model, scene, samples, seed), feats, last_speeds(scene.windows.obs))
+        w = fit_windows(model, scene.windows, seed) if split == "val" else scene.windows
+        parts[split] = (model_distances(model, w.obs, w.future, samples, seed),
+                        window_features(w.obs, scene.neighbours, scene.mask), last_speeds(w.obs))
     val_windows, test_windows = len(parts["val"][0]), len(parts["test"][0])
     k = min(k, val_windows)
     scores = shift_scores(*parts["val"], *parts["test"], regions.radii_for(SIGMA_COVERAGES), k)
